@@ -1,0 +1,213 @@
+"""Demonstrations: a TensorDict of one demo's frames, with its metadata; save, load, view.
+
+A Demo is a ``TensorDict`` with batch size ``(N,)`` (one entry per demo frame)::
+
+    "state"    (N, S) float32   the task state at each frame (no time feature)
+    "pixels"   (N, H, W, 3) uint8, when rendered
+    "success"  (N,) bool        the task's success signal at each frame
+    "action"   (N, A) float32   the action taken at that frame (zeros at the last one)
+    "index"    (N,) int64       the frame of the *source* expert demo each frame shows
+                                (arange(N) for an expert demo; the index map once misaligned)
+    "meta"     non-tensor metadata: task, suite, seed, horizon, action_repeat, fps, camera,
+               kind ("expert", "misaligned", "paused"), and how it was made
+
+Frame ``i`` is the state reached after ``i`` agent steps from reset.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+DEMO_FORMAT = "orca_torch.demo/1"
+_TENSOR_KEYS = ("state", "pixels", "success", "action", "index")
+
+
+def make_demo(
+    state: torch.Tensor,
+    *,
+    success: torch.Tensor,
+    action: torch.Tensor | None = None,
+    pixels: torch.Tensor | None = None,
+    index: torch.Tensor | None = None,
+    meta: dict[str, Any] | None = None,
+) -> TensorDict:
+    """Builds a Demo TensorDict from its tensors (see the module docstring for the layout).
+
+    Args:
+        state: ``(N, S)`` float states.
+        success: ``(N,)`` bool success flags.
+        action: ``(N, A)`` actions (default: none stored).
+        pixels: ``(N, H, W, 3)`` uint8 frames (default: none stored).
+        index: ``(N,)`` source frame indices (default: ``arange(N)``).
+        meta: scalar metadata (str, int, float, bool or None values).
+
+    Returns:
+        A TensorDict of batch size ``(N,)``.
+
+    Example:
+        >>> demo = make_demo(torch.zeros(4, 3), success=torch.tensor([0, 0, 1, 1]).bool(),
+        ...                  meta={"task": "toy"})
+        >>> demo.batch_size, demo_meta(demo)["task"]
+        (torch.Size([4]), 'toy')
+    """
+    state = torch.as_tensor(state)
+    if state.ndim != 2:
+        raise ValueError(f"state must have shape (N, S), got {tuple(state.shape)}")
+    n = state.shape[0]
+    if n < 1:
+        raise ValueError("a demo needs at least one frame, got N = 0")
+    entries: dict[str, torch.Tensor] = {"state": state.to(torch.float32)}
+    success = torch.as_tensor(success).to(torch.bool).reshape(-1)
+    if success.shape != (n,):
+        raise ValueError(f"success must have shape ({n},), got {tuple(success.shape)}")
+    entries["success"] = success
+    if action is not None:
+        action = torch.as_tensor(action).to(torch.float32)
+        if action.ndim != 2 or action.shape[0] != n:
+            raise ValueError(f"action must have shape ({n}, A), got {tuple(action.shape)}")
+        entries["action"] = action
+    if pixels is not None:
+        pixels = torch.as_tensor(pixels)
+        if pixels.dtype != torch.uint8 or pixels.ndim != 4 or pixels.shape[0] != n:
+            raise ValueError(
+                f"pixels must be uint8 of shape ({n}, H, W, 3), got {pixels.dtype} "
+                f"{tuple(pixels.shape)}"
+            )
+        entries["pixels"] = pixels
+    index = torch.arange(n) if index is None else torch.as_tensor(index).to(torch.int64)
+    if index.shape != (n,):
+        raise ValueError(f"index must have shape ({n},), got {tuple(index.shape)}")
+    entries["index"] = index
+    demo = TensorDict(entries, batch_size=[n])
+    for key, value in (meta or {}).items():
+        demo.set_non_tensor(("meta", key), value)
+    return demo
+
+
+def demo_meta(demo: TensorDictBase) -> dict[str, Any]:
+    """The demo's metadata as a plain dict."""
+    if "meta" not in demo.keys():
+        return {}
+    return {key: demo.get_non_tensor(("meta", key)) for key in demo["meta"].keys()}
+
+
+def _with_meta(demo: TensorDictBase, **updates: Any) -> TensorDictBase:
+    for key, value in updates.items():
+        demo.set_non_tensor(("meta", key), value)
+    return demo
+
+
+def check_demo(demo: Any) -> TensorDictBase:
+    """Validates a Demo at a public boundary; returns it."""
+    if not isinstance(demo, TensorDictBase):
+        raise TypeError(f"demo must be a TensorDict (see orca_torch.tasks.demo), got "
+                        f"{type(demo).__name__}")
+    missing = [key for key in ("state", "success", "index") if key not in demo.keys()]
+    if missing:
+        raise KeyError(f"demo is missing the keys {missing}; it has {sorted(demo.keys())}")
+    if demo.batch_dims != 1:
+        raise ValueError(f"demo must have batch size (N,), got {tuple(demo.batch_size)}")
+    return demo
+
+
+# ------------------------------------------------------------------------------------------
+# Saving and loading
+
+
+def save_demo(demo: TensorDictBase, path: str | os.PathLike, *, video: bool = True) -> Path:
+    """Saves a demo as ``.pt`` (a plain dict, loadable with ``weights_only=True``) or, for a
+    path without the ``.pt`` suffix, as a memory-mapped TensorDict directory.
+
+    Args:
+        demo: the Demo.
+        path: ``something.pt`` or a directory.
+        video: when the demo has frames, also write ``<path stem>.gif`` beside it.
+
+    Returns:
+        The path written.
+    """
+    check_demo(demo)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = demo_meta(demo)
+    if path.suffix == ".pt":
+        tensors = {k: demo.get(k).contiguous() for k in _TENSOR_KEYS if k in demo.keys()}
+        torch.save({"format": DEMO_FORMAT, "tensors": tensors, "meta": meta}, path)
+    else:
+        demo.memmap(path, num_threads=0, existsok=True)
+    if video and "pixels" in demo.keys():
+        write_video(demo, path.with_suffix(".gif"))
+    return path
+
+
+def load_demo(path: str | os.PathLike) -> TensorDict:
+    """Loads a demo written by :func:`save_demo` (``.pt`` file or memory-mapped directory)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no demo at {str(path)!r}")
+    if path.is_dir():
+        return TensorDict.load_memmap(path)
+    payload = torch.load(path, weights_only=True, map_location="cpu")
+    if not isinstance(payload, dict) or payload.get("format") != DEMO_FORMAT:
+        raise ValueError(
+            f"{str(path)!r} is not an orca_torch demo (expected a dict with format "
+            f"{DEMO_FORMAT!r})"
+        )
+    tensors = payload["tensors"]
+    return make_demo(
+        tensors["state"],
+        success=tensors["success"],
+        action=tensors.get("action"),
+        pixels=tensors.get("pixels"),
+        index=tensors.get("index"),
+        meta=payload.get("meta", {}),
+    )
+
+
+# ------------------------------------------------------------------------------------------
+# Looking at demos
+
+
+def _frames(demo: TensorDictBase) -> np.ndarray:
+    if "pixels" not in demo.keys():
+        raise ValueError(
+            "this demo has no frames (it was collected without pixels); collect it again "
+            "with pixels=True (CLI: --pixels)"
+        )
+    return demo.get("pixels").cpu().numpy()
+
+
+def write_video(
+    demo: TensorDictBase, path: str | os.PathLike, *, fps: float | None = None
+) -> Path:
+    """Writes the demo's frames as a GIF (or MP4 when ``imageio-ffmpeg`` is installed)."""
+    import imageio.v2 as imageio
+
+    frames = _frames(demo)
+    path = Path(path)
+    fps = float(fps or demo_meta(demo).get("fps") or 20.0)
+    if path.suffix == ".gif":
+        imageio.mimsave(path, list(frames), duration=1000.0 / fps, loop=0)
+    else:
+        imageio.mimsave(path, list(frames), fps=fps)
+    return path
+
+
+def write_strip(
+    demo: TensorDictBase, path: str | os.PathLike, *, num_frames: int = 8
+) -> Path:
+    """Writes ``num_frames`` evenly spaced frames side by side as one image (PNG, ...)."""
+    import imageio.v2 as imageio
+
+    frames = _frames(demo)
+    picks = np.unique(np.linspace(0, len(frames) - 1, num=max(1, num_frames)).round())
+    strip = np.concatenate([frames[int(i)] for i in picks], axis=1)
+    path = Path(path)
+    imageio.imwrite(path, strip)
+    return path
