@@ -1,0 +1,340 @@
+"""The simple baselines: Threshold tracking, final frame and the even (stretched-identity) band.
+
+Also holds what every baseline shares: input preparation (validation, flattening the leading
+dims, neutralising padding) and the stretched-identity band that TemporalOT masks with.
+
+All functions follow the calling convention of :mod:`orca_torch.functional.registry`: a cost
+``(..., T, N)`` with any leading dims gives rewards ``(..., T)``; ``demo_lengths`` and
+``learner_lengths`` describe problems padded at the end along N and T (padded values, even
+NaN, change nothing; padded learner steps get reward 0).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from orca_torch.functional._checks import (
+    check_cost,
+    check_int,
+    check_lengths,
+    check_positive_scalar,
+    compute_dtype,
+    raise_if_nonfinite,
+    value_checks_enabled,
+)
+from orca_torch.functional.registry import register_reward_fn
+
+__all__ = [
+    "even_rewards",
+    "final_frame_rewards",
+    "stretched_identity_band",
+    "threshold_rewards",
+]
+
+
+@dataclass
+class _Prepared:
+    """A validated problem batch, flattened to ``(B, T, N)`` in the compute dtype."""
+
+    cost: Tensor  # (B, T, N), padding replaced by 0 when lengths are given
+    n: Tensor | None  # (B,) demo lengths, None when every problem uses all N columns
+    m: Tensor | None  # (B,) learner lengths, None when every problem uses all T rows
+    batch_shape: torch.Size
+    out_dtype: torch.dtype
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        B, T, N = self.cost.shape
+        return B, T, N
+
+    def finish(self, x: Tensor) -> Tensor:
+        """``(B, ...)`` -> ``(*batch_shape, ...)`` in the input's dtype."""
+        return x.reshape(*self.batch_shape, *x.shape[1:]).to(self.out_dtype)
+
+
+def _prepare(cost: object, demo_lengths: object, learner_lengths: object) -> _Prepared:
+    cost = check_cost(cost)
+    T, N = cost.shape[-2:]
+    batch_shape = cost.shape[:-2]
+    n = check_lengths(
+        demo_lengths, "demo_lengths", batch_shape=batch_shape, max_len=N, device=cost.device
+    )
+    m = check_lengths(
+        learner_lengths,
+        "learner_lengths",
+        batch_shape=batch_shape,
+        max_len=T,
+        device=cost.device,
+        dim_name="T",
+    )
+    c = cost.to(compute_dtype(cost)).reshape(-1, T, N)
+    if n is not None:
+        n = n.reshape(-1)
+    if m is not None:
+        m = m.reshape(-1)
+    if n is not None or m is not None:
+        # torch.where, not a product: padding may hold NaN and must change nothing.
+        c = torch.where(_valid(c.shape, n, m, c.device), c, 0.0)
+    else:
+        c = c.contiguous()
+    return _Prepared(c, n, m, batch_shape, cost.dtype)
+
+
+def _valid(shape: torch.Size, n: Tensor | None, m: Tensor | None, device) -> Tensor:
+    """Boolean ``(B or 1, T or 1, N or 1)`` mask of the cells inside each problem."""
+    _, T, N = shape
+    mask = torch.ones((1, 1, 1), dtype=torch.bool, device=device)
+    if n is not None:
+        mask = mask & (torch.arange(N, device=device) < n[:, None, None])
+    if m is not None:
+        mask = mask & (torch.arange(T, device=device)[:, None] < m[:, None, None])
+    return mask
+
+
+def _row_valid(p: _Prepared) -> Tensor | None:
+    """``(B, T)`` mask of the learner steps inside each problem (None: all are)."""
+    if p.m is None:
+        return None
+    T = p.cost.shape[1]
+    return torch.arange(T, device=p.cost.device) < p.m[:, None]
+
+
+def _check_finite(p: _Prepared, rewards: Tensor) -> None:
+    """Raises on NaN/inf anywhere in the (valid part of the) cost, or in the result.
+
+    Every baseline reads the whole cost, but some (final frame, threshold, DTW off the path)
+    would let a NaN off the used cells pass silently; one min/max reduction catches it
+    without a cost-sized temporary.
+    """
+    if not value_checks_enabled() or p.cost.numel() == 0:
+        return
+    lo, hi = torch.aminmax(p.cost)
+    raise_if_nonfinite(torch.cat([rewards.reshape(-1), lo[None], hi[None]]), p.cost)
+
+
+def _lengths_or_full(p: _Prepared) -> tuple[Tensor, Tensor]:
+    B, T, N = p.shape
+    dev = p.cost.device
+    n = p.n if p.n is not None else torch.full((B,), N, dtype=torch.long, device=dev)
+    m = p.m if p.m is not None else torch.full((B,), T, dtype=torch.long, device=dev)
+    return n, m
+
+
+def stretched_identity_band(
+    T: int,
+    N: int,
+    mask_k: int = 10,
+    *,
+    learner_lengths: Tensor | None = None,
+    demo_lengths: Tensor | None = None,
+    device: torch.device | str | None = None,
+) -> Tensor:
+    """The TemporalOT / Even band: a stretched identity widened by ``mask_k`` columns.
+
+    Walking the n demo columns in order, each owns ``m // n`` consecutive learner rows and
+    the last ``m % n`` columns own one extra row (so when ``m < n`` only the last m columns
+    own a row, as in the reference). Row t is then widened to the columns
+    ``owner(t) - k .. owner(t) + k``, clipped to ``[0, n-1]``.
+
+    Args:
+        T: number of (padded) learner rows.
+        N: number of (padded) demo columns.
+        mask_k: half-width k >= 0 of the band (default 10).
+        learner_lengths: optional ``(B,)`` int tensor, each problem's m <= T (default T).
+        demo_lengths: optional ``(B,)`` int tensor, each problem's n <= N (default N).
+        device: device of the result (default: the lengths' device, else CPU).
+
+    Returns:
+        Boolean band ``(T, N)``, or ``(B, T, N)`` when lengths are given (rows >= m and
+        columns >= n are False).
+
+    Example:
+        >>> stretched_identity_band(4, 2, mask_k=0).int().tolist()
+        [[1, 0], [1, 0], [0, 1], [0, 1]]
+        >>> stretched_identity_band(2, 4, mask_k=0).int().tolist()  # T < N: last T columns
+        [[0, 0, 1, 0], [0, 0, 0, 1]]
+    """
+    check_int(T, "T", minimum=1)
+    check_int(N, "N", minimum=1)
+    check_int(mask_k, "mask_k", minimum=0)
+    if device is None:
+        ref = learner_lengths if learner_lengths is not None else demo_lengths
+        device = ref.device if ref is not None else torch.device("cpu")
+    batched = learner_lengths is not None or demo_lengths is not None
+    m = (learner_lengths if learner_lengths is not None else torch.tensor(T, device=device))
+    n = (demo_lengths if demo_lengths is not None else torch.tensor(N, device=device))
+    m = m.reshape(-1, 1).long()  # (B or 1, 1)
+    n = n.reshape(-1, 1).long()
+    t = torch.arange(T, device=device)  # (T,)
+    q, r = m // n, m % n
+    boundary = (n - r) * q  # rows owned by the first n - r columns (q rows each)
+    owner = torch.where(
+        t < boundary,
+        t // q.clamp(min=1),
+        (n - r) + (t - boundary) // (q + 1),
+    )  # (B or 1, T)
+    j = torch.arange(N, device=device)
+    band = (j - owner[:, :, None]).abs() <= mask_k
+    band = band & (j < n[:, :, None]) & (t[:, None] < m[:, :, None])
+    return band if batched else band[0]
+
+
+def _band_for(p: _Prepared, mask_k: int) -> Tensor:
+    """The band of every problem of ``p``: ``(B, T, N)``, or ``(1, T, N)`` if not ragged."""
+    B, T, N = p.shape
+    band = stretched_identity_band(
+        T, N, mask_k, learner_lengths=p.m, demo_lengths=p.n, device=p.cost.device
+    )
+    return band if band.dim() == 3 else band[None]
+
+
+def threshold_rewards(
+    cost: Tensor,
+    *,
+    threshold: float = 0.9,
+    tau: float = 1.0,
+    demo_lengths: Tensor | None = None,
+    learner_lengths: Tensor | None = None,
+    return_assignment: bool = False,
+) -> Tensor | tuple[Tensor, Tensor]:
+    """Threshold tracking of the current subgoal (the paper's "Threshold" baseline).
+
+    With ``P[t, j] = exp(-C[t, j] / tau)`` and a subgoal index s starting at 0::
+
+        r_t = (P[t, s] + s) / n;   if P[t, s] > threshold: s = min(s + 1, n - 1)
+
+    (the update comes after the reward). Sequential in t: one vectorised step per learner
+    frame, batched over problems.
+
+    Args:
+        cost: ``(..., T, N)`` cost.
+        threshold: probability above which the tracker moves on (default 0.9).
+        tau: temperature of ``P`` (default 1; the reference uses 1).
+        demo_lengths: optional int lengths broadcastable to the leading dims.
+        learner_lengths: optional int lengths broadcastable to the leading dims.
+        return_assignment: also return the tracking indicator ``(..., T, N)`` (1 at
+            ``(t, s_t)``).
+
+    Returns:
+        Rewards ``(..., T)`` in the cost's dtype, in [0, 1] (0 on padded steps).
+
+    Example:
+        >>> c = torch.tensor([[0.0, 5.0], [5.0, 0.0], [5.0, 0.0]])
+        >>> threshold_rewards(c).tolist()  # s: 0 -> 1 after step 0, then stays at 1
+        [0.5, 1.0, 1.0]
+    """
+    threshold = float(threshold)
+    if not (0.0 <= threshold <= 1.0) or threshold != threshold:
+        raise ValueError(f"threshold must be a probability in [0, 1], got {threshold!r}.")
+    tau = check_positive_scalar(tau, "tau")
+    p = _prepare(cost, demo_lengths, learner_lengths)
+    c = p.cost
+    B, T, N = p.shape
+    n, _ = _lengths_or_full(p)
+    s = torch.zeros((B, 1), dtype=torch.long, device=c.device)
+    last = (n - 1)[:, None]
+    subgoals = torch.empty((B, T), dtype=torch.long, device=c.device)
+    probs = torch.empty((B, T), dtype=c.dtype, device=c.device)
+    for t in range(T):
+        subgoals[:, t : t + 1] = s
+        pt = torch.exp(c[:, t].gather(1, s) / -tau)  # (B, 1)
+        probs[:, t : t + 1] = pt
+        s = torch.where(pt > threshold, torch.minimum(s + 1, last), s)
+    rewards = (probs + subgoals) / n[:, None]
+    rv = _row_valid(p)
+    if rv is not None:
+        rewards = rewards.masked_fill(~rv, 0.0)
+    _check_finite(p, rewards)
+    if not return_assignment:
+        return p.finish(rewards)
+    assign = torch.zeros_like(c).scatter_(2, subgoals[:, :, None], 1.0)
+    if rv is not None:
+        assign = assign * rv[:, :, None]
+    return p.finish(rewards), p.finish(assign)
+
+
+def final_frame_rewards(
+    cost: Tensor,
+    *,
+    demo_lengths: Tensor | None = None,
+    learner_lengths: Tensor | None = None,
+    return_assignment: bool = False,
+) -> Tensor | tuple[Tensor, Tensor]:
+    """Distance to the demo's last frame: ``r_t = -C[t, n-1]``.
+
+    Args:
+        cost: ``(..., T, N)`` cost.
+        demo_lengths: optional int lengths; each problem's last frame is column n-1.
+        learner_lengths: optional int lengths (padded steps get 0).
+        return_assignment: also return the indicator of column n-1 ``(..., T, N)``.
+
+    Returns:
+        Rewards ``(..., T)`` in the cost's dtype.
+
+    Example:
+        >>> final_frame_rewards(torch.tensor([[0.3, 0.1], [0.2, 0.0]])).tolist()
+        [-0.1, -0.0]
+    """
+    p = _prepare(cost, demo_lengths, learner_lengths)
+    c = p.cost
+    B, T, N = p.shape
+    n, _ = _lengths_or_full(p)
+    idx = (n - 1).view(B, 1, 1).expand(B, T, 1)
+    rewards = -c.gather(2, idx)[..., 0]  # padded rows of c are 0 already
+    _check_finite(p, rewards)
+    if not return_assignment:
+        return p.finish(rewards)
+    assign = torch.zeros_like(c).scatter_(2, idx, 1.0)
+    rv = _row_valid(p)
+    if rv is not None:
+        assign = assign * rv[:, :, None]
+    return p.finish(rewards), p.finish(assign)
+
+
+def even_rewards(
+    cost: Tensor,
+    *,
+    mask_k: int = 10,
+    demo_lengths: Tensor | None = None,
+    learner_lengths: Tensor | None = None,
+    return_assignment: bool = False,
+) -> Tensor | tuple[Tensor, Tensor]:
+    """The stretched-identity band without OT, row-normalised (the paper's "Even").
+
+    ``r_t = -sum_j band[t, j] C[t, j] / sum_j band[t, j]`` with the band of
+    :func:`stretched_identity_band`.
+
+    Args:
+        cost: ``(..., T, N)`` cost.
+        mask_k: half-width of the band (default 10).
+        demo_lengths: optional int lengths broadcastable to the leading dims.
+        learner_lengths: optional int lengths (padded steps get 0).
+        return_assignment: also return the row-normalised band ``(..., T, N)``.
+
+    Returns:
+        Rewards ``(..., T)`` in the cost's dtype.
+
+    Example:
+        >>> even_rewards(torch.tensor([[1.0, 3.0], [5.0, 7.0]]), mask_k=0).tolist()
+        [-1.0, -7.0]
+    """
+    mask_k = check_int(mask_k, "mask_k", minimum=0)
+    p = _prepare(cost, demo_lengths, learner_lengths)
+    c = p.cost
+    band = _band_for(p, mask_k).to(c.dtype)  # (B or 1, T, N)
+    weights = band / band.sum(-1, keepdim=True).clamp(min=1.0)
+    rewards = -torch.einsum("btn,btn->bt", weights.expand_as(c), c)
+    _check_finite(p, rewards)
+    if not return_assignment:
+        return p.finish(rewards)
+    return p.finish(rewards), p.finish(weights.expand_as(c))
+
+
+register_reward_fn(
+    "threshold", threshold_rewards, defaults={"threshold": 0.9, "tau": 1.0}, causal=True
+)
+register_reward_fn("final_frame", final_frame_rewards, defaults={}, causal=True)
+register_reward_fn("even", even_rewards, defaults={"mask_k": 10}, causal=False)
