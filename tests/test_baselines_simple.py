@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-import ref_baselines as ref
+from tests import ref_baselines as ref
 from orca_torch.functional.simple import (
     even_rewards,
     final_frame_rewards,

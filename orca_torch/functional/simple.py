@@ -275,8 +275,8 @@ def final_frame_rewards(
         Rewards ``(..., T)`` in the cost's dtype.
 
     Example:
-        >>> final_frame_rewards(torch.tensor([[0.3, 0.1], [0.2, 0.0]])).tolist()
-        [-0.1, -0.0]
+        >>> final_frame_rewards(torch.tensor([[0.3, 0.5], [0.2, 0.25]])).tolist()
+        [-0.5, -0.25]
     """
     p = _prepare(cost, demo_lengths, learner_lengths)
     c = p.cost
