@@ -1,0 +1,43 @@
+"""Pure tensor maths: ORCA, its baselines, cost matrices and demo pooling.
+
+Every function takes plain tensors with any leading batch dims (rollouts B, demos D) and
+holds no state; the modules and TorchRL transforms of :mod:`orca_torch` call them.
+"""
+
+from orca_torch.functional._checks import set_value_checks, value_checks, value_checks_enabled
+from orca_torch.functional.cost import cost_matrix
+from orca_torch.functional.orca import (
+    orca_coverage,
+    orca_rewards,
+    orca_stream_init,
+    orca_stream_step,
+)
+from orca_torch.functional.pool import pool_demos
+from orca_torch.functional.registry import (
+    get_reward_fn,
+    is_causal,
+    register_reward_fn,
+    reward_fn_defaults,
+    reward_fn_names,
+)
+
+register_reward_fn("orca", orca_rewards, defaults={"tau": 1.0, "smooth": 0.0}, causal=True)
+
+__all__ = [
+    "cost_matrix",
+    "get_reward_fn",
+    "is_causal",
+    "orca_coverage",
+    "orca_rewards",
+    "orca_stream_init",
+    "orca_stream_step",
+    "pool_demos",
+    "register_reward_fn",
+    "reward_fn_defaults",
+    "reward_fn_names",
+    "set_value_checks",
+    "value_checks",
+    "value_checks_enabled",
+]
+
+# --- baselines ---

@@ -1,0 +1,235 @@
+"""Validation shared by every public function of :mod:`orca_torch.functional`.
+
+Two kinds of checks live here:
+
+* *structural* checks (types, dtypes, shapes, devices) cost nothing on the tensor data and
+  always run;
+* *value* checks (NaN/inf, lengths in range) read tensor values, which forces a device
+  synchronisation on CUDA and breaks a ``torch.compile`` graph. They run by default and can
+  be switched off with :func:`set_value_checks` or the :func:`value_checks` context manager
+  once a pipeline is known to be sound.
+
+Every error says which argument was wrong, what was received and what was expected.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Callable, Iterator, Sequence
+
+import torch
+from torch import Tensor
+
+_VALUE_CHECKS = True
+
+
+def set_value_checks(enabled: bool) -> None:
+    """Turns the data-dependent checks (NaN/inf, length ranges) on or off globally."""
+    global _VALUE_CHECKS
+    _VALUE_CHECKS = bool(enabled)
+
+
+def value_checks_enabled() -> bool:
+    """Whether the data-dependent checks run (see :func:`set_value_checks`)."""
+    return _VALUE_CHECKS
+
+
+@contextlib.contextmanager
+def value_checks(enabled: bool) -> Iterator[None]:
+    """Context manager form of :func:`set_value_checks`.
+
+    Example:
+        >>> import torch
+        >>> from orca_torch.functional import orca_rewards, value_checks
+        >>> with value_checks(False):  # no device sync, compile-friendly
+        ...     r = orca_rewards(torch.rand(4, 5, 6))
+    """
+    previous = _VALUE_CHECKS
+    set_value_checks(enabled)
+    try:
+        yield
+    finally:
+        set_value_checks(previous)
+
+
+def describe(t: Tensor) -> str:
+    """A short description of a tensor for error messages."""
+    return f"shape {tuple(t.shape)}, dtype {t.dtype}, device {t.device}"
+
+
+def check_tensor(x: object, name: str) -> Tensor:
+    if not isinstance(x, Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}.")
+    return x
+
+
+def check_float(x: Tensor, name: str) -> Tensor:
+    """Refuses integer, bool and complex tensors; returns ``x``."""
+    if not x.dtype.is_floating_point:
+        raise TypeError(
+            f"{name} must be a floating-point tensor, got {describe(x)}. "
+            f"Convert it first, e.g. {name}.float()."
+        )
+    return x
+
+
+def compute_dtype(x: Tensor) -> torch.dtype:
+    """float64 stays float64; float32, float16 and bfloat16 are computed in float32."""
+    return torch.float64 if x.dtype == torch.float64 else torch.float32
+
+
+def check_cost(cost: object, name: str = "cost") -> Tensor:
+    """Checks a ``(..., T, N)`` cost tensor's type, dtype and shape (not its values)."""
+    cost = check_float(check_tensor(cost, name), name)
+    if cost.dim() < 2:
+        raise ValueError(
+            f"{name} must have at least 2 dims (..., T, N): T learner frames by N demo "
+            f"frames; got {describe(cost)}. For a single learner frame use shape (1, N)."
+        )
+    T, N = cost.shape[-2:]
+    if T == 0 or N == 0:
+        raise ValueError(
+            f"{name} must have at least one learner frame and one demo frame, got T={T}, "
+            f"N={N} ({describe(cost)})."
+        )
+    return cost
+
+
+def check_positive_scalar(value: object, name: str) -> float:
+    """A finite number > 0 (a Python number or a one-element tensor)."""
+    v = _as_float(value, name)
+    if not (math.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}.")
+    return v
+
+
+def check_nonnegative_scalar(value: object, name: str) -> float:
+    v = _as_float(value, name)
+    if not (math.isfinite(v) and v >= 0):
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}.")
+    return v
+
+
+def check_int(value: object, name: str, *, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError(f"{name} must be an int, got {type(value).__name__} ({value!r}).")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}.")
+    return value
+
+
+def check_choice(value: object, name: str, choices: Sequence[str]) -> str:
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {list(choices)}, got {value!r}.")
+    return value  # type: ignore[return-value]
+
+
+def _as_float(value: object, name: str) -> float:
+    if isinstance(value, Tensor):
+        if value.numel() != 1:
+            raise ValueError(f"{name} must be a scalar, got a tensor of {describe(value)}.")
+        return float(value.detach().cpu())
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise TypeError(f"{name} must be a number, got {type(value).__name__} ({value!r}).")
+    return float(value)
+
+
+def check_lengths(
+    lengths: object,
+    name: str,
+    *,
+    batch_shape: torch.Size,
+    max_len: int,
+    device: torch.device,
+    dim_name: str = "N",
+) -> Tensor | None:
+    """Validates per-problem lengths against ``batch_shape`` (the leading dims).
+
+    ``lengths`` may be ``None``, an int, a sequence of ints or an integer tensor that
+    broadcasts to ``batch_shape``. Returns an int64 tensor of exactly ``batch_shape`` on
+    ``device`` (or ``None``).
+    """
+    if lengths is None:
+        return None
+    if isinstance(lengths, Tensor):
+        if lengths.dtype.is_floating_point or lengths.dtype.is_complex or lengths.dtype == torch.bool:
+            raise TypeError(
+                f"{name} must hold integers, got {describe(lengths)}. Use {name}.long()."
+            )
+        if lengths.device != device:
+            raise ValueError(
+                f"{name} is on {lengths.device} but the cost is on {device}: move it with "
+                f"{name}.to(cost.device)."
+            )
+        lengths_t = lengths.long()
+    elif isinstance(lengths, int) and not isinstance(lengths, bool):
+        lengths_t = torch.tensor(lengths, dtype=torch.long, device=device)
+    elif isinstance(lengths, Sequence) and all(
+        isinstance(v, int) and not isinstance(v, bool) for v in lengths
+    ):
+        lengths_t = torch.tensor(list(lengths), dtype=torch.long, device=device)
+    else:
+        raise TypeError(
+            f"{name} must be None, an int, a sequence of ints or an integer tensor, got "
+            f"{type(lengths).__name__}."
+        )
+    try:
+        lengths_t = torch.broadcast_to(lengths_t, batch_shape)
+    except RuntimeError:
+        raise ValueError(
+            f"{name} of shape {tuple(lengths_t.shape)} does not broadcast to the cost's "
+            f"leading dims {tuple(batch_shape)}: give one length per problem, e.g. shape "
+            f"(D,) for a (B, D, T, N) cost with D demos (as (1, D) broadcasts over B)."
+        ) from None
+    if _VALUE_CHECKS and lengths_t.numel() > 0:
+        lo, hi = int(lengths_t.min()), int(lengths_t.max())
+        if lo < 1 or hi > max_len:
+            raise ValueError(
+                f"{name} must lie in [1, {dim_name}={max_len}] (each problem's valid length "
+                f"along the padded {dim_name} axis), got values in [{lo}, {hi}]."
+            )
+    return lengths_t
+
+
+def check_same_device(*pairs: tuple[str, Tensor | None]) -> None:
+    named = [(n, t) for n, t in pairs if t is not None]
+    if not named:
+        return
+    first_name, first = named[0]
+    for n, t in named[1:]:
+        if t.device != first.device:
+            raise ValueError(
+                f"{n} is on {t.device} but {first_name} is on {first.device}: put both on "
+                f"the same device, e.g. {n}.to({first_name}.device)."
+            )
+
+
+def raise_if_nonfinite(
+    out: Tensor, cost: Tensor | Callable[[], Tensor], name: str = "cost"
+) -> None:
+    """Raises a clear error when ``out`` is not finite, blaming ``cost`` if it is the cause.
+
+    Called on a (small) result rather than on the full cost so that the common, valid case
+    costs one reduction over the result only; ``cost`` may be a callable producing the
+    tensor to inspect (e.g. the cost with its padding masked), evaluated only on failure.
+    Skipped when value checks are off.
+    """
+    if not _VALUE_CHECKS or bool(torch.isfinite(out).all()):
+        return
+    if callable(cost):
+        cost = cost()
+    bad_nan = bool(torch.isnan(cost).any())
+    bad_inf = bool(torch.isinf(cost).any())
+    if bad_nan or bad_inf:
+        what = "NaN" if bad_nan else "inf"
+        where = torch.nonzero(~torch.isfinite(cost))[0].tolist()
+        raise ValueError(
+            f"{name} contains {what} (first at index {tuple(where)} of {describe(cost)}). "
+            f"Costs must be finite: check the features (e.g. zero vectors, NaN observations) "
+            f"or mask invalid frames with the lengths arguments instead."
+        )
+    raise ValueError(
+        f"the result is not finite although {name} is ({describe(cost)}): the costs are too "
+        f"large for {cost.dtype} once divided by tau. Use a larger tau or float64."
+    )

@@ -1,0 +1,106 @@
+"""Pick a reward method by name: ``get_reward_fn("orca", tau=10.0)``.
+
+Every registered function follows one calling convention::
+
+    fn(cost, *, demo_lengths=None, learner_lengths=None, return_assignment=False, **config)
+
+with ``cost`` of shape ``(..., T, N)``; it returns rewards ``(..., T)``, or
+``(rewards, assignment)`` with an assignment ``(..., T, N)`` (transport plan, DTW path,
+band, ORCA coverage) when ``return_assignment=True``. ``get_reward_fn`` binds the
+configuration (the paper's defaults unless overridden) and checks its names, so a typo in a
+CLI flag or config string fails loudly instead of being ignored.
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = ["get_reward_fn", "register_reward_fn", "reward_fn_names", "reward_fn_defaults"]
+
+
+@dataclass(frozen=True)
+class _Entry:
+    fn: Callable[..., Any]
+    defaults: dict[str, Any] = field(default_factory=dict)
+    causal: bool = False
+
+
+_REGISTRY: dict[str, _Entry] = {}
+
+
+def register_reward_fn(
+    name: str, fn: Callable[..., Any], *, defaults: dict[str, Any] | None = None, causal: bool
+) -> None:
+    """Registers ``fn`` under ``name`` with its default configuration.
+
+    Args:
+        name: the method's name (``"orca"``, ``"temporal_ot"``, ...).
+        fn: a function following the module's calling convention.
+        defaults: configuration used when ``get_reward_fn`` does not override it.
+        causal: whether ``r_t`` depends on learner frames ``<= t`` only (needed by the
+            streaming env transform).
+    """
+    _REGISTRY[name] = _Entry(fn, dict(defaults or {}), causal)
+
+
+def reward_fn_names() -> list[str]:
+    """The registered method names, sorted."""
+    return sorted(_REGISTRY)
+
+
+def _entry(name: str) -> _Entry:
+    if name not in _REGISTRY:
+        raise ValueError(
+            f"unknown reward method {name!r}; expected one of {reward_fn_names()}."
+        )
+    return _REGISTRY[name]
+
+
+def reward_fn_defaults(name: str) -> dict[str, Any]:
+    """The default configuration of method ``name`` (a copy)."""
+    return dict(_entry(name).defaults)
+
+
+def is_causal(name: str) -> bool:
+    """Whether method ``name`` gives rewards that depend on past learner frames only."""
+    return _entry(name).causal
+
+
+def get_reward_fn(name: str, **config: Any) -> Callable[..., Any]:
+    """Returns method ``name`` with its configuration bound.
+
+    Args:
+        name: one of :func:`reward_fn_names`.
+        **config: overrides of the method's defaults (see :func:`reward_fn_defaults`);
+            unknown names raise ``ValueError``.
+
+    Returns:
+        ``fn(cost, *, demo_lengths=None, learner_lengths=None, return_assignment=False)``.
+
+    Example:
+        >>> import torch
+        >>> from orca_torch.functional import get_reward_fn
+        >>> fn = get_reward_fn("orca", tau=0.5)
+        >>> fn(torch.rand(2, 8, 5)).shape
+        torch.Size([2, 8])
+    """
+    entry = _entry(name)
+    params = inspect.signature(entry.fn).parameters
+    reserved = {"cost", "demo_lengths", "learner_lengths", "return_assignment"}
+    allowed = {
+        p for p, v in params.items() if v.kind == inspect.Parameter.KEYWORD_ONLY
+    } - reserved
+    unknown = sorted(set(config) - allowed)
+    if unknown:
+        raise ValueError(
+            f"reward method {name!r} has no option(s) {unknown}; its options are "
+            f"{sorted(allowed)}."
+        )
+    bound = {**entry.defaults, **config}
+    fn = functools.partial(entry.fn, **bound)
+    functools.update_wrapper(fn, entry.fn)
+    return fn
