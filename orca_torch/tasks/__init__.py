@@ -15,6 +15,13 @@ from orca_torch.tasks.demo import (
     write_strip,
     write_video,
 )
+from orca_torch.tasks.humanoid import (
+    HUMANOID_TASKS,
+    PoseTask,
+    collect_humanoid_demo,
+    humanoid_reward_features,
+    pose_progress,
+)
 from orca_torch.tasks.metaworld import (
     TASKS,
     MetaworldTask,
@@ -23,18 +30,30 @@ from orca_torch.tasks.metaworld import (
     metaworld_feature_scale,
     metaworld_reward_features,
 )
-from orca_torch.tasks.metaworld import make_env as make_metaworld_env
+from orca_torch.tasks.misalign import misalign, misalign_index, pause, trim_after_success
+from orca_torch.tasks.registry import collect_demo, make_env, task_names
 
 __all__ = [
+    "HUMANOID_TASKS",
     "TASKS",
     "MetaworldTask",
+    "PoseTask",
+    "collect_demo",
+    "collect_humanoid_demo",
+    "humanoid_reward_features",
+    "make_env",
+    "misalign",
+    "misalign_index",
+    "pause",
+    "pose_progress",
+    "task_names",
+    "trim_after_success",
     "check_demo",
     "collect_metaworld_demo",
     "demo_meta",
     "expert_policy",
     "load_demo",
     "make_demo",
-    "make_metaworld_env",
     "metaworld_feature_scale",
     "metaworld_reward_features",
     "save_demo",

@@ -69,7 +69,11 @@ class TaskAdapter(gym.Wrapper):
         high = np.asarray(box.high, dtype=np.float32)
         if self.time_feature:
             low, high = np.append(low, 0.0), np.append(high, 1.0)
-        spaces = {"observation": gym.spaces.Box(low, high, dtype=np.float32)}
+        spaces = {
+            "observation": gym.spaces.Box(
+                low.astype(np.float32), high.astype(np.float32), dtype=np.float32
+            )
+        }
         if self.pixels:
             ensure_rendering()
             width = int(getattr(env.unwrapped, "width", 0) or 0)

@@ -1,0 +1,127 @@
+"""``orca-torch demos``: collect, misalign and look at demonstrations.
+
+    orca-torch demos collect --task door-open-v3 [--pixels] [--seeds 0 1 2] [--out demos/]
+    orca-torch demos misalign demos/door-open-v3_seed0.pt --speed fast --level 3 --seed 0
+    orca-torch demos show demos/door-open-v3_seed0.pt [--out strip.png]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+
+def _short(values: list, edge: int = 12) -> str:
+    if len(values) <= 2 * edge:
+        return str(values)
+    return f"{values[:edge]} ... {values[-edge:]} ({len(values)} entries)"
+
+
+def _collect(args: argparse.Namespace) -> int:
+    from tqdm.auto import tqdm
+
+    from orca_torch.tasks.demo import save_demo
+    from orca_torch.tasks.registry import collect_demo, task_names
+
+    tasks = task_names() if args.task == "all" else [args.task]
+    out = Path(args.out)
+    jobs = [(task, seed) for task in tasks for seed in args.seeds]
+    for task, seed in tqdm(jobs, desc="demos", disable=len(jobs) == 1):
+        start = time.perf_counter()
+        demo = collect_demo(
+            task, seed=seed, pixels=args.pixels, size=args.size, progress=True
+        )
+        path = save_demo(demo, out / f"{task}_seed{seed}{args.format}")
+        first = int(demo.get("success").float().argmax())
+        tqdm.write(
+            f"{path}: {demo.batch_size[0]} frames, first success at frame {first}, "
+            f"{time.perf_counter() - start:.1f} s"
+        )
+    return 0
+
+
+def _misalign(args: argparse.Namespace) -> int:
+    from orca_torch.tasks.demo import load_demo, save_demo
+    from orca_torch.tasks.misalign import misalign, pause
+
+    demo = load_demo(args.path)
+    if args.pause_at is not None:
+        out = pause(demo, at=args.pause_at, length=args.pause_length)
+        suffix = f"pause{args.pause_at}x{args.pause_length}"
+    else:
+        out = misalign(
+            demo, speed=args.speed, level=args.level, sections=args.sections,
+            num_changed=args.num_changed, seed=args.seed,
+        )
+        suffix = f"{args.speed}{args.level}_s{args.seed}"
+    src = Path(args.path)
+    target = Path(args.out) if args.out else src.with_name(f"{src.stem}_{suffix}.pt")
+    save_demo(out, target)
+    print(f"{target}: {demo.batch_size[0]} -> {out.batch_size[0]} frames, "
+          f"index map {_short(out.get('index').tolist())}")
+    return 0
+
+
+def _show(args: argparse.Namespace) -> int:
+    from orca_torch.tasks.demo import demo_meta, load_demo, write_strip, write_video
+
+    demo = load_demo(args.path)
+    meta = demo_meta(demo)
+    print(", ".join(f"{k}={v}" for k, v in meta.items()))
+    print(f"{demo.batch_size[0]} frames, state dim {demo.get('state').shape[-1]}, "
+          f"success at {demo.get('success').nonzero().flatten().tolist()[:3]}...")
+    if "pixels" not in demo.keys():
+        print("no frames stored (collected without --pixels): nothing to draw")
+        return 0
+    src = Path(args.path)
+    target = Path(args.out) if args.out else src.with_name(f"{src.stem}.gif")
+    if target.suffix in (".gif", ".mp4"):
+        write_video(demo, target)
+    else:
+        write_strip(demo, target, num_frames=args.frames)
+    print(f"wrote {target}")
+    return 0
+
+
+def register(subparsers) -> None:
+    """Adds ``demos`` (with ``collect`` / ``misalign`` / ``show``) to the CLI."""
+    parser = subparsers.add_parser(
+        "demos", help="collect, misalign and look at demonstrations",
+        description="Collect expert demos, misalign them, look at them.",
+    )
+    sub = parser.add_subparsers(dest="demos_command", metavar="ACTION")
+    parser.set_defaults(func=lambda args: parser.print_help() or 0)
+
+    collect = sub.add_parser("collect", help="collect expert demos with the scripted policy")
+    collect.add_argument("--task", required=True,
+                         help="a task name (e.g. door-open-v3, humanoid-arms-up-down) or 'all'")
+    collect.add_argument("--seeds", type=int, nargs="+", default=[0], help="scene seeds")
+    collect.add_argument("--pixels", action="store_true", help="render frames (slow on CPU)")
+    collect.add_argument("--size", type=int, default=224, help="frame size in pixels")
+    collect.add_argument("--out", default="demos", help="output folder")
+    collect.add_argument("--format", choices=[".pt", ""], default=".pt",
+                         help="'.pt' file, or '' for a memory-mapped TensorDict folder")
+    collect.set_defaults(func=_collect)
+
+    mis = sub.add_parser("misalign", help="make a temporally misaligned copy of a demo")
+    mis.add_argument("path", help="a demo saved by 'demos collect'")
+    mis.add_argument("--speed", choices=["fast", "slow", "mixed"], default="fast")
+    mis.add_argument("--level", type=int, default=1, help="1..5: every 2*level-th frame "
+                     "(fast) or level extra copies of each frame (slow)")
+    mis.add_argument("--sections", type=int, default=5)
+    mis.add_argument("--num-changed", type=int, default=None,
+                     help="sections to change (default: random 1..sections)")
+    mis.add_argument("--seed", type=int, default=0)
+    mis.add_argument("--pause-at", type=int, default=None,
+                     help="instead of misaligning, hold this frame (see --pause-length)")
+    mis.add_argument("--pause-length", type=int, default=10)
+    mis.add_argument("--out", default=None, help="output path (default: beside the input)")
+    mis.set_defaults(func=_misalign)
+
+    show = sub.add_parser("show", help="write a GIF (or a strip image) of a demo")
+    show.add_argument("path")
+    show.add_argument("--out", default=None,
+                      help="a .gif/.mp4 for a video, .png/.jpg for a strip of frames")
+    show.add_argument("--frames", type=int, default=8, help="frames in a strip image")
+    show.set_defaults(func=_show)
