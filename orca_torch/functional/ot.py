@@ -1,0 +1,82 @@
+"""Entropic optimal transport rewards (the paper's OT baseline), batched."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from orca_torch.functional._checks import check_int, check_positive_scalar
+from orca_torch.functional._sinkhorn import sinkhorn, uniform_marginals
+from orca_torch.functional.registry import register_reward_fn
+from orca_torch.functional.simple import _check_finite, _prepare
+
+__all__ = ["ot_rewards"]
+
+
+def ot_rewards(
+    cost: Tensor,
+    *,
+    reg: float = 0.01,
+    iters: int = 1000,
+    tol: float | None = 1e-9,
+    demo_lengths: Tensor | None = None,
+    learner_lengths: Tensor | None = None,
+    return_assignment: bool = False,
+) -> Tensor | tuple[Tensor, Tensor]:
+    """OT rewards: ``r_t = -sum_j plan[t, j] C[t, j]`` with the row-normalised Sinkhorn plan.
+
+    The plan solves entropic OT between uniform marginals over the m learner and n demo
+    frames, ``min <plan, C> - reg * H(plan)``, with the Sinkhorn iterations of the
+    reference (POT's ``ot.sinkhorn`` defaults: 1000 iterations, stop threshold 1e-9), in
+    log-domain-equivalent form so that it neither under- nor overflows::
+
+        v = log b - LSE_i(-C / reg + u);   u = log a - LSE_j(-C / reg + v)   (from u = v = 0)
+
+    Args:
+        cost: ``(..., T, N)`` cost.
+        reg: entropic regularisation > 0 (default 0.01).
+        iters: maximum number of iterations, each one v update then one u update
+            (default 1000, POT's ``numItermax``).
+        tol: after iterations 0, 10, 20, ... a problem stops once the L2 norm of its plan's
+            column-marginal error is below ``tol`` (default 1e-9, POT's ``stopThr``); the
+            batch stops when all have. ``None``: always run ``iters`` iterations (no sync).
+        demo_lengths: optional int lengths broadcastable to the leading dims.
+        learner_lengths: optional int lengths (padded steps get 0).
+        return_assignment: also return the row-normalised plan ``(..., T, N)``.
+
+    Returns:
+        Rewards ``(..., T)`` in the cost's dtype.
+
+    Example:
+        >>> c = torch.tensor([[0.0, 1.0, 1.0], [1.0, 1.0, 0.0]], dtype=torch.float64)
+        >>> ot_rewards(c).round(decimals=4).tolist()
+        [-0.3333, -0.3333]
+        >>> ot_rewards(c.flip(0)).round(decimals=4).tolist()  # order does not matter to OT
+        [-0.3333, -0.3333]
+    """
+    reg = check_positive_scalar(reg, "reg")
+    iters = check_int(iters, "iters", minimum=1)
+    if tol is not None:
+        tol = check_positive_scalar(tol, "tol")
+    p = _prepare(cost, demo_lengths, learner_lengths)
+    c = p.cost
+    B, T, N = p.shape
+    a, b = uniform_marginals(B, T, N, p.n, p.m, c.dtype, c.device)
+    logk = c * (-1.0 / reg)
+    K, u, v = sinkhorn(logk, a, b, iters=iters, tol=tol)
+    # Row normalisation cancels u: plan[t] / plan[t].sum() = K[t] v / (K v)[t].
+    Kv = torch.bmm(K, v[:, :, None])[:, :, 0]  # (B, T)
+    KCv = torch.bmm(torch.mul(K, c, out=logk), v[:, :, None])[:, :, 0]
+    rowsum = torch.where(a > 0, Kv, 1.0)
+    rewards = -KCv / rowsum
+    _check_finite(p, rewards)
+    if not return_assignment:
+        return p.finish(rewards)
+    plan = K * (v[:, None, :] / rowsum[:, :, None])
+    plan = plan * (a > 0)[:, :, None]
+    return p.finish(rewards), p.finish(plan)
+
+
+register_reward_fn(
+    "ot", ot_rewards, defaults={"reg": 0.01, "iters": 1000, "tol": 1e-9}, causal=False
+)
