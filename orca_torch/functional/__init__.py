@@ -41,3 +41,22 @@ __all__ = [
 ]
 
 # --- baselines ---
+from orca_torch.functional.dtw import dtw_rewards  # noqa: E402
+from orca_torch.functional.ot import ot_rewards  # noqa: E402
+from orca_torch.functional.simple import (  # noqa: E402
+    even_rewards,
+    final_frame_rewards,
+    stretched_identity_band,
+    threshold_rewards,
+)
+from orca_torch.functional.temporal_ot import temporal_ot_rewards  # noqa: E402
+
+__all__ += [
+    "dtw_rewards",
+    "even_rewards",
+    "final_frame_rewards",
+    "ot_rewards",
+    "stretched_identity_band",
+    "temporal_ot_rewards",
+    "threshold_rewards",
+]

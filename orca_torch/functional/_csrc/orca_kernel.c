@@ -21,7 +21,68 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define DEFINE_KERNEL(NAME, REAL, UINT, EXP_MASK, W)                                                          \
+
+/* Tile filling: tile[j * W + w] = base[off[w] + j] for j < nmax, i.e. row t of W problems
+ * transposed. This is the kernel's main memory work; with AVX it is done in 8x8 blocks by
+ * register shuffles instead of one scalar store per element. */
+#define W32 32
+#define W64 16
+
+static void fill_f64(const double *base, const int64_t *off, int64_t nmax, double *tile) {
+  for (int w = 0; w < W64; ++w) {
+    const double *row = base + off[w];
+    for (int64_t j = 0; j < nmax; ++j) tile[j * W64 + w] = row[j];
+  }
+}
+
+#if defined(__AVX__)
+#include <immintrin.h>
+static void fill_f32(const float *base, const int64_t *off, int64_t nmax, float *tile) {
+  const int64_t n8 = nmax & ~(int64_t)7;
+  for (int g = 0; g < W32; g += 8) {
+    const float *r[8];
+    for (int k = 0; k < 8; ++k) r[k] = base + off[g + k];
+    for (int64_t j = 0; j < n8; j += 8) {
+      __m256 a0 = _mm256_loadu_ps(r[0] + j), a1 = _mm256_loadu_ps(r[1] + j);
+      __m256 a2 = _mm256_loadu_ps(r[2] + j), a3 = _mm256_loadu_ps(r[3] + j);
+      __m256 a4 = _mm256_loadu_ps(r[4] + j), a5 = _mm256_loadu_ps(r[5] + j);
+      __m256 a6 = _mm256_loadu_ps(r[6] + j), a7 = _mm256_loadu_ps(r[7] + j);
+      __m256 t0 = _mm256_unpacklo_ps(a0, a1), t1 = _mm256_unpackhi_ps(a0, a1);
+      __m256 t2 = _mm256_unpacklo_ps(a2, a3), t3 = _mm256_unpackhi_ps(a2, a3);
+      __m256 t4 = _mm256_unpacklo_ps(a4, a5), t5 = _mm256_unpackhi_ps(a4, a5);
+      __m256 t6 = _mm256_unpacklo_ps(a6, a7), t7 = _mm256_unpackhi_ps(a6, a7);
+      __m256 s0 = _mm256_shuffle_ps(t0, t2, _MM_SHUFFLE(1, 0, 1, 0));
+      __m256 s1 = _mm256_shuffle_ps(t0, t2, _MM_SHUFFLE(3, 2, 3, 2));
+      __m256 s2 = _mm256_shuffle_ps(t1, t3, _MM_SHUFFLE(1, 0, 1, 0));
+      __m256 s3 = _mm256_shuffle_ps(t1, t3, _MM_SHUFFLE(3, 2, 3, 2));
+      __m256 s4 = _mm256_shuffle_ps(t4, t6, _MM_SHUFFLE(1, 0, 1, 0));
+      __m256 s5 = _mm256_shuffle_ps(t4, t6, _MM_SHUFFLE(3, 2, 3, 2));
+      __m256 s6 = _mm256_shuffle_ps(t5, t7, _MM_SHUFFLE(1, 0, 1, 0));
+      __m256 s7 = _mm256_shuffle_ps(t5, t7, _MM_SHUFFLE(3, 2, 3, 2));
+      float *d = tile + j * W32 + g;
+      _mm256_storeu_ps(d + 0 * W32, _mm256_permute2f128_ps(s0, s4, 0x20));
+      _mm256_storeu_ps(d + 1 * W32, _mm256_permute2f128_ps(s1, s5, 0x20));
+      _mm256_storeu_ps(d + 2 * W32, _mm256_permute2f128_ps(s2, s6, 0x20));
+      _mm256_storeu_ps(d + 3 * W32, _mm256_permute2f128_ps(s3, s7, 0x20));
+      _mm256_storeu_ps(d + 4 * W32, _mm256_permute2f128_ps(s0, s4, 0x31));
+      _mm256_storeu_ps(d + 5 * W32, _mm256_permute2f128_ps(s1, s5, 0x31));
+      _mm256_storeu_ps(d + 6 * W32, _mm256_permute2f128_ps(s2, s6, 0x31));
+      _mm256_storeu_ps(d + 7 * W32, _mm256_permute2f128_ps(s3, s7, 0x31));
+    }
+    for (int k = 0; k < 8; ++k)
+      for (int64_t j = n8; j < nmax; ++j) tile[j * W32 + g + k] = r[k][j];
+  }
+}
+#else
+static void fill_f32(const float *base, const int64_t *off, int64_t nmax, float *tile) {
+  for (int w = 0; w < W32; ++w) {
+    const float *row = base + off[w];
+    for (int64_t j = 0; j < nmax; ++j) tile[j * W32 + w] = row[j];
+  }
+}
+#endif
+
+#define DEFINE_KERNEL(NAME, REAL, UINT, EXP_MASK, W, FILL)                                                          \
   typedef struct {                                                                            \
     const REAL *cost;                                                                         \
     const int64_t *nlen;                                                                      \
@@ -36,13 +97,14 @@
     const int64_t T = job->T, N = job->N;                                                     \
     int64_t nl[W], tl[W];                                                                     \
     int lanes = (int)((job->M - m0) < W ? (job->M - m0) : W);                                 \
-    int64_t nmax = 1, tmax = 0, nmin = N;                                                     \
+    int64_t nmax = 1, tmax = 0, nmin = N, tmin = T;                                           \
     for (int w = 0; w < W; ++w) {                                                             \
       nl[w] = w < lanes ? (job->nlen ? job->nlen[m0 + w] : N) : 1;                            \
       tl[w] = w < lanes ? (job->tlen ? job->tlen[m0 + w] : T) : 0;                            \
       if (nl[w] > nmax) nmax = nl[w];                                                         \
       if (w < lanes && nl[w] < nmin) nmin = nl[w];                                            \
       if (tl[w] > tmax) tmax = tl[w];                                                         \
+      if (w < lanes && tl[w] < tmin) tmin = tl[w];                                            \
     }                                                                                         \
     const int uniform = (nmin == nmax);                                                       \
     int64_t nm2[W], off[W];                                                                   \
@@ -53,25 +115,23 @@
     for (int64_t k = 0; k < N * W; ++k) { prev[k] = -INFINITY; tile[k] = 0; }                 \
     int bad_lane = 0;                                                                         \
     for (int64_t t = 0; t < tmax; ++t) {                                                      \
-      /* gather row t of the W problems into the (N, W) tile: strided loads, contiguous   \
-         stores, which the compiler turns into vector gathers */                          \
-      const REAL *base = job->cost + (m0 * T + t) * N;                                        \
-      for (int64_t j = 0; j < nmax; ++j) {                                                    \
-        REAL *tj = tile + j * W;                                                              \
-        for (int w = 0; w < W; ++w) {                                                         \
-          REAL v = base[off[w] + j];                                                          \
-          tj[w] = (j < nl[w] && t < tl[w]) ? v : (REAL)0;                                     \
+      FILL(job->cost + (m0 * T + t) * N, off, nmax, tile);                                    \
+      if (!(uniform && lanes == W && t < tmin)) {                                             \
+        for (int64_t j = 0; j < nmax; ++j) { /* padding, finished rows, unused lanes: 0 */    \
+          REAL *tj = tile + j * W;                                                            \
+          for (int w = 0; w < W; ++w) tj[w] = (j < nl[w] && t < tl[w]) ? tj[w] : (REAL)0;     \
         }                                                                                     \
       }                                                                                       \
-      /* NaN/inf test on the bit patterns: an OR reduction, which vectorises */               \
+      /* scale, and test for NaN/inf on the bit patterns (an OR reduction: it vectorises) */ \
       UINT nonfinite = 0;                                                                     \
       for (int64_t k = 0; k < nmax * W; ++k) {                                                \
+        REAL v = tile[k] * job->scale;                                                        \
         UINT u;                                                                               \
-        memcpy(&u, tile + k, sizeof u);                                                       \
+        memcpy(&u, &v, sizeof u);                                                             \
         nonfinite |= (UINT)((u & EXP_MASK) == EXP_MASK);                                      \
+        tile[k] = v;                                                                          \
       }                                                                                       \
       bad_lane |= nonfinite != 0;                                                             \
-      for (int64_t k = 0; k < nmax * W; ++k) tile[k] *= job->scale;                           \
       REAL x[W], rec[W];                                                                      \
       for (int w = 0; w < W; ++w) {                                                           \
         REAL p = tile[w], q = prev[w];                                                        \
@@ -150,5 +210,5 @@
     return bad;                                                                               \
   }
 
-DEFINE_KERNEL(orca_log_rewards_f32, float, uint32_t, 0x7f800000u, 32)
-DEFINE_KERNEL(orca_log_rewards_f64, double, uint64_t, 0x7ff0000000000000ull, 16)
+DEFINE_KERNEL(orca_log_rewards_f32, float, uint32_t, 0x7f800000u, W32, fill_f32)
+DEFINE_KERNEL(orca_log_rewards_f64, double, uint64_t, 0x7ff0000000000000ull, W64, fill_f64)
