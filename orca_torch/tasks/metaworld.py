@@ -7,7 +7,8 @@ Observation layout of a Metaworld v3 state (39 floats, checked against
     3      gripper opening, 0 (closed) .. 1 (open)
     4:7    object 1 position        7:11   object 1 quaternion
     11:14  object 2 position        14:18  object 2 quaternion (zeros if absent)
-    18:36  the same 18 values at the previous step
+    18:36  the same 18 values one *env* step earlier (with action repeat 2, half-way
+           through the previous agent step, not at the previous frame)
     36:39  goal position (MT1 fills it in, although it declares these dims as [0, 0])
 
 :func:`make_env` appends the elapsed-time fraction ``t / horizon`` as entry 39.
