@@ -318,3 +318,18 @@ def test_in_order_beats_reversed_and_stopped_halfway(N, repeats):
     good = total(in_order)
     assert good > total(reversed_)
     assert good > total(stopped)
+
+
+def test_torch_compile_fullgraph_matches_eager():
+    # value checks read tensor values (a graph break), so compiled pipelines turn them off
+    cost = _cost(3, 6, 4, seed=20, dtype=torch.float32)
+
+    def f(c):
+        return orca_rewards(c, tau=0.5, log=True), orca_rewards(c, smooth=0.1, log=True)
+
+    with value_checks(False):
+        compiled = torch.compile(f, fullgraph=True)
+        hard, soft = compiled(cost)
+    want_hard, want_soft = f(cost)
+    torch.testing.assert_close(hard, want_hard)
+    torch.testing.assert_close(soft, want_soft)

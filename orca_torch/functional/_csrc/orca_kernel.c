@@ -98,28 +98,31 @@ static void fill_f32(const float *base, const int64_t *off, int64_t nmax, float 
     int64_t nl[W], tl[W];                                                                     \
     int lanes = (int)((job->M - m0) < W ? (job->M - m0) : W);                                 \
     int64_t nmax = 1, tmax = 0, nmin = N, tmin = T;                                           \
+    /* unused lanes (past the last problem) replay the last problem: no masking needed */   \
     for (int w = 0; w < W; ++w) {                                                             \
-      nl[w] = w < lanes ? (job->nlen ? job->nlen[m0 + w] : N) : 1;                            \
-      tl[w] = w < lanes ? (job->tlen ? job->tlen[m0 + w] : T) : 0;                            \
+      const int64_t m = m0 + (w < lanes ? w : lanes - 1);                                     \
+      nl[w] = job->nlen ? job->nlen[m] : N;                                                   \
+      tl[w] = job->tlen ? job->tlen[m] : T;                                                   \
       if (nl[w] > nmax) nmax = nl[w];                                                         \
-      if (w < lanes && nl[w] < nmin) nmin = nl[w];                                            \
+      if (nl[w] < nmin) nmin = nl[w];                                                         \
       if (tl[w] > tmax) tmax = tl[w];                                                         \
-      if (w < lanes && tl[w] < tmin) tmin = tl[w];                                            \
+      if (tl[w] < tmin) tmin = tl[w];                                                         \
     }                                                                                         \
     const int uniform = (nmin == nmax);                                                       \
-    int64_t nm2[W], off[W];                                                                   \
+    int32_t nm2[W]; /* 32-bit so that the per-lane select vectorises with float lanes */     \
+    int64_t off[W];                                                                           \
     for (int w = 0; w < W; ++w) {                                                             \
-      nm2[w] = nl[w] - 2;                                                                     \
-      off[w] = (int64_t)(w < lanes ? w : lanes - 1) * T * N; /* unused lanes re-read one */   \
+      nm2[w] = (int32_t)(nl[w] - 2);                                                          \
+      off[w] = (int64_t)(w < lanes ? w : lanes - 1) * T * N;                                  \
     }                                                                                         \
     for (int64_t k = 0; k < N * W; ++k) { prev[k] = -INFINITY; tile[k] = 0; }                 \
     int bad_lane = 0;                                                                         \
     for (int64_t t = 0; t < tmax; ++t) {                                                      \
       FILL(job->cost + (m0 * T + t) * N, off, nmax, tile);                                    \
-      if (!(uniform && lanes == W && t < tmin)) {                                             \
-        for (int64_t j = 0; j < nmax; ++j) { /* padding, finished rows, unused lanes: 0 */    \
-          REAL *tj = tile + j * W;                                                            \
-          for (int w = 0; w < W; ++w) tj[w] = (j < nl[w] && t < tl[w]) ? tj[w] : (REAL)0;     \
+      if (!(uniform && t < tmin)) { /* zero the padding and the rows past a lane's end */    \
+        for (int w = 0; w < W; ++w) {                                                         \
+          const int64_t n = t < tl[w] ? nl[w] : 0;                                            \
+          for (int64_t j = n; j < nmax; ++j) tile[j * W + w] = 0;                             \
         }                                                                                     \
       }                                                                                       \
       /* scale, and test for NaN/inf on the bit patterns (an OR reduction: it vectorises) */ \
@@ -158,7 +161,7 @@ static void fill_f32(const float *base, const int64_t *off, int64_t nmax, float 
             REAL v = x[w] + tj[w];                                                            \
             x[w] = pj[w] > v ? pj[w] : v;                                                     \
             pj[w] = x[w];                                                                     \
-            rec[w] = (nm2[w] == j) ? x[w] : rec[w];                                           \
+            rec[w] = (nm2[w] == (int32_t)j) ? x[w] : rec[w];                                  \
           }                                                                                   \
         }                                                                                     \
       }                                                                                       \
