@@ -67,9 +67,11 @@ def sinkhorn(
     # Iteration 0 in log space, from u = 0 on the valid rows (padded rows and columns get
     # -inf potentials, so they take part in no sum).
     tmp = torch.add(logk, torch.where(a > 0, 0.0, float("-inf"))[:, :, None])
-    g = logb - torch.logsumexp(tmp, dim=-2)
+    ninf = torch.tensor(float("-inf"), dtype=logk.dtype, device=logk.device)
+    # where(): a padded row or column may be all -inf, and -inf - (-inf) is NaN.
+    g = torch.where(b > 0, logb - torch.logsumexp(tmp, dim=-2), ninf)
     torch.add(logk, g[:, None, :], out=tmp)
-    f = loga - torch.logsumexp(tmp, dim=-1)
+    f = torch.where(a > 0, loga - torch.logsumexp(tmp, dim=-1), ninf)
     K = _exp_into(tmp, logk, f, g)
     del tmp
     u = torch.ones_like(a)

@@ -28,6 +28,7 @@ def _accumulate(ct: Tensor) -> Tensor:
     D[0, 0] = 0.0
     tmp = torch.empty((min(T, N), B), dtype=ct.dtype, device=ct.device)
     row, step = (N + 1) * B, N * B  # D strides: next row; next cell along an anti-diagonal
+    base = ct.storage_offset()  # as_strided offsets are absolute (ct may be a view)
     for d in range(T + N - 1):  # cells (i, j) with i + j = d, i increasing
         lo, hi = max(0, d - N + 1), min(d, T - 1)
         L = hi - lo + 1
@@ -35,7 +36,7 @@ def _accumulate(ct: Tensor) -> Tensor:
         diag = D.as_strided((L, B), (step, 1), off - row - B)
         up = D.as_strided((L, B), (step, 1), off - row)
         left = D.as_strided((L, B), (step, 1), off - B)
-        cd = ct.as_strided((L, B), ((N - 1) * B, 1), (lo * N + d - lo) * B)
+        cd = ct.as_strided((L, B), ((N - 1) * B, 1), base + (lo * N + d - lo) * B)
         t = tmp[:L]
         torch.minimum(diag, up, out=t)
         torch.minimum(t, left, out=t)
