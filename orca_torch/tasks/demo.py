@@ -45,7 +45,7 @@ def make_demo(
         action: ``(N, A)`` actions (default: none stored).
         pixels: ``(N, H, W, 3)`` uint8 frames (default: none stored).
         index: ``(N,)`` source frame indices (default: ``arange(N)``).
-        meta: scalar metadata (str, int, float, bool or None values).
+        meta: scalar metadata (str, int, float or bool values; None ones are left out).
 
     Returns:
         A TensorDict of batch size ``(N,)``.
@@ -85,9 +85,7 @@ def make_demo(
         raise ValueError(f"index must have shape ({n},), got {tuple(index.shape)}")
     entries["index"] = index
     demo = TensorDict(entries, batch_size=[n])
-    for key, value in (meta or {}).items():
-        demo.set_non_tensor(("meta", key), value)
-    return demo
+    return _with_meta(demo, **(meta or {}))
 
 
 def demo_meta(demo: TensorDictBase) -> dict[str, Any]:
@@ -97,8 +95,21 @@ def demo_meta(demo: TensorDictBase) -> dict[str, Any]:
     return {key: demo.get_non_tensor(("meta", key)) for key in demo["meta"].keys()}
 
 
+_META_TYPES = (str, int, float, bool)
+
+
 def _with_meta(demo: TensorDictBase, **updates: Any) -> TensorDictBase:
+    """Sets metadata entries in place; a None value removes the entry (absent means None)."""
     for key, value in updates.items():
+        if value is None:
+            if "meta" in demo.keys() and key in demo["meta"].keys():
+                del demo["meta", key]
+            continue
+        if not isinstance(value, _META_TYPES):
+            raise TypeError(
+                f"demo metadata {key!r} must be a str, int, float or bool, got "
+                f"{type(value).__name__}"
+            )
         demo.set_non_tensor(("meta", key), value)
     return demo
 
