@@ -272,3 +272,16 @@ def test_pixel_demo_is_rendered_the_right_way_up(tmp_path):
     assert not np.array_equal(raw, raw[::-1, ::-1])
     save_demo(demo, tmp_path / "d.pt")
     assert (tmp_path / "d.gif").stat().st_size > 0
+
+
+def test_missing_gl_backend_names_the_system_packages(monkeypatch):
+    from orca_torch.tasks import _render
+
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    monkeypatch.setitem(_render._PROBED, "egl", "RuntimeError: cannot load libEGL")
+    with pytest.raises(RuntimeError, match=r"apt-get install -y libegl1 libgl1-mesa-dri"):
+        _render.ensure_rendering()
+    ok, why = _render.rendering_available()
+    assert not ok and "cannot load libEGL" in why
+    with pytest.raises(RuntimeError, match="MUJOCO_GL='egl' failed"):
+        make_env("button-press-v3", pixels=True, size=16)
