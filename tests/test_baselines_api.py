@@ -110,7 +110,7 @@ def test_dtw_rewards_stopping_short_and_orca_ranks_both_failures_below_in_order(
     c_fwd, c_short, c_rev = (_traj_cost(x, DEMO) for x in (forward, short, reverse))
     d_short, d_fwd = dtw_rewards(c_short), dtw_rewards(c_fwd)
     assert d_short[:16].sum() > 1.2 * d_fwd[:16].sum()  # rewards < 0: within 20%
-    assert ot_rewards(c_rev).sum() > 0.99 * ot_rewards(c_fwd).sum()  # OT: reversed ~ fwd
+    assert ot_rewards(c_rev).sum() >= 1.01 * ot_rewards(c_fwd).sum()  # OT: reversed ~ fwd
     orca = orca_mod.orca_rewards
     o_fwd, o_short, o_rev = (orca(c).sum() for c in (c_fwd, c_short, c_rev))
     assert o_fwd > 1.3 * o_short and o_fwd > 5 * o_rev
