@@ -138,7 +138,7 @@ def _exp(logr: Tensor) -> Tensor:
     (float32 ``exp`` is 10-50x slower for arguments below about -87.3, where ORCA's log
     rewards usually are; the float64 detour is exact and costs a conversion.)
     """
-    if logr.dtype == torch.float32:
+    if logr.dtype == torch.float32 and logr.device.type == "cpu":
         return logr.double().exp().float()
     return logr.exp()
 
@@ -296,8 +296,13 @@ def orca_stream_init(
     """
     _checks.check_int(num_demo_frames, "num_demo_frames", minimum=1)
     return torch.full(
-        (*batch_shape, num_demo_frames - 1), -math.inf, dtype=torch.float64, device=device
+        (*batch_shape, num_demo_frames - 1), -math.inf, dtype=_state_dtype(device), device=device
     )
+
+
+def _state_dtype(device) -> torch.dtype:
+    """float64 for the streaming state, except where the device has none (Apple MPS)."""
+    return torch.float32 if torch.device(device or "cpu").type == "mps" else torch.float64
 
 
 def orca_stream_step(
@@ -361,8 +366,8 @@ def orca_stream_step(
                 f"state must have shape {(*batch_shape, N - 1)} (the cost_t leading dims and "
                 f"N-1 = {N - 1}), got {tuple(state.shape)}. Start episodes with state=None."
             )
-        state = state.to(torch.float64)
-    b = cost_t.to(torch.float64) * (-1.0 / tau_f)  # (..., N)
+        state = state.to(_state_dtype(cost_t.device))
+    b = cost_t.to(_state_dtype(cost_t.device)) * (-1.0 / tau_f)  # (..., N)
     if n is not None:
         b = b.masked_fill(torch.arange(N, device=b.device) >= n[..., None], 0.0)
     _checks.raise_if_nonfinite(b, cost_t, "cost_t")
