@@ -1,10 +1,47 @@
 """orca_torch: ORCA rewards for imitation from a single temporally misaligned demonstration.
 
-The maths lives in :mod:`orca_torch.functional` (pure tensor functions).
+The maths lives in :mod:`orca_torch.functional` (pure tensor functions); the reward modules
+(:class:`SequenceReward`, :class:`ORCAReward`, ...) in :mod:`orca_torch.rewards`, the encoders
+in :mod:`orca_torch.encoders` and the TorchRL transforms in :mod:`orca_torch.transforms`
+(imported lazily: ``import orca_torch`` does not import TensorDict or TorchRL).
 """
 
 from orca_torch import functional
 
 __version__ = "0.1.0"
 
-__all__ = ["functional", "__version__"]
+_LAZY = {
+    "SequenceReward": "orca_torch.rewards",
+    "ORCAReward": "orca_torch.rewards",
+    "OTReward": "orca_torch.rewards",
+    "TemporalOTReward": "orca_torch.rewards",
+    "DTWReward": "orca_torch.rewards",
+    "ThresholdReward": "orca_torch.rewards",
+    "FinalFrameReward": "orca_torch.rewards",
+    "EvenReward": "orca_torch.rewards",
+    "ORCARewardTransform": "orca_torch.transforms",
+    "TrajectoryRewardTransform": "orca_torch.transforms",
+    "StateEncoder": "orca_torch.encoders",
+    "ResNetEncoder": "orca_torch.encoders",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    if name in ("rewards", "encoders", "transforms"):
+        import importlib
+
+        return importlib.import_module(f"orca_torch.{name}")
+    raise AttributeError(f"module 'orca_torch' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted([*globals(), *_LAZY])
+
+
+__all__ = ["functional", "__version__", *_LAZY]

@@ -1,0 +1,461 @@
+"""TorchRL transforms: streaming ORCA rewards in an env, and trajectory relabelling.
+
+* :class:`ORCARewardTransform` is an env transform (for ``TransformedEnv``): it computes the
+  ORCA reward one step at a time with :func:`~orca_torch.functional.orca_stream_step`, its
+  per-env state kept in the tensordict (declared in the specs, like ``RewardSum`` and
+  ``StepCounter``), so it works with batched envs and partial resets.
+* :class:`TrajectoryRewardTransform` relabels whole trajectories with any
+  :class:`~orca_torch.SequenceReward` (including non-causal OT, TemporalOT, DTW and
+  trajectory-level demo pooling) when a replay buffer stores them (the inverse pass of
+  ``extend``) or as a collector post-processing step, like ``Reward2GoTransform``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+from tensordict.utils import unravel_key
+from torch import Tensor, nn
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import EnvBase
+from torchrl.envs.transforms import Transform
+
+from orca_torch.functional import cost_matrix, is_causal, orca_stream_step
+from orca_torch.functional._checks import describe
+from orca_torch.rewards import ORCAReward, SequenceReward, segment_trajectories
+
+__all__ = ["ORCARewardTransform", "TrajectoryRewardTransform"]
+
+
+def _tuple(key: NestedKey) -> tuple[str, ...]:
+    key = unravel_key(key)
+    return key if isinstance(key, tuple) else (key,)
+
+
+def _next(key: NestedKey) -> tuple[str, ...]:
+    return ("next", *_tuple(key))
+
+
+# ------------------------------------------------------------------------------ streaming
+class ORCARewardTransform(Transform):
+    """Streaming ORCA rewards inside a TorchRL env.
+
+    At every step the transform encodes the observation reached (``("next", in_key)``),
+    computes its cost against every demo frame and advances the ORCA coverage by one row
+    (``O(N)`` per env and demo). The reward ``r_t = cov[t, N-1]`` is written at ``out_key``
+    (the env's own reward moved to ``env_reward_key``); it equals the offline
+    :class:`~orca_torch.ORCAReward` on the same rollout (see :meth:`forward`).
+
+    The state lives in the tensordict under ``state_key`` and is declared in the
+    observation and state specs: ``(state_key, "log_cov")`` ``(*batch, D, N-1)`` float64,
+    the log coverage of the last row; ``(state_key, "step")`` ``(*batch, 1)``; with a causal
+    context K > 1, ``(state_key, "dist")`` ``(*batch, K-1, D, N)``, the last K-1 distance
+    rows. Envs flagged by ``"_reset"`` start afresh, the others keep their state.
+
+    Only causal settings can stream: ``context=1``, or ``causal_context=True`` (the window
+    looks at the current and K-1 *past* frames). With several demos the rewards are pooled
+    **per step** (max over demos at each step), not per trajectory as the reference does:
+    the trajectory-level choice needs the whole episode; relabel with
+    :class:`TrajectoryRewardTransform` for it.
+
+    Args:
+        demos: as in :class:`~orca_torch.SequenceReward` (ignored with ``reward_module``).
+        in_key: the observation encoded (read from the step's ``"next"`` entry).
+        out_key: the reward key written (default ``"reward"``).
+        env_reward_key: where the env's reward is kept; None drops it.
+        encoder, metric, context, causal_context, demo_key: as in
+            :class:`~orca_torch.SequenceReward`.
+        tau, smooth: ORCA's temperature and soft-max temperature.
+        scale: None (raw ORCA rewards) or ``"bounded"`` (``r_t ** (1/N)``, see
+            :class:`~orca_torch.SequenceReward`). The paper's first-episode scale needs
+            whole episodes: compute it offline and pass the factor as ``reward_scale``.
+        reward_scale: a constant factor applied to the rewards (in log space).
+        progress: also write ``progress_key``, the expected number of demo subgoals
+            covered in order so far (``sum_j cov[t, j]``; the max over demos), an
+            observation a policy can condition on.
+        progress_key: its key (default ``("orca", "progress")``).
+        state_key: the root of the state entries (default ``"orca"``).
+        reward_module: an existing :class:`~orca_torch.ORCAReward` to share (its demos,
+            encoder and settings); it must be causal.
+
+    Example:
+        >>> from torchrl.envs import TransformedEnv
+        >>> env = TransformedEnv(base_env, ORCARewardTransform(demo, metric="euclidean"))  # doctest: +SKIP
+        >>> rollout = env.rollout(100)  # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        demos: Any = None,
+        *,
+        in_key: NestedKey = "observation",
+        out_key: NestedKey = "reward",
+        env_reward_key: NestedKey | None = "env_reward",
+        encoder: nn.Module | None = None,
+        metric: str = "cosine",
+        context: int = 1,
+        causal_context: bool = False,
+        tau: float = 1.0,
+        smooth: float = 0.0,
+        scale: str | None = None,
+        reward_scale: float = 1.0,
+        progress: bool = False,
+        progress_key: NestedKey = ("orca", "progress"),
+        state_key: str = "orca",
+        demo_key: NestedKey | None = None,
+        reward_module: SequenceReward | None = None,
+    ) -> None:
+        self.in_key_obs = unravel_key(in_key)
+        self.reward_key = unravel_key(out_key)
+        self.env_reward_key = None if env_reward_key is None else unravel_key(env_reward_key)
+        super().__init__(in_keys=[self.in_key_obs], out_keys=[self.reward_key])
+        if scale not in (None, "bounded"):
+            raise ValueError(
+                f"ORCARewardTransform supports scale=None or 'bounded', got {scale!r}: the "
+                f"paper's first-episode scale needs whole episodes. Fit it offline (e.g. "
+                f"ORCAReward(..., scale='first_batch')) and pass reward_scale="
+                f"exp(module.log_scale), or relabel with TrajectoryRewardTransform."
+            )
+        if not (isinstance(reward_scale, (int, float)) and reward_scale > 0 and math.isfinite(reward_scale)):
+            raise ValueError(f"reward_scale must be a finite number > 0, got {reward_scale!r}.")
+        if reward_module is None:
+            if demos is None:
+                raise TypeError("ORCARewardTransform needs demos (or a reward_module).")
+            reward_module = ORCAReward(
+                demos, tau=tau, smooth=smooth, encoder=encoder, metric=metric, context=context,
+                causal_context=causal_context, pool="step", scale=scale,
+                in_key=_next(self.in_key_obs), out_key=_next(self.reward_key),
+                env_reward_key=None if self.env_reward_key is None else _next(self.env_reward_key),
+                demo_key=demo_key,
+            )
+        if not isinstance(reward_module, SequenceReward):
+            raise TypeError(f"reward_module must be a SequenceReward, got {type(reward_module).__name__}.")
+        if reward_module.method != "orca" or not is_causal(reward_module.method):
+            raise ValueError(f"ORCARewardTransform streams ORCA only, got method {reward_module.method!r}.")
+        if reward_module.context > 1 and not reward_module.causal_context:
+            raise ValueError(
+                f"ORCARewardTransform needs a causal cost: context={reward_module.context} "
+                f"averages over *future* frames, which a step-by-step env cannot see. Use "
+                f"context=1 or causal_context=True, or relabel whole trajectories with "
+                f"TrajectoryRewardTransform(SequenceReward(..., context={reward_module.context}))."
+            )
+        if reward_module.scale == "first_batch":
+            raise ValueError("reward_module.scale='first_batch' cannot stream; see the scale argument.")
+        self.reward_module = reward_module
+        self.tau = float(reward_module.method_config.get("tau", 1.0))
+        self.smooth = float(reward_module.method_config.get("smooth", 0.0))
+        self.log_reward_scale = math.log(reward_scale)
+        self.progress = bool(progress)
+        self.progress_key = unravel_key(progress_key)
+        self.state_key = state_key
+
+    # -------------------------------------------------------------------------- keys/specs
+    @property
+    def _K(self) -> int:
+        return self.reward_module.context
+
+    def _state_shapes(self) -> dict[tuple[str, ...], tuple[tuple[int, ...], torch.dtype]]:
+        D, N = self.reward_module.demo_features.shape[:2]
+        shapes = {
+            (self.state_key, "log_cov"): ((D, N - 1), torch.float64),
+            (self.state_key, "step"): ((1,), torch.int64),
+        }
+        if self._K > 1:
+            shapes[(self.state_key, "dist")] = ((self._K - 1, D, N), torch.float32)
+        return shapes
+
+    def _batch_and_device(self):
+        parent = self.parent
+        if parent is None:
+            raise RuntimeError("ORCARewardTransform must be used inside a TransformedEnv.")
+        return parent.batch_size, parent.device
+
+    def _state_specs(self) -> Composite:
+        batch, device = self._batch_and_device()
+        spec = Composite(shape=batch, device=device)
+        spec[self.state_key] = Composite(shape=batch, device=device)
+        for key, (shape, dtype) in self._state_shapes().items():
+            spec[key] = Unbounded(shape=(*batch, *shape), dtype=dtype, device=device)
+        return spec
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        batch, device = self._batch_and_device()
+        observation_spec.update(self._state_specs())
+        if self.progress:
+            observation_spec[self.progress_key] = Unbounded(shape=(*batch, 1), dtype=torch.float32, device=device)
+        return observation_spec
+
+    def transform_input_spec(self, input_spec: Composite) -> Composite:
+        state_spec = input_spec["full_state_spec"]
+        if state_spec is None:
+            state_spec = Composite(shape=input_spec.shape, device=input_spec.device)
+        state_spec.update(self._state_specs())
+        input_spec["full_state_spec"] = state_spec
+        return input_spec
+
+    def transform_reward_spec(self, reward_spec: Composite) -> Composite:
+        batch, device = self._batch_and_device()
+        old = reward_spec[self.reward_key] if self.reward_key in reward_spec.keys(True) else None
+        reward_spec[self.reward_key] = Unbounded(
+            shape=(*batch, 1) if old is None else old.shape, dtype=torch.float32, device=device
+        )
+        return reward_spec
+
+    def transform_output_spec(self, output_spec: Composite) -> Composite:
+        # the env's reward is kept as an observation, not as a second reward key (which
+        # would make env.reward_key ambiguous for losses and collectors)
+        reward_spec = output_spec["full_reward_spec"]
+        if self.env_reward_key is not None and self.reward_key in reward_spec.keys(True):
+            output_spec["full_observation_spec"][self.env_reward_key] = reward_spec[self.reward_key].clone()
+        return super().transform_output_spec(output_spec)
+
+    # -------------------------------------------------------------------------- reset/step
+    def _initial(self, batch: torch.Size, device) -> dict[tuple[str, ...], Tensor]:
+        out = {}
+        for key, (shape, dtype) in self._state_shapes().items():
+            fill = -math.inf if key[-1] == "log_cov" else 0
+            out[key] = torch.full((*batch, *shape), fill, dtype=dtype, device=device)
+        return out
+
+    def _reset(self, tensordict: TensorDictBase | None, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        batch = tensordict_reset.batch_size
+        device = tensordict_reset.device
+        init = self._initial(batch, device)
+        reset = None
+        if tensordict is not None:
+            reset_key = self.parent.reset_keys[0] if self.parent is not None and self.parent.reset_keys else "_reset"
+            reset = tensordict.get(reset_key, None)
+        keys = tensordict.keys(True) if tensordict is not None else ()
+        for key, value in init.items():
+            old = tensordict.get(key) if key in keys else None
+            if reset is not None and old is not None:
+                r = reset.reshape(*batch, *([1] * (value.dim() - len(batch))))
+                value = torch.where(r, value, old.to(value.device))
+            tensordict_reset.set(key, value)
+        extra = [self.progress_key] if self.progress else []
+        if (
+            self.env_reward_key is not None and self.parent is not None
+            and self.reward_key in self.parent.full_reward_spec.keys(True)
+        ):
+            extra.append(self.env_reward_key)
+        for key in extra:
+            if key == self.progress_key:
+                value = torch.zeros((*batch, 1), dtype=torch.float32, device=device)
+            else:  # an observation: present at reset too, 0 there (as RewardSum's entries)
+                value = self.parent.full_reward_spec[self.reward_key].zero()
+            if reset is not None and key in keys:
+                r = reset.reshape(*batch, *([1] * (value.dim() - len(batch))))
+                value = torch.where(r, value, tensordict.get(key).to(value.device))
+            tensordict_reset.set(key, value)
+        return tensordict_reset
+
+    def _reset_on_native_autoreset(self, tensordict, tensordict_reset):
+        return self._reset(tensordict, tensordict_reset)
+
+    @torch.no_grad()
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        keys = next_tensordict.keys(True)
+        if self.in_key_obs not in keys:
+            have = sorted(str(k) for k in next_tensordict.keys(True, True))
+            raise KeyError(
+                f"ORCARewardTransform reads the observation {self.in_key_obs!r} of each step, "
+                f"which is missing; the step's keys are {have}. Set in_key=..."
+            )
+        missing = [k for k in self._state_shapes() if k not in tensordict.keys(True)]
+        if missing:
+            raise KeyError(
+                f"the ORCA state {missing} is missing from the input tensordict: reset the env "
+                f"(env.reset()) before stepping, and keep the state entries between steps."
+            )
+        m = self.reward_module
+        batch = next_tensordict.batch_size
+        obs = next_tensordict.get(self.in_key_obs)
+        M = math.prod(batch)
+        frames = obs.reshape(M, *obs.shape[len(batch):])
+        feats = m._encode(frames).to(m.demo_features.device)
+        if feats.shape[-1] != m.feature_dim:
+            raise ValueError(
+                f"the observation {self.in_key_obs!r} encodes to {feats.shape[-1]} features but "
+                f"the demos to {m.feature_dim} ({describe(obs)}): use the same encoder and "
+                f"feature layout for both."
+            )
+        D, N = m.demo_features.shape[:2]
+        lengths = m.demo_lengths
+        d = cost_matrix(feats[:, None], m.demo_features, metric=m.metric, y_lengths=lengths)
+        d = d[:, :, 0].nan_to_num(0.0)  # (M, D, N), padded demo columns 0
+        step = tensordict.get((self.state_key, "step")).reshape(M).to(d.device)
+        K = self._K
+        new = {}
+        if K > 1:
+            hist = tensordict.get((self.state_key, "dist")).reshape(M, K - 1, D, N).to(d)
+            hist = torch.where((step == 0)[:, None, None, None], d[:, None].expand_as(hist), hist)
+            cost = d.clone()
+            for k in range(1, K):
+                row = hist[:, k - 1]  # d_{t-k}
+                idx = (torch.arange(N, device=d.device) - k).clamp(min=0)
+                cost = cost + row[..., idx]
+            cost = cost / K
+            new[(self.state_key, "dist")] = torch.cat([d[:, None], hist[:, :-1]], 1).reshape(*batch, K - 1, D, N)
+        else:
+            cost = d
+        state = tensordict.get((self.state_key, "log_cov")).reshape(M, D, N - 1).to(d.device)
+        logr, state = orca_stream_step(
+            state, cost, tau=self.tau, demo_lengths=lengths, smooth=self.smooth, log=True
+        )  # (M, D)
+        if m.scale == "bounded":
+            logr = logr / lengths.to(logr.dtype)
+        pooled = logr.double().max(-1).values + self.log_reward_scale  # (M,)
+        reward = pooled.exp().float().reshape(*batch, 1)
+        new[(self.state_key, "log_cov")] = state.reshape(*batch, D, N - 1)
+        new[(self.state_key, "step")] = (step + 1).reshape(*batch, 1)
+        if self.env_reward_key is not None and self.reward_key in keys:
+            next_tensordict.set(self.env_reward_key, next_tensordict.get(self.reward_key))
+        out_device = next_tensordict.device if next_tensordict.device is not None else obs.device
+        next_tensordict.set(self.reward_key, reward.to(out_device))
+        for key, value in new.items():
+            next_tensordict.set(key, value.to(out_device))
+        if self.progress:
+            cols = torch.arange(N - 1, device=state.device)
+            acc = state.exp().masked_fill(cols >= (lengths - 1)[:, None], 0.0).sum(-1)  # (M, D)
+            last = torch.exp(logr.double() * (lengths.to(logr.dtype) if m.scale == "bounded" else 1.0))
+            prog = (acc + last).max(-1).values.float().reshape(*batch, 1)
+            next_tensordict.set(self.progress_key, prog.to(out_device))
+        return next_tensordict
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Offline: the same rewards for whole rollouts ``[B, T]`` with the shared module
+        (reading ``("next", in_key)``, writing ``("next", out_key)``)."""
+        return self.reward_module(tensordict)
+
+    def __repr__(self) -> str:
+        m = self.reward_module
+        return (
+            f"{type(self).__name__}(in_key={self.in_key_obs!r}, out_key={self.reward_key!r}, "
+            f"demos={m.num_demos}, tau={self.tau}, context={m.context}, progress={self.progress})"
+        )
+
+
+# ------------------------------------------------------------------------------ relabelling
+_PARTIAL_HINT = (
+    "TrajectoryRewardTransform rewards whole trajectories, so every trajectory of the batch "
+    "must be complete (from reset to done). Collect whole episodes, e.g. "
+    "Collector(env, policy, ..., replay_buffer=rb, replay_write_mode='trajectory') (the "
+    "buffer then receives complete trajectories only) or Collector(..., trajs_per_batch=n) "
+    "for padded batches of n complete trajectories; or pass check_complete=False."
+)
+
+
+class TrajectoryRewardTransform(Transform):
+    """Relabels complete trajectories with any :class:`~orca_torch.SequenceReward`.
+
+    An inverse-only transform, like TorchRL's ``Reward2GoTransform``: on a replay buffer
+    (``TensorDictReplayBuffer(..., transform=TrajectoryRewardTransform(module))``) the
+    rewards are computed when ``extend`` stores the data (the stored copy is relabelled;
+    the caller's batch is left untouched) and sampling passes data through; as a collector
+    post-processing step use ``Collector(..., postproc=transform.inv)``.
+
+    Batches are padded ``[B, T]`` with a mask (``("collector", "mask")``), rows ``[B, T]``
+    of consecutive steps, or flat ``[M]`` delimited by ``("collector", "traj_ids")`` or
+    ``("next", "done")`` (the module's ``mask_key``, ``traj_key``, ``done_key``). Any
+    method works, including non-causal OT, TemporalOT and DTW and trajectory-level demo
+    pooling. Batches holding a partial trajectory (whose last step is not done, or whose
+    first step is not an initial one where ``is_init_key`` is present) are refused.
+
+    With ``MultiStepTransform`` put this transform *last* in the ``Compose``: inverse
+    transforms run last-to-first, so ``Compose(MultiStepTransform(3, 0.9),
+    TrajectoryRewardTransform(module))`` relabels first and the n-step returns see the
+    relabelled rewards.
+
+    Args:
+        reward_module: the module computing the rewards (its keys are used).
+        check_complete: refuse batches with partial trajectories.
+        is_init_key: the ``InitTracker`` key checked at trajectory starts where present.
+
+    Example:
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> module = ORCAReward(demo, metric="euclidean")  # doctest: +SKIP
+        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10_000),
+        ...                             transform=TrajectoryRewardTransform(module))  # doctest: +SKIP
+    """
+
+    ENV_ERR = (
+        "TrajectoryRewardTransform is an inverse transform for replay buffers and collector "
+        "post-processing (postproc=transform.inv), not an env transform: rewards of whole "
+        "trajectories are unknown while the episode runs. In an env, use ORCARewardTransform."
+    )
+
+    def __init__(
+        self,
+        reward_module: SequenceReward,
+        *,
+        check_complete: bool = True,
+        is_init_key: NestedKey | None = "is_init",
+    ) -> None:
+        if not isinstance(reward_module, SequenceReward):
+            raise TypeError(f"reward_module must be a SequenceReward, got {type(reward_module).__name__}.")
+        super().__init__(
+            in_keys=[], out_keys=[],
+            in_keys_inv=[reward_module.in_key], out_keys_inv=[reward_module.out_key],
+        )
+        self.reward_module = reward_module
+        self.check_complete = bool(check_complete)
+        self.is_init_key = is_init_key
+
+    def set_container(self, container) -> None:
+        if isinstance(container, EnvBase) or getattr(container, "parent", None) is not None:
+            raise ValueError(self.ENV_ERR)
+        super().set_container(container)
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        raise ValueError(self.ENV_ERR)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict  # sampling: the stored rewards are already relabelled
+
+    def _check_complete(self, td: TensorDictBase) -> tuple[Tensor, Tensor, Tensor]:
+        m = self.reward_module
+        index, lengths, last = segment_trajectories(
+            td, mask_key=m.mask_key, traj_key=m.traj_key, done_key=m.done_key
+        )
+        if not self.check_complete:
+            return index, lengths, last
+        keys = td.keys(True)
+        if m.done_key not in keys:
+            raise KeyError(
+                f"TrajectoryRewardTransform checks that trajectories are complete with "
+                f"{m.done_key!r}, which the batch lacks (keys: "
+                f"{sorted(str(k) for k in td.keys(True, True))}); pass check_complete=False "
+                f"if the batch is known to hold whole episodes."
+            )
+        done = td.get(m.done_key).reshape(-1).to(last.device)
+        bad = ~done[last].bool()
+        if bool(bad.any()):
+            where = int(last[bad][0])
+            raise ValueError(
+                f"the batch holds {int(bad.sum())} partial trajector{'y' if int(bad.sum()) == 1 else 'ies'} "
+                f"(the first ends at flat step {where} without {m.done_key!r}). " + _PARTIAL_HINT
+            )
+        if self.is_init_key is not None and self.is_init_key in keys:
+            init = td.get(self.is_init_key).reshape(-1).to(index.device)
+            first = index[:, 0]
+            bad = ~init[first].bool()
+            if bool(bad.any()):
+                raise ValueError(
+                    f"the batch holds {int(bad.sum())} trajector{'y' if int(bad.sum()) == 1 else 'ies'} "
+                    f"that started before the batch (first step at flat position "
+                    f"{int(first[bad][0])} has {self.is_init_key!r} False). " + _PARTIAL_HINT
+                )
+        return index, lengths, last
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.parent is not None:
+            raise ValueError(self.ENV_ERR)
+        segments = self._check_complete(tensordict)
+        return self.reward_module._forward_td(tensordict, False, segments=segments)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.reward_module.extra_repr()})"
