@@ -1,0 +1,264 @@
+"""Reward modules over tensors and TensorDict batches, checked against the functional core."""
+
+from __future__ import annotations
+
+import io
+import math
+import warnings
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from orca_torch import ORCAReward, SequenceReward
+from orca_torch.functional import (
+    cost_matrix,
+    get_reward_fn,
+    orca_coverage,
+    orca_rewards,
+    reward_fn_names,
+)
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+def _demos(seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return [torch.rand(7, 3, generator=g), torch.rand(4, 3, generator=g)]
+
+
+def test_single_demo_matches_functional():
+    demo = torch.rand(6, 4)
+    x = torch.rand(3, 9, 4)
+    m = ORCAReward(demo, tau=0.5)
+    expected = orca_rewards(cost_matrix(x, demo), tau=0.5)
+    torch.testing.assert_close(m(x), expected)
+    torch.testing.assert_close(m(x[0]), expected[0])  # unbatched (T, F)
+
+
+@pytest.mark.parametrize("method", reward_fn_names())
+def test_every_method_pools_like_a_loop(method):
+    demos = _demos()
+    x = torch.rand(3, 6, 3, dtype=torch.float64)
+    m = SequenceReward(method, demos, metric="euclidean")
+    fn = get_reward_fn(method)
+    r = m(x)
+    for b in range(3):
+        per_demo = [fn(cost_matrix(x[b], d.double(), metric="euclidean")) for d in demos]
+        best = max(range(2), key=lambda i: float(per_demo[i].sum()))
+        torch.testing.assert_close(r[b], per_demo[best], rtol=1e-5, atol=1e-8)
+
+
+def test_step_pooling_is_max_over_demos():
+    demos = _demos()
+    x = torch.rand(2, 5, 3)
+    r = ORCAReward(demos, pool="step", metric="euclidean")(x)
+    per = torch.stack([orca_rewards(cost_matrix(x, d, metric="euclidean")) for d in demos])
+    torch.testing.assert_close(r, per.max(0).values)
+
+
+@pytest.mark.parametrize("method", ["orca", "temporal_ot", "dtw"])
+def test_padding_changes_nothing(method):
+    demos = _demos(1)
+    x = torch.rand(3, 8, 3)
+    lengths = torch.tensor([8, 3, 5])
+    m = SequenceReward(method, demos, metric="euclidean")
+    x_pad = x.clone()
+    x_pad[1, 3:] = 1e6  # garbage in the padding
+    r = m(x_pad, lengths=lengths)
+    for b, n in enumerate(lengths.tolist()):
+        torch.testing.assert_close(r[b, :n], m(x[b : b + 1, :n])[0])
+        assert (r[b, n:] == 0).all()
+    mask = torch.arange(8) < lengths[:, None]
+    torch.testing.assert_close(m(x_pad, mask=mask), r)
+
+
+def test_tensordict_padded_and_flat():
+    demos = _demos(2)
+    m = ORCAReward(demos, metric="euclidean", tau=0.5)
+    x = torch.rand(2, 6, 3)
+    mask = torch.tensor([[1] * 6, [1] * 4 + [0] * 2]).bool()
+    env_r = torch.randn(2, 6, 1)
+    td = TensorDict(
+        {"next": {"observation": x, "reward": env_r.clone()}, "collector": {"mask": mask}},
+        [2, 6],
+    )
+    out = m(td)
+    assert out is td
+    assert td["next", "reward"].shape == (2, 6, 1)
+    torch.testing.assert_close(td["next", "reward"][..., 0], m(x, mask=mask))
+    torch.testing.assert_close(td["next", "env_reward"], env_r)
+    m(td)  # relabelling again keeps the environment's reward
+    torch.testing.assert_close(td["next", "env_reward"], env_r)
+
+    # flat: two trajectories one after the other (trajectory-mode replay writes)
+    flat = TensorDict(
+        {
+            "next": {"observation": torch.cat([x[0], x[1, :4]]), "reward": torch.zeros(10, 1)},
+            "collector": {"traj_ids": torch.tensor([5] * 6 + [9] * 4)},
+        },
+        [10],
+    )
+    m(flat)
+    torch.testing.assert_close(flat["next", "reward"][:6, 0], m(x[:1])[0])
+    torch.testing.assert_close(flat["next", "reward"][6:, 0], m(x[1:, :4])[0])
+    # delimited by done alone
+    flat2 = TensorDict(
+        {"next": {"observation": flat["next", "observation"],
+                  "done": (torch.arange(10) == 5)[:, None] | (torch.arange(10) == 9)[:, None]}},
+        [10],
+    )
+    m(flat2)
+    torch.testing.assert_close(flat2["next", "reward"], flat["next", "reward"])
+
+
+def test_rows_with_several_episodes_are_split_at_done():
+    demo = torch.rand(5, 2)
+    m = ORCAReward(demo, metric="euclidean")
+    x = torch.rand(1, 8, 2)
+    done = torch.zeros(1, 8, 1, dtype=torch.bool)
+    done[0, 2] = True
+    td = TensorDict({"next": {"observation": x, "done": done}}, [1, 8])
+    m(td)
+    torch.testing.assert_close(td["next", "reward"][0, :3, 0], m(x[:, :3])[0])
+    torch.testing.assert_close(td["next", "reward"][0, 3:, 0], m(x[:, 3:])[0])
+
+
+def test_return_info():
+    demos = _demos(3)
+    x = torch.rand(2, 5, 3)
+    r, info = ORCAReward(demos, tau=0.7)(x, return_info=True)
+    assert info["cost"].shape == (2, 2, 5, 7)
+    k = info["demo_index"]
+    assert k.shape == (2,)
+    for b in range(2):
+        d = demos[int(k[b])]
+        cov = orca_coverage(cost_matrix(x[b], d), tau=0.7).exp()
+        n = d.shape[0]
+        torch.testing.assert_close(info["assignment"][b, int(k[b]), :, :n], cov)
+        torch.testing.assert_close(r[b], cov[:, n - 1])
+
+
+def test_first_batch_scale_from_tiny_rewards():
+    # log rewards ~ -2000 per step: 0 in float32 and float64 alike
+    demo = torch.zeros(20, 2)
+    far = torch.full((3, 10, 2), 10.0)
+    m = ORCAReward(demo, metric="euclidean", tau=0.1, scale="first_batch")
+    assert float(orca_rewards(cost_matrix(far, demo, metric="euclidean"), tau=0.1).max()) == 0.0
+    r = m(far)
+    assert torch.isfinite(r).all()
+    torch.testing.assert_close(r.sum(-1).abs().mean(), torch.tensor(10.0))
+    assert bool(m.scale_fixed)
+    near = torch.zeros(1, 10, 2)  # a perfect trajectory is astronomically better
+    with pytest.warns(RuntimeWarning, match="exceed reward_cap"):
+        r2 = m(near)
+    assert torch.isfinite(r2).all() and float(r2.max()) == pytest.approx(1e3)
+    # the scale stays fixed and travels in the state_dict
+    m2 = ORCAReward(demo, metric="euclidean", tau=0.1, scale="first_batch")
+    m2.load_state_dict(m.state_dict())
+    torch.testing.assert_close(m2(far), r)
+    m.reset_scale()
+    assert not bool(m.scale_fixed)
+
+
+def test_first_batch_scale_for_baselines():
+    m = SequenceReward("ot", _demos(), metric="euclidean", scale="first_batch")
+    r = m(torch.rand(4, 6, 3))
+    torch.testing.assert_close(r.sum(-1).abs().mean(), torch.tensor(10.0))
+
+
+def test_bounded_is_per_subgoal_geometric_mean():
+    demos = _demos(4)
+    x = torch.rand(2, 6, 3) * 3
+    m = ORCAReward(demos, metric="euclidean", scale="bounded", pool="step")
+    r = m(x)
+    per = torch.stack(
+        [orca_rewards(cost_matrix(x, d, metric="euclidean"), log=True) / d.shape[0] for d in demos]
+    )
+    torch.testing.assert_close(r, per.max(0).values.exp())
+    assert (r > 0).all() and (r <= 1).all()
+
+
+def test_gradients_reach_a_trainable_encoder():
+    torch.manual_seed(0)
+    enc = torch.nn.Linear(3, 4)
+    m = ORCAReward(_demos(), encoder=enc, smooth=0.1, metric="euclidean", scale="bounded")
+    m(torch.rand(2, 5, 3)).sum().backward()
+    assert enc.weight.grad is not None
+    assert torch.isfinite(enc.weight.grad).all() and enc.weight.grad.abs().sum() > 0
+
+
+def test_state_dict_and_torch_save_round_trip():
+    m = ORCAReward(_demos(), tau=0.3, metric="euclidean", scale="first_batch")
+    x = torch.rand(2, 5, 3)
+    r = m(x)
+    buf = io.BytesIO()
+    torch.save(m, buf)
+    buf.seek(0)
+    m2 = torch.load(buf, weights_only=False)
+    torch.testing.assert_close(m2(x), r)
+    assert set(m.state_dict()) >= {"demo_features", "demo_lengths", "log_scale", "scale_fixed"}
+    torch.testing.assert_close(m.state_dict()["demo_lengths"], torch.tensor([7, 4]))
+
+
+def test_demo_tensordicts():
+    from orca_torch.tasks import make_demo
+
+    states = torch.rand(5, 3)
+    demo = make_demo(states, success=torch.zeros(5, dtype=torch.bool))
+    x = torch.rand(1, 4, 3)
+    torch.testing.assert_close(ORCAReward(demo)(x), ORCAReward(states)(x))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_devices(device):
+    m = ORCAReward(_demos(), metric="euclidean").to(device)
+    x = torch.rand(2, 5, 3)
+    r = m(x.to(device))
+    assert r.device.type == device
+    torch.testing.assert_close(r.cpu(), ORCAReward(_demos(), metric="euclidean")(x), rtol=1e-4, atol=1e-6)
+
+
+# ------------------------------------------------------------------------------ bad input
+def test_feature_dims_must_match():
+    m = ORCAReward(torch.rand(5, 3))
+    with pytest.raises(ValueError, match=r"learner features have 4 dims but the demo features 3"):
+        m(torch.rand(2, 6, 4))
+
+
+def test_empty_demo():
+    with pytest.raises(ValueError, match=r"demo 1 is empty"):
+        ORCAReward([torch.rand(5, 3), torch.rand(0, 3)])
+
+
+def test_missing_tensordict_key():
+    m = ORCAReward(torch.rand(5, 3))
+    td = TensorDict({"observation": torch.rand(2, 4, 3)}, [2, 4])
+    with pytest.raises(KeyError, match=r"\('next', 'observation'\)"):
+        m(td)
+    flat = TensorDict({"next": {"observation": torch.rand(4, 3)}}, [4])
+    with pytest.raises(KeyError, match=r"traj_ids.*done"):
+        m(flat)
+
+
+def test_mask_with_no_valid_step():
+    m = ORCAReward(torch.rand(5, 3))
+    mask = torch.tensor([[True, True], [False, False]])
+    with pytest.raises(ValueError, match="no valid step"):
+        m(torch.rand(2, 2, 3), mask=mask)
+    td = TensorDict({"next": {"observation": torch.rand(2, 2, 3)}, "collector": {"mask": mask}}, [2, 2])
+    with pytest.raises(ValueError, match="no valid step"):
+        m(td)
+
+
+def test_bad_options():
+    with pytest.raises(ValueError, match="unknown reward method 'nope'"):
+        SequenceReward("nope", torch.rand(3, 2))
+    with pytest.raises(ValueError, match="scale='bounded' is ORCA's"):
+        SequenceReward("dtw", torch.rand(3, 2), scale="bounded")
+    with pytest.raises(ValueError, match="has no option"):
+        ORCAReward(torch.rand(3, 2), reg=0.1)
+    with pytest.raises(ValueError, match="same frame shape"):
+        ORCAReward([torch.rand(3, 2), torch.rand(3, 4)])
+    with pytest.raises(ValueError, match="prefix"):
+        ORCAReward(torch.rand(3, 2))(torch.rand(1, 3, 2), mask=torch.tensor([[True, False, True]]))
