@@ -1,0 +1,256 @@
+"""TorchRL transforms on a tiny point env: specs, streaming == offline, resets, relabelling."""
+
+from __future__ import annotations
+
+import io
+import warnings
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.collectors import Collector
+from torchrl.data import Bounded, Composite, LazyTensorStorage, TensorDictReplayBuffer, Unbounded
+from torchrl.envs import Compose, EnvBase, MultiStepTransform, SerialEnv, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from orca_torch import ORCAReward, SequenceReward
+from orca_torch.functional import cost_matrix, orca_coverage
+from orca_torch.transforms import ORCARewardTransform, TrajectoryRewardTransform
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+DEMO = torch.linspace(0, 1, 6)[:, None].repeat(1, 2)  # (N=6, F=2): a straight line
+
+
+class PointEnv(EnvBase):
+    """A point moving by 0.2 * action; episodes end after ``horizon`` steps."""
+
+    def __init__(self, horizon=8, batch_size=(), device="cpu"):
+        super().__init__(batch_size=batch_size, device=device)
+        self.horizon = horizon
+        B = self.batch_size
+        self.observation_spec = Composite(
+            observation=Unbounded((*B, 2)), t=Unbounded((*B, 1), dtype=torch.int64), shape=B
+        )
+        self.action_spec = Bounded(-1, 1, (*B, 2))
+        self.reward_spec = Unbounded((*B, 1))
+
+    def _reset(self, td):
+        B = self.batch_size
+        return TensorDict(
+            observation=torch.zeros(*B, 2, device=self.device),
+            t=torch.zeros(*B, 1, dtype=torch.int64, device=self.device),
+            batch_size=B, device=self.device,
+        )
+
+    def _step(self, td):
+        obs = td["observation"] + 0.2 * td["action"]
+        t = td["t"] + 1
+        done = t >= self.horizon
+        return TensorDict(
+            observation=obs, t=t, reward=-obs.norm(dim=-1, keepdim=True), done=done,
+            terminated=done, batch_size=self.batch_size, device=self.device,
+        )
+
+    def _set_seed(self, seed):
+        torch.manual_seed(seed)
+
+
+def _offline(transform, rollout):
+    """The offline module's rewards on a rollout (relabelled copy)."""
+    return transform.reward_module(rollout.clone())["next", "reward"]
+
+
+@pytest.mark.parametrize("context,causal", [(1, False), (3, True)])
+@pytest.mark.parametrize("batch", [(), (3,)])
+def test_specs_and_streaming_equals_offline(context, causal, batch):
+    torch.manual_seed(0)
+    t = ORCARewardTransform(
+        [DEMO, DEMO[::2]], metric="euclidean", tau=0.3, progress=True,
+        context=context, causal_context=causal,
+    )
+    env = TransformedEnv(PointEnv(batch_size=batch), t)
+    check_env_specs(env)
+    td = env.rollout(12, break_when_any_done=False)  # auto-resets at step 8
+    torch.testing.assert_close(td["next", "reward"], _offline(t, td), rtol=1e-4, atol=0)
+    assert td["next", "reward"].shape == (*batch, 12, 1)
+    assert "env_reward" in td["next"].keys()
+
+
+def test_progress_is_the_expected_number_of_covered_subgoals():
+    torch.manual_seed(1)
+    t = ORCARewardTransform(DEMO, metric="euclidean", tau=0.3, progress=True)
+    env = TransformedEnv(PointEnv(horizon=20), t)
+    td = env.rollout(10, policy=lambda td: td.set("action", torch.ones(2)))
+    cov = orca_coverage(cost_matrix(td["next", "observation"], DEMO, metric="euclidean"), tau=0.3).exp()
+    expected = cov[:, :-1].sum(-1) + cov[:, -1]
+    torch.testing.assert_close(td["next", "orca", "progress"][:, 0], expected.float(), rtol=1e-4, atol=1e-6)
+    assert float(td["next", "orca", "progress"][-1]) > 1.0  # moving along the demo covers subgoals
+
+
+def test_partial_resets_serial_env():
+    torch.manual_seed(2)
+    base = SerialEnv(2, [lambda: PointEnv(horizon=3), lambda: PointEnv(horizon=5)])
+    t = ORCARewardTransform(DEMO, metric="euclidean", tau=0.5, context=2, causal_context=True)
+    env = TransformedEnv(base, t)
+    check_env_specs(env)
+    td = env.rollout(11, break_when_any_done=False)  # the envs reset at different steps
+    torch.testing.assert_close(td["next", "reward"], _offline(t, td), rtol=1e-4, atol=0)
+    # an explicit partial reset restarts env 0 only
+    state = td[:, -1]["next"].clone()
+    reset = env.reset(state.set("_reset", torch.tensor([[True], [False]])))
+    assert (reset["orca", "step"][0] == 0).all() and torch.isinf(reset["orca", "log_cov"][0]).all()
+    torch.testing.assert_close(reset["orca", "log_cov"][1], state["orca", "log_cov"][1])
+    torch.testing.assert_close(reset["orca", "step"][1], state["orca", "step"][1])
+
+
+def test_bounded_and_reward_scale():
+    torch.manual_seed(3)
+    raw = TransformedEnv(PointEnv(), ORCARewardTransform(DEMO, metric="euclidean"))
+    torch.manual_seed(3)
+    td_raw = raw.rollout(6)
+    torch.manual_seed(3)
+    b = TransformedEnv(PointEnv(), ORCARewardTransform(DEMO, metric="euclidean", scale="bounded", reward_scale=2.0))
+    torch.manual_seed(3)
+    td_b = b.rollout(6)
+    torch.testing.assert_close(td_b["next", "reward"], 2.0 * td_raw["next", "reward"] ** (1 / 6), rtol=1e-4, atol=0)
+
+
+def test_transform_state_dict_round_trip():
+    t = ORCARewardTransform([DEMO, DEMO[:3]], metric="euclidean", tau=0.4)
+    buf = io.BytesIO()
+    torch.save(t.state_dict(), buf)
+    buf.seek(0)
+    t2 = ORCARewardTransform([torch.zeros(6, 2), torch.zeros(3, 2)], metric="euclidean", tau=0.4)
+    t2.load_state_dict(torch.load(buf))
+    torch.manual_seed(4)
+    td = TransformedEnv(PointEnv(), t).rollout(5)
+    torch.manual_seed(4)
+    td2 = TransformedEnv(PointEnv(), t2).rollout(5)
+    torch.testing.assert_close(td["next", "reward"], td2["next", "reward"])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_transform_devices(device):
+    torch.manual_seed(5)
+    t = ORCARewardTransform(DEMO, metric="euclidean").to(device)
+    env = TransformedEnv(PointEnv(device=device), t)
+    td = env.rollout(5)
+    assert td["next", "reward"].device.type == device
+    torch.testing.assert_close(td["next", "reward"], _offline(t, td), rtol=1e-4, atol=0)
+
+
+def test_only_causal_settings_stream():
+    with pytest.raises(ValueError, match="needs a causal cost: context=3"):
+        ORCARewardTransform(DEMO, context=3)
+    with pytest.raises(ValueError, match="first-episode scale needs whole episodes"):
+        ORCARewardTransform(DEMO, scale="first_batch")
+    with pytest.raises(ValueError, match="streams ORCA only"):
+        ORCARewardTransform(reward_module=SequenceReward("dtw", DEMO))
+
+
+def test_missing_observation_key():
+    env = TransformedEnv(PointEnv(), ORCARewardTransform(DEMO, in_key="pixels"))
+    td = env.reset()
+    with pytest.raises(KeyError, match="'pixels'"):
+        env.rand_step(td)
+
+
+def test_feature_mismatch_in_env():
+    env = TransformedEnv(PointEnv(), ORCARewardTransform(torch.rand(4, 3)))
+    with pytest.raises(ValueError, match="encodes to 2 features but the demos to 3"):
+        env.rand_step(env.reset())
+
+
+# ------------------------------------------------------------------------------ relabelling
+def _rollouts(n=3, horizon=6, seed=6):
+    torch.manual_seed(seed)
+    return TransformedEnv(PointEnv(horizon=horizon, batch_size=(n,)), ORCARewardTransform(DEMO, metric="euclidean")).rollout(horizon)
+
+
+def test_replay_buffer_relabels_while_the_batch_is_untouched():
+    td = _rollouts()
+    before = td.clone()
+    module = SequenceReward("temporal_ot", [DEMO, DEMO[::2]], metric="euclidean", context=3)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100, ndim=2), transform=TrajectoryRewardTransform(module))
+    rb.extend(td)
+    assert (td == before).all()  # the caller's batch is untouched
+    stored = rb[:]
+    torch.testing.assert_close(stored["next", "reward"], module(td.clone())["next", "reward"])
+    torch.testing.assert_close(stored["next", "env_reward"], td["next", "env_reward"])  # kept
+    sample = rb.sample(4)  # sampling passes the stored rewards through
+    assert torch.isin(sample["next", "reward"], stored["next", "reward"]).all()
+
+
+def test_flat_trajectory_batches_and_partial_ones_refused():
+    td = _rollouts()
+    module = ORCAReward(DEMO, metric="euclidean", tau=0.3)
+    t = TrajectoryRewardTransform(module)
+    flat = td.reshape(-1)
+    flat.set(("collector", "traj_ids"), torch.arange(3).repeat_interleave(6))
+    out = t.inv(flat)
+    for i in range(3):
+        torch.testing.assert_close(out["next", "reward"][6 * i : 6 * i + 6], module(td[i : i + 1].clone())["next", "reward"][0])
+    with pytest.raises(ValueError, match=r"3 partial trajectories.*replay_write_mode='trajectory'.*trajs_per_batch"):
+        t.inv(td[:, :4])
+    with pytest.raises(ValueError, match=r"started before the batch"):
+        t.inv(td[:, 2:].set("is_init", torch.zeros(3, 4, 1, dtype=torch.bool)))
+    with pytest.raises(ValueError, match="not an env transform"):
+        TransformedEnv(PointEnv(), t)
+
+
+def test_compose_with_multistep_sees_relabelled_rewards():
+    td = _rollouts(n=2, horizon=6)
+    module = ORCAReward(DEMO, metric="euclidean", tau=0.3)
+    relabelled = module(td.clone())["next", "reward"]
+    gamma, n = 0.9, 3
+    rb = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(100, ndim=2),
+        transform=Compose(MultiStepTransform(n, gamma), TrajectoryRewardTransform(module)),
+    )
+    rb.extend(td)
+    stored = rb[:]
+    T_out = stored.shape[-1]
+    r = relabelled[..., 0]
+    expected = torch.stack(
+        [sum(gamma**k * r[:, t + k] for k in range(n) if t + k < 6) for t in range(T_out)], -1
+    )
+    torch.testing.assert_close(stored["next", "reward"][..., 0], expected, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(stored["next", "original_reward"], relabelled[:, :T_out])
+
+
+def test_collector_trajectory_writes_and_postproc():
+    torch.manual_seed(7)
+    module = ORCAReward(DEMO, metric="euclidean", tau=0.3)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), transform=TrajectoryRewardTransform(module))
+    env = PointEnv(horizon=5, batch_size=(2,))
+    collector = Collector(env, None, frames_per_batch=8, total_frames=32, replay_buffer=rb,
+                          replay_write_mode="trajectory")
+    for _ in collector:
+        pass
+    collector.shutdown()
+    data = rb[:]
+    assert len(data) > 0 and len(data) % 5 == 0
+    for start in range(0, len(data), 5):
+        traj = data[start : start + 5]
+        expected = module(traj["next", "observation"][None])[0]
+        torch.testing.assert_close(traj["next", "reward"][:, 0], expected)
+    # padded batches of complete trajectories as a post-processing step
+    t = TrajectoryRewardTransform(module)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        collector = Collector(PointEnv(horizon=4), None, frames_per_batch=4, total_frames=8,
+                              trajs_per_batch=2, postproc=t.inv)
+        batch = next(iter(collector))
+    collector.shutdown()
+    mask = batch["collector", "mask"]
+    expected = module(batch["next", "observation"], mask=mask)
+    torch.testing.assert_close(batch["next", "reward"][..., 0], expected)
+
+
+def test_collector_rollout_batches_with_partial_trajectories_are_refused():
+    module = ORCAReward(DEMO, metric="euclidean")
+    collector = Collector(PointEnv(horizon=5), None, frames_per_batch=7, total_frames=7,
+                          postproc=TrajectoryRewardTransform(module).inv)
+    with pytest.raises(ValueError, match="partial trajector"):
+        next(iter(collector))
+    collector.shutdown()
