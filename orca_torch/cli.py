@@ -16,6 +16,7 @@ import sys
 _SUBCOMMANDS = {
     "quickstart": "orca_torch.quickstart",
     "demos": "orca_torch.tasks.cli",
+    "train": "orca_torch.training.cli",
 }
 
 

@@ -1,0 +1,97 @@
+"""Evaluation: deterministic episodes, success metrics normalised by the scripted expert."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from tensordict.nn import InteractionType, set_interaction_type
+
+__all__ = ["evaluate", "expert_cumulative_success", "iqm", "summarise"]
+
+
+def iqm(values: Sequence[float]) -> float:
+    """Interquartile mean: the mean of the middle 50% (sorted, 25% cut from each end)."""
+    x = np.sort(np.asarray(values, dtype=np.float64))
+    n = len(x)
+    if n == 0:
+        return math.nan
+    lo, hi = int(math.floor(0.25 * n)), int(math.ceil(0.75 * n))
+    mid = x[lo:hi] if hi > lo else x
+    return float(mid.mean())
+
+
+def summarise(norm: Sequence[float]) -> dict[str, float]:
+    """Mean, IQM and standard error of normalised returns."""
+    x = np.asarray(norm, dtype=np.float64)
+    se = float(x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else 0.0
+    return {"norm_return": float(x.mean()), "norm_iqm": iqm(x), "norm_se": se}
+
+
+@torch.no_grad()
+def evaluate(env, policy, *, episodes: int, horizon: int, expert_cum_success: float) -> dict:
+    """Runs ``episodes`` deterministic episodes of ``policy`` in ``env``.
+
+    Returns:
+        ``success_rate`` (success at the last step), ``cum_success`` (mean number of
+        successful steps), ``norm_return`` (``cum_success / expert_cum_success``, mean), its
+        IQM and standard error over episodes, ``env_return``, and ``episodes_norm`` (the
+        per-episode list) and ``first_episode`` (the TensorDict of episode 0, for plots).
+    """
+    cum, final, ret, norm = [], [], [], []
+    first = None
+    with torch.random.fork_rng(), set_interaction_type(InteractionType.DETERMINISTIC):
+        for i in range(episodes):
+            td = env.rollout(horizon, policy, break_when_any_done=True)
+            succ = td.get(("next", "success")).reshape(-1).float()
+            cum.append(float(succ.sum()))
+            final.append(float(succ[-1]))
+            ret.append(float(td.get(("next", "reward")).sum()))
+            norm.append(cum[-1] / max(expert_cum_success, 1e-8))
+            if i == 0:
+                first = td
+    out = {
+        "success_rate": float(np.mean(final)),
+        "cum_success": float(np.mean(cum)),
+        "env_return": float(np.mean(ret)),
+        **summarise(norm),
+        "episodes_norm": norm,
+        "first_episode": first,
+    }
+    return out
+
+
+def expert_cumulative_success(task: str, *, seed: int, episodes: int) -> float:
+    """Mean cumulative success of Metaworld's scripted expert over full-horizon episodes
+    drawn from the same configurations an eval env with ``seed`` draws."""
+    import warnings
+
+    from orca_torch.tasks.metaworld import expert_policy, get_task, make_gym_env
+
+    spec = get_task(task)
+    env = make_gym_env(spec, seed=seed, time_feature=False)
+    policy = expert_policy(spec)
+    totals = []
+    try:
+        for _ in range(episodes):
+            obs, _ = env.reset()
+            total, succeeded = 0, False
+            for _ in range(spec.horizon):
+                if spec.zero_action_after_success and succeeded:
+                    action = np.zeros(env.action_space.shape, dtype=np.float32)
+                else:
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore")
+                        action = policy.get_action(obs["observation"].astype(np.float64))
+                    action = np.clip(action, -1.0, 1.0).astype(np.float32)
+                obs, _, terminated, truncated, info = env.step(action)
+                succeeded |= bool(info["success"])
+                total += int(bool(info["success"]))
+                if terminated or truncated:
+                    break
+            totals.append(total)
+    finally:
+        env.close()
+    return float(np.mean(totals))
