@@ -254,3 +254,49 @@ def test_collector_rollout_batches_with_partial_trajectories_are_refused():
     with pytest.raises(ValueError, match="partial trajector"):
         next(iter(collector))
     collector.shutdown()
+
+
+def _point_env():
+    return PointEnv(horizon=4)
+
+
+def _orca_point_env():
+    return TransformedEnv(PointEnv(horizon=4), ORCARewardTransform(DEMO, metric="euclidean", tau=0.5))
+
+
+def test_parallel_env():
+    from torchrl.envs import ParallelEnv
+
+    torch.manual_seed(8)
+    t = ORCARewardTransform(DEMO, metric="euclidean", tau=0.5, progress=True)
+    env = TransformedEnv(ParallelEnv(2, _point_env, mp_start_method="fork"), t)
+    try:
+        td = env.rollout(7, break_when_any_done=False)
+        torch.testing.assert_close(td["next", "reward"], _offline(t, td), rtol=1e-4, atol=0)
+    finally:
+        env.close()
+    # the transform inside the workers: its state travels through the specs
+    env = ParallelEnv(2, _orca_point_env, mp_start_method="fork")
+    try:
+        td = env.rollout(7, break_when_any_done=False)
+        torch.testing.assert_close(td["next", "reward"], _offline(t, td), rtol=1e-4, atol=0)
+    finally:
+        env.close()
+
+
+def test_metaworld_smoke():
+    pytest.importorskip("metaworld")
+    from orca_torch.encoders import StateEncoder
+    from orca_torch.tasks import collect_demo, make_env
+
+    demo = collect_demo("button-press-v3", seed=0, pixels=False)
+    t = ORCARewardTransform(
+        demo["state"], encoder=StateEncoder(dims=[0, 1, 2, 4, 5, 6]), metric="euclidean",
+        tau=0.1, progress=True, scale="bounded",
+    )
+    env = TransformedEnv(make_env("button-press-v3", seed=1, time_feature=False), t)
+    check_env_specs(env)
+    td = env.rollout(20)
+    r = td["next", "reward"]
+    assert (r > 0).all() and (r <= 1).all()  # raw ORCA would be 0 in float32 here
+    torch.testing.assert_close(r, _offline(t, td), rtol=1e-4, atol=0)
