@@ -209,8 +209,14 @@ def _import_torchvision():
 def _trunk(model: nn.Module) -> nn.Sequential:
     """A torchvision ResNet cut after ``layer4`` (no average pool, no fc)."""
     return nn.Sequential(
-        model.conv1, model.bn1, model.relu, model.maxpool,
-        model.layer1, model.layer2, model.layer3, model.layer4,
+        model.conv1,
+        model.bn1,
+        model.relu,
+        model.maxpool,
+        model.layer1,
+        model.layer2,
+        model.layer3,
+        model.layer4,
     )
 
 
@@ -281,7 +287,9 @@ class ResNetEncoder(nn.Module):
             raise ValueError(f"chunk_size must be >= 1, got {chunk_size}.")
         self.chunk_size = int(chunk_size)
         self.trainable = bool(trainable)
-        self.register_buffer("mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer(
+            "mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False
+        )
         self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         if not self.trainable:
             self.backbone.requires_grad_(False)
@@ -290,7 +298,11 @@ class ResNetEncoder(nn.Module):
     @staticmethod
     def _load_local(backbone: nn.Module, path: Path) -> None:
         state = torch.load(path, map_location="cpu", weights_only=True)
-        if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
+        if (
+            isinstance(state, dict)
+            and "state_dict" in state
+            and isinstance(state["state_dict"], dict)
+        ):
             state = state["state_dict"]
         if not isinstance(state, dict):
             raise ValueError(f"{path} does not hold a state_dict (got {type(state).__name__}).")
@@ -304,7 +316,9 @@ class ResNetEncoder(nn.Module):
                 if k.split(".", 1)[0] in rename
             }
         elif any(k.startswith("backbone.") for k in state):
-            state = {k[len("backbone."):]: v for k, v in state.items() if k.startswith("backbone.")}
+            state = {
+                k[len("backbone.") :]: v for k, v in state.items() if k.startswith("backbone.")
+            }
         missing, unexpected = backbone.load_state_dict(state, strict=False)
         if missing or unexpected:
             raise ValueError(
@@ -320,8 +334,9 @@ class ResNetEncoder(nn.Module):
 
     def _encode(self, x: Tensor) -> Tensor:
         if self.size is not None and tuple(x.shape[-2:]) != (self.size, self.size):
-            x = F.interpolate(x, size=(self.size, self.size), mode="bilinear",
-                              align_corners=False, antialias=True)
+            x = F.interpolate(
+                x, size=(self.size, self.size), mode="bilinear", align_corners=False, antialias=True
+            )
         if self.normalize:
             x = (x - self.mean.to(x.dtype)) / self.std.to(x.dtype)
         h = self.backbone(x)
@@ -335,7 +350,10 @@ class ResNetEncoder(nn.Module):
         device = param.device if param is not None else frames.device
         x = frames_to_chw(frames).to(device)
         with torch.set_grad_enabled(torch.is_grad_enabled() and self.trainable):
-            parts = [self._encode(x[i : i + self.chunk_size]) for i in range(0, x.shape[0], self.chunk_size)]
+            parts = [
+                self._encode(x[i : i + self.chunk_size])
+                for i in range(0, x.shape[0], self.chunk_size)
+            ]
         if not parts:
             raise ValueError(f"no frames to encode ({describe(frames)}).")
         out = torch.cat(parts, 0) if len(parts) > 1 else parts[0]

@@ -96,7 +96,8 @@ def _key_error(td: TensorDictBase, keys: Sequence[NestedKey], what: str) -> KeyE
 
 def _check_mask(mask: Tensor, shape: tuple[int, int]) -> Tensor:
     if not isinstance(mask, Tensor) or mask.dtype != torch.bool:
-        raise TypeError(f"mask must be a bool tensor of shape {shape}, got {describe(mask) if isinstance(mask, Tensor) else type(mask).__name__}.")
+        got = describe(mask) if isinstance(mask, Tensor) else type(mask).__name__
+        raise TypeError(f"mask must be a bool tensor of shape {shape}, got {got}.")
     if mask.dim() == 3 and mask.shape[-1] == 1:
         mask = mask[..., 0]
     if tuple(mask.shape) != tuple(shape):
@@ -153,9 +154,13 @@ def segment_trajectories(
     tid = td.get(traj_key).reshape(-1).cpu() if traj_key is not None and traj_key in keys else None
     done = td.get(done_key).reshape(-1).cpu() if done_key is not None and done_key in keys else None
     if done is not None and done.numel() != M:
-        raise ValueError(f"{done_key!r} must have one entry per step, got {describe(td.get(done_key))}.")
+        raise ValueError(
+            f"{done_key!r} must have one entry per step, got {describe(td.get(done_key))}."
+        )
     if len(shape) == 1 and tid is None and done is None:
-        raise _key_error(td, [traj_key, done_key], "trajectory delimiter: a flat batch needs one of")
+        raise _key_error(
+            td, [traj_key, done_key], "trajectory delimiter: a flat batch needs one of"
+        )
     pos = torch.nonzero(valid).reshape(-1)
     if pos.numel() == 0:
         raise _no_valid_step_error()
@@ -270,7 +275,9 @@ class SequenceReward(nn.Module):
     ) -> None:
         super().__init__()
         if method not in reward_fn_names():
-            raise ValueError(f"unknown reward method {method!r}; expected one of {reward_fn_names()}.")
+            raise ValueError(
+                f"unknown reward method {method!r}; expected one of {reward_fn_names()}."
+            )
         if scale not in SCALES:
             raise ValueError(f"scale must be one of {list(SCALES)}, got {scale!r}.")
         if pool not in ("trajectory", "step"):
@@ -287,7 +294,9 @@ class SequenceReward(nn.Module):
                 f"method {method!r} gives no log-probability rewards. Use scale=None or "
                 f"'first_batch'."
             )
-        self._fn = get_reward_fn(method, **method_config, **({"log": True} if self._log_method else {}))
+        self._fn = get_reward_fn(
+            method, **method_config, **({"log": True} if self._log_method else {})
+        )
         self.metric = metric
         self.context = context
         self.causal_context = bool(causal_context)
@@ -337,7 +346,9 @@ class SequenceReward(nn.Module):
             padded[i, : f.shape[0]] = f
         device = self.log_scale.device
         self.demo_features = padded.to(device)
-        self.demo_lengths = torch.tensor([f.shape[0] for f in feats], dtype=torch.long, device=device)
+        self.demo_lengths = torch.tensor(
+            [f.shape[0] for f in feats], dtype=torch.long, device=device
+        )
         self.frame_shape = tuple(demo_list[0].shape[1:])
 
     @property
@@ -398,11 +409,18 @@ class SequenceReward(nn.Module):
         lengths = lengths.to(device)
         valid = torch.arange(T, device=device) < lengths[:, None]  # (B, T)
         cost = cost_matrix(
-            features, self.demo_features, metric=self.metric, context=self.context,
-            causal=self.causal_context, x_lengths=lengths, y_lengths=self.demo_lengths,
+            features,
+            self.demo_features,
+            metric=self.metric,
+            context=self.context,
+            causal=self.causal_context,
+            x_lengths=lengths,
+            y_lengths=self.demo_lengths,
         )  # (B, D, T, N)
         out = self._fn(
-            cost, demo_lengths=self.demo_lengths[None], learner_lengths=lengths[:, None],
+            cost,
+            demo_lengths=self.demo_lengths[None],
+            learner_lengths=lengths[:, None],
             return_assignment=return_info,
         )
         r, assignment = out if return_info else (out, None)  # (B, D, T)
@@ -419,8 +437,11 @@ class SequenceReward(nn.Module):
         if not return_info:
             return rewards
         info = {
-            "cost": cost, "assignment": assignment, "demo_index": index,
-            "demo_rewards": per_demo, "lengths": lengths,
+            "cost": cost,
+            "assignment": assignment,
+            "demo_index": index,
+            "demo_rewards": per_demo,
+            "lengths": lengths,
         }
         return rewards, info
 
@@ -443,7 +464,9 @@ class SequenceReward(nn.Module):
                     warnings.warn(
                         "scale='first_batch': the first batch's summed rewards are 0 (or not "
                         "finite), so no scale can be fixed from it; rewards are left unscaled "
-                        "and the next batch is tried.", RuntimeWarning, stacklevel=3,
+                        "and the next batch is tried.",
+                        RuntimeWarning,
+                        stacklevel=3,
                     )
         log_scale = self.log_scale.to(pooled.device)
         cap = self.reward_cap
@@ -456,13 +479,16 @@ class SequenceReward(nn.Module):
             over = out.abs() > cap
             out = out.clamp(-cap, cap)
         if bool((over & valid).any()):
+            if log:
+                top = f"10^{float((logs.masked_fill(~valid, -math.inf)).max()) / math.log(10):.4g}"
+            else:
+                top = f"{float((pooled.double() * log_scale.exp()).abs().max()):.4g}"
             warnings.warn(
-                f"scaled rewards exceed reward_cap={cap:g} (up to "
-                f"{float(((pooled.double() + log_scale) / math.log(10)).max()) if log else float(out.abs().max()):.4g}"
-                f"{' in log10' if log else ''}) and were clipped: the trajectories are much "
-                f"better than those of the first batch that fixed the scale. Call "
-                f"reset_scale() to refit it, or use scale='bounded'.",
-                RuntimeWarning, stacklevel=3,
+                f"scaled rewards exceed reward_cap={cap:g} (up to {top}) and were clipped: "
+                f"the trajectories are much better than those of the first batch that "
+                f"fixed the scale. Call reset_scale() to refit it, or use scale='bounded'.",
+                RuntimeWarning,
+                stacklevel=3,
             )
         return out.to(dtype).masked_fill(~valid, 0.0)
 
@@ -572,7 +598,7 @@ class SequenceReward(nn.Module):
         flat = torch.zeros(M, dtype=dtype, device=device)
         valid = index >= 0
         flat[index[valid].to(device)] = rewards[valid].to(device=device, dtype=dtype)
-        tail = tuple(old.shape[td.batch_dims:]) if old is not None else (1,)
+        tail = tuple(old.shape[td.batch_dims :]) if old is not None else (1,)
         if math.prod(tail) != 1:
             tail = (1,)
         td.set(self.out_key, flat.reshape(*td.batch_size, *tail))
@@ -611,18 +637,25 @@ def _shortcut(name: str, method: str, doc: str, **defaults: Any) -> type:
     def __init__(self, demos, **kwargs: Any) -> None:
         SequenceReward.__init__(self, method, demos, **{**defaults, **kwargs})
 
-    return type(name, (SequenceReward,), {"__init__": __init__, "__doc__": doc, "__module__": __name__})
+    return type(
+        name, (SequenceReward,), {"__init__": __init__, "__doc__": doc, "__module__": __name__}
+    )
 
 
 OTReward = _shortcut(
     "OTReward", "ot", "Entropic OT rewards: :class:`SequenceReward` with ``method='ot'``."
 )
 TemporalOTReward = _shortcut(
-    "TemporalOTReward", "temporal_ot",
+    "TemporalOTReward",
+    "temporal_ot",
     "TemporalOT rewards (masked Sinkhorn, context 3 by default): ``method='temporal_ot'``.",
     context=3,
 )
 DTWReward = _shortcut("DTWReward", "dtw", "DTW rewards: ``method='dtw'``.")
-ThresholdReward = _shortcut("ThresholdReward", "threshold", "Threshold rewards: ``method='threshold'``.")
-FinalFrameReward = _shortcut("FinalFrameReward", "final_frame", "Final-frame rewards: ``method='final_frame'``.")
+ThresholdReward = _shortcut(
+    "ThresholdReward", "threshold", "Threshold rewards: ``method='threshold'``."
+)
+FinalFrameReward = _shortcut(
+    "FinalFrameReward", "final_frame", "Final-frame rewards: ``method='final_frame'``."
+)
 EvenReward = _shortcut("EvenReward", "even", "Even (band without OT) rewards: ``method='even'``.")

@@ -13,7 +13,6 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -83,8 +82,8 @@ class ORCARewardTransform(Transform):
             encoder and settings); it must be causal.
 
     Example:
-        >>> from torchrl.envs import TransformedEnv
-        >>> env = TransformedEnv(base_env, ORCARewardTransform(demo, metric="euclidean"))  # doctest: +SKIP
+        >>> t = ORCARewardTransform(demo, metric="euclidean", progress=True)  # doctest: +SKIP
+        >>> env = TransformedEnv(base_env, t)  # doctest: +SKIP
         >>> rollout = env.rollout(100)  # doctest: +SKIP
     """
 
@@ -120,22 +119,38 @@ class ORCARewardTransform(Transform):
                 f"ORCAReward(..., scale='first_batch')) and pass reward_scale="
                 f"exp(module.log_scale), or relabel with TrajectoryRewardTransform."
             )
-        if not (isinstance(reward_scale, (int, float)) and reward_scale > 0 and math.isfinite(reward_scale)):
+        if not (
+            isinstance(reward_scale, (int, float))
+            and reward_scale > 0
+            and math.isfinite(reward_scale)
+        ):
             raise ValueError(f"reward_scale must be a finite number > 0, got {reward_scale!r}.")
         if reward_module is None:
             if demos is None:
                 raise TypeError("ORCARewardTransform needs demos (or a reward_module).")
             reward_module = ORCAReward(
-                demos, tau=tau, smooth=smooth, encoder=encoder, metric=metric, context=context,
-                causal_context=causal_context, pool="step", scale=scale,
-                in_key=_next(self.in_key_obs), out_key=_next(self.reward_key),
+                demos,
+                tau=tau,
+                smooth=smooth,
+                encoder=encoder,
+                metric=metric,
+                context=context,
+                causal_context=causal_context,
+                pool="step",
+                scale=scale,
+                in_key=_next(self.in_key_obs),
+                out_key=_next(self.reward_key),
                 env_reward_key=None if self.env_reward_key is None else _next(self.env_reward_key),
                 demo_key=demo_key,
             )
         if not isinstance(reward_module, SequenceReward):
-            raise TypeError(f"reward_module must be a SequenceReward, got {type(reward_module).__name__}.")
+            raise TypeError(
+                f"reward_module must be a SequenceReward, got {type(reward_module).__name__}."
+            )
         if reward_module.method != "orca" or not is_causal(reward_module.method):
-            raise ValueError(f"ORCARewardTransform streams ORCA only, got method {reward_module.method!r}.")
+            raise ValueError(
+                f"ORCARewardTransform streams ORCA only, got method {reward_module.method!r}."
+            )
         if reward_module.context > 1 and not reward_module.causal_context:
             raise ValueError(
                 f"ORCARewardTransform needs a causal cost: context={reward_module.context} "
@@ -144,7 +159,9 @@ class ORCARewardTransform(Transform):
                 f"TrajectoryRewardTransform(SequenceReward(..., context={reward_module.context}))."
             )
         if reward_module.scale == "first_batch":
-            raise ValueError("reward_module.scale='first_batch' cannot stream; see the scale argument.")
+            raise ValueError(
+                "reward_module.scale='first_batch' cannot stream; see the scale argument."
+            )
         self.reward_module = reward_module
         self.tau = float(reward_module.method_config.get("tau", 1.0))
         self.smooth = float(reward_module.method_config.get("smooth", 0.0))
@@ -186,7 +203,9 @@ class ORCARewardTransform(Transform):
         batch, device = self._batch_and_device()
         observation_spec.update(self._state_specs())
         if self.progress:
-            observation_spec[self.progress_key] = Unbounded(shape=(*batch, 1), dtype=torch.float32, device=device)
+            observation_spec[self.progress_key] = Unbounded(
+                shape=(*batch, 1), dtype=torch.float32, device=device
+            )
         return observation_spec
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:
@@ -210,7 +229,9 @@ class ORCARewardTransform(Transform):
         # would make env.reward_key ambiguous for losses and collectors)
         reward_spec = output_spec["full_reward_spec"]
         if self.env_reward_key is not None and self.reward_key in reward_spec.keys(True):
-            output_spec["full_observation_spec"][self.env_reward_key] = reward_spec[self.reward_key].clone()
+            output_spec["full_observation_spec"][self.env_reward_key] = reward_spec[
+                self.reward_key
+            ].clone()
         return super().transform_output_spec(output_spec)
 
     # -------------------------------------------------------------------------- reset/step
@@ -221,13 +242,19 @@ class ORCARewardTransform(Transform):
             out[key] = torch.full((*batch, *shape), fill, dtype=dtype, device=device)
         return out
 
-    def _reset(self, tensordict: TensorDictBase | None, tensordict_reset: TensorDictBase) -> TensorDictBase:
+    def _reset(
+        self, tensordict: TensorDictBase | None, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
         batch = tensordict_reset.batch_size
         device = tensordict_reset.device
         init = self._initial(batch, device)
         reset = None
         if tensordict is not None:
-            reset_key = self.parent.reset_keys[0] if self.parent is not None and self.parent.reset_keys else "_reset"
+            reset_key = (
+                self.parent.reset_keys[0]
+                if self.parent is not None and self.parent.reset_keys
+                else "_reset"
+            )
             reset = tensordict.get(reset_key, None)
         keys = tensordict.keys(True) if tensordict is not None else ()
         for key, value in init.items():
@@ -238,7 +265,8 @@ class ORCARewardTransform(Transform):
             tensordict_reset.set(key, value)
         extra = [self.progress_key] if self.progress else []
         if (
-            self.env_reward_key is not None and self.parent is not None
+            self.env_reward_key is not None
+            and self.parent is not None
             and self.reward_key in self.parent.full_reward_spec.keys(True)
         ):
             extra.append(self.env_reward_key)
@@ -275,7 +303,7 @@ class ORCARewardTransform(Transform):
         batch = next_tensordict.batch_size
         obs = next_tensordict.get(self.in_key_obs)
         M = math.prod(batch)
-        frames = obs.reshape(M, *obs.shape[len(batch):])
+        frames = obs.reshape(M, *obs.shape[len(batch) :])
         feats = m._encode(frames).to(m.demo_features.device)
         if feats.shape[-1] != m.feature_dim:
             raise ValueError(
@@ -299,7 +327,9 @@ class ORCARewardTransform(Transform):
                 idx = (torch.arange(N, device=d.device) - k).clamp(min=0)
                 cost = cost + row[..., idx]
             cost = cost / K
-            new[(self.state_key, "dist")] = torch.cat([d[:, None], hist[:, :-1]], 1).reshape(*batch, K - 1, D, N)
+            new[(self.state_key, "dist")] = torch.cat([d[:, None], hist[:, :-1]], 1).reshape(
+                *batch, K - 1, D, N
+            )
         else:
             cost = d
         state = tensordict.get((self.state_key, "log_cov")).reshape(M, D, N - 1).to(d.device)
@@ -321,7 +351,9 @@ class ORCARewardTransform(Transform):
         if self.progress:
             cols = torch.arange(N - 1, device=state.device)
             acc = state.exp().masked_fill(cols >= (lengths - 1)[:, None], 0.0).sum(-1)  # (M, D)
-            last = torch.exp(logr.double() * (lengths.to(logr.dtype) if m.scale == "bounded" else 1.0))
+            last = torch.exp(
+                logr.double() * (lengths.to(logr.dtype) if m.scale == "bounded" else 1.0)
+            )
             prog = (acc + last).max(-1).values.float().reshape(*batch, 1)
             next_tensordict.set(self.progress_key, prog.to(out_device))
         return next_tensordict
@@ -378,8 +410,9 @@ class TrajectoryRewardTransform(Transform):
     Example:
         >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
         >>> module = ORCAReward(demo, metric="euclidean")  # doctest: +SKIP
-        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10_000),
-        ...                             transform=TrajectoryRewardTransform(module))  # doctest: +SKIP
+        >>> t = TrajectoryRewardTransform(module)  # doctest: +SKIP
+        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10**4),  # doctest: +SKIP
+        ...                             transform=t)
     """
 
     ENV_ERR = (
@@ -396,10 +429,14 @@ class TrajectoryRewardTransform(Transform):
         is_init_key: NestedKey | None = "is_init",
     ) -> None:
         if not isinstance(reward_module, SequenceReward):
-            raise TypeError(f"reward_module must be a SequenceReward, got {type(reward_module).__name__}.")
+            raise TypeError(
+                f"reward_module must be a SequenceReward, got {type(reward_module).__name__}."
+            )
         super().__init__(
-            in_keys=[], out_keys=[],
-            in_keys_inv=[reward_module.in_key], out_keys_inv=[reward_module.out_key],
+            in_keys=[],
+            out_keys=[],
+            in_keys_inv=[reward_module.in_key],
+            out_keys_inv=[reward_module.out_key],
         )
         self.reward_module = reward_module
         self.check_complete = bool(check_complete)
@@ -435,8 +472,9 @@ class TrajectoryRewardTransform(Transform):
         bad = ~done[last].bool()
         if bool(bad.any()):
             where = int(last[bad][0])
+            n_bad = int(bad.sum())
             raise ValueError(
-                f"the batch holds {int(bad.sum())} partial trajector{'y' if int(bad.sum()) == 1 else 'ies'} "
+                f"the batch holds {n_bad} partial trajector{'y' if n_bad == 1 else 'ies'} "
                 f"(the first ends at flat step {where} without {m.done_key!r}). " + _PARTIAL_HINT
             )
         if self.is_init_key is not None and self.is_init_key in keys:
@@ -444,8 +482,9 @@ class TrajectoryRewardTransform(Transform):
             first = index[:, 0]
             bad = ~init[first].bool()
             if bool(bad.any()):
+                n_bad = int(bad.sum())
                 raise ValueError(
-                    f"the batch holds {int(bad.sum())} trajector{'y' if int(bad.sum()) == 1 else 'ies'} "
+                    f"the batch holds {n_bad} trajector{'y' if n_bad == 1 else 'ies'} "
                     f"that started before the batch (first step at flat position "
                     f"{int(first[bad][0])} has {self.is_init_key!r} False). " + _PARTIAL_HINT
                 )

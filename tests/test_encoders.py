@@ -27,7 +27,9 @@ def test_layouts_agree():
 
 def test_stacked_frames_keep_the_last():
     frames = torch.randint(0, 256, (2, 6, 6, 9), dtype=torch.uint8)  # 3 stacked RGB (HWC)
-    torch.testing.assert_close(frames_to_chw(frames), frames[..., 6:].permute(0, 3, 1, 2).float() / 255)
+    torch.testing.assert_close(
+        frames_to_chw(frames), frames[..., 6:].permute(0, 3, 1, 2).float() / 255
+    )
     chw = torch.rand(2, 12, 5, 5)  # 4 stacked (CatFrames along dim -3)
     torch.testing.assert_close(frames_to_chw(chw), chw[:, 9:])
 
@@ -48,7 +50,9 @@ def test_state_encoder():
     x = torch.tensor([[1.0, 2.0, 3.0], [3.0, 4.0, 5.0]])
     torch.testing.assert_close(StateEncoder()(x), x)
     torch.testing.assert_close(StateEncoder(dims=[2, 0])(x), x[:, [2, 0]])
-    torch.testing.assert_close(StateEncoder(slice(1, None), center=1.0, scale=2.0)(x), (x[:, 1:] - 1) / 2)
+    torch.testing.assert_close(
+        StateEncoder(slice(1, None), center=1.0, scale=2.0)(x), (x[:, 1:] - 1) / 2
+    )
     enc = StateEncoder.from_demos(x, dims=[0, 1])
     y = enc(x)
     torch.testing.assert_close(y.mean(0), torch.zeros(2))
@@ -137,7 +141,12 @@ def test_torchvision_resnet50_from_local_file(tmp_path):
     out = enc(frames)
     assert out.shape == (3, 2048 * 7 * 7)
     trunk = nn.Sequential(*list(model.children())[:-2]).eval()
-    x = F.interpolate(frames.permute(0, 3, 1, 2).float() / 255, size=(224, 224), mode="bilinear",
-                      align_corners=False, antialias=True)
+    x = F.interpolate(
+        frames.permute(0, 3, 1, 2).float() / 255,
+        size=(224, 224),
+        mode="bilinear",
+        align_corners=False,
+        antialias=True,
+    )
     with torch.no_grad():
         torch.testing.assert_close(out, trunk((x - MEAN) / STD).flatten(1), rtol=1e-4, atol=1e-4)

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import io
-import math
-import warnings
 
 import pytest
 import torch
@@ -104,8 +102,12 @@ def test_tensordict_padded_and_flat():
     torch.testing.assert_close(flat["next", "reward"][6:, 0], m(x[1:, :4])[0])
     # delimited by done alone
     flat2 = TensorDict(
-        {"next": {"observation": flat["next", "observation"],
-                  "done": (torch.arange(10) == 5)[:, None] | (torch.arange(10) == 9)[:, None]}},
+        {
+            "next": {
+                "observation": flat["next", "observation"],
+                "done": (torch.arange(10) == 5)[:, None] | (torch.arange(10) == 9)[:, None],
+            }
+        },
         [10],
     )
     m(flat2)
@@ -216,7 +218,9 @@ def test_devices(device):
     x = torch.rand(2, 5, 3)
     r = m(x.to(device))
     assert r.device.type == device
-    torch.testing.assert_close(r.cpu(), ORCAReward(_demos(), metric="euclidean")(x), rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(
+        r.cpu(), ORCAReward(_demos(), metric="euclidean")(x), rtol=1e-4, atol=1e-6
+    )
 
 
 # ------------------------------------------------------------------------------ bad input
@@ -246,7 +250,9 @@ def test_mask_with_no_valid_step():
     mask = torch.tensor([[True, True], [False, False]])
     with pytest.raises(ValueError, match="no valid step"):
         m(torch.rand(2, 2, 3), mask=mask)
-    td = TensorDict({"next": {"observation": torch.rand(2, 2, 3)}, "collector": {"mask": mask}}, [2, 2])
+    td = TensorDict(
+        {"next": {"observation": torch.rand(2, 2, 3)}, "collector": {"mask": mask}}, [2, 2]
+    )
     with pytest.raises(ValueError, match="no valid step"):
         m(td)
 

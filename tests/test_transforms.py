@@ -39,7 +39,8 @@ class PointEnv(EnvBase):
         return TensorDict(
             observation=torch.zeros(*B, 2, device=self.device),
             t=torch.zeros(*B, 1, dtype=torch.int64, device=self.device),
-            batch_size=B, device=self.device,
+            batch_size=B,
+            device=self.device,
         )
 
     def _step(self, td):
@@ -47,8 +48,13 @@ class PointEnv(EnvBase):
         t = td["t"] + 1
         done = t >= self.horizon
         return TensorDict(
-            observation=obs, t=t, reward=-obs.norm(dim=-1, keepdim=True), done=done,
-            terminated=done, batch_size=self.batch_size, device=self.device,
+            observation=obs,
+            t=t,
+            reward=-obs.norm(dim=-1, keepdim=True),
+            done=done,
+            terminated=done,
+            batch_size=self.batch_size,
+            device=self.device,
         )
 
     def _set_seed(self, seed):
@@ -65,8 +71,12 @@ def _offline(transform, rollout):
 def test_specs_and_streaming_equals_offline(context, causal, batch):
     torch.manual_seed(0)
     t = ORCARewardTransform(
-        [DEMO, DEMO[::2]], metric="euclidean", tau=0.3, progress=True,
-        context=context, causal_context=causal,
+        [DEMO, DEMO[::2]],
+        metric="euclidean",
+        tau=0.3,
+        progress=True,
+        context=context,
+        causal_context=causal,
     )
     env = TransformedEnv(PointEnv(batch_size=batch), t)
     check_env_specs(env)
@@ -81,9 +91,13 @@ def test_progress_is_the_expected_number_of_covered_subgoals():
     t = ORCARewardTransform(DEMO, metric="euclidean", tau=0.3, progress=True)
     env = TransformedEnv(PointEnv(horizon=20), t)
     td = env.rollout(10, policy=lambda td: td.set("action", torch.ones(2)))
-    cov = orca_coverage(cost_matrix(td["next", "observation"], DEMO, metric="euclidean"), tau=0.3).exp()
+    cov = orca_coverage(
+        cost_matrix(td["next", "observation"], DEMO, metric="euclidean"), tau=0.3
+    ).exp()
     expected = cov[:, :-1].sum(-1) + cov[:, -1]
-    torch.testing.assert_close(td["next", "orca", "progress"][:, 0], expected.float(), rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(
+        td["next", "orca", "progress"][:, 0], expected.float(), rtol=1e-4, atol=1e-6
+    )
     assert float(td["next", "orca", "progress"][-1]) > 1.0  # moving along the demo covers subgoals
 
 
@@ -109,10 +123,14 @@ def test_bounded_and_reward_scale():
     torch.manual_seed(3)
     td_raw = raw.rollout(6)
     torch.manual_seed(3)
-    b = TransformedEnv(PointEnv(), ORCARewardTransform(DEMO, metric="euclidean", scale="bounded", reward_scale=2.0))
+    b = TransformedEnv(
+        PointEnv(), ORCARewardTransform(DEMO, metric="euclidean", scale="bounded", reward_scale=2.0)
+    )
     torch.manual_seed(3)
     td_b = b.rollout(6)
-    torch.testing.assert_close(td_b["next", "reward"], 2.0 * td_raw["next", "reward"] ** (1 / 6), rtol=1e-4, atol=0)
+    torch.testing.assert_close(
+        td_b["next", "reward"], 2.0 * td_raw["next", "reward"] ** (1 / 6), rtol=1e-4, atol=0
+    )
 
 
 def test_transform_state_dict_round_trip():
@@ -164,14 +182,18 @@ def test_feature_mismatch_in_env():
 # ------------------------------------------------------------------------------ relabelling
 def _rollouts(n=3, horizon=6, seed=6):
     torch.manual_seed(seed)
-    return TransformedEnv(PointEnv(horizon=horizon, batch_size=(n,)), ORCARewardTransform(DEMO, metric="euclidean")).rollout(horizon)
+    return TransformedEnv(
+        PointEnv(horizon=horizon, batch_size=(n,)), ORCARewardTransform(DEMO, metric="euclidean")
+    ).rollout(horizon)
 
 
 def test_replay_buffer_relabels_while_the_batch_is_untouched():
     td = _rollouts()
     before = td.clone()
     module = SequenceReward("temporal_ot", [DEMO, DEMO[::2]], metric="euclidean", context=3)
-    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100, ndim=2), transform=TrajectoryRewardTransform(module))
+    rb = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(100, ndim=2), transform=TrajectoryRewardTransform(module)
+    )
     rb.extend(td)
     assert (td == before).all()  # the caller's batch is untouched
     stored = rb[:]
@@ -189,8 +211,13 @@ def test_flat_trajectory_batches_and_partial_ones_refused():
     flat.set(("collector", "traj_ids"), torch.arange(3).repeat_interleave(6))
     out = t.inv(flat)
     for i in range(3):
-        torch.testing.assert_close(out["next", "reward"][6 * i : 6 * i + 6], module(td[i : i + 1].clone())["next", "reward"][0])
-    with pytest.raises(ValueError, match=r"3 partial trajectories.*replay_write_mode='trajectory'.*trajs_per_batch"):
+        torch.testing.assert_close(
+            out["next", "reward"][6 * i : 6 * i + 6],
+            module(td[i : i + 1].clone())["next", "reward"][0],
+        )
+    with pytest.raises(
+        ValueError, match=r"3 partial trajectories.*replay_write_mode='trajectory'.*trajs_per_batch"
+    ):
         t.inv(td[:, :4])
     with pytest.raises(ValueError, match=r"started before the batch"):
         t.inv(td[:, 2:].set("is_init", torch.zeros(3, 4, 1, dtype=torch.bool)))
@@ -221,10 +248,18 @@ def test_compose_with_multistep_sees_relabelled_rewards():
 def test_collector_trajectory_writes_and_postproc():
     torch.manual_seed(7)
     module = ORCAReward(DEMO, metric="euclidean", tau=0.3)
-    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), transform=TrajectoryRewardTransform(module))
+    rb = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(1000), transform=TrajectoryRewardTransform(module)
+    )
     env = PointEnv(horizon=5, batch_size=(2,))
-    collector = Collector(env, None, frames_per_batch=8, total_frames=32, replay_buffer=rb,
-                          replay_write_mode="trajectory")
+    collector = Collector(
+        env,
+        None,
+        frames_per_batch=8,
+        total_frames=32,
+        replay_buffer=rb,
+        replay_write_mode="trajectory",
+    )
     for _ in collector:
         pass
     collector.shutdown()
@@ -238,8 +273,14 @@ def test_collector_trajectory_writes_and_postproc():
     t = TrajectoryRewardTransform(module)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FutureWarning)
-        collector = Collector(PointEnv(horizon=4), None, frames_per_batch=4, total_frames=8,
-                              trajs_per_batch=2, postproc=t.inv)
+        collector = Collector(
+            PointEnv(horizon=4),
+            None,
+            frames_per_batch=4,
+            total_frames=8,
+            trajs_per_batch=2,
+            postproc=t.inv,
+        )
         batch = next(iter(collector))
     collector.shutdown()
     mask = batch["collector", "mask"]
@@ -249,8 +290,13 @@ def test_collector_trajectory_writes_and_postproc():
 
 def test_collector_rollout_batches_with_partial_trajectories_are_refused():
     module = ORCAReward(DEMO, metric="euclidean")
-    collector = Collector(PointEnv(horizon=5), None, frames_per_batch=7, total_frames=7,
-                          postproc=TrajectoryRewardTransform(module).inv)
+    collector = Collector(
+        PointEnv(horizon=5),
+        None,
+        frames_per_batch=7,
+        total_frames=7,
+        postproc=TrajectoryRewardTransform(module).inv,
+    )
     with pytest.raises(ValueError, match="partial trajector"):
         next(iter(collector))
     collector.shutdown()
@@ -261,7 +307,9 @@ def _point_env():
 
 
 def _orca_point_env():
-    return TransformedEnv(PointEnv(horizon=4), ORCARewardTransform(DEMO, metric="euclidean", tau=0.5))
+    return TransformedEnv(
+        PointEnv(horizon=4), ORCARewardTransform(DEMO, metric="euclidean", tau=0.5)
+    )
 
 
 def test_parallel_env():
@@ -291,8 +339,12 @@ def test_metaworld_smoke():
 
     demo = collect_demo("button-press-v3", seed=0, pixels=False)
     t = ORCARewardTransform(
-        demo["state"], encoder=StateEncoder(dims=[0, 1, 2, 4, 5, 6]), metric="euclidean",
-        tau=0.1, progress=True, scale="bounded",
+        demo["state"],
+        encoder=StateEncoder(dims=[0, 1, 2, 4, 5, 6]),
+        metric="euclidean",
+        tau=0.1,
+        progress=True,
+        scale="bounded",
     )
     env = TransformedEnv(make_env("button-press-v3", seed=1, time_feature=False), t)
     check_env_specs(env)
