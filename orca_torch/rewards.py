@@ -404,10 +404,14 @@ class SequenceReward(nn.Module):
         B, T = features.shape[:2]
         device = self.demo_features.device
         features = features.to(device)
-        if lengths is None:
-            lengths = torch.full((B,), T, dtype=torch.long, device=device)
-        lengths = lengths.to(device)
-        valid = torch.arange(T, device=device) < lengths[:, None]  # (B, T)
+        if lengths is not None:
+            lengths = lengths.to(device)
+            if bool((lengths == T).all()):
+                lengths = None  # no padding: skip the ragged code paths of the core
+        full = torch.full((B,), T, dtype=torch.long, device=device)
+        valid = torch.arange(T, device=device) < (full if lengths is None else lengths)[:, None]
+        N = self.demo_features.shape[1]
+        demo_lengths = None if bool((self.demo_lengths == N).all()) else self.demo_lengths
         cost = cost_matrix(
             features,
             self.demo_features,
@@ -415,12 +419,12 @@ class SequenceReward(nn.Module):
             context=self.context,
             causal=self.causal_context,
             x_lengths=lengths,
-            y_lengths=self.demo_lengths,
+            y_lengths=demo_lengths,
         )  # (B, D, T, N)
         out = self._fn(
             cost,
-            demo_lengths=self.demo_lengths[None],
-            learner_lengths=lengths[:, None],
+            demo_lengths=None if demo_lengths is None else demo_lengths[None],
+            learner_lengths=None if lengths is None else lengths[:, None],
             return_assignment=return_info,
         )
         r, assignment = out if return_info else (out, None)  # (B, D, T)
@@ -428,11 +432,19 @@ class SequenceReward(nn.Module):
         per_demo = r
         if self.scale == "bounded":
             r = r / self.demo_lengths.to(r.dtype)[None, :, None]
-        if log:
-            r = r.masked_fill(~valid[:, None], -math.inf)
+        if lengths is not None:
+            r = r.masked_fill(~valid[:, None], -math.inf if log else 0.0)
+        if r.shape[1] == 1:
+            pooled = r[:, 0]
+            index = torch.zeros(
+                r.shape[0:1] if self.pool == "trajectory" else (B, T),
+                dtype=torch.long,
+                device=device,
+            )
         else:
-            r = r.masked_fill(~valid[:, None], 0.0)
-        pooled, index = pool_demos(r, mode=self.pool, learner_mask=valid, log=log)  # (B, T)
+            pooled, index = pool_demos(
+                r, mode=self.pool, learner_mask=None if lengths is None else valid, log=log
+            )  # (B, T)
         rewards = self._apply_scale(pooled, valid, log)
         if not return_info:
             return rewards
@@ -441,13 +453,14 @@ class SequenceReward(nn.Module):
             "assignment": assignment,
             "demo_index": index,
             "demo_rewards": per_demo,
-            "lengths": lengths,
+            "lengths": full if lengths is None else lengths,
         }
         return rewards, info
 
     def _apply_scale(self, pooled: Tensor, valid: Tensor, log: bool) -> Tensor:
         dtype = pooled.dtype
         if self.scale != "first_batch":
+            # float64 exp: float32 exp is slow below -87 where ORCA's log rewards often are
             out = pooled.double().exp().to(dtype) if log else pooled
             return out.masked_fill(~valid, 0.0)
         if not bool(self.scale_fixed):
