@@ -336,6 +336,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
         try:
             for batch in collector:
                 relabel.step = state["step"]
+                if hasattr(agent, "set_step"):
+                    agent.set_step(state["step"])
                 n = batch.numel()
                 rb.extend(batch)
                 ep_r = relabel.last_rewards
