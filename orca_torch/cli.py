@@ -17,6 +17,7 @@ _SUBCOMMANDS = {
     "quickstart": "orca_torch.quickstart",
     "demos": "orca_torch.tasks.cli",
     "train": "orca_torch.training.cli",
+    "plot": "orca_torch.plot",
 }
 
 

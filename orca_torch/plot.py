@@ -1,0 +1,135 @@
+"""``orca-torch plot RUN_DIR...``: training curves and a logged episode's reward heatmaps.
+
+Curves: the normalised return against env steps; runs sharing task and reward are averaged
+(band: standard error over seeds; a lone run shows its evaluation episodes' standard error).
+Heatmaps: for the latest (or a chosen) evaluation episode of each run, the cost matrix
+between the learner's frames and the demo, the reward's assignment (ORCA's coverage, the
+transport plan of OT / TemporalOT, DTW's path) and the per-step reward, side by side.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+__all__ = ["plot_curves", "plot_episode", "register"]
+
+
+def _read_log(run: Path) -> dict[str, np.ndarray]:
+    rows = list(csv.DictReader((run / "log.csv").open()))
+    cols = {}
+    for key in ("step", "norm_return", "norm_se", "success_rate"):
+        cols[key] = np.array([float(r[key]) for r in rows])
+    return cols
+
+
+def _label(run: Path) -> str:
+    cfg = json.loads((run / "config.json").read_text())
+    return f"{cfg['task']} {cfg['reward']} ({cfg['agent']})"
+
+
+def plot_curves(runs: list[Path], out: Path) -> Path:
+    """Normalised return vs steps, grouped by task and reward, to ``out``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups: dict[str, list[dict[str, np.ndarray]]] = defaultdict(list)
+    for run in runs:
+        if (run / "log.csv").exists():
+            groups[_label(run)].append(_read_log(run))
+    if not groups:
+        raise FileNotFoundError(f"no log.csv in {[str(r) for r in runs]}")
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for label, logs in groups.items():
+        n = min(len(log["step"]) for log in logs)
+        steps = logs[0]["step"][:n]
+        vals = np.stack([log["norm_return"][:n] for log in logs])
+        mean = vals.mean(0)
+        se = (vals.std(0, ddof=1) / np.sqrt(len(vals))) if len(vals) > 1 else logs[0]["norm_se"][:n]
+        ax.plot(steps, mean, label=f"{label} [{len(logs)} run{'s' * (len(logs) > 1)}]")
+        ax.fill_between(steps, mean - se, mean + se, alpha=0.25)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("normalised return")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
+
+
+def plot_episode(run: Path, out: Path, episode: Path | None = None) -> Path:
+    """Cost matrix, assignment and rewards of one logged evaluation episode of ``run``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from orca_torch.functional import cost_matrix, get_reward_fn
+    from orca_torch.training.loop import STATE_REWARD_DEFAULTS
+
+    cfg = json.loads((run / "config.json").read_text())
+    episodes = sorted((run / "episodes").glob("eval_*.pt"))
+    if episode is None:
+        if not episodes:
+            raise FileNotFoundError(f"{run} has no logged episodes (episodes/eval_*.pt)")
+        episode = episodes[-1]
+    ep = torch.load(episode, weights_only=False)
+    demo = torch.load(run / "demos.pt", weights_only=False)["demo_features"][0]
+    method = ep["method"]
+    options = dict(STATE_REWARD_DEFAULTS.get(method, {}))
+    if method == "orca" and cfg.get("tau") is not None:
+        options["tau"] = cfg["tau"]
+    cost = cost_matrix(ep["features"][1:], demo, metric=cfg["metric"], context=cfg["context"])
+    rewards, assignment = get_reward_fn(method, **options)(cost, return_assignment=True)
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4))
+    for ax, mat, title in ((axes[0], cost, "cost C[t, j]"),
+                           (axes[1], assignment, f"{method} assignment")):
+        im = ax.imshow(mat.T.numpy(), aspect="auto", origin="lower", cmap="viridis")
+        ax.set_xlabel("learner step t")
+        ax.set_ylabel("demo frame j")
+        ax.set_title(title)
+        fig.colorbar(im, ax=ax)
+    axes[2].plot(rewards.numpy(), label=f"{method} reward (unscaled)")
+    axes[2].plot(ep["success"].float().numpy() * float(rewards.max()), "--", label="success")
+    axes[2].set_xlabel("learner step t")
+    axes[2].legend(fontsize=7)
+    fig.suptitle(f"{_label(run)}, step {ep['step']}")
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def _main(args: argparse.Namespace) -> int:
+    runs = [Path(r) for r in args.runs]
+    expanded = []
+    for r in runs:  # a protocol directory: every run below it
+        expanded += [p.parent for p in sorted(r.rglob("config.json"))] if not (r / "config.json").exists() else [r]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    print(plot_curves(expanded, out / "curves.png"))
+    for run in expanded:
+        if not args.no_episodes and (run / "episodes").exists() and any((run / "episodes").iterdir()):
+            name = "_".join(run.parts[-3:]).replace("/", "_")
+            print(plot_episode(run, out / f"episode_{name}.png"))
+    return 0
+
+
+def register(subparsers) -> None:
+    """Adds ``plot`` to the ``orca-torch`` command."""
+    p = subparsers.add_parser("plot", help="training curves and reward heatmaps of runs",
+                              description=__doc__.split("\n\n")[1])
+    p.add_argument("runs", nargs="+", metavar="RUN_DIR",
+                   help="run directories (or a directory holding several, e.g. runs/protocol)")
+    p.add_argument("--out", default="runs/plots", help="where to write the PNGs")
+    p.add_argument("--no-episodes", action="store_true", help="curves only")
+    p.set_defaults(func=_main)
