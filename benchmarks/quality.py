@@ -9,8 +9,8 @@ set of learner trajectories against one demo. Each trial is (task, demo variant,
 seed); its candidate trajectories all have the task's horizon H and are built from real
 rollouts:
 
-* ``full``: the learner-seed expert rollout (trimmed once it has succeeded for 10% of the
-  horizon, as the demo is), then holding its last state until H. Progress 1.
+* ``full``: the learner-seed expert rollout up to its first success, then holding that
+  state until H. Progress 1.
 * ``order`` (a): the rollout cut into k equal segments, replayed in a random non-identity
   order, then held.
 * ``coverage`` (b): the rollout stopped after k' < k segments and held there.
@@ -23,11 +23,14 @@ from :func:`orca_torch.tasks.misalign` (``fast``, ``slow``, ``mixed`` at level 2
 :func:`orca_torch.tasks.pause` (a pause of N/2 frames half-way) -- (c) again, from the
 demo's side.
 
-Subgoals are the k equal segments (k = 5). The true progress of a trajectory is the fraction
+Subgoals are k equal segments (k = 5) of the expert's path to its first success (the demo
+itself, cut the same way, also holds its success for 10% of the horizon, as collected; that
+hold is left out of the learner's segments, else "stopped after 4 of 5" would already have
+succeeded). The true progress of a trajectory is the fraction
 of subgoals completed in order: walking the segments 0, 1, ... a segment counts once the
-trajectory, after completing the previous one, shows a frame from the last quarter of that
-segment (the last quarter, not the last frame, so that a sped-up copy that skips the
-segment's last frame still completes it).
+trajectory, after completing the previous one, shows a frame from the second half of that
+segment (not just its last frame, so that a copy sped up 2-3x, which skips frames, still
+completes it).
 
 Reported per method: how often the ``full`` trajectory gets a strictly higher summed reward
 than every trajectory of a failure mode (a, b, d over all demo variants; "(c) demo" with the
@@ -90,14 +93,14 @@ def progress(index: np.ndarray, bounds: np.ndarray) -> float:
     """Fraction of segments completed in order by a trajectory showing source frames ``index``.
 
     Segment ``i`` (frames ``bounds[i]..bounds[i+1]-1``) is completed at the first step after
-    segment ``i-1``'s completion that shows a frame from its last quarter.
+    segment ``i-1``'s completion that shows a frame from its second half.
     """
     k = len(bounds) - 1
     t, done = 0, 0
     index = np.asarray(index)
     for i in range(k):
         lo, hi = int(bounds[i]), int(bounds[i + 1])
-        width = max(1, math.ceil((hi - lo) / 4))
+        width = max(1, math.ceil((hi - lo) / 2))
         hits = np.nonzero((index[t:] >= hi - width) & (index[t:] < hi))[0]
         if len(hits) == 0:
             break
@@ -176,12 +179,19 @@ class Trial:
 
 
 def _expert_states(task: str, seed: int) -> torch.Tensor:
+    """The expert's states up to its first success, and the success flags, as collected."""
     from orca_torch.tasks import collect_demo
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         demo = collect_demo(task, seed=seed, pixels=False)
-    return demo.get("state")
+    return demo.get("state"), demo.get("success")
+
+
+def first_success(success: torch.Tensor) -> int:
+    """Frames up to and including the first successful one (all of them if none)."""
+    hits = torch.nonzero(success.reshape(-1))
+    return int(hits[0, 0]) + 1 if len(hits) else int(success.numel())
 
 
 def _random_states(task: str, seed: int, horizon: int) -> torch.Tensor:
@@ -208,7 +218,7 @@ def _random_states(task: str, seed: int, horizon: int) -> torch.Tensor:
 def rollouts(task: str, demo_seed: int, learner_seeds: list[int], randoms: int,
              cache: Path | None = CACHE) -> dict:
     """States of the demo, the learner-seed experts and the random-policy rollouts (cached)."""
-    name = f"{task}_d{demo_seed}_l{'-'.join(map(str, learner_seeds))}_r{randoms}.pt"
+    name = f"v2_{task}_d{demo_seed}_l{'-'.join(map(str, learner_seeds))}_r{randoms}.pt"
     path = cache / name if cache is not None else None
     if path is not None and path.exists():
         return torch.load(path, weights_only=True)
@@ -250,13 +260,14 @@ def build_trials(task: str, data: dict, *, k: int = SEGMENTS, perms: int = 4,
     from orca_torch.tasks import metaworld_feature_scale, metaworld_reward_features
 
     H = int(data["horizon"])
-    demo_states = data["demo"]
+    demo_states = data["demo"][0]
     scale = metaworld_feature_scale(demo_states)
     demo_feat = metaworld_reward_features(demo_states, scale=scale).double()
     trials = []
     for variant, didx in demo_variants(demo_states, seed).items():
-        for s, states in data["experts"].items():
+        for s, (states, success) in data["experts"].items():
             rng = np.random.default_rng(1000 * seed + int(s))
+            states = states[: first_success(success)]
             feats = metaworld_reward_features(states, scale=scale).double()  # (M, F)
             M = feats.shape[0]
             bounds = segment_bounds(M, k)

@@ -7,7 +7,8 @@ Every batched method (from the registry; ORCA with both its backends) is timed o
 and N sweeps, in float32 and float64, on CPU and on CUDA when present; its loop reference
 (``tests/reference.py``, ``tests/ref_baselines.py``: one rollout at a time, float64) and the
 DRAM floor (one read of the cost tensor, a ``sum``) at the same (T, N). Every round gets a
-fresh input made in the untimed setup; one warm-up call first, which also picks the number
+fresh input made in the untimed setup (on CPU followed by a 64 MB write, so that the input
+is read cold from DRAM as the floor assumes); one warm-up call first, which also picks the number
 of rounds (about 0.5 s of timing per case, 3 to 20 rounds). CUDA calls end with a
 synchronize inside the timed function.
 
@@ -148,10 +149,23 @@ def _run(benchmark, fn, setup, **info):
     benchmark.pedantic(fn, setup=setup, rounds=rounds, warmup_rounds=1)
 
 
+_SCRATCH: list[torch.Tensor] = []
+
+
+def _flush_cache():
+    """Writes 64 MB so that a fresh CPU input is read from DRAM, not from a warm cache."""
+    if not _SCRATCH:
+        _SCRATCH.append(torch.empty(16 * 2**20, dtype=torch.float32))
+    _SCRATCH[0].fill_(1.0)
+
+
 def _costs(shape, dtype, device, seed_iter):
     g = torch.Generator().manual_seed(next(seed_iter))
     # costs in the cosine-distance range [0, 2); made on the CPU, then moved (untimed)
-    return (2.0 * torch.rand(shape, generator=g, dtype=torch.float64)).to(dtype).to(device)
+    c = (2.0 * torch.rand(shape, generator=g, dtype=torch.float64)).to(dtype).to(device)
+    if c.device.type == "cpu":
+        _flush_cache()
+    return c
 
 
 # ---------------------------------------------------------------------------- rewards

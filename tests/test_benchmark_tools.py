@@ -1,0 +1,171 @@
+"""The benchmark suite's helpers on tiny inputs: quality metrics, tables, plots, slopes."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from benchmarks import plots, quality, scaling
+from benchmarks import test_memory as memory
+
+
+# ---------------------------------------------------------------------------- quality
+def test_segment_bounds_and_hold():
+    assert quality.segment_bounds(10, 5).tolist() == [0, 2, 4, 6, 8, 10]
+    assert quality.segment_bounds(7, 3).tolist() == [0, 2, 5, 7]
+    with pytest.raises(ValueError):
+        quality.segment_bounds(3, 5)
+    assert quality.hold_to(np.array([0, 1, 2]), 5).tolist() == [0, 1, 2, 2, 2]
+    assert quality.hold_to(np.arange(6), 4).tolist() == [0, 1, 2, 3]
+
+
+def test_progress_counts_segments_completed_in_order():
+    bounds = quality.segment_bounds(20, 5)  # segments of 4 frames; second half: 2 frames
+    assert quality.progress(np.arange(20), bounds) == 1.0
+    assert quality.progress(quality.hold_to(np.arange(12), 30), bounds) == 0.6
+    assert quality.progress(np.zeros(30, dtype=int), bounds) == 0.0
+    # segment 1 played first, then 0, 2, 3, 4: only segment 0 counts before the order breaks
+    # (segment 0 completes at step 7, after segment 1 was shown: 1 cannot complete any more)
+    idx = quality.permuted_index(bounds, [1, 0, 2, 3, 4])
+    assert quality.progress(idx, bounds) == 0.2
+    # 3 is shown before 2: 0, 1, 2 complete in order, 3 only came too early
+    assert quality.progress(quality.permuted_index(bounds, [0, 1, 3, 2, 4]), bounds) == 0.6
+    assert quality.progress(quality.permuted_index(bounds, [4, 3, 2, 1, 0]), bounds) == 0.2
+    # a sped-up copy skipping frames still completes every segment
+    # (segments of 8: a 3x copy shows one of the last 4 frames of each)
+    assert quality.progress(quality.speed_index(40, 3), quality.segment_bounds(40, 5)) == 1.0
+    # slowed down 3x and cut at 30 steps: frames 0..9 shown, 2 segments done
+    assert quality.progress(quality.hold_to(quality.speed_index(20, 1 / 3), 30), bounds) == 0.4
+
+
+def test_index_builders():
+    assert quality.speed_index(7, 2).tolist() == [0, 2, 4, 6]
+    assert quality.speed_index(6, 4).tolist() == [0, 4, 5]
+    assert quality.speed_index(3, 0.5).tolist() == [0, 0, 1, 1, 2, 2]
+    assert quality.pause_index(4, 1, 2).tolist() == [0, 1, 1, 1, 2, 3]
+    b = np.array([0, 2, 5])
+    assert quality.permuted_index(b, [1, 0]).tolist() == [2, 3, 4, 0, 1]
+
+
+def test_rankdata_and_spearman():
+    assert quality.rankdata([10, 20, 20, 5]).tolist() == [2.0, 3.5, 3.5, 1.0]
+    assert quality.spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
+    assert quality.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    assert math.isnan(quality.spearman([1, 1, 1], [1, 2, 3]))
+    rng = np.random.default_rng(0)
+    x, y = rng.integers(0, 5, 30), rng.normal(size=30)
+    stats = pytest.importorskip("scipy.stats")
+    assert quality.spearman(x, y) == pytest.approx(stats.spearmanr(x, y).statistic)
+
+
+def _row(scores, kinds, progress, demo="aligned"):
+    return {"task": "t", "demo": demo, "seed": 1, "tau": 1.0, "N": 3, "kinds": kinds,
+            "labels": kinds, "progress": progress, "scores": scores}
+
+
+def test_summarize_and_markdown():
+    kinds = ["full", "order", "coverage", "speed", "random"]
+    prog = [1.0, 0.2, 0.4, 1.0, 0.0]
+    rows = [
+        # good: full on top, then the speed copy, then by progress
+        _row({"m": [5.0, 1.0, 2.0, 4.0, 0.0]}, kinds, prog),
+        # misaligned demo: the order replay ties the full trajectory (a failure)
+        _row({"m": [5.0, 5.0, 2.0, 4.0, 0.0]}, kinds, prog, demo="fast"),
+    ]
+    s = quality.summarize(rows)["m"]
+    assert s["top1_order"] == 0.5 and s["top1_coverage"] == 1.0 and s["top1_random"] == 1.0
+    assert s["top1_demo"] == 0.0  # only the misaligned-demo trial counts, and it tied
+    assert s["top1_learner"] == 1.0  # the speed copy (4) beats every negative (max 2)
+    assert s["spearman_aligned"] == pytest.approx(quality.spearman([5, 1, 2, 4, 0], prog))
+    table = quality.markdown({"m": s})
+    assert "| m | 50% | 100% | 0% | 100% | 100% |" in table
+
+
+# ---------------------------------------------------------------------------- plots
+def _bench(name, median, **info):
+    return {"name": name, "group": None, "stats": {"median": median}, "extra_info": info}
+
+
+def _speed_json(tmp_path):
+    common = dict(dtype="float32", device="cpu", mode="eager")
+    benches = [
+        _bench("a", 2e-3, kind="reward", method="orca", impl="native", B=16, T=100, N=100,
+               rollouts=16, **common),
+        _bench("b", 8e-3, kind="reward", method="orca", impl="native", B=16, T=400, N=100,
+               rollouts=16, **common),
+        _bench("c", 16e-3, kind="reward", method="orca", impl="native", B=256, T=100, N=100,
+               rollouts=256, **common),
+        _bench("d", 1.6e-4, kind="floor", method="floor", impl="floor", B=16, T=100, N=100,
+               rollouts=16, **common),
+        _bench("e", 0.02, kind="reference", method="orca", impl="reference", B=2, T=100,
+               N=100, rollouts=2, dtype="float64", device="cpu", mode="loop"),
+        _bench("f", 1e-3, kind="cost", method="cost_matrix-cosine", impl="batched", B=16,
+               T=100, N=100, F=64, rollouts=16, **common),
+        _bench("g", 1e-4, kind="stream", method="orca_stream_step", impl="batched", B=16,
+               T=1, N=100, rollouts=16, **common),
+        {"name": "other", "stats": {"median": 1.0}, "extra_info": {"impl": "x"}},  # ignored
+    ]
+    path = tmp_path / "speed.json"
+    path.write_text(json.dumps({"benchmarks": benches}))
+    return path
+
+
+def test_load_records_and_tables(tmp_path):
+    recs = plots.load_records([_speed_json(tmp_path)])
+    assert len(recs) == 7
+    series = plots.reward_series(recs, "B", "float32", "cpu")
+    assert series["orca (native)"] == {16: 2e-3 / 16, 256: 16e-3 / 256}
+    assert series["orca (loop reference)"] == {16: 0.01, 256: 0.01}
+    assert series["floor"] == {16: 1e-5}
+    table = plots.series_table(series, "B", "t")
+    # at the largest B: 0.01 / 62.5e-6 = 160x; floor only at B=16: 125e-6 / 1e-5 = 12.5
+    assert "| orca (native) | 125 us | 62.5 us | 160x | 12 |" in table
+    t_series = plots.reward_series(recs, "T", "float32", "cpu")
+    assert t_series["orca (native)"] == {100: 2e-3 / 16, 400: 8e-3 / 16}
+    text = plots.all_tables(recs)
+    assert "cost_matrix" in text and "orca_stream_step" in text
+    assert plots.fmt_time(1.5e-6) == "1.5 us" and plots.fmt_time(0.25) == "250 ms"
+    assert plots.fmt_time(None) == "-"
+
+
+def test_plot_writes_png(tmp_path):
+    pytest.importorskip("matplotlib")
+    recs = plots.load_records([_speed_json(tmp_path)])
+    out = plots.plot(recs, tmp_path / "p.png")
+    assert out is not None and out.stat().st_size > 1000
+    assert plots.plot(recs, tmp_path / "q.png", dtype="float64") is None
+
+
+# ---------------------------------------------------------------------------- scaling
+def test_slopes():
+    xs = [1, 2, 4, 8, 16]
+    assert scaling.fit_slope(xs, [3 * x for x in xs]) == pytest.approx(1.0)
+    assert scaling.fit_slope(xs, [x**2 for x in xs]) == pytest.approx(2.0)
+    # overhead-dominated first (flat), then linear, then a cache cliff at 16
+    ys = [1.0, 1.0, 2.0, 4.0, 16.0]
+    assert scaling.local_slopes(xs, ys) == pytest.approx([0.0, 1.0, 1.0, 2.0])
+    assert scaling.superlinear_at(xs, ys) == 16
+    assert scaling.linear_from(xs, ys) is None  # the last step is not linear
+    assert scaling.linear_from(xs[:4], ys[:4]) == 2
+    assert math.isnan(scaling.fit_slope([4], [1.0]))
+
+
+def test_scaling_markdown():
+    s = scaling.summarize([1, 2, 4], [1.0, 2.0, 4.0])
+    row = {"method": "m", "dim": "T", "x": [1, 2, 4], "seconds": [1, 2, 4], **s}
+    assert "| m | T | 1..4 | 1.00 | 1.00 | 1 | - | 1.00 1.00 |" in scaling.markdown([row])
+
+
+# ---------------------------------------------------------------------------- memory
+def test_memory_cases_and_table():
+    cs = memory.cases()
+    assert {c["sweep"] for c in cs} == {"B", "T", "N", "F", "chunk_frames", "rollout_chunk"}
+    c = {**memory.DEFAULTS, "B": 1024, "rollout_chunk": 64}
+    assert memory.model_bytes(c) == 64 * 100 * 100 * 4
+    row = {**c, "sweep": "rollout_chunk", "extra_bytes": 2 * 2**20,
+           "model_bytes": memory.model_bytes(c)}
+    table = memory.markdown([row])
+    assert "| rollout_chunk | 1024x100x100x64 | cosine | auto | default | 64 | 25.0 | 2.0 | 2.4 | 0.82 |" in table
