@@ -6,7 +6,8 @@ being linear.
     python benchmarks/scaling.py --methods orca-native dtw --dims T   # a subset
 
 For each method and each dim (the other two fixed at B=16, T=N=100), the median time of a
-call on fresh random costs (float32, values in [0, 2)) is taken along a geometric sweep, and
+call on fresh random costs (float32, values in [0, 2); see :func:`time_call`) is taken along
+a geometric sweep, and
 a line is fitted to ``log time`` against ``log size``. An O(B T N) method has slope 1 in
 each dim once it is past its fixed per-call overhead (slope ~0 while overhead dominates).
 Reported per (method, dim): the slope over all points, the slope over the last three
@@ -101,23 +102,38 @@ def method_fns(device: str) -> dict:
     return fns
 
 
-def time_call(fn, make, device: str, repeats: int = 5, budget_s: float = 2.0) -> float:
-    """Median seconds of ``fn(make())`` over fresh inputs, after one warm-up call."""
+def time_call(fn, make, device: str, repeats: int = 5, budget_s: float = 2.0,
+              sample_s: float = 0.005) -> float:
+    """Median seconds per call of ``fn`` on fresh inputs from ``make()``.
+
+    One warm-up call first. A sample times a loop over ``k`` inputs made beforehand (``k``
+    chosen so that a sample lasts about ``sample_s``; 1 for slow calls) and divides by ``k``,
+    so that microsecond calls are not lost in the timer's and the scheduler's noise.
+    """
     import torch
 
-    def once() -> float:
-        x = make()
+    def sync():
         if device == "cuda":
             torch.cuda.synchronize()
-        t0 = time.perf_counter()
-        fn(x)
-        if device == "cuda":
-            torch.cuda.synchronize()
-        return time.perf_counter() - t0
 
-    first = once()
-    n = max(1, min(repeats, int(budget_s / max(first, 1e-9))))
-    return float(np.median([once() for _ in range(n)]))
+    x = make()
+    sync()
+    t0 = time.perf_counter()
+    fn(x)
+    sync()
+    first = time.perf_counter() - t0
+    k = int(min(50, max(1, math.ceil(sample_s / max(first, 1e-9)))))
+    n = max(1, min(repeats, int(budget_s / max(first * k, 1e-9))))
+    samples = []
+    for _ in range(n):
+        xs = [make() for _ in range(k)]
+        sync()
+        t0 = time.perf_counter()
+        for x in xs:
+            fn(x)
+        sync()
+        samples.append((time.perf_counter() - t0) / k)
+    return float(np.median(samples))
 
 
 def sweep(name: str, fn, dim: str, device: str, max_elements: float) -> dict:

@@ -110,10 +110,13 @@ def model_bytes(case: dict, itemsize: int = 4) -> int:
     return b * case["T"] * case["N"] * itemsize
 
 
-def measure(case: dict, device: str = "cpu", threads: int = 2) -> int:
+def measure(case: dict, device: str = "cpu", threads: int = 2,
+            in_process: bool | None = None) -> int:
     """Extra peak bytes of one case (a subprocess on CPU, in-process stats on CUDA)."""
     cfg = {**case, "device": device, "threads": threads}
-    if device == "cuda":
+    if in_process is None:
+        in_process = device == "cuda"
+    if in_process:
         ns: dict = {}
         argv = sys.argv
         try:

@@ -169,3 +169,9 @@ def test_memory_cases_and_table():
            "model_bytes": memory.model_bytes(c)}
     table = memory.markdown([row])
     assert "| rollout_chunk | 1024x100x100x64 | cosine | auto | default | 64 | 25.0 | 2.0 | 2.4 | 0.82 |" in table
+
+
+def test_memory_case_script_runs_in_process():
+    """The per-case script (run in a subprocess on CPU, in-process on CUDA) runs and reports."""
+    case = {**memory.DEFAULTS, "B": 2, "T": 5, "N": 4, "F": 3, "rollout_chunk": 1}
+    assert memory.measure(case, "cpu", threads=1, in_process=True) >= 0
