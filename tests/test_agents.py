@@ -50,7 +50,7 @@ def test_drqv2_updates_are_finite_and_train_the_encoder_through_the_critic_only(
     for _ in range(3):
         stats = agent.update(batch)
     assert all(torch.isfinite(torch.tensor(v)) for v in stats.values())
-    assert any(not torch.equal(a, b) for a, b in zip(enc0, agent.encoder.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(enc0, agent.encoder.parameters(), strict=True))
     # the actor's loss does not reach the encoder (the actor sees detached features)
     agent.opt_encoder.zero_grad(set_to_none=True)
     h = agent.encoder(batch["pixels"].permute(0, 3, 1, 2).float()).detach()
@@ -101,7 +101,7 @@ def test_sac_update_changes_actor_and_is_finite():
     before = [p.clone() for p in agent.policy.parameters()]
     stats = agent.update(batch)
     assert all(torch.isfinite(torch.tensor(v)) for v in stats.values())
-    assert any(not torch.equal(x, y) for x, y in zip(before, agent.policy.parameters()))
+    assert any(not torch.equal(x, y) for x, y in zip(before, agent.policy.parameters(), strict=True))
     assert agent.q_abs(batch) >= 0.0
 
 
@@ -129,7 +129,8 @@ def test_relabel_writes_episode_rewards_and_nstep_returns():
     torch.testing.assert_close(one["next", "reward"].reshape(-1),
                                torch.tensor([1., 2, 3, 4, 5, 1, 2, 3, 4]))
     torch.testing.assert_close(one["next", "env_reward"], eps["next", "reward"])
-    three = EpisodeRelabel(lambda step: reward, lambda s: s, n_step=3, gamma=0.5)._inv_call(eps.clone())
+    three = EpisodeRelabel(lambda step: reward, lambda s: s, n_step=3, gamma=0.5)
+    three = three._inv_call(eps.clone())
     r = three["next", "reward"].reshape(-1)
     assert r[0] == pytest.approx(1 + 0.5 * 2 + 0.25 * 3)
     assert r[4] == pytest.approx(5.0)  # the episode's last step has no look-ahead
@@ -137,6 +138,8 @@ def test_relabel_writes_episode_rewards_and_nstep_returns():
     torch.testing.assert_close(three["next", "observation"][0], eps["next", "observation"][2])
 
 
+@pytest.mark.slow
+@pytest.mark.render
 @pytest.mark.skipif(not os.environ.get("ORCA_SLOW_TESTS"),
                     reason="renders Metaworld frames (minutes on a software renderer); "
                            "set ORCA_SLOW_TESTS=1")

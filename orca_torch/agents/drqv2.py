@@ -134,7 +134,7 @@ class _Policy(nn.Module):
     """pixels ``(..., H, W, C)`` uint8 -> action, with scheduled clipped noise unless the
     interaction type is DETERMINISTIC."""
 
-    def __init__(self, agent: "DrQv2Agent"):
+    def __init__(self, agent: DrQv2Agent):
         super().__init__()
         self._agent = [agent]  # not a submodule: the agent owns the weights
 
@@ -238,11 +238,12 @@ class DrQv2Agent(nn.Module):
         self.opt_actor.step()
 
         with torch.no_grad():
-            for p, tp in zip(self.critic.parameters(), self.critic_target.parameters()):
+            for p, tp in zip(self.critic.parameters(), self.critic_target.parameters(),
+                             strict=True):
                 tp.lerp_(p, cfg.target_tau)
         self._last_q = float(torch.max(q1.detach().abs().max(), q2.detach().abs().max()))
-        return {"loss_actor": float(actor_loss.detach()), "loss_qvalue": float(critic_loss.detach()),
-                "alpha": self.std()}
+        return {"loss_actor": float(actor_loss.detach()),
+                "loss_qvalue": float(critic_loss.detach()), "alpha": self.std()}
 
     def q_abs(self, batch: TensorDictBase) -> float:
         """The largest |Q| seen in the last update's batch."""

@@ -96,7 +96,8 @@ class EpisodeRelabel(Transform):
             ep = ep.clone(False)
             reward = ep.get(("next", "reward"))
             ep.set(("next", "env_reward"), reward)
-            ep.set(("next", "reward"), rewards[i, : ep.shape[0]].reshape(reward.shape).to(reward.dtype))
+            new = rewards[i, : ep.shape[0]].reshape(reward.shape).to(reward.dtype)
+            ep.set(("next", "reward"), new)
             if self.multistep is not None:
                 ep = self.multistep(ep[None])[0]
             out.append(ep.exclude("collector", "loc", "scale"))

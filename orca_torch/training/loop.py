@@ -21,7 +21,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
@@ -260,12 +259,12 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
     rewards = RewardSchedule(schedule, make_reward)
 
     # agent, buffer -------------------------------------------------------------------------
-    probe_env = _make_one_env(cfg.task, cfg.seed, False, cfg.pixel_size) if cfg.agent == "sac" \
-        else _make_one_env(cfg.task, cfg.seed, True, cfg.pixel_size)
+    probe_env = _make_one_env(cfg.task, cfg.seed, cfg.agent != "sac", cfg.pixel_size)
     agent = make_agent(cfg, probe_env)
     from orca_torch.tasks import TASKS
 
-    horizon = TASKS[cfg.task].horizon if cfg.task in TASKS else int(demos[0].get_non_tensor(("meta", "horizon")))
+    horizon = (TASKS[cfg.task].horizon if cfg.task in TASKS
+               else int(demos[0].get_non_tensor(("meta", "horizon"))))
     acfg = agent.config
     relabel = EpisodeRelabel(rewards.at, features, n_step=agent.n_step, gamma=acfg.gamma)
     rb = TensorDictReplayBuffer(
@@ -274,7 +273,6 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
     )
     explore = _ExplorePolicy(agent.policy, probe_env.action_spec)
     eval_seed = cfg.seed + 1_000_003
-    eval_env = probe_env  # evaluation episodes come from their own seeded env below
     expert_path = run_dir / "expert.json"
     if expert_path.exists():
         expert_cum = json.loads(expert_path.read_text())["cum_success"]
@@ -342,7 +340,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
                 rb.extend(batch)
                 ep_r = relabel.last_rewards
                 recent_reward.append(float(ep_r.sum(-1).mean()))
-                recent_success.append(float(batch.get(("next", "success")).float().sum()) / cfg.num_envs)
+                succ = float(batch.get(("next", "success")).float().sum())
+                recent_success.append(succ / cfg.num_envs)
                 del recent_reward[:-10], recent_success[:-10]
                 state["step"] += n
                 state["episodes"] += cfg.num_envs
@@ -351,7 +350,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
                     state["updates_owed"] += n / acfg.update_every
                     k = int(state["updates_owed"])
                     state["updates_owed"] -= k
-                    for u in range(k):
+                    for _ in range(k):
                         sample = rb.sample()
                         train_stats = agent.update(sample)
                         if not all(math.isfinite(v) for v in train_stats.values()):

@@ -107,7 +107,7 @@ def run_protocol(configs: list[TrainConfig], *, jobs: int = 2) -> str:
     """Runs every config (``jobs`` at a time), then returns :func:`protocol_table`."""
     ctx = get_context("spawn")
     with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-        for cfg, res in zip(configs, pool.map(_run_one, configs)):
+        for cfg, res in zip(configs, pool.map(_run_one, configs), strict=True):
             status = res.get("error") or (f"norm {res.get('norm_return', float('nan')):.2f}, "
                                           f"success {res.get('success_rate', float('nan')):.2f}")
             print(f"[protocol] {cfg.task} {cfg.reward} seed {cfg.seed}: {status}", flush=True)

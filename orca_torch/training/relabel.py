@@ -77,7 +77,8 @@ class DemoReward:
         if not demo_features:
             raise ValueError("DemoReward needs at least one demo")
         if method not in reward_fn_names():
-            raise ValueError(f"unknown reward method {method!r}; expected one of {reward_fn_names()}")
+            raise ValueError(
+                f"unknown reward method {method!r}; expected one of {reward_fn_names()}")
         self.method = method
         self.config = dict(config or {})
         self.fn: Callable[..., Tensor] = get_reward_fn(method, **self.config)
@@ -203,5 +204,5 @@ class RewardSchedule:
         return {"rewards": [r.state_dict() for r in self.rewards]}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        for r, s in zip(self.rewards, state["rewards"]):
+        for r, s in zip(self.rewards, state["rewards"], strict=True):
             r.load_state_dict(s)
