@@ -59,7 +59,7 @@ def run(num_frames: int = 20, tau: float = 0.5, seed: int = 0) -> dict[str, dict
     methods = ["orca"] + [m for m in reward_fn_names() if m != "orca"]
     table: dict[str, dict[str, float]] = {name: {} for name in trajs}
     for method in methods:
-        config = {"tau": tau} if method in ("orca", "threshold") else {}
+        config = {"tau": tau} if method == "orca" else {}
         rewards = get_reward_fn(method, **config)(cost)  # (B, T)
         for name, total in zip(trajs, rewards.sum(-1).tolist()):
             table[name][method] = total
