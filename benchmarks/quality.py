@@ -307,26 +307,35 @@ def tau_from_cost_scale(demo: torch.Tensor) -> float:
     return float(off.median().clamp_min(1e-6)) if off.numel() else 1.0
 
 
-def _bounded_orca(cost: torch.Tensor, tau: float) -> torch.Tensor:
-    """ORCA's per-subgoal geometric mean ``exp(log r_t / N)``, bounded in (0, 1]."""
-    from orca_torch.functional import orca_rewards
+def _bounded_orca(cost: torch.Tensor, tau: float, x: torch.Tensor, demo: torch.Tensor) -> torch.Tensor:
+    """ORCA's per-subgoal geometric mean ``exp(log r_t / N)``, bounded in (0, 1].
 
-    return (orca_rewards(cost, tau=tau, log=True) / cost.shape[-1]).exp()
+    Through the reward module (``ORCAReward(scale="bounded")``) when it exists, else
+    computed here from the log rewards.
+    """
+    try:
+        from orca_torch.rewards import ORCAReward
+    except ImportError:
+        from orca_torch.functional import orca_rewards
+
+        return (orca_rewards(cost, tau=tau, log=True) / cost.shape[-1]).exp()
+    module = ORCAReward(demo, tau=tau, metric="euclidean", scale="bounded")
+    with torch.no_grad():
+        return module(x)
 
 
 def methods() -> dict[str, object]:
-    """Row name -> ``fn(cost (C, H, N) float64, tau) -> rewards (C, H)``."""
+    """Row name -> ``fn(cost (C, H, N) float64, tau, x (C, H, F), demo (N, F)) -> (C, H)``."""
     from orca_torch.functional import get_reward_fn, reward_fn_names
 
     out: dict[str, object] = {}
     for name in reward_fn_names():
         if name == "orca":
-            out[name] = lambda c, tau, n=name: get_reward_fn(n, tau=tau)(c)
-        else:
-            out[name] = lambda c, tau, n=name: get_reward_fn(n)(c)
-        if name == "orca":
+            out[name] = lambda c, tau, *_: get_reward_fn("orca", tau=tau)(c)
             out["orca (bounded)"] = _bounded_orca
-            out["orca (tau=1)"] = lambda c, tau: get_reward_fn("orca", tau=1.0)(c)
+            out["orca (tau=1)"] = lambda c, tau, *_: get_reward_fn("orca", tau=1.0)(c)
+        else:
+            out[name] = lambda c, tau, *_, n=name: get_reward_fn(n)(c)
     return out
 
 
@@ -342,7 +351,7 @@ def score_trials(trials: list[Trial], fns: dict[str, object]) -> list[dict]:
         tau = tau_from_cost_scale(trial.demo)
         scores = {}
         for name, fn in fns.items():
-            scores[name] = fn(cost, tau).sum(-1).tolist()
+            scores[name] = fn(cost, tau, x, trial.demo).sum(-1).tolist()
         rows.append({
             "task": trial.task, "demo": trial.demo_variant, "seed": trial.learner_seed,
             "tau": tau, "N": int(trial.demo.shape[0]),
