@@ -19,7 +19,8 @@ rollouts:
 * ``random`` (d): a uniformly random policy in the learner's scene. Progress 0.
 
 Demo variants: the expert demo (another seed than every learner), and its misaligned copies
-from :func:`orca_torch.tasks.misalign` (``fast``, ``slow``, ``mixed`` at level 2) and
+from :func:`orca_torch.tasks.misalign` (``fast``, ``slow``, ``mixed`` at level 2, misalign
+seed 1: sections 1, 3 and 4 of 5 changed; ``mixed`` slows 1 and 3 and speeds up 4) and
 :func:`orca_torch.tasks.pause` (a pause of N/2 frames half-way) -- (c) again, from the
 demo's side.
 
@@ -255,7 +256,7 @@ def demo_variants(demo_states: torch.Tensor, seed: int) -> dict[str, np.ndarray]
 
 
 def build_trials(task: str, data: dict, *, k: int = SEGMENTS, perms: int = 4,
-                 seed: int = 0) -> list[Trial]:
+                 seed: int = 0, misalign_seed: int = 1) -> list[Trial]:
     """Every (demo variant, learner seed) trial of one task, with its candidates."""
     from orca_torch.tasks import metaworld_feature_scale, metaworld_reward_features
 
@@ -264,7 +265,7 @@ def build_trials(task: str, data: dict, *, k: int = SEGMENTS, perms: int = 4,
     scale = metaworld_feature_scale(demo_states)
     demo_feat = metaworld_reward_features(demo_states, scale=scale).double()
     trials = []
-    for variant, didx in demo_variants(demo_states, seed).items():
+    for variant, didx in demo_variants(demo_states, misalign_seed).items():
         for s, (states, success) in data["experts"].items():
             rng = np.random.default_rng(1000 * seed + int(s))
             states = states[: first_success(success)]
