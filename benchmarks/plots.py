@@ -38,10 +38,12 @@ def load_records(paths: Iterable[str | Path]) -> list[dict]:
 
 
 def fmt_time(seconds: float | None) -> str:
-    """``1.23 us`` / ``4.56 ms`` / ``7.89 s``; ``-`` when missing."""
+    """``1.23 ns`` / ``4.56 us`` / ``7.89 ms`` / ``1.2 s``; ``-`` when missing."""
     if seconds is None or (isinstance(seconds, float) and math.isnan(seconds)):
         return "-"
     us = seconds * 1e6
+    if us < 1:
+        return f"{us * 1000:.3g} ns"
     if us < 1000:
         return f"{us:.3g} us"
     if us < 1e6:
@@ -212,7 +214,7 @@ def plot(records: list[dict], path: str | Path, dtype: str = "float32",
     fig, axes = plt.subplots(1, 2, figsize=(13, 5))
     methods = sorted({lab for s in data for lab in s if "reference" not in lab and lab != "floor"})
     colors = {m: plt.cm.tab10(i % 10) for i, m in enumerate(methods)}
-    for ax, (vary, title), series in zip(axes, panels, data):
+    for ax, (vary, title), series in zip(axes, panels, data, strict=True):
         for label, pts in sorted(series.items()):
             xs = sorted(pts)
             ys = [pts[x] for x in xs]
@@ -232,7 +234,7 @@ def plot(records: list[dict], path: str | Path, dtype: str = "float32",
         ax.grid(True, which="both", alpha=0.3)
     handles, labels = axes[0].get_legend_handles_labels()
     h2, l2 = axes[1].get_legend_handles_labels()
-    seen = dict(zip(labels, handles)) | dict(zip(l2, h2))
+    seen = dict(zip(labels, handles, strict=True)) | dict(zip(l2, h2, strict=True))
     fig.legend(seen.values(), seen.keys(), loc="center right", fontsize=7)
     fig.tight_layout(rect=(0, 0, 0.78, 1))
     path = Path(path)

@@ -273,9 +273,11 @@ def build_trials(task: str, data: dict, *, k: int = SEGMENTS, perms: int = 4,
             M = feats.shape[0]
             bounds = segment_bounds(M, k)
 
-            def cand(kind: str, label: str, index: np.ndarray) -> Candidate:
+            def cand(kind: str, label: str, index: np.ndarray, bounds=bounds,
+                     feats=feats) -> Candidate:
                 idx = hold_to(index, H)
-                return Candidate(kind, label, progress(idx, bounds), feats[torch.from_numpy(idx)])
+                return Candidate(kind, label, progress(idx, bounds),
+                                 feats[torch.from_numpy(idx)])
 
             trial = Trial(task, variant, int(s), demo_feat[torch.from_numpy(didx)])
             trial.candidates.append(cand("full", "in order", np.arange(M)))
@@ -284,16 +286,19 @@ def build_trials(task: str, data: dict, *, k: int = SEGMENTS, perms: int = 4,
                 perm = tuple(int(i) for i in rng.permutation(k))
                 if perm not in seen:
                     seen.add(perm)
-                    trial.candidates.append(cand("order", f"order {perm}", permuted_index(bounds, list(perm))))
+                    replay = permuted_index(bounds, list(perm))
+                    trial.candidates.append(cand("order", f"order {perm}", replay))
             for kk in range(k):
-                trial.candidates.append(cand("coverage", f"stop after {kk}", np.arange(max(1, bounds[kk]))))
+                stop = np.arange(max(1, bounds[kk]))
+                trial.candidates.append(cand("coverage", f"stop after {kk}", stop))
             for f in (2, 3):
                 trial.candidates.append(cand("speed", f"{f}x faster", speed_index(M, f)))
                 trial.candidates.append(cand("speed", f"{f}x slower", speed_index(M, 1 / f)))
             trial.candidates.append(cand("speed", "pause 30", pause_index(M, M // 2, 30)))
             for r, rs in enumerate(data["random"][s]):
                 rf = metaworld_reward_features(rs, scale=scale).double()
-                trial.candidates.append(Candidate("random", f"random {r}", 0.0, rf[torch.from_numpy(hold_to(np.arange(len(rf)), H))]))
+                held = torch.from_numpy(hold_to(np.arange(len(rf)), H))
+                trial.candidates.append(Candidate("random", f"random {r}", 0.0, rf[held]))
             trials.append(trial)
     return trials
 
@@ -308,7 +313,8 @@ def tau_from_cost_scale(demo: torch.Tensor) -> float:
     return float(off.median().clamp_min(1e-6)) if off.numel() else 1.0
 
 
-def _bounded_orca(cost: torch.Tensor, tau: float, x: torch.Tensor, demo: torch.Tensor) -> torch.Tensor:
+def _bounded_orca(cost: torch.Tensor, tau: float, x: torch.Tensor,
+                  demo: torch.Tensor) -> torch.Tensor:
     """ORCA's per-subgoal geometric mean ``exp(log r_t / N)``, bounded in (0, 1].
 
     Through the reward module (``ORCAReward(scale="bounded")``) when it exists, else

@@ -5,7 +5,7 @@ being linear.
     python benchmarks/scaling.py --device cuda --out benchmarks/results/scaling_cuda.json
     python benchmarks/scaling.py --methods orca-native dtw --dims T   # a subset
 
-For each method and each dim (the other two fixed at B=16, T=N=100), the median time of a
+For each method and each dim (the other two fixed at B=16, T=N=100), the time of a
 call on fresh random costs (float32, values in [0, 2); see :func:`time_call`) is taken along
 a geometric sweep, and
 a line is fitted to ``log time`` against ``log size``. An O(B T N) method has slope 1 in
@@ -102,9 +102,12 @@ def method_fns(device: str) -> dict:
     return fns
 
 
-def time_call(fn, make, device: str, repeats: int = 5, budget_s: float = 2.0,
+def time_call(fn, make, device: str, repeats: int = 7, budget_s: float = 2.0,
               sample_s: float = 0.005) -> float:
-    """Median seconds per call of ``fn`` on fresh inputs from ``make()``.
+    """Seconds per call of ``fn`` on fresh inputs from ``make()``: the fastest sample.
+
+    The minimum, not the median, as ``timeit`` advises: on a shared machine interference
+    only ever adds time, and a slope fitted to medians follows the neighbours' load.
 
     One warm-up call first. A sample times a loop over ``k`` inputs made beforehand (``k``
     chosen so that a sample lasts about ``sample_s``; 1 for slow calls) and divides by ``k``,
@@ -133,7 +136,7 @@ def time_call(fn, make, device: str, repeats: int = 5, budget_s: float = 2.0,
             fn(x)
         sync()
         samples.append((time.perf_counter() - t0) / k)
-    return float(np.median(samples))
+    return float(np.min(samples))
 
 
 def sweep(name: str, fn, dim: str, device: str, max_elements: float) -> dict:
@@ -146,7 +149,10 @@ def sweep(name: str, fn, dim: str, device: str, max_elements: float) -> dict:
         if B * T * N > max_elements:
             break
         g = torch.Generator().manual_seed(v)
-        make = lambda: (2 * torch.rand(B, T, N, generator=g)).to(device)  # noqa: E731
+
+        def make(B=B, T=T, N=N, g=g):
+            return (2 * torch.rand(B, T, N, generator=g)).to(device)
+
         xs.append(v)
         ys.append(time_call(fn, make, device))
     return {"method": name, "dim": dim, "x": xs, "seconds": ys, **summarize(xs, ys)}

@@ -1,6 +1,7 @@
 """Speed of every reward method, the cost matrix, the streaming ORCA step and the encoders.
 
-    python -m pytest benchmarks/test_speed_suite.py --benchmark-json benchmarks/results/speed_cpu.json
+    python -m pytest benchmarks/test_speed_suite.py \
+        --benchmark-json benchmarks/results/speed_cpu.json
     python benchmarks/plots.py benchmarks/results/speed_cpu.json --out benchmarks/results/speed_cpu
 
 Every batched method (from the registry; ORCA with both its backends) is timed over B, T
@@ -177,7 +178,8 @@ def test_reward(benchmark, method, impl, size, dtype, device):
     dev, dt = _device(device), _dtype(dtype)
     B, T, N = size
     if method == "ot" and B * T * N > OT_SMALL_MAX and not FULL:
-        pytest.skip(f"batched OT beyond {OT_SMALL_MAX} cost entries only with ORCA_BENCH_SIZES=full")
+        pytest.skip(f"batched OT beyond {OT_SMALL_MAX} cost entries only with "
+                    "ORCA_BENCH_SIZES=full")
     if impl == "native":
         if dev.type != "cpu":
             pytest.skip("the native ORCA kernel is CPU-only")
@@ -214,7 +216,11 @@ def test_reference(benchmark, method, size):
     benchmark.extra_info.update(kind="reference", method=method, impl="reference", B=R,
                                 T=T, N=N, dtype="float64", device="cpu", mode="loop",
                                 rollouts=R, threads=torch.get_num_threads())
-    benchmark.pedantic(run, setup=lambda: ((_costs((R, T, N), torch.float64, "cpu", seeds).numpy(),), {}),
+
+    def setup():
+        return (_costs((R, T, N), torch.float64, "cpu", seeds).numpy(),), {}
+
+    benchmark.pedantic(run, setup=setup,
                        rounds=2 if T * N > 20000 else 3, warmup_rounds=0)
 
 
@@ -412,7 +418,8 @@ def test_resnet_encoder(benchmark, pool, device):
 
     def setup():
         g = torch.Generator().manual_seed(next(seeds))
-        return (torch.randint(0, 256, (frames, 224, 224, 3), generator=g, dtype=torch.uint8).to(dev),), {}
+        frames_u8 = torch.randint(0, 256, (frames, 224, 224, 3), generator=g, dtype=torch.uint8)
+        return (frames_u8.to(dev),), {}
 
     benchmark.group = f"resnet50 {device} {'pooled' if pool else 'layer4'}"
     benchmark.extra_info.update(threads=torch.get_num_threads())

@@ -128,7 +128,7 @@ def test_load_records_and_tables(tmp_path):
     text = plots.all_tables(recs)
     assert "cost_matrix" in text and "orca_stream_step" in text
     assert plots.fmt_time(1.5e-6) == "1.5 us" and plots.fmt_time(0.25) == "250 ms"
-    assert plots.fmt_time(None) == "-"
+    assert plots.fmt_time(None) == "-" and plots.fmt_time(2.5e-9) == "2.5 ns"
 
 
 def test_plot_writes_png(tmp_path):
@@ -168,7 +168,9 @@ def test_memory_cases_and_table():
     row = {**c, "sweep": "rollout_chunk", "extra_bytes": 2 * 2**20,
            "model_bytes": memory.model_bytes(c)}
     table = memory.markdown([row])
-    assert "| rollout_chunk | 1024x100x100x64 | cosine | auto | default | 64 | 25.0 | 2.0 | 2.4 | 0.82 |" in table
+    expected = ("| rollout_chunk | 1024x100x100x64 | cosine | auto | default | 64 | 25.0 | 2.0 "
+                "| 2.4 | 0.82 |")
+    assert expected in table
 
 
 def test_memory_case_script_runs_in_process():
