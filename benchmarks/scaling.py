@@ -183,8 +183,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dims", nargs="*", default=list(SWEEPS))
     p.add_argument("--max-elements", type=float, default=16 * 1600 * 100,
                    help="largest B*T*N timed (default 2.56M cost entries)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads (default: torch's). On a loaded machine use 1: with "
+                        "2+ threads every op over ~32k elements waits for a descheduled "
+                        "OpenMP thread, adding whole scheduler quanta (4-12 ms) per call")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     if args.device == "cuda" and not torch.cuda.is_available():
         sys.exit("CUDA is not available")
     fns = method_fns(args.device)
