@@ -24,6 +24,7 @@ Environment variables (defaults keep the run to a few minutes on 2 CPU cores):
   none, 1 ORCA's torch path, final frame and even, ``all`` every method. Compile time is
   recorded in ``extra_info["compile_s"]``.
 * ``ORCA_BENCH_REFERENCE=1|0`` -- time the loop references (CPU).
+* ``ORCA_BENCH_BUDGET=0.5`` -- seconds of timing per case (sets the number of rounds).
 
 ``extra_info`` of every case: ``kind`` (reward, reference, floor, cost, cost_reference,
 stream, stream_reference, encoder, compile), ``method``, ``impl``, ``B``, ``T``, ``N``,
@@ -61,6 +62,7 @@ DEVICES = [d for d in os.environ.get("ORCA_BENCH_DEVICES", "cpu,cuda").split(","
 DTYPES = os.environ.get("ORCA_BENCH_DTYPES", "float32,float64").split(",")
 COMPILE = os.environ.get("ORCA_BENCH_COMPILE", "0")
 REFERENCE = os.environ.get("ORCA_BENCH_REFERENCE", "1") != "0"
+BUDGET_S = float(os.environ.get("ORCA_BENCH_BUDGET", "0.5"))
 
 B_SWEEP = [1, 16, 64, 256, 1024] if FULL else [1, 16, 256]
 T_SWEEP = [25, 50, 100, 200, 400, 800] if FULL else [50, 100, 200, 400]
@@ -133,7 +135,7 @@ def _timed(fn, device: torch.device):
     return run
 
 
-def _rounds(fn, setup, budget_s: float = 0.5, lo: int = 3, hi: int = 20) -> int:
+def _rounds(fn, setup, budget_s: float = BUDGET_S, lo: int = 3, hi: int = 20) -> int:
     """One untimed-by-pytest call (the warm-up) that also sizes the number of rounds."""
     args, kwargs = setup()
     t0 = time.perf_counter()
