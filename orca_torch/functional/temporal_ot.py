@@ -68,6 +68,16 @@ def temporal_ot_rewards(
     a, b = uniform_marginals(B, T, N, p.n, p.m, c.dtype, c.device)
     band = _band_for(p, mask_k)  # (B or 1, T, N); False on padding
     empty_col = ~band.any(-2, keepdim=True)  # (B or 1, 1, N)
+    if (
+        not return_assignment
+        and band.shape[0] == 1
+        and 8 * int(band.sum()) < T * N
+        and not bool(empty_col.any())
+    ):
+        # the band holds under 1/8 of the entries (large N): iterate on it alone
+        rewards = _banded_rewards(c, band[0], a, b, reg, iters)
+        _check_finite(p, rewards)
+        return p.finish(rewards)
     off_band = torch.where(empty_col, 0.0, float("-inf")).to(c.dtype)
     logk = torch.where(band, c * (-1.0 / reg), off_band)
     K, u, v = sinkhorn(logk, a, b, iters=iters)
@@ -78,6 +88,76 @@ def temporal_ot_rewards(
         return p.finish(rewards)
     plan = K * u[:, :, None] * v[:, None, :]
     return p.finish(rewards), p.finish(plan)
+
+
+def _band_windows(band: Tensor) -> tuple[Tensor, Tensor, int]:
+    """Each row's band as a window of columns: ``(start (T,), valid (T, W), W)``.
+
+    Every row of the stretched-identity band is one contiguous run of columns (and every
+    column one contiguous run of rows), so row ``t`` covers columns ``start[t] + w`` for the
+    valid ``w < W``. ``start`` is shifted by ``W - 1`` into a vector padded with ``W - 1``
+    zeros on each side, so windows never leave it.
+    """
+    width = band.sum(-1)  # (T,)
+    W = int(width.max())
+    first = band.to(torch.int8).argmax(-1)  # first band column of each row
+    slot = torch.arange(W, device=band.device)
+    return first + (W - 1), slot < width[:, None], W
+
+
+def _windows(x: Tensor, start: Tensor, W: int) -> Tensor:
+    """``(B, L) -> (B, len(start), W)``: ``x_pad[:, start[t] : start[t] + W]`` for every t."""
+    padded = torch.nn.functional.pad(x, (W - 1, W - 1))
+    return torch.index_select(padded.unfold(1, W, 1), 1, start)
+
+
+def _banded_rewards(c: Tensor, band: Tensor, a: Tensor, b: Tensor, reg: float, iters: int):
+    """TemporalOT rewards on the band only; the same iterations as :func:`sinkhorn`.
+
+    The kernel is kept twice, as row windows ``(B, T, W)`` and as column windows
+    ``(B, N, H)`` (the band read by columns), so both matrix-vector products of an
+    iteration are a product and a sum over windows of a vector: ``O(T * W)`` instead of
+    ``O(T * N)`` work per iteration. Entries off the band are exactly 0 here (clamped to
+    ``e^-80`` in the dense path: a relative difference below 1e-30).
+    """
+    from orca_torch.functional._sinkhorn import _CLAMP, _TINY
+
+    tiny, floor = _TINY[c.dtype], _CLAMP[c.dtype]
+    r_start, r_ok, W = _band_windows(band)  # rows: columns r_start[t] - (W-1) + w
+    c_start, c_ok, H = _band_windows(band.T)  # columns: rows c_start[j] - (H-1) + h
+    c_row = _windows_2d(c, r_start, W)  # (B, T, W)
+    c_col = _windows_2d(c.transpose(1, 2), c_start, H)  # (B, N, H)
+    ninf = torch.tensor(float("-inf"), dtype=c.dtype, device=c.device)
+    logk_row = torch.where(r_ok, c_row * (-1.0 / reg), ninf)
+    logk_col = torch.where(c_ok, c_col * (-1.0 / reg), ninf)
+    loga, logb = a.log(), b.log()
+    # iteration 0 in log space (every row and column is valid here)
+    g = logb - torch.logsumexp(logk_col, dim=-1)  # (B, N)
+    f = loga - torch.logsumexp(logk_row + _windows(g, r_start, W), dim=-1)  # (B, T)
+
+    def kernels(f: Tensor, g: Tensor) -> tuple[Tensor, Tensor]:
+        k_row = (logk_row + f[:, :, None] + _windows(g, r_start, W)).clamp_(min=floor).exp_()
+        k_col = (logk_col + _windows(f, c_start, H) + g[:, :, None]).clamp_(min=floor).exp_()
+        return k_row.mul_(r_ok), k_col.mul_(c_ok)
+
+    k_row, k_col = kernels(f, g)
+    u, v = torch.ones_like(a), torch.ones_like(b)
+    for it in range(1, iters):
+        v = b / torch.linalg.vecdot(k_col, _windows(u, c_start, H)).clamp_(min=tiny)
+        u = a / torch.linalg.vecdot(k_row, _windows(v, r_start, W)).clamp_(min=tiny)
+        if it % 10 == 0 and it + 1 < iters:  # absorb u, v into the potentials
+            f = f + u.log()
+            g = g + v.log()
+            k_row, k_col = kernels(f, g)
+            u, v = torch.ones_like(u), torch.ones_like(v)
+    return -u * torch.linalg.vecdot(k_row * c_row, _windows(v, r_start, W))
+
+
+def _windows_2d(c: Tensor, start: Tensor, W: int) -> Tensor:
+    """``(B, T, N) -> (B, T, W)``: row t's entries at columns ``start[t] - (W-1) + w``."""
+    padded = torch.nn.functional.pad(c, (W - 1, W - 1))
+    rows = torch.arange(c.shape[1], device=c.device)
+    return padded.unfold(2, W, 1)[:, rows, start]
 
 
 register_reward_fn(
