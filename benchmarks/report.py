@@ -41,8 +41,9 @@ def table(rows: dict[tuple, dict[str, float]]) -> str:
         ref = impls.get("reference")
         floor = impls.get("floor")
         for impl, t in sorted(impls.items(), key=lambda kv: kv[1]):
-            speed = f"{ref / t:.0f}x" if ref and impl != "reference" else ""
-            over = f"{t / floor:.1f}" if floor and impl not in ("floor",) else ""
+            measured = impl not in ("reference", "floor")
+            speed = f"{ref / t:.0f}x" if ref and measured else ""
+            over = f"{t / floor:.1f}" if floor and measured else ""
             lines.append(f"| {group} | {impl} | {fmt_time(t)} | {speed} | {over} |")
     return "\n".join(lines)
 
