@@ -2,10 +2,23 @@
 
     python benchmarks/formulations.py
 
-The library keeps the column scan (``torch.cummax`` along T, one call per demo column):
-it is exact (only adds and maxes), differentiable, shares its code with the smooth variant
-(``logcumsumexp``) and was never slower than 2x the best alternative below. The alternatives
-live only here, as the record of the choice:
+The library's torch path keeps the column scan (``torch.cummax`` along T, one call per demo
+column) although it is not the fastest on this CPU (see the table below): it is exact (only
+adds and maxes; ``row_scan`` loses ~eps * |cumsum| to its subtraction), it keeps one saved
+tensor per column for autograd (doubling keeps log2(T)), its smooth variant is the same
+code with ``logcumsumexp``, and it launches N kernels where doubling launches ~2 N log2(T),
+which matters on CUDA, where the torch path is the one used. On CPU the native kernel
+(``backend="native"``, 20-40x faster than any of these) is the default. Measured here
+(2 threads, quiet machine, us per rollout)::
+
+    | B x T x N    | column_scan | column_doubling | column_doubling_tb | row_scan | wavefront |
+    | 1x100x100    |         857 |            6033 |               4904 |     1605 |      8179 |
+    | 256x100x100  |         193 |             110 |                 81 |      121 |       497 |
+    | 1024x100x100 |         149 |              91 |                 87 |       81 |         - |
+    | 256x300x100  |         371 |             304 |                272 |      183 |         - |
+    | 64x500x500   |        4931 |            2703 |               2491 |     1742 |         - |
+
+The alternatives live only here, as the record of the choice:
 
 * ``column_doubling``: the cummax along T replaced by log2(T) passes of ``torch.maximum``
   over shifted copies (Hillis-Steele), in preallocated buffers (no autograd);
