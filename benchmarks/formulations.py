@@ -144,7 +144,8 @@ def main():
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, float32, us per rollout")
     print("| B x T x N | " + " | ".join(f.__name__ for f in CANDIDATES) + " |")
     print("|---" * (len(CANDIDATES) + 1) + "|")
-    for B, T, N in [(1, 100, 100), (256, 100, 100), (1024, 100, 100), (256, 300, 100), (64, 500, 500)]:
+    sizes = [(1, 100, 100), (256, 100, 100), (1024, 100, 100), (256, 300, 100), (64, 500, 500)]
+    for B, T, N in sizes:
         cost = torch.rand(B, T, N)
         cells = []
         for f in CANDIDATES:

@@ -7,7 +7,6 @@ benchmarks/results/baselines_cpu.json``; per-rollout time = time per call / roll
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 

@@ -113,12 +113,16 @@ def _main(args: argparse.Namespace) -> int:
     runs = [Path(r) for r in args.runs]
     expanded = []
     for r in runs:  # a protocol directory: every run below it
-        expanded += [p.parent for p in sorted(r.rglob("config.json"))] if not (r / "config.json").exists() else [r]
+        if (r / "config.json").exists():
+            expanded.append(r)
+        else:
+            expanded += [p.parent for p in sorted(r.rglob("config.json"))]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print(plot_curves(expanded, out / "curves.png"))
     for run in expanded:
-        if not args.no_episodes and (run / "episodes").exists() and any((run / "episodes").iterdir()):
+        episodes = run / "episodes"
+        if not args.no_episodes and episodes.exists() and any(episodes.iterdir()):
             name = "_".join(run.parts[-3:]).replace("/", "_")
             print(plot_episode(run, out / f"episode_{name}.png"))
     return 0

@@ -61,7 +61,7 @@ def run(num_frames: int = 20, tau: float = 0.5, seed: int = 0) -> dict[str, dict
     for method in methods:
         config = {"tau": tau} if method == "orca" else {}
         rewards = get_reward_fn(method, **config)(cost)  # (B, T)
-        for name, total in zip(trajs, rewards.sum(-1).tolist()):
+        for name, total in zip(trajs, rewards.sum(-1).tolist(), strict=True):
             table[name][method] = total
     return table
 

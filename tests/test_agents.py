@@ -101,7 +101,8 @@ def test_sac_update_changes_actor_and_is_finite():
     before = [p.clone() for p in agent.policy.parameters()]
     stats = agent.update(batch)
     assert all(torch.isfinite(torch.tensor(v)) for v in stats.values())
-    assert any(not torch.equal(x, y) for x, y in zip(before, agent.policy.parameters(), strict=True))
+    after = agent.policy.parameters()
+    assert any(not torch.equal(x, y) for x, y in zip(before, after, strict=True))
     assert agent.q_abs(batch) >= 0.0
 
 

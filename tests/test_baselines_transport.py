@@ -77,7 +77,7 @@ def test_ot_fixed_iterations_when_tol_is_none():
 
 def test_temporal_ot_matches_pot_batch_solver_on_transposed_problem():
     """POT's batched log Sinkhorn can reproduce the reference (u first, so transpose)."""
-    ot = pytest.importorskip("ot")
+    pytest.importorskip("ot")
     from ot.batch import solve_batch
 
     T, N, k = 40, 30, 4

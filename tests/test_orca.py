@@ -25,7 +25,9 @@ DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 # the native kernel only runs on CPU; "auto" picks it there, "torch" forces the fallback
 BACKENDS = ["torch", "native"] if _native.available() else ["torch"]
 
-SHAPES = [(1, 1), (1, 5), (5, 1), (2, 2), (1, 2), (2, 1), (3, 7), (7, 3), (12, 12), (40, 9), (9, 40)]
+SHAPES = [
+    (1, 1), (1, 5), (5, 1), (2, 2), (1, 2), (2, 1), (3, 7), (7, 3), (12, 12), (40, 9), (9, 40)
+]
 TAUS = [0.3, 1.0, 4.0]
 
 

@@ -153,7 +153,8 @@ def check_lengths(
     if lengths is None:
         return None
     if isinstance(lengths, Tensor):
-        if lengths.dtype.is_floating_point or lengths.dtype.is_complex or lengths.dtype == torch.bool:
+        dt = lengths.dtype
+        if dt.is_floating_point or dt.is_complex or dt == torch.bool:
             raise TypeError(
                 f"{name} must hold integers, got {describe(lengths)}. Use {name}.long()."
             )

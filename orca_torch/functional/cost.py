@@ -78,8 +78,11 @@ def _context_average(
     B, T, D, N = d.shape
     t_idx = torch.arange(T, device=d.device)
     j_idx = torch.arange(N, device=d.device)
-    t_last = (x_len - 1)[:, None] if x_len is not None else torch.full((B, 1), T - 1, device=d.device)
-    j_last = (y_len - 1)[:, None] if y_len is not None else torch.full((D, 1), N - 1, device=d.device)
+    if x_len is None:
+        x_len = torch.full((B,), T, device=d.device)
+    if y_len is None:
+        y_len = torch.full((D,), N, device=d.device)
+    t_last, j_last = (x_len - 1)[:, None], (y_len - 1)[:, None]
     out = torch.zeros_like(d)
     for k in range(K):
         if causal:
@@ -161,7 +164,8 @@ def cost_matrix(
     B, T, Fd = xb.shape
     D, N, _ = yb.shape
     x_len = _checks.check_lengths(
-        x_lengths, "x_lengths", batch_shape=torch.Size([B]), max_len=T, device=x.device, dim_name="T"
+        x_lengths, "x_lengths", batch_shape=torch.Size([B]), max_len=T, device=x.device,
+        dim_name="T",
     )
     y_len = _checks.check_lengths(
         y_lengths, "y_lengths", batch_shape=torch.Size([D]), max_len=N, device=y.device

@@ -107,7 +107,8 @@ def _torch_log_coverage(logp: Tensor, n: Tensor | None, smooth: float) -> Tensor
     idx_last = (n - 1)[..., None, None].expand(index_shape)
     last = prev + torch.gather(logp, -1, idx_last)  # (..., T, 1)
     full = torch.cat([acc_t[..., : N - 1], torch.full_like(last, -math.inf)], dim=-1)
-    full = full.masked_fill(torch.arange(N, device=logp.device) >= (n - 1)[..., None, None], -math.inf)
+    beyond = torch.arange(N, device=logp.device) >= (n - 1)[..., None, None]
+    full = full.masked_fill(beyond, -math.inf)
     return full.scatter(-1, idx_last, last)
 
 

@@ -49,7 +49,8 @@ def _config(args: argparse.Namespace):
             opts[key] = json.loads(value)
         except json.JSONDecodeError:
             opts[key] = value
-    out = args.out or f"runs/{args.task}-{args.reward.replace(':', '_').replace(',', '+')}-s{args.seed}"
+    reward_tag = args.reward.replace(":", "_").replace(",", "+")
+    out = args.out or f"runs/{args.task}-{reward_tag}-s{args.seed}"
     return TrainConfig(
         task=args.task, reward=args.reward, demos=list(args.demo), misaligned=args.misaligned,
         demo_seed=args.demo_seed, agent=args.agent, steps=args.steps, seed=args.seed,

@@ -208,7 +208,9 @@ class _Logger:
             w.writerows(rows)
 
 
-def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | None = None) -> dict:
+def train(
+    cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | None = None
+) -> dict:
     """Trains an agent from the demos with the configured reward; returns the final metrics.
 
     Args:
@@ -284,8 +286,9 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
         expert_cum = float(succ.sum() + max(horizon - succ.numel(), 0) * succ[-1])
         expert_path.write_text(json.dumps({"cum_success": expert_cum}))
 
-    state = {"step": 0, "episodes": 0, "segment": 0, "updates_owed": 0.0, "next_eval": cfg.eval_every,
-             "wall": 0.0, "last": {}, "recent_reward": [], "recent_success": []}
+    state = {"step": 0, "episodes": 0, "segment": 0, "updates_owed": 0.0,
+             "next_eval": cfg.eval_every, "wall": 0.0, "last": {}, "recent_reward": [],
+             "recent_success": []}
     logger = _Logger(run_dir)
     if resume:
         ck = torch.load(ckpt_path, weights_only=False)
