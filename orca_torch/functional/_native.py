@@ -1,4 +1,4 @@
-"""Loader for the optional C kernel behind ``orca_rewards(..., backend="native")``.
+"""Loader for the optional C kernels behind ``orca_rewards`` and ``dtw_rewards`` on CPU.
 
 The kernel (``_csrc/orca_kernel.c``) is plain C with no Python or torch headers. It is
 compiled on first use with the system C compiler (``$CC``, else ``cc``/``gcc``) into a cache
@@ -80,6 +80,13 @@ def _build() -> ctypes.CDLL:
                 ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64,
                 ctypes.c_void_p, ctypes.c_void_p, real, ctypes.c_void_p, ctypes.c_int,
             ]
+        for name in ("dtw_rewards_f32", "dtw_rewards_f64"):
+            fn = getattr(lib, name)
+            fn.restype = ctypes.c_int
+            fn.argtypes = [
+                ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64,
+                ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int,
+            ]
         return lib
     raise RuntimeError("compilation failed: " + " | ".join(errors))
 
@@ -155,3 +162,27 @@ def orca_log_rewards(
     if bad == 2:
         raise MemoryError("the native ORCA kernel could not allocate its scratch buffers")
     return out.reshape(*lead, T), bool(bad)
+
+
+def dtw_rewards(cost: Tensor, n: Tensor | None, m: Tensor | None) -> Tensor:
+    """DTW rewards ``(B, T)`` of a ``(B, T, N)`` CPU cost by the C kernel (same float ops as
+    the torch wavefront). ``n``/``m``: int64 ``(B,)`` demo / learner lengths or None; the
+    cost's padding must be finite (it is not read for the result)."""
+    lib = _load()
+    assert lib is not None, "call available() first"
+    B, T, N = cost.shape
+    c = cost.contiguous()
+    out = torch.empty((B, T), dtype=c.dtype)
+    nl = None if n is None else n.reshape(-1).to(torch.int64).contiguous()
+    ml = None if m is None else m.reshape(-1).to(torch.int64).contiguous()
+    fn = lib.dtw_rewards_f64 if c.dtype == torch.float64 else lib.dtw_rewards_f32
+    threads = torch.get_num_threads() if B * T * N >= 1 << 16 else 1
+    bad = fn(
+        c.data_ptr(), B, T, N,
+        None if nl is None else nl.data_ptr(),
+        None if ml is None else ml.data_ptr(),
+        out.data_ptr(), threads,
+    )
+    if bad:
+        raise MemoryError("the native DTW kernel could not allocate its scratch buffers")
+    return out

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from orca_torch.functional import _native
 from orca_torch.functional.registry import register_reward_fn
 from orca_torch.functional.simple import _check_finite, _lengths_or_full, _prepare
 
@@ -98,7 +99,8 @@ def dtw_rewards(
     ties, the diagonal, then up (i-1), then left (j-1). The path indicator is normalised to
     sum 1 on each row. The accumulation runs as a wavefront over the T + N - 1
     anti-diagonals (each a vectorised step over all problems and cells of the diagonal),
-    the backtracking as T + N - 2 vectorised gathers.
+    the backtracking as T + N - 2 vectorised gathers; on CPU without gradients the same
+    float operations run in the C kernel of :mod:`orca_torch.functional._native`.
 
     Args:
         cost: ``(..., T, N)`` cost.
@@ -120,8 +122,22 @@ def dtw_rewards(
     p = _prepare(cost, demo_lengths, learner_lengths)
     c = p.cost
     B, T, N = p.shape
+    if (
+        not return_assignment
+        and c.device.type == "cpu"
+        and c.dtype in (torch.float32, torch.float64)
+        and not (torch.is_grad_enabled() and c.requires_grad)
+        and not torch.compiler.is_compiling()
+        and _native.available()
+    ):
+        # the same accumulation and tie-breaking in C, one problem per loop iteration
+        rewards = _native.dtw_rewards(c, p.n, p.m)
+        _check_finite(p, rewards)
+        return p.finish(rewards)
     n, m = _lengths_or_full(p)
-    ct = c.permute(1, 2, 0).contiguous()  # (T, N, B)
+    # the path is piecewise constant in the cost: find it without autograd, then gather the
+    # costs on it with autograd, so gradients reach the cells of the optimal path
+    ct = c.detach().permute(1, 2, 0).contiguous()  # (T, N, B)
     D = _accumulate(ct)
     path = _backtrack(D, m, n)  # (S, B) positions in D
     cell = path // B

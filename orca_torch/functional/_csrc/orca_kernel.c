@@ -215,3 +215,89 @@ static void fill_f32(const float *base, const int64_t *off, int64_t nmax, float 
 
 DEFINE_KERNEL(orca_log_rewards_f32, float, uint32_t, 0x7f800000u, W32, fill_f32)
 DEFINE_KERNEL(orca_log_rewards_f64, double, uint64_t, 0x7ff0000000000000ull, W64, fill_f64)
+
+/* ---------------------------------------------------------------------------------------
+ * DTW rewards, one problem per iteration (the baselines' dtw_rewards, same float ops).
+ *
+ * D[i+1][j+1] = C[i][j] + min(min(D[i][j], D[i][j+1]), D[i+1][j]) with D[0][0] = 0 and the
+ * rest of row and column 0 infinite; the path is backtracked from (m-1, n-1) choosing the
+ * first minimum of (diagonal, up, left); r_t = -(sum of C on the path in row t) / (number
+ * of path cells in row t); rows t >= m get 0. The cost's padding must be finite (it is
+ * never read for the valid problem but the accumulation runs over the full T x N).
+ * --------------------------------------------------------------------------------------- */
+#define DEFINE_DTW(NAME, REAL)                                                                \
+  typedef struct {                                                                            \
+    const REAL *cost;                                                                         \
+    const int64_t *nlen, *tlen;                                                               \
+    REAL *out;                                                                                \
+    int64_t T, N, begin, end;                                                                 \
+    int bad;                                                                                  \
+  } NAME##_job;                                                                               \
+                                                                                              \
+  static void *NAME##_worker(void *arg) {                                                     \
+    NAME##_job *job = (NAME##_job *)arg;                                                      \
+    const int64_t T = job->T, N = job->N, W = N + 1;                                          \
+    REAL *D = (REAL *)malloc(sizeof(REAL) * (T + 1) * W);                                     \
+    REAL *sum = (REAL *)malloc(sizeof(REAL) * T);                                             \
+    REAL *cnt = (REAL *)malloc(sizeof(REAL) * T);                                             \
+    if (!D || !sum || !cnt) { free(D); free(sum); free(cnt); job->bad = 2; return NULL; }     \
+    for (int64_t p = job->begin; p < job->end; ++p) {                                         \
+      const REAL *C = job->cost + p * T * N;                                                  \
+      const int64_t m = job->tlen ? job->tlen[p] : T, n = job->nlen ? job->nlen[p] : N;       \
+      for (int64_t j = 0; j < W; ++j) D[j] = INFINITY;                                        \
+      D[0] = 0;                                                                               \
+      for (int64_t i = 0; i < m; ++i) {                                                       \
+        REAL *prev = D + i * W, *cur = D + (i + 1) * W;                                       \
+        const REAL *c = C + i * N;                                                            \
+        cur[0] = INFINITY;                                                                    \
+        for (int64_t j = 0; j < n; ++j) {                                                     \
+          REAL best = prev[j] < prev[j + 1] ? prev[j] : prev[j + 1];                          \
+          best = best < cur[j] ? best : cur[j];                                               \
+          cur[j + 1] = c[j] + best;                                                           \
+        }                                                                                     \
+      }                                                                                       \
+      for (int64_t t = 0; t < T; ++t) { sum[t] = 0; cnt[t] = 0; }                             \
+      int64_t i = m - 1, j = n - 1;                                                           \
+      for (;;) {                                                                              \
+        sum[i] += C[i * N + j];                                                               \
+        cnt[i] += 1;                                                                          \
+        if (i == 0 && j == 0) break;                                                          \
+        const REAL dg = D[i * W + j], up = D[i * W + j + 1], lf = D[(i + 1) * W + j];        \
+        if (dg <= up && dg <= lf) { --i; --j; }                                               \
+        else if (up <= lf) { --i; }                                                           \
+        else { --j; }                                                                         \
+      }                                                                                       \
+      REAL *o = job->out + p * T;                                                             \
+      for (int64_t t = 0; t < T; ++t) o[t] = t < m ? -sum[t] / cnt[t] : (REAL)0;              \
+    }                                                                                         \
+    free(D); free(sum); free(cnt);                                                            \
+    return NULL;                                                                              \
+  }                                                                                           \
+                                                                                              \
+  int NAME(const REAL *cost, int64_t M, int64_t T, int64_t N, const int64_t *nlen,            \
+           const int64_t *tlen, REAL *out, int n_threads) {                                   \
+    if (n_threads < 1) n_threads = 1;                                                         \
+    if (n_threads > M) n_threads = (int)(M > 0 ? M : 1);                                      \
+    if (n_threads > 64) n_threads = 64;                                                       \
+    NAME##_job jobs[64];                                                                      \
+    pthread_t threads[64];                                                                    \
+    int started[64];                                                                          \
+    for (int k = 0; k < n_threads; ++k) {                                                     \
+      jobs[k] = (NAME##_job){cost, nlen, tlen, out, T, N, M * k / n_threads,                  \
+                             M * (k + 1) / n_threads, 0};                                     \
+      started[k] = 0;                                                                         \
+    }                                                                                         \
+    for (int k = 1; k < n_threads; ++k)                                                       \
+      started[k] = pthread_create(&threads[k], NULL, NAME##_worker, &jobs[k]) == 0;           \
+    NAME##_worker(&jobs[0]);                                                                  \
+    int bad = jobs[0].bad;                                                                    \
+    for (int k = 1; k < n_threads; ++k) {                                                     \
+      if (started[k]) pthread_join(threads[k], NULL);                                         \
+      else NAME##_worker(&jobs[k]);                                                           \
+      if (jobs[k].bad > bad) bad = jobs[k].bad;                                               \
+    }                                                                                         \
+    return bad;                                                                               \
+  }
+
+DEFINE_DTW(dtw_rewards_f32, float)
+DEFINE_DTW(dtw_rewards_f64, double)

@@ -1,0 +1,50 @@
+"""DTW's C kernel (CPU, no gradients) equals the torch wavefront bit for bit, ties included,
+and the float64 loop reference."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from orca_torch.functional import _native, dtw_rewards
+from tests import ref_baselines as ref
+
+pytestmark = pytest.mark.skipif(not _native.available(), reason="native kernel unavailable")
+
+
+def _torch_path(cost, **kw):
+    rewards, _ = dtw_rewards(cost, return_assignment=True, **kw)  # the assignment forces torch
+    return rewards
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_native_equals_torch_wavefront_on_random_ragged_batches(dtype):
+    rng = np.random.default_rng(0)
+    for _ in range(12):
+        B = int(rng.integers(1, 9))
+        T, N = (int(v) for v in rng.integers(1, 25, size=2))
+        # integer costs: many ties, so the tie-breaking order is exercised
+        cost = torch.from_numpy(rng.integers(0, 3, size=(B, T, N))).to(dtype)
+        n = torch.from_numpy(rng.integers(1, N + 1, size=B))
+        m = torch.from_numpy(rng.integers(1, T + 1, size=B))
+        for kw in ({}, {"demo_lengths": n}, {"learner_lengths": m},
+                   {"demo_lengths": n, "learner_lengths": m}):
+            assert torch.equal(dtw_rewards(cost, **kw), _torch_path(cost, **kw)), (B, T, N, kw)
+
+
+def test_native_matches_loop_reference_and_keeps_leading_dims():
+    g = torch.Generator().manual_seed(1)
+    cost = torch.rand(2, 3, 17, 11, generator=g, dtype=torch.float64)
+    got = dtw_rewards(cost)
+    assert got.shape == (2, 3, 17)
+    for b in range(2):
+        for d in range(3):
+            want, _ = ref.dtw(cost[b, d].numpy())
+            assert np.abs(got[b, d].numpy() - want).max() <= 1e-12
+
+
+def test_gradients_still_flow_through_the_torch_path():
+    cost = torch.rand(2, 6, 5, dtype=torch.float64, requires_grad=True)
+    dtw_rewards(cost).sum().backward()
+    assert cost.grad is not None and cost.grad.abs().sum() > 0
