@@ -1,4 +1,4 @@
-"""TemporalOT's band-only iterations (taken when the band holds under 1/8 of the entries)
+"""TemporalOT fast paths: band-only iterations (taken when the band holds under 1/8 of the entries)
 equal the dense masked Sinkhorn and the float64 loop reference."""
 
 from __future__ import annotations
@@ -35,3 +35,15 @@ def test_banded_path_float32_and_leading_dims():
     assert got.shape == (2, 3, 64) and got.dtype == torch.float32
     dense, _ = temporal_ot_rewards(cost, mask_k=2, return_assignment=True)
     torch.testing.assert_close(got, dense, rtol=1e-5, atol=1e-7)
+
+
+def test_cpu_chunks_of_problems_change_nothing():
+    # 2**21 bytes / (64 * 64 * 8) = 64 problems per chunk: 70 problems cross a boundary
+    g = torch.Generator().manual_seed(3)
+    cost = torch.rand(70, 64, 64, generator=g, dtype=torch.float64) * 2
+    batched = temporal_ot_rewards(cost)
+    one_by_one = torch.cat([temporal_ot_rewards(cost[i : i + 1]) for i in range(70)])
+    torch.testing.assert_close(batched, one_by_one, rtol=1e-12, atol=1e-15)
+    _, plan = temporal_ot_rewards(cost, return_assignment=True)
+    assert plan.shape == (70, 64, 64)
+    torch.testing.assert_close(plan[69], temporal_ot_rewards(cost[69], return_assignment=True)[1])
