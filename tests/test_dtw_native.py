@@ -48,3 +48,9 @@ def test_gradients_still_flow_through_the_torch_path():
     cost = torch.rand(2, 6, 5, dtype=torch.float64, requires_grad=True)
     dtw_rewards(cost).sum().backward()
     assert cost.grad is not None and cost.grad.abs().sum() > 0
+
+
+def test_native_multithreaded_batches_match_torch():
+    # >= 2**16 cost entries: the problems are split over threads
+    cost = torch.randint(0, 3, (90, 30, 25), generator=torch.Generator().manual_seed(2)).double()
+    assert torch.equal(dtw_rewards(cost), _torch_path(cost))

@@ -335,3 +335,15 @@ def test_torch_compile_fullgraph_matches_eager():
     want_hard, want_soft = f(cost)
     torch.testing.assert_close(hard, want_hard)
     torch.testing.assert_close(soft, want_soft)
+
+
+def test_native_multithreaded_batches_match_torch():
+    # >= 2**16 cost entries: the native kernel splits the blocks of 32 problems over threads
+    if not _native.available():
+        pytest.skip(f"native kernel unavailable: {_native.unavailable_reason()}")
+    cost = _cost(101, 30, 25, seed=21, dtype=torch.float32)
+    lengths = torch.randint(1, 26, (101,), generator=torch.Generator().manual_seed(0))
+    for kw in ({}, {"demo_lengths": lengths}):
+        a = orca_rewards(cost, log=True, backend="native", **kw)
+        b = orca_rewards(cost, log=True, backend="torch", **kw)
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)

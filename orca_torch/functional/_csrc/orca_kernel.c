@@ -22,6 +22,22 @@
 #include <string.h>
 
 
+/* Runs fn on jobs[0..n) (each job_size bytes): job 0 on the calling thread, the others on
+ * threads of their own (or here, should a thread fail to start). */
+typedef void *(*worker_fn)(void *);
+#define MAX_THREADS 64
+static void run_threads(worker_fn fn, void *jobs, size_t job_size, int n) {
+  pthread_t threads[MAX_THREADS];
+  int started[MAX_THREADS] = {0};
+  for (int k = 1; k < n; ++k)
+    started[k] = pthread_create(&threads[k], NULL, fn, (char *)jobs + k * job_size) == 0;
+  fn(jobs);
+  for (int k = 1; k < n; ++k) {
+    if (started[k]) pthread_join(threads[k], NULL);
+    else fn((char *)jobs + k * job_size);
+  }
+}
+
 /* Tile filling: tile[j * W + w] = base[off[w] + j] for j < nmax, i.e. row t of W problems
  * transposed. This is the kernel's main memory work; with AVX it is done in 8x8 blocks by
  * register shuffles instead of one scalar store per element. */
@@ -192,24 +208,15 @@ static void fill_f32(const float *base, const int64_t *off, int64_t nmax, float 
     int64_t blocks = (M + W - 1) / W;                                                         \
     if (n_threads < 1) n_threads = 1;                                                         \
     if (n_threads > blocks) n_threads = (int)(blocks > 0 ? blocks : 1);                       \
-    if (n_threads > 64) n_threads = 64;                                                       \
-    NAME##_job jobs[64];                                                                      \
-    pthread_t threads[64];                                                                    \
-    int started[64];                                                                          \
-    for (int i = 0; i < n_threads; ++i) {                                                     \
+    if (n_threads > MAX_THREADS) n_threads = MAX_THREADS;                                     \
+    NAME##_job jobs[MAX_THREADS];                                                             \
+    for (int i = 0; i < n_threads; ++i)                                                       \
       jobs[i] = (NAME##_job){cost, nlen, tlen, out, M, T, N,                                  \
                              blocks * i / n_threads, blocks * (i + 1) / n_threads, scale, 0}; \
-      started[i] = 0;                                                                         \
-    }                                                                                         \
-    for (int i = 1; i < n_threads; ++i)                                                       \
-      started[i] = pthread_create(&threads[i], NULL, NAME##_worker, &jobs[i]) == 0;           \
-    NAME##_worker(&jobs[0]);                                                                  \
-    int bad = jobs[0].bad;                                                                    \
-    for (int i = 1; i < n_threads; ++i) {                                                     \
-      if (started[i]) pthread_join(threads[i], NULL);                                         \
-      else NAME##_worker(&jobs[i]);                                                           \
+    run_threads(NAME##_worker, jobs, sizeof jobs[0], n_threads);                              \
+    int bad = 0;                                                                              \
+    for (int i = 0; i < n_threads; ++i)                                                       \
       if (jobs[i].bad > bad) bad = jobs[i].bad;                                               \
-    }                                                                                         \
     return bad;                                                                               \
   }
 
@@ -278,24 +285,15 @@ DEFINE_KERNEL(orca_log_rewards_f64, double, uint64_t, 0x7ff0000000000000ull, W64
            const int64_t *tlen, REAL *out, int n_threads) {                                   \
     if (n_threads < 1) n_threads = 1;                                                         \
     if (n_threads > M) n_threads = (int)(M > 0 ? M : 1);                                      \
-    if (n_threads > 64) n_threads = 64;                                                       \
-    NAME##_job jobs[64];                                                                      \
-    pthread_t threads[64];                                                                    \
-    int started[64];                                                                          \
-    for (int k = 0; k < n_threads; ++k) {                                                     \
+    if (n_threads > MAX_THREADS) n_threads = MAX_THREADS;                                     \
+    NAME##_job jobs[MAX_THREADS];                                                             \
+    for (int k = 0; k < n_threads; ++k)                                                       \
       jobs[k] = (NAME##_job){cost, nlen, tlen, out, T, N, M * k / n_threads,                  \
                              M * (k + 1) / n_threads, 0};                                     \
-      started[k] = 0;                                                                         \
-    }                                                                                         \
-    for (int k = 1; k < n_threads; ++k)                                                       \
-      started[k] = pthread_create(&threads[k], NULL, NAME##_worker, &jobs[k]) == 0;           \
-    NAME##_worker(&jobs[0]);                                                                  \
-    int bad = jobs[0].bad;                                                                    \
-    for (int k = 1; k < n_threads; ++k) {                                                     \
-      if (started[k]) pthread_join(threads[k], NULL);                                         \
-      else NAME##_worker(&jobs[k]);                                                           \
+    run_threads(NAME##_worker, jobs, sizeof jobs[0], n_threads);                              \
+    int bad = 0;                                                                              \
+    for (int k = 0; k < n_threads; ++k)                                                       \
       if (jobs[k].bad > bad) bad = jobs[k].bad;                                               \
-    }                                                                                         \
     return bad;                                                                               \
   }
 
