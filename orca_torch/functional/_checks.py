@@ -96,6 +96,27 @@ def check_cost(cost: object, name: str = "cost") -> Tensor:
     return cost
 
 
+def check_cost_and_lengths(
+    cost: object, demo_lengths: object, learner_lengths: object
+) -> tuple[Tensor, Tensor | None, Tensor | None]:
+    """Checks a ``(..., T, N)`` cost and its optional demo (N) and learner (T) lengths.
+
+    Returns ``(cost, n, t)`` with the lengths as int64 tensors of the cost's leading dims
+    (or None): the shared entry check of every reward function.
+    """
+    cost = check_cost(cost)
+    batch_shape = cost.shape[:-2]
+    T, N = cost.shape[-2:]
+    n = check_lengths(
+        demo_lengths, "demo_lengths", batch_shape=batch_shape, max_len=N, device=cost.device
+    )
+    t = check_lengths(
+        learner_lengths, "learner_lengths", batch_shape=batch_shape, max_len=T,
+        device=cost.device, dim_name="T",
+    )
+    return cost, n, t
+
+
 def check_positive_scalar(value: object, name: str) -> float:
     """A finite number > 0 (a Python number or a one-element tensor)."""
     v = _as_float(value, name)

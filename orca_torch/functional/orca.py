@@ -45,22 +45,9 @@ def _prepare(
     learner_lengths: object,
     smooth: object,
 ) -> tuple[Tensor, float, Tensor | None, Tensor | None, float]:
-    cost = _checks.check_cost(cost)
+    cost, n, t = _checks.check_cost_and_lengths(cost, demo_lengths, learner_lengths)
     tau_f = _checks.check_positive_scalar(tau, "tau")
     smooth_f = _checks.check_nonnegative_scalar(smooth, "smooth")
-    batch_shape = cost.shape[:-2]
-    T, N = cost.shape[-2:]
-    n = _checks.check_lengths(
-        demo_lengths, "demo_lengths", batch_shape=batch_shape, max_len=N, device=cost.device
-    )
-    t = _checks.check_lengths(
-        learner_lengths,
-        "learner_lengths",
-        batch_shape=batch_shape,
-        max_len=T,
-        device=cost.device,
-        dim_name="T",
-    )
     return cost, tau_f, n, t, smooth_f
 
 

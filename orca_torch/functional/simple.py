@@ -17,9 +17,8 @@ import torch
 from torch import Tensor
 
 from orca_torch.functional._checks import (
-    check_cost,
+    check_cost_and_lengths,
     check_int,
-    check_lengths,
     check_positive_scalar,
     compute_dtype,
     raise_if_nonfinite,
@@ -56,20 +55,9 @@ class _Prepared:
 
 
 def _prepare(cost: object, demo_lengths: object, learner_lengths: object) -> _Prepared:
-    cost = check_cost(cost)
+    cost, n, m = check_cost_and_lengths(cost, demo_lengths, learner_lengths)
     T, N = cost.shape[-2:]
     batch_shape = cost.shape[:-2]
-    n = check_lengths(
-        demo_lengths, "demo_lengths", batch_shape=batch_shape, max_len=N, device=cost.device
-    )
-    m = check_lengths(
-        learner_lengths,
-        "learner_lengths",
-        batch_shape=batch_shape,
-        max_len=T,
-        device=cost.device,
-        dim_name="T",
-    )
     c = cost.to(compute_dtype(cost)).reshape(-1, T, N)
     if n is not None:
         n = n.reshape(-1)
