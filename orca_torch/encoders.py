@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from orca_torch.functional._checks import describe
+from orca_torch.functional.utils import describe
 
 __all__ = ["StateEncoder", "ResNetEncoder", "frames_to_chw"]
 

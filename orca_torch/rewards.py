@@ -36,7 +36,7 @@ from tensordict.utils import unravel_key
 from torch import Tensor, nn
 
 from orca_torch.functional import cost_matrix, get_reward_fn, pool_demos, reward_fn_names
-from orca_torch.functional._checks import describe
+from orca_torch.functional.utils import describe
 
 __all__ = [
     "SequenceReward",

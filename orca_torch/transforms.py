@@ -24,7 +24,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
 
 from orca_torch.functional import cost_matrix, is_causal, orca_stream_step
-from orca_torch.functional._checks import describe
+from orca_torch.functional.utils import describe
 from orca_torch.rewards import ORCAReward, SequenceReward, segment_trajectories
 
 __all__ = ["ORCARewardTransform", "TrajectoryRewardTransform"]

@@ -7,7 +7,7 @@ from torch import Tensor
 
 from orca_torch.functional import _native
 from orca_torch.functional.registry import register_reward_fn
-from orca_torch.functional.simple import _check_finite, _lengths_or_full, _prepare
+from orca_torch.functional.utils import check_problem_finite, lengths_or_full, prepare_problem
 
 __all__ = ["dtw_rewards"]
 
@@ -119,7 +119,7 @@ def dtw_rewards(
         >>> dtw_rewards(c, return_assignment=True)[1].tolist()
         [[1.0, 0.0, 0.0], [0.0, 0.5, 0.5]]
     """
-    p = _prepare(cost, demo_lengths, learner_lengths)
+    p = prepare_problem(cost, demo_lengths, learner_lengths)
     c = p.cost
     B, T, N = p.shape
     if (
@@ -132,9 +132,9 @@ def dtw_rewards(
     ):
         # the same accumulation and tie-breaking in C, one problem per loop iteration
         rewards = _native.dtw_rewards(c, p.n, p.m)
-        _check_finite(p, rewards)
+        check_problem_finite(p, rewards)
         return p.finish(rewards)
-    n, m = _lengths_or_full(p)
+    n, m = lengths_or_full(p)
     # the path is piecewise constant in the cost: find it without autograd, then gather the
     # costs on it with autograd, so gradients reach the cells of the optimal path
     ct = c.detach().permute(1, 2, 0).contiguous()  # (T, N, B)
@@ -152,7 +152,7 @@ def dtw_rewards(
     counts = torch.zeros_like(sums).scatter_add_(1, rows, step_ok)
     counts.clamp_(min=1.0)
     rewards = -sums / counts
-    _check_finite(p, rewards)
+    check_problem_finite(p, rewards)
     if not return_assignment:
         return p.finish(rewards)
     ind = torch.zeros((B, T * N), dtype=c.dtype, device=c.device).scatter_(1, flat, 1.0)

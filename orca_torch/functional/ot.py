@@ -8,7 +8,7 @@ from torch import Tensor
 from orca_torch.functional._checks import check_int, check_positive_scalar
 from orca_torch.functional._sinkhorn import sinkhorn, uniform_marginals
 from orca_torch.functional.registry import register_reward_fn
-from orca_torch.functional.simple import _check_finite, _prepare
+from orca_torch.functional.utils import check_problem_finite, prepare_problem
 
 __all__ = ["ot_rewards"]
 
@@ -58,7 +58,7 @@ def ot_rewards(
     iters = check_int(iters, "iters", minimum=1)
     if tol is not None:
         tol = check_positive_scalar(tol, "tol")
-    p = _prepare(cost, demo_lengths, learner_lengths)
+    p = prepare_problem(cost, demo_lengths, learner_lengths)
     c = p.cost
     B, T, N = p.shape
     a, b = uniform_marginals(B, T, N, p.n, p.m, c.dtype, c.device)
@@ -69,7 +69,7 @@ def ot_rewards(
     KCv = torch.bmm(torch.mul(K, c, out=logk), v[:, :, None])[:, :, 0]
     rowsum = torch.where(a > 0, Kv, 1.0)
     rewards = -KCv / rowsum
-    _check_finite(p, rewards)
+    check_problem_finite(p, rewards)
     if not return_assignment:
         return p.finish(rewards)
     plan = K * (v[:, None, :] / rowsum[:, :, None])

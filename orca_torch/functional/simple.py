@@ -1,7 +1,8 @@
 """The simple baselines: Threshold tracking, final frame and the even (stretched-identity) band.
 
-Also holds what every baseline shares: input preparation (validation, flattening the leading
-dims, neutralising padding) and the stretched-identity band that TemporalOT masks with.
+Also holds the stretched-identity band that TemporalOT masks with; the input preparation
+every baseline shares (validation, flattening, neutralising padding) is in
+:mod:`orca_torch.functional.utils`.
 
 All functions follow the calling convention of :mod:`orca_torch.functional.registry`: a cost
 ``(..., T, N)`` with any leading dims gives rewards ``(..., T)``; ``demo_lengths`` and
@@ -11,104 +12,26 @@ NaN, change nothing; padded learner steps get reward 0).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from torch import Tensor
 
-from orca_torch.functional._checks import (
-    check_cost_and_lengths,
-    check_int,
-    check_positive_scalar,
-    compute_dtype,
-    raise_if_nonfinite,
-    value_checks_enabled,
-)
+from orca_torch.functional._checks import check_int, check_positive_scalar
 from orca_torch.functional.registry import register_reward_fn
+from orca_torch.functional.utils import (
+    Problem,
+    check_problem_finite,
+    lengths_or_full,
+    prepare_problem,
+    row_valid,
+)
 
 __all__ = [
+    "problem_band",
     "even_rewards",
     "final_frame_rewards",
     "stretched_identity_band",
     "threshold_rewards",
 ]
-
-
-@dataclass
-class _Prepared:
-    """A validated problem batch, flattened to ``(B, T, N)`` in the compute dtype."""
-
-    cost: Tensor  # (B, T, N), padding replaced by 0 when lengths are given
-    n: Tensor | None  # (B,) demo lengths, None when every problem uses all N columns
-    m: Tensor | None  # (B,) learner lengths, None when every problem uses all T rows
-    batch_shape: torch.Size
-    out_dtype: torch.dtype
-
-    @property
-    def shape(self) -> tuple[int, int, int]:
-        B, T, N = self.cost.shape
-        return B, T, N
-
-    def finish(self, x: Tensor) -> Tensor:
-        """``(B, ...)`` -> ``(*batch_shape, ...)`` in the input's dtype."""
-        return x.reshape(*self.batch_shape, *x.shape[1:]).to(self.out_dtype)
-
-
-def _prepare(cost: object, demo_lengths: object, learner_lengths: object) -> _Prepared:
-    cost, n, m = check_cost_and_lengths(cost, demo_lengths, learner_lengths)
-    T, N = cost.shape[-2:]
-    batch_shape = cost.shape[:-2]
-    c = cost.to(compute_dtype(cost)).reshape(-1, T, N)
-    if n is not None:
-        n = n.reshape(-1)
-    if m is not None:
-        m = m.reshape(-1)
-    if n is not None or m is not None:
-        # torch.where, not a product: padding may hold NaN and must change nothing.
-        c = torch.where(_valid(c.shape, n, m, c.device), c, 0.0)
-    else:
-        c = c.contiguous()
-    return _Prepared(c, n, m, batch_shape, cost.dtype)
-
-
-def _valid(shape: torch.Size, n: Tensor | None, m: Tensor | None, device) -> Tensor:
-    """Boolean ``(B or 1, T or 1, N or 1)`` mask of the cells inside each problem."""
-    _, T, N = shape
-    mask = torch.ones((1, 1, 1), dtype=torch.bool, device=device)
-    if n is not None:
-        mask = mask & (torch.arange(N, device=device) < n[:, None, None])
-    if m is not None:
-        mask = mask & (torch.arange(T, device=device)[:, None] < m[:, None, None])
-    return mask
-
-
-def _row_valid(p: _Prepared) -> Tensor | None:
-    """``(B, T)`` mask of the learner steps inside each problem (None: all are)."""
-    if p.m is None:
-        return None
-    T = p.cost.shape[1]
-    return torch.arange(T, device=p.cost.device) < p.m[:, None]
-
-
-def _check_finite(p: _Prepared, rewards: Tensor) -> None:
-    """Raises on NaN/inf anywhere in the (valid part of the) cost, or in the result.
-
-    Every baseline reads the whole cost, but some (final frame, threshold, DTW off the path)
-    would let a NaN off the used cells pass silently; one min/max reduction catches it
-    without a cost-sized temporary.
-    """
-    if not value_checks_enabled() or p.cost.numel() == 0:
-        return
-    lo, hi = torch.aminmax(p.cost)
-    raise_if_nonfinite(torch.cat([rewards.reshape(-1), lo[None], hi[None]]), p.cost)
-
-
-def _lengths_or_full(p: _Prepared) -> tuple[Tensor, Tensor]:
-    B, T, N = p.shape
-    dev = p.cost.device
-    n = p.n if p.n is not None else torch.full((B,), N, dtype=torch.long, device=dev)
-    m = p.m if p.m is not None else torch.full((B,), T, dtype=torch.long, device=dev)
-    return n, m
 
 
 def stretched_identity_band(
@@ -170,7 +93,7 @@ def stretched_identity_band(
     return band if batched else band[0]
 
 
-def _band_for(p: _Prepared, mask_k: int) -> Tensor:
+def problem_band(p: Problem, mask_k: int) -> Tensor:
     """The band of every problem of ``p``: ``(B, T, N)``, or ``(1, T, N)`` if not ragged."""
     B, T, N = p.shape
     band = stretched_identity_band(
@@ -218,10 +141,10 @@ def threshold_rewards(
     if not (0.0 <= threshold <= 1.0) or threshold != threshold:
         raise ValueError(f"threshold must be a probability in [0, 1], got {threshold!r}.")
     tau = check_positive_scalar(tau, "tau")
-    p = _prepare(cost, demo_lengths, learner_lengths)
+    p = prepare_problem(cost, demo_lengths, learner_lengths)
     c = p.cost
     B, T, N = p.shape
-    n, _ = _lengths_or_full(p)
+    n, _ = lengths_or_full(p)
     s = torch.zeros((B, 1), dtype=torch.long, device=c.device)
     last = (n - 1)[:, None]
     subgoals = torch.empty((B, T), dtype=torch.long, device=c.device)
@@ -232,10 +155,10 @@ def threshold_rewards(
         probs[:, t : t + 1] = pt
         s = torch.where(pt > threshold, torch.minimum(s + 1, last), s)
     rewards = (probs + subgoals) / n[:, None]
-    rv = _row_valid(p)
+    rv = row_valid(p)
     if rv is not None:
         rewards = rewards.masked_fill(~rv, 0.0)
-    _check_finite(p, rewards)
+    check_problem_finite(p, rewards)
     if not return_assignment:
         return p.finish(rewards)
     assign = torch.zeros_like(c).scatter_(2, subgoals[:, :, None], 1.0)
@@ -266,17 +189,17 @@ def final_frame_rewards(
         >>> final_frame_rewards(torch.tensor([[0.3, 0.5], [0.2, 0.25]])).tolist()
         [-0.5, -0.25]
     """
-    p = _prepare(cost, demo_lengths, learner_lengths)
+    p = prepare_problem(cost, demo_lengths, learner_lengths)
     c = p.cost
     B, T, N = p.shape
-    n, _ = _lengths_or_full(p)
+    n, _ = lengths_or_full(p)
     idx = (n - 1).view(B, 1, 1).expand(B, T, 1)
     rewards = -c.gather(2, idx)[..., 0]  # padded rows of c are 0 already
-    _check_finite(p, rewards)
+    check_problem_finite(p, rewards)
     if not return_assignment:
         return p.finish(rewards)
     assign = torch.zeros_like(c).scatter_(2, idx, 1.0)
-    rv = _row_valid(p)
+    rv = row_valid(p)
     if rv is not None:
         assign = assign * rv[:, :, None]
     return p.finish(rewards), p.finish(assign)
@@ -310,12 +233,12 @@ def even_rewards(
         [-1.0, -7.0]
     """
     mask_k = check_int(mask_k, "mask_k", minimum=0)
-    p = _prepare(cost, demo_lengths, learner_lengths)
+    p = prepare_problem(cost, demo_lengths, learner_lengths)
     c = p.cost
-    band = _band_for(p, mask_k).to(c.dtype)  # (B or 1, T, N)
+    band = problem_band(p, mask_k).to(c.dtype)  # (B or 1, T, N)
     weights = band / band.sum(-1, keepdim=True).clamp(min=1.0)
     rewards = -torch.einsum("btn,btn->bt", weights.expand_as(c), c)
-    _check_finite(p, rewards)
+    check_problem_finite(p, rewards)
     if not return_assignment:
         return p.finish(rewards)
     return p.finish(rewards), p.finish(weights.expand_as(c))

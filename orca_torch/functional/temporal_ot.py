@@ -8,7 +8,8 @@ from torch import Tensor
 from orca_torch.functional._checks import check_int, check_positive_scalar
 from orca_torch.functional._sinkhorn import sinkhorn, uniform_marginals
 from orca_torch.functional.registry import register_reward_fn
-from orca_torch.functional.simple import _band_for, _check_finite, _prepare
+from orca_torch.functional.simple import problem_band
+from orca_torch.functional.utils import check_problem_finite, prepare_problem
 
 __all__ = ["temporal_ot_rewards"]
 
@@ -62,11 +63,11 @@ def temporal_ot_rewards(
     mask_k = check_int(mask_k, "mask_k", minimum=0)
     reg = check_positive_scalar(reg, "reg")
     iters = check_int(iters, "iters", minimum=1)
-    p = _prepare(cost, demo_lengths, learner_lengths)
+    p = prepare_problem(cost, demo_lengths, learner_lengths)
     c = p.cost
     B, T, N = p.shape
     a, b = uniform_marginals(B, T, N, p.n, p.m, c.dtype, c.device)
-    band = _band_for(p, mask_k)  # (B or 1, T, N); False on padding
+    band = problem_band(p, mask_k)  # (B or 1, T, N); False on padding
     empty_col = ~band.any(-2, keepdim=True)  # (B or 1, 1, N)
     if (
         not return_assignment
@@ -76,7 +77,7 @@ def temporal_ot_rewards(
     ):
         # the band holds under 1/8 of the entries (large N): iterate on it alone
         rewards = _banded_rewards(c, band[0], a, b, reg, iters)
-        _check_finite(p, rewards)
+        check_problem_finite(p, rewards)
         return p.finish(rewards)
     off_band = torch.where(empty_col, 0.0, float("-inf")).to(c.dtype)
     # On CPU, problems go through the 100 iterations in chunks whose kernels fit in a
@@ -95,7 +96,7 @@ def temporal_ot_rewards(
         if return_assignment:
             plans.append(K * u[:, :, None] * v[:, None, :])
     rewards = torch.cat(rewards) if len(rewards) > 1 else rewards[0]
-    _check_finite(p, rewards)
+    check_problem_finite(p, rewards)
     if not return_assignment:
         return p.finish(rewards)
     plan = torch.cat(plans) if len(plans) > 1 else plans[0]

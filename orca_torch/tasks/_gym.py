@@ -21,6 +21,14 @@ from torchrl.envs.gym_like import BaseInfoDictReader
 from orca_torch.tasks._render import camera_is_upside_down, ensure_rendering
 
 
+def check_env_options(size: int, action_repeat: int) -> None:
+    """Checks the pixel size and action repeat shared by every task suite's env factory."""
+    if not isinstance(size, int) or size < 8:
+        raise ValueError(f"size must be an int >= 8 (pixels per side), got {size!r}")
+    if not isinstance(action_repeat, int) or action_repeat < 1:
+        raise ValueError(f"action_repeat must be an int >= 1, got {action_repeat!r}")
+
+
 class TaskAdapter(gym.Wrapper):
     """Action repeat, horizon, time feature, pixels and ``success`` around a gymnasium env.
 

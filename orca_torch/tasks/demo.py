@@ -85,7 +85,7 @@ def make_demo(
         raise ValueError(f"index must have shape ({n},), got {tuple(index.shape)}")
     entries["index"] = index
     demo = TensorDict(entries, batch_size=[n])
-    return _with_meta(demo, **(meta or {}))
+    return set_demo_meta(demo, **(meta or {}))
 
 
 def demo_meta(demo: TensorDictBase) -> dict[str, Any]:
@@ -98,7 +98,7 @@ def demo_meta(demo: TensorDictBase) -> dict[str, Any]:
 _META_TYPES = (str, int, float, bool)
 
 
-def _with_meta(demo: TensorDictBase, **updates: Any) -> TensorDictBase:
+def set_demo_meta(demo: TensorDictBase, **updates: Any) -> TensorDictBase:
     """Sets metadata entries in place; a None value removes the entry (absent means None)."""
     for key, value in updates.items():
         if value is None:

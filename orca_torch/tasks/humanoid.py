@@ -231,11 +231,10 @@ def make_gym_env(
     """The gymnasium-level env behind :func:`make_env` (also renders the demos)."""
     import gymnasium as gym
 
-    from orca_torch.tasks._gym import TaskAdapter
-    from orca_torch.tasks.metaworld import _check_common
+    from orca_torch.tasks._gym import TaskAdapter, check_env_options
 
     spec = get_pose_task(task)
-    _check_common(size, action_repeat)
+    check_env_options(size, action_repeat)
     kwargs = {}
     if pixels:
         from orca_torch.tasks._render import ensure_rendering

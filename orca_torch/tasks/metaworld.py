@@ -92,13 +92,6 @@ def get_task(task: str | MetaworldTask) -> MetaworldTask:
     return TASKS[task]
 
 
-def _check_common(size: int, action_repeat: int) -> None:
-    if not isinstance(size, int) or size < 8:
-        raise ValueError(f"size must be an int >= 8 (pixels per side), got {size!r}")
-    if not isinstance(action_repeat, int) or action_repeat < 1:
-        raise ValueError(f"action_repeat must be an int >= 1, got {action_repeat!r}")
-
-
 def make_gym_env(
     task: str | MetaworldTask,
     *,
@@ -117,10 +110,10 @@ def make_gym_env(
     import gymnasium as gym
     import metaworld  # noqa: F401  (registers the Meta-World/* ids)
 
-    from orca_torch.tasks._gym import TaskAdapter
+    from orca_torch.tasks._gym import TaskAdapter, check_env_options
 
     spec = get_task(task)
-    _check_common(size, action_repeat)
+    check_env_options(size, action_repeat)
     camera = camera or spec.camera
     kwargs = {}
     if pixels:

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-from orca_torch.tasks.demo import _with_meta, check_demo, demo_meta
+from orca_torch.tasks.demo import check_demo, demo_meta, set_demo_meta
 
 SPEEDS = ("fast", "slow", "mixed")
 LEVELS = (1, 2, 3, 4, 5)
@@ -172,7 +172,7 @@ def misalign(
     )
     out = _reindex(source, index)
     changed = ",".join(f"{i}:{p['change']}" for i, p in enumerate(plan) if p["change"])
-    return _with_meta(
+    return set_demo_meta(
         out, kind="misaligned", speed=speed, level=level, sections=sections,
         misalign_seed=seed, changed=changed, source_length=length,
     )
@@ -198,4 +198,4 @@ def pause(demo: TensorDictBase, *, at: int, length: int) -> TensorDictBase:
     at = at % n
     index = torch.cat([torch.arange(at + 1), torch.full((length,), at), torch.arange(at + 1, n)])
     out = _reindex(demo, index)
-    return _with_meta(out, kind="paused", pause_at=at, pause_length=length)
+    return set_demo_meta(out, kind="paused", pause_at=at, pause_length=length)

@@ -1,0 +1,116 @@
+"""Public helpers shared by the functional core and the layers above it.
+
+The reward functions of :mod:`orca_torch.functional` validate and flatten their input the
+same way; these helpers are that shared part, public so that other modules (and users
+writing their own reward function for the registry) need no private names:
+
+* :func:`describe` formats a tensor for error messages;
+* :func:`prepare_problem` validates a cost ``(..., T, N)`` with optional demo / learner
+  lengths and returns a :class:`Problem`: the cost flattened to ``(B, T, N)`` in the
+  compute dtype, padding replaced by 0 (padded values, even NaN, change nothing);
+* :func:`valid_cells`, :func:`row_valid`, :func:`lengths_or_full` and
+  :func:`check_problem_finite` work on a :class:`Problem`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from orca_torch.functional._checks import (
+    check_cost_and_lengths,
+    compute_dtype,
+    describe,
+    raise_if_nonfinite,
+    value_checks_enabled,
+)
+
+__all__ = [
+    "Problem",
+    "check_problem_finite",
+    "describe",
+    "lengths_or_full",
+    "prepare_problem",
+    "row_valid",
+    "valid_cells",
+]
+
+
+@dataclass
+class Problem:
+    """A validated problem batch, flattened to ``(B, T, N)`` in the compute dtype."""
+
+    cost: Tensor  # (B, T, N), padding replaced by 0 when lengths are given
+    n: Tensor | None  # (B,) demo lengths, None when every problem uses all N columns
+    m: Tensor | None  # (B,) learner lengths, None when every problem uses all T rows
+    batch_shape: torch.Size
+    out_dtype: torch.dtype
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        B, T, N = self.cost.shape
+        return B, T, N
+
+    def finish(self, x: Tensor) -> Tensor:
+        """``(B, ...)`` -> ``(*batch_shape, ...)`` in the input's dtype."""
+        return x.reshape(*self.batch_shape, *x.shape[1:]).to(self.out_dtype)
+
+
+def prepare_problem(cost: object, demo_lengths: object, learner_lengths: object) -> Problem:
+    """Validates ``cost`` ``(..., T, N)`` and its lengths; flattens to ``(B, T, N)``."""
+    cost, n, m = check_cost_and_lengths(cost, demo_lengths, learner_lengths)
+    T, N = cost.shape[-2:]
+    batch_shape = cost.shape[:-2]
+    c = cost.to(compute_dtype(cost)).reshape(-1, T, N)
+    if n is not None:
+        n = n.reshape(-1)
+    if m is not None:
+        m = m.reshape(-1)
+    if n is not None or m is not None:
+        # torch.where, not a product: padding may hold NaN and must change nothing.
+        c = torch.where(valid_cells(c.shape, n, m, c.device), c, 0.0)
+    else:
+        c = c.contiguous()
+    return Problem(c, n, m, batch_shape, cost.dtype)
+
+
+def valid_cells(shape: torch.Size, n: Tensor | None, m: Tensor | None, device) -> Tensor:
+    """Boolean ``(B or 1, T or 1, N or 1)`` mask of the cells inside each problem."""
+    _, T, N = shape
+    mask = torch.ones((1, 1, 1), dtype=torch.bool, device=device)
+    if n is not None:
+        mask = mask & (torch.arange(N, device=device) < n[:, None, None])
+    if m is not None:
+        mask = mask & (torch.arange(T, device=device)[:, None] < m[:, None, None])
+    return mask
+
+
+def row_valid(p: Problem) -> Tensor | None:
+    """``(B, T)`` mask of the learner steps inside each problem (None: all are)."""
+    if p.m is None:
+        return None
+    T = p.cost.shape[1]
+    return torch.arange(T, device=p.cost.device) < p.m[:, None]
+
+
+def check_problem_finite(p: Problem, rewards: Tensor) -> None:
+    """Raises on NaN/inf anywhere in the (valid part of the) cost, or in the result.
+
+    Every baseline reads the whole cost, but some (final frame, threshold, DTW off the path)
+    would let a NaN off the used cells pass silently; one min/max reduction catches it
+    without a cost-sized temporary.
+    """
+    if not value_checks_enabled() or p.cost.numel() == 0:
+        return
+    lo, hi = torch.aminmax(p.cost)
+    raise_if_nonfinite(torch.cat([rewards.reshape(-1), lo[None], hi[None]]), p.cost)
+
+
+def lengths_or_full(p: Problem) -> tuple[Tensor, Tensor]:
+    B, T, N = p.shape
+    dev = p.cost.device
+    n = p.n if p.n is not None else torch.full((B,), N, dtype=torch.long, device=dev)
+    m = p.m if p.m is not None else torch.full((B,), T, dtype=torch.long, device=dev)
+    return n, m
