@@ -8,6 +8,7 @@ writing their own reward function for the registry) need no private names:
 * :func:`prepare_problem` validates a cost ``(..., T, N)`` with optional demo / learner
   lengths and returns a :class:`Problem`: the cost flattened to ``(B, T, N)`` in the
   compute dtype, padding replaced by 0 (padded values, even NaN, change nothing);
+* :func:`pad_sequences` is the one padding routine (demos, trajectories);
 * :func:`valid_cells`, :func:`row_valid`, :func:`lengths_or_full` and
   :func:`check_problem_finite` work on a :class:`Problem`.
 """
@@ -32,6 +33,7 @@ __all__ = [
     "check_problem_finite",
     "describe",
     "lengths_or_full",
+    "pad_sequences",
     "prepare_problem",
     "row_valid",
     "valid_cells",
@@ -114,3 +116,38 @@ def lengths_or_full(p: Problem) -> tuple[Tensor, Tensor]:
     n = p.n if p.n is not None else torch.full((B,), N, dtype=torch.long, device=dev)
     m = p.m if p.m is not None else torch.full((B,), T, dtype=torch.long, device=dev)
     return n, m
+
+
+def pad_sequences(seqs: list[Tensor], *, value: float = 0.0) -> tuple[Tensor, Tensor]:
+    """Stacks tensors ``(L_i, ...)`` of different lengths into ``(S, L_max, ...)``.
+
+    The one padding routine of the package (demos of different lengths, trajectories of
+    a batch). Padding holds ``value``; every consumer masks it with the lengths.
+
+    Args:
+        seqs: a non-empty list of tensors with equal trailing shapes, on one device.
+        value: the fill of the padding.
+
+    Returns:
+        ``(padded, lengths)``: ``(S, L_max, ...)`` in the dtype of ``seqs[0]``, and ``(S,)``
+        int64 lengths on the same device.
+
+    Example:
+        >>> x, n = pad_sequences([torch.ones(2, 3), torch.ones(1, 3)])
+        >>> tuple(x.shape), n.tolist()
+        ((2, 2, 3), [2, 1])
+    """
+    if not seqs:
+        raise ValueError("pad_sequences needs at least one tensor, got an empty list.")
+    trail = {tuple(s.shape[1:]) for s in seqs}
+    if len(trail) > 1:
+        raise ValueError(
+            f"pad_sequences needs tensors that differ in their first dim only, got trailing "
+            f"shapes {sorted(trail)}."
+        )
+    first = seqs[0]
+    lengths = torch.tensor([s.shape[0] for s in seqs], dtype=torch.long, device=first.device)
+    out = first.new_full((len(seqs), int(lengths.max()), *first.shape[1:]), value)
+    for i, s in enumerate(seqs):
+        out[i, : s.shape[0]] = s
+    return out, lengths
