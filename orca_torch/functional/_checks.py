@@ -204,7 +204,11 @@ def check_lengths(
             f"leading dims {tuple(batch_shape)}: give one length per problem, e.g. shape "
             f"(D,) for a (B, D, T, N) cost with D demos (as (1, D) broadcasts over B)."
         ) from None
-    if _VALUE_CHECKS and lengths_t.numel() > 0:
+    # The bounds of the (small) length vectors are checked even with value checks off:
+    # kernels index memory with them. Only on CUDA (a device sync) and while torch.compile
+    # traces (a graph break) do they follow the value-check switch; the kernels there clamp.
+    always = lengths_t.device.type == "cpu" and not torch.compiler.is_compiling()
+    if (_VALUE_CHECKS or always) and lengths_t.numel() > 0:
         lo, hi = int(lengths_t.min()), int(lengths_t.max())
         if lo < 1 or hi > max_len:
             raise ValueError(
