@@ -9,7 +9,9 @@ it calls the pure functions of :mod:`orca_torch.functional` for the maths.
 Input is a tensor ``(B, T, ...)`` of frames or features, or a TensorDict with batch dims
 ``[B, T]`` (padded, with a mask such as ``("collector", "mask")``) or flat ``[M]``
 (trajectories delimited by ``("collector", "traj_ids")`` or ``("next", "done")``); the
-rewards come back as ``(B, T)`` or are written into the TensorDict.
+rewards come back as ``(B, T)`` or are written into the TensorDict. Features that need a
+whole trajectory from its reset frame (Metaworld's object displacement since reset) come
+from ``trajectory_features``; :class:`RewardSchedule` switches modules by env step.
 
 Example:
     >>> import torch
@@ -27,7 +29,7 @@ from __future__ import annotations
 import inspect
 import math
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
@@ -36,10 +38,14 @@ from tensordict.utils import unravel_key
 from torch import Tensor, nn
 
 from orca_torch.functional import cost_matrix, get_reward_fn, pool_demos, reward_fn_names
-from orca_torch.functional.utils import describe
+from orca_torch.functional.utils import describe, pad_sequences
 
 __all__ = [
+    "RewardSanityError",
+    "RewardSchedule",
     "SequenceReward",
+    "parse_reward_schedule",
+    "segment_trajectories",
     "ORCAReward",
     "OTReward",
     "TemporalOTReward",
@@ -49,7 +55,7 @@ __all__ = [
     "EvenReward",
 ]
 
-SCALES = (None, "first_batch", "bounded")
+_NAMED_SCALES = ("first_episode", "bounded")
 
 
 # ------------------------------------------------------------------------------ helpers
@@ -188,12 +194,58 @@ def segment_trajectories(
 
 
 # ------------------------------------------------------------------------------ module
+class RewardSanityError(RuntimeError):
+    """Rewards (or the value estimates trained on them) left a sane range.
+
+    Raised instead of clipping: the message names the value, the limit and the knob to turn
+    (``tau``, ``scale``, ``reward_limit``).
+    """
+
+
+def _check_scale(scale: Any) -> str | float | None:
+    if scale is None or scale in _NAMED_SCALES:
+        return scale
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)):
+        raise ValueError(
+            f"scale must be None, one of {list(_NAMED_SCALES)} or a number > 0, got {scale!r}."
+        )
+    if not (math.isfinite(scale) and scale > 0):
+        raise ValueError(f"a numeric scale must be finite and > 0, got {scale!r}.")
+    return float(scale)
+
+
+def _accepts_lengths(fn: Any) -> bool:
+    target = fn.forward if isinstance(fn, nn.Module) else fn
+    try:
+        params = inspect.signature(target).parameters
+    except (TypeError, ValueError):
+        return False
+    return "lengths" in params or any(
+        p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()
+    )
+
+
+def _strip_next(key: NestedKey) -> NestedKey | None:
+    key = unravel_key(key)
+    if isinstance(key, tuple) and len(key) > 1 and key[0] == "next":
+        return key[1] if len(key) == 2 else key[1:]
+    return None
+
+
 class SequenceReward(nn.Module):
     """Rewards learner trajectories for following one or several demonstrations.
 
     For learner features ``x`` ``(B, T, F)`` and demo features ``y`` ``(D, N, F)`` the
     module computes the cost ``C = cost_matrix(x, y)`` ``(B, D, T, N)``, the method's rewards
-    against every demo ``(B, D, T)``, pools them over demos and optionally rescales them.
+    against every demo ``(B, D, T)``, pools them over demos and scales them.
+
+    Features are made in two stages, both optional: the per-frame ``encoder`` (a ResNet, a
+    state selection), then ``trajectory_features``, a function of a *whole* trajectory that
+    sees the reset frame first. The latter is what relative features need, such as
+    Metaworld's hand minus object and object displacement since reset
+    (:class:`orca_torch.tasks.MetaworldFeatures`): the module applies it to the learner's
+    reset frame followed by the T frames reached by its steps, then drops frame 0, and to
+    all of a demo's frames (a demo's frame 0 is its reset frame).
 
     Args:
         method: a name from :func:`orca_torch.functional.reward_fn_names` (``"orca"``,
@@ -206,6 +258,11 @@ class SequenceReward(nn.Module):
             applied to demos once (without gradients) and to learner frames on every call.
             None: identity for features, :class:`~orca_torch.encoders.ResNetEncoder` (the
             paper's, needs torchvision) for frames.
+        trajectory_features: a callable or ``nn.Module`` mapping a batch of whole
+            trajectories ``(S, T+1, F0)`` (reset frame first, after the encoder) to
+            ``(S, T+1, F)``; it may take ``lengths=`` (``(S,)`` valid frames, reset frame
+            included, padding after them). Held as a submodule when it is one, so its state
+            (e.g. the demos' spread) is in the ``state_dict``. None: no second stage.
         metric: ``"cosine"`` (the paper's, for image features), ``"euclidean"`` or
             ``"sqeuclidean"`` (for state features).
         context: TemporalOT's context window K (1 = none).
@@ -213,17 +270,26 @@ class SequenceReward(nn.Module):
             ones, so that ``r_t`` depends on frames ``<= t`` (needed for streaming).
         pool: with several demos, ``"trajectory"`` keeps per rollout the demo with the
             largest summed reward (the reference), ``"step"`` the max over demos per step.
-        scale: None (raw rewards); ``"first_batch"`` (the paper's): the first call fixes a
-            factor so that the mean absolute summed reward of its trajectories is
-            ``target_return``, kept for every later call (and in the ``state_dict``);
-            ``"bounded"``: ORCA's per-subgoal geometric mean ``exp(log r_t / N)`` (see below).
-        target_return: the summed reward of a first-batch trajectory under ``"first_batch"``.
-        reward_cap: under ``"first_batch"``, scaled rewards beyond ``+-reward_cap`` are
-            clipped to it with a ``RuntimeWarning`` (a later trajectory can be many orders
-            of magnitude better than the first, whose ORCA rewards may be 1e-180).
+        scale: how rewards are scaled (the one place this is defined):
+
+            * ``"first_episode"`` (the paper's): the first trajectory the module rewards
+              fixes the factor ``target_return / |its summed reward|`` (computed in log space,
+              so rewards of 1e-180 give a finite factor), kept for every later call and in the
+              ``state_dict`` (:meth:`reset_scale` forgets it);
+            * ``"bounded"`` (ORCA only): the per-subgoal geometric mean ``r_t ** (1 / N)``;
+            * a number: a constant factor;
+            * None: the raw rewards.
+        target_return: the summed reward of the first episode under ``"first_episode"``.
+        reward_limit: the largest |scaled reward| accepted; beyond it the module acts as
+            ``on_limit`` says. None: no limit. Non-finite rewards always raise.
+        on_limit: ``"raise"`` (:class:`RewardSanityError`, the default; what training
+            uses) or ``"warn"`` (a ``RuntimeWarning``). Rewards are never clipped.
         in_key, out_key: TensorDict keys of the learner frames and of the rewards written.
             The reward at step t is computed from the frame reached by that step, so the
             default ``in_key`` is ``("next", "observation")``.
+        initial_key: where a TensorDict holds the frame a step starts from; the value at a
+            trajectory's first step is its reset frame (default: ``in_key`` without its
+            leading ``"next"``). Read only with ``trajectory_features``.
         env_reward_key: where the environment's reward found at ``out_key`` is kept (once:
             relabelling again does not overwrite it); None drops it.
         mask_key, traj_key, done_key: delimit trajectories in TensorDict batches (see
@@ -233,19 +299,16 @@ class SequenceReward(nn.Module):
         **method_config: the method's options (``tau``, ``smooth``, ``reg``, ``mask_k``...),
             checked by :func:`~orca_torch.functional.get_reward_fn`.
 
-    The bounded form (``scale="bounded"``, ORCA only) maps ``r_t`` to ``r_t ** (1 / N)``,
-    the geometric mean over the N subgoals of the in-order match probabilities, in
-    ``[0, 1]`` whatever the first batch was. It is monotone per step, so at every step it
-    orders trajectories as ORCA does, but it is concave: summed over time it rewards being
-    *near* the last subgoal for many steps more, relative to being there exactly for a few,
-    so trajectory rankings by return can change (a long close-but-imperfect hold can
-    overtake a short perfect finish), and differences between poor trajectories, which raw
-    ORCA squashes to ~0, stay visible. With several demos each uses its own N, which makes
-    demos of different lengths comparable before pooling.
+    The bounded form maps ``r_t`` to ``r_t ** (1 / N)``, the geometric mean over the N
+    subgoals of the in-order match probabilities, in ``[0, 1]``. It is monotone per step,
+    so at every step it orders trajectories as ORCA does, but it is concave: summed over
+    time it rewards being *near* the last subgoal for many steps more, relative to being
+    there exactly for a few, so trajectory rankings by return can change. With several
+    demos each uses its own N, which makes demos of different lengths comparable.
 
     Example:
         >>> demo = torch.eye(4)  # (N=4, F=4)
-        >>> m = SequenceReward("orca", demo, tau=0.1, scale="first_batch")
+        >>> m = SequenceReward("orca", demo, tau=0.1, scale="first_episode")
         >>> r = m(torch.eye(4)[None])  # (B=1, T=4)
         >>> round(float(r.sum()), 4)
         10.0
@@ -257,14 +320,17 @@ class SequenceReward(nn.Module):
         demos: Tensor | Sequence[Tensor] | TensorDictBase,
         *,
         encoder: nn.Module | None = None,
+        trajectory_features: Callable[..., Tensor] | nn.Module | None = None,
         metric: str = "cosine",
         context: int = 1,
         causal_context: bool = False,
         pool: str = "trajectory",
-        scale: str | None = None,
+        scale: str | float | None = None,
         target_return: float = 10.0,
-        reward_cap: float = 1e3,
+        reward_limit: float | None = 1e4,
+        on_limit: str = "raise",
         in_key: NestedKey = ("next", "observation"),
+        initial_key: NestedKey | None = None,
         out_key: NestedKey = ("next", "reward"),
         env_reward_key: NestedKey | None = ("next", "env_reward"),
         mask_key: NestedKey | None = ("collector", "mask"),
@@ -278,12 +344,24 @@ class SequenceReward(nn.Module):
             raise ValueError(
                 f"unknown reward method {method!r}; expected one of {reward_fn_names()}."
             )
-        if scale not in SCALES:
-            raise ValueError(f"scale must be one of {list(SCALES)}, got {scale!r}.")
+        scale = _check_scale(scale)
         if pool not in ("trajectory", "step"):
             raise ValueError(f"pool must be 'trajectory' or 'step', got {pool!r}.")
         if not (isinstance(context, int) and context >= 1):
             raise ValueError(f"context must be an int >= 1, got {context!r}.")
+        if on_limit not in ("raise", "warn"):
+            raise ValueError(f"on_limit must be 'raise' or 'warn', got {on_limit!r}.")
+        if reward_limit is not None and not (
+            isinstance(reward_limit, (int, float)) and reward_limit > 0
+        ):
+            raise ValueError(f"reward_limit must be None or a number > 0, got {reward_limit!r}.")
+        if not (isinstance(target_return, (int, float)) and target_return > 0):
+            raise ValueError(f"target_return must be a number > 0, got {target_return!r}.")
+        if trajectory_features is not None and not callable(trajectory_features):
+            raise TypeError(
+                f"trajectory_features must be a callable or an nn.Module, got "
+                f"{type(trajectory_features).__name__}."
+            )
         self.method = method
         self.method_config = dict(method_config)
         probe = get_reward_fn(method, **method_config)  # checks the option names
@@ -291,8 +369,8 @@ class SequenceReward(nn.Module):
         if scale == "bounded" and not self._log_method:
             raise ValueError(
                 f"scale='bounded' is ORCA's per-subgoal geometric mean of probabilities; "
-                f"method {method!r} gives no log-probability rewards. Use scale=None or "
-                f"'first_batch'."
+                f"method {method!r} gives no log-probability rewards. Use scale=None, "
+                f"'first_episode' or a number."
             )
         self._fn = get_reward_fn(
             method, **method_config, **({"log": True} if self._log_method else {})
@@ -303,8 +381,12 @@ class SequenceReward(nn.Module):
         self.pool = pool
         self.scale = scale
         self.target_return = float(target_return)
-        self.reward_cap = float(reward_cap)
+        self.reward_limit = None if reward_limit is None else float(reward_limit)
+        self.on_limit = on_limit
         self.in_key = unravel_key(in_key)
+        self.initial_key = (
+            _strip_next(self.in_key) if initial_key is None else unravel_key(initial_key)
+        )
         self.out_key = unravel_key(out_key)
         self.env_reward_key = None if env_reward_key is None else unravel_key(env_reward_key)
         self.mask_key, self.traj_key, self.done_key = mask_key, traj_key, done_key
@@ -324,31 +406,48 @@ class SequenceReward(nn.Module):
         if not isinstance(encoder, nn.Module):
             raise TypeError(f"encoder must be an nn.Module, got {type(encoder).__name__}.")
         self.encoder = encoder
+        if isinstance(trajectory_features, nn.Module):
+            self.trajectory_features = trajectory_features
+        else:
+            self._trajectory_fn = trajectory_features
+        self._features_take_lengths = trajectory_features is not None and _accepts_lengths(
+            trajectory_features
+        )
         self.register_buffer("demo_features", torch.empty(0))
         self.register_buffer("demo_lengths", torch.empty(0, dtype=torch.long))
         self.register_buffer("log_scale", torch.zeros((), dtype=torch.float64))
         self.register_buffer("scale_fixed", torch.zeros((), dtype=torch.bool))
         self.set_demos(demo_list)
 
+    @property
+    def _features_fn(self) -> Callable[..., Tensor] | None:
+        mod = self._modules.get("trajectory_features")
+        return mod if mod is not None else self.__dict__.get("_trajectory_fn")
+
+    @property
+    def uses_trajectory_features(self) -> bool:
+        """Whether rewards need each trajectory's reset frame (``trajectory_features``)."""
+        return self._features_fn is not None
+
     # -------------------------------------------------------------------------- demos
     @torch.no_grad()
     def set_demos(self, demos: Tensor | Sequence[Tensor]) -> None:
-        """Encodes ``demos`` and stores them (padded) with their lengths; e.g. after
+        """Embeds ``demos`` and stores them (padded) with their lengths; e.g. after
         fine-tuning the encoder, call it again with the raw demos."""
         demo_list = _as_demo_list(demos, self.demo_key)
-        feats = [self._encode(d) for d in demo_list]
+        feats = []
+        for d in demo_list:
+            f = self.encode(d)  # (N, F0)
+            if self.uses_trajectory_features:
+                f = self._trajectory(f[None], torch.tensor([f.shape[0]], device=f.device))[0]
+            feats.append(f)
         F = feats[0].shape[-1]
         if any(f.shape[-1] != F for f in feats):
             raise ValueError("the encoder gave demos different feature dims.")
-        N = max(f.shape[0] for f in feats)
-        padded = feats[0].new_zeros(len(feats), N, F)  # (D, N, F)
-        for i, f in enumerate(feats):
-            padded[i, : f.shape[0]] = f
+        padded, lengths = pad_sequences(feats)  # (D, N, F), (D,)
         device = self.log_scale.device
         self.demo_features = padded.to(device)
-        self.demo_lengths = torch.tensor(
-            [f.shape[0] for f in feats], dtype=torch.long, device=device
-        )
+        self.demo_lengths = lengths.to(device)
         self.frame_shape = tuple(demo_list[0].shape[1:])
 
     @property
@@ -359,8 +458,8 @@ class SequenceReward(nn.Module):
     def feature_dim(self) -> int:
         return self.demo_features.shape[-1]
 
-    def _encode(self, frames: Tensor) -> Tensor:
-        """``(M, *frame_shape) -> (M, F)`` floating features."""
+    def encode(self, frames: Tensor) -> Tensor:
+        """The per-frame encoder: ``(M, *frame_shape) -> (M, F)`` floating features."""
         M = frames.shape[0]
         feats = self.encoder(frames)
         if not isinstance(feats, Tensor):
@@ -370,10 +469,74 @@ class SequenceReward(nn.Module):
             feats = feats.float()
         return feats
 
+    def _trajectory(self, feats: Tensor, lengths: Tensor) -> Tensor:
+        """``trajectory_features`` on ``(S, T+1, F0)`` with ``lengths`` ``(S,)``."""
+        fn = self._features_fn
+        out = fn(feats, lengths=lengths) if self._features_take_lengths else fn(feats)
+        if not isinstance(out, Tensor) or out.dim() != 3 or tuple(out.shape[:2]) != tuple(
+            feats.shape[:2]
+        ):
+            got = describe(out) if isinstance(out, Tensor) else type(out).__name__
+            raise ValueError(
+                f"trajectory_features must map (S, T+1, F0) = {tuple(feats.shape)} to "
+                f"(S, T+1, F), got {got}."
+            )
+        return out if out.dtype.is_floating_point else out.float()
+
+    def features(self, frames: Tensor, lengths: Tensor, initial: Tensor | None = None) -> Tensor:
+        """Learner features ``(B, T, F)`` from frames ``(B, T, ...)`` padded after ``lengths``.
+
+        Args:
+            frames: the frames reached by each step.
+            lengths: ``(B,)`` valid steps per row.
+            initial: ``(B, ...)`` each row's reset frame; required with
+                ``trajectory_features``, ignored without.
+        """
+        B, T = frames.shape[:2]
+        fn = self._features_fn
+        if fn is not None:
+            if initial is None:
+                raise ValueError(
+                    "this module has trajectory_features, which need each trajectory's reset "
+                    "frame: pass initial=... (B, ...) with a tensor input, or a TensorDict "
+                    f"holding the reset frame at initial_key={self.initial_key!r}."
+                )
+            if tuple(initial.shape) != (B, *frames.shape[2:]):
+                raise ValueError(
+                    f"initial must hold one reset frame per trajectory, shape "
+                    f"{(B, *frames.shape[2:])}, got {describe(initial)}."
+                )
+            frames = torch.cat([initial[:, None].to(frames.device, frames.dtype), frames], 1)
+            lengths = lengths + 1
+        Tf = frames.shape[1]
+        valid = torch.arange(Tf, device=frames.device) < lengths.to(frames.device)[:, None]
+        if bool(valid.all()):
+            enc = self.encode(frames.reshape(B * Tf, *frames.shape[2:])).reshape(B, Tf, -1)
+        else:
+            flat = self.encode(frames[valid])
+            enc = flat.new_zeros(B, Tf, flat.shape[-1])
+            enc[valid.to(flat.device)] = flat
+        if fn is None:
+            return enc
+        return self._trajectory(enc, lengths.to(enc.device))[:, 1:]
+
     def reset_scale(self) -> None:
-        """Forgets the first-batch scale; the next call fixes it again."""
+        """Forgets the first-episode scale; the next call fixes it again."""
         self.log_scale.zero_()
         self.scale_fixed.fill_(False)
+
+    @property
+    def scale_factor(self) -> float | None:
+        """The factor applied to rewards (None while ``"first_episode"`` is not fixed yet,
+        and for ``"bounded"``, which is not a factor)."""
+        if self.scale is None:
+            return 1.0
+        if isinstance(self.scale, float):
+            return self.scale
+        if self.scale == "first_episode" and bool(self.scale_fixed):
+            log_factor = float(self.log_scale)
+            return math.exp(log_factor) if log_factor < 709.0 else math.inf
+        return None
 
     # -------------------------------------------------------------------------- core
     def _check_frames(self, frames: Tensor, lead: int, where: str) -> None:
@@ -395,6 +558,8 @@ class SequenceReward(nn.Module):
         step), ``demo_rewards`` ``(B, D, T)`` before pooling and scaling (log rewards for
         ORCA), and ``lengths``.
         """
+        if features.dim() != 3:
+            raise ValueError(f"features must have shape (B, T, F), got {describe(features)}.")
         if features.shape[-1] != self.feature_dim:
             raise ValueError(
                 f"learner features have {features.shape[-1]} dims but the demo features "
@@ -457,53 +622,79 @@ class SequenceReward(nn.Module):
         }
         return rewards, info
 
+    def _fix_first_episode_scale(self, pooled: Tensor, valid: Tensor, log: bool) -> None:
+        with torch.no_grad():
+            first = pooled[0].double()
+            if log:
+                log_sum = torch.logsumexp(first.masked_fill(~valid[0], -math.inf), 0)
+            else:
+                log_sum = first.masked_fill(~valid[0], 0.0).sum().abs().log()
+            log_sum = float(log_sum)
+        if not math.isfinite(log_sum):
+            raise RewardSanityError(
+                f"scale='first_episode': the first episode's {self.method!r} rewards sum to "
+                f"{'0' if log_sum == -math.inf else log_sum}, so no factor "
+                f"{self.target_return:g}/|sum| exists. The rewards underflow on these "
+                f"features: raise tau (e.g. tau=10 for Metaworld state features), or use "
+                f"scale='bounded' or a fixed number."
+            )
+        self.log_scale.fill_(math.log(self.target_return) - log_sum)
+        self.scale_fixed.fill_(True)
+
     def _apply_scale(self, pooled: Tensor, valid: Tensor, log: bool) -> Tensor:
         dtype = pooled.dtype
-        if self.scale != "first_batch":
-            # float64 exp: float32 exp is slow below -87 where ORCA's log rewards often are
-            out = pooled.double().exp().to(dtype) if log else pooled
-            return out.masked_fill(~valid, 0.0)
-        if not bool(self.scale_fixed):
-            with torch.no_grad():
-                if log:
-                    per_traj = torch.logsumexp(pooled.double(), dim=-1)  # log |sum_t r_t|
-                    log_mean = torch.logsumexp(per_traj, 0) - math.log(per_traj.numel())
-                else:
-                    log_mean = pooled.double().masked_fill(~valid, 0).sum(-1).abs().mean().log()
-                if bool(torch.isfinite(log_mean)):
-                    self.log_scale.fill_(math.log(self.target_return) - float(log_mean))
-                    self.scale_fixed.fill_(True)
-                else:
-                    warnings.warn(
-                        "scale='first_batch': the first batch's summed rewards are 0 (or not "
-                        "finite), so no scale can be fixed from it; rewards are left unscaled "
-                        "and the next batch is tried.",
-                        RuntimeWarning,
-                        stacklevel=3,
-                    )
-        log_scale = self.log_scale.to(pooled.device)
-        cap = self.reward_cap
-        if log:
-            logs = pooled.double() + log_scale
-            over = logs > math.log(cap)
-            out = logs.clamp(max=math.log(cap)).exp()
+        if self.scale == "first_episode" and not bool(self.scale_fixed):
+            self._fix_first_episode_scale(pooled, valid, log)
+        if self.scale == "first_episode":
+            log_factor = self.log_scale.to(pooled.device)
+        elif isinstance(self.scale, float):
+            log_factor = torch.tensor(math.log(self.scale), dtype=torch.float64)
         else:
-            out = pooled.double() * log_scale.exp()
-            over = out.abs() > cap
-            out = out.clamp(-cap, cap)
-        if bool((over & valid).any()):
-            if log:
-                top = f"10^{float((logs.masked_fill(~valid, -math.inf)).max()) / math.log(10):.4g}"
-            else:
-                top = f"{float((pooled.double() * log_scale.exp()).abs().max()):.4g}"
-            warnings.warn(
-                f"scaled rewards exceed reward_cap={cap:g} (up to {top}) and were clipped: "
-                f"the trajectories are much better than those of the first batch that "
-                f"fixed the scale. Call reset_scale() to refit it, or use scale='bounded'.",
-                RuntimeWarning,
-                stacklevel=3,
+            log_factor = None
+        # float64 exp: float32 exp is slow below -87 where ORCA's log rewards often are
+        if log:
+            logs = pooled.double() if log_factor is None else pooled.double() + log_factor
+            out = logs.exp()
+        else:
+            out = pooled.double() if log_factor is None else pooled.double() * log_factor.exp()
+        out = out.masked_fill(~valid, 0.0)
+        self._check_rewards(out, valid)
+        return out.to(dtype)
+
+    def _check_rewards(self, out: Tensor, valid: Tensor) -> None:
+        if out.numel() == 0:
+            return
+        detached = out.detach()
+        if bool(torch.isnan(detached).any()):
+            raise RewardSanityError(
+                f"the {self.method!r} rewards hold NaN (scale={self.scale!r}"
+                f"{self._factor_text()}): check the learner and demo features for NaN/inf."
             )
-        return out.to(dtype).masked_fill(~valid, 0.0)
+        top = float(detached.abs().max())
+        limit = math.inf if self.reward_limit is None else self.reward_limit
+        if top <= limit and math.isfinite(top):
+            return
+        shown = "inf (beyond float64)" if math.isinf(top) else f"{top:.4g}"
+        msg = (
+            f"a scaled {self.method!r} reward reached {shown}, beyond reward_limit="
+            f"{self.reward_limit if self.reward_limit is None else format(limit, 'g')} "
+            f"(scale={self.scale!r}{self._factor_text()}). "
+        )
+        if self.scale == "first_episode":
+            msg += (
+                "The first episode's rewards, which fixed the factor, were tiny next to these: "
+                "raise tau so they underflow less, or use scale='bounded' or a fixed number "
+                "(or raise reward_limit)."
+            )
+        else:
+            msg += "Lower the scale, or raise reward_limit."
+        if self.on_limit == "raise" or math.isinf(top):
+            raise RewardSanityError(msg)
+        warnings.warn(msg, RuntimeWarning, stacklevel=4)
+
+    def _factor_text(self) -> str:
+        f = self.scale_factor
+        return "" if f is None or self.scale is None else f", factor {f:.4g}"
 
     # -------------------------------------------------------------------------- forward
     def forward(
@@ -512,32 +703,35 @@ class SequenceReward(nn.Module):
         *,
         mask: Tensor | None = None,
         lengths: Tensor | None = None,
+        initial: Tensor | None = None,
         return_info: bool = False,
     ):
         """Rewards for trajectories of frames or features.
 
         Args:
-            x: a tensor ``(B, T, ...)`` (or ``(T, ...)``) of frames/features shaped like the
-                demo frames, or a TensorDict (see the class docstring): its frames are read
-                at ``in_key`` and the rewards written at ``out_key`` with a trailing dim 1.
+            x: a tensor ``(B, T, ...)`` (or ``(T, ...)``) of the frames reached by each
+                step, shaped like the demo frames, or a TensorDict (see
+                :meth:`reward_tensordict`).
             mask: for a tensor, ``(B, T)`` bool, True at valid steps (a prefix of each row).
             lengths: for a tensor, ``(B,)`` valid steps per row (instead of ``mask``).
-            return_info: also return the dict of :meth:`compute` (for a TensorDict, its
-                ``"index"`` entry maps each trajectory's steps to the flattened batch).
+            initial: for a tensor, ``(B, ...)`` (or ``(...)``) the reset frame of each
+                trajectory; needed with ``trajectory_features``.
+            return_info: also return the dict of :meth:`compute`.
 
         Returns:
             Rewards ``(B, T)`` (0 on padding), or the TensorDict (the same object, updated
             in place); with ``return_info`` a tuple ``(result, info)``.
         """
         if isinstance(x, TensorDictBase):
-            return self._forward_td(x, return_info)
+            return self.reward_tensordict(x, return_info=return_info)
         if not isinstance(x, Tensor):
             raise TypeError(f"x must be a tensor or a TensorDict, got {type(x).__name__}.")
         nf = len(self.frame_shape)
         if x.dim() == nf + 1:
             m = None if mask is None else mask[None]
             lg = None if lengths is None else torch.as_tensor(lengths).reshape(1)
-            out = self.forward(x[None], mask=m, lengths=lg, return_info=return_info)
+            ini = None if initial is None else initial[None]
+            out = self.forward(x[None], mask=m, lengths=lg, initial=ini, return_info=return_info)
             return (out[0][0], out[1]) if return_info else out[0]
         if x.dim() != nf + 2:
             raise ValueError(
@@ -556,25 +750,55 @@ class SequenceReward(nn.Module):
                     "mask must mark a prefix of each row (padding at the end); for other "
                     "layouts pass a TensorDict with trajectory ids."
                 )
-        if lengths is not None:
-            lengths = torch.as_tensor(lengths, device=x.device).long().reshape(B)
+        given = lengths is not None
+        if given:
+            lengths = torch.as_tensor(lengths, device=x.device)
+            if lengths.is_floating_point() or lengths.dtype == torch.bool:
+                raise TypeError(f"lengths must be integers, got {describe(lengths)}.")
+            if lengths.numel() != B:
+                raise ValueError(
+                    f"lengths must have one entry per trajectory ({B}), got {describe(lengths)}."
+                )
+            lengths = lengths.long().reshape(B)
             if bool((lengths < 1).any()):
                 raise _no_valid_step_error()
             if bool((lengths > T).any()):
                 raise ValueError(f"lengths must be <= T={T}, got {lengths.tolist()}.")
-            valid = torch.arange(T, device=x.device) < lengths[:, None]
-            enc = self._encode(x[valid])
-            feats = enc.new_zeros(B, T, enc.shape[-1])
-            feats[valid.to(enc.device)] = enc
         else:
-            feats = self._encode(x.reshape(B * T, *x.shape[2:])).reshape(B, T, -1)
-        out = self.compute(feats, lengths, return_info=return_info)
+            lengths = torch.full((B,), T, dtype=torch.long, device=x.device)
+        feats = self.features(x, lengths, initial)
+        out = self.compute(feats, lengths if given else None, return_info=return_info)
         if return_info:
             return out[0].to(x.device), out[1]
         return out.to(x.device)
 
-    def _forward_td(self, td: TensorDictBase, return_info: bool, segments=None):
-        if self.in_key not in td.keys(include_nested=True):
+    def reward_tensordict(
+        self,
+        td: TensorDictBase,
+        *,
+        segments: tuple[Tensor, Tensor, Tensor] | None = None,
+        return_info: bool = False,
+    ):
+        """Rewards the trajectories of a TensorDict batch and writes them at ``out_key``.
+
+        Batches are padded ``[B, T]`` with a mask (``mask_key``), rows ``[B, T]`` of
+        consecutive steps, or flat ``[M]`` delimited by ``traj_key`` or ``done_key`` (see
+        :func:`segment_trajectories`). Frames are read at ``in_key``; with
+        ``trajectory_features`` each trajectory's reset frame is read at ``initial_key`` at
+        its first step. The environment's reward found at ``out_key`` is kept at
+        ``env_reward_key``.
+
+        Args:
+            td: the batch (updated in place).
+            segments: the output of :func:`segment_trajectories` when already computed.
+            return_info: also return the dict of :meth:`compute`, with ``"index"`` mapping
+                each trajectory's steps to the flattened batch.
+
+        Returns:
+            ``td``, or ``(td, info)``.
+        """
+        keys = td.keys(include_nested=True)
+        if self.in_key not in keys:
             raise _key_error(td, [self.in_key], "learner frames at in_key")
         frames = td.get(self.in_key)
         bd = td.batch_dims
@@ -586,10 +810,20 @@ class SequenceReward(nn.Module):
         index, lengths, _ = segments
         flat = frames.reshape(-1, *frames.shape[bd:])
         index = index.to(flat.device)
-        valid = index >= 0  # (S, T)
-        enc = self._encode(flat[index[valid]])
-        feats = enc.new_zeros(*index.shape, enc.shape[-1])
-        feats[valid.to(enc.device)] = enc
+        steps = flat[index.clamp(min=0)]  # (S, T, ...), padding repeats frame 0
+        initial = None
+        if self.uses_trajectory_features:
+            if self.initial_key is None or self.initial_key not in keys:
+                raise _key_error(
+                    td,
+                    [self.initial_key],
+                    "reset frames (the frame each step starts from) that trajectory_features "
+                    "needs, at initial_key",
+                )
+            start = td.get(self.initial_key)
+            start = start.reshape(-1, *start.shape[bd:])
+            initial = start[index[:, 0].to(start.device)]
+        feats = self.features(steps, lengths.to(steps.device), initial)
         out = self.compute(feats, lengths, return_info=return_info)
         rewards, info = out if return_info else (out, None)
         self.write_rewards(td, rewards, index)
@@ -618,12 +852,160 @@ class SequenceReward(nn.Module):
 
     def extra_repr(self) -> str:
         cfg = ", ".join(f"{k}={v!r}" for k, v in self.method_config.items())
+        feats = ", trajectory_features" if self.uses_trajectory_features else ""
         return (
             f"method={self.method!r}{', ' + cfg if cfg else ''}, demos={self.num_demos} "
-            f"(lengths {self.demo_lengths.tolist()}), features={self.feature_dim}, "
+            f"(lengths {self.demo_lengths.tolist()}), features={self.feature_dim}{feats}, "
             f"metric={self.metric!r}, context={self.context}, pool={self.pool!r}, "
             f"scale={self.scale!r}"
         )
+
+
+# ------------------------------------------------------------------------------ schedule
+def parse_reward_schedule(spec: str) -> list[tuple[str, int | None]]:
+    """``"temporal_ot:500000,orca"`` -> ``[("temporal_ot", 500000), ("orca", None)]``.
+
+    Each entry is ``name[:steps]``: the method is used for that many env steps, the last
+    one for the rest of the run. Names are checked against ``known`` methods by
+    :class:`RewardSchedule`'s callers; this parser checks the syntax only.
+    """
+    if not isinstance(spec, str) or not spec.strip():
+        raise ValueError(
+            f"a reward schedule is a method name or a list like 'temporal_ot:500000,orca', "
+            f"got {spec!r}."
+        )
+    out: list[tuple[str, int | None]] = []
+    parts = [p.strip() for p in spec.split(",")]
+    for i, part in enumerate(parts):
+        name, sep, steps = part.partition(":")
+        if not name:
+            raise ValueError(f"empty method name in the reward schedule {spec!r}.")
+        if sep:
+            if not steps.isdigit() or int(steps) <= 0:
+                raise ValueError(
+                    f"steps of {name!r} in {spec!r} must be a positive integer, got {steps!r}."
+                )
+            if i == len(parts) - 1:
+                raise ValueError(
+                    f"the last method of {spec!r} runs for the rest of the run: drop its "
+                    f"':{steps}'."
+                )
+            out.append((name, int(steps)))
+        elif i < len(parts) - 1:
+            raise ValueError(
+                f"every method but the last needs a step count, e.g. '{name}:500000', in "
+                f"{spec!r}."
+            )
+        else:
+            out.append((name, None))
+    return out
+
+
+_SHARED_KEYS = ("in_key", "initial_key", "out_key", "env_reward_key", "mask_key", "traj_key",
+                "done_key")
+
+
+class RewardSchedule(nn.Module):
+    """Several reward modules used one after the other, by env step.
+
+    The paper pretrains with TemporalOT and then switches to ORCA
+    (``"temporal_ot:500000,orca"``). Each stage is a :class:`SequenceReward` with its own
+    scale; :meth:`set_step` picks the stage, and the schedule is used wherever a
+    :class:`SequenceReward` is (e.g. :class:`~orca_torch.transforms.TrajectoryRewardTransform`).
+    Its ``state_dict`` holds every stage's state (demos, features, fixed scales), the step and
+    the active stage.
+
+    Args:
+        stages: ``[(module, steps), ..., (module, None)]``: each module but the last is
+            used for ``steps`` env steps; the last for the rest. The stages must share their
+            TensorDict keys.
+
+    Example:
+        >>> demo = torch.rand(6, 2)
+        >>> s = RewardSchedule([(SequenceReward("temporal_ot", demo), 100),
+        ...                     (ORCAReward(demo), None)])
+        >>> s.set_step(99); s.active.method
+        'temporal_ot'
+        >>> s.set_step(100); s.active.method
+        'orca'
+    """
+
+    def __init__(self, stages: Sequence[tuple[SequenceReward, int | None]]) -> None:
+        super().__init__()
+        if not isinstance(stages, Sequence) or len(stages) == 0:
+            raise ValueError("RewardSchedule needs a non-empty list of (module, steps) pairs.")
+        modules, bounds, acc = [], [], 0
+        for i, stage in enumerate(stages):
+            if not (isinstance(stage, tuple) and len(stage) == 2):
+                raise TypeError(f"stage {i} must be a (module, steps) pair, got {stage!r}.")
+            module, steps = stage
+            if not isinstance(module, SequenceReward):
+                raise TypeError(
+                    f"stage {i} must hold a SequenceReward, got {type(module).__name__}."
+                )
+            last = i == len(stages) - 1
+            if last and steps is not None:
+                raise ValueError("the last stage runs for the rest of the run: give it None.")
+            if not last and not (isinstance(steps, int) and steps > 0):
+                raise ValueError(f"stage {i} needs a step count > 0, got {steps!r}.")
+            for key in _SHARED_KEYS:
+                if getattr(module, key) != getattr(stages[0][0], key):
+                    raise ValueError(
+                        f"every stage must use the same {key}: stage 0 has "
+                        f"{getattr(stages[0][0], key)!r}, stage {i} {getattr(module, key)!r}."
+                    )
+            acc = math.inf if steps is None else acc + steps
+            modules.append(module)
+            bounds.append(acc)
+        self.stages = nn.ModuleList(modules)
+        self.bounds = bounds
+        self.register_buffer("step", torch.zeros((), dtype=torch.long))
+        self.register_buffer("active_index", torch.zeros((), dtype=torch.long))
+
+    @classmethod
+    def from_spec(cls, spec: str, make: Callable[[str], SequenceReward]) -> RewardSchedule:
+        """A schedule from ``"name[:steps],...,name"`` and ``make(name) -> module``."""
+        return cls([(make(name), steps) for name, steps in parse_reward_schedule(spec)])
+
+    def index_at(self, step: int) -> int:
+        """The stage in use at env step ``step``."""
+        for i, bound in enumerate(self.bounds):
+            if step < bound:
+                return i
+        return len(self.bounds) - 1
+
+    def set_step(self, step: int) -> None:
+        """Env steps so far: selects the active stage."""
+        self.step.fill_(int(step))
+        self.active_index.fill_(self.index_at(int(step)))
+
+    @property
+    def active(self) -> SequenceReward:
+        """The stage in use."""
+        return self.stages[int(self.active_index)]
+
+    def __getattr__(self, name: str) -> Any:
+        # the shared keys and the active stage's settings, so that the schedule can stand
+        # wherever a SequenceReward does
+        if name in _SHARED_KEYS or name in ("method", "uses_trajectory_features", "scale",
+                                            "scale_factor", "feature_dim", "num_demos"):
+            return getattr(self.active, name)
+        return super().__getattr__(name)
+
+    def forward(self, x, **kwargs):
+        """The active stage's :meth:`SequenceReward.forward`."""
+        return self.active(x, **kwargs)
+
+    def reward_tensordict(self, td: TensorDictBase, **kwargs):
+        """The active stage's :meth:`SequenceReward.reward_tensordict`."""
+        return self.active.reward_tensordict(td, **kwargs)
+
+    def extra_repr(self) -> str:
+        spans = ", ".join(
+            f"{m.method} until {'end' if b == math.inf else int(b)}"
+            for m, b in zip(self.stages, self.bounds, strict=True)
+        )
+        return f"{spans}; active {self.active.method!r} at step {int(self.step)}"
 
 
 # ------------------------------------------------------------------------------ shortcuts

@@ -25,7 +25,12 @@ from torchrl.envs.transforms import Transform
 
 from orca_torch.functional import cost_matrix, is_causal, orca_stream_step
 from orca_torch.functional.utils import describe
-from orca_torch.rewards import ORCAReward, SequenceReward, segment_trajectories
+from orca_torch.rewards import (
+    ORCAReward,
+    RewardSchedule,
+    SequenceReward,
+    segment_trajectories,
+)
 
 __all__ = ["ORCARewardTransform", "TrajectoryRewardTransform"]
 
@@ -116,8 +121,8 @@ class ORCARewardTransform(Transform):
             raise ValueError(
                 f"ORCARewardTransform supports scale=None or 'bounded', got {scale!r}: the "
                 f"paper's first-episode scale needs whole episodes. Fit it offline (e.g. "
-                f"ORCAReward(..., scale='first_batch')) and pass reward_scale="
-                f"exp(module.log_scale), or relabel with TrajectoryRewardTransform."
+                f"ORCAReward(..., scale='first_episode')) and pass reward_scale="
+                f"module.scale_factor, or relabel with TrajectoryRewardTransform."
             )
         if not (
             isinstance(reward_scale, (int, float))
@@ -158,10 +163,18 @@ class ORCARewardTransform(Transform):
                 f"context=1 or causal_context=True, or relabel whole trajectories with "
                 f"TrajectoryRewardTransform(SequenceReward(..., context={reward_module.context}))."
             )
-        if reward_module.scale == "first_batch":
+        if reward_module.scale == "first_episode":
             raise ValueError(
-                "reward_module.scale='first_batch' cannot stream; see the scale argument."
+                "reward_module.scale='first_episode' cannot stream; see the scale argument."
             )
+        if reward_module.uses_trajectory_features:
+            raise ValueError(
+                "ORCARewardTransform encodes one frame at a time, but reward_module has "
+                "trajectory_features (features of whole trajectories from their reset frame): "
+                "relabel whole trajectories with TrajectoryRewardTransform instead."
+            )
+        if isinstance(reward_module.scale, float):
+            reward_scale = reward_scale * reward_module.scale
         self.reward_module = reward_module
         self.tau = float(reward_module.method_config.get("tau", 1.0))
         self.smooth = float(reward_module.method_config.get("smooth", 0.0))
@@ -304,7 +317,7 @@ class ORCARewardTransform(Transform):
         obs = next_tensordict.get(self.in_key_obs)
         M = math.prod(batch)
         frames = obs.reshape(M, *obs.shape[len(batch) :])
-        feats = m._encode(frames).to(m.demo_features.device)
+        feats = m.encode(frames).to(m.demo_features.device)
         if feats.shape[-1] != m.feature_dim:
             raise ValueError(
                 f"the observation {self.in_key_obs!r} encodes to {feats.shape[-1]} features but "
@@ -382,7 +395,7 @@ _PARTIAL_HINT = (
 
 
 class TrajectoryRewardTransform(Transform):
-    """Relabels complete trajectories with any :class:`~orca_torch.SequenceReward`.
+    """Relabels complete trajectories with a reward module, optionally with n-step returns.
 
     An inverse-only transform, like TorchRL's ``Reward2GoTransform``: on a replay buffer
     (``TensorDictReplayBuffer(..., transform=TrajectoryRewardTransform(module))``) the
@@ -394,23 +407,43 @@ class TrajectoryRewardTransform(Transform):
     of consecutive steps, or flat ``[M]`` delimited by ``("collector", "traj_ids")`` or
     ``("next", "done")`` (the module's ``mask_key``, ``traj_key``, ``done_key``). Any
     method works, including non-causal OT, TemporalOT and DTW and trajectory-level demo
-    pooling. Batches holding a partial trajectory (whose last step is not done, or whose
-    first step is not an initial one where ``is_init_key`` is present) are refused.
+    pooling. With ``trajectory_features`` the module reads each trajectory's reset frame
+    from its first step (``initial_key``, the root ``"observation"`` by default). Batches
+    holding a partial trajectory (whose last step is not done, or whose first step is not
+    an initial one where ``is_init_key`` is present) are refused.
 
-    With ``MultiStepTransform`` put this transform *last* in the ``Compose``: inverse
-    transforms run last-to-first, so ``Compose(MultiStepTransform(3, 0.9),
-    TrajectoryRewardTransform(module))`` relabels first and the n-step returns see the
-    relabelled rewards.
+    **n-step returns** (``n_steps > 1``, e.g. DrQ-v2's 3) are computed here, per trajectory,
+    after relabelling: the stored transition at step t gets ``("next", reward)`` =
+    ``sum_{j<k} gamma^j r_{t+j}`` with ``k = min(n_steps, L - t)`` steps left in its
+    trajectory, every other ``"next"`` entry (observation, done, terminated, ...) from step
+    ``t + k - 1``, ``"steps_to_next_obs"`` = k, and the one-step reward kept at
+    ``("next", "original_reward")``. A loss then bootstraps with
+    ``(1 - terminated) * gamma^k * Q(next)``. Because every trajectory is complete, nothing
+    is carried from one ``extend`` to the next: there is no state to checkpoint and the last
+    steps of an episode are stored with it. (TorchRL's ``MultiStepTransform`` also works if
+    composed *before* this transform, ``Compose(MultiStepTransform(...), this)``, since
+    inverse transforms run last-to-first; it holds the last steps of each extend back until
+    the next one and keeps the one-step done flags.)
 
     Args:
-        reward_module: the module computing the rewards (its keys are used).
+        reward_module: the :class:`~orca_torch.SequenceReward` (or
+            :class:`~orca_torch.rewards.RewardSchedule`) computing the rewards, whose keys
+            are used; None keeps the stored reward (e.g. the environment's) and only adds
+            n-step returns.
+        n_steps: the n-step look-ahead (1: none).
+        gamma: the discount of the n-step sums (required when ``n_steps > 1``).
+        reward_key: the reward entry when ``reward_module`` is None.
         check_complete: refuse batches with partial trajectories.
         is_init_key: the ``InitTracker`` key checked at trajectory starts where present.
+
+    Attributes:
+        last_returns: ``(S,)`` the summed one-step rewards of each trajectory of the latest
+            ``extend`` (for logging), and ``last_lengths`` ``(S,)`` their lengths.
 
     Example:
         >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
         >>> module = ORCAReward(demo, metric="euclidean")  # doctest: +SKIP
-        >>> t = TrajectoryRewardTransform(module)  # doctest: +SKIP
+        >>> t = TrajectoryRewardTransform(module, n_steps=3, gamma=0.9)  # doctest: +SKIP
         >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10**4),  # doctest: +SKIP
         ...                             transform=t)
     """
@@ -423,24 +456,47 @@ class TrajectoryRewardTransform(Transform):
 
     def __init__(
         self,
-        reward_module: SequenceReward,
+        reward_module: SequenceReward | RewardSchedule | None,
         *,
+        n_steps: int = 1,
+        gamma: float | None = None,
+        reward_key: NestedKey = ("next", "reward"),
         check_complete: bool = True,
         is_init_key: NestedKey | None = "is_init",
     ) -> None:
-        if not isinstance(reward_module, SequenceReward):
+        if reward_module is not None and not isinstance(
+            reward_module, (SequenceReward, RewardSchedule)
+        ):
             raise TypeError(
-                f"reward_module must be a SequenceReward, got {type(reward_module).__name__}."
+                f"reward_module must be a SequenceReward, a RewardSchedule or None, got "
+                f"{type(reward_module).__name__}."
             )
+        if isinstance(n_steps, bool) or not isinstance(n_steps, int) or n_steps < 1:
+            raise ValueError(f"n_steps must be an int >= 1, got {n_steps!r}.")
+        if n_steps > 1:
+            if gamma is None or not (isinstance(gamma, (int, float)) and 0 <= gamma <= 1):
+                raise ValueError(
+                    f"n_steps={n_steps} needs the discount gamma in [0, 1], got {gamma!r}."
+                )
+        out_key = reward_module.out_key if reward_module is not None else unravel_key(reward_key)
+        in_keys_inv = [reward_module.in_key] if reward_module is not None else []
         super().__init__(
-            in_keys=[],
-            out_keys=[],
-            in_keys_inv=[reward_module.in_key],
-            out_keys_inv=[reward_module.out_key],
+            in_keys=[], out_keys=[], in_keys_inv=in_keys_inv, out_keys_inv=[out_key]
         )
         self.reward_module = reward_module
+        self.n_steps = n_steps
+        self.gamma = None if gamma is None else float(gamma)
+        self.reward_key = out_key
         self.check_complete = bool(check_complete)
         self.is_init_key = is_init_key
+        self.last_returns: Tensor | None = None
+        self.last_lengths: Tensor | None = None
+
+    def _keys(self) -> tuple[NestedKey | None, NestedKey | None, NestedKey | None]:
+        m = self.reward_module
+        if m is None:
+            return ("collector", "mask"), ("collector", "traj_ids"), ("next", "done")
+        return m.mask_key, m.traj_key, m.done_key
 
     def set_container(self, container) -> None:
         if isinstance(container, EnvBase) or getattr(container, "parent", None) is not None:
@@ -453,29 +509,31 @@ class TrajectoryRewardTransform(Transform):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         return tensordict  # sampling: the stored rewards are already relabelled
 
-    def _check_complete(self, td: TensorDictBase) -> tuple[Tensor, Tensor, Tensor]:
-        m = self.reward_module
+    def segments(self, td: TensorDictBase) -> tuple[Tensor, Tensor, Tensor]:
+        """The batch's trajectories (:func:`~orca_torch.rewards.segment_trajectories`),
+        checked to be complete unless ``check_complete`` is False."""
+        mask_key, traj_key, done_key = self._keys()
         index, lengths, last = segment_trajectories(
-            td, mask_key=m.mask_key, traj_key=m.traj_key, done_key=m.done_key
+            td, mask_key=mask_key, traj_key=traj_key, done_key=done_key
         )
         if not self.check_complete:
             return index, lengths, last
         keys = td.keys(True)
-        if m.done_key not in keys:
+        if done_key not in keys:
             raise KeyError(
                 f"TrajectoryRewardTransform checks that trajectories are complete with "
-                f"{m.done_key!r}, which the batch lacks (keys: "
+                f"{done_key!r}, which the batch lacks (keys: "
                 f"{sorted(str(k) for k in td.keys(True, True))}); pass check_complete=False "
                 f"if the batch is known to hold whole episodes."
             )
-        done = td.get(m.done_key).reshape(-1).to(last.device)
+        done = td.get(done_key).reshape(-1).to(last.device)
         bad = ~done[last].bool()
         if bool(bad.any()):
             where = int(last[bad][0])
             n_bad = int(bad.sum())
             raise ValueError(
                 f"the batch holds {n_bad} partial trajector{'y' if n_bad == 1 else 'ies'} "
-                f"(the first ends at flat step {where} without {m.done_key!r}). " + _PARTIAL_HINT
+                f"(the first ends at flat step {where} without {done_key!r}). " + _PARTIAL_HINT
             )
         if self.is_init_key is not None and self.is_init_key in keys:
             init = td.get(self.is_init_key).reshape(-1).to(index.device)
@@ -493,8 +551,77 @@ class TrajectoryRewardTransform(Transform):
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.parent is not None:
             raise ValueError(self.ENV_ERR)
-        segments = self._check_complete(tensordict)
-        return self.reward_module._forward_td(tensordict, False, segments=segments)
+        if "steps_to_next_obs" in tensordict.keys():
+            raise ValueError(
+                "this batch already holds n-step returns ('steps_to_next_obs'): "
+                "TrajectoryRewardTransform must see one-step trajectories. Let it compute the "
+                "n-step returns (n_steps=..., gamma=...), or put MultiStepTransform *first* in "
+                "the Compose so that it runs after the relabelling."
+            )
+        segments = self.segments(tensordict)
+        if self.reward_module is not None:
+            self.reward_module.reward_tensordict(tensordict, segments=segments)
+        elif self.reward_key not in tensordict.keys(True):
+            raise _missing_reward(tensordict, self.reward_key)
+        index, lengths, _ = segments
+        reward = tensordict.get(self.reward_key).reshape(-1)
+        valid = index >= 0
+        per_step = torch.where(valid, reward[index.clamp(min=0).to(reward.device)], 0.0)
+        self.last_returns = per_step.sum(-1).detach()
+        self.last_lengths = lengths
+        if self.n_steps > 1:
+            tensordict = self._n_step(tensordict, index, lengths, per_step)
+        return tensordict
+
+    def _n_step(
+        self, td: TensorDictBase, index: Tensor, lengths: Tensor, per_step: Tensor
+    ) -> TensorDictBase:
+        n, gamma = self.n_steps, self.gamma
+        S, T = index.shape
+        device = per_step.device
+        t = torch.arange(T, device=device)
+        lengths = lengths.to(device)
+        k = torch.minimum(torch.full_like(index, n), lengths[:, None] - t).clamp(min=1)  # (S, T)
+        padded = torch.cat([per_step, per_step.new_zeros(S, n)], 1)  # zeros past the end
+        ret = sum(gamma**j * padded[:, j : j + T] for j in range(n))  # (S, T)
+        index = index.to(device)
+        valid = index >= 0
+        src = torch.gather(index, 1, (t + k - 1).clamp(max=T - 1))  # (S, T) flat positions
+        dst, src = index[valid], src[valid]
+        batch = td.batch_size
+        M = td.numel()
+        flat_next = td.get("next").reshape(M)
+        reward_key = _tuple(self.reward_key)
+        if reward_key[0] != "next":
+            raise ValueError(f"n-step returns need a reward under 'next', got {self.reward_key!r}.")
+        skip = {reward_key[1:]}
+        env_key = getattr(self.reward_module, "env_reward_key", None)
+        if env_key is not None and _tuple(env_key)[0] == "next":
+            skip.add(_tuple(env_key)[1:])
+        for key in flat_next.keys(include_nested=True, leaves_only=True):
+            key_t = _tuple(key)
+            if key_t in skip or key_t == ("original_reward",):
+                continue
+            value = flat_next.get(key)
+            moved = value.clone()
+            moved[dst.to(value.device)] = value[src.to(value.device)]
+            td.set(("next", *key_t), moved.reshape(*batch, *value.shape[1:]))
+        old = td.get(self.reward_key)
+        flat_r = old.reshape(M).clone()
+        flat_r[dst.to(old.device)] = ret[valid].to(old.device, old.dtype)
+        td.set(("next", "original_reward"), old.clone())
+        td.set(self.reward_key, flat_r.reshape(old.shape))
+        steps = torch.ones(M, dtype=torch.long, device=device)
+        steps[dst] = k[valid]
+        out_device = td.device if td.device is not None else device
+        td.set("steps_to_next_obs", steps.reshape(*batch, 1).to(out_device))
+        return td
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}({self.reward_module.extra_repr()})"
+        inner = "None" if self.reward_module is None else self.reward_module.extra_repr()
+        return f"{type(self).__name__}({inner}, n_steps={self.n_steps}, gamma={self.gamma})"
+
+
+def _missing_reward(td: TensorDictBase, key: NestedKey) -> KeyError:
+    have = sorted(str(k) for k in td.keys(True, True))
+    return KeyError(f"the batch has no reward at {key!r} to keep; its keys are {have}.")

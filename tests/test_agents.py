@@ -1,5 +1,5 @@
-"""Agents: DrQ-v2 pieces on fake pixel batches (no rendering), SAC round trips, n-step
-relabelling of whole episodes."""
+"""Agents: DrQ-v2 pieces on fake pixel batches (no rendering), its n-step targets from a
+replay buffer, SAC round trips."""
 
 from __future__ import annotations
 
@@ -11,10 +11,13 @@ from tensordict import TensorDict
 from tensordict.nn import InteractionType, set_interaction_type
 from torchrl.data import Bounded
 
-from orca_torch.agents import SACAgent, make_agent  # noqa: F401
-from orca_torch.agents.drqv2 import DrQv2Agent, DrQv2Config, random_shift
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.objectives import LossModule
+
+from orca_torch.agents import SACAgent
+from orca_torch.agents.drqv2 import DrQv2Agent, DrQv2Config, DrQv2Loss, random_shift
 from orca_torch.agents.sac import FAST_SAC
-from orca_torch.training.episodes import EpisodeRelabel, split_episodes
+from orca_torch.transforms import TrajectoryRewardTransform
 
 SPEC = Bounded(-1.0, 1.0, shape=(4,))
 TINY = DrQv2Config(hidden=32, feature_dim=8, batch_size=8, channels=4, std_steps=100)
@@ -106,37 +109,73 @@ def test_sac_update_changes_actor_and_is_finite():
     assert agent.q_abs(batch) >= 0.0
 
 
-def _episode(T, traj_id, obs_dim=3):
+def _pixel_episode(T, traj_id, terminal, size=16, c=9, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    pix = torch.randint(0, 256, (T + 1, size, size, c), dtype=torch.uint8, generator=g)
     done = torch.zeros(T, 1, dtype=torch.bool)
     done[-1] = True
-    obs = torch.randn(T + 1, obs_dim)
     return TensorDict({
-        "observation": obs[:-1], "action": torch.zeros(T, 2),
+        "pixels": pix[:-1], "action": torch.rand(T, 4, generator=g) * 2 - 1,
         "collector": {"traj_ids": torch.full((T,), traj_id)},
-        "next": {"observation": obs[1:], "reward": torch.zeros(T, 1), "done": done,
-                 "terminated": torch.zeros(T, 1, dtype=torch.bool), "truncated": done.clone()},
+        "next": {"pixels": pix[1:], "reward": torch.randn(T, 1, generator=g), "done": done,
+                 "terminated": done.clone() if terminal else torch.zeros_like(done),
+                 "truncated": torch.zeros_like(done) if terminal else done.clone()},
     }, batch_size=[T])
 
 
-def test_relabel_writes_episode_rewards_and_nstep_returns():
-    eps = torch.cat([_episode(5, 0), _episode(4, 1)])
-    assert [e.shape[0] for e in split_episodes(eps)] == [5, 4]
+def test_drqv2_is_a_torchrl_loss_module_with_settable_keys():
+    agent = DrQv2Agent((16, 16, 9), SPEC, TINY)
+    assert isinstance(agent.loss, DrQv2Loss) and isinstance(agent.loss, LossModule)
+    out = agent.loss(_pixel_batch())
+    assert set(out.keys()) >= {"loss_qvalue", "loss_actor", "target_value", "exploration_std"}
+    batch = _pixel_batch().rename_key_("pixels", "img").rename_key_(("next", "pixels"),
+                                                                    ("next", "img"))
+    agent.loss.set_keys(pixels="img")
+    assert torch.isfinite(agent.loss(batch)["loss_qvalue"])
+    # frame_stack is honoured: the channels must match it
+    with pytest.raises(ValueError, match="frame_stack=2 needs 6"):
+        DrQv2Agent((16, 16, 9), SPEC, DrQv2Config(frame_stack=2))
+    assert DrQv2Agent((16, 16, 6), SPEC, DrQv2Config(frame_stack=2, channels=4,
+                                                      hidden=8)).encoder.net[0].in_channels == 6
 
-    def reward(features, lengths):  # reward = step index + 1 (0 on padding)
-        r = torch.arange(1, features.shape[1] + 1, dtype=torch.float32).expand(len(lengths), -1)
-        return r * (torch.arange(features.shape[1]) < lengths[:, None])
 
-    one = EpisodeRelabel(lambda step: reward, lambda s: s)._inv_call(eps.clone())
-    torch.testing.assert_close(one["next", "reward"].reshape(-1),
-                               torch.tensor([1., 2, 3, 4, 5, 1, 2, 3, 4]))
-    torch.testing.assert_close(one["next", "env_reward"], eps["next", "reward"])
-    three = EpisodeRelabel(lambda step: reward, lambda s: s, n_step=3, gamma=0.5)
-    three = three._inv_call(eps.clone())
-    r = three["next", "reward"].reshape(-1)
-    assert r[0] == pytest.approx(1 + 0.5 * 2 + 0.25 * 3)
-    assert r[4] == pytest.approx(5.0)  # the episode's last step has no look-ahead
-    assert r[5] == pytest.approx(1 + 0.5 * 2 + 0.25 * 3)  # the next episode starts afresh
-    torch.testing.assert_close(three["next", "observation"][0], eps["next", "observation"][2])
+def test_drqv2_n_step_targets_from_the_replay_buffer_are_exact():
+    """Whole episodes -> TrajectoryRewardTransform(n_steps=3) -> buffer -> the loss's
+    target equals sum_j gamma^j r_{t+j} + (1 - terminated) gamma^k min Q'(o_{t+k})."""
+    torch.manual_seed(0)
+    n, gamma = 3, 0.8
+    cfg = DrQv2Config(hidden=16, feature_dim=8, channels=4, gamma=gamma, n_step=n, pad=0,
+                      std_start=0.0, std_end=0.0)  # no noise, no shift: a deterministic target
+    agent = DrQv2Agent((16, 16, 9), SPEC, cfg)
+    with torch.no_grad():  # make the target critic differ from the online one
+        for p in agent.loss.target_qvalue_network_params.values(True, True):
+            p.add_(0.1 * torch.randn_like(p))
+    episodes = [_pixel_episode(6, 0, terminal=True, seed=1),
+                _pixel_episode(4, 1, terminal=False, seed=2)]
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100),
+                                transform=TrajectoryRewardTransform(None, n_steps=n, gamma=gamma))
+    rb.extend(torch.cat(episodes))
+    target = agent.loss.target_value(rb[:])[:, 0]
+
+    def q_target(pix):
+        h = agent.encoder(pix[None].permute(0, 3, 1, 2).float())
+        q1, q2 = agent.loss._q(agent.loss.target_qvalue_network_params, h, agent.actor(h))
+        return float(torch.min(q1, q2))
+
+    expected = []
+    for ep in episodes:
+        r, L = ep["next", "reward"][:, 0], ep.shape[0]
+        for t in range(L):
+            k = min(n, L - t)
+            ret = sum(gamma**j * float(r[t + j]) for j in range(k))
+            term = bool(ep["next", "terminated"][t + k - 1])
+            with torch.no_grad():
+                boot = 0.0 if term else gamma**k * q_target(ep["next", "pixels"][t + k - 1])
+            expected.append(ret + boot)
+    torch.testing.assert_close(target, torch.tensor(expected), rtol=1e-5, atol=1e-5)
+    # the terminal episode's last transitions do not bootstrap
+    assert agent.loss.target_value(rb[:])[5, 0] == pytest.approx(float(episodes[0]["next",
+                                                                                   "reward"][5]))
 
 
 @pytest.mark.slow

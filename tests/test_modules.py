@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import io
+import math
 
 import pytest
 import torch
 from tensordict import TensorDict
 
 from orca_torch import ORCAReward, SequenceReward
+from orca_torch.rewards import RewardSanityError, RewardSchedule, parse_reward_schedule
 from orca_torch.functional import (
     cost_matrix,
     get_reward_fn,
@@ -141,32 +143,139 @@ def test_return_info():
         torch.testing.assert_close(r[b], cov[:, n - 1])
 
 
-def test_first_batch_scale_from_tiny_rewards():
+def test_first_episode_scale_from_tiny_rewards():
     # log rewards ~ -2000 per step: 0 in float32 and float64 alike
     demo = torch.zeros(20, 2)
     far = torch.full((3, 10, 2), 10.0)
-    m = ORCAReward(demo, metric="euclidean", tau=0.1, scale="first_batch")
+    far[1:] += torch.rand(2, 10, 2)  # later trajectories differ from the first
+    m = ORCAReward(demo, metric="euclidean", tau=0.1, scale="first_episode", reward_limit=None)
     assert float(orca_rewards(cost_matrix(far, demo, metric="euclidean"), tau=0.1).max()) == 0.0
     r = m(far)
     assert torch.isfinite(r).all()
-    torch.testing.assert_close(r.sum(-1).abs().mean(), torch.tensor(10.0))
-    assert bool(m.scale_fixed)
-    near = torch.zeros(1, 10, 2)  # a perfect trajectory is astronomically better
-    with pytest.warns(RuntimeWarning, match="exceed reward_cap"):
-        r2 = m(near)
-    assert torch.isfinite(r2).all() and float(r2.max()) == pytest.approx(1e3)
+    # the first trajectory (not the batch mean) sums to target_return
+    torch.testing.assert_close(r[0].sum(), torch.tensor(10.0))
+    assert float(r[1].sum()) != pytest.approx(10.0)
+    assert bool(m.scale_fixed) and float(m.log_scale) > 700 and math.isinf(m.scale_factor)
     # the scale stays fixed and travels in the state_dict
-    m2 = ORCAReward(demo, metric="euclidean", tau=0.1, scale="first_batch")
+    m2 = ORCAReward(demo, metric="euclidean", tau=0.1, scale="first_episode")
     m2.load_state_dict(m.state_dict())
     torch.testing.assert_close(m2(far), r)
+    torch.testing.assert_close(m(far[1:]), r[1:])  # later calls keep the first factor
     m.reset_scale()
     assert not bool(m.scale_fixed)
 
 
-def test_first_batch_scale_for_baselines():
-    m = SequenceReward("ot", _demos(), metric="euclidean", scale="first_batch")
-    r = m(torch.rand(4, 6, 3))
-    torch.testing.assert_close(r.sum(-1).abs().mean(), torch.tensor(10.0))
+def test_exploding_rewards_raise_or_warn_and_are_never_clipped():
+    demo = torch.zeros(20, 2)
+    far, near = torch.full((1, 10, 2), 10.0), torch.zeros(1, 10, 2)
+    m = ORCAReward(demo, metric="euclidean", tau=0.1, scale="first_episode")
+    m(far)  # fixes a factor of ~1e870 (in log space)
+    with pytest.raises(RewardSanityError, match=r"reward_limit=10000.*raise tau.*bounded"):
+        m(near)  # a perfect trajectory is astronomically better
+    w = ORCAReward(demo, metric="euclidean", tau=1.0, scale=1e6, on_limit="warn")
+    with pytest.warns(RuntimeWarning, match=r"reached 1e\+06.*reward_limit=10000"):
+        r = w(near)
+    assert float(r.max()) == pytest.approx(1e6)  # not clipped
+    # a first episode summing to exactly 0 gives no factor (threshold: P underflows to 0)
+    zero = SequenceReward("threshold", demo, metric="euclidean", tau=0.01, scale="first_episode")
+    with pytest.raises(RewardSanityError, match=r"sum to 0.*raise tau"):
+        zero(far)
+
+
+def test_numeric_scale_and_first_episode_for_baselines():
+    x = torch.rand(4, 6, 3)
+    raw = SequenceReward("ot", _demos(), metric="euclidean")(x)
+    torch.testing.assert_close(SequenceReward("ot", _demos(), metric="euclidean", scale=2.5)(x),
+                               raw * 2.5)
+    m = SequenceReward("ot", _demos(), metric="euclidean", scale="first_episode")
+    r = m(x)
+    torch.testing.assert_close(r, raw * (10.0 / raw[0].sum().abs()))
+    for bad in (0.0, -1.0, float("nan"), "first_batch", True):
+        with pytest.raises(ValueError, match="scale"):
+            SequenceReward("ot", _demos(), scale=bad)
+
+
+class _Relative(torch.nn.Module):
+    """Trajectory features: displacement since the reset frame, divided by a buffer."""
+
+    def __init__(self, spread: float):
+        super().__init__()
+        self.register_buffer("spread", torch.tensor(spread))
+        self.seen_lengths = None
+
+    def forward(self, x, lengths=None):
+        self.seen_lengths = lengths
+        return (x - x[:, :1]) / self.spread
+
+
+def test_trajectory_features_see_the_reset_frame_first():
+    g = torch.Generator().manual_seed(0)
+    demo = torch.rand(7, 3, generator=g)
+    feats = _Relative(2.0)
+    m = ORCAReward(demo, trajectory_features=feats, metric="euclidean", tau=0.5)
+    # the demo's features are computed over all its frames, frame 0 its reset frame
+    torch.testing.assert_close(m.demo_features[0], (demo - demo[:1]) / 2.0)
+    x, x0 = torch.rand(3, 5, 3, generator=g), torch.rand(3, 3, generator=g)
+    r = m(x, initial=x0)
+    expected = orca_rewards(cost_matrix((x - x0[:, None]) / 2.0, m.demo_features[0],
+                                        metric="euclidean"), tau=0.5)
+    torch.testing.assert_close(r, expected)
+    # a shifted scene (learner and reset frame moved together) gets the same rewards
+    torch.testing.assert_close(m(x + 5.0, initial=x0 + 5.0), r)
+    # ragged: lengths reach the features with the reset frame counted
+    lengths = torch.tensor([5, 2, 4])
+    rr = m(x, initial=x0, lengths=lengths)
+    assert feats.seen_lengths.tolist() == [6, 3, 5]
+    for b, n in enumerate(lengths.tolist()):
+        torch.testing.assert_close(rr[b, :n], m(x[b : b + 1, :n], initial=x0[b : b + 1])[0])
+    with pytest.raises(ValueError, match="reset frame: pass initial="):
+        m(x)
+    # the features' state is part of the module's
+    assert "trajectory_features.spread" in m.state_dict()
+
+
+def test_trajectory_features_from_a_tensordict_read_the_root_observation():
+    g = torch.Generator().manual_seed(1)
+    demo = torch.rand(6, 2, generator=g)
+    m = ORCAReward(demo, trajectory_features=lambda x: x - x[:, :1], metric="euclidean")
+    obs = torch.rand(2, 5, 2, generator=g)  # the frame each step starts from
+    nxt = torch.cat([obs[:, 1:], torch.rand(2, 1, 2, generator=g)], 1)  # the frame reached
+    td = TensorDict({"observation": obs, "next": {"observation": nxt}}, [2, 5])
+    m(td)
+    torch.testing.assert_close(td["next", "reward"][..., 0], m(nxt, initial=obs[:, 0]))
+    with pytest.raises(KeyError, match="reset frames"):
+        m(TensorDict({"next": {"observation": nxt}}, [2, 5]))
+
+
+def test_reward_schedule_switches_and_keeps_every_scale():
+    demo = torch.rand(6, 2)
+    x = torch.rand(2, 6, 2)
+    tot = SequenceReward("temporal_ot", demo, metric="euclidean", scale="first_episode")
+    orca = ORCAReward(demo, metric="euclidean", scale="first_episode")
+    s = RewardSchedule.from_spec(
+        "temporal_ot:300,orca", {"temporal_ot": tot, "orca": orca}.__getitem__
+    )
+    assert [m.method for m in s.stages] == ["temporal_ot", "orca"]
+    s.set_step(299)
+    torch.testing.assert_close(s(x), tot(x))
+    s.set_step(300)
+    assert s.active is orca and s.method == "orca"
+    torch.testing.assert_close(s(x)[0].sum(), torch.tensor(10.0))
+    state = s.state_dict()
+    assert int(state["active_index"]) == 1 and int(state["step"]) == 300
+    assert bool(state["stages.0.scale_fixed"]) and bool(state["stages.1.scale_fixed"])
+    fresh = RewardSchedule([(SequenceReward("temporal_ot", demo, metric="euclidean",
+                                            scale="first_episode"), 300),
+                            (ORCAReward(demo, metric="euclidean", scale="first_episode"), None)])
+    fresh.load_state_dict(state)
+    assert fresh.active.method == "orca"
+    torch.testing.assert_close(fresh(x), s(x))
+    with pytest.raises(ValueError, match="needs a step count"):
+        parse_reward_schedule("temporal_ot,orca")
+    with pytest.raises(ValueError, match="drop its ':5'"):
+        parse_reward_schedule("orca:5")
+    with pytest.raises(ValueError, match="same out_key"):
+        RewardSchedule([(tot, 3), (ORCAReward(demo, out_key="r"), None)])
 
 
 def test_bounded_is_per_subgoal_geometric_mean():
@@ -191,7 +300,7 @@ def test_gradients_reach_a_trainable_encoder():
 
 
 def test_state_dict_and_torch_save_round_trip():
-    m = ORCAReward(_demos(), tau=0.3, metric="euclidean", scale="first_batch")
+    m = ORCAReward(_demos(), tau=0.3, metric="euclidean", scale="first_episode")
     x = torch.rand(2, 5, 3)
     r = m(x)
     buf = io.BytesIO()

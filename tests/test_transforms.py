@@ -245,6 +245,72 @@ def test_compose_with_multistep_sees_relabelled_rewards():
     torch.testing.assert_close(stored["next", "original_reward"], relabelled[:, :T_out])
 
 
+def _n_step_reference(r, next_obs, done, n, gamma):
+    """A loop over the steps of one episode: (returns, next obs, done, steps) per step."""
+    L = r.shape[0]
+    out = []
+    for t in range(L):
+        k = min(n, L - t)
+        ret = sum(gamma**j * float(r[t + j]) for j in range(k))
+        out.append((ret, next_obs[t + k - 1], bool(done[t + k - 1]), k))
+    return out
+
+
+@pytest.mark.parametrize("layout", ["rows", "flat"])
+def test_n_step_returns_are_exact_per_episode(layout):
+    n, gamma = 3, 0.9
+    td = _rollouts(n=2, horizon=7)
+    module = ORCAReward(DEMO, metric="euclidean", tau=0.3)
+    one_step = module(td.clone())["next", "reward"][..., 0]  # (2, 7)
+    if layout == "flat":  # two episodes of different lengths, one after the other
+        first, second = td[0], td[1, 2:].clone()  # (the second starts mid-rollout)
+        data = torch.cat([first, second])
+        data.set(("collector", "traj_ids"), torch.tensor([0] * 7 + [1] * 5))
+        episodes = [(0, 7, first), (7, 5, second)]
+        storage = LazyTensorStorage(100)
+    else:
+        data, storage = td, LazyTensorStorage(100, ndim=2)
+        episodes = None
+    t = TrajectoryRewardTransform(module, n_steps=n, gamma=gamma)
+    rb = TensorDictReplayBuffer(storage=storage, transform=t)
+    rb.extend(data)
+    stored = rb[:]
+    if layout == "rows":
+        rows = [(stored[b], one_step[b], td[b]) for b in range(2)]
+    else:
+        rows = []
+        for start, L, ep in episodes:
+            r1 = module(ep[None].clone())["next", "reward"][0, :, 0]
+            rows.append((stored[start : start + L], r1, ep))
+    for got, r1, ep in rows:
+        ref = _n_step_reference(r1, ep["next", "observation"], ep["next", "done"][..., 0], n, gamma)
+        torch.testing.assert_close(got["next", "reward"][..., 0],
+                                   torch.tensor([x[0] for x in ref]), rtol=1e-5, atol=1e-7)
+        torch.testing.assert_close(got["next", "observation"], torch.stack([x[1] for x in ref]))
+        assert got["next", "done"][..., 0].tolist() == [x[2] for x in ref]
+        assert got["steps_to_next_obs"][..., 0].tolist() == [x[3] for x in ref]
+        torch.testing.assert_close(got["next", "original_reward"][..., 0], r1)
+        torch.testing.assert_close(got["observation"], ep["observation"])  # roots untouched
+    assert t.last_returns.shape == (2,)
+    # a batch that already holds n-step returns is refused (wrong Compose order)
+    with pytest.raises(ValueError, match="already holds n-step returns"):
+        t.inv(stored.clone())
+
+
+def test_n_step_without_a_reward_module_keeps_the_env_reward():
+    td = _rollouts(n=2, horizon=5)
+    env_r = td["next", "reward"][..., 0].clone()
+    t = TrajectoryRewardTransform(None, n_steps=2, gamma=0.5)
+    out = t.inv(td.clone())
+    expected = env_r.clone()
+    expected[:, :-1] += 0.5 * env_r[:, 1:]
+    torch.testing.assert_close(out["next", "reward"][..., 0], expected)
+    with pytest.raises(ValueError, match="needs the discount gamma"):
+        TrajectoryRewardTransform(None, n_steps=3)
+    with pytest.raises(ValueError, match="n_steps must be an int >= 1"):
+        TrajectoryRewardTransform(None, n_steps=0)
+
+
 def test_collector_trajectory_writes_and_postproc():
     torch.manual_seed(7)
     module = ORCAReward(DEMO, metric="euclidean", tau=0.3)

@@ -1,26 +1,34 @@
 """Pixel DrQ-v2 (Yarats et al., 2021) on TorchRL data: the paper's pixel policy.
 
 A deterministic actor with clipped Gaussian exploration noise whose std decays linearly,
-twin critics with target copies (TorchRL ``SoftUpdate``-style Polyak averaging), n-step
-returns computed by TorchRL's ``MultiStep`` when episodes enter the replay buffer, random
-shift augmentation, and a conv encoder trained by the critic only (the actor sees detached
-features), behind a Linear + LayerNorm + Tanh trunk. Frames are stacked (3) by TorchRL's
+twin critics with a target copy (TorchRL ``SoftUpdate``), n-step returns (computed per
+episode when episodes enter the replay buffer, see
+:class:`~orca_torch.transforms.TrajectoryRewardTransform`), random shift augmentation, and a
+conv encoder trained by the critic only (the actor sees detached features), behind a
+Linear + LayerNorm + Tanh trunk. Frames are stacked (``frame_stack``, 3) by TorchRL's
 ``CatFrames``; the env repeats each action twice.
+
+The losses are a TorchRL ``LossModule``, :class:`DrQv2Loss` (keys through ``set_keys``,
+target critic parameters for ``SoftUpdate``, losses returned as a TensorDict);
+:class:`DrQv2Agent` owns it with the optimisers and steps it the DrQ-v2 way: critic (and
+encoder) first, then the actor against the updated critic.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
-from tensordict import TensorDictBase
+from tensordict import NestedKey, TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import InteractionType, TensorDictModule, interaction_type
 from torch import nn
 from torchrl.modules import MLP
+from torchrl.objectives import LossModule, SoftUpdate
 
-__all__ = ["DrQv2Config", "DrQv2Agent", "pixel_transforms", "random_shift"]
+from orca_torch.agents.common import Agent
+
+__all__ = ["DrQv2Config", "DrQv2Agent", "DrQv2Loss", "pixel_transforms", "random_shift"]
 
 
 @dataclass(frozen=True)
@@ -55,9 +63,6 @@ class DrQv2Config:
     frame_stack: int = 3
     pad: int = 4
     channels: int = 32
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 def pixel_transforms(env, frame_stack: int = 3):
@@ -130,6 +135,139 @@ class _Critic(nn.Module):
         return self.qs[0](z), self.qs[1](z)
 
 
+def linear_std(step: int, cfg: DrQv2Config) -> float:
+    """The exploration std after ``step`` env steps: linear from ``std_start`` to
+    ``std_end`` over ``std_steps``, then flat."""
+    frac = min(1.0, max(float(step), 0.0) / max(cfg.std_steps, 1))
+    return cfg.std_start + frac * (cfg.std_end - cfg.std_start)
+
+
+class DrQv2Loss(LossModule):
+    """DrQ-v2's losses as a TorchRL ``LossModule``.
+
+    With augmented pixels ``h = encoder(shift(o))``, ``h' = encoder(shift(o'))`` (no
+    gradient), the exploration std ``sigma`` of the current step and noise
+    ``eps ~ clip(N(0, sigma^2), -c, c)``::
+
+        y = r + (1 - terminated) * gamma^k * min(Q1', Q2')(h', clip(pi(h') + eps, -1, 1))
+        loss_qvalue = (Q1(h, a) - y)^2 + (Q2(h, a) - y)^2          (mean over the batch)
+        loss_actor = -min(Q1, Q2)(sg(h), clip(pi(sg(h)) + eps, -1, 1))  (critic held fixed)
+
+    where ``r`` is the n-step reward, ``k`` its ``steps_to_next_obs`` (1 when absent) and
+    ``Q'`` the target critic. The encoder learns from ``loss_qvalue`` only.
+
+    Args:
+        encoder: ``(B, C, H, W)`` float pixels in [0, 255] -> ``(B, R)``.
+        actor: ``(B, R) -> (B, A)`` in [-1, 1].
+        critic: ``(h (B, R), a (B, A)) -> (Q1, Q2)``, each ``(B, 1)``; converted to
+            functional parameters with a target copy (``target_qvalue_network_params``),
+            which :class:`~torchrl.objectives.SoftUpdate` updates.
+        config: gamma, the noise schedule and clip, the shift padding.
+
+    Keys (``set_keys``): ``pixels``, ``action``, ``reward``, ``terminated``,
+    ``steps_to_next_obs``; ``reward`` and ``terminated`` are read under ``"next"``.
+
+    :meth:`forward` returns ``loss_qvalue`` and ``loss_actor`` (the actor's against the
+    critic as it is now) with ``target_value``, ``q_abs`` and ``exploration_std`` for
+    logging. :class:`DrQv2Agent` instead calls :meth:`qvalue_loss`, steps the critic, then
+    :meth:`actor_loss`, as DrQ-v2 does.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable keys of :class:`DrQv2Loss` (``loss.set_keys(pixels=...)``)."""
+
+        pixels: NestedKey = "pixels"
+        action: NestedKey = "action"
+        reward: NestedKey = "reward"
+        terminated: NestedKey = "terminated"
+        steps_to_next_obs: NestedKey = "steps_to_next_obs"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    out_keys = ["loss_qvalue", "loss_actor", "target_value", "q_abs", "exploration_std"]
+    qvalue_network: nn.Module
+    qvalue_network_params: TensorDictParams
+    target_qvalue_network_params: TensorDictParams
+
+    def __init__(self, encoder: nn.Module, actor: nn.Module, critic: nn.Module,
+                 config: DrQv2Config) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = encoder
+        self.actor = actor
+        self.convert_to_functional(critic, "qvalue_network", create_target_params=True)
+        self.register_buffer("step", torch.zeros((), dtype=torch.long))
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        k = self.tensor_keys
+        return [k.pixels, k.action, ("next", k.pixels), ("next", k.reward),
+                ("next", k.terminated), k.steps_to_next_obs]
+
+    def std(self) -> float:
+        """The exploration std at the current step."""
+        return linear_std(int(self.step), self.config)
+
+    def _noisy(self, mu: torch.Tensor) -> torch.Tensor:
+        c = self.config.std_clip
+        noise = (torch.randn_like(mu) * self.std()).clamp(-c, c)
+        return (mu + noise).clamp(-1.0, 1.0)
+
+    def _pixels(self, td: TensorDictBase, key: NestedKey) -> torch.Tensor:
+        x = td.get(key)
+        return random_shift(x.permute(0, 3, 1, 2).float(), self.config.pad)
+
+    def _q(self, params: TensorDictParams, h: torch.Tensor, a: torch.Tensor):
+        with params.to_module(self.qvalue_network):
+            return self.qvalue_network(h, a)
+
+    @torch.no_grad()
+    def target_value(self, td: TensorDictBase) -> torch.Tensor:
+        """``y`` ``(B, 1)`` of the batch (see the class docstring)."""
+        k = self.tensor_keys
+        h_next = self.encoder(self._pixels(td, ("next", k.pixels)))
+        a_next = self._noisy(self.actor(h_next))
+        tq1, tq2 = self._q(self.target_qvalue_network_params, h_next, a_next)
+        reward = td.get(("next", k.reward)).reshape(-1, 1).to(tq1.dtype)
+        steps = td.get(k.steps_to_next_obs, None)
+        steps = torch.ones_like(reward) if steps is None else steps.reshape(-1, 1).to(tq1.dtype)
+        notdone = 1.0 - td.get(("next", k.terminated)).reshape(-1, 1).to(tq1.dtype)
+        return reward + notdone * self.config.gamma ** steps * torch.min(tq1, tq2)
+
+    def qvalue_loss(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, dict]:
+        """``(loss_qvalue, h, info)``: the critic's loss (it reaches the encoder), the
+        augmented features ``h`` of the batch for :meth:`actor_loss`, and logging values."""
+        k = self.tensor_keys
+        h = self.encoder(self._pixels(td, k.pixels))
+        target = self.target_value(td)
+        q1, q2 = self._q(self.qvalue_network_params, h, td.get(k.action))
+        loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
+        q_abs = torch.maximum(q1.detach().abs().max(), q2.detach().abs().max())
+        return loss, h, {"target_value": target.mean(), "q_abs": q_abs}
+
+    def actor_loss(self, h: torch.Tensor) -> torch.Tensor:
+        """The actor's loss on features ``h`` (detached here: the encoder learns from the
+        critic only), against the critic's current parameters held fixed."""
+        h = h.detach()
+        a = self._noisy(self.actor(h))
+        q1, q2 = self._q(self.qvalue_network_params.detach(), h, a)
+        return -torch.min(q1, q2).mean()
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        loss_q, h, info = self.qvalue_loss(tensordict)
+        loss_a = self.actor_loss(h)
+        return TensorDict(
+            {"loss_qvalue": loss_q, "loss_actor": loss_a,
+             "target_value": info["target_value"].detach(), "q_abs": info["q_abs"],
+             "exploration_std": torch.tensor(self.std())},
+            batch_size=[],
+        )
+
+
 class _Policy(nn.Module):
     """pixels ``(..., H, W, C)`` uint8 -> action, with scheduled clipped noise unless the
     interaction type is DETERMINISTIC."""
@@ -145,23 +283,24 @@ class _Policy(nn.Module):
         with torch.no_grad():
             mu = agent.actor(agent.encoder(x))
             if interaction_type() != InteractionType.DETERMINISTIC:
-                noise = (torch.randn_like(mu) * agent.std()).clamp(-agent.config.std_clip,
-                                                                   agent.config.std_clip)
-                mu = (mu + noise).clamp(-1.0, 1.0)
+                mu = agent.loss._noisy(mu)
         return mu.reshape(*lead, -1)
 
 
-class DrQv2Agent(nn.Module):
+class DrQv2Agent(Agent):
     """DrQ-v2 over stacked ``"pixels"`` ``(H, W, 3 * frame_stack)`` uint8.
 
     Args:
-        pixel_shape: the env's ``"pixels"`` shape ``(H, W, C)``.
+        pixel_shape: the env's ``"pixels"`` shape ``(H, W, C)``; ``C`` must be
+            ``3 * config.frame_stack`` (make the env with ``pixel_transforms(env,
+            config.frame_stack)``).
         action_spec: bounded action spec in [-1, 1].
         config: hyperparameters (default: :class:`DrQv2Config`).
 
     Attributes:
         policy: a TensorDictModule ``"pixels" -> "action"`` for TorchRL collectors (noise
             off under ``ExplorationType.DETERMINISTIC``).
+        loss: the :class:`DrQv2Loss`; ``target_updater`` its ``SoftUpdate``.
     """
 
     uses_pixels = True
@@ -173,85 +312,58 @@ class DrQv2Agent(nn.Module):
         H, W, C = pixel_shape[-3:]
         if H != W:
             raise ValueError(f"DrQv2Agent expects square frames, got {H}x{W}")
+        if C != 3 * cfg.frame_stack:
+            raise ValueError(
+                f"pixels have {C} channels but frame_stack={cfg.frame_stack} needs "
+                f"{3 * cfg.frame_stack} (3 per stacked RGB frame): build the env with "
+                f"pixel_transforms(env, frame_stack={cfg.frame_stack})."
+            )
         act_dim = int(action_spec.shape[-1])
         self.encoder = _Encoder(C, H, cfg.channels)
         self.actor = _Actor(self.encoder.out_dim, act_dim, cfg)
-        self.critic = _Critic(self.encoder.out_dim, act_dim, cfg)
-        self.critic_target = _Critic(self.encoder.out_dim, act_dim, cfg)
-        self.critic_target.load_state_dict(self.critic.state_dict())
-        self.critic_target.requires_grad_(False)
-        self.register_buffer("step", torch.zeros((), dtype=torch.long))
+        self.loss = DrQv2Loss(self.encoder, self.actor,
+                              _Critic(self.encoder.out_dim, act_dim, cfg), cfg)
+        self.target_updater = SoftUpdate(self.loss, tau=cfg.target_tau)
         self.policy = TensorDictModule(_Policy(self), in_keys=["pixels"], out_keys=["action"])
         self.opt_encoder = torch.optim.Adam(self.encoder.parameters(), lr=cfg.lr)
         self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
-        self.opt_critic = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
-        self._optims = {"encoder": self.opt_encoder, "actor": self.opt_actor,
-                        "critic": self.opt_critic}
+        self.opt_critic = torch.optim.Adam(
+            list(self.loss.qvalue_network_params.values(True, True)), lr=cfg.lr)
+        self.optimizers = {"encoder": self.opt_encoder, "actor": self.opt_actor,
+                           "critic": self.opt_critic}
 
     def set_step(self, step: int) -> None:
         """Env steps so far (drives the exploration noise schedule)."""
-        self.step.fill_(int(step))
+        self.loss.step.fill_(int(step))
 
     def std(self) -> float:
-        cfg = self.config
-        frac = min(1.0, float(self.step) / max(cfg.std_steps, 1))
-        return cfg.std_start + frac * (cfg.std_end - cfg.std_start)
-
-    def _pixels(self, td: TensorDictBase, key) -> torch.Tensor:
-        return random_shift(td.get(key).permute(0, 3, 1, 2).float(), self.config.pad)
+        """The exploration std at the current step."""
+        return self.loss.std()
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
-        """One critic (and encoder) step then one actor step on n-step transitions."""
-        cfg = self.config
-        h = self.encoder(self._pixels(batch, "pixels"))
-        with torch.no_grad():
-            h_next = self.encoder(self._pixels(batch, ("next", "pixels")))
-            mu = self.actor(h_next)
-            noise = (torch.randn_like(mu) * self.std()).clamp(-cfg.std_clip, cfg.std_clip)
-            a_next = (mu + noise).clamp(-1.0, 1.0)
-            tq1, tq2 = self.critic_target(h_next, a_next)
-            reward = batch.get(("next", "reward")).reshape(-1, 1)
-            steps = batch.get("steps_to_next_obs", None)
-            steps = torch.ones_like(reward) if steps is None else steps.reshape(-1, 1).float()
-            notdone = 1.0 - batch.get(("next", "terminated")).reshape(-1, 1).float()
-            target = reward + notdone * cfg.gamma ** steps * torch.min(tq1, tq2)
-        q1, q2 = self.critic(h, batch.get("action"))
-        critic_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
+        """One critic (and encoder) step, then one actor step against the updated critic,
+        then the target update.
+
+        Returns:
+            ``loss_qvalue``, ``loss_actor``, ``target_value`` (mean), ``q_abs`` (the
+            largest |Q| of the batch) and ``exploration_std``.
+        """
+        loss_q, h, info = self.loss.qvalue_loss(batch)
         self.opt_encoder.zero_grad(set_to_none=True)
         self.opt_critic.zero_grad(set_to_none=True)
-        critic_loss.backward()
+        loss_q.backward()
         self.opt_critic.step()
         self.opt_encoder.step()
-
-        h = h.detach()  # the encoder learns from the critic only
-        mu = self.actor(h)
-        noise = (torch.randn_like(mu) * self.std()).clamp(-cfg.std_clip, cfg.std_clip)
-        a = (mu + noise).clamp(-1.0, 1.0)
-        for p in self.critic.parameters():
-            p.requires_grad_(False)
-        aq1, aq2 = self.critic(h, a)
-        for p in self.critic.parameters():
-            p.requires_grad_(True)
-        actor_loss = -torch.min(aq1, aq2).mean()
+        loss_a = self.loss.actor_loss(h)
         self.opt_actor.zero_grad(set_to_none=True)
-        actor_loss.backward()
+        loss_a.backward()
         self.opt_actor.step()
-
-        with torch.no_grad():
-            for p, tp in zip(self.critic.parameters(), self.critic_target.parameters(),
-                             strict=True):
-                tp.lerp_(p, cfg.target_tau)
-        self._last_q = float(torch.max(q1.detach().abs().max(), q2.detach().abs().max()))
-        return {"loss_actor": float(actor_loss.detach()),
-                "loss_qvalue": float(critic_loss.detach()), "alpha": self.std()}
+        self.target_updater.step()
+        self._last_q = float(info["q_abs"])
+        return {"loss_qvalue": float(loss_q.detach()), "loss_actor": float(loss_a.detach()),
+                "target_value": float(info["target_value"]), "q_abs": self._last_q,
+                "exploration_std": self.std()}
 
     def q_abs(self, batch: TensorDictBase) -> float:
         """The largest |Q| seen in the last update's batch."""
         return getattr(self, "_last_q", 0.0)
-
-    def optim_state_dict(self) -> dict[str, Any]:
-        return {k: o.state_dict() for k, o in self._optims.items()}
-
-    def load_optim_state_dict(self, state: dict[str, Any]) -> None:
-        for k, o in self._optims.items():
-            o.load_state_dict(state[k])

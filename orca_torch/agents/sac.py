@@ -9,8 +9,7 @@ states in ~30k steps on a CPU.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
-from typing import Any
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
@@ -18,6 +17,8 @@ from tensordict.nn import InteractionType, NormalParamExtractor, TensorDictModul
 from torch import nn
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
+
+from orca_torch.agents.common import Agent
 
 __all__ = ["SACConfig", "SACAgent", "FAST_SAC"]
 
@@ -50,15 +51,12 @@ class SACConfig:
     random_steps: int = 2000
     buffer_size: int = 1_000_000
 
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
 
 FAST_SAC = SACConfig(hidden=256, lr=3e-4, batch_size=256, target_tau=0.005, update_every=1,
                      alpha_init=0.1)
 
 
-class SACAgent(nn.Module):
+class SACAgent(Agent):
     """Soft actor-critic over a flat ``"observation"``.
 
     Args:
@@ -113,8 +111,8 @@ class SACAgent(nn.Module):
         self.opt_critic = torch.optim.Adam(
             list(self.loss.qvalue_network_params.flatten_keys().values()), lr=config.lr)
         self.opt_alpha = torch.optim.Adam([self.loss.log_alpha], lr=config.lr)
-        self._optims = {"actor": self.opt_actor, "critic": self.opt_critic,
-                        "alpha": self.opt_alpha}
+        self.optimizers = {"actor": self.opt_actor, "critic": self.opt_critic,
+                           "alpha": self.opt_alpha}
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         """One gradient step on ``batch`` (transitions with ``("next", "reward")``).
@@ -125,10 +123,10 @@ class SACAgent(nn.Module):
         """
         out = self.loss(batch)
         total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
-        for opt in self._optims.values():
+        for opt in self.optimizers.values():
             opt.zero_grad(set_to_none=True)
         total.backward()
-        for opt in self._optims.values():
+        for opt in self.optimizers.values():
             opt.step()
         self.target_updater.step()
         stats = {k: float(out[k].detach()) for k in ("loss_actor", "loss_qvalue", "loss_alpha",
@@ -142,13 +140,3 @@ class SACAgent(nn.Module):
         with params.to_module(self.loss.qvalue_network):
             q = self.loss.qvalue_network(batch.select(*self.loss.qvalue_network.in_keys).clone())
         return float(q["state_action_value"].abs().max())
-
-    def optim_state_dict(self) -> dict[str, Any]:
-        return {k: o.state_dict() for k, o in self._optims.items()}
-
-    def load_optim_state_dict(self, state: dict[str, Any]) -> None:
-        for k, o in self._optims.items():
-            o.load_state_dict(state[k])
-
-    def with_config(self, **changes: Any) -> SACConfig:
-        return replace(self.config, **changes)

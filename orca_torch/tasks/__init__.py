@@ -17,6 +17,7 @@ from orca_torch.tasks.demo import (
 )
 from orca_torch.tasks.humanoid import (
     HUMANOID_TASKS,
+    HumanoidFeatures,
     PoseTask,
     collect_humanoid_demo,
     humanoid_reward_features,
@@ -24,8 +25,11 @@ from orca_torch.tasks.humanoid import (
 )
 from orca_torch.tasks.metaworld import (
     TASKS,
+    MetaworldFeatures,
     MetaworldTask,
+    check_metaworld_states,
     collect_metaworld_demo,
+    expert_cumulative_success,
     expert_policy,
     metaworld_feature_scale,
     metaworld_reward_features,
@@ -35,8 +39,11 @@ from orca_torch.tasks.registry import collect_demo, make_env, task_names
 
 __all__ = [
     "HUMANOID_TASKS",
+    "HumanoidFeatures",
     "TASKS",
+    "MetaworldFeatures",
     "MetaworldTask",
+    "check_metaworld_states",
     "PoseTask",
     "collect_demo",
     "collect_humanoid_demo",
@@ -51,6 +58,7 @@ __all__ = [
     "check_demo",
     "collect_metaworld_demo",
     "demo_meta",
+    "expert_cumulative_success",
     "expert_policy",
     "load_demo",
     "make_demo",

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from torch import nn
 
 JOINTS = (
     "abdomen_z", "abdomen_y", "abdomen_x",
@@ -394,3 +395,25 @@ def humanoid_reward_features(states: torch.Tensor, task: str | PoseTask | None =
     if task is None:
         return states[..., _JOINT_OFFSET:STATE_DIM]
     return states[..., get_pose_task(task).joint_index().to(states.device)]
+
+
+class HumanoidFeatures(nn.Module):
+    """:func:`humanoid_reward_features` as a per-frame encoder for the reward modules.
+
+    Args:
+        task: the pose task whose tracked joints are kept (None: all 17 joint angles).
+
+    Example:
+        >>> HumanoidFeatures()(torch.zeros(4, STATE_DIM)).shape[-1]
+        17
+    """
+
+    def __init__(self, task: str | PoseTask | None = None) -> None:
+        super().__init__()
+        self.task = None if task is None else get_pose_task(task).name
+
+    def forward(self, states: torch.Tensor) -> torch.Tensor:
+        return humanoid_reward_features(states, self.task)
+
+    def extra_repr(self) -> str:
+        return f"task={self.task!r}"

@@ -18,10 +18,13 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+from tensordict import TensorDictBase
+from torch import nn
 
 # layout of the Metaworld v3 state, see the module docstring
 HAND = slice(0, 3)
@@ -213,21 +216,30 @@ def expert_policy(task: str | MetaworldTask):
 # State features for state-based rewards
 
 
-def metaworld_feature_scale(demo_states: torch.Tensor) -> torch.Tensor:
-    """The one number :func:`metaworld_reward_features` divides by: the demo's spread.
+def metaworld_feature_scale(
+    demo_states: torch.Tensor | Sequence[torch.Tensor],
+) -> torch.Tensor:
+    """The one number :func:`metaworld_reward_features` divides by: the demos' spread.
 
     It is the root mean square, over the 6 raw feature dims, of each dim's standard
-    deviation over the demo's frames. One number for all dims keeps dims the demo barely
+    deviation over the demos' frames. One number for all dims keeps dims the demo barely
     moves from being blown up (per-dim standardisation was seen to be fragile).
 
     Args:
-        demo_states: ``(..., N, S)`` Metaworld states, ``S >= 39``; leading dims (several
-            demos) are pooled.
+        demo_states: ``(..., N, S)`` Metaworld states (``S >= 39``; leading dims are demos of
+            one length), or a list of ``(N_i, S)`` demos of different lengths. Each demo's
+            object displacement is measured from its own first frame; the frames of all
+            demos are then pooled.
 
     Returns:
         A 0-dim tensor, at least ``1e-6``.
     """
-    raw = _raw_features(demo_states).reshape(-1, 6)  # (frames, 6)
+    if isinstance(demo_states, torch.Tensor):
+        raw = _raw_features(demo_states).reshape(-1, 6)  # (frames, 6)
+    else:
+        if len(demo_states) == 0:
+            raise ValueError("metaworld_feature_scale needs at least one demo, got none.")
+        raw = torch.cat([_raw_features(d).reshape(-1, 6) for d in demo_states])
     spread = raw.std(dim=0, unbiased=False).pow(2).mean().sqrt()
     return spread.clamp_min(1e-6)
 
@@ -278,6 +290,61 @@ def metaworld_reward_features(
         scale = metaworld_feature_scale(states if demo_states is None else demo_states)
     scale = torch.as_tensor(scale, dtype=raw.dtype, device=raw.device)
     return raw / scale
+
+
+class MetaworldFeatures(nn.Module):
+    """Metaworld's scene-invariant reward features as a trajectory-feature module.
+
+    Plugs into :class:`~orca_torch.SequenceReward` as ``trajectory_features``: it maps whole
+    trajectories of states, reset frame first, ``(..., T+1, S)`` to
+    :func:`metaworld_reward_features` ``(..., T+1, 6)`` (the hand minus the object, and the
+    object's displacement since the reset frame, over the demos' spread). The spread is
+    computed once from the demos and kept as a buffer, so it travels in the reward module's
+    ``state_dict``.
+
+    Args:
+        demos: the demos' states: one ``(N, S)`` tensor, a list of them (lengths may differ),
+            or demo TensorDicts (read at ``"state"``). ``S`` is 39 (a Metaworld v3 state) or
+            40 (with the time feature); other widths are refused rather than cut.
+
+    Example:
+        >>> s = torch.zeros(5, 39); s[:, 0] = torch.arange(5.0)
+        >>> MetaworldFeatures(s)(s[None]).shape
+        torch.Size([1, 5, 6])
+    """
+
+    def __init__(self, demos: torch.Tensor | Sequence[torch.Tensor] | TensorDictBase) -> None:
+        super().__init__()
+        states = [demos] if isinstance(demos, (torch.Tensor, TensorDictBase)) else list(demos)
+        if not states:
+            raise ValueError("MetaworldFeatures needs at least one demo, got none.")
+        states = [d.get("state") if isinstance(d, TensorDictBase) else d for d in states]
+        for i, d in enumerate(states):
+            check_metaworld_states(d, f"demo {i}")
+        self.register_buffer("scale", metaworld_feature_scale([d.float() for d in states]))
+
+    def forward(self, states: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
+        """``(..., T+1, S)`` states from reset -> ``(..., T+1, 6)`` features; ``lengths``
+        (valid frames per trajectory) is accepted and not needed: each frame's features
+        depend on the frame and the reset frame only."""
+        check_metaworld_states(states, "states")
+        return metaworld_reward_features(states, scale=self.scale)
+
+    def extra_repr(self) -> str:
+        return f"scale={float(self.scale):.4g}"
+
+
+def check_metaworld_states(states: torch.Tensor, what: str = "states") -> None:
+    """Raises unless ``states`` is ``(..., T, 39)`` or ``(..., T, 40)`` (with the time
+    feature): wider states (another suite's, or a stack) are refused, never cut."""
+    if not isinstance(states, torch.Tensor):
+        raise TypeError(f"{what} must be a torch.Tensor, got {type(states).__name__}")
+    if states.ndim < 2 or states.shape[-1] not in (STATE_DIM, STATE_DIM + 1):
+        raise ValueError(
+            f"{what} must have shape (..., T, {STATE_DIM}) (a Metaworld v3 state) or "
+            f"(..., T, {STATE_DIM + 1}) (with the time feature), got {tuple(states.shape)}: "
+            f"are these states from a Metaworld task?"
+        )
 
 
 def success_hold_steps(horizon: int) -> int:
@@ -396,3 +463,35 @@ def collect_metaworld_demo(
             size=size if pixels else None,
         ),
     )
+
+
+def expert_cumulative_success(task: str, *, seed: int, episodes: int) -> float:
+    """Mean cumulative success of Metaworld's scripted expert over full-horizon episodes
+    drawn from the same configurations an eval env with ``seed`` draws: the denominator of
+    the normalised return (the learner's cumulative success over the expert's on the same
+    scenes)."""
+    spec = get_task(task)
+    env = make_gym_env(spec, seed=seed, time_feature=False)
+    policy = expert_policy(spec)
+    totals = []
+    try:
+        for _ in range(episodes):
+            obs, _ = env.reset()
+            total, succeeded = 0, False
+            for _ in range(spec.horizon):
+                if spec.zero_action_after_success and succeeded:
+                    action = np.zeros(env.action_space.shape, dtype=np.float32)
+                else:
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore")
+                        action = policy.get_action(obs["observation"].astype(np.float64))
+                    action = np.clip(action, -1.0, 1.0).astype(np.float32)
+                obs, _, terminated, truncated, info = env.step(action)
+                succeeded |= bool(info["success"])
+                total += int(bool(info["success"]))
+                if terminated or truncated:
+                    break
+            totals.append(total)
+    finally:
+        env.close()
+    return float(np.mean(totals))

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from tensordict.nn import InteractionType, set_interaction_type
 
-__all__ = ["evaluate", "expert_cumulative_success", "iqm", "summarise"]
+__all__ = ["evaluate", "iqm", "summarise"]
 
 
 def iqm(values: Sequence[float]) -> float:
@@ -61,37 +61,3 @@ def evaluate(env, policy, *, episodes: int, horizon: int, expert_cum_success: fl
         "first_episode": first,
     }
     return out
-
-
-def expert_cumulative_success(task: str, *, seed: int, episodes: int) -> float:
-    """Mean cumulative success of Metaworld's scripted expert over full-horizon episodes
-    drawn from the same configurations an eval env with ``seed`` draws."""
-    import warnings
-
-    from orca_torch.tasks.metaworld import expert_policy, get_task, make_gym_env
-
-    spec = get_task(task)
-    env = make_gym_env(spec, seed=seed, time_feature=False)
-    policy = expert_policy(spec)
-    totals = []
-    try:
-        for _ in range(episodes):
-            obs, _ = env.reset()
-            total, succeeded = 0, False
-            for _ in range(spec.horizon):
-                if spec.zero_action_after_success and succeeded:
-                    action = np.zeros(env.action_space.shape, dtype=np.float32)
-                else:
-                    with warnings.catch_warnings():
-                        warnings.simplefilter("ignore")
-                        action = policy.get_action(obs["observation"].astype(np.float64))
-                    action = np.clip(action, -1.0, 1.0).astype(np.float32)
-                obs, _, terminated, truncated, info = env.step(action)
-                succeeded |= bool(info["success"])
-                total += int(bool(info["success"]))
-                if terminated or truncated:
-                    break
-            totals.append(total)
-    finally:
-        env.close()
-    return float(np.mean(totals))
