@@ -24,7 +24,10 @@ and how this module meets it:
 - its labels are float32, so the discriminator runs in float32;
 - its optional gradient penalty (``grad_penalty=lambda > 0``) mixes learner and demo inputs
   with an independent uniform weight per entry and adds ``lambda (||dD/dx|| - 1)^2`` on the
-  probability output (WGAN-GP's two-sided form).
+  probability output (WGAN-GP's two-sided form). It bounds D's slope, so its weight
+  depends on how far apart demo and learner inputs are: on the tests' direction-of-motion
+  problem (steps of ~0.1 standardised units) 300 steps reach accuracy 1.0 with weight 0,
+  0.1 or 1 (mean D on the demo 1.00 / 0.81 / 0.60) and only 0.58 with weight 10.
 
 Inputs go through ``features`` (a fixed callable on states, e.g. :class:`StatePrefix` to drop
 the elapsed-time entry that orca_torch's envs append) and, by default, a standardisation
