@@ -1,8 +1,9 @@
 """State SAC on a Metaworld task, rewarded by ORCA against one misaligned scripted demo.
 
-One readable file (CleanRL style) showing the pieces `orca-torch train` assembles: a TorchRL
-Collector yielding complete episodes, a replay buffer whose transform relabels every episode
-with the demo reward on `extend`, and SAC updates. No checkpoints or logs: see
+One readable file (CleanRL style) with the pieces `orca-torch train` assembles, all public
+API: the reward module (ORCAReward + the Metaworld trajectory features), a replay buffer
+whose TrajectoryRewardTransform relabels every complete episode on `extend`, a TorchRL
+Collector yielding complete episodes, and SAC updates. No checkpoints or logs: see
 `orca-torch train --help` for those.
 
     python examples/train_sac_state.py --task door-close-v3 --steps 30000
@@ -18,9 +19,10 @@ from tensordict.nn import InteractionType, set_interaction_type
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
+from orca_torch import ORCAReward
 from orca_torch.agents import FAST_SAC, SACAgent
-from orca_torch.tasks import TASKS, collect_demo, make_env, misalign
-from orca_torch.training import DemoReward, EpisodeRelabel, make_feature_fn
+from orca_torch.tasks import TASKS, MetaworldFeatures, collect_demo, make_env, misalign
+from orca_torch.transforms import TrajectoryRewardTransform
 
 
 @dataclass
@@ -38,25 +40,24 @@ def main(cfg: Config) -> None:
     torch.manual_seed(cfg.seed)
     horizon = TASKS[cfg.task].horizon
 
-    # one misaligned expert demo, embedded with scene-invariant state features
+    # one misaligned expert demo; the reward compares scene-invariant state features
     demo = misalign(collect_demo(cfg.task, seed=1000, pixels=False), speed=cfg.misaligned,
                     level=cfg.level, seed=0)
-    features = make_feature_fn(cfg.task, [demo["state"]])  # (B, T, S) -> (B, T, 6)
-    reward = DemoReward([features(demo["state"][None])[0]], method="orca",
-                        config={"tau": cfg.tau}, context=3)  # scaled 10/|first episode sum|
+    reward = ORCAReward(demo["state"], trajectory_features=MetaworldFeatures(demo),
+                        metric="euclidean", context=3, tau=cfg.tau, scale="first_episode")
 
     env = make_env(cfg.task, seed=cfg.seed)
     agent = SACAgent(env.observation_spec["observation"].shape[-1], env.action_spec, FAST_SAC)
     buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(cfg.steps), batch_size=FAST_SAC.batch_size,
-        transform=EpisodeRelabel(lambda step: reward, features),  # relabels on extend
+        transform=TrajectoryRewardTransform(reward),  # relabels whole episodes on extend
     )
     collector = Collector(env, agent.policy, frames_per_batch=horizon, total_frames=cfg.steps,
                           trajs_per_batch=1, traj_format="cat",
                           init_random_frames=FAST_SAC.random_steps,
                           auto_register_policy_transforms=False)
     eval_env = make_env(cfg.task, seed=cfg.seed + 10_000)
-    steps = 0
+    steps, stats = 0, {"loss_qvalue": float("nan")}
     for episode in collector:  # one complete episode per batch
         buffer.extend(episode)
         steps += episode.numel()
@@ -70,7 +71,7 @@ def main(cfg: Config) -> None:
             print(f"step {steps}: eval success rate "
                   f"{torch.stack([s[-1] for s in success]).mean():.2f}, "
                   f"successful steps {torch.stack([s.sum() for s in success]).mean():.1f}, "
-                  f"critic loss {stats['loss_qvalue'] if steps > FAST_SAC.random_steps else 0:.3f}")
+                  f"critic loss {stats['loss_qvalue']:.3f}")
     collector.shutdown()
 
 

@@ -10,7 +10,6 @@ transport plan of OT / TemporalOT, DTW's path) and the per-step reward, side by 
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 from collections import defaultdict
 from pathlib import Path
@@ -22,7 +21,9 @@ __all__ = ["plot_curves", "plot_episode", "register"]
 
 
 def _read_log(run: Path) -> dict[str, np.ndarray]:
-    rows = list(csv.DictReader((run / "log.csv").open()))
+    from orca_torch.training.logs import read_log
+
+    rows = read_log(run / "log.csv")
     cols = {}
     for key in ("step", "norm_return", "norm_se", "success_rate"):
         cols[key] = np.array([float(r[key]) for r in rows])
@@ -31,7 +32,12 @@ def _read_log(run: Path) -> dict[str, np.ndarray]:
 
 def _label(run: Path) -> str:
     cfg = json.loads((run / "config.json").read_text())
-    return f"{cfg['task']} {cfg['reward']} ({cfg['agent']})"
+    extra = ""
+    if cfg.get("scale", "first_episode") != "first_episode":
+        extra += f", scale {cfg['scale']}"
+    if cfg.get("num_demos", 1) > 1 or len(cfg.get("demos", [])) > 1:
+        extra += f", {max(cfg.get('num_demos', 1), len(cfg.get('demos', [])))} demos"
+    return f"{cfg['task']} {cfg['reward']} ({cfg['agent']}{extra})"
 
 
 def plot_curves(runs: list[Path], out: Path) -> Path:
@@ -68,31 +74,41 @@ def plot_curves(runs: list[Path], out: Path) -> Path:
 
 def plot_episode(run: Path, out: Path, episode: Path | None = None) -> Path:
     """Cost matrix, assignment and rewards of one logged evaluation episode of ``run``."""
+    import copy
+
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from orca_torch.functional import cost_matrix, get_reward_fn
-    from orca_torch.training.loop import STATE_REWARD_DEFAULTS
+    from orca_torch.rewards import RewardSchedule
+    from orca_torch.training.checkpoint import load_checkpoint_file
 
-    cfg = json.loads((run / "config.json").read_text())
     episodes = sorted((run / "episodes").glob("eval_*.pt"))
     if episode is None:
         if not episodes:
             raise FileNotFoundError(f"{run} has no logged episodes (episodes/eval_*.pt)")
         episode = episodes[-1]
-    ep = torch.load(episode, weights_only=False)
-    demo = torch.load(run / "demos.pt", weights_only=False)["demo_features"][0]
+    ep = load_checkpoint_file(episode, "logged episode")
+    if not (run / "reward.pt").exists():
+        raise FileNotFoundError(
+            f"{run} has no reward.pt (runs with --reward env or gaifo have no sequence "
+            f"reward to draw)"
+        )
+    module = load_checkpoint_file(run / "reward.pt", "reward module")
     method = ep["method"]
-    options = dict(STATE_REWARD_DEFAULTS.get(method, {}))
-    if method == "orca" and cfg.get("tau") is not None:
-        options["tau"] = cfg["tau"]
-    cost = cost_matrix(ep["features"][1:], demo, metric=cfg["metric"], context=cfg["context"])
-    rewards, assignment = get_reward_fn(method, **options)(cost, return_assignment=True)
+    if isinstance(module, RewardSchedule):
+        module = next(m for m in module.stages if m.method == method)
+    module = copy.deepcopy(module)
+    module.scale, module.reward_limit = None, None  # the raw rewards, whatever the run's scale
+    obs = ep["observation"]  # (T+1, S): the reset frame, then the frame after each step
+    with torch.no_grad():
+        rewards, info = module(obs[1:][None], initial=obs[:1], return_info=True)
+    d = int(info["demo_index"].reshape(-1)[0])
+    cost, assignment, rewards = info["cost"][0, d], info["assignment"][0, d], rewards[0]
     fig, axes = plt.subplots(1, 3, figsize=(13, 4))
-    for ax, mat, title in ((axes[0], cost, "cost C[t, j]"),
-                           (axes[1], assignment, f"{method} assignment")):
+    name = f"{method} assignment" + (" (log)" if module.log_space else "")
+    for ax, mat, title in ((axes[0], cost, "cost C[t, j]"), (axes[1], assignment, name)):
         im = ax.imshow(mat.T.numpy(), aspect="auto", origin="lower", cmap="viridis")
         ax.set_xlabel("learner step t")
         ax.set_ylabel("demo frame j")

@@ -1,7 +1,10 @@
-"""Smoke tests of the training loop: a few hundred steps of state SAC on door-close-v3."""
+"""The training loop end to end on door-close-v3 (a few hundred steps of a tiny state SAC):
+the buffer holds the module's rewards, exact resume, schedules, GAIfO and the env oracle,
+the CLI's generated flags and its errors."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -10,13 +13,11 @@ import torch
 
 pytest.importorskip("metaworld")
 
-from orca_torch.training.loop import TrainConfig, train  # noqa: E402
-from orca_torch.training.relabel import (  # noqa: E402
-    DemoReward,
-    RewardSanityError,
-    RewardSchedule,
-    parse_reward_schedule,
-)
+from orca_torch.rewards import RewardSchedule, SequenceReward  # noqa: E402
+from orca_torch.training import TrainConfig, train  # noqa: E402
+from orca_torch.training.checkpoint import load_checkpoint_file  # noqa: E402
+from orca_torch.training.config import add_config_arguments, config_from_args  # noqa: E402
+from orca_torch.training.logs import read_log  # noqa: E402
 
 
 def _cfg(out, **kw) -> TrainConfig:
@@ -38,80 +39,181 @@ def straight_run(tmp_path_factory):
 def test_smoke_losses_finite_and_evaluated(straight_run):
     out, result = straight_run
     assert result["step"] == 500
-    for key in ("loss_actor", "loss_qvalue", "loss_alpha", "q_abs"):
+    for key in ("loss_actor", "loss_qvalue", "loss_alpha", "q_abs", "q_abs_max"):
         assert torch.isfinite(torch.tensor(result[key])), key
-    rows = (out / "log.csv").read_text().strip().splitlines()
-    assert len(rows) == 3  # header + evaluations at 250 and 500
+    rows = read_log(out / "log.csv")
+    assert [int(r["step"]) for r in rows] == [250, 500]
     assert 0.0 <= result["success_rate"] <= 1.0
     assert (out / "episodes" / "eval_00000500.pt").exists()
+    saved = json.loads((out / "result.json").read_text())
+    assert saved["step"] == 500 and saved["config"]["task"] == "door-close-v3"
+    assert float(rows[-1]["reward_scale"]) > 0  # the first episode's factor is logged
 
 
-def test_buffer_holds_relabelled_rewards(straight_run):
-    out, _ = straight_run
-    ck = torch.load(out / "checkpoint.pt", weights_only=False)
-    storage = ck["rb"]["_storage"]["_storage"]
+def _storage(ck):
+    """The stored transitions of a checkpointed replay buffer, as a TensorDict, and their
+    number."""
+    from tensordict import TensorDict
+
+    flat = ck["rb"]["_storage"]["_storage"]
     n = ck["rb"]["_storage"]["_len"]
-    reward, env_reward = storage["next.reward"][:n], storage["next.env_reward"][:n]
-    assert not torch.allclose(reward, env_reward)
-    # the first episode sums to the paper's 10 (scale = 10 / |first episode's sum|)
-    assert float(reward[:125].sum()) == pytest.approx(10.0, rel=1e-4)
-    # recompute the first episode's reward from the stored states and demos
-    demos = torch.load(out / "demos.pt", weights_only=False)
-    from orca_torch.training.loop import make_feature_fn
+    td = TensorDict({k: v[:n] for k, v in flat.items()}, [n]).unflatten_keys(".")
+    return td, n
 
-    feats = make_feature_fn("door-close-v3", demos["demo_states"])
-    states = torch.cat([storage["observation"][:1], storage["next.observation"][:125]])[None]
-    fn = DemoReward(demos["demo_features"], method="orca", config={"tau": 10.0}, context=3,
-                    scale=ck["rewards"]["rewards"][0]["scale"])
-    expected = fn(feats(states)[:, 1:], torch.tensor([125]))[0]
-    torch.testing.assert_close(reward[:125].reshape(-1), expected, rtol=1e-4, atol=1e-6)
+
+def _stored_episodes(storage, n):
+    """Split the stored flat transitions at done: (first flat index, length) per episode."""
+    done = storage["next", "done"][:n].reshape(-1)
+    ends = (torch.nonzero(done).reshape(-1) + 1).tolist()
+    starts = [0] + ends[:-1]
+    return list(zip(starts, [e - s for s, e in zip(starts, ends, strict=True)], strict=True))
+
+
+def test_buffer_holds_the_modules_rewards(straight_run):
+    """The rewards a run writes into its replay buffer equal those of the reward module (as
+    saved, with the checkpoint's fixed scale) on the same stored episodes."""
+    out, _ = straight_run
+    ck = load_checkpoint_file(out / "checkpoint.pt")
+    storage, n = _storage(ck)
+    module = load_checkpoint_file(out / "reward.pt")
+    assert isinstance(module, SequenceReward) and module.method == "orca"
+    module.load_state_dict(ck["reward"])
+    assert bool(module.scale_fixed)
+    reward, env_reward = storage["next", "reward"][:n], storage["next", "env_reward"][:n]
+    assert not torch.allclose(reward, env_reward)
+    episodes = _stored_episodes(storage, n)
+    assert len(episodes) == 4 and all(length == 125 for _, length in episodes)
+    for i, (start, length) in enumerate(episodes):
+        obs = storage["observation"][start : start + length]
+        nxt = storage["next", "observation"][start : start + length]
+        expected = module(nxt[None], initial=obs[:1])[0]
+        torch.testing.assert_close(reward[start : start + length, 0], expected)
+        if i == 0:  # the paper's scale: the first episode sums to 10
+            assert float(expected.sum()) == pytest.approx(10.0, rel=1e-5)
 
 
 def test_resume_continues_exactly(straight_run, tmp_path):
     out, _ = straight_run
     train(_cfg(tmp_path), stop_after_segments=1)
+    assert not (tmp_path / "result.json").exists()  # not finished yet
     train(_cfg(tmp_path), resume=True)
-    a = torch.load(out / "checkpoint.pt", weights_only=False)
-    b = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    a = load_checkpoint_file(out / "checkpoint.pt")
+    b = load_checkpoint_file(tmp_path / "checkpoint.pt")
     for key, value in a["agent"].items():
         assert torch.equal(value, b["agent"][key]), key
-    assert (out / "log.csv").read_text().splitlines()[1:] != []
-    rows_a = [r.split(",")[3:] for r in (out / "log.csv").read_text().splitlines()]
-    rows_b = [r.split(",")[3:] for r in (tmp_path / "log.csv").read_text().splitlines()]
+    for key, value in a["reward"].items():
+        assert torch.equal(value, b["reward"][key]), key
+    rows_a = [{k: v for k, v in r.items() if k != "wall_s"} for r in read_log(out / "log.csv")]
+    rows_b = [{k: v for k, v in r.items() if k != "wall_s"}
+              for r in read_log(tmp_path / "log.csv")]
     assert rows_a == rows_b  # every logged value but the wall time
+    # resuming with settings that contradict the saved run is refused, naming them
+    with pytest.raises(ValueError, match=r"task: saved 'door-close-v3', given 'button-press-v3'"):
+        train(_cfg(tmp_path, task="button-press-v3"), resume=True)
+    with pytest.raises(ValueError, match=r"reward: saved 'orca', given 'temporal_ot'"):
+        train(_cfg(tmp_path, reward="temporal_ot"), resume=True, explicit={"reward", "out"})
+    # ... but flags that do not change what the run computes may change
+    train(_cfg(tmp_path, steps=500, task="button-press-v3"), resume=True,
+          explicit={"steps", "out"})
 
 
-def test_reward_schedule_switches_methods():
-    spec = parse_reward_schedule("temporal_ot:300,orca")
-    assert spec == [("temporal_ot", 300), ("orca", None)]
-    demo = torch.linspace(0, 1, 5)[:, None]
-    sched = RewardSchedule(spec, lambda name: DemoReward([demo], method=name))
-    assert sched.at(0).method == "temporal_ot" and sched.at(299).method == "temporal_ot"
-    assert sched.at(300).method == "orca"
-    with pytest.raises(ValueError, match="needs a step count"):
-        parse_reward_schedule("temporal_ot,orca")
-    with pytest.raises(ValueError, match="unknown reward method 'orcaa'"):
-        parse_reward_schedule("orcaa")
+def test_reward_schedule_in_training(tmp_path):
+    result = train(_cfg(tmp_path, reward="temporal_ot:250,orca"))
+    rows = read_log(tmp_path / "log.csv")
+    assert [r["reward_method"] for r in rows] == ["temporal_ot", "orca"]
+    module = load_checkpoint_file(tmp_path / "reward.pt")
+    assert isinstance(module, RewardSchedule)
+    ck = load_checkpoint_file(tmp_path / "checkpoint.pt")
+    assert int(ck["reward"]["active_index"]) == 1
+    assert bool(ck["reward"]["stages.0.scale_fixed"]) and bool(ck["reward"]["stages.1.scale_fixed"])
+    assert torch.isfinite(torch.tensor(result["loss_qvalue"]))
 
 
-def test_underflowing_rewards_stop_with_a_clear_message():
-    demo = torch.randn(60, 6) * 5
-    fn = DemoReward([demo], method="orca", config={"tau": 1e-3})
-    with pytest.raises(RewardSanityError, match="raise tau"):
-        fn(torch.randn(1, 50, 6) * 5, torch.tensor([50]))
+@pytest.mark.parametrize("reward", ["env", "gaifo"])
+def test_env_oracle_and_gaifo_runs(tmp_path, reward):
+    result = train(_cfg(tmp_path, reward=reward, steps=375, eval_every=375,
+                        checkpoint_every=375))
+    assert torch.isfinite(torch.tensor(result["loss_qvalue"]))
+    assert not (tmp_path / "reward.pt").exists()  # no sequence reward
+    ck = load_checkpoint_file(tmp_path / "checkpoint.pt")
+    storage, n = _storage(ck)
+    if reward == "env":  # the stored reward is the task's own
+        assert "env_reward" not in storage["next"].keys()
+    else:  # GAIfO rewards sampled batches: storage keeps the env's reward untouched
+        assert ck["gaifo"] is not None
+        assert 0.0 <= result["disc_accuracy"] <= 1.0
+        assert storage["next", "reward"][:n].abs().sum() > 0
 
 
-def test_several_demos_pool_per_trajectory():
-    demo = torch.linspace(0, 1, 6)[:, None]
-    far = demo + 5.0
-    one = DemoReward([demo], scale=1.0, config={"tau": 1.0})
-    two = DemoReward([far, demo], scale=1.0, config={"tau": 1.0})
-    x = demo[None]
-    torch.testing.assert_close(one(x, torch.tensor([6])), two(x, torch.tensor([6])))
+# ------------------------------------------------------------------------------ the CLI
+def _cli(*args, check=False):
+    return subprocess.run([sys.executable, "-m", "orca_torch", *args], capture_output=True,
+                          text=True, check=check)
 
 
-def test_cli_help():
-    out = subprocess.run([sys.executable, "-m", "orca_torch", "train", "--help"],
-                         capture_output=True, text=True, check=True).stdout
-    for flag in ("--reward", "--demo", "--misaligned", "--agent", "--resume", "--num-envs"):
-        assert flag in out
+def _main(capsys, *args) -> tuple[int, str]:
+    """``orca-torch ARGS`` in this process: (exit code, stderr)."""
+    from orca_torch.cli import main
+
+    try:
+        code = main(list(args))
+    except SystemExit as exit_:  # argparse's own errors
+        code = exit_.code
+    return code, capsys.readouterr().err
+
+
+def test_train_flags_are_generated_from_the_config():
+    import argparse
+    import dataclasses
+
+    out = _cli("train", "--help", check=True).stdout
+    for flag in ("--reward", "--demo", "--misaligned", "--agent", "--resume", "--num-envs",
+                 "--scale", "--agent-opt", "--no-progress", "--logger", "--num-demos"):
+        assert flag in out, flag
+    p = argparse.ArgumentParser()
+    add_config_arguments(p)
+    names = {a.dest for a in p._actions} - {"help"}
+    assert names == {f.name for f in dataclasses.fields(TrainConfig)}
+    cfg, given = config_from_args(p.parse_args(["--steps", "7", "--agent-opt", "hidden=64",
+                                                "--no-progress", "--scale", "bounded"]))
+    assert (cfg.steps, cfg.agent_options, cfg.progress, cfg.scale) == (7, {"hidden": 64},
+                                                                        False, "bounded")
+    assert given == {"steps", "agent_options", "progress", "scale"}
+    assert cfg.eval_every == TrainConfig().eval_every  # defaults come from the dataclass
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--steps", "0"], "--steps must be an integer > 0"),
+        (["--eval-every", "-5"], "--eval-every must be an integer > 0"),
+        (["--seed", "-1"], "--seed must be an integer >= 0"),
+        (["--num-envs", "0"], "--num-envs must be an integer > 0"),
+        (["--scale", "-2"], "--scale must be a finite number > 0"),
+        (["--scale", "big"], "--scale must be first_episode, bounded, none or a number"),
+        (["--misaligned", "fast:9"], "LEVEL must be an integer 1-5"),
+        (["--misaligned", "quick:2"], "--misaligned must be SPEED:LEVEL"),
+        (["--agent-opt", "widht=3"], "has no option 'widht'"),
+        (["--agent-opt", "hidden=abc"], "--agent-opt hidden must be an integer"),
+        (["--agent-opt", "hidden"], "expected KEY=VALUE"),
+        (["--reward", "orcaa"], "unknown reward 'orcaa'"),
+        (["--task", "nope-v3"], "unknown task 'nope-v3'"),
+        (["--steps", "ten"], "invalid int value"),
+    ],
+)
+def test_cli_errors_are_short_and_exit_2(args, message, tmp_path, capsys):
+    code, err = _main(capsys, "train", *args, "--out", str(tmp_path))
+    assert code == 2, err
+    assert message in err
+    assert "Traceback" not in err and len(err.strip().splitlines()) <= 2
+    assert not (tmp_path / "config.json").exists()  # refused before any setup
+
+
+def test_cli_failures_exit_1_and_debug_shows_the_traceback(tmp_path, capsys):
+    code, err = _main(capsys, "train", "--resume", "--out", str(tmp_path / "nothing"))
+    assert code == 1 and "no run to resume" in err
+    assert "Traceback" not in err and len(err.strip().splitlines()) <= 2
+    with pytest.raises(FileNotFoundError, match="no run to resume"):  # --debug: the real error
+        _main(capsys, "--debug", "train", "--resume", "--out", str(tmp_path / "nothing"))
+    res = _cli("train", "--steps", "0")  # and the same through the installed entry point
+    assert res.returncode == 2 and "--steps must be an integer > 0" in res.stderr

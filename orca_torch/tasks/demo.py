@@ -162,15 +162,36 @@ def load_demo(path: str | os.PathLike) -> TensorDict:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no demo at {str(path)!r}")
+    hint = (
+        "collect it again (orca-torch demos collect --task TASK) or restore a good copy"
+    )
     if path.is_dir():
-        return TensorDict.load_memmap(path)
-    payload = torch.load(path, weights_only=True, map_location="cpu")
+        try:
+            demo = TensorDict.load_memmap(path)
+        except Exception as err:
+            raise ValueError(
+                f"{str(path)!r} is not a readable memory-mapped orca_torch demo "
+                f"({type(err).__name__}: {err}); {hint}."
+            ) from None
+        check_demo(demo)
+        return demo
+    try:
+        payload = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as err:  # truncated, garbage or empty files
+        raise ValueError(
+            f"the demo file {str(path)!r} is damaged or not a torch file "
+            f"({type(err).__name__}: {err}); {hint}."
+        ) from None
     if not isinstance(payload, dict) or payload.get("format") != DEMO_FORMAT:
         raise ValueError(
             f"{str(path)!r} is not an orca_torch demo (expected a dict with format "
             f"{DEMO_FORMAT!r})"
         )
-    tensors = payload["tensors"]
+    tensors = payload.get("tensors")
+    if not isinstance(tensors, dict) or "state" not in tensors or "success" not in tensors:
+        raise ValueError(
+            f"the demo file {str(path)!r} lacks its 'state' or 'success' tensors; {hint}."
+        )
     return make_demo(
         tensors["state"],
         success=tensors["success"],

@@ -1,33 +1,53 @@
-"""Training agents from demos: the loop, episode relabelling, evaluation, the reduced
-protocol.
+"""Training agents from demos: the config, the loop, evaluation, the reduced protocol, the
+launchers and the statistics.
 
+It is a user of the reward modules and transforms like any researcher's own loop: the
+reward of a run is a :class:`~orca_torch.SequenceReward` relabelling complete episodes in
+the replay buffer through :class:`~orca_torch.transforms.TrajectoryRewardTransform`.
 Importing is light; :func:`train` pulls in TorchRL's collectors when called.
 """
 
-from orca_torch.training.episodes import EpisodeRelabel, episode_states, split_episodes
-from orca_torch.training.evaluate import evaluate, expert_cumulative_success, iqm, summarise
-from orca_torch.training.loop import TrainConfig, build_demos, make_feature_fn, train
-from orca_torch.training.relabel import (
-    DemoReward,
-    RewardSanityError,
-    RewardSchedule,
-    parse_reward_schedule,
+from orca_torch.rewards import RewardSanityError, RewardSchedule, parse_reward_schedule
+from orca_torch.training.config import GAIfOConfig, TrainConfig
+from orca_torch.training.evaluate import evaluate, summarise
+from orca_torch.training.launch import JobResult, launch
+from orca_torch.training.loop import (
+    build_demos,
+    build_gaifo,
+    build_replay_buffer,
+    build_reward,
+    reward_features,
+    setup,
+    train,
+)
+from orca_torch.training.stats import (
+    aggregate_intervals,
+    iqm,
+    performance_profile,
+    plot_performance_profile,
+    task_intervals,
 )
 
 __all__ = [
-    "DemoReward",
-    "EpisodeRelabel",
+    "GAIfOConfig",
+    "JobResult",
     "RewardSanityError",
     "RewardSchedule",
     "TrainConfig",
+    "aggregate_intervals",
     "build_demos",
-    "episode_states",
+    "build_gaifo",
+    "build_replay_buffer",
+    "build_reward",
     "evaluate",
-    "expert_cumulative_success",
     "iqm",
-    "make_feature_fn",
+    "launch",
     "parse_reward_schedule",
-    "split_episodes",
+    "performance_profile",
+    "plot_performance_profile",
+    "reward_features",
+    "setup",
     "summarise",
+    "task_intervals",
     "train",
 ]

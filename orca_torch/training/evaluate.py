@@ -9,25 +9,16 @@ import numpy as np
 import torch
 from tensordict.nn import InteractionType, set_interaction_type
 
-__all__ = ["evaluate", "iqm", "summarise"]
+from orca_torch.training.stats import iqm
 
-
-def iqm(values: Sequence[float]) -> float:
-    """Interquartile mean: the mean of the middle 50% (sorted, 25% cut from each end)."""
-    x = np.sort(np.asarray(values, dtype=np.float64))
-    n = len(x)
-    if n == 0:
-        return math.nan
-    lo, hi = int(math.floor(0.25 * n)), int(math.ceil(0.75 * n))
-    mid = x[lo:hi] if hi > lo else x
-    return float(mid.mean())
+__all__ = ["evaluate", "summarise"]
 
 
 def summarise(norm: Sequence[float]) -> dict[str, float]:
     """Mean, IQM and standard error of normalised returns."""
     x = np.asarray(norm, dtype=np.float64)
     se = float(x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else 0.0
-    return {"norm_return": float(x.mean()), "norm_iqm": iqm(x), "norm_se": se}
+    return {"norm_return": float(x.mean()), "norm_iqm": float(iqm(x)), "norm_se": se}
 
 
 @torch.no_grad()

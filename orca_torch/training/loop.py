@@ -1,39 +1,85 @@
-"""The training loop: Collector -> relabelled replay buffer -> agent updates, with periodic
-evaluation, a CSV log, checkpoints and exact resume.
+"""The training loop: a Collector of complete episodes -> a replay buffer that relabels them
+with the reward module -> agent updates, with evaluations, a CSV log, atomic checkpoints and
+exact resume.
+
+The reward is the library's own, built the way a user would build it::
+
+    reward = ORCAReward(demo_states, trajectory_features=MetaworldFeatures(demos),
+                        metric="euclidean", context=3, tau=10.0, scale="first_episode")
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(n),
+                                transform=TrajectoryRewardTransform(reward, n_steps=1))
+
+(:func:`build_reward`, :func:`build_replay_buffer`); ``--reward gaifo`` trains a
+discriminator and rewards sampled batches (:class:`~orca_torch.gaifo.GAIfORewardTransform`);
+``--reward env`` keeps the task's own reward (an oracle).
 
 A run is cut into *segments* of ``checkpoint_every`` env steps. Each segment builds a fresh
 collector over envs seeded from ``(seed, segment)``, so a run resumed from the checkpoint
 written at the end of segment k replays segment k+1 exactly as an uninterrupted run would
-(the agent, optimisers, replay buffer, reward scales and RNG states are all restored).
+(the agent, optimisers, replay buffer, reward scales and RNG states are all restored). The
+pieces are small functions: :func:`setup`, :func:`collect`, :func:`update`,
+:func:`evaluate_run`, :func:`save_checkpoint` / :func:`load_checkpoint`; :func:`train`
+strings them together.
 """
 
 from __future__ import annotations
 
-import csv
+import dataclasses
 import functools
 import json
 import math
 import random
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 
-from orca_torch.training.episodes import EpisodeRelabel
-from orca_torch.training.evaluate import evaluate, expert_cumulative_success
-from orca_torch.training.relabel import (
-    DemoReward,
-    RewardSanityError,
-    RewardSchedule,
-    parse_reward_schedule,
+from orca_torch.rewards import RewardSanityError, RewardSchedule, SequenceReward
+from orca_torch.training.checkpoint import (
+    atomic_save,
+    atomic_write_text,
+    dump_replay_buffer,
+    load_checkpoint_file,
+    load_replay_buffer,
 )
+from orca_torch.training.config import (
+    RESUMABLE_CHANGES,
+    GAIfOConfig,
+    TrainConfig,
+    parse_agent_options,
+    parse_gaifo_options,
+    parse_misaligned,
+    parse_scale,
+    reward_names,
+)
+from orca_torch.training.evaluate import evaluate
+from orca_torch.training.logs import RunLogger
+from orca_torch.transforms import TrajectoryRewardTransform
 
-__all__ = ["TrainConfig", "train", "build_demos", "make_feature_fn", "RewardSanityError"]
+__all__ = [
+    "Run",
+    "STATE_REWARD_DEFAULTS",
+    "TrainConfig",
+    "RewardSanityError",
+    "build_demos",
+    "build_gaifo",
+    "build_replay_buffer",
+    "build_reward",
+    "collect",
+    "evaluate_run",
+    "load_checkpoint",
+    "reward_features",
+    "save_checkpoint",
+    "setup",
+    "train",
+    "update",
+]
 
 # options of each reward method on Metaworld state features (Euclidean cost, demo spread 1):
 # with the paper's tau = 1 ORCA's random-episode rewards underflow to 1e-29..1e-44, so the
@@ -41,94 +87,136 @@ __all__ = ["TrainConfig", "train", "build_demos", "make_feature_fn", "RewardSani
 STATE_REWARD_DEFAULTS: dict[str, dict[str, Any]] = {"orca": {"tau": 10.0}}
 
 
-@dataclass
-class TrainConfig:
-    """Everything a run needs; saved as ``config.json`` in the run directory."""
+# ---------------------------------------------------------------------------- demos, rewards
+def build_demos(cfg: TrainConfig) -> list[TensorDictBase]:
+    """The run's demos: loaded from ``cfg.demos`` (checked to be of ``cfg.task``) or
+    collected from the scripted expert, then misaligned when ``cfg.misaligned`` is set."""
+    from orca_torch.tasks import TASKS, collect_demo, demo_meta, load_demo, misalign
+    from orca_torch.tasks.metaworld import check_metaworld_states
 
-    task: str = "door-close-v3"
-    reward: str = "orca"  # a method or a schedule "temporal_ot:500000,orca"
-    demos: list[str] = field(default_factory=list)  # demo files; empty: collect one
-    misaligned: str | None = None  # "fast:2" -> misalign(speed="fast", level=2)
-    demo_seed: int = 1000  # seed of the collected expert demo (the learner's scenes differ)
-    agent: str = "sac"
-    steps: int = 1_000_000
-    seed: int = 0
-    num_envs: int = 1
-    eval_every: int = 10_000
-    eval_episodes: int = 10
-    checkpoint_every: int = 50_000
-    tau: float | None = None  # ORCA temperature (default: per STATE_REWARD_DEFAULTS)
-    reward_scale: float | None = None  # None: the paper's 10/|first episode sum|
-    context: int = 3
-    metric: str = "euclidean"
-    pixel_size: int = 84
-    agent_options: dict[str, Any] = field(default_factory=dict)  # e.g. {"hidden": 256}
-    fast: bool = False  # the smaller CPU agent settings (FAST_SAC)
-    threads: int | None = None
-    progress: bool = True
-    max_abs_q: float = 1e5
-    out: str = "runs/run"
-
-
-# ---------------------------------------------------------------------------- demos
-
-
-def build_demos(cfg: TrainConfig) -> list:
-    """The run's demos: loaded from ``cfg.demos`` or collected from the scripted expert,
-    then misaligned when ``cfg.misaligned`` is set (``"speed:level"``)."""
-    from orca_torch.tasks import collect_demo, load_demo, misalign
-
-    demos = [load_demo(p) for p in cfg.demos] or [
-        collect_demo(cfg.task, seed=cfg.demo_seed, pixels=False)
-    ]
+    demos = []
+    for path in cfg.demos:
+        demo = load_demo(path)
+        task = demo_meta(demo).get("task")
+        if task is not None and task != cfg.task:
+            raise ValueError(
+                f"--demo {path} was recorded on task {task!r}, not --task {cfg.task!r}."
+            )
+        demos.append(demo)
+    if not demos:
+        demos = [collect_demo(cfg.task, seed=cfg.demo_seed + i, pixels=False)
+                 for i in range(cfg.num_demos)]
+    for path, demo in zip(cfg.demos or ["(collected)"] * len(demos), demos, strict=True):
+        if cfg.task in TASKS:
+            check_metaworld_states(demo.get("state"), f"the states of demo {path}")
     if cfg.misaligned:
-        speed, _, level = cfg.misaligned.partition(":")
-        demos = [misalign(d, speed=speed, level=int(level or 1), seed=cfg.demo_seed + i)
+        speed, level = parse_misaligned(cfg.misaligned)
+        demos = [misalign(d, speed=speed, level=level, seed=cfg.demo_seed + i)
                  for i, d in enumerate(demos)]
     return demos
 
 
-def make_feature_fn(task: str, demo_states: list[torch.Tensor]):
-    """``states (B, T, S) -> reward features`` for the task's suite, scaled by the demos."""
-    from orca_torch.tasks.metaworld import TASKS, metaworld_feature_scale, metaworld_reward_features
+def reward_features(task: str, demos: list[TensorDictBase]) -> dict[str, Any]:
+    """The reward's embedding of states for ``task``: ``trajectory_features`` (Metaworld:
+    :class:`~orca_torch.tasks.MetaworldFeatures`) or an ``encoder`` (Humanoid joints)."""
+    from orca_torch.tasks import TASKS, HumanoidFeatures, MetaworldFeatures
 
     if task in TASKS:
-        scale = metaworld_feature_scale(torch.cat([d[:, :39] for d in demo_states]))
-        return functools.partial(metaworld_reward_features, scale=scale)
-    from orca_torch.tasks import humanoid_reward_features
+        return {"trajectory_features": MetaworldFeatures(demos)}
+    return {"encoder": HumanoidFeatures(task)}
 
-    return functools.partial(humanoid_reward_features, task=task)
+
+def build_reward(cfg: TrainConfig, demos: list[TensorDictBase]
+                 ) -> SequenceReward | RewardSchedule | None:
+    """The sequence reward of ``cfg.reward`` (a :class:`~orca_torch.SequenceReward`, or a
+    :class:`~orca_torch.rewards.RewardSchedule` for a schedule); None for ``gaifo`` and
+    ``env``, which have no sequence reward."""
+    names = reward_names(cfg.reward)
+    if names[0] in ("env", "gaifo"):
+        return None
+    features = reward_features(cfg.task, demos)
+    states = [d.get("state") for d in demos]
+
+    def make(name: str) -> SequenceReward:
+        options = dict(STATE_REWARD_DEFAULTS.get(name, {}))
+        if cfg.tau is not None and name == "orca":
+            options["tau"] = cfg.tau
+        return SequenceReward(
+            name, states, metric=cfg.metric, context=cfg.context, scale=parse_scale(cfg.scale),
+            reward_limit=cfg.reward_limit, **features, **options,
+        )
+
+    if len(names) == 1:
+        return make(names[0])
+    return RewardSchedule.from_spec(cfg.reward, make)
+
+
+def build_gaifo(cfg: TrainConfig, demos: list[TensorDictBase]):
+    """The GAIfO discriminator reward of ``--reward gaifo`` (on the task's states, without the
+    elapsed-time entry)."""
+    from orca_torch.gaifo import GAIfOReward, StatePrefix
+    from orca_torch.tasks import TASKS
+    from orca_torch.tasks.humanoid import STATE_DIM as HUMANOID_DIM
+    from orca_torch.tasks.metaworld import STATE_DIM as METAWORLD_DIM
+
+    opts = GAIfOConfig(**parse_gaifo_options(cfg.gaifo_options))
+    dim = METAWORLD_DIM if cfg.task in TASKS else HUMANOID_DIM
+    return GAIfOReward(
+        [d.get("state") for d in demos], features=StatePrefix(dim),
+        hidden=(opts.hidden,) * opts.depth, lr=opts.lr, grad_penalty=opts.grad_penalty,
+        reward=opts.reward,
+    )
+
+
+def build_replay_buffer(cfg: TrainConfig, agent, reward, gaifo, run_dir: Path, horizon: int):
+    """The replay buffer and its reward transform.
+
+    Sequence rewards relabel complete episodes on ``extend``
+    (:class:`~orca_torch.transforms.TrajectoryRewardTransform`, with the agent's n-step
+    returns); GAIfO rewards sampled batches; ``env`` keeps the stored reward. Pixel agents
+    store on disk (``LazyMemmapStorage`` under the run directory).
+    """
+    acfg = agent.config
+    capacity = min(acfg.buffer_size, cfg.steps + horizon * cfg.num_envs)
+    if gaifo is not None:
+        from orca_torch.gaifo import GAIfORewardTransform
+
+        transform = GAIfORewardTransform(gaifo)
+    else:
+        n = agent.n_step
+        transform = TrajectoryRewardTransform(
+            reward, n_steps=n, gamma=acfg.gamma if n > 1 else None
+        )
+    if agent.uses_pixels:
+        storage = LazyMemmapStorage(capacity, scratch_dir=str(run_dir / "buffer"))
+    else:
+        storage = LazyTensorStorage(capacity)
+    rb = TensorDictReplayBuffer(storage=storage, batch_size=acfg.batch_size, transform=transform)
+    return rb, transform
 
 
 # ---------------------------------------------------------------------------- envs, agents
-
-
-def _make_one_env(task: str, seed: int, pixels: bool, size: int):
+def _make_one_env(cfg: TrainConfig, seed: int, pixels: bool):
     from orca_torch.tasks import make_env
 
-    env = make_env(task, seed=seed, pixels=pixels, size=size)
+    env = make_env(cfg.task, seed=seed, pixels=pixels, size=cfg.pixel_size)
     if pixels:
-        from orca_torch.agents.drqv2 import pixel_transforms
+        from orca_torch.agents.drqv2 import DrQv2Config, pixel_transforms
 
-        env = pixel_transforms(env)
+        frame_stack = cfg.agent_options.get("frame_stack", DrQv2Config.frame_stack)
+        env = pixel_transforms(env, frame_stack=int(frame_stack))
     return env
 
 
 def make_envs(cfg: TrainConfig, seed: int, pixels: bool):
     """One env, or TorchRL's ``ParallelEnv`` of ``cfg.num_envs`` (one process each)."""
     if cfg.num_envs <= 1:
-        return _make_one_env(cfg.task, seed, pixels, cfg.pixel_size)
+        return _make_one_env(cfg, seed, pixels)
     from torchrl.envs import ParallelEnv
 
-    fns = [functools.partial(_make_one_env, cfg.task, seed * 7919 + i, pixels, cfg.pixel_size)
+    fns = [functools.partial(_make_one_env, cfg, seed * 7919 + i, pixels)
            for i in range(cfg.num_envs)]
     return ParallelEnv(cfg.num_envs, fns)
-
-
-def make_agent(cfg: TrainConfig, env):
-    from orca_torch.agents import make_agent as _make
-
-    return _make(cfg.agent, env, fast=cfg.fast, **cfg.agent_options)
 
 
 class _ExplorePolicy(TensorDictModuleBase):
@@ -148,9 +236,6 @@ class _ExplorePolicy(TensorDictModuleBase):
         return self.policy(td)
 
 
-# ---------------------------------------------------------------------------- the run
-
-
 def _rng_state() -> dict[str, Any]:
     return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
             "python": random.getstate()}
@@ -168,58 +253,291 @@ def _seed_all(seed: int) -> None:
     random.seed(seed)
 
 
-_CSV_FIELDS = ["step", "episodes", "wall_s", "reward_method", "success_rate", "cum_success",
-               "norm_return", "norm_iqm", "norm_se", "env_return", "train_reward",
-               "train_success", "loss_actor", "loss_qvalue", "alpha", "q_abs"]
+# ---------------------------------------------------------------------------- the run
+@dataclass
+class Run:
+    """Everything a run holds between the steps of :func:`train`."""
+
+    cfg: TrainConfig
+    run_dir: Path
+    demos: list[TensorDictBase]
+    reward: SequenceReward | RewardSchedule | None
+    gaifo: Any
+    agent: Any
+    rb: TensorDictReplayBuffer
+    transform: Any
+    explore: _ExplorePolicy
+    horizon: int
+    expert_cum: float
+    eval_seed: int
+    logger: RunLogger
+    state: dict[str, Any] = field(default_factory=dict)
+    train_stats: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def method(self) -> str:
+        """The reward in use now."""
+        if self.reward is not None:
+            return self.reward.method
+        return reward_names(self.cfg.reward)[0]
 
 
-class _Logger:
-    def __init__(self, run_dir: Path):
-        self.path = run_dir / "log.csv"
-        self.tb = None
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.tb = SummaryWriter(str(run_dir / "tb"))
-        except Exception:  # tensorboard not installed: CSV only
-            self.tb = None
-
-    def write(self, row: dict[str, Any], truncate_after: int | None = None) -> None:
-        new = not self.path.exists()
-        with self.path.open("a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=_CSV_FIELDS, extrasaction="ignore")
-            if new:
-                w.writeheader()
-            w.writerow(row)
-        if self.tb is not None:
-            for k, v in row.items():
-                if isinstance(v, (int, float)) and k != "step":
-                    self.tb.add_scalar(k, v, row["step"])
-
-    def truncate(self, step: int) -> None:
-        """Drops rows logged after ``step`` (written after the checkpoint a resume uses)."""
-        if not self.path.exists():
-            return
-        with self.path.open() as f:
-            rows = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
-        with self.path.open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=_CSV_FIELDS)
-            w.writeheader()
-            w.writerows(rows)
+def _resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None) -> TrainConfig:
+    run_dir = Path(cfg.run_dir)
+    if not resume:
+        return cfg
+    saved_path = run_dir / "config.json"
+    if not saved_path.exists():
+        raise FileNotFoundError(f"--resume: no run to resume in {run_dir} (no config.json).")
+    try:
+        saved = TrainConfig.from_dict(json.loads(saved_path.read_text()))
+    except (json.JSONDecodeError, TypeError) as err:
+        raise ValueError(f"--resume: {saved_path} is damaged ({err}).") from None
+    names = {f.name for f in dataclasses.fields(TrainConfig)} - {"out"}
+    given = names if explicit is None else (set(explicit) & names)
+    clash = {n: (getattr(saved, n), getattr(cfg, n)) for n in sorted(given - RESUMABLE_CHANGES)
+             if getattr(saved, n) != getattr(cfg, n)}
+    if clash:
+        what = ", ".join(f"{n}: saved {a!r}, given {b!r}" for n, (a, b) in clash.items())
+        raise ValueError(
+            f"--resume continues the run saved in {run_dir} with its own settings, but "
+            f"different ones were given ({what}). Drop those flags to resume, or pass a new "
+            f"--out to start another run."
+        )
+    changes = {n: getattr(cfg, n) for n in given & RESUMABLE_CHANGES}
+    return dataclasses.replace(saved, out=cfg.out or saved.out, **changes)
 
 
-def train(
-    cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | None = None
-) -> dict:
+def _expert_cumulative_success(run_dir: Path, cfg: TrainConfig, demos, horizon: int,
+                               eval_seed: int) -> float:
+    from orca_torch.tasks import TASKS, expert_cumulative_success
+
+    path = run_dir / "expert.json"
+    if path.exists():
+        return float(json.loads(path.read_text())["cum_success"])
+    if cfg.task in TASKS:
+        value = expert_cumulative_success(cfg.task, seed=eval_seed, episodes=cfg.eval_episodes)
+    else:
+        succ = demos[0].get("success").float()
+        value = float(succ.sum() + max(horizon - succ.numel(), 0) * succ[-1])
+    atomic_write_text(path, json.dumps({"cum_success": value}))
+    return value
+
+
+def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None = None) -> Run:
+    """Builds (or, with ``resume``, restores) everything a run needs.
+
+    Args:
+        cfg: the run's configuration (validated first, before anything slow).
+        resume: continue the run in ``cfg.run_dir`` from its checkpoint.
+        explicit: the config fields the user gave (CLI flags); on resume, those that differ
+            from the saved config are an error (except ``steps``, ``progress``, ``threads``
+            and ``logger``). None: every field counts as given.
+    """
+    cfg.validate()
+    cfg = _resolve_config(cfg, resume, explicit)
+    run_dir = Path(cfg.run_dir)
+    ckpt = run_dir / "checkpoint.pt"
+    if resume and not ckpt.exists():
+        raise FileNotFoundError(f"--resume: no checkpoint at {ckpt}.")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if not resume:
+        atomic_write_text(run_dir / "config.json", cfg.to_json())
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    _seed_all(cfg.seed)
+
+    from orca_torch.agents import make_agent
+    from orca_torch.tasks import TASKS
+
+    demos = build_demos(cfg)
+    atomic_save({"demo_states": [d.get("state") for d in demos]}, run_dir / "demos.pt")
+    reward = build_reward(cfg, demos)
+    gaifo = build_gaifo(cfg, demos) if reward_names(cfg.reward)[0] == "gaifo" else None
+    if reward is not None:
+        atomic_save(reward, run_dir / "reward.pt")  # for plots: the module, demos and all
+    pixels = cfg.agent != "sac"
+    probe_env = _make_one_env(cfg, cfg.seed, pixels)
+    options = parse_agent_options(cfg.agent, cfg.agent_options, fast=cfg.fast)
+    agent = make_agent(cfg.agent, probe_env, fast=cfg.fast, **options)
+    horizon = (TASKS[cfg.task].horizon if cfg.task in TASKS
+               else int(demos[0].get_non_tensor(("meta", "horizon"))))
+    rb, transform = build_replay_buffer(cfg, agent, reward, gaifo, run_dir, horizon)
+    explore = _ExplorePolicy(agent.policy, probe_env.action_spec)
+    probe_env.close()
+    eval_seed = cfg.seed + 1_000_003
+    expert_cum = _expert_cumulative_success(run_dir, cfg, demos, horizon, eval_seed)
+    logger = RunLogger(run_dir, cfg.logger, name=run_dir.name)
+    run = Run(cfg=cfg, run_dir=run_dir, demos=demos, reward=reward, gaifo=gaifo, agent=agent,
+              rb=rb, transform=transform, explore=explore, horizon=horizon,
+              expert_cum=expert_cum, eval_seed=eval_seed, logger=logger)
+    run.state = {"step": 0, "episodes": 0, "segment": 0, "updates_owed": 0.0, "updates": 0,
+                 "next_eval": cfg.eval_every, "wall": 0.0, "last": {}, "recent_reward": [],
+                 "recent_success": [], "q_abs_max": 0.0}
+    if resume:
+        load_checkpoint(run)
+        logger.truncate(run.state["step"])
+    (run_dir / "episodes").mkdir(exist_ok=True)
+    return run
+
+
+# ---------------------------------------------------------------------------- steps
+def _set_step(run: Run, step: int) -> None:
+    if isinstance(run.reward, RewardSchedule):
+        run.reward.set_step(step)
+    if hasattr(run.agent, "set_step"):
+        run.agent.set_step(step)
+
+
+def collect(run: Run, batch: TensorDictBase) -> int:
+    """Stores a batch of complete episodes (relabelled on the way in) and records its
+    training reward and success; returns the number of env steps it holds."""
+    cfg, state = run.cfg, run.state
+    _set_step(run, state["step"])
+    n = batch.numel()
+    run.rb.extend(batch.exclude("loc", "scale"))
+    if isinstance(run.transform, TrajectoryRewardTransform) and run.reward is not None:
+        ret = float(run.transform.last_returns.mean())
+    elif run.gaifo is not None:
+        with torch.no_grad():
+            r = run.gaifo.compute(batch.get("observation"), batch.get(("next", "observation")))
+        ret = float(r.sum()) / cfg.num_envs
+    else:
+        ret = float(batch.get(("next", "reward")).sum()) / cfg.num_envs
+    state["recent_reward"].append(ret)
+    succ = float(batch.get(("next", "success")).float().sum())
+    state["recent_success"].append(succ / cfg.num_envs)
+    del state["recent_reward"][:-10], state["recent_success"][:-10]
+    state["step"] += n
+    state["episodes"] += cfg.num_envs
+    return n
+
+
+def update(run: Run, n_new: int) -> dict[str, float]:
+    """The agent updates owed for ``n_new`` new env steps (``update_every``), with GAIfO's
+    discriminator steps between them; raises :class:`RewardSanityError` on non-finite
+    losses or exploding Q values."""
+    cfg, state, agent = run.cfg, run.state, run.agent
+    acfg = agent.config
+    if state["step"] < acfg.random_steps or len(run.rb) < acfg.batch_size:
+        return run.train_stats
+    state["updates_owed"] += n_new / acfg.update_every
+    k = int(state["updates_owed"])
+    state["updates_owed"] -= k
+    gaifo_every = GAIfOConfig(**parse_gaifo_options(cfg.gaifo_options)).update_every
+    stats = run.train_stats
+    sample = None
+    for _ in range(k):
+        if run.gaifo is not None and state["updates"] % gaifo_every == 0:
+            disc = run.gaifo.update(run.rb.sample())
+            stats = {**stats, "disc_accuracy": float(disc["accuracy"])}
+        sample = run.rb.sample()
+        stats = {**stats, **agent.update(sample)}
+        state["updates"] += 1
+        bad = {key: v for key, v in stats.items() if not math.isfinite(v)}
+        if bad:
+            raise RewardSanityError(f"non-finite losses at step {state['step']}: {bad}")
+    if sample is not None:
+        q = agent.q_abs(sample)
+        stats["q_abs"] = q
+        state["q_abs_max"] = max(state["q_abs_max"], q)
+        if not q <= cfg.max_abs_q:
+            raise RewardSanityError(
+                f"Q values reached {q:.3g} (--max-abs-q {cfg.max_abs_q:g}) at step "
+                f"{state['step']}: the rewards are too large or the critic diverged; lower "
+                f"the reward scale (--scale), or raise tau (--tau)."
+            )
+    run.train_stats = stats
+    return stats
+
+
+def evaluate_run(run: Run) -> dict[str, Any]:
+    """Deterministic evaluation episodes on the eval scenes; logs a row and saves the first
+    episode's states (for ``orca-torch plot``)."""
+    cfg, state = run.cfg, run.state
+    env = _make_one_env(cfg, run.eval_seed, run.agent.uses_pixels)
+    m = evaluate(env, run.agent.policy, episodes=cfg.eval_episodes, horizon=run.horizon,
+                 expert_cum_success=run.expert_cum)
+    env.close()
+    ep = m.pop("first_episode")
+    m.pop("episodes_norm")
+    obs = torch.cat([ep.get("observation")[:1], ep.get(("next", "observation"))])  # (T+1, S)
+    method = run.method
+    atomic_save({"observation": obs, "step": state["step"], "method": method,
+                 "success": ep.get(("next", "success")).reshape(-1)},
+                run.run_dir / "episodes" / f"eval_{state['step']:08d}.pt")
+    factor = run.reward.scale_factor if run.reward is not None else None
+    row = {"step": state["step"], "episodes": state["episodes"],
+           "wall_s": round(time.time() - state["t0"], 1), "reward_method": method, **m,
+           "train_reward": float(np.mean(state["recent_reward"][-10:])),
+           "train_success": float(np.mean(state["recent_success"][-10:])),
+           **run.train_stats, "q_abs_max": state["q_abs_max"],
+           "reward_scale": "" if factor is None else factor}
+    run.logger.write(row)
+    state["last"] = dict(row)
+    return row
+
+
+def save_checkpoint(run: Run) -> None:
+    """Writes ``checkpoint.pt`` (and, for on-disk buffers, ``buffer.ckpt/``) atomically."""
+    state = run.state
+    state["wall"] = time.time() - state["t0"]
+    uses_disk = isinstance(run.rb.storage, LazyMemmapStorage)
+    if uses_disk:
+        dump_replay_buffer(run.rb, run.run_dir / "buffer.ckpt")
+    payload = {
+        "agent": run.agent.state_dict(), "optim": run.agent.optim_state_dict(),
+        "rb": None if uses_disk else run.rb.state_dict(),
+        "reward": None if run.reward is None else run.reward.state_dict(),
+        "gaifo": None if run.gaifo is None else run.gaifo.state_dict(),
+        "state": {k: v for k, v in state.items() if k != "t0"}, "rng": _rng_state(),
+    }
+    atomic_save(payload, run.run_dir / "checkpoint.pt")
+
+
+def load_checkpoint(run: Run) -> None:
+    """Restores what :func:`save_checkpoint` wrote."""
+    path = run.run_dir / "checkpoint.pt"
+    ck = load_checkpoint_file(path)
+    try:
+        run.agent.load_state_dict(ck["agent"])
+        run.agent.load_optim_state_dict(ck["optim"])
+        if ck["rb"] is None:
+            load_replay_buffer(run.rb, run.run_dir / "buffer.ckpt")
+        else:
+            run.rb.load_state_dict(ck["rb"])
+        if run.reward is not None:
+            run.reward.load_state_dict(ck["reward"])
+        if run.gaifo is not None:
+            run.gaifo.load_state_dict(ck["gaifo"])
+        run.state = ck["state"]
+        _set_rng_state(ck["rng"])
+    except (KeyError, RuntimeError, TypeError) as err:
+        raise ValueError(
+            f"the checkpoint {path} does not fit this run ({type(err).__name__}: {err}); was "
+            f"it written by another version or configuration? Delete it to start afresh."
+        ) from None
+
+
+def _result(run: Run) -> dict[str, Any]:
+    last = {k: v for k, v in run.state["last"].items()}
+    return {**last, "step": run.state["step"], "run_dir": str(run.run_dir),
+            "q_abs_max": run.state["q_abs_max"], "config": dataclasses.asdict(run.cfg)}
+
+
+def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | None = None,
+          explicit: set[str] | None = None) -> dict:
     """Trains an agent from the demos with the configured reward; returns the final metrics.
 
     Args:
         cfg: the run's configuration.
-        resume: continue from ``cfg.out/checkpoint.pt`` (exactly where it stopped).
+        resume: continue from ``cfg.run_dir/checkpoint.pt`` (exactly where it stopped).
         stop_after_segments: stop after this many segments in this call (tests, time limits).
+        explicit: see :func:`setup`.
 
     Returns:
-        The last evaluation's metrics plus ``step`` and ``run_dir``.
+        The last evaluation's metrics plus ``step``, ``run_dir``, ``q_abs_max`` (the largest
+        |Q| seen) and ``config``; also written to ``result.json`` when the run completes.
 
     Raises:
         RewardSanityError: rewards or Q values left a sane range (the message says why).
@@ -227,171 +545,48 @@ def train(
     from torchrl.collectors import Collector
     from tqdm.auto import tqdm
 
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    run_dir = Path(cfg.out)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    ckpt_path = run_dir / "checkpoint.pt"
-    if resume and not ckpt_path.exists():
-        raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
-    if resume:
-        saved = json.loads((run_dir / "config.json").read_text())
-        saved.update({"steps": cfg.steps, "progress": cfg.progress, "threads": cfg.threads})
-        cfg = TrainConfig(**saved)
-    else:
-        (run_dir / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
-    _seed_all(cfg.seed)
-
-    # demos and rewards ------------------------------------------------------------------
-    demos = build_demos(cfg)
-    demo_states = [d.get("state") for d in demos]
-    features = make_feature_fn(cfg.task, demo_states)
-    demo_feats = [features(s[None])[0] for s in demo_states]
-    torch.save({"demo_features": demo_feats, "demo_states": demo_states}, run_dir / "demos.pt")
-    schedule = parse_reward_schedule(cfg.reward)
-
-    def make_reward(name: str) -> DemoReward:
-        options = dict(STATE_REWARD_DEFAULTS.get(name, {}))
-        if cfg.tau is not None and name == "orca":
-            options["tau"] = cfg.tau
-        return DemoReward(demo_feats, method=name, config=options, metric=cfg.metric,
-                          context=cfg.context,
-                          scale="first_episode" if cfg.reward_scale is None else cfg.reward_scale)
-
-    rewards = RewardSchedule(schedule, make_reward)
-
-    # agent, buffer -------------------------------------------------------------------------
-    probe_env = _make_one_env(cfg.task, cfg.seed, cfg.agent != "sac", cfg.pixel_size)
-    agent = make_agent(cfg, probe_env)
-    from orca_torch.tasks import TASKS
-
-    horizon = (TASKS[cfg.task].horizon if cfg.task in TASKS
-               else int(demos[0].get_non_tensor(("meta", "horizon"))))
-    acfg = agent.config
-    relabel = EpisodeRelabel(rewards.at, features, n_step=agent.n_step, gamma=acfg.gamma)
-    rb = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(min(acfg.buffer_size, cfg.steps + horizon * cfg.num_envs)),
-        batch_size=acfg.batch_size, transform=relabel,
-    )
-    explore = _ExplorePolicy(agent.policy, probe_env.action_spec)
-    eval_seed = cfg.seed + 1_000_003
-    expert_path = run_dir / "expert.json"
-    if expert_path.exists():
-        expert_cum = json.loads(expert_path.read_text())["cum_success"]
-    elif cfg.task in TASKS:
-        expert_cum = expert_cumulative_success(cfg.task, seed=eval_seed, episodes=cfg.eval_episodes)
-        expert_path.write_text(json.dumps({"cum_success": expert_cum}))
-    else:
-        succ = demos[0].get("success").float()
-        expert_cum = float(succ.sum() + max(horizon - succ.numel(), 0) * succ[-1])
-        expert_path.write_text(json.dumps({"cum_success": expert_cum}))
-
-    state = {"step": 0, "episodes": 0, "segment": 0, "updates_owed": 0.0,
-             "next_eval": cfg.eval_every, "wall": 0.0, "last": {}, "recent_reward": [],
-             "recent_success": []}
-    logger = _Logger(run_dir)
-    if resume:
-        ck = torch.load(ckpt_path, weights_only=False)
-        agent.load_state_dict(ck["agent"])
-        agent.load_optim_state_dict(ck["optim"])
-        rb.load_state_dict(ck["rb"])
-        rewards.load_state_dict(ck["rewards"])
-        state = ck["state"]
-        _set_rng_state(ck["rng"])
-        logger.truncate(state["step"])
-    (run_dir / "episodes").mkdir(exist_ok=True)
-
+    run = setup(cfg, resume=resume, explicit=explicit)
+    cfg, state = run.cfg, run.state
+    acfg = run.agent.config
+    state["t0"] = time.time() - state["wall"]
     bar = tqdm(total=cfg.steps, initial=state["step"], disable=not cfg.progress, unit="step",
                dynamic_ncols=True, desc=f"{cfg.task} {cfg.reward} s{cfg.seed}")
-    train_stats: dict[str, float] = {}
     segments_done = 0
-    t0 = time.time() - state["wall"]
-    last = state["last"]
-    recent_reward, recent_success = state["recent_reward"], state["recent_success"]
-
-    def run_eval() -> dict:
-        env = _make_one_env(cfg.task, eval_seed, agent.uses_pixels, cfg.pixel_size)
-        m = evaluate(env, agent.policy, episodes=cfg.eval_episodes, horizon=horizon,
-                     expert_cum_success=expert_cum)
-        env.close()
-        ep = m.pop("first_episode")
-        from orca_torch.training.episodes import episode_states
-
-        states, _ = episode_states([ep])
-        torch.save({"states": states[0], "features": features(states)[0], "step": state["step"],
-                    "method": rewards.at(state["step"]).method,
-                    "success": ep.get(("next", "success")).reshape(-1)},
-                   run_dir / "episodes" / f"eval_{state['step']:08d}.pt")
-        return m
-
-    while state["step"] < cfg.steps:
-        seg_steps = min(cfg.checkpoint_every, cfg.steps - state["step"])
-        # set before the collector exists: it may call the policy to read its outputs
-        explore.random = state["step"] < acfg.random_steps
-        env = make_envs(cfg, cfg.seed * 100_003 + state["segment"], agent.uses_pixels)
-        collector = Collector(
-            env, explore, frames_per_batch=horizon * cfg.num_envs, total_frames=-1,
-            trajs_per_batch=cfg.num_envs, traj_format="cat", auto_register_policy_transforms=False,
-        )
-        seg_end = state["step"] + seg_steps
-        try:
-            for batch in collector:
-                relabel.step = state["step"]
-                if hasattr(agent, "set_step"):
-                    agent.set_step(state["step"])
-                n = batch.numel()
-                rb.extend(batch)
-                ep_r = relabel.last_rewards
-                recent_reward.append(float(ep_r.sum(-1).mean()))
-                succ = float(batch.get(("next", "success")).float().sum())
-                recent_success.append(succ / cfg.num_envs)
-                del recent_reward[:-10], recent_success[:-10]
-                state["step"] += n
-                state["episodes"] += cfg.num_envs
-                bar.update(n)
-                if state["step"] >= acfg.random_steps and len(rb) >= acfg.batch_size:
-                    state["updates_owed"] += n / acfg.update_every
-                    k = int(state["updates_owed"])
-                    state["updates_owed"] -= k
-                    for _ in range(k):
-                        sample = rb.sample()
-                        train_stats = agent.update(sample)
-                        if not all(math.isfinite(v) for v in train_stats.values()):
-                            raise RewardSanityError(f"non-finite losses at step {state['step']}: "
-                                                    f"{train_stats}")
-                    if k:
-                        q = agent.q_abs(sample)
-                        train_stats["q_abs"] = q
-                        if not q <= cfg.max_abs_q:
-                            raise RewardSanityError(
-                                f"Q values reached {q:.3g} (limit {cfg.max_abs_q:g}) at step "
-                                f"{state['step']}: the rewards are too large or the critic "
-                                "diverged; lower the reward scale or raise tau.")
-                if state["step"] >= state["next_eval"] or state["step"] >= cfg.steps:
-                    m = run_eval()
-                    state["next_eval"] += cfg.eval_every
-                    last = {"step": state["step"], "episodes": state["episodes"],
-                            "wall_s": round(time.time() - t0, 1),
-                            "reward_method": rewards.at(state["step"] - 1).method,
-                            **{k: v for k, v in m.items() if k != "episodes_norm"},
-                            "train_reward": float(np.mean(recent_reward[-10:])),
-                            "train_success": float(np.mean(recent_success[-10:])),
-                            **train_stats}
-                    logger.write(last)
-                    bar.set_postfix(succ=f"{m['success_rate']:.2f}", norm=f"{m['norm_return']:.2f}")
-                    state["last"] = {k: v for k, v in last.items()}
-                explore.random = state["step"] < acfg.random_steps  # for the next batch
-                if state["step"] >= seg_end:
-                    break
-        finally:
-            collector.shutdown()
-        state["segment"] += 1
-        state["wall"] = time.time() - t0
-        torch.save({"agent": agent.state_dict(), "optim": agent.optim_state_dict(),
-                    "rb": rb.state_dict(), "rewards": rewards.state_dict(), "state": state,
-                    "rng": _rng_state()}, ckpt_path)
-        segments_done += 1
-        if stop_after_segments is not None and segments_done >= stop_after_segments:
-            break
-    bar.close()
-    return {**state["last"], "step": state["step"], "run_dir": str(run_dir)}
+    try:
+        while state["step"] < cfg.steps:
+            seg_end = state["step"] + min(cfg.checkpoint_every, cfg.steps - state["step"])
+            # set before the collector exists: it may call the policy to read its outputs
+            run.explore.random = state["step"] < acfg.random_steps
+            env = make_envs(cfg, cfg.seed * 100_003 + state["segment"], run.agent.uses_pixels)
+            collector = Collector(
+                env, run.explore, frames_per_batch=run.horizon * cfg.num_envs, total_frames=-1,
+                trajs_per_batch=cfg.num_envs, traj_format="cat",
+                auto_register_policy_transforms=False,
+            )
+            try:
+                for batch in collector:
+                    n = collect(run, batch)
+                    bar.update(n)
+                    update(run, n)
+                    if state["step"] >= state["next_eval"] or state["step"] >= cfg.steps:
+                        row = evaluate_run(run)
+                        state["next_eval"] += cfg.eval_every
+                        bar.set_postfix(succ=f"{row['success_rate']:.2f}",
+                                        norm=f"{row['norm_return']:.2f}")
+                    run.explore.random = state["step"] < acfg.random_steps  # next batch
+                    if state["step"] >= seg_end:
+                        break
+            finally:
+                collector.shutdown()
+            state["segment"] += 1
+            save_checkpoint(run)
+            segments_done += 1
+            if stop_after_segments is not None and segments_done >= stop_after_segments:
+                break
+    finally:
+        bar.close()
+        run.logger.close()
+    result = _result(run)
+    if state["step"] >= cfg.steps:
+        atomic_write_text(run.run_dir / "result.json", json.dumps(result, indent=1))
+    return result

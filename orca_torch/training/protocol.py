@@ -1,117 +1,187 @@
 """The reduced protocol: a CPU-sized version of the paper's Metaworld comparison.
 
 State SAC (:data:`~orca_torch.agents.FAST_SAC`), Metaworld state features as the reward's
-embedding, misaligned scripted-expert demos, ORCA against TemporalOT on a few easy tasks
-and seeds, a fixed step budget. Runs go to ``OUT/<task>/<reward>/seed<k>``, several at once
-(one thread each); the table of final normalised returns is printed and written to
-``OUT/table.md``. Re-running skips finished runs and resumes unfinished ones.
+embedding, misaligned scripted-expert demos, rewards compared over tasks and seeds at a
+fixed step budget. Each (task, reward, seed) is one run in ``OUT/<task>/<reward>/seed<k>``,
+launched by :func:`~orca_torch.training.launch.launch` (a local process pool, or one Ray task
+per run); each run writes ``result.json`` (its final evaluation and config) when it
+completes, so a sweep can span several sittings: finished runs are skipped, unfinished ones
+resume from their checkpoint. The report is built from the result files alone: per task
+the mean and IQM of the final normalised return with 95% stratified-bootstrap CIs, the
+aggregate IQM over tasks x seeds, learning curves and a performance profile
+(:mod:`orca_torch.training.stats`).
 """
 
 from __future__ import annotations
 
-import csv
+import dataclasses
 import json
 import math
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
-from multiprocessing import get_context
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from orca_torch.training.evaluate import iqm
-from orca_torch.training.loop import TrainConfig, train
+from orca_torch.training.checkpoint import atomic_write_text
+from orca_torch.training.config import TrainConfig
+from orca_torch.training.loop import train
 
-__all__ = ["protocol_configs", "run_protocol", "protocol_table"]
+__all__ = ["protocol_configs", "protocol_report", "read_results", "run_one", "run_protocol"]
 
 DEFAULT_TASKS = ("door-close-v3", "button-press-v3")
 DEFAULT_REWARDS = ("orca", "temporal_ot")
 
 
-def protocol_configs(out: str, *, tasks=DEFAULT_TASKS, rewards=DEFAULT_REWARDS, seeds=(0, 1),
-                     steps: int = 25_000, misaligned: str = "fast:2", eval_every: int = 5_000,
-                     eval_episodes: int = 10) -> list[TrainConfig]:
+def protocol_configs(
+    out: str, *, tasks=DEFAULT_TASKS, rewards=DEFAULT_REWARDS, seeds=(0, 1),
+    steps: int = 25_000, misaligned: str | None = "fast:2", eval_every: int = 5_000,
+    eval_episodes: int = 10, scale: str = "first_episode", demos: int = 1,
+    **overrides: Any,
+) -> list[TrainConfig]:
+    """One validated :class:`TrainConfig` per (task, reward, seed), in
+    ``out/<task>/<reward>/seed<k>``; ``overrides`` set any other config field."""
     base = TrainConfig(agent="sac", fast=True, steps=steps, misaligned=misaligned,
                        eval_every=eval_every, eval_episodes=eval_episodes,
-                       checkpoint_every=eval_every, threads=1, progress=False)
-    return [replace(base, task=t, reward=r, seed=s, out=str(Path(out) / t / r / f"seed{s}"))
-            for t in tasks for r in rewards for s in seeds]
+                       checkpoint_every=eval_every, threads=1, progress=False, scale=scale,
+                       num_demos=demos, **overrides)
+    configs = [replace(base, task=t, reward=r, seed=s, out=str(Path(out) / t / _tag(r) /
+                                                               f"seed{s}"))
+               for t in tasks for r in rewards for s in seeds]
+    for cfg in configs:
+        cfg.validate()
+    return configs
 
 
-def _run_one(cfg: TrainConfig) -> dict:
-    done = Path(cfg.out) / "done.json"
+def _tag(reward: str) -> str:
+    return reward.replace(":", "_").replace(",", "+")
+
+
+def run_one(cfg: TrainConfig) -> dict:
+    """One run of the sweep: skipped when its ``result.json`` exists, resumed when it has a
+    checkpoint; a failure is written to ``error.txt`` and returned, not raised."""
+    run_dir = Path(cfg.out)
+    done = run_dir / "result.json"
     if done.exists():
         return json.loads(done.read_text())
     try:
-        resume = (Path(cfg.out) / "checkpoint.pt").exists()
+        resume = (run_dir / "checkpoint.pt").exists()
         result = train(cfg, resume=resume)
-    except Exception as err:  # one failed run must not kill the table
-        result = {"error": f"{type(err).__name__}: {err}"}
-        (Path(cfg.out) / "error.txt").write_text(result["error"])
-        return result
-    done.write_text(json.dumps(result))
+    except Exception as err:  # one failed run must not kill the sweep
+        run_dir.mkdir(parents=True, exist_ok=True)
+        message = f"{type(err).__name__}: {err}"
+        atomic_write_text(run_dir / "error.txt", message + "\n")
+        return {"error": message}
+    (run_dir / "error.txt").unlink(missing_ok=True)
     return result
 
 
-def _final_episodes(run_dir: Path) -> tuple[list[float], float] | None:
-    log = run_dir / "log.csv"
-    if not log.exists():
-        return None
-    rows = list(csv.DictReader(log.open()))
-    if not rows:
-        return None
-    last = rows[-1]
-    return [float(last["norm_return"])], float(last["success_rate"])
+def run_protocol(configs: list[TrainConfig], out: str, *, launcher: str = "local",
+                 jobs: int = 2, address: str | None = None) -> str:
+    """Runs every config (``jobs`` at a time, or through Ray), then returns
+    :func:`protocol_report`."""
+    from orca_torch.training.launch import launch
+
+    def report(res) -> None:
+        cfg = res.job
+        value = res.value or {}
+        status = res.error or value.get("error") or (
+            f"norm {value.get('norm_return', math.nan):.2f}, "
+            f"success {value.get('success_rate', math.nan):.2f}")
+        print(f"[protocol] {cfg.task} {cfg.reward} seed {cfg.seed}: {status}", flush=True)
+
+    launch(run_one, configs, launcher=launcher, jobs_at_once=jobs, address=address,
+           on_result=report)
+    return protocol_report(configs, out)
 
 
-def protocol_table(configs: list[TrainConfig]) -> str:
-    """Markdown table: per task and reward, final normalised return (mean ± SE over seeds),
-    its IQM over seeds, final success rate, and the last step reached."""
-    cells: dict[tuple[str, str], list[tuple[float, float, int]]] = {}
+def read_results(configs: list[TrainConfig]) -> dict[str, dict[str, dict[int, dict]]]:
+    """``{reward: {task: {seed: result}}}`` of the runs that have a ``result.json``."""
+    out: dict[str, dict[str, dict[int, dict]]] = {}
     for cfg in configs:
-        run = Path(cfg.out)
-        log = run / "log.csv"
-        if not log.exists():
+        path = Path(cfg.out) / "result.json"
+        if not path.exists():
             continue
-        rows = list(csv.DictReader(log.open()))
-        if rows:
-            r = rows[-1]
-            cells.setdefault((cfg.task, cfg.reward), []).append(
-                (float(r["norm_return"]), float(r["success_rate"]), int(r["step"])))
+        try:
+            result = json.loads(path.read_text())
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{path} is damaged ({err}); delete it to rerun that run.") from None
+        out.setdefault(cfg.reward, {}).setdefault(cfg.task, {})[cfg.seed] = result
+    return out
+
+
+def protocol_report(configs: list[TrainConfig], out: str, *, plots: bool = True) -> str:
+    """The markdown report of the finished runs of ``configs``, also written to
+    ``out/table.md`` (with ``curves.png`` and ``profile.png`` when ``plots``).
+
+    Per task and reward: mean ± standard error and IQM of the final normalised return over
+    seeds with 95% stratified-bootstrap CIs, the final success rate and the largest |Q|;
+    then the aggregate IQM over tasks x seeds with its CI.
+    """
+    from orca_torch.training.stats import (
+        aggregate_intervals,
+        performance_profile,
+        plot_performance_profile,
+        task_intervals,
+    )
+
+    results = read_results(configs)
     tasks = list(dict.fromkeys(c.task for c in configs))
     rewards = list(dict.fromkeys(c.reward for c in configs))
-    head = "| task | " + " | ".join(f"{r} norm. return (IQM) / success" for r in rewards) + " |"
-    lines = [head, "|---|" + "---|" * len(rewards)]
-    means: dict[str, list[float]] = {r: [] for r in rewards}
+    if not results:
+        return "no finished runs yet (no result.json under " + str(out) + ")"
+    done = {r: {t: results.get(r, {}).get(t, {}) for t in tasks} for r in rewards}
+    scores = {r: {t: [v["norm_return"] for v in done[r][t].values()] for t in tasks
+                  if done[r][t]} for r in rewards}
+    scores = {r: s for r, s in scores.items() if s}
+    per_task = task_intervals(scores, metrics=("mean", "iqm"))
+    lines = [
+        "Final normalised return over seeds: mean ± SE, IQM [95% stratified-bootstrap CI]; "
+        "final success rate; largest |Q| of any run.",
+        "",
+        "| task | " + " | ".join(rewards) + " |",
+        "|---|" + "---|" * len(rewards),
+    ]
     for t in tasks:
         row = [t]
         for r in rewards:
-            vals = cells.get((t, r), [])
-            if not vals:
+            runs = done[r][t]
+            if not runs:
                 row.append("-")
                 continue
-            x = np.array([v[0] for v in vals])
+            x = np.array([v["norm_return"] for v in runs.values()])
             se = x.std(ddof=1) / math.sqrt(len(x)) if len(x) > 1 else 0.0
-            succ = np.mean([v[1] for v in vals])
-            steps = min(v[2] for v in vals)
-            means[r].extend(x.tolist())
-            row.append(f"{x.mean():.2f} ± {se:.2f} ({iqm(x):.2f}) / {succ:.2f} "
-                       f"[{len(x)} seeds, {steps} steps]")
+            iv = per_task[r][t]["iqm"]
+            succ = np.mean([v["success_rate"] for v in runs.values()])
+            qmax = max(float(v.get("q_abs_max", math.nan)) for v in runs.values())
+            steps = min(int(v["step"]) for v in runs.values())
+            row.append(f"{x.mean():.2f} ± {se:.2f}, IQM {iv.value:.2f} [{iv.low:.2f}, "
+                       f"{iv.high:.2f}]; succ {succ:.2f}; |Q| ≤ {qmax:.3g} "
+                       f"({len(x)} seeds, {steps} steps)")
         lines.append("| " + " | ".join(row) + " |")
-    lines.append("| **mean** | " + " | ".join(
-        f"{np.mean(means[r]):.2f}" if means[r] else "-" for r in rewards) + " |")
-    return "\n".join(lines)
+    agg = aggregate_intervals(scores, metrics=("iqm", "mean"))
+    lines.append("| **all tasks × seeds** | " + " | ".join(
+        f"IQM {agg[r]['iqm'].value:.2f} [{agg[r]['iqm'].low:.2f}, {agg[r]['iqm'].high:.2f}], "
+        f"mean {agg[r]['mean'].value:.2f}" if r in agg else "-" for r in rewards) + " |")
+    text = "\n".join(lines)
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out_dir / "table.md", text + "\n")
+    if plots:
+        try:
+            plot_performance_profile(performance_profile(scores), out_dir / "profile.png",
+                                     title="performance profile (final normalised return)")
+            from orca_torch.plot import plot_curves
+
+            plot_curves([Path(c.out) for c in configs if (Path(c.out) / "log.csv").exists()],
+                        out_dir / "curves.png")
+        except ImportError:  # matplotlib (the 'plot' extra) missing: the table still stands
+            pass
+    return text
 
 
-def run_protocol(configs: list[TrainConfig], *, jobs: int = 2) -> str:
-    """Runs every config (``jobs`` at a time), then returns :func:`protocol_table`."""
-    ctx = get_context("spawn")
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-        for cfg, res in zip(configs, pool.map(_run_one, configs), strict=True):
-            status = res.get("error") or (f"norm {res.get('norm_return', float('nan')):.2f}, "
-                                          f"success {res.get('success_rate', float('nan')):.2f}")
-            print(f"[protocol] {cfg.task} {cfg.reward} seed {cfg.seed}: {status}", flush=True)
-    table = protocol_table(configs)
-    out = Path(configs[0].out).parents[2]
-    (out / "table.md").write_text(table + "\n")
-    return table
+def config_of(run_dir: str | Path) -> TrainConfig:
+    """The saved config of a run directory."""
+    data = json.loads((Path(run_dir) / "config.json").read_text())
+    return TrainConfig.from_dict({k: v for k, v in data.items()
+                                  if k in {f.name for f in dataclasses.fields(TrainConfig)}})

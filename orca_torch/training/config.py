@@ -1,0 +1,402 @@
+"""One dataclass for a training run; the ``orca-torch train`` flags are generated from it.
+
+Every default lives here, once: :class:`TrainConfig`'s fields carry their help text in
+``metadata``, :func:`add_config_arguments` turns them into argparse flags and
+:func:`config_from_args` back into a config, remembering which flags were given (a resumed
+run refuses flags that contradict its saved config). :meth:`TrainConfig.validate` checks
+every value before any slow setup and says which flag is wrong and what it expects.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = [
+    "GAIfOConfig",
+    "TrainConfig",
+    "add_config_arguments",
+    "config_from_args",
+    "parse_agent_options",
+    "parse_misaligned",
+    "parse_scale",
+    "reward_names",
+]
+
+LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
+SCALE_NAMES = ("first_episode", "bounded", "none")
+# fields a resumed run may change (they do not change what the run computes)
+RESUMABLE_CHANGES = frozenset({"steps", "progress", "threads", "logger"})
+
+
+@dataclass(frozen=True)
+class GAIfOConfig:
+    """Options of ``--reward gaifo`` (``--gaifo-opt KEY=VALUE``).
+
+    Attributes:
+        hidden: width of the discriminator's hidden layers.  depth: their number.
+        lr: Adam learning rate of the discriminator.
+        grad_penalty: weight of the gradient penalty (0: none).
+        reward: the reward of D: ``"gail"`` (-log(1 - D)), ``"airl"`` (log D - log(1 - D))
+            or ``"log_d"`` (log D); see :data:`orca_torch.gaifo.GAIFO_REWARDS`.
+        update_every: policy updates per discriminator update (each on a fresh learner
+            batch sampled from the replay buffer).
+    """
+
+    hidden: int = 256
+    depth: int = 2
+    lr: float = 3e-4
+    grad_penalty: float = 10.0
+    reward: str = "gail"
+    update_every: int = 1
+
+
+def _opt(default: Any, help: str, **meta: Any) -> Any:
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda: type(default)(default), metadata={"help": help,
+                                                                             **meta})
+    return field(default=default, metadata={"help": help, **meta})
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run needs; saved as ``config.json`` in the run directory."""
+
+    task: str = _opt("door-close-v3", "task name (see 'orca-torch demos collect --help')")
+    reward: str = _opt(
+        "orca",
+        "reward: a method (orca, temporal_ot, ot, dtw, threshold, final_frame, even), a "
+        "schedule such as 'temporal_ot:500000,orca', 'gaifo' (a learned discriminator "
+        "reward) or 'env' (the task's own dense reward, an oracle)",
+    )
+    demos: list[str] = _opt(
+        [], "demo file (repeat for several demos, max-pooled per trajectory); default: "
+        "collect the scripted expert's demo", flag="--demo", metavar="PATH",
+    )
+    misaligned: str | None = _opt(
+        None, "misalign the demo(s) first: SPEED:LEVEL with SPEED fast, slow or mixed and "
+        "LEVEL 1-5, e.g. fast:2", metavar="SPEED:LEVEL",
+    )
+    demo_seed: int = _opt(1000, "seed of a collected demo (the learner's scenes differ)")
+    num_demos: int = _opt(
+        1, "demos to collect when no --demo is given (seeds demo_seed, demo_seed+1, ...; "
+        "misaligned with a different seed each)",
+    )
+    agent: str = _opt("sac", "agent: sac (state) or drqv2 (pixels)", choices=("sac", "drqv2"))
+    steps: int = _opt(1_000_000, "env (agent) steps")
+    seed: int = _opt(0, "seed of the run (>= 0)")
+    num_envs: int = _opt(1, "parallel envs (TorchRL ParallelEnv)")
+    eval_every: int = _opt(10_000, "env steps between evaluations")
+    eval_episodes: int = _opt(10, "episodes per evaluation")
+    checkpoint_every: int = _opt(50_000, "env steps between checkpoints")
+    tau: float | None = _opt(
+        None, "ORCA temperature (default 10 on Metaworld state features)"
+    )
+    scale: str = _opt(
+        "first_episode",
+        "reward scale: first_episode (the paper's 10 / |first episode's summed reward|), "
+        "bounded (ORCA's per-subgoal geometric mean), none, or a number > 0",
+        metavar="first_episode|bounded|none|FLOAT",
+    )
+    reward_limit: float = _opt(
+        1e4, "stop with an error when a scaled reward exceeds this (never clipped)"
+    )
+    context: int = _opt(3, "cost context window K (TemporalOT's; 1 = none)")
+    metric: str = _opt("euclidean", "cost metric", choices=("euclidean", "sqeuclidean",
+                                                            "cosine"))
+    pixel_size: int = _opt(84, "DrQ-v2 frame size")
+    agent_options: dict[str, Any] = _opt(
+        {}, "override an agent hyperparameter, e.g. hidden=256 (repeatable)",
+        flag="--agent-opt", metavar="KEY=VALUE",
+    )
+    gaifo_options: dict[str, Any] = _opt(
+        {}, "override a GAIfO option, e.g. updates_per_step=0.5 (repeatable)",
+        flag="--gaifo-opt", metavar="KEY=VALUE",
+    )
+    fast: bool = _opt(False, "smaller CPU agent (SAC 2x256, batch 256, lr 3e-4, 1 update/step)")
+    threads: int | None = _opt(None, "torch threads")
+    progress: bool = _opt(True, "show a progress bar", flag="--no-progress")
+    max_abs_q: float = _opt(1e5, "stop with an error when |Q| exceeds this")
+    logger: str = _opt("csv", "extra logger beside log.csv (csv: none)", choices=LOGGERS)
+    out: str | None = _opt(None, "run directory (default runs/TASK-REWARD-sSEED)")
+
+    # ------------------------------------------------------------------------------ helpers
+    @property
+    def run_dir(self) -> str:
+        """``out``, or ``runs/TASK-REWARD-sSEED``."""
+        if self.out:
+            return self.out
+        tag = self.reward.replace(":", "_").replace(",", "+")
+        return f"runs/{self.task}-{tag}-s{self.seed}"
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=1)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """A config from saved fields; unknown fields (from another version) are an error."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(
+                f"the saved config has fields this version does not know: {unknown}; it was "
+                f"written by another version of orca_torch."
+            )
+        return cls(**data)
+
+    def validate(self) -> None:
+        """Checks every value; raises ``ValueError`` naming the flag and what it expects."""
+        from orca_torch.tasks import task_names
+
+        if self.task not in task_names():
+            raise ValueError(f"--task: unknown task {self.task!r}; expected one of "
+                             f"{task_names()}.")
+        reward_names(self.reward)
+        for name in ("steps", "num_envs", "eval_every", "eval_episodes", "checkpoint_every",
+                     "pixel_size", "num_demos"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                raise ValueError(f"{_flag(name)} must be an integer > 0, got {value!r}.")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"--seed must be an integer >= 0, got {self.seed!r}.")
+        if isinstance(self.context, bool) or not isinstance(self.context, int) or self.context < 1:
+            raise ValueError(f"--context must be an integer >= 1, got {self.context!r}.")
+        if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):
+            raise ValueError(f"--threads must be an integer >= 1, got {self.threads!r}.")
+        for name in ("reward_limit", "max_abs_q"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{_flag(name)} must be a finite number > 0, got {value!r}.")
+        if self.tau is not None and not (
+            isinstance(self.tau, (int, float)) and math.isfinite(self.tau) and self.tau > 0
+        ):
+            raise ValueError(f"--tau must be a finite number > 0, got {self.tau!r}.")
+        parse_scale(self.scale)
+        if self.misaligned is not None:
+            parse_misaligned(self.misaligned)
+        if self.agent not in ("sac", "drqv2"):
+            raise ValueError(f"--agent must be 'sac' or 'drqv2', got {self.agent!r}.")
+        if self.agent == "drqv2" and self.fast:
+            raise ValueError("--fast is the small state-SAC setting; drop it with --agent drqv2.")
+        parse_agent_options(self.agent, self.agent_options, fast=self.fast)
+        if "gaifo" in reward_names(self.reward):
+            if self.agent != "sac":
+                raise ValueError(
+                    "--reward gaifo needs a one-step agent (--agent sac): its reward is "
+                    "recomputed when a batch is sampled, which n-step returns cannot follow."
+                )
+            parse_gaifo_options(self.gaifo_options)
+        elif self.gaifo_options:
+            raise ValueError("--gaifo-opt is for --reward gaifo only.")
+        if self.metric not in ("euclidean", "sqeuclidean", "cosine"):
+            raise ValueError(f"--metric: unknown metric {self.metric!r}.")
+        if self.logger not in LOGGERS:
+            raise ValueError(f"--logger must be one of {list(LOGGERS)}, got {self.logger!r}.")
+        if self.demos and self.num_demos != 1:
+            raise ValueError("--num-demos collects demos; with --demo files, drop it.")
+        for i, path in enumerate(self.demos):
+            if not isinstance(path, str) or not path:
+                raise ValueError(f"--demo {i}: expected a file path, got {path!r}.")
+
+
+def _flag(name: str) -> str:
+    f = next(f for f in dataclasses.fields(TrainConfig) if f.name == name)
+    return f.metadata.get("flag", "--" + name.replace("_", "-"))
+
+
+# ------------------------------------------------------------------------------ parsers
+def reward_names(spec: str) -> list[str]:
+    """The reward names of ``--reward`` (one, or a schedule's), checked."""
+    from orca_torch.functional import reward_fn_names
+    from orca_torch.rewards import parse_reward_schedule
+
+    try:
+        schedule = parse_reward_schedule(spec)
+    except ValueError as err:
+        raise ValueError(f"--reward: {err}") from None
+    known = reward_fn_names()
+    names = [name for name, _ in schedule]
+    for name in names:
+        if name in ("env", "gaifo"):
+            if len(names) > 1:
+                raise ValueError(
+                    f"--reward: {name!r} cannot be part of a schedule ({spec!r}); schedules "
+                    f"switch between the sequence rewards {known}."
+                )
+        elif name not in known:
+            raise ValueError(
+                f"--reward: unknown reward {name!r} in {spec!r}; expected one of "
+                f"{known + ['gaifo', 'env']} or a schedule such as 'temporal_ot:500000,orca'."
+            )
+    return names
+
+
+def parse_scale(text: str | float | None) -> str | float | None:
+    """``--scale`` -> the module's ``scale``: ``"first_episode"``, ``"bounded"``, None or a
+    float > 0."""
+    if text is None or text == "none":
+        return None
+    if isinstance(text, (int, float)) and not isinstance(text, bool):
+        value = float(text)
+    elif text in ("first_episode", "bounded"):
+        return text
+    else:
+        try:
+            value = float(text)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"--scale must be first_episode, bounded, none or a number > 0, got {text!r}."
+            ) from None
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"--scale must be a finite number > 0 when numeric, got {text!r}.")
+    return value
+
+
+def parse_misaligned(text: str) -> tuple[str, int]:
+    """``"fast:2"`` -> ``("fast", 2)``; ``"fast"`` means level 1."""
+    speed, sep, level = str(text).partition(":")
+    if speed not in ("fast", "slow", "mixed"):
+        raise ValueError(
+            f"--misaligned must be SPEED:LEVEL with SPEED fast, slow or mixed, got {text!r}."
+        )
+    if not sep:
+        return speed, 1
+    if not level.isdigit() or not 1 <= int(level) <= 5:
+        raise ValueError(f"--misaligned: LEVEL must be an integer 1-5, got {text!r}.")
+    return speed, int(level)
+
+
+def _coerce(value: Any, target: Any, where: str) -> Any:
+    """``value`` (a JSON value or a string) as the field type ``target``."""
+    base = target
+    if isinstance(target, types.UnionType) or typing.get_origin(target) is typing.Union:
+        args = [a for a in typing.get_args(target) if a is not type(None)]
+        if value is None:
+            return None
+        base = args[0]
+    if base is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0"):
+            return value.lower() in ("true", "1")
+        raise ValueError(f"{where} must be true or false, got {value!r}.")
+    if base is int:
+        if isinstance(value, bool) or not (
+            isinstance(value, int) or (isinstance(value, float) and value.is_integer())
+        ):
+            raise ValueError(f"{where} must be an integer, got {value!r}.")
+        return int(value)
+    if base is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{where} must be a number, got {value!r}.")
+        return float(value)
+    if base is str:
+        return str(value)
+    return value
+
+
+def _typed_options(cls: type, items: dict[str, Any], what: str, flag: str) -> dict[str, Any]:
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls)}
+    out = {}
+    for key, value in items.items():
+        if key not in known:
+            raise ValueError(
+                f"{flag}: {what} has no option {key!r}; known options: {sorted(known)}."
+            )
+        out[key] = _coerce(value, hints[key], f"{flag} {key}")
+    return out
+
+
+def parse_agent_options(agent: str, items: dict[str, Any], *, fast: bool = False
+                        ) -> dict[str, Any]:
+    """Checks ``--agent-opt`` keys against the agent's config fields and types."""
+    if agent == "sac":
+        from orca_torch.agents.sac import SACConfig as cls
+    else:
+        from orca_torch.agents.drqv2 import DrQv2Config as cls
+    out = _typed_options(cls, items, f"the {agent} agent", "--agent-opt")
+    for key in ("hidden", "depth", "batch_size", "update_every", "buffer_size", "n_step",
+                "frame_stack", "channels", "feature_dim"):
+        if key in out and out[key] < 1:
+            raise ValueError(f"--agent-opt {key} must be >= 1, got {out[key]!r}.")
+    for key in ("random_steps", "pad", "std_steps"):
+        if key in out and out[key] < 0:
+            raise ValueError(f"--agent-opt {key} must be >= 0, got {out[key]!r}.")
+    return out
+
+
+def parse_gaifo_options(items: dict[str, Any]) -> dict[str, Any]:
+    """Checks ``--gaifo-opt`` keys against :class:`GAIfOConfig` fields and types."""
+    out = _typed_options(GAIfOConfig, items, "GAIfO", "--gaifo-opt")
+    for key in ("hidden", "depth", "update_every"):
+        if key in out and out[key] < 1:
+            raise ValueError(f"--gaifo-opt {key} must be >= 1, got {out[key]!r}.")
+    return out
+
+
+def _key_value(text: str) -> tuple[str, Any]:
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
+# ------------------------------------------------------------------------------ argparse
+def add_config_arguments(parser: argparse.ArgumentParser, cls: type = TrainConfig) -> None:
+    """Adds one flag per field of ``cls`` (help and defaults from the dataclass).
+
+    Defaults are not stored in the namespace (``argparse.SUPPRESS``), so
+    :func:`config_from_args` knows which flags were given.
+    """
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        meta = dict(f.metadata)
+        flag = meta.pop("flag", "--" + f.name.replace("_", "-"))
+        help_text = meta.pop("help", "")
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        kind = hints[f.name]
+        kwargs: dict[str, Any] = {"dest": f.name, "default": argparse.SUPPRESS}
+        if kind is bool:
+            kwargs["action"] = "store_false" if default else "store_true"
+        elif typing.get_origin(kind) is list:
+            kwargs.update(action="append", help=help_text)
+        elif typing.get_origin(kind) is dict:
+            kwargs.update(action="append", type=_key_value)
+        else:
+            base = kind
+            if isinstance(kind, types.UnionType) or typing.get_origin(kind) is typing.Union:
+                base = next(a for a in typing.get_args(kind) if a is not type(None))
+            kwargs["type"] = base
+        if "choices" in meta:
+            kwargs["choices"] = meta.pop("choices")
+        if "metavar" in meta:
+            kwargs["metavar"] = meta.pop("metavar")
+        shown = "" if kind is bool or default in (None, [], {}) else f" (default {default})"
+        kwargs["help"] = help_text + shown
+        parser.add_argument(flag, **kwargs)
+
+
+def config_from_args(args: argparse.Namespace, base: TrainConfig | None = None
+                     ) -> tuple[TrainConfig, set[str]]:
+    """The config of parsed ``args`` over ``base`` (default :class:`TrainConfig`), and the
+    names of the fields given on the command line."""
+    base = base or TrainConfig()
+    given = {}
+    for f in dataclasses.fields(TrainConfig):
+        if not hasattr(args, f.name):
+            continue
+        value = getattr(args, f.name)
+        if f.name in ("agent_options", "gaifo_options"):
+            value = dict(value)
+        given[f.name] = value
+    return dataclasses.replace(base, **given), set(given)
