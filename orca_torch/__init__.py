@@ -2,8 +2,9 @@
 
 The maths lives in :mod:`orca_torch.functional` (pure tensor functions); the reward modules
 (:class:`SequenceReward`, :class:`ORCAReward`, ...) in :mod:`orca_torch.rewards`, the encoders
-in :mod:`orca_torch.encoders` and the TorchRL transforms in :mod:`orca_torch.transforms`
-(imported lazily: ``import orca_torch`` does not import TensorDict or TorchRL).
+in :mod:`orca_torch.encoders`, the TorchRL transforms in :mod:`orca_torch.transforms` and the
+learned GAIfO reward in :mod:`orca_torch.gaifo` (imported lazily: ``import orca_torch`` does
+not import TensorDict or TorchRL).
 """
 
 from orca_torch import functional
@@ -19,6 +20,10 @@ _LAZY = {
     "ThresholdReward": "orca_torch.rewards",
     "FinalFrameReward": "orca_torch.rewards",
     "EvenReward": "orca_torch.rewards",
+    "RewardSchedule": "orca_torch.rewards",
+    "RewardSanityError": "orca_torch.rewards",
+    "GAIfOReward": "orca_torch.gaifo",
+    "GAIfORewardTransform": "orca_torch.gaifo",
     "ORCARewardTransform": "orca_torch.transforms",
     "TrajectoryRewardTransform": "orca_torch.transforms",
     "StateEncoder": "orca_torch.encoders",
@@ -33,7 +38,7 @@ def __getattr__(name: str):
         value = getattr(importlib.import_module(_LAZY[name]), name)
         globals()[name] = value
         return value
-    if name in ("rewards", "encoders", "transforms"):
+    if name in ("rewards", "encoders", "transforms", "gaifo"):
         import importlib
 
         return importlib.import_module(f"orca_torch.{name}")

@@ -21,15 +21,23 @@ from orca_torch.training.loop import (
     train,
 )
 from orca_torch.training.stats import (
+    Interval,
+    Profile,
     aggregate_intervals,
+    interval_table,
     iqm,
     performance_profile,
+    plot_interval_estimates,
     plot_performance_profile,
     task_intervals,
 )
 
 __all__ = [
     "GAIfOConfig",
+    "Interval",
+    "Profile",
+    "interval_table",
+    "plot_interval_estimates",
     "JobResult",
     "RewardSanityError",
     "RewardSchedule",

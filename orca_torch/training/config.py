@@ -42,7 +42,9 @@ class GAIfOConfig:
     Attributes:
         hidden: width of the discriminator's hidden layers.  depth: their number.
         lr: Adam learning rate of the discriminator.
-        grad_penalty: weight of the gradient penalty (0: none).
+        grad_penalty: weight of GAILLoss's gradient penalty (0: none, the default; weight 10
+            kept the discriminator near chance on a direction-of-motion test where 0-1
+            separated the classes, see :mod:`orca_torch.gaifo`).
         reward: the reward of D: ``"gail"`` (-log(1 - D)), ``"airl"`` (log D - log(1 - D))
             or ``"log_d"`` (log D); see :data:`orca_torch.gaifo.GAIFO_REWARDS`.
         update_every: policy updates per discriminator update (each on a fresh learner
@@ -52,7 +54,7 @@ class GAIfOConfig:
     hidden: int = 256
     depth: int = 2
     lr: float = 3e-4
-    grad_penalty: float = 10.0
+    grad_penalty: float = 0.0
     reward: str = "gail"
     update_every: int = 1
 
