@@ -38,6 +38,9 @@ def test_a_failed_save_leaves_the_previous_file_and_no_temporary(tmp_path):
         atomic_save({"step": 2, "bad": _Unpicklable()}, path)
     assert load_checkpoint_file(path)["step"] == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]
+    mask = os.umask(0)
+    os.umask(mask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~mask  # the usual mode, not mkstemp's 0600
 
 
 def test_a_kill_during_saving_never_leaves_a_damaged_checkpoint(tmp_path):
