@@ -517,7 +517,8 @@ class SequenceReward(nn.Module):
         Tf = frames.shape[1]
         valid = torch.arange(Tf, device=frames.device) < lengths.to(frames.device)[:, None]
         if bool(valid.all()):
-            enc = self.encode(frames.reshape(B * Tf, *frames.shape[2:])).reshape(B, Tf, -1)
+            flat = self.encode(frames.reshape(B * Tf, *frames.shape[2:]))  # (B * Tf, F)
+            enc = flat.reshape(B, Tf, flat.shape[-1])
         else:
             flat = self.encode(frames[valid])
             enc = flat.new_zeros(B, Tf, flat.shape[-1])
@@ -649,7 +650,7 @@ class SequenceReward(nn.Module):
 
     def _apply_scale(self, pooled: Tensor, valid: Tensor, log: bool) -> Tensor:
         dtype = pooled.dtype
-        if self.scale == "first_episode" and not bool(self.scale_fixed):
+        if self.scale == "first_episode" and not bool(self.scale_fixed) and pooled.shape[0]:
             self._fix_first_episode_scale(pooled, valid, log)
         if self.scale == "first_episode":
             log_factor = self.log_scale.to(pooled.device)
@@ -746,6 +747,11 @@ class SequenceReward(nn.Module):
             )
         self._check_frames(x, 2, "learner")
         B, T = x.shape[:2]
+        if T == 0:
+            raise ValueError(
+                f"x has T = 0 steps per trajectory ({describe(x)}): every trajectory needs at "
+                f"least one step (an empty batch is B = 0, which gives empty rewards)."
+            )
         if mask is not None and lengths is not None:
             raise ValueError("give mask or lengths, not both.")
         if mask is not None:

@@ -377,3 +377,13 @@ def test_bad_options():
         ORCAReward([torch.rand(3, 2), torch.rand(3, 4)])
     with pytest.raises(ValueError, match="prefix"):
         ORCAReward(torch.rand(3, 2))(torch.rand(1, 3, 2), mask=torch.tensor([[True, False, True]]))
+
+
+@pytest.mark.parametrize("method", reward_fn_names())
+def test_empty_batches_give_empty_rewards_and_empty_trajectories_a_clear_error(method):
+    m = SequenceReward(method, _demos(), metric="euclidean", scale="first_episode")
+    r = m(torch.rand(0, 4, 3))
+    assert r.shape == (0, 4)
+    assert not bool(m.scale_fixed)  # nothing to fix the first-episode scale from
+    with pytest.raises(ValueError, match="T = 0 steps"):
+        m(torch.rand(2, 0, 3))
