@@ -76,13 +76,15 @@ def test_causal_context_depends_on_the_past_only():
     assert not torch.allclose(cost_matrix(x, y, context=3)[:7], cost_matrix(x2, y, context=3)[:7])
 
 
-def test_cosine_of_zero_vector_is_one_and_has_finite_gradient():
+def test_cosine_of_zero_vector_is_one_and_has_the_convention_gradient():
     x = torch.zeros(2, 4, dtype=torch.float64, requires_grad=True)
     y = _feats(3, 4, seed=7)
     c = cost_matrix(x, y, metric="cosine")
     assert torch.equal(c.detach(), torch.ones(2, 3, dtype=torch.float64))
     c.sum().backward()
-    assert torch.isfinite(x.grad).all()
+    # x / |x| is taken as x at x = 0, so d(1 - x.y_j / |y_j|)/dx = -sum_j y_j / |y_j|
+    want = -(y / y.norm(dim=-1, keepdim=True)).sum(0)
+    torch.testing.assert_close(x.grad, want.expand(2, 4))
     yz = torch.zeros(3, 4, dtype=torch.float64)
     assert torch.equal(cost_matrix(_feats(2, 4), yz), torch.ones(2, 3, dtype=torch.float64))
 
@@ -94,16 +96,24 @@ def test_chunking_changes_nothing_and_gradients_flow(metric):
     whole = cost_matrix(x, y, metric=metric, context=3)
     chunked = cost_matrix(x, y, metric=metric, context=3, chunk_frames=4)
     torch.testing.assert_close(whole, chunked)
-    orca_rewards(chunked, smooth=0.1, log=True).sum().backward()
-    assert torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0
-    assert torch.isfinite(y.grad).all() and y.grad.abs().sum() > 0
+    grads = [torch.autograd.grad(orca_rewards(c, smooth=0.1, log=True).sum(), (x, y))
+             for c in (whole, chunked)]
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-10)
+        assert a.abs().sum() > 0
 
 
-def test_euclidean_gradient_is_finite_at_identical_frames():
-    y = _feats(4, 100, seed=10)
+@pytest.mark.parametrize("F", [3, 100])  # direct differences and the matmul expansion
+def test_euclidean_gradient_at_identical_frames_is_the_exact_subgradient(F):
+    y = _feats(4, F, seed=10)
     x = y.clone().requires_grad_()
     cost_matrix(x, y, metric="euclidean").sum().backward()
-    assert torch.isfinite(x.grad).all()
+    # d|x_i - y_j|/dx_i = (x_i - y_j) / |x_i - y_j|, and 0 at the identical pair j = i
+    diff = y[:, None] - y[None]  # (i, j, F)
+    dist = diff.norm(dim=-1, keepdim=True)
+    want = torch.where(dist > 0, diff / dist.clamp(min=1e-300), 0.0).sum(1)
+    tol = 1e-12 if F <= 64 else 1e-7  # the matmul expansion cancels digits
+    torch.testing.assert_close(x.grad, want, atol=tol, rtol=tol)
 
 
 def test_cost_errors():

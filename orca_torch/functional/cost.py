@@ -1,17 +1,24 @@
 """Cost matrices between learner frames and demo frames.
 
 ``cost_matrix(x, y)`` compares every learner frame ``x[b, t]`` with every demo frame
-``y[d, j]`` and returns ``(B, D, T, N)``. It is computed in chunks of learner frames so that
-the temporaries stay bounded for large feature dims (e.g. 100352-dim ResNet50 layer-4
-features) and large batches, and it is differentiable with respect to both inputs.
+``y[d, j]`` and returns ``(B, D, T, N)``. It is computed in chunks of rollouts, and within
+them of learner frames, so that the temporaries stay bounded for large feature dims (e.g.
+100352-dim ResNet50 layer-4 features) and large batches; when the result itself cannot fit
+in the memory left on the device it fails at once with a ``MemoryError`` that says how much
+it needs and how to chunk. It is differentiable with respect to both inputs.
+
+Exactness at any scale: the cosine distance normalises each vector after scaling it by a
+power of two (exact), so it is scale-invariant and right for huge (1e30) and tiny (1e-30)
+norms alike; the Euclidean distances scale both inputs by one common power of two before
+squaring, so that the squares neither overflow nor underflow.
 """
 
 from __future__ import annotations
 
 import math
+import os
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from orca_torch.functional import _checks
@@ -22,6 +29,8 @@ METRICS = ("cosine", "euclidean", "sqeuclidean")
 
 # Temporaries of one chunk hold at most about this many elements (x 4 bytes in float32).
 _CHUNK_ELEMENTS = 1 << 24
+# Results (with their temporaries) under this many bytes skip the free-memory look-up.
+_MEMORY_CHECK_BYTES = 64 << 20
 # Below this feature dim, Euclidean distances are computed from differences (exact);
 # above it, from the matmul expansion |x|^2 + |y|^2 - 2 x.y after centring on the demo mean.
 _DIRECT_MAX_FEATURES = 64
@@ -42,13 +51,121 @@ def _check_features(x: object, name: str, allowed_dims: tuple[int, int]) -> Tens
     return x
 
 
-def _pair_distance(xc: Tensor, y: Tensor, metric: str, y_mean: Tensor | None) -> Tensor:
-    """``(R, F) x (D, N, F) -> (R, D, N)`` base distances of R learner frames."""
+def _pow2(e: Tensor, dtype: torch.dtype) -> Tensor:
+    """``2 ** e`` for an integer tensor ``e`` (exact where representable)."""
+    return torch.ldexp(torch.ones_like(e, dtype=dtype), e)
+
+
+def _abs_max(v: Tensor) -> Tensor:
+    """``max |v|`` over the last dim, keepdim, without a copy of ``v``."""
+    return torch.maximum(v.amax(-1, keepdim=True), -v.amin(-1, keepdim=True))
+
+
+def _max_exponent(amax: Tensor) -> Tensor:
+    """The integer e with ``amax = m * 2**e``, m in [0.5, 1) (0 for 0, inf and NaN)."""
+    return torch.frexp(amax).exponent
+
+
+def _host_range(t: Tensor) -> tuple[float, float] | None:
+    """``(min, max)`` of ``t`` as floats when reading them costs nothing, else None.
+
+    Only CPU tensors outside ``torch.compile`` are read; elsewhere (CUDA, compiled code)
+    the answer is None, so the caller takes its exact path without a device sync or a
+    graph break. The fast paths chosen from it give bitwise the same result.
+    """
+    if t.device.type != "cpu" or torch.compiler.is_compiling() or t.numel() == 0:
+        return None
+    lo, hi = torch.aminmax(t.detach())
+    return float(lo), float(hi)
+
+
+# Inside these bounds a float32 norm or distance is computed as is with no overflow and no
+# underflow that matters (|v|^2 stays within 2^-80 .. 2^80); outside them the inputs are
+# rescaled by a power of two first.
+_SAFE_LOW, _SAFE_HIGH = 2.0**-40, 2.0**40
+
+
+def _unit_rows(v: Tensor) -> Tensor:
+    """``v / |v|`` along the last dim, exact for any norm; zero rows stay zero.
+
+    F.normalize's ``|v|^2`` overflows beyond about 1e19 and underflows under about 1e-19
+    in float32, which made the cosine distance of such vectors wrong. Rows whose norm is
+    out of the safe range are first scaled by a power of two that brings their largest
+    entry into [0.5, 1): exact in floating point, so the norm of the scaled row is right,
+    and since normalisation is invariant to that scale, treating it as a constant gives the
+    exact gradient. For rows in range the scaling would change no bit, so it is skipped
+    (on CPU, where checking that is free). A zero row maps to zero (cosine distance 1 to
+    everything) with the finite gradient of ``u / 1``.
+    """
+    n = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+    known = _host_range(n)
+    if known is not None and _SAFE_LOW < known[0] and known[1] < _SAFE_HIGH:
+        return v / n
+    with torch.no_grad():
+        e = _max_exponent(_abs_max(v))
+        # two factors: 2**-e alone overflows for subnormal rows (e down to -148 in float32)
+        h = torch.div(e, 2, rounding_mode="floor")
+        f1, f2 = _pow2(-h, v.dtype), _pow2(h - e, v.dtype)
+    u = v * f1 * f2
+    n = torch.linalg.vector_norm(u, dim=-1, keepdim=True)
+    return u / torch.where(n > 0, n, torch.ones_like(n))
+
+
+def _euclid_exponent(
+    x: Tensor, valid_x: Tensor | None, y: Tensor, dtype: torch.dtype, squared: bool
+) -> Tensor | None:
+    """The common power of two ``2**e`` that Euclidean inputs are divided by, or None.
+
+    ``e`` brings the largest valid entry of x and y (``y``'s padding is already 0) into
+    [0.5, 1), clipped so that the factor that restores the result (``2**e``, or
+    ``2**(2e)`` when squared) is a normal number of ``dtype``: distances that need a larger
+    factor overflow or underflow in ``dtype`` anyway. None when no scaling is needed: a
+    power of two changes no bit unless something over- or underflows, so it is skipped
+    when the values are known (on CPU, for free) to be in range.
+    """
+    limit = 1022 if dtype == torch.float64 else 126  # 2**limit is a normal number
+    if squared:
+        limit //= 2
+    with torch.no_grad():
+        x, y = x.detach(), y.detach()
+        on_host = x.device.type == "cpu" and not torch.compiler.is_compiling()
+        if valid_x is None:
+            ax = torch.aminmax(x) if on_host else _abs_max(x.reshape(1, -1))[0, 0]
+        else:
+            ax = _abs_max(x)[..., 0].masked_fill(~valid_x, 0.0).amax()  # (B, T) -> ()
+        if on_host:
+            ax = [float(v) for v in (ax if isinstance(ax, tuple) else (ax,))]
+            m = max(max(abs(v) for v in ax), *(abs(float(v)) for v in torch.aminmax(y)))
+            if not math.isfinite(m) or m == 0.0 or 2.0**-30 <= m <= 2.0**30:
+                return None  # NaN / inf are reported downstream; scaling cannot help
+            e = min(max(math.frexp(m)[1], -limit), limit)
+            return torch.tensor(e, dtype=torch.int32, device=x.device)
+        amax = torch.maximum(ax.to(dtype), _abs_max(y.reshape(1, -1))[0, 0].to(dtype))
+        return _max_exponent(amax).clamp(-limit, limit)
+
+
+def _pair_distance(
+    xc: Tensor, y: Tensor, metric: str, y_mean: Tensor | None, e: Tensor | None
+) -> Tensor:
+    """``(R, F) x (D, N, F) -> (R, D, N)`` base distances of R learner frames.
+
+    For the cosine metric ``y`` holds unit rows; for the Euclidean metrics ``y`` (and
+    ``y_mean``) are already divided by ``2**e`` (None: not scaled), and so is ``xc`` here.
+    """
     if metric == "cosine":
-        # F.normalize maps a zero vector to 0, so its cosine similarity with anything is 0
-        # and its cosine distance is 1 (never NaN).
-        xn = F.normalize(xc, dim=-1, eps=1e-12)
-        return 1.0 - torch.einsum("rf,dnf->rdn", xn, y)
+        xn = _unit_rows(xc)
+        # rounding can put the dot of two unit vectors a hair outside [-1, 1]
+        return torch.rsub(torch.einsum("rf,dnf->rdn", xn, y), 1.0).clamp_(0.0, 2.0)
+    if e is None:
+        restore = None
+    else:
+        xc = xc * _pow2(-e, xc.dtype)
+        restore = _pow2(2 * e if metric == "sqeuclidean" else e, xc.dtype)
+    d = _euclid_distance(xc, y, metric, y_mean)
+    return d if restore is None else d * restore
+
+
+def _euclid_distance(xc: Tensor, y: Tensor, metric: str, y_mean: Tensor | None) -> Tensor:
     R, Fd = xc.shape
     D, N, _ = y.shape
     if Fd <= _DIRECT_MAX_FEATURES:
@@ -67,6 +184,91 @@ def _pair_distance(xc: Tensor, y: Tensor, metric: str, y_mean: Tensor | None) ->
         return sq
     # sqrt has an infinite slope at 0: keep the gradient finite at identical frames
     return torch.where(sq > 0, sq.clamp(min=1e-30).sqrt(), torch.zeros_like(sq))
+
+
+def _available_bytes(device: torch.device) -> int | None:
+    """Memory a new allocation on ``device`` can still get, or None if unknown."""
+    if device.type == "cuda":
+        free, _ = torch.cuda.mem_get_info(device)
+        cached = torch.cuda.memory_reserved(device) - torch.cuda.memory_allocated(device)
+        return int(free + max(cached, 0))
+    if device.type != "cpu":
+        return None
+    known: list[int] = []
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    known.append(int(line.split()[1]) * 1024)
+                    break
+    except (OSError, ValueError, IndexError):
+        pass
+    # a container's own limit (cgroup v2, then v1) can be far below the host's memory
+    for limit_path, usage_path in (
+        ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+        ("/sys/fs/cgroup/memory/memory.limit_in_bytes",
+         "/sys/fs/cgroup/memory/memory.usage_in_bytes"),
+    ):
+        try:
+            with open(limit_path) as f:
+                limit = f.read().strip()
+            with open(usage_path) as f:
+                usage = int(f.read().strip())
+        except (OSError, ValueError):
+            continue
+        if limit.isdigit() and int(limit) < 1 << 60:
+            known.append(max(int(limit) - usage, 0))
+        break
+    if not known:
+        try:
+            known.append(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+        except (ValueError, OSError, AttributeError):
+            return None
+    return min(known)
+
+
+def _gib(n: float) -> str:
+    return f"{n / 2**30:.1f} GiB" if n >= 2**27 else f"{n / 2**20:.1f} MiB"
+
+
+def _check_memory(
+    B: int, D: int, T: int, N: int, rollouts_per_chunk: int, dtype: torch.dtype,
+    device: torch.device,
+) -> None:
+    """Fails fast when the ``(B, D, T, N)`` result and one chunk's temporaries do not fit."""
+    item = torch.finfo(dtype).bits // 8
+    per_rollout = D * T * N * item
+
+    def need(b: int) -> int:
+        # one chunk holds the distances, the context gathers and the padding mask: a few
+        # copies of its (b, D, T, N) block
+        return b * per_rollout + 6 * min(b, rollouts_per_chunk) * per_rollout
+
+    if need(B) <= _MEMORY_CHECK_BYTES:
+        return
+    available = _available_bytes(device)
+    if available is None or need(B) <= available:
+        return
+    budget = available // 2  # leave room for what the caller does with the result
+    fit = budget // (7 * per_rollout)  # need(b) for b <= rollouts_per_chunk
+    if fit > rollouts_per_chunk:
+        fit = (budget - 6 * rollouts_per_chunk * per_rollout) // per_rollout
+    if fit < 1:
+        raise MemoryError(
+            f"cost_matrix would return a (B, D, T, N) = {(B, D, T, N)} {dtype} tensor of "
+            f"{_gib(B * per_rollout)}, and even one rollout against the {D} demos needs "
+            f"about {_gib(need(1))}, but only about {_gib(available)} are available on "
+            f"{device}. Split the demos (e.g. `for yd in y.split(1)`: one demo at a time) "
+            f"or use fewer learner or demo frames."
+        )
+    raise MemoryError(
+        f"cost_matrix would return a (B, D, T, N) = {(B, D, T, N)} {dtype} tensor of "
+        f"{_gib(B * per_rollout)} and needs about {_gib(need(B))} with its temporaries, "
+        f"but only about {_gib(available)} are available on {device}. Compute it in chunks "
+        f"of rollouts and reduce each chunk before the next, e.g. "
+        f"`for xb in x.split({fit}): r = orca_rewards(cost_matrix(xb, y, ...))` "
+        f"({fit} rollouts need about {_gib(need(fit))}), or use fewer demos or frames."
+    )
 
 
 def _context_average(
@@ -109,8 +311,9 @@ def cost_matrix(
 ) -> Tensor:
     """Cost between every learner frame and every demo frame.
 
-    ``d`` is the cosine distance ``1 - cos(x, y)`` (a zero vector has cosine similarity 0
-    with everything, hence distance 1), the Euclidean distance or its square. With
+    ``d`` is the cosine distance ``1 - cos(x, y)`` in [0, 2] (scale-invariant, exact for
+    any norm; a zero vector has cosine similarity 0 with everything, hence distance 1, and
+    the finite gradient ``-y / |y|``), the Euclidean distance or its square. With
     ``context = K`` (TemporalOT's smoothing) the cost is a window average::
 
         C[t, j] = 1/K sum_{k<K} d(x[min(t+k, T-1)], y[min(j+k, N-1)])      (forward)
@@ -121,21 +324,30 @@ def cost_matrix(
     depend on learner frames ``<= t`` only, as a streaming reward needs.
 
     Args:
-        x: learner features ``(B, T, F)`` or ``(T, F)``.
+        x: learner features ``(B, T, F)`` or ``(T, F)``; B = 0 gives an empty result,
+            T = 0 (no frames) is an error.
         y: demo features ``(D, N, F)`` or ``(N, F)``; ragged demos padded at the end.
         metric: ``"cosine"`` (default), ``"euclidean"`` or ``"sqeuclidean"``.
         context: window length K >= 1 (1 = no smoothing; the reference uses 3).
         causal: average over past frames instead of future ones.
-        x_lengths: ``(B,)`` valid learner frames per rollout, or None.
-        y_lengths: ``(D,)`` valid demo frames per demo, or None.
-        chunk_frames: learner frames per chunk (default: chosen so that a chunk's
-            temporaries hold about 16M elements).
+        x_lengths: ``(B,)`` valid learner frames per rollout (one int for ``(T, F)``
+            input), or None; integers only.
+        y_lengths: ``(D,)`` valid demo frames per demo (one int for ``(N, F)`` input), or
+            None; integers only.
+        chunk_frames: learner frames per distance chunk (default: chosen so that a
+            chunk's temporaries hold about 16M elements). Rollouts are chunked too, so
+            that the temporaries beside the result stay about 16M elements.
 
     Returns:
         ``(B, D, T, N)``, without the B or D dim where ``x`` or ``y`` had none; float64 if
         either input is float64, else float32. Padded entries (beyond ``x_lengths`` or
         ``y_lengths``) are NaN, so that a padded cost used without its lengths fails loudly
         in the reward functions instead of giving wrong numbers.
+
+    Raises:
+        MemoryError: before any work, when the result and one chunk's temporaries need
+            more memory than the device has left; the message gives the size and a
+            number of rollouts per call that fits.
 
     Example:
         >>> import torch
@@ -148,6 +360,8 @@ def cost_matrix(
     y = _check_features(y, "y", (2, 3))
     _checks.check_choice(metric, "metric", METRICS)
     K = _checks.check_int(context, "context", minimum=1)
+    if not isinstance(causal, bool):
+        raise TypeError(f"causal must be a bool, got {type(causal).__name__} ({causal!r}).")
     _checks.check_same_device(("x", x), ("y", y))
     if x.shape[-1] != y.shape[-1]:
         raise ValueError(
@@ -157,12 +371,9 @@ def cost_matrix(
     x_batched, y_batched = x.dim() == 3, y.dim() == 3
     xb = x if x_batched else x[None]
     yb = y if y_batched else y[None]
-    if not x_batched and x_lengths is not None:
-        x_lengths = torch.as_tensor(x_lengths, device=x.device).reshape(1)
-    if not y_batched and y_lengths is not None:
-        y_lengths = torch.as_tensor(y_lengths, device=y.device).reshape(1)
     B, T, Fd = xb.shape
     D, N, _ = yb.shape
+    # unbatched inputs take one length (an int or a one-element tensor)
     x_len = _checks.check_lengths(
         x_lengths, "x_lengths", batch_shape=torch.Size([B]), max_len=T, device=x.device,
         dim_name="T",
@@ -170,46 +381,70 @@ def cost_matrix(
     y_len = _checks.check_lengths(
         y_lengths, "y_lengths", batch_shape=torch.Size([D]), max_len=N, device=y.device
     )
-    dtype = torch.float64 if torch.float64 in (x.dtype, y.dtype) else torch.float32
-    xb, yb = xb.to(dtype), yb.to(dtype)
-    if y_len is not None:  # padding must not leak into the demo mean or the features
-        valid_y = torch.arange(N, device=y.device)[None, :] < y_len[:, None]
-        yb = yb.masked_fill(~valid_y[..., None], 0.0)
-    else:
-        valid_y = None
-    if x_len is not None:
-        valid_x = torch.arange(T, device=x.device)[None, :] < x_len[:, None]
-        xb = xb.masked_fill(~valid_x[..., None], 0.0)
-    else:
-        valid_x = None
-
-    y_mean = None
-    if metric == "cosine":
-        y_prepared = F.normalize(yb, dim=-1, eps=1e-12)
-    else:
-        y_prepared = yb
-        if Fd > _DIRECT_MAX_FEATURES:
-            count = y_len.sum() if y_len is not None else torch.tensor(D * N, device=y.device)
-            y_mean = yb.sum(dim=(0, 1)) / count.clamp(min=1)
     if chunk_frames is None:
-        chunk_frames = max(1, _CHUNK_ELEMENTS // max(Fd, D * N))
+        chunk_frames = max(1, _CHUNK_ELEMENTS // max(Fd, D * N, 1))
     else:
         chunk_frames = _checks.check_int(chunk_frames, "chunk_frames", minimum=1)
-    flat = xb.reshape(B * T, Fd)
-    parts = [
-        _pair_distance(flat[r0 : r0 + chunk_frames], y_prepared, metric, y_mean)
-        for r0 in range(0, B * T, chunk_frames)
-    ]
-    d = torch.cat(parts, dim=0) if len(parts) > 1 else parts[0]  # (B*T, D, N)
-    d = _context_average(d.reshape(B, T, D, N), K, causal, x_len, y_len)
-    cost = d.permute(0, 2, 1, 3).contiguous()  # (B, D, T, N)
-    if valid_x is not None or valid_y is not None:
-        valid = torch.ones((B, D, T, N), dtype=torch.bool, device=cost.device)
+    dtype = torch.float64 if torch.float64 in (x.dtype, y.dtype) else torch.float32
+    rollouts_per_chunk = max(1, _CHUNK_ELEMENTS // max(T * D * N, 1))
+    _check_memory(B, D, T, N, rollouts_per_chunk, dtype, x.device)
+
+    yb = yb.to(dtype)
+    valid_x = None if x_len is None else torch.arange(T, device=x.device) < x_len[:, None]
+    valid_y = None if y_len is None else torch.arange(N, device=y.device) < y_len[:, None]
+    if valid_y is not None:  # padding must not leak into the demo mean or the scale
+        yb = yb.masked_fill(~valid_y[..., None], 0.0)
+
+    y_mean = e = None
+    if B == 0 or D == 0:
+        y_prepared = yb
+    elif metric == "cosine":
+        y_prepared = _unit_rows(yb)
+    else:
+        e = _euclid_exponent(xb, valid_x, yb, dtype, metric == "sqeuclidean")
+        y_prepared = yb if e is None else yb * _pow2(-e, dtype)
+        if Fd > _DIRECT_MAX_FEATURES:
+            count = y_len.sum() if y_len is not None else torch.tensor(D * N, device=y.device)
+            y_mean = y_prepared.sum(dim=(0, 1)) / count.clamp(min=1)
+
+    def block(b0: int, b1: int) -> Tensor:
+        """``(b1 - b0, D, T, N)``: the cost of rollouts b0..b1-1."""
+        xs = xb[b0:b1].to(dtype)
         if valid_x is not None:
-            valid &= valid_x[:, None, :, None]
+            # padded frames never reach a valid cost (the context window stops at each
+            # rollout's last frame) and end up NaN; 1, not 0, keeps cosine on its fast path
+            xs = xs.masked_fill(~valid_x[b0:b1, :, None], 1.0 if metric == "cosine" else 0.0)
+        flat = xs.reshape(-1, Fd)
+        parts = [
+            _pair_distance(flat[r0 : r0 + chunk_frames], y_prepared, metric, y_mean, e)
+            for r0 in range(0, flat.shape[0], chunk_frames)
+        ]
+        d = torch.cat(parts, dim=0) if len(parts) > 1 else parts[0]  # (b*T, D, N)
+        xl = None if x_len is None else x_len[b0:b1]
+        d = _context_average(d.reshape(b1 - b0, T, D, N), K, causal, xl, y_len)
+        d = d.permute(0, 2, 1, 3)  # (b, D, T, N)
+        if valid_x is None and valid_y is None:
+            return d.contiguous()
+        valid = torch.ones((1, 1, 1, 1), dtype=torch.bool, device=d.device)
+        if valid_x is not None:
+            valid = valid & valid_x[b0:b1, None, :, None]
         if valid_y is not None:
-            valid &= valid_y[None, :, None, :]
-        cost = cost.masked_fill(~valid, math.nan)
+            valid = valid & valid_y[None, :, None, :]
+        return d.masked_fill(~valid, math.nan).contiguous()
+
+    if B == 0 or D == 0:
+        cost = torch.empty((B, D, T, N), dtype=dtype, device=x.device)
+        if x.requires_grad or y.requires_grad:  # keep the graph, so backward works
+            cost = cost + 0.0 * (xb.sum() + yb.sum()).to(dtype)
+    elif rollouts_per_chunk >= B:
+        cost = block(0, B)
+    else:
+        # one (B, D, T, N) result, filled chunk by chunk: the temporaries stay those of
+        # one chunk (slice assignment keeps the autograd graph)
+        cost = torch.empty((B, D, T, N), dtype=dtype, device=x.device)
+        for b0 in range(0, B, rollouts_per_chunk):
+            b1 = min(B, b0 + rollouts_per_chunk)
+            cost[b0:b1] = block(b0, b1)
     if not y_batched:
         cost = cost[:, 0]
     if not x_batched:
