@@ -10,12 +10,25 @@ Two kinds of checks live here:
   once a pipeline is known to be sound.
 
 Every error says which argument was wrong, what was received and what was expected.
+
+Conventions shared by every function (so that bad input never turns into a wrong number):
+
+* empty *batch* dims (B = 0 rollouts, D = 0 demos) give empty results of the usual shape;
+  an empty *frame* dim (T = 0 learner frames, N = 0 demo frames) is a ``ValueError``, since
+  a reward needs at least one frame of each;
+* lengths count frames: integers only (ints, integer sequences or arrays, integer
+  tensors). Floats are refused with a ``TypeError`` even when whole (3.0), never rounded
+  or truncated: the check is structural (the dtype), so it behaves the same with the
+  value checks off and costs no device synchronisation;
+* a wrong number of lengths (3 lengths for 2 demos) is a ``ValueError`` naming the
+  expected shape.
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
+import numbers
 from collections.abc import Callable, Iterator, Sequence
 
 import torch
@@ -91,7 +104,8 @@ def check_cost(cost: object, name: str = "cost") -> Tensor:
     if T == 0 or N == 0:
         raise ValueError(
             f"{name} must have at least one learner frame and one demo frame, got T={T}, "
-            f"N={N} ({describe(cost)})."
+            f"N={N} ({describe(cost)}). Drop empty trajectories or demos before computing "
+            f"rewards (empty batch dims are fine: they give empty results)."
         )
     return cost
 
@@ -140,6 +154,14 @@ def check_int(value: object, name: str, *, minimum: int) -> int:
     return value
 
 
+def check_probability(value: object, name: str) -> float:
+    """A number in [0, 1] (a Python number or a one-element tensor, not a string or bool)."""
+    v = _as_float(value, name)
+    if not (0.0 <= v <= 1.0):
+        raise ValueError(f"{name} must be a probability in [0, 1], got {value!r}.")
+    return v
+
+
 def check_choice(value: object, name: str, choices: Sequence[str]) -> str:
     if value not in choices:
         raise ValueError(f"{name} must be one of {list(choices)}, got {value!r}.")
@@ -150,10 +172,63 @@ def _as_float(value: object, name: str) -> float:
     if isinstance(value, Tensor):
         if value.numel() != 1:
             raise ValueError(f"{name} must be a scalar, got a tensor of {describe(value)}.")
+        if value.requires_grad:
+            raise TypeError(
+                f"{name} is a tensor that requires grad, but {name} is a hyperparameter: it "
+                f"is read as a number and no gradient would reach it. Pass "
+                f"{name}.detach() (or a float) if no gradient is wanted."
+            )
+        if value.dtype.is_complex:
+            raise TypeError(f"{name} must be a real number, got a tensor of {describe(value)}.")
         return float(value.detach().cpu())
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise TypeError(f"{name} must be a number, got {type(value).__name__} ({value!r}).")
     return float(value)
+
+
+def as_lengths_tensor(lengths: object, name: str, device: torch.device) -> Tensor:
+    """``lengths`` as an integer tensor (not yet broadcast); refuses floats and bools."""
+    fix = (
+        f"Lengths count frames and are never rounded or truncated: pass integers, e.g. "
+        f"{name}=torch.tensor([60, 41]) or {name}=[60, 41]; if they are whole numbers held "
+        f"as floats, convert them with .long() (tensors) or int(...)."
+    )
+    if isinstance(lengths, Tensor):
+        dt = lengths.dtype
+        if dt.is_floating_point or dt.is_complex or dt == torch.bool:
+            raise TypeError(f"{name} must hold integers, got {describe(lengths)}. {fix}")
+        if lengths.device != device:
+            raise ValueError(
+                f"{name} is on {lengths.device} but the cost is on {device}: move it with "
+                f"{name}.to(cost.device)."
+            )
+        return lengths
+    if isinstance(lengths, bool) or isinstance(lengths, (float, complex, str, bytes)):
+        raise TypeError(
+            f"{name} must be None, an int, a sequence of ints or an integer tensor, got "
+            f"{type(lengths).__name__} ({lengths!r}). {fix}"
+        )
+    if isinstance(lengths, numbers.Integral):  # int, numpy integers
+        return torch.tensor(int(lengths), dtype=torch.long, device=device)
+    if isinstance(lengths, Sequence) or hasattr(lengths, "__array__"):
+        try:
+            t = torch.as_tensor(lengths)
+        except (TypeError, ValueError, RuntimeError) as e:
+            raise TypeError(
+                f"{name} must be None, an int, a sequence of ints or an integer tensor, got "
+                f"a {type(lengths).__name__} that is not a rectangular array of numbers "
+                f"({e})."
+            ) from None
+        if t.dtype.is_floating_point or t.dtype.is_complex or t.dtype == torch.bool:
+            raise TypeError(
+                f"{name} must hold integers, got a {type(lengths).__name__} of "
+                f"{str(t.dtype).removeprefix('torch.')} values. {fix}"
+            )
+        return t.to(device=device, dtype=torch.long)
+    raise TypeError(
+        f"{name} must be None, an int, a sequence of ints or an integer tensor, got "
+        f"{type(lengths).__name__}."
+    )
 
 
 def check_lengths(
@@ -167,42 +242,26 @@ def check_lengths(
 ) -> Tensor | None:
     """Validates per-problem lengths against ``batch_shape`` (the leading dims).
 
-    ``lengths`` may be ``None``, an int, a sequence of ints or an integer tensor that
-    broadcasts to ``batch_shape``. Returns an int64 tensor of exactly ``batch_shape`` on
+    ``lengths`` may be ``None``, an int, a sequence of ints (or a numpy integer array) or an
+    integer tensor that broadcasts to ``batch_shape``. Floats are refused (``TypeError``),
+    even whole ones, rather than truncated; a shape that does not broadcast (a wrong number
+    of lengths) is a ``ValueError``. Returns an int64 tensor of exactly ``batch_shape`` on
     ``device`` (or ``None``).
     """
     if lengths is None:
         return None
-    if isinstance(lengths, Tensor):
-        dt = lengths.dtype
-        if dt.is_floating_point or dt.is_complex or dt == torch.bool:
-            raise TypeError(
-                f"{name} must hold integers, got {describe(lengths)}. Use {name}.long()."
-            )
-        if lengths.device != device:
-            raise ValueError(
-                f"{name} is on {lengths.device} but the cost is on {device}: move it with "
-                f"{name}.to(cost.device)."
-            )
-        lengths_t = lengths.long()
-    elif isinstance(lengths, int) and not isinstance(lengths, bool):
-        lengths_t = torch.tensor(lengths, dtype=torch.long, device=device)
-    elif isinstance(lengths, Sequence) and all(
-        isinstance(v, int) and not isinstance(v, bool) for v in lengths
-    ):
-        lengths_t = torch.tensor(list(lengths), dtype=torch.long, device=device)
-    else:
-        raise TypeError(
-            f"{name} must be None, an int, a sequence of ints or an integer tensor, got "
-            f"{type(lengths).__name__}."
-        )
+    lengths_t = as_lengths_tensor(lengths, name, device).long()
     try:
         lengths_t = torch.broadcast_to(lengths_t, batch_shape)
     except RuntimeError:
+        got = tuple(lengths_t.shape)
         raise ValueError(
-            f"{name} of shape {tuple(lengths_t.shape)} does not broadcast to the cost's "
-            f"leading dims {tuple(batch_shape)}: give one length per problem, e.g. shape "
-            f"(D,) for a (B, D, T, N) cost with D demos (as (1, D) broadcasts over B)."
+            f"{name} of shape {got} does not broadcast to the cost's leading dims "
+            f"{tuple(batch_shape)} ({lengths_t.numel()} lengths for "
+            f"{math.prod(batch_shape)} problems): give one length per problem (a shape "
+            f"that broadcasts to {tuple(batch_shape)}), e.g. shape (D,) for a (B, D, T, N) "
+            f"cost with D demos (as (1, D) broadcasts over B) or (B, 1) for one length per "
+            f"rollout."
         ) from None
     # The bounds of the (small) length vectors are checked even with value checks off:
     # kernels index memory with them. Only on CUDA (a device sync) and while torch.compile

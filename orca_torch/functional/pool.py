@@ -50,7 +50,9 @@ def pool_demos(
     if rewards.dim() < 2 or rewards.shape[-2] == 0 or rewards.shape[-1] == 0:
         raise ValueError(
             f"rewards must have shape (..., D, T) with D >= 1 demos and T >= 1 steps, got "
-            f"{_checks.describe(rewards)}."
+            f"{_checks.describe(rewards)}: there is no best demo among none, and no reward "
+            f"without a step. Drop empty trajectories first (an empty batch, e.g. shape "
+            f"(0, D, T), is fine and gives an empty result)."
         )
     fill = -torch.inf if log else 0.0
     T = rewards.shape[-1]
@@ -78,11 +80,15 @@ def pool_demos(
         mask, mask_d = None, None
     if _checks.value_checks_enabled():
         valid = rewards if mask_d is None else rewards.masked_fill(~mask_d, 0.0)
-        bad = torch.isnan(valid) if log else ~torch.isfinite(valid)
+        # log rewards may be -inf (a reward of 0), never NaN or +inf (an infinite reward)
+        bad = (torch.isnan(valid) | (valid == torch.inf)) if log else ~torch.isfinite(valid)
         if bool(bad.any()):
+            where = tuple(torch.nonzero(bad)[0].tolist())
             raise ValueError(
-                f"rewards contain {'NaN' if log else 'NaN or inf'} at valid steps "
-                f"({_checks.describe(rewards)})."
+                f"rewards contain {'NaN or +inf' if log else 'NaN or inf'} at valid steps "
+                f"(first at index {where} of {_checks.describe(rewards)}): pass finite "
+                f"rewards{' (log rewards may be -inf)' if log else ''}, or mask the steps "
+                f"that are not valid with learner_mask."
             )
     masked = rewards if mask_d is None else rewards.masked_fill(~mask_d, fill)
     if mode == "step":

@@ -12,10 +12,18 @@ NaN, change nothing; padded learner steps get reward 0).
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
-from orca_torch.functional._checks import check_int, check_positive_scalar
+from orca_torch.functional._checks import (
+    as_lengths_tensor,
+    check_int,
+    check_lengths,
+    check_positive_scalar,
+    check_probability,
+)
 from orca_torch.functional.registry import register_reward_fn
 from orca_torch.functional.utils import (
     Problem,
@@ -54,8 +62,10 @@ def stretched_identity_band(
         T: number of (padded) learner rows.
         N: number of (padded) demo columns.
         mask_k: half-width k >= 0 of the band (default 10).
-        learner_lengths: optional ``(B,)`` int tensor, each problem's m <= T (default T).
-        demo_lengths: optional ``(B,)`` int tensor, each problem's n <= N (default N).
+        learner_lengths: optional ``(B,)`` integer lengths (a tensor, ints or a sequence
+            of ints), each problem's m in [1, T] (default T).
+        demo_lengths: optional ``(B,)`` integer lengths, each problem's n in [1, N]
+            (default N). One of the two may be a single length for every problem.
         device: device of the result (default: the lengths' device, else CPU).
 
     Returns:
@@ -72,13 +82,22 @@ def stretched_identity_band(
     check_int(N, "N", minimum=1)
     check_int(mask_k, "mask_k", minimum=0)
     if device is None:
-        ref = learner_lengths if learner_lengths is not None else demo_lengths
-        device = ref.device if ref is not None else torch.device("cpu")
+        ref = learner_lengths if isinstance(learner_lengths, Tensor) else demo_lengths
+        device = ref.device if isinstance(ref, Tensor) else torch.device("cpu")
+    device = torch.device(device)
     batched = learner_lengths is not None or demo_lengths is not None
-    m = (learner_lengths if learner_lengths is not None else torch.tensor(T, device=device))
-    n = (demo_lengths if demo_lengths is not None else torch.tensor(N, device=device))
-    m = m.reshape(-1, 1).long()  # (B or 1, 1)
-    n = n.reshape(-1, 1).long()
+    # the shared checks: integers only (never truncated), one per problem, in range
+    m, n = (
+        None if v is None else as_lengths_tensor(v, name, device).reshape(-1)
+        for v, name in ((learner_lengths, "learner_lengths"), (demo_lengths, "demo_lengths"))
+    )
+    batch = torch.Size([max(v.numel() for v in (m, n) if v is not None)] if batched else [1])
+    m = check_lengths(
+        m, "learner_lengths", batch_shape=batch, max_len=T, device=device, dim_name="T"
+    )
+    n = check_lengths(n, "demo_lengths", batch_shape=batch, max_len=N, device=device)
+    m = (m if m is not None else torch.tensor(T, device=device)).reshape(-1, 1)  # (B or 1, 1)
+    n = (n if n is not None else torch.tensor(N, device=device)).reshape(-1, 1)
     t = torch.arange(T, device=device)  # (T,)
     q, r = m // n, m % n
     boundary = (n - r) * q  # rows owned by the first n - r columns (q rows each)
@@ -117,12 +136,16 @@ def threshold_rewards(
 
         r_t = (P[t, s] + s) / n;   if P[t, s] > threshold: s = min(s + 1, n - 1)
 
-    (the update comes after the reward). Sequential in t: one vectorised step per learner
-    frame, batched over problems.
+    (the update comes after the reward). The rule is strict: a probability exactly at
+    the threshold does not advance. It is decided in log space, ``-C/tau > log(threshold)``
+    in float64, so a tiny ``tau`` (where ``P`` itself underflows to 0) or
+    ``threshold = 0`` (``P > 0``, true for every finite cost) is decided right; the
+    per-step values are float64 too, so a ``tau`` below float32's range works on float32
+    costs. Sequential in t: one vectorised step per learner frame, batched over problems.
 
     Args:
         cost: ``(..., T, N)`` cost.
-        threshold: probability above which the tracker moves on (default 0.9).
+        threshold: probability above which the tracker moves on (default 0.9), in [0, 1].
         tau: temperature of ``P`` (default 1; the reference uses 1).
         demo_lengths: optional int lengths broadcastable to the leading dims.
         learner_lengths: optional int lengths broadcastable to the leading dims.
@@ -137,10 +160,10 @@ def threshold_rewards(
         >>> threshold_rewards(c).tolist()  # s: 0 -> 1 after step 0, then stays at 1
         [0.5, 1.0, 1.0]
     """
-    threshold = float(threshold)
-    if not (0.0 <= threshold <= 1.0) or threshold != threshold:
-        raise ValueError(f"threshold must be a probability in [0, 1], got {threshold!r}.")
+    threshold = check_probability(threshold, "threshold")
     tau = check_positive_scalar(tau, "tau")
+    # P > threshold  <=>  log P = -C / tau > log(threshold); log(0) = -inf
+    log_threshold = math.log(threshold) if threshold > 0.0 else -math.inf
     p = prepare_problem(cost, demo_lengths, learner_lengths)
     c = p.cost
     B, T, N = p.shape
@@ -148,13 +171,17 @@ def threshold_rewards(
     s = torch.zeros((B, 1), dtype=torch.long, device=c.device)
     last = (n - 1)[:, None]
     subgoals = torch.empty((B, T), dtype=torch.long, device=c.device)
-    probs = torch.empty((B, T), dtype=c.dtype, device=c.device)
+    log_probs = torch.empty((B, T), dtype=torch.float64, device=c.device)
     for t in range(T):
         subgoals[:, t : t + 1] = s
-        pt = torch.exp(c[:, t].gather(1, s) / -tau)  # (B, 1)
-        probs[:, t : t + 1] = pt
-        s = torch.where(pt > threshold, torch.minimum(s + 1, last), s)
-    rewards = (probs + subgoals) / n[:, None]
+        lp = c[:, t].gather(1, s).double() / -tau  # (B, 1), float64: tiny tau stays > 0
+        log_probs[:, t : t + 1] = lp
+        if threshold > 0.0:
+            advance = lp > log_threshold
+        else:  # P > 0 for every finite cost, even where -C/tau overflows to -inf
+            advance = ~torch.isnan(lp)
+        s = torch.where(advance, torch.minimum(s + 1, last), s)
+    rewards = (log_probs.exp() + subgoals) / n[:, None]
     rv = row_valid(p)
     if rv is not None:
         rewards = rewards.masked_fill(~rv, 0.0)
