@@ -126,19 +126,27 @@ def plot_episode(run: Path, out: Path, episode: Path | None = None) -> Path:
 
 
 def _main(args: argparse.Namespace) -> int:
+    from orca_torch.cli import UsageError
+
     runs = [Path(r) for r in args.runs]
     expanded = []
     for r in runs:  # a protocol directory: every run below it
+        if not r.is_dir():
+            raise UsageError(f"{r} is not a directory (expected a run or sweep directory)")
         if (r / "config.json").exists():
             expanded.append(r)
         else:
             expanded += [p.parent for p in sorted(r.rglob("config.json"))]
+    if not expanded:
+        raise UsageError(f"no run directories (with config.json) under {args.runs}")
+    expanded = [r for r in expanded if (r / "log.csv").exists()] or expanded
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print(plot_curves(expanded, out / "curves.png"))
     for run in expanded:
         episodes = run / "episodes"
-        if not args.no_episodes and episodes.exists() and any(episodes.iterdir()):
+        if (not args.no_episodes and episodes.exists() and any(episodes.iterdir())
+                and (run / "reward.pt").exists()):
             name = "_".join(run.parts[-3:]).replace("/", "_")
             print(plot_episode(run, out / f"episode_{name}.png"))
     return 0

@@ -217,3 +217,29 @@ def test_cli_failures_exit_1_and_debug_shows_the_traceback(tmp_path, capsys):
         _main(capsys, "--debug", "train", "--resume", "--out", str(tmp_path / "nothing"))
     res = _cli("train", "--steps", "0")  # and the same through the installed entry point
     assert res.returncode == 2 and "--steps must be an integer > 0" in res.stderr
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["demos", "collect", "--task", "nope-v3"], "--task: unknown task 'nope-v3'"),
+        (["demos", "collect", "--task", "door-close-v3", "--seeds", "-1"], "--seeds must be"),
+        (["demos", "misalign", "x.pt", "--level", "9"], "--level must be 1-5"),
+        (["demos", "show", "x.pt", "--frames", "0"], "--frames must be >= 1"),
+        (["plot", "/no/such/run"], "is not a directory"),
+        (["protocol", "--seeds", "0"], "--seeds must be > 0"),
+        (["protocol", "--rewards", "nope"], "unknown reward 'nope'"),
+    ],
+)
+def test_other_commands_refuse_bad_arguments_with_exit_2(args, message, capsys):
+    code, err = _main(capsys, *args)
+    assert code == 2 and message in err, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) <= 2
+
+
+def test_damaged_demo_file_fails_with_exit_1_naming_it(tmp_path, capsys):
+    bad = tmp_path / "demo.pt"
+    bad.write_bytes(b"not a demo")
+    code, err = _main(capsys, "demos", "show", str(bad))
+    assert code == 1 and "demo.pt" in err and "damaged" in err
+    assert len(err.strip().splitlines()) <= 2

@@ -12,6 +12,12 @@ import time
 from pathlib import Path
 
 
+def _usage(message: str):
+    from orca_torch.cli import UsageError
+
+    return UsageError(message)
+
+
 def _short(values: list, edge: int = 12) -> str:
     if len(values) <= 2 * edge:
         return str(values)
@@ -24,6 +30,13 @@ def _collect(args: argparse.Namespace) -> int:
     from orca_torch.tasks.demo import save_demo
     from orca_torch.tasks.registry import collect_demo, task_names
 
+    if args.task != "all" and args.task not in task_names():
+        raise _usage(f"--task: unknown task {args.task!r}; expected 'all' or one of "
+                     f"{task_names()}")
+    if any(seed < 0 for seed in args.seeds):
+        raise _usage(f"--seeds must be >= 0, got {args.seeds}")
+    if args.size < 8:
+        raise _usage(f"--size must be >= 8 pixels, got {args.size}")
     tasks = task_names() if args.task == "all" else [args.task]
     out = Path(args.out)
     jobs = [(task, seed) for task in tasks for seed in args.seeds]
@@ -45,6 +58,15 @@ def _misalign(args: argparse.Namespace) -> int:
     from orca_torch.tasks.demo import load_demo, save_demo
     from orca_torch.tasks.misalign import misalign, pause
 
+    if not 1 <= args.level <= 5:
+        raise _usage(f"--level must be 1-5, got {args.level}")
+    if args.sections < 1:
+        raise _usage(f"--sections must be >= 1, got {args.sections}")
+    if args.num_changed is not None and not 1 <= args.num_changed <= args.sections:
+        raise _usage(f"--num-changed must be 1-{args.sections} (--sections), got "
+                     f"{args.num_changed}")
+    if args.pause_length < 1:
+        raise _usage(f"--pause-length must be >= 1, got {args.pause_length}")
     demo = load_demo(args.path)
     if args.pause_at is not None:
         out = pause(demo, at=args.pause_at, length=args.pause_length)
@@ -66,6 +88,8 @@ def _misalign(args: argparse.Namespace) -> int:
 def _show(args: argparse.Namespace) -> int:
     from orca_torch.tasks.demo import demo_meta, load_demo, write_strip, write_video
 
+    if args.frames < 1:
+        raise _usage(f"--frames must be >= 1, got {args.frames}")
     demo = load_demo(args.path)
     meta = demo_meta(demo)
     print(", ".join(f"{k}={v}" for k, v in meta.items()))
