@@ -66,6 +66,13 @@ class ORCARewardTransform(Transform):
     the trajectory-level choice needs the whole episode; relabel with
     :class:`TrajectoryRewardTransform` for it.
 
+    Non-finite observations: padded demo frames are masked, never ``nan_to_num``'ed (that
+    made a NaN observation a perfect match, reward 1). An observation whose cost against
+    the demos is NaN or inf raises a ``ValueError`` naming ``in_key`` and the env's batch
+    index, mid-rollout: a broken env or encoder must not train on made-up rewards. With
+    :func:`~orca_torch.functional.value_checks` off (no per-step check) the reward of such
+    a step is NaN, and stays NaN until that env is reset; it is never a high reward.
+
     Args:
         demos: as in :class:`~orca_torch.SequenceReward` (ignored with ``reward_module``).
         in_key: the observation encoded (read from the step's ``"next"`` entry).
@@ -327,7 +334,27 @@ class ORCARewardTransform(Transform):
         D, N = m.demo_features.shape[:2]
         lengths = m.demo_lengths
         d = cost_matrix(feats[:, None], m.demo_features, metric=m.metric, y_lengths=lengths)
-        d = d[:, :, 0].nan_to_num(0.0)  # (M, D, N), padded demo columns 0
+        d = d[:, :, 0]  # (M, D, N), NaN at the padded demo columns
+        # Padding is masked, never nan_to_num'ed: that turned a NaN observation into a
+        # perfect match (reward 1). A non-finite cost at a valid column raises (value
+        # checks on, the default); with them off it stays NaN, so the reward is NaN
+        # (never a high reward) until the env is reset.
+        from orca_torch.functional import value_checks_enabled
+
+        pad = torch.arange(N, device=d.device) >= lengths.to(d.device)[:, None]  # (D, N)
+        if value_checks_enabled():
+            bad = (~torch.isfinite(d) & ~pad).flatten(1).any(1)  # (M,)
+            if bool(bad.any()):
+                envs = [tuple(i) for i in torch.nonzero(bad.reshape(batch)).tolist()]
+                raise ValueError(
+                    f"ORCARewardTransform: the observation {self.in_key_obs!r} of env(s) at "
+                    f"batch index {envs[:5]}{' ...' if len(envs) > 5 else ''} gives a "
+                    f"non-finite cost against the demos (NaN or inf features, or features "
+                    f"too large for float32; {describe(obs)}). An ORCA reward needs finite "
+                    f"observations: fix the env or encoder, or end the episode before such "
+                    f"an observation is rewarded."
+                )
+        d = d.masked_fill(pad, 0.0)
         step = tensordict.get((self.state_key, "step")).reshape(M).to(d.device)
         K = self._K
         new = {}
