@@ -237,13 +237,28 @@ def test_hard_gradients_equal_finite_differences():
 
 def test_half_and_bfloat16_are_computed_in_float32():
     cost = _cost(4, 9, 6, seed=15, dtype=torch.float32)
-    want = orca_rewards(cost, log=True)
     for dtype in (torch.float16, torch.bfloat16):
-        got = orca_rewards(cost.to(dtype), log=True)
-        assert got.dtype == dtype
-        want_rounded = orca_rewards(cost.to(dtype).float(), log=True)
-        torch.testing.assert_close(got.float(), want_rounded, atol=0.1, rtol=1e-2)
-    assert torch.isfinite(want).all()
+        half = cost.to(dtype)
+        want = orca_rewards(half.float(), log=True)
+        # log rewards come back in float32 (float16 ends at -65504), probabilities in kind
+        got = orca_rewards(half, log=True)
+        assert got.dtype == torch.float32
+        torch.testing.assert_close(got, want, atol=0, rtol=0)
+        probs = orca_rewards(half)
+        assert probs.dtype == dtype
+        torch.testing.assert_close(probs.float(), want.exp(), atol=1e-3, rtol=1e-2)
+        assert orca_coverage(half).dtype == torch.float32
+
+
+def test_float16_log_rewards_below_its_range_stay_finite():
+    # 60 demo frames at cost 20 / tau 0.01: log rewards near -1.2e5, under float16's -65504
+    cost = torch.full((3, 60), 20.0, dtype=torch.float16)
+    logr = orca_rewards(cost, tau=0.01, log=True)
+    assert logr.dtype == torch.float32 and torch.isfinite(logr).all()
+    assert float(logr.min()) < -65504
+    torch.testing.assert_close(logr, orca_rewards(cost.float(), tau=0.01, log=True))
+    r, _ = orca_stream_step(None, cost[0], tau=0.01, log=True)
+    assert r.dtype == torch.float32 and float(r) < -65504
 
 
 def test_return_assignment_gives_coverage():
@@ -255,7 +270,7 @@ def test_return_assignment_gives_coverage():
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_auto_backend_falls_back_for_grad_and_smooth(device):
+def test_auto_backend_handles_grad_and_smooth(device):
     cost = _cost(3, 8, 5, seed=17, device=device)
     a = orca_rewards(cost)
     b = orca_rewards(cost, backend="torch")
@@ -264,10 +279,18 @@ def test_auto_backend_falls_back_for_grad_and_smooth(device):
     orca_rewards(c).sum().backward()
     assert c.grad is not None and torch.isfinite(c.grad).all()
     if device == "cpu" and _native.available():
-        with pytest.raises(ValueError, match="backend='native' cannot be used because smooth"):
-            orca_rewards(cost, smooth=0.1, backend="native")
-        with pytest.raises(ValueError, match="requires grad"):
-            orca_rewards(cost.clone().requires_grad_(), backend="native")
+        # the native kernels run smooth and gradients too
+        torch.testing.assert_close(
+            orca_rewards(cost, smooth=0.1, backend="native"),
+            orca_rewards(cost, smooth=0.1, backend="torch"),
+        )
+    if device == "cpu":
+        with pytest.raises(ValueError, match="backend='triton' cannot be used because"):
+            with pytest.MonkeyPatch.context() as mp:
+                mp.delenv("TRITON_INTERPRET", raising=False)
+                orca_rewards(cost, backend="triton")
+        with pytest.raises(ValueError, match="backend must be one of"):
+            orca_rewards(cost, backend="cuda")
 
 
 def test_native_and_torch_agree_on_random_ragged_batches():

@@ -1,17 +1,28 @@
-"""Loader for the optional C kernels behind ``orca_rewards`` and ``dtw_rewards`` on CPU.
+"""Loader and thin wrappers for the C kernels behind ORCA, DTW and TemporalOT on CPU.
 
-The kernel (``_csrc/orca_kernel.c``) is plain C with no Python or torch headers. It is
-compiled on first use with the system C compiler (``$CC``, else ``cc``/``gcc``) into a cache
-folder (``$ORCA_TORCH_CACHE``, else ``~/.cache/orca_torch``), keyed by the source, the flags
-and the machine, and called through :mod:`ctypes` (which releases the GIL). Where no compiler
-works, :func:`available` is False and ``backend="auto"`` falls back to the torch path with a
-one-time warning; set ``ORCA_TORCH_NATIVE=0`` to never try.
+The kernels (``_csrc/*.c``) are plain C with no Python or torch headers. They are compiled
+on first use with the system C compiler (``$CC``, else ``cc``/``gcc``/``clang``) into a cache
+folder (``$ORCA_TORCH_CACHE``, else ``~/.cache/orca_torch``), keyed by the sources, the
+flags and the machine, and called through :mod:`ctypes` (which releases the GIL).
+
+The cache is safe against partial files: a build goes to a temporary name in the cache
+folder and is renamed into place (atomic), next to a ``.sha256`` file with its digest. A
+cached library is loaded only if its bytes match that digest (a truncated library would
+otherwise be mapped and crash the process with a bus error on first use); one that does
+not match, or fails to load, is rebuilt. Where no compiler works, :func:`available` is
+False and ``backend="auto"`` falls back to the torch path with a one-time warning; set
+``ORCA_TORCH_NATIVE=0`` to never try.
+
+Every wrapper takes ``(M, T, N)`` contiguous CPU tensors in float32 or float64 and int64
+lengths of shape ``(M,)`` (or None). The kernels check the lengths against T and N
+themselves before touching memory (error code 3), whatever the Python-side value checks.
 """
 
 from __future__ import annotations
 
 import ctypes
 import hashlib
+import math
 import os
 import platform
 import shutil
@@ -24,15 +35,21 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-_SOURCE = Path(__file__).with_name("_csrc") / "orca_kernel.c"
-_FLAG_SETS = (
-    ["-O3", "-march=native", "-fno-math-errno", "-fPIC", "-shared", "-pthread"],
-    ["-O3", "-fno-math-errno", "-fPIC", "-shared", "-pthread"],
-)
+_CSRC = Path(__file__).with_name("_csrc")
+_SOURCES = ("orca_kernel.c", "sinkhorn_band.c")
+_COMMON = ["-O3", "-fno-math-errno", "-ffp-contract=off", "-fPIC", "-shared", "-pthread"]
+_FLAG_SETS = (["-march=native", *_COMMON], _COMMON)  # tuned, then portable
 _lock = threading.Lock()
 _lib: ctypes.CDLL | None = None
 _error: str | None = None
 _tried = False
+
+# Work (cost entries) from which the kernels start threads; below, one thread is faster
+# than starting another (~20-50 us each).
+THREAD_MIN_WORK = 1 << 18
+
+_P, _I64, _INT = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
+_F32, _F64 = ctypes.c_float, ctypes.c_double
 
 
 def _cache_dir() -> Path:
@@ -47,48 +64,117 @@ def _compiler() -> str | None:
     return None
 
 
+def _source_bytes() -> bytes:
+    files = sorted(_CSRC.glob("*.h")) + [_CSRC / name for name in _SOURCES]
+    return b"".join(f.name.encode() + b"\0" + f.read_bytes() for f in files)
+
+
+def _digest_path(target: Path) -> Path:
+    return target.with_name(target.name + ".sha256")
+
+
+def _load_verified(target: Path) -> ctypes.CDLL | None:
+    """The cached library if it is complete (its digest matches) and loads, else None."""
+    try:
+        want = _digest_path(target).read_text().strip()
+        data = target.read_bytes()
+    except OSError:
+        return None
+    if hashlib.sha256(data).hexdigest() != want:
+        return None
+    try:
+        return ctypes.CDLL(str(target))
+    except OSError:
+        return None
+
+
+def _compile(cc: str, flags: list[str], target: Path) -> str | None:
+    """Builds into a temporary file and renames it (and its digest) into place.
+
+    Returns None on success, else the compiler's complaint.
+    """
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=target.name + ".", suffix=".tmp", dir=target.parent)
+    os.close(fd)
+    try:
+        proc = subprocess.run(
+            [cc, *flags, *(str(_CSRC / s) for s in _SOURCES), "-o", tmp, "-lm"],
+            capture_output=True,
+            text=True,
+        )
+        if proc.returncode != 0:
+            return f"{cc} {' '.join(flags)}: {proc.stderr.strip()[-500:]}"
+        digest = hashlib.sha256(Path(tmp).read_bytes()).hexdigest()
+        fd2, tmp_digest = tempfile.mkstemp(
+            prefix=target.name + ".", suffix=".sha.tmp", dir=target.parent
+        )
+        with os.fdopen(fd2, "w") as f:
+            f.write(digest + "\n")
+        os.replace(tmp_digest, _digest_path(target))
+        os.replace(tmp, target)  # atomic: readers see the old file or the whole new one
+        return None
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
 def _build() -> ctypes.CDLL:
     cc = _compiler()
     if cc is None:
         raise RuntimeError("no C compiler found (set $CC or install gcc)")
-    source = _SOURCE.read_bytes()
+    source = _source_bytes()
     errors = []
     for flags in _FLAG_SETS:
         key = hashlib.sha256(
             source + " ".join([cc, *flags, platform.machine(), platform.node()]).encode()
         ).hexdigest()[:16]
         target = _cache_dir() / f"orca_kernel_{key}.so"
-        if not target.exists():
-            target.parent.mkdir(parents=True, exist_ok=True)
-            with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
-                tmp_so = Path(tmp) / target.name
-                proc = subprocess.run(
-                    [cc, *flags, str(_SOURCE), "-o", str(tmp_so), "-lm"],
-                    capture_output=True,
-                    text=True,
-                )
-                if proc.returncode != 0:
-                    errors.append(f"{cc} {' '.join(flags)}: {proc.stderr.strip()[-500:]}")
-                    continue
-                os.replace(tmp_so, target)  # atomic: concurrent builders do not clash
-        lib = ctypes.CDLL(str(target))
-        for name, real in (("orca_log_rewards_f32", ctypes.c_float),
-                           ("orca_log_rewards_f64", ctypes.c_double)):
-            fn = getattr(lib, name)
-            fn.restype = ctypes.c_int
-            fn.argtypes = [
-                ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64,
-                ctypes.c_void_p, ctypes.c_void_p, real, ctypes.c_void_p, ctypes.c_int,
-            ]
-        for name in ("dtw_rewards_f32", "dtw_rewards_f64"):
-            fn = getattr(lib, name)
-            fn.restype = ctypes.c_int
-            fn.argtypes = [
-                ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64,
-                ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int,
-            ]
+        lib = _load_verified(target)
+        if lib is None:  # missing, partial, damaged or unloadable: build it again
+            err = _compile(cc, flags, target)
+            if err is not None:
+                errors.append(err)
+                continue
+            try:
+                lib = ctypes.CDLL(str(target))
+            except OSError as e:
+                errors.append(f"{target}: {e}")
+                continue
+        _declare(lib)
         return lib
     raise RuntimeError("compilation failed: " + " | ".join(errors))
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    for suf, real in (("f32", _F32), ("f64", _F64)):
+        fn = getattr(lib, f"orca_hard_fwd_{suf}")
+        fn.restype = _INT
+        fn.argtypes = [_P, _I64, _I64, _I64, _P, _P, real, _P, _P, _I64, _INT, _INT]
+        fn = getattr(lib, f"orca_hard_bwd_{suf}")
+        fn.restype = _INT
+        fn.argtypes = [_P, _I64, _I64, _I64, _P, _P, real, _P, _I64, _P, _INT]
+        for small in ("", "_small"):
+            fn = getattr(lib, f"orca_smooth_fwd_{suf}{small}")
+            fn.restype = _INT
+            fn.argtypes = [_P, _I64, _I64, _I64, _P, _P, real, real, _P, _P, _I64, _INT, _INT]
+            fn = getattr(lib, f"orca_smooth_bwd_{suf}{small}")
+            fn.restype = _INT
+            fn.argtypes = [_P, _I64, _I64, _I64, _P, _P, real, real, _P, _I64, _P, _P, _INT]
+        fn = getattr(lib, f"dtw_rewards_{suf}")
+        fn.restype = _INT
+        fn.argtypes = [_P, _I64, _I64, _I64, _P, _P, _P, _INT]
+        fn = getattr(lib, f"temporal_ot_band_{suf}")
+        fn.restype = _INT
+        fn.argtypes = [_P, _I64, _I64, _I64, _P, _P, _I64, _F64, _I64, _P, _INT]
+    lib.orca_lanes.restype = _INT
+    lib.orca_lanes.argtypes = [_INT, _INT, _INT]
+    for f64, dt in ((0, torch.float32), (1, torch.float64)):  # the Python side agrees
+        for smooth in (0, 1):
+            for small in (0, 1):
+                if lib.orca_lanes(64 if f64 else 32, smooth, small) != lanes(
+                    dt, bool(small), bool(smooth)
+                ):
+                    raise RuntimeError("lane counts of the C kernels and _native.py differ")
 
 
 def _load() -> ctypes.CDLL | None:
@@ -106,8 +192,8 @@ def _load() -> ctypes.CDLL | None:
             except Exception as err:  # noqa: BLE001 - any failure means: use torch
                 _error = str(err)
                 warnings.warn(
-                    f"orca_torch: the native ORCA kernel is unavailable ({_error}); using the "
-                    f"slower torch path.",
+                    f"orca_torch: the native kernels are unavailable ({_error}); using the "
+                    f"slower torch paths.",
                     RuntimeWarning,
                     stacklevel=3,
                 )
@@ -116,7 +202,7 @@ def _load() -> ctypes.CDLL | None:
 
 
 def available() -> bool:
-    """Whether the C kernel is compiled and loaded (compiles it on the first call)."""
+    """Whether the C kernels are compiled and loaded (compiles them on the first call)."""
     return _load() is not None
 
 
@@ -126,44 +212,168 @@ def unavailable_reason() -> str | None:
     return _error
 
 
-def orca_log_rewards(
-    cost: Tensor, scale: float, n: Tensor | None, t: Tensor | None
-) -> tuple[Tensor, bool]:
-    """Log ORCA rewards ``(..., T)`` of ``log P = cost * (-scale)`` by the C kernel.
+def _threads(work: int) -> int:
+    return torch.get_num_threads() if work >= THREAD_MIN_WORK else 1
 
-    Args:
-        cost: ``(..., T, N)`` CPU floating tensor (float64 is computed in float64, any
-            other float dtype in float32).
-        scale: ``1 / tau``.
-        n, t: int64 demo/learner lengths of shape ``cost.shape[:-2]`` or None.
 
-    Returns:
-        ``(log_rewards, bad)``; ``bad`` is True when a valid entry of ``-cost * scale`` was
-        NaN or inf (the rewards are then meaningless). Padded learner steps hold 0.
+def _ptr(x: Tensor | None) -> int | None:
+    """The data pointer of a contiguous tensor (the kernels read it densely)."""
+    if x is None:
+        return None
+    if not x.is_contiguous():
+        raise ValueError("internal error: a native kernel was given a strided tensor")
+    return x.data_ptr()
+
+
+def _check_rc(rc: int, what: str) -> None:
+    if rc == 2:
+        raise MemoryError(f"the native {what} kernel could not allocate its scratch buffers")
+    if rc == 3:
+        raise ValueError(
+            f"the native {what} kernel refused its arguments: a length outside [1, T] or "
+            f"[1, N], or a size out of range. Nothing was read or written."
+        )
+
+
+# ------------------------------------------------------------------------------ ORCA, hard
+def lanes(dtype: torch.dtype, small: bool = False, smooth: bool = False) -> int:
+    """Problems per lane block of the kernels for ``dtype`` (the narrow blocks if small;
+    the smooth kernels' wide blocks are twice the hard ones, to hide exp/log1p latency)."""
+    f64 = dtype == torch.float64
+    if small:
+        return 4 if f64 else 8
+    return (32 if smooth else 16) if f64 else (64 if smooth else 32)
+
+
+def _lane_end(M: int, dtype: torch.dtype) -> int:
+    """Problems ``[0, lane_end)`` go through lane blocks, the rest one by one."""
+    W = lanes(dtype)
+    return (M // W) * W
+
+
+def choice_bytes(M: int, T: int, N: int, dtype: torch.dtype) -> int:
+    """Bytes of the hard backward's saved choices: one bit per cell in full lane blocks,
+    one byte per cell for the problems done one by one."""
+    end = _lane_end(M, dtype)
+    return (end // lanes(dtype)) * T * N * 4 + (M - end) * T * N
+
+
+def orca_hard(
+    cost: Tensor,
+    scale: float,
+    n: Tensor | None,
+    t: Tensor | None,
+    *,
+    want_exp: bool,
+    keep_choices: bool,
+) -> tuple[Tensor, Tensor | None, bool]:
+    """Hard ORCA of ``log P = cost * scale`` (``scale = -1 / tau``).
+
+    Returns ``(out, choices, bad)``: ``out`` ``(M, T)`` log rewards, or rewards with
+    ``want_exp``, padded steps ``-inf`` (0); ``choices`` the backward's uint8 buffer (or
+    None); ``bad`` True when a valid entry of ``cost * scale`` or a result was not finite.
     """
-    lib = _load()
-    assert lib is not None, "call available() first"
-    dtype = torch.float64 if cost.dtype == torch.float64 else torch.float32
-    *lead, T, N = cost.shape
-    c = cost.to(dtype).reshape(-1, T, N).contiguous()
-    M = c.shape[0]
-    out = torch.empty((M, T), dtype=dtype)
-    nl = None if n is None else n.reshape(-1).to(torch.int64).contiguous()
-    tl = None if t is None else t.reshape(-1).to(torch.int64).contiguous()
-    fn = lib.orca_log_rewards_f64 if dtype == torch.float64 else lib.orca_log_rewards_f32
+    lib = _lib or _load()
+    M, T, N = cost.shape
+    f64 = cost.dtype == torch.float64
+    W = 16 if f64 else 32
+    end = M - M % W
+    # (torch.empty without a dtype argument is about 1 us faster: half of a small call)
+    if cost.dtype is torch.get_default_dtype():
+        out = torch.empty(M, T)
+    else:
+        out = torch.empty((M, T), dtype=cost.dtype)
+    ch = None
+    if keep_choices:
+        ch = torch.empty(choice_bytes(M, T, N, cost.dtype), dtype=torch.uint8)
+    fn = lib.orca_hard_fwd_f64 if f64 else lib.orca_hard_fwd_f32
     work = M * T * N
-    threads = torch.get_num_threads() if work >= 1 << 16 else 1
-    bad = fn(
-        c.data_ptr(), M, T, N,
-        None if nl is None else nl.data_ptr(),
-        None if tl is None else tl.data_ptr(),
-        -scale, out.data_ptr(), threads,
+    rc = fn(
+        cost.data_ptr(), M, T, N, _ptr(n), _ptr(t), scale, out.data_ptr(),
+        None if ch is None else ch.data_ptr(), end, want_exp,
+        torch.get_num_threads() if work >= THREAD_MIN_WORK else 1,
     )
-    if bad == 2:
-        raise MemoryError("the native ORCA kernel could not allocate its scratch buffers")
-    return out.reshape(*lead, T), bool(bad)
+    _check_rc(rc, "ORCA")
+    return out, ch, rc == 1
 
 
+def orca_hard_backward(
+    grad_out: Tensor, n: Tensor | None, t: Tensor | None, scale: float, choices: Tensor, N: int
+) -> Tensor:
+    """Gradient ``(M, T, N)`` of the cost from the log rewards' gradient ``(M, T)``."""
+    lib = _lib or _load()
+    M, T = grad_out.shape
+    f64 = grad_out.dtype == torch.float64
+    grad = torch.empty((M, T, N), dtype=grad_out.dtype)
+    fn = lib.orca_hard_bwd_f64 if f64 else lib.orca_hard_bwd_f32
+    rc = fn(
+        grad_out.data_ptr(), M, T, N, _ptr(n), _ptr(t), scale, choices.data_ptr(),
+        _lane_end(M, grad_out.dtype), grad.data_ptr(), _threads(M * T * N),
+    )
+    _check_rc(rc, "ORCA backward")
+    return grad
+
+
+# ------------------------------------------------------------------------------ ORCA, smooth
+def _smooth_layout(M: int, T: int, N: int, dtype: torch.dtype) -> tuple[bool, int, int]:
+    """(small, lanes, K): narrow blocks below a full wide block; segments of K rows chosen
+    so that the checkpoints take at most one byte per cost entry (and about sqrt(T) rows)."""
+    small = M < lanes(dtype, smooth=True)
+    W = lanes(dtype, small, smooth=True)
+    blocks = -(-M // W)
+    elem = 8 if dtype == torch.float64 else 4
+    k_min = max(1, -(-(blocks * W * elem) // max(M, 1)))
+    K = max(k_min, math.isqrt(max(T - 1, 0)) + 1)
+    return small, W, min(K, T)
+
+
+def smooth_checkpoint_numel(M: int, T: int, N: int, dtype: torch.dtype) -> int:
+    small, W, K = _smooth_layout(M, T, N, dtype)
+    return -(-M // W) * -(-T // K) * N * W
+
+
+def orca_smooth(
+    cost: Tensor, tau: float, gamma: float, n: Tensor | None, t: Tensor | None, *,
+    want_exp: bool, keep: bool,
+) -> tuple[Tensor, Tensor | None, bool]:
+    """Smooth ORCA (temperature ``gamma``); returns ``(out, checkpoints or None, bad)``."""
+    lib = _lib or _load()
+    M, T, N = cost.shape
+    f64 = cost.dtype == torch.float64
+    small, _, K = _smooth_layout(M, T, N, cost.dtype)
+    out = torch.empty((M, T), dtype=cost.dtype)
+    ck = (
+        torch.empty(smooth_checkpoint_numel(M, T, N, cost.dtype), dtype=cost.dtype)
+        if keep else None
+    )
+    name = f"orca_smooth_fwd_{'f64' if f64 else 'f32'}{'_small' if small else ''}"
+    rc = getattr(lib, name)(
+        cost.data_ptr(), M, T, N, _ptr(n), _ptr(t), tau, gamma, out.data_ptr(), _ptr(ck), K,
+        int(want_exp), _threads(M * T * N * 8),
+    )
+    _check_rc(rc, "smooth ORCA")
+    return out, ck, rc == 1
+
+
+def orca_smooth_backward(
+    cost: Tensor, tau: float, gamma: float, n: Tensor | None, t: Tensor | None,
+    checkpoints: Tensor, grad_out: Tensor,
+) -> Tensor:
+    lib = _lib or _load()
+    M, T, N = cost.shape
+    f64 = cost.dtype == torch.float64
+    small, _, K = _smooth_layout(M, T, N, cost.dtype)
+    grad = torch.empty((M, T, N), dtype=cost.dtype)
+    name = f"orca_smooth_bwd_{'f64' if f64 else 'f32'}{'_small' if small else ''}"
+    rc = getattr(lib, name)(
+        cost.data_ptr(), M, T, N, _ptr(n), _ptr(t), tau, gamma, checkpoints.data_ptr(), K,
+        grad_out.data_ptr(), grad.data_ptr(), _threads(M * T * N * 8),
+    )
+    _check_rc(rc, "smooth ORCA backward")
+    return grad
+
+
+# ------------------------------------------------------------------------------ DTW
 def dtw_rewards(cost: Tensor, n: Tensor | None, m: Tensor | None) -> Tensor:
     """DTW rewards ``(B, T)`` of a ``(B, T, N)`` CPU cost by the C kernel (same float ops as
     the torch wavefront). ``n``/``m``: int64 ``(B,)`` demo / learner lengths or None; the
@@ -176,13 +386,27 @@ def dtw_rewards(cost: Tensor, n: Tensor | None, m: Tensor | None) -> Tensor:
     nl = None if n is None else n.reshape(-1).to(torch.int64).contiguous()
     ml = None if m is None else m.reshape(-1).to(torch.int64).contiguous()
     fn = lib.dtw_rewards_f64 if c.dtype == torch.float64 else lib.dtw_rewards_f32
-    threads = torch.get_num_threads() if B * T * N >= 1 << 16 else 1
-    bad = fn(
-        c.data_ptr(), B, T, N,
-        None if nl is None else nl.data_ptr(),
-        None if ml is None else ml.data_ptr(),
-        out.data_ptr(), threads,
+    rc = fn(c.data_ptr(), B, T, N, _ptr(nl), _ptr(ml), out.data_ptr(), _threads(B * T * N))
+    _check_rc(rc, "DTW")
+    return out
+
+
+# ------------------------------------------------------------------------------ TemporalOT
+def temporal_ot_band(
+    cost: Tensor, start: Tensor, width: Tensor, per_problem: bool, reg: float, iters: int
+) -> Tensor:
+    """TemporalOT rewards ``(B, T)`` on the band only (see ``_csrc/sinkhorn_band.c``).
+
+    ``start`` / ``width``: int64 first band column and band width of every row, ``(T,)``
+    shared by all problems or ``(B, T)`` when ``per_problem``.
+    """
+    lib = _lib or _load()
+    B, T, N = cost.shape
+    out = torch.empty((B, T), dtype=cost.dtype)
+    fn = lib.temporal_ot_band_f64 if cost.dtype == torch.float64 else lib.temporal_ot_band_f32
+    rc = fn(
+        cost.data_ptr(), B, T, N, start.data_ptr(), width.data_ptr(), T if per_problem else 0,
+        reg, iters, out.data_ptr(), _threads(B * T * N * 4),
     )
-    if bad:
-        raise MemoryError("the native DTW kernel could not allocate its scratch buffers")
+    _check_rc(rc, "TemporalOT")
     return out

@@ -17,15 +17,26 @@ vectorised scans and never underflows. The smooth variant replaces ``max(a, b)``
 ``gamma * logcumsumexp(. / gamma)``; it is differentiable everywhere and tends to the hard
 variant as ``gamma -> 0`` (it is an upper bound, within ``gamma * log(T * N)`` of it).
 
-On CPU, without gradients, the hard variant runs in a small C kernel (see
-:mod:`orca_torch.functional._native`) that is exact like the torch path and about an order of
-magnitude faster; the torch path is the fallback and the one used on CUDA, for autograd, for
-``smooth > 0`` and under ``torch.compile``.
+Backends (``backend=``):
+
+* ``"native"``: C kernels on CPU (:mod:`orca_torch.functional._native`), hard and smooth,
+  forward and backward (``torch.autograd.Function`` s). The hard forward uses the same float
+  operations as the torch scan, so it gives the same bits; its backward puts the gradient
+  where torch autograd of the ``cummax`` scan puts it (ties go to the later index, as in
+  ``torch.cummax``), keeping one bit or byte per cell instead of N scans. The smooth
+  backward recomputes the forward in segments from checkpoints (``ceil(T / K)`` rows per
+  problem, at most one byte per cell).
+* ``"triton"``: Triton kernels on CUDA (:mod:`orca_torch.functional._triton`), hard and
+  smooth, forward and backward; on CPU tensors only under ``TRITON_INTERPRET=1``.
+* ``"torch"``: the column scans above in plain torch: any device, ``torch.compile``.
+* ``"auto"``: native on CPU, triton on CUDA when it imports, torch otherwise and while
+  ``torch.compile`` traces.
 """
 
 from __future__ import annotations
 
 import math
+import os
 
 import torch
 from torch import Tensor
@@ -34,26 +45,59 @@ from orca_torch.functional import _checks, _native
 
 __all__ = ["orca_rewards", "orca_coverage", "orca_stream_step", "orca_stream_init"]
 
-_BACKENDS = ("auto", "torch", "native")
+_BACKENDS = ("auto", "torch", "native", "triton")
+_HALF = (torch.float16, torch.bfloat16)
 
 
 # ----------------------------------------------------------------------------- helpers
+def _split_tau(tau: object) -> tuple[object, Tensor | None]:
+    """``(value to check, tensor for autograd or None)``: a tau that requires grad is kept
+    as a tensor so that its gradient is computed (every backend supports it)."""
+    if isinstance(tau, Tensor) and tau.requires_grad and torch.is_grad_enabled():
+        if tau.numel() != 1 or not tau.dtype.is_floating_point:
+            raise ValueError(
+                f"tau must be a floating one-element tensor to be differentiated, got "
+                f"{_checks.describe(tau)}."
+            )
+        return tau.detach(), tau
+    return (tau.detach() if isinstance(tau, Tensor) else tau), None
+
+
 def _prepare(
     cost: object,
     tau: object,
     demo_lengths: object,
     learner_lengths: object,
     smooth: object,
-) -> tuple[Tensor, float, Tensor | None, Tensor | None, float]:
+) -> tuple[Tensor, float, Tensor | None, Tensor | None, Tensor | None, float]:
     cost, n, t = _checks.check_cost_and_lengths(cost, demo_lengths, learner_lengths)
-    tau_f = _checks.check_positive_scalar(tau, "tau")
+    tau_value, tau_t = _split_tau(tau)
+    tau_f = _checks.check_positive_scalar(tau_value, "tau")
     smooth_f = _checks.check_nonnegative_scalar(smooth, "smooth")
-    return cost, tau_f, n, t, smooth_f
+    return cost, tau_f, tau_t, n, t, smooth_f
 
 
-def _log_probs(cost: Tensor, tau: float, n: Tensor | None, t: Tensor | None) -> Tensor:
+def _out_dtype(dtype: torch.dtype, log: bool) -> torch.dtype:
+    """The returned dtype: the cost's, except float32 for half-precision log values.
+
+    float16 ends at -65504, where log rewards of long demos or small tau lie (they would
+    become -inf); bfloat16 keeps 8 bits of mantissa. Probabilities keep the cost's dtype.
+    """
+    return torch.float32 if log and dtype in _HALF else dtype
+
+
+def _scale(cost: Tensor, tau_f: float, tau_t: Tensor | None, extra: float = 1.0):
+    """``-1 / (tau * extra)`` as a Python float, or a tensor when tau is differentiated."""
+    if tau_t is None:
+        return -1.0 / (tau_f * extra)
+    return -1.0 / (tau_t.to(device=cost.device, dtype=_checks.compute_dtype(cost)) * extra)
+
+
+def _log_probs(
+    cost: Tensor, tau_f: float, tau_t: Tensor | None, n: Tensor | None, t: Tensor | None
+) -> Tensor:
     """``-cost / tau`` in the compute dtype, padding (beyond the lengths) set to 0."""
-    logp = cost.to(_checks.compute_dtype(cost)) * (-1.0 / tau)
+    logp = cost.to(_checks.compute_dtype(cost)) * _scale(cost, tau_f, tau_t)
     T, N = cost.shape[-2:]
     if n is not None:
         cols = torch.arange(N, device=cost.device)
@@ -131,100 +175,53 @@ def _exp(logr: Tensor) -> Tensor:
     return logr.exp()
 
 
-def _choose_backend(backend: str, cost: Tensor, smooth: float) -> str:
+def _triton_module():
+    from orca_torch.functional import _triton
+
+    return _triton
+
+
+def _choose_backend(backend: str, cost: Tensor) -> str:
     _checks.check_choice(backend, "backend", _BACKENDS)
-    needs_grad = torch.is_grad_enabled() and cost.requires_grad
+    if backend == "torch":
+        return backend
+    compiling = torch.compiler.is_compiling()
+    if backend == "triton":
+        reason = None
+        if compiling:
+            reason = "torch.compile is tracing"
+        elif cost.device.type != "cuda" and os.environ.get("TRITON_INTERPRET") != "1":
+            reason = (
+                f"the cost is on {cost.device} (Triton runs CUDA tensors, or CPU tensors "
+                f"under TRITON_INTERPRET=1)"
+            )
+        elif not _triton_module().available():
+            reason = f"triton is unavailable ({_triton_module().unavailable_reason()})"
+        if reason is not None:
+            raise ValueError(
+                f"backend='triton' cannot be used because {reason}. Use backend='auto' or "
+                f"'torch'."
+            )
+        return backend
     reason = None
     if cost.device.type != "cpu":
         reason = f"the cost is on {cost.device}"
-    elif smooth > 0:
-        reason = "smooth > 0"
-    elif needs_grad:
-        reason = "the cost requires grad"
-    elif torch.compiler.is_compiling():
+    elif compiling:
         reason = "torch.compile is tracing"
     elif not _native.available():
-        reason = f"the native kernel is unavailable ({_native.unavailable_reason()})"
-    if backend == "native" and reason is not None:
-        raise ValueError(
-            f"backend='native' cannot be used because {reason}; it runs the hard variant on "
-            f"CPU tensors without gradients. Use backend='auto' or 'torch'."
-        )
-    if backend == "auto":
-        return "torch" if reason is not None else "native"
-    return backend
-
-
-# ----------------------------------------------------------------------------- public API
-def orca_rewards(
-    cost: Tensor,
-    *,
-    tau: float = 1.0,
-    demo_lengths: Tensor | None = None,
-    learner_lengths: Tensor | None = None,
-    smooth: float = 0.0,
-    log: bool = False,
-    return_assignment: bool = False,
-    backend: str = "auto",
-) -> Tensor | tuple[Tensor, Tensor]:
-    """ORCA rewards ``r_t = cov[t, N-1]`` for every learner frame.
-
-    Args:
-        cost: ``(..., T, N)`` cost between T learner frames and N demo frames, any leading
-            dims (e.g. ``(B, D, T, N)`` for B rollouts and D demos). Floating point; half and
-            bfloat16 are computed in float32.
-        tau: temperature of ``P = exp(-C / tau)``. Default 1.
-        demo_lengths: integer tensor broadcastable to the leading dims: the valid number of
-            demo frames of each problem (demos padded at the end along N). Each problem uses
-            its own last column; its padding, whatever its values, changes nothing.
-        learner_lengths: the same along T for padded learner trajectories. ORCA is causal,
-            so this only marks the padded steps, which get reward 0 (``-inf`` with
-            ``log=True``); their cost values are ignored.
-        smooth: 0 for the exact (hard max) recursion; ``gamma > 0`` replaces max by a
-            temperature-gamma log-sum-exp (differentiable everywhere).
-        log: return ``log r_t`` (finite even where ``r_t`` underflows).
-        return_assignment: also return the coverage probabilities ``cov`` ``(..., T, N)``
-            (``exp`` of :func:`orca_coverage`, 0 on padding) for heatmaps.
-        backend: ``"auto"`` (native C kernel on CPU without grad for the hard variant, torch
-            otherwise), ``"torch"`` or ``"native"`` (an error where it cannot run).
-
-    Returns:
-        Rewards ``(..., T)`` in the cost's dtype; with ``return_assignment`` a tuple
-        ``(rewards, coverage)``.
-
-    Raises:
-        TypeError: non-tensor or non-floating cost, lengths of a wrong type.
-        ValueError: fewer than 2 dims, T = 0 or N = 0, NaN/inf in the valid costs, tau <= 0
-            or not finite, smooth < 0, lengths outside ``[1, N]`` (or ``[1, T]``) or not
-            broadcastable, tensors on different devices.
-
-    Example:
-        >>> import torch
-        >>> from orca_torch.functional import orca_rewards
-        >>> cost = 1.0 - torch.eye(4)  # the learner visits the 4 subgoals in order
-        >>> orca_rewards(cost, tau=0.1).argmax().item()
-        3
-    """
-    cost, tau_f, n, t, smooth_f = _prepare(cost, tau, demo_lengths, learner_lengths, smooth)
-    chosen = _choose_backend(backend, cost, smooth_f)
-    if chosen == "native":
-        logr, bad = _native.orca_log_rewards(cost, 1.0 / tau_f, n, t)
-        if bad:  # the kernel saw a NaN/inf in the valid costs (or in -cost / tau)
-            logr = logr + math.nan
-    else:
-        logr = _torch_log_rewards(_log_probs(cost, tau_f, n, t), n, smooth_f)
-    _checks.raise_if_nonfinite(logr, lambda: _masked(cost, n, t))
-    if t is not None:
-        steps = torch.arange(cost.shape[-2], device=cost.device)
-        logr = logr.masked_fill(steps >= t[..., None], -math.inf)
-    out = (logr if log else _exp(logr)).to(cost.dtype)
-    if not return_assignment:
-        return out
-    cov = _exp(_torch_log_coverage(_log_probs(cost, tau_f, n, t), n, smooth_f))
-    if t is not None:
-        rows = torch.arange(cost.shape[-2], device=cost.device)
-        cov = cov.masked_fill((rows >= t[..., None])[..., None], 0.0)
-    return out, cov.to(cost.dtype)
+        reason = f"the native kernels are unavailable ({_native.unavailable_reason()})"
+    if backend == "native":
+        if reason is not None:
+            raise ValueError(
+                f"backend='native' cannot be used because {reason}; it runs on CPU tensors. "
+                f"Use backend='auto' or 'torch'."
+            )
+        return backend
+    if reason is None:
+        return "native"
+    if cost.device.type == "cuda" and not compiling and _triton_module().available():
+        return "triton"
+    return "torch"
 
 
 def _masked(cost: Tensor, n: Tensor | None, t: Tensor | None) -> Tensor:
@@ -240,10 +237,342 @@ def _masked(cost: Tensor, n: Tensor | None, t: Tensor | None) -> Tensor:
     return cost.masked_fill(~valid, 0.0)
 
 
+def _report_nonfinite(out: Tensor, cost: Tensor, n, t) -> Tensor:
+    """A kernel saw a NaN/inf among the valid entries of -cost / tau or in a result: raise
+    the usual error (value checks on), else return NaN everywhere rather than a number."""
+    bad = out.new_full((1,), math.nan)
+    _checks.raise_if_nonfinite(bad, lambda: _masked(cost, n, t))
+    return out.detach().new_full(out.shape, math.nan)
+
+
+# ----------------------------------------------------------------------------- memory guard
+def _available_memory(device: torch.device) -> int | None:
+    """Bytes the device can still give (None: unknown, no guard)."""
+    if device.type == "cuda":
+        free, _ = torch.cuda.mem_get_info(device)
+        idx = device.index if device.index is not None else torch.cuda.current_device()
+        return int(free + torch.cuda.memory_reserved(idx) - torch.cuda.memory_allocated(idx))
+    if device.type == "cpu":
+        try:
+            with open("/proc/meminfo") as f:
+                for line in f:
+                    if line.startswith("MemAvailable:"):
+                        return int(line.split()[1]) * 1024
+        except OSError:
+            return None
+    return None
+
+
+_GUARD_FROM = 1 << 28  # calls needing less than 256 MB are never checked
+
+
+def _plan_chunks(
+    M: int, cells: int, bytes_per_cell: float, out_bytes: int, grad: bool,
+    device: torch.device, what: str,
+) -> int | None:
+    """None if one call fits; else the number of problems per chunk, or MemoryError.
+
+    ``cells`` = T * N per problem; the estimate is ``M * cells * bytes_per_cell``.
+    """
+    need = int(M * cells * bytes_per_cell)
+    if need < _GUARD_FROM:
+        return None
+    avail = _available_memory(device)
+    if avail is None or need <= 0.7 * avail:
+        return None
+    per_problem = max(1, int(cells * bytes_per_cell))
+    fits = max(1, int(0.5 * avail) // per_problem)
+    gib = 2.0**30
+    advice = (
+        f"split the {M} problems (the flattened leading dims) into chunks of at most "
+        f"{fits}, e.g. `torch.cat([f(c) for c in cost.split({fits})])`"
+    )
+    if grad or out_bytes > 0.5 * avail or fits < 1:
+        hint = (
+            " or use backend='native' on CPU (the cost plus one byte per cell)"
+            if grad and device.type == "cpu" else ""
+        )
+        raise MemoryError(
+            f"{what} on {device} would need about {need / gib:.2f} GiB "
+            f"({bytes_per_cell:.0f} bytes per cost entry for {M} x {cells} entries) but "
+            f"only {avail / gib:.2f} GiB are available: {advice}{hint}."
+        )
+    return fits
+
+
+def _chunked(fn, M: int, chunk: int, cost: Tensor, n, t, lead: tuple, T: int, N: int):
+    """Runs ``fn(cost_chunk, n_chunk, t_chunk)`` over chunks of the flattened problems."""
+    c = cost.reshape(M, T, N)
+    nn = None if n is None else n.reshape(M)
+    tt = None if t is None else t.reshape(M)
+    parts = [
+        fn(c[s : s + chunk], None if nn is None else nn[s : s + chunk],
+           None if tt is None else tt[s : s + chunk])
+        for s in range(0, M, chunk)
+    ]
+    if isinstance(parts[0], tuple):
+        return tuple(torch.cat(p).reshape(*lead, *p[0].shape[1:]) for p in zip(*parts))
+    return torch.cat(parts).reshape(*lead, *parts[0].shape[1:])
+
+
+# ----------------------------------------------------------------------------- native
+class _NativeHard(torch.autograd.Function):
+    """Hard log rewards ``(M, T)`` of a ``(M, T, N)`` cost; backward from the choices."""
+
+    @staticmethod
+    def forward(ctx, c, tau_t, n, t, tau_f, cost_for_error):
+        out, choices, bad = _native.orca_hard(
+            c, -1.0 / tau_f, n, t, want_exp=False, keep_choices=True
+        )
+        if bad:
+            out = _report_nonfinite(out, cost_for_error, n, t)
+        ctx.tau_f, ctx.N = tau_f, c.shape[-1]
+        ctx.save_for_backward(c if ctx.needs_input_grad[1] else None, choices, n, t)
+        return out
+
+    @staticmethod
+    def backward(ctx, g):
+        c, choices, n, t = ctx.saved_tensors
+        grad = _native.orca_hard_backward(
+            g.contiguous(), n, t, -1.0 / ctx.tau_f, choices, ctx.N
+        )
+        grad_tau = None
+        if ctx.needs_input_grad[1]:  # d/dtau of f(-c / tau) = -sum(dL/dc * c) / tau
+            grad_tau = -(grad.double() * c.double()).sum() / ctx.tau_f
+        return grad, grad_tau, None, None, None, None
+
+
+class _NativeSmooth(torch.autograd.Function):
+    """Smooth log rewards; backward by recomputing segments from checkpoints."""
+
+    @staticmethod
+    def forward(ctx, c, tau_t, n, t, tau_f, gamma, cost_for_error):
+        out, ck, bad = _native.orca_smooth(c, tau_f, gamma, n, t, want_exp=False, keep=True)
+        if bad:
+            out = _report_nonfinite(out, cost_for_error, n, t)
+        ctx.tau_f, ctx.gamma = tau_f, gamma
+        ctx.save_for_backward(c, ck, n, t)
+        return out
+
+    @staticmethod
+    def backward(ctx, g):
+        c, ck, n, t = ctx.saved_tensors
+        grad = _native.orca_smooth_backward(
+            c, ctx.tau_f, ctx.gamma, n, t, ck, g.contiguous()
+        )
+        grad_tau = None
+        if ctx.needs_input_grad[1]:
+            grad_tau = -(grad.double() * c.double()).sum() / ctx.tau_f
+        return grad, grad_tau, None, None, None, None, None
+
+
+# copies (dtype changes, non-contiguous input) are made this many bytes at a time
+_NATIVE_COPY_CHUNK = 1 << 26
+
+
+def _native_rewards(
+    cost: Tensor, tau_f: float, tau_t: Tensor | None, n, t, smooth: float, log: bool,
+    grad: bool,
+) -> Tensor:
+    """Rewards (log rewards) ``(M, T)`` by the C kernels, in the compute dtype."""
+    *lead, T, N = cost.shape
+    M = math.prod(lead)
+    cd = torch.float64 if cost.dtype == torch.float64 else torch.float32
+    c = cost if cost.dim() == 3 else cost.reshape(M, T, N)
+    # (broadcast lengths are strided views: the kernels need one int64 per problem)
+    nl = None if n is None else n.reshape(M).contiguous()
+    tl = None if t is None else t.reshape(M).contiguous()
+    if grad:
+        c = c.to(cd).contiguous()
+        if smooth == 0.0:
+            logr = _NativeHard.apply(c, tau_t, nl, tl, tau_f, cost)
+        else:
+            logr = _NativeSmooth.apply(c, tau_t, nl, tl, tau_f, smooth, cost)
+        return logr if log else _exp(logr)
+    if c.dtype is cd and c.is_contiguous():  # the common case: no copy, one kernel call
+        chunk = M
+    elif M * T * N * 8 > _NATIVE_COPY_CHUNK:  # convert a bounded slice at a time
+        chunk = max(1, _NATIVE_COPY_CHUNK // (T * N * 8))
+    else:
+        c, chunk = c.to(cd).contiguous(), M
+    out = None
+    for s in range(0, M, chunk):
+        cs = c if chunk == M else c[s : s + chunk].to(cd).contiguous()
+        ns = None if nl is None or chunk == M else nl[s : s + chunk]
+        ts = None if tl is None or chunk == M else tl[s : s + chunk]
+        if chunk == M:
+            ns, ts = nl, tl
+        if smooth == 0.0:
+            o, _, bad = _native.orca_hard(cs, -1.0 / tau_f, ns, ts, want_exp=not log,
+                                          keep_choices=False)
+        else:
+            o, _, bad = _native.orca_smooth(cs, tau_f, smooth, ns, ts, want_exp=not log,
+                                            keep=False)
+        if bad:
+            return _report_nonfinite(o, cost, n, t).new_full((M, T), math.nan)
+        if chunk == M:
+            return o
+        if out is None:
+            out = torch.empty((M, T), dtype=cd)
+        out[s : s + chunk] = o
+    return out
+
+
+def _fast_native(cost: object, tau: object, log: bool) -> Tensor | None:
+    """The common call (a float32/float64 CPU cost, a float tau, no lengths, no gradient)
+    with the same checks as the general path but inline: a single rollout's reward costs
+    about as much in Python as in the kernel. None when the call is not that case."""
+    if (
+        type(cost) is not Tensor or type(tau) not in (float, int) or cost.dim() < 2
+        or cost.dtype not in (torch.float32, torch.float64) or cost.device.type != "cpu"
+        or (cost.requires_grad and torch.is_grad_enabled()) or not cost.is_contiguous()
+        or torch.compiler.is_compiling() or not (0.0 < tau < math.inf)
+        or not _native.available()
+    ):
+        return None
+    *lead, T, N = cost.shape
+    M = math.prod(lead)
+    if T == 0 or N == 0 or M == 0:
+        return None  # the general path explains
+    c = cost if cost.dim() == 3 else cost.view(M, T, N)
+    o, _, bad = _native.orca_hard(c, -1.0 / tau, None, None, want_exp=not log,
+                                  keep_choices=False)
+    if bad:
+        return None  # the general path raises the error (or returns NaN)
+    return o if len(lead) == 1 else o.view(*lead, T)
+
+
+# ----------------------------------------------------------------------------- public API
+def orca_rewards(
+    cost: Tensor,
+    *,
+    tau: float | Tensor = 1.0,
+    demo_lengths: Tensor | None = None,
+    learner_lengths: Tensor | None = None,
+    smooth: float = 0.0,
+    log: bool = False,
+    return_assignment: bool = False,
+    backend: str = "auto",
+) -> Tensor | tuple[Tensor, Tensor]:
+    """ORCA rewards ``r_t = cov[t, N-1]`` for every learner frame.
+
+    Args:
+        cost: ``(..., T, N)`` cost between T learner frames and N demo frames, any leading
+            dims (e.g. ``(B, D, T, N)`` for B rollouts and D demos; empty leading dims give
+            an empty result). Floating point; half and bfloat16 are computed in float32.
+        tau: temperature of ``P = exp(-C / tau)``, a number or a one-element tensor.
+            Default 1. A tensor that requires grad gets its gradient (every backend).
+        demo_lengths: integer tensor broadcastable to the leading dims: the valid number of
+            demo frames of each problem (demos padded at the end along N). Each problem uses
+            its own last column; its padding, whatever its values, changes nothing.
+        learner_lengths: the same along T for padded learner trajectories. ORCA is causal,
+            so this only marks the padded steps, which get reward 0 (``-inf`` with
+            ``log=True``); their cost values are ignored.
+        smooth: 0 for the exact (hard max) recursion; ``gamma > 0`` replaces max by a
+            temperature-gamma log-sum-exp (differentiable everywhere).
+        log: return ``log r_t`` (finite even where ``r_t`` underflows).
+        return_assignment: also return the coverage probabilities ``cov`` ``(..., T, N)``
+            (``exp`` of :func:`orca_coverage`, 0 on padding) for heatmaps.
+        backend: ``"auto"``, ``"native"`` (CPU), ``"triton"`` (CUDA) or ``"torch"``; see
+            the module docstring. A backend that cannot run raises a ``ValueError``.
+
+    Returns:
+        Rewards ``(..., T)`` in the cost's dtype, except that log rewards of float16 and
+        bfloat16 costs are float32 (float16 ends at -65504, where log rewards often are);
+        with ``return_assignment`` a tuple ``(rewards, coverage)``.
+
+    Raises:
+        TypeError: non-tensor or non-floating cost, lengths of a wrong type.
+        ValueError: fewer than 2 dims, T = 0 or N = 0, NaN/inf in the valid costs, tau <= 0
+            or not finite, smooth < 0, lengths outside ``[1, N]`` (or ``[1, T]``) or not
+            broadcastable, tensors on different devices.
+        MemoryError: the torch path would need more memory than the device has and cannot
+            be split (gradients, or the result itself does not fit); the message says how
+            much and how to chunk. Without gradients the call splits itself over problems.
+
+    Example:
+        >>> import torch
+        >>> from orca_torch.functional import orca_rewards
+        >>> cost = 1.0 - torch.eye(4)  # the learner visits the 4 subgoals in order
+        >>> orca_rewards(cost, tau=0.1).argmax().item()
+        3
+    """
+    if (
+        demo_lengths is None and learner_lengths is None and not return_assignment
+        and backend == "auto" and smooth == 0.0
+    ):
+        out = _fast_native(cost, tau, log)
+        if out is not None:
+            return out
+    cost, tau_f, tau_t, n, t, smooth_f = _prepare(cost, tau, demo_lengths, learner_lengths, smooth)
+    chosen = _choose_backend(backend, cost)
+    grad = torch.is_grad_enabled() and (cost.requires_grad or tau_t is not None)
+    out_dtype = _out_dtype(cost.dtype, log)
+    *lead, T, N = cost.shape
+    M = math.prod(lead)
+    if chosen == "native" and M > 0:
+        out = _native_rewards(cost, tau_f, tau_t, n, t, smooth_f, log, grad)
+        if len(lead) != 1:
+            out = out.reshape(*lead, T)
+        if out.dtype is not out_dtype:
+            out = out.to(out_dtype)
+    elif chosen == "triton" and M > 0:
+        out = _triton_module().orca_rewards(cost, tau_f, tau_t, n, t, smooth_f, log)
+        out = out.reshape(*lead, T).to(out_dtype)
+    else:
+        elem = _checks.compute_dtype(cost).itemsize
+        per_cell = 3 * elem + (8 + 2 * elem if grad else 0)
+        chunk = _plan_chunks(M, T * N, per_cell, M * T * elem, grad, cost.device,
+                             "orca_rewards (torch path)")
+        if chunk is not None:
+            def part(c, nn, tt):
+                return orca_rewards(c, tau=tau, demo_lengths=nn, learner_lengths=tt,
+                                    smooth=smooth_f, log=log, backend="torch")
+            out = _chunked(part, M, chunk, cost, n, t, tuple(lead), T, N)
+        else:
+            logr = _torch_log_rewards(_log_probs(cost, tau_f, tau_t, n, t), n, smooth_f)
+            _checks.raise_if_nonfinite(logr, lambda: _masked(cost, n, t))
+            if t is not None:
+                steps = torch.arange(T, device=cost.device)
+                logr = logr.masked_fill(steps >= t[..., None], -math.inf)
+            out = (logr if log else _exp(logr)).to(out_dtype)
+    if not return_assignment:
+        return out
+    return out, _coverage(cost, tau_f, tau_t, n, t, smooth_f, log=False)
+
+
+def _coverage(cost, tau_f, tau_t, n, t, smooth_f, *, log: bool) -> Tensor:
+    """The (log) coverage matrix, chunked over problems when it would not fit at once."""
+    *lead, T, N = cost.shape
+    M = math.prod(lead)
+    elem = _checks.compute_dtype(cost).itemsize
+    grad = torch.is_grad_enabled() and (cost.requires_grad or tau_t is not None)
+    per_cell = 10 * elem + (8 + 2 * elem if grad else 0)
+    chunk = _plan_chunks(M, T * N, per_cell, M * T * N * elem, grad, cost.device,
+                         "the ORCA coverage matrix")
+    if chunk is not None:
+        return _chunked(
+            lambda c, nn, tt: _coverage(c, tau_f, tau_t, nn, tt, smooth_f, log=log),
+            M, chunk, cost, n, t, tuple(lead), T, N,
+        )
+    L = _torch_log_coverage(_log_probs(cost, tau_f, tau_t, n, t), n, smooth_f)
+    if n is None:
+        last = L[..., -1]
+    else:
+        last = torch.gather(L, -1, (n - 1)[..., None, None].expand(*L.shape[:-1], 1))[..., 0]
+    _checks.raise_if_nonfinite(last, lambda: _masked(cost, n, t))
+    if t is not None:
+        rows = torch.arange(T, device=cost.device)
+        L = L.masked_fill((rows >= t[..., None])[..., None], -math.inf)
+    if log:
+        return L.to(_out_dtype(cost.dtype, True))
+    return _exp(L).to(cost.dtype)
+
+
 def orca_coverage(
     cost: Tensor,
     *,
-    tau: float = 1.0,
+    tau: float | Tensor = 1.0,
     demo_lengths: Tensor | None = None,
     learner_lengths: Tensor | None = None,
     smooth: float = 0.0,
@@ -252,7 +581,9 @@ def orca_coverage(
 
     Columns ``0..n-2`` hold the accumulated coverage, column ``n-1`` the non-accumulated last
     column (so ``orca_coverage(...)[..., n-1].exp()`` are the rewards); padded demo columns
-    and learner rows are ``-inf``. Arguments as in :func:`orca_rewards`.
+    and learner rows are ``-inf``. Arguments as in :func:`orca_rewards` (always the torch
+    path); float16 and bfloat16 costs give float32 (log values). A call that would not fit in
+    memory is split over problems (or, with gradients, raises ``MemoryError`` saying how).
 
     Example:
         >>> import torch
@@ -261,17 +592,8 @@ def orca_coverage(
         tensor([[1., 1., 1.],
                 [1., 1., 1.]])
     """
-    cost, tau_f, n, t, smooth_f = _prepare(cost, tau, demo_lengths, learner_lengths, smooth)
-    L = _torch_log_coverage(_log_probs(cost, tau_f, n, t), n, smooth_f)
-    if n is None:
-        last = L[..., -1]
-    else:
-        last = torch.gather(L, -1, (n - 1)[..., None, None].expand(*L.shape[:-1], 1))[..., 0]
-    _checks.raise_if_nonfinite(last, lambda: _masked(cost, n, t))
-    if t is not None:
-        rows = torch.arange(cost.shape[-2], device=cost.device)
-        L = L.masked_fill((rows >= t[..., None])[..., None], -math.inf)
-    return L.to(cost.dtype)
+    cost, tau_f, tau_t, n, t, smooth_f = _prepare(cost, tau, demo_lengths, learner_lengths, smooth)
+    return _coverage(cost, tau_f, tau_t, n, t, smooth_f, log=True)
 
 
 def orca_stream_init(
@@ -297,7 +619,7 @@ def orca_stream_step(
     state: Tensor | None,
     cost_t: Tensor,
     *,
-    tau: float = 1.0,
+    tau: float | Tensor = 1.0,
     demo_lengths: Tensor | None = None,
     smooth: float = 0.0,
     log: bool = False,
@@ -311,15 +633,21 @@ def orca_stream_step(
     The state is kept in float64, which bounds the rounding of that subtraction: the rewards
     equal :func:`orca_rewards` on the stacked costs to float64 precision.
 
+    The state is a log coverage, so it never underflows: with a tiny ``tau`` the
+    probability rewards (``log=False``) are ``exp`` of very negative numbers and round to 0,
+    exactly as their true values would in the output dtype; ``log=True`` gives them finite.
+
     Args:
         state: ``None`` to start an episode, else the state returned by the previous step,
             ``(..., N-1)`` float64 (the accumulated log coverage of the previous row).
-        cost_t: ``(..., N)`` cost of the new learner frame against the N demo frames.
-        tau, demo_lengths, smooth, log: as in :func:`orca_rewards`.
+        cost_t: ``(..., N)`` cost of the new learner frame against the N demo frames (empty
+            leading dims give empty results).
+        tau, demo_lengths, smooth, log: as in :func:`orca_rewards` (gradients reach
+            ``cost_t``, ``tau`` and the state, for ``smooth > 0`` from the first step on).
 
     Returns:
-        ``(reward_t, state)``: the reward ``(...)`` in ``cost_t``'s dtype (its log with
-        ``log=True``) and the new state.
+        ``(reward_t, state)``: the reward ``(...)`` in ``cost_t``'s dtype (float32 for half
+        precision log rewards) and the new state.
 
     Example:
         >>> import torch
@@ -338,12 +666,14 @@ def orca_stream_step(
             f"cost_t must have shape (..., N) with N >= 1 demo frames, got "
             f"{_checks.describe(cost_t)}."
         )
-    tau_f = _checks.check_positive_scalar(tau, "tau")
+    tau_value, tau_t = _split_tau(tau)
+    tau_f = _checks.check_positive_scalar(tau_value, "tau")
     smooth_f = _checks.check_nonnegative_scalar(smooth, "smooth")
     batch_shape, N = cost_t.shape[:-1], cost_t.shape[-1]
     n = _checks.check_lengths(
         demo_lengths, "demo_lengths", batch_shape=batch_shape, max_len=N, device=cost_t.device
     )
+    sd = _state_dtype(cost_t.device)
     if state is None:
         state = orca_stream_init(batch_shape, N, device=cost_t.device)
     else:
@@ -354,8 +684,11 @@ def orca_stream_step(
                 f"state must have shape {(*batch_shape, N - 1)} (the cost_t leading dims and "
                 f"N-1 = {N - 1}), got {tuple(state.shape)}. Start episodes with state=None."
             )
-        state = state.to(_state_dtype(cost_t.device))
-    b = cost_t.to(_state_dtype(cost_t.device)) * (-1.0 / tau_f)  # (..., N)
+        state = state.to(sd)
+    if tau_t is None:
+        b = cost_t.to(sd) * (-1.0 / tau_f)  # (..., N)
+    else:
+        b = cost_t.to(sd) * (-1.0 / tau_t.to(device=cost_t.device, dtype=sd))
     if n is not None:
         b = b.masked_fill(torch.arange(N, device=b.device) >= n[..., None], 0.0)
     _checks.raise_if_nonfinite(b, cost_t, "cost_t")
@@ -368,7 +701,12 @@ def orca_stream_step(
             y = torch.cummax(state - S, dim=-1).values.clamp(min=0.0)
             new_state = y + S
         else:
-            z = torch.logcumsumexp((state - S) * (1.0 / smooth_f), dim=-1)
+            u = (state - S) * (1.0 / smooth_f)
+            # -inf (a fresh state) would give logcumsumexp a NaN gradient (exp(-inf + inf));
+            # a huge finite value gives the same result (its exp is 0) and a 0 gradient
+            floor = torch.finfo(u.dtype).min / 4
+            u = torch.where(u > floor, u, torch.full_like(u, floor))
+            z = torch.logcumsumexp(u, dim=-1)
             new_state = torch.logaddexp(z, torch.zeros_like(z)) * smooth_f + S
         if n is None:
             logr = new_state[..., N - 2] + b[..., N - 1]
@@ -377,4 +715,4 @@ def orca_stream_step(
             last = torch.gather(b, -1, (n - 1)[..., None])[..., 0]
             logr = torch.where(n == 1, last, prev + last)
     out = logr if log else _exp(logr)
-    return out.to(cost_t.dtype), new_state
+    return out.to(_out_dtype(cost_t.dtype, log)), new_state

@@ -1,227 +1,213 @@
 /*
- * ORCA log rewards on the CPU, exact, batched over independent problems.
+ * The C kernels behind orca_rewards (hard and smooth, forward and backward) and dtw_rewards
+ * on CPU, batched over independent problems. No Python or torch headers: loaded with ctypes.
  *
- * For one problem with log probabilities p[t][j] = -cost[t][j] / tau the accumulated log
- * coverage is L[t][j] = max(L[t-1][j], L[t][j-1] + p[t][j]) (L[t][-1] + p[t][0] read as
- * p[t][0], L[-1][.] = -inf) for j <= n-2, and the log reward is L[t][n-2] + p[t][n-1]
- * (p[t][0] when n = 1).
- *
- * The recursion is serial along j within a row, so one problem alone is latency bound.
- * W problems run in lockstep instead: each learner row of the W problems is transposed into
- * a (N, W) tile, and the j loop updates W lanes at once, which the compiler vectorises. The
- * work is split over blocks of W problems between threads.
- *
- * Only adds and maxes are used, in the input precision, as in the reference recursion.
- * The kernel reports (return value 1) a NaN or inf among the valid cost entries; an overflow
- * of -cost / tau shows as a -inf reward, which the caller checks.
+ * ORCA: see orca_hard_impl.h (the exact recursion, lane blocks and skewed rows) and
+ * orca_smooth_impl.h (the log-sum-exp variant). Only adds and maxes are used by the hard
+ * variant, in the input precision, as in the torch column scan, so that both give the same
+ * bits. Kernels report (return value 1) a NaN or inf among the valid entries of -cost / tau;
+ * every length is checked against its dimension before any memory is touched (return 3).
  */
-#include <math.h>
-#include <pthread.h>
-#include <stdint.h>
-#include <stdlib.h>
-#include <string.h>
+#include "common.h"
 
-
-/* Runs fn on jobs[0..n) (each job_size bytes): job 0 on the calling thread, the others on
- * threads of their own (or here, should a thread fail to start). */
-typedef void *(*worker_fn)(void *);
-#define MAX_THREADS 64
-static void run_threads(worker_fn fn, void *jobs, size_t job_size, int n) {
-  pthread_t threads[MAX_THREADS];
-  int started[MAX_THREADS] = {0};
-  for (int k = 1; k < n; ++k)
-    started[k] = pthread_create(&threads[k], NULL, fn, (char *)jobs + k * job_size) == 0;
-  fn(jobs);
-  for (int k = 1; k < n; ++k) {
-    if (started[k]) pthread_join(threads[k], NULL);
-    else fn((char *)jobs + k * job_size);
-  }
-}
-
-/* Tile filling: tile[j * W + w] = base[off[w] + j] for j < nmax, i.e. row t of W problems
- * transposed. This is the kernel's main memory work; with AVX it is done in 8x8 blocks by
- * register shuffles instead of one scalar store per element. */
+/* Tiles: tile[j * LANES + w] = row_w[j], i.e. row t of LANES problems transposed (fill),
+ * and back (unfill, for the gradient rows). This is the kernels' main memory work; with AVX
+ * it is done in 8x8 (float) or 4x4 (double) blocks by register shuffles instead of one
+ * scalar access per element. Rows are base + off[w]. Unfill writes only the first `lanes`
+ * rows (the others belong to no problem). */
 #define W32 32
 #define W64 16
 
-static void fill_f64(const double *base, const int64_t *off, int64_t nmax, double *tile) {
-  for (int w = 0; w < W64; ++w) {
-    const double *row = base + off[w];
-    for (int64_t j = 0; j < nmax; ++j) tile[j * W64 + w] = row[j];
-  }
-}
-
 #if defined(__AVX__)
 #include <immintrin.h>
-static void fill_f32(const float *base, const int64_t *off, int64_t nmax, float *tile) {
-  const int64_t n8 = nmax & ~(int64_t)7;
-  for (int g = 0; g < W32; g += 8) {
-    const float *r[8];
-    for (int k = 0; k < 8; ++k) r[k] = base + off[g + k];
-    for (int64_t j = 0; j < n8; j += 8) {
-      __m256 a0 = _mm256_loadu_ps(r[0] + j), a1 = _mm256_loadu_ps(r[1] + j);
-      __m256 a2 = _mm256_loadu_ps(r[2] + j), a3 = _mm256_loadu_ps(r[3] + j);
-      __m256 a4 = _mm256_loadu_ps(r[4] + j), a5 = _mm256_loadu_ps(r[5] + j);
-      __m256 a6 = _mm256_loadu_ps(r[6] + j), a7 = _mm256_loadu_ps(r[7] + j);
-      __m256 t0 = _mm256_unpacklo_ps(a0, a1), t1 = _mm256_unpackhi_ps(a0, a1);
-      __m256 t2 = _mm256_unpacklo_ps(a2, a3), t3 = _mm256_unpackhi_ps(a2, a3);
-      __m256 t4 = _mm256_unpacklo_ps(a4, a5), t5 = _mm256_unpackhi_ps(a4, a5);
-      __m256 t6 = _mm256_unpacklo_ps(a6, a7), t7 = _mm256_unpackhi_ps(a6, a7);
-      __m256 s0 = _mm256_shuffle_ps(t0, t2, _MM_SHUFFLE(1, 0, 1, 0));
-      __m256 s1 = _mm256_shuffle_ps(t0, t2, _MM_SHUFFLE(3, 2, 3, 2));
-      __m256 s2 = _mm256_shuffle_ps(t1, t3, _MM_SHUFFLE(1, 0, 1, 0));
-      __m256 s3 = _mm256_shuffle_ps(t1, t3, _MM_SHUFFLE(3, 2, 3, 2));
-      __m256 s4 = _mm256_shuffle_ps(t4, t6, _MM_SHUFFLE(1, 0, 1, 0));
-      __m256 s5 = _mm256_shuffle_ps(t4, t6, _MM_SHUFFLE(3, 2, 3, 2));
-      __m256 s6 = _mm256_shuffle_ps(t5, t7, _MM_SHUFFLE(1, 0, 1, 0));
-      __m256 s7 = _mm256_shuffle_ps(t5, t7, _MM_SHUFFLE(3, 2, 3, 2));
-      float *d = tile + j * W32 + g;
-      _mm256_storeu_ps(d + 0 * W32, _mm256_permute2f128_ps(s0, s4, 0x20));
-      _mm256_storeu_ps(d + 1 * W32, _mm256_permute2f128_ps(s1, s5, 0x20));
-      _mm256_storeu_ps(d + 2 * W32, _mm256_permute2f128_ps(s2, s6, 0x20));
-      _mm256_storeu_ps(d + 3 * W32, _mm256_permute2f128_ps(s3, s7, 0x20));
-      _mm256_storeu_ps(d + 4 * W32, _mm256_permute2f128_ps(s0, s4, 0x31));
-      _mm256_storeu_ps(d + 5 * W32, _mm256_permute2f128_ps(s1, s5, 0x31));
-      _mm256_storeu_ps(d + 6 * W32, _mm256_permute2f128_ps(s2, s6, 0x31));
-      _mm256_storeu_ps(d + 7 * W32, _mm256_permute2f128_ps(s3, s7, 0x31));
-    }
-    for (int k = 0; k < 8; ++k)
-      for (int64_t j = n8; j < nmax; ++j) tile[j * W32 + g + k] = r[k][j];
-  }
+static inline void tr8_ps(__m256 a[8]) {
+  __m256 t0 = _mm256_unpacklo_ps(a[0], a[1]), t1 = _mm256_unpackhi_ps(a[0], a[1]);
+  __m256 t2 = _mm256_unpacklo_ps(a[2], a[3]), t3 = _mm256_unpackhi_ps(a[2], a[3]);
+  __m256 t4 = _mm256_unpacklo_ps(a[4], a[5]), t5 = _mm256_unpackhi_ps(a[4], a[5]);
+  __m256 t6 = _mm256_unpacklo_ps(a[6], a[7]), t7 = _mm256_unpackhi_ps(a[6], a[7]);
+  __m256 s0 = _mm256_shuffle_ps(t0, t2, _MM_SHUFFLE(1, 0, 1, 0));
+  __m256 s1 = _mm256_shuffle_ps(t0, t2, _MM_SHUFFLE(3, 2, 3, 2));
+  __m256 s2 = _mm256_shuffle_ps(t1, t3, _MM_SHUFFLE(1, 0, 1, 0));
+  __m256 s3 = _mm256_shuffle_ps(t1, t3, _MM_SHUFFLE(3, 2, 3, 2));
+  __m256 s4 = _mm256_shuffle_ps(t4, t6, _MM_SHUFFLE(1, 0, 1, 0));
+  __m256 s5 = _mm256_shuffle_ps(t4, t6, _MM_SHUFFLE(3, 2, 3, 2));
+  __m256 s6 = _mm256_shuffle_ps(t5, t7, _MM_SHUFFLE(1, 0, 1, 0));
+  __m256 s7 = _mm256_shuffle_ps(t5, t7, _MM_SHUFFLE(3, 2, 3, 2));
+  a[0] = _mm256_permute2f128_ps(s0, s4, 0x20);
+  a[1] = _mm256_permute2f128_ps(s1, s5, 0x20);
+  a[2] = _mm256_permute2f128_ps(s2, s6, 0x20);
+  a[3] = _mm256_permute2f128_ps(s3, s7, 0x20);
+  a[4] = _mm256_permute2f128_ps(s0, s4, 0x31);
+  a[5] = _mm256_permute2f128_ps(s1, s5, 0x31);
+  a[6] = _mm256_permute2f128_ps(s2, s6, 0x31);
+  a[7] = _mm256_permute2f128_ps(s3, s7, 0x31);
 }
+static inline void tr4_pd(__m256d a[4]) {
+  __m256d t0 = _mm256_unpacklo_pd(a[0], a[1]), t1 = _mm256_unpackhi_pd(a[0], a[1]);
+  __m256d t2 = _mm256_unpacklo_pd(a[2], a[3]), t3 = _mm256_unpackhi_pd(a[2], a[3]);
+  a[0] = _mm256_permute2f128_pd(t0, t2, 0x20);
+  a[1] = _mm256_permute2f128_pd(t1, t3, 0x20);
+  a[2] = _mm256_permute2f128_pd(t0, t2, 0x31);
+  a[3] = _mm256_permute2f128_pd(t1, t3, 0x31);
+}
+#define DEFINE_TILES(FILL, UNFILL, REAL, LANES, B, VEC, LOAD, STORE, TR)                     \
+  static void FILL(const REAL *base, const int64_t *off, int64_t nmax, REAL *tile) {         \
+    const int64_t nb = nmax & ~(int64_t)(B - 1);                                             \
+    for (int g = 0; g < LANES; g += B) {                                                     \
+      const REAL *r[B];                                                                      \
+      for (int k = 0; k < B; ++k) r[k] = base + off[g + k];                                  \
+      for (int64_t j = 0; j < nb; j += B) {                                                  \
+        VEC a[B];                                                                            \
+        for (int k = 0; k < B; ++k) a[k] = LOAD(r[k] + j);                                   \
+        TR(a);                                                                               \
+        for (int i = 0; i < B; ++i) STORE(tile + (j + i) * LANES + g, a[i]);                 \
+      }                                                                                      \
+      for (int k = 0; k < B; ++k)                                                            \
+        for (int64_t j = nb; j < nmax; ++j) tile[j * LANES + g + k] = r[k][j];               \
+    }                                                                                        \
+  }                                                                                          \
+  static void UNFILL(const REAL *tile, REAL *base, const int64_t *off, int64_t ncols,        \
+                     int lanes) {                                                            \
+    if (lanes < LANES) {                                                                     \
+      for (int w = 0; w < lanes; ++w)                                                        \
+        for (int64_t j = 0; j < ncols; ++j) base[off[w] + j] = tile[j * LANES + w];          \
+      return;                                                                                \
+    }                                                                                        \
+    const int64_t nb = ncols & ~(int64_t)(B - 1);                                            \
+    for (int g = 0; g < LANES; g += B) {                                                     \
+      REAL *r[B];                                                                            \
+      for (int k = 0; k < B; ++k) r[k] = base + off[g + k];                                  \
+      for (int64_t j = 0; j < nb; j += B) {                                                  \
+        VEC a[B];                                                                            \
+        for (int i = 0; i < B; ++i) a[i] = LOAD(tile + (j + i) * LANES + g);                 \
+        TR(a);                                                                               \
+        for (int k = 0; k < B; ++k) STORE(r[k] + j, a[k]);                                   \
+      }                                                                                      \
+      for (int k = 0; k < B; ++k)                                                            \
+        for (int64_t j = nb; j < ncols; ++j) r[k][j] = tile[j * LANES + g + k];              \
+    }                                                                                        \
+  }
+#define TILES_F32(FILL, UNFILL, LANES) \
+  DEFINE_TILES(FILL, UNFILL, float, LANES, 8, __m256, _mm256_loadu_ps, _mm256_storeu_ps, tr8_ps)
+#define TILES_F64(FILL, UNFILL, LANES) \
+  DEFINE_TILES(FILL, UNFILL, double, LANES, 4, __m256d, _mm256_loadu_pd, _mm256_storeu_pd, tr4_pd)
 #else
-static void fill_f32(const float *base, const int64_t *off, int64_t nmax, float *tile) {
-  for (int w = 0; w < W32; ++w) {
-    const float *row = base + off[w];
-    for (int64_t j = 0; j < nmax; ++j) tile[j * W32 + w] = row[j];
+#define DEFINE_SCALAR_TILES(FILL, UNFILL, REAL, LANES)                                       \
+  static void FILL(const REAL *base, const int64_t *off, int64_t nmax, REAL *tile) {         \
+    for (int w = 0; w < LANES; ++w)                                                          \
+      for (int64_t j = 0; j < nmax; ++j) tile[j * LANES + w] = base[off[w] + j];             \
+  }                                                                                          \
+  static void UNFILL(const REAL *tile, REAL *base, const int64_t *off, int64_t ncols,        \
+                     int lanes) {                                                            \
+    for (int w = 0; w < lanes; ++w)                                                          \
+      for (int64_t j = 0; j < ncols; ++j) base[off[w] + j] = tile[j * LANES + w];            \
   }
-}
+#define TILES_F32(FILL, UNFILL, LANES) DEFINE_SCALAR_TILES(FILL, UNFILL, float, LANES)
+#define TILES_F64(FILL, UNFILL, LANES) DEFINE_SCALAR_TILES(FILL, UNFILL, double, LANES)
 #endif
 
-#define DEFINE_KERNEL(NAME, REAL, UINT, EXP_MASK, W, FILL)                                                          \
-  typedef struct {                                                                            \
-    const REAL *cost;                                                                         \
-    const int64_t *nlen;                                                                      \
-    const int64_t *tlen;                                                                      \
-    REAL *out;                                                                                \
-    int64_t M, T, N, block_begin, block_end;                                                  \
-    REAL scale;                                                                               \
-    int bad;                                                                                  \
-  } NAME##_job;                                                                               \
-                                                                                              \
-  static void NAME##_block(NAME##_job *job, int64_t m0, REAL *prev, REAL *tile) {             \
-    const int64_t T = job->T, N = job->N;                                                     \
-    int64_t nl[W], tl[W];                                                                     \
-    int lanes = (int)((job->M - m0) < W ? (job->M - m0) : W);                                 \
-    int64_t nmax = 1, tmax = 0, nmin = N, tmin = T;                                           \
-    /* unused lanes (past the last problem) replay the last problem: no masking needed */   \
-    for (int w = 0; w < W; ++w) {                                                             \
-      const int64_t m = m0 + (w < lanes ? w : lanes - 1);                                     \
-      nl[w] = job->nlen ? job->nlen[m] : N;                                                   \
-      tl[w] = job->tlen ? job->tlen[m] : T;                                                   \
-      if (nl[w] > nmax) nmax = nl[w];                                                         \
-      if (nl[w] < nmin) nmin = nl[w];                                                         \
-      if (tl[w] > tmax) tmax = tl[w];                                                         \
-      if (tl[w] < tmin) tmin = tl[w];                                                         \
-    }                                                                                         \
-    const int uniform = (nmin == nmax);                                                       \
-    int32_t nm2[W]; /* 32-bit so that the per-lane select vectorises with float lanes */     \
-    int64_t off[W];                                                                           \
-    for (int w = 0; w < W; ++w) {                                                             \
-      nm2[w] = (int32_t)(nl[w] - 2);                                                          \
-      off[w] = (int64_t)(w < lanes ? w : lanes - 1) * T * N;                                  \
-    }                                                                                         \
-    for (int64_t k = 0; k < N * W; ++k) { prev[k] = -INFINITY; tile[k] = 0; }                 \
-    int bad_lane = 0;                                                                         \
-    for (int64_t t = 0; t < tmax; ++t) {                                                      \
-      FILL(job->cost + (m0 * T + t) * N, off, nmax, tile);                                    \
-      if (!(uniform && t < tmin)) { /* zero the padding and the rows past a lane's end */    \
-        for (int w = 0; w < W; ++w) {                                                         \
-          const int64_t n = t < tl[w] ? nl[w] : 0;                                            \
-          for (int64_t j = n; j < nmax; ++j) tile[j * W + w] = 0;                             \
-        }                                                                                     \
-      }                                                                                       \
-      /* scale, and test for NaN/inf on the bit patterns (an OR reduction: it vectorises) */ \
-      UINT nonfinite = 0;                                                                     \
-      for (int64_t k = 0; k < nmax * W; ++k) {                                                \
-        REAL v = tile[k] * job->scale;                                                        \
-        UINT u;                                                                               \
-        memcpy(&u, &v, sizeof u);                                                             \
-        nonfinite |= (UINT)((u & EXP_MASK) == EXP_MASK);                                      \
-        tile[k] = v;                                                                          \
-      }                                                                                       \
-      bad_lane |= nonfinite != 0;                                                             \
-      REAL x[W], rec[W];                                                                      \
-      for (int w = 0; w < W; ++w) {                                                           \
-        REAL p = tile[w], q = prev[w];                                                        \
-        x[w] = q > p ? q : p;                                                                 \
-        prev[w] = x[w];                                                                       \
-        rec[w] = x[w];                                                                        \
-      }                                                                                       \
-      if (uniform) {                                                                          \
-        for (int64_t j = 1; j < nmax - 1; ++j) {                                              \
-          REAL *pj = prev + j * W;                                                            \
-          const REAL *tj = tile + j * W;                                                      \
-          for (int w = 0; w < W; ++w) {                                                       \
-            REAL v = x[w] + tj[w];                                                            \
-            x[w] = pj[w] > v ? pj[w] : v;                                                     \
-            pj[w] = x[w];                                                                     \
-          }                                                                                   \
-        }                                                                                     \
-        for (int w = 0; w < W; ++w) rec[w] = x[w];                                            \
-      } else {                                                                                \
-        for (int64_t j = 1; j < nmax - 1; ++j) {                                              \
-          REAL *pj = prev + j * W;                                                            \
-          const REAL *tj = tile + j * W;                                                      \
-          for (int w = 0; w < W; ++w) {                                                       \
-            REAL v = x[w] + tj[w];                                                            \
-            x[w] = pj[w] > v ? pj[w] : v;                                                     \
-            pj[w] = x[w];                                                                     \
-            rec[w] = (nm2[w] == (int32_t)j) ? x[w] : rec[w];                                  \
-          }                                                                                   \
-        }                                                                                     \
-      }                                                                                       \
-      for (int w = 0; w < lanes; ++w) {                                                       \
-        REAL *o = job->out + (m0 + w) * T + t;                                                \
-        if (t >= tl[w]) { *o = 0; continue; }                                                 \
-        REAL last = tile[(nl[w] - 1) * W + w];                                                \
-        *o = nl[w] == 1 ? last : rec[w] + last;                                               \
-      }                                                                                       \
-    }                                                                                         \
-    for (int w = 0; w < lanes; ++w)                                                           \
-      for (int64_t t = tmax; t < T; ++t) job->out[(m0 + w) * T + t] = 0;                      \
-    if (bad_lane) job->bad = 1;                                                               \
-  }                                                                                           \
-                                                                                              \
-  static void *NAME##_worker(void *arg) {                                                     \
-    NAME##_job *job = (NAME##_job *)arg;                                                      \
-    REAL *buf = (REAL *)malloc(sizeof(REAL) * 2 * job->N * W);                                \
-    if (!buf) { job->bad = 2; return NULL; }                                                  \
-    for (int64_t b = job->block_begin; b < job->block_end; ++b)                               \
-      NAME##_block(job, b * W, buf, buf + job->N * W);                                        \
-    free(buf);                                                                                \
-    return NULL;                                                                              \
-  }                                                                                           \
-                                                                                              \
-  int NAME(const REAL *cost, int64_t M, int64_t T, int64_t N, const int64_t *nlen,            \
-           const int64_t *tlen, REAL scale, REAL *out, int n_threads) {                       \
-    int64_t blocks = (M + W - 1) / W;                                                         \
-    if (n_threads < 1) n_threads = 1;                                                         \
-    if (n_threads > blocks) n_threads = (int)(blocks > 0 ? blocks : 1);                       \
-    if (n_threads > MAX_THREADS) n_threads = MAX_THREADS;                                     \
-    NAME##_job jobs[MAX_THREADS];                                                             \
-    for (int i = 0; i < n_threads; ++i)                                                       \
-      jobs[i] = (NAME##_job){cost, nlen, tlen, out, M, T, N,                                  \
-                             blocks * i / n_threads, blocks * (i + 1) / n_threads, scale, 0}; \
-    run_threads(NAME##_worker, jobs, sizeof jobs[0], n_threads);                              \
-    int bad = 0;                                                                              \
-    for (int i = 0; i < n_threads; ++i)                                                       \
-      if (jobs[i].bad > bad) bad = jobs[i].bad;                                               \
-    return bad;                                                                               \
-  }
+/* lane counts: the hard kernels use W32 / W64, the smooth ones SW32 / SW64 (wider: each
+ * step is a long exp/log1p dependency chain, so more independent lanes hide its latency)
+ * and the narrow blocks of small batches 8 / 4 */
+#define SW32 64
+#define SW64 32
+TILES_F32(fill_f32, unfill_f32, W32)
+TILES_F32(fill_f32_s, unfill_f32_s, SW32)
+TILES_F32(fill_f32_w8, unfill_f32_w8, 8)
+TILES_F64(fill_f64, unfill_f64, W64)
+TILES_F64(fill_f64_s, unfill_f64_s, SW64)
+TILES_F64(fill_f64_w4, unfill_f64_w4, 4)
 
-DEFINE_KERNEL(orca_log_rewards_f32, float, uint32_t, 0x7f800000u, W32, fill_f32)
-DEFINE_KERNEL(orca_log_rewards_f64, double, uint64_t, 0x7ff0000000000000ull, W64, fill_f64)
+#define EXP_OUT_F32(x) ((float)orca_exp((double)(x)))
+#define EXP_OUT_F64(x) orca_exp(x)
+
+/* float32: lane blocks of 32 */
+#define REAL float
+#define UINT uint32_t
+#define EXP_MASK 0x7f800000u
+#define W W32
+#define FILL fill_f32
+#define UNFILL unfill_f32
+#define OUT_EXP EXP_OUT_F32
+#define SUF f32
+#include "orca_hard_impl.h"
+#undef W
+#undef FILL
+#undef UNFILL
+#undef SUF
+#define LW SW32
+#define SFILL fill_f32_s
+#define SUNFILL unfill_f32_s
+#define EXPF orca_expf
+#define LOG1PF orca_log1pf
+#define SSUF f32
+#include "orca_smooth_impl.h"
+#undef LW
+#undef SFILL
+#undef SUNFILL
+#undef SSUF
+#define LW 8
+#define SFILL fill_f32_w8
+#define SUNFILL unfill_f32_w8
+#define SSUF f32_small
+#include "orca_smooth_impl.h"
+#undef LW
+#undef SFILL
+#undef SUNFILL
+#undef SSUF
+#undef EXPF
+#undef LOG1PF
+#undef OUT_EXP
+#undef REAL
+#undef UINT
+#undef EXP_MASK
+
+/* float64: lane blocks of 16 */
+#define REAL double
+#define UINT uint64_t
+#define EXP_MASK 0x7ff0000000000000ull
+#define W W64
+#define FILL fill_f64
+#define UNFILL unfill_f64
+#define OUT_EXP EXP_OUT_F64
+#define SUF f64
+#include "orca_hard_impl.h"
+#undef W
+#undef FILL
+#undef UNFILL
+#undef SUF
+#define LW SW64
+#define SFILL fill_f64_s
+#define SUNFILL unfill_f64_s
+#define EXPF orca_exp
+#define LOG1PF orca_log1p
+#define SSUF f64
+#include "orca_smooth_impl.h"
+#undef LW
+#undef SFILL
+#undef SUNFILL
+#undef SSUF
+#define LW 4
+#define SFILL fill_f64_w4
+#define SUNFILL unfill_f64_w4
+#define SSUF f64_small
+#include "orca_smooth_impl.h"
+#undef LW
+#undef SFILL
+#undef SUNFILL
+#undef SSUF
+#undef EXPF
+#undef LOG1PF
+#undef OUT_EXP
+#undef REAL
+#undef UINT
+#undef EXP_MASK
+
+/* lane counts, so that the caller can size the choice and checkpoint buffers */
+int orca_lanes(int dtype_bits, int smooth, int small) {
+  if (dtype_bits == 64) return small ? 4 : (smooth ? SW64 : W64);
+  return small ? 8 : (smooth ? SW32 : W32);
+}
 
 /* ---------------------------------------------------------------------------------------
  * DTW rewards, one problem per iteration (the baselines' dtw_rewards, same float ops).
@@ -283,6 +269,9 @@ DEFINE_KERNEL(orca_log_rewards_f64, double, uint64_t, 0x7ff0000000000000ull, W64
                                                                                               \
   int NAME(const REAL *cost, int64_t M, int64_t T, int64_t N, const int64_t *nlen,            \
            const int64_t *tlen, REAL *out, int n_threads) {                                   \
+    if (!sizes_ok(M, T, N) || !lengths_ok(nlen, M, N) || !lengths_ok(tlen, M, T))             \
+      return ORCA_BADARG;                                                                     \
+    if (M == 0) return ORCA_OK;                                                               \
     if (n_threads < 1) n_threads = 1;                                                         \
     if (n_threads > M) n_threads = (int)(M > 0 ? M : 1);                                      \
     if (n_threads > MAX_THREADS) n_threads = MAX_THREADS;                                     \

@@ -1,0 +1,261 @@
+/*
+ * Smooth ORCA, forward and backward, for one real type and lane count (included by
+ * orca_kernel.c with REAL, UINT, EXP_MASK, LW, SFILL, EXPF, LOG1PF, OUT_EXP and SSUF).
+ *
+ * With gamma > 0 every max(a, b) of the hard recursion becomes
+ * lae(a, b) = gamma * log(exp(a / gamma) + exp(b / gamma)). The kernel works in units of
+ * gamma: S = L / gamma, q[t][j] = cost[t][j] * (-1 / (tau * gamma)), so that
+ *   S[t][0] = lae1(S[t-1][0], q[t][0]),  S[t][j] = lae1(S[t-1][j], S[t][j-1] + q[t][j]),
+ * lae1(a, b) = max(a, b) + log1p(exp(-|a - b|)), and the log reward is
+ * gamma * S[t][n-2] + cost[t][n-1] * (-1 / tau) (cost[t][0] * (-1 / tau) when n = 1): the
+ * torch path's logcumsumexp column scans, read along the rows.
+ *
+ * Backward: d lae1(a, b) / da = exp(a - x) and / db = exp(b - x) (x = lae1(a, b)), the
+ * soft-argmax weights, computed from the forward values. The forward keeps the state (row t0
+ * - 1 of S) at the start of every segment of K rows; the backward recomputes one segment at
+ * a time (K rows of S and q in scratch), then walks it in reverse. Saved memory: the
+ * checkpoints, ceil(T / K) rows per problem.
+ */
+
+#define SCAT_(a, b) a##b
+#define SCAT(a, b) SCAT_(a, b)
+#define SFN(name) SCAT(name, SSUF)
+
+typedef struct {
+  const REAL *cost;
+  const int64_t *nlen, *tlen;
+  REAL *out;  /* forward: (M, T) */
+  REAL *ckpt; /* forward: [block][segment][N][LW] or NULL */
+  const REAL *gin; /* backward: (M, T) */
+  REAL *grad;      /* backward: (M, T, N) */
+  int64_t M, T, N, K, b0, b1;
+  REAL sq, sp, gamma; /* -1 / (tau gamma), -1 / tau, gamma */
+  int want_exp, bad;
+} SFN(sm_job_);
+
+typedef struct {
+  int64_t nl[LW], tl[LW], off[LW], mrow[LW];
+  int32_t nm2[LW];
+  int lanes, uniform;
+  int64_t nmax, tmax, tmin;
+} SFN(sm_lanes_);
+
+static void SFN(sm_setup_)(const SFN(sm_job_) *job, int64_t blk, SFN(sm_lanes_) *L) {
+  const int64_t T = job->T, N = job->N, m0 = blk * LW;
+  L->lanes = (int)((job->M - m0) < LW ? (job->M - m0) : LW);
+  int64_t nmin = N;
+  L->nmax = 1; L->tmax = 0; L->tmin = T;
+  for (int w = 0; w < LW; ++w) {
+    const int64_t m = m0 + (w < L->lanes ? w : L->lanes - 1);
+    L->nl[w] = job->nlen ? job->nlen[m] : N;
+    L->tl[w] = job->tlen ? job->tlen[m] : T;
+    if (L->nl[w] > L->nmax) L->nmax = L->nl[w];
+    if (L->nl[w] < nmin) nmin = L->nl[w];
+    if (L->tl[w] > L->tmax) L->tmax = L->tl[w];
+    if (L->tl[w] < L->tmin) L->tmin = L->tl[w];
+    L->nm2[w] = (int32_t)(L->nl[w] - 2);
+    L->off[w] = (m - m0) * T * N;
+    L->mrow[w] = m;
+  }
+  L->uniform = nmin == L->nmax;
+}
+
+static inline REAL SFN(lae_)(REAL a, REAL b) {
+  REAL hi = a > b ? a : b, lo = a > b ? b : a;
+  return hi + LOG1PF(EXPF(lo - hi));
+}
+
+/* q for row t of the block (scaled, 0 on padding) into tile; the last valid column's
+ * cost * sp into last[]; returns nonzero if a valid entry is not finite. */
+static int SFN(sm_fill_)(const SFN(sm_job_) *job, const SFN(sm_lanes_) *L, int64_t blk, int64_t t,
+                         REAL *tile, REAL *last) {
+  const int64_t T = job->T, N = job->N, m0 = blk * LW, nmax = L->nmax;
+  SFILL(job->cost + (m0 * T + t) * N, L->off, nmax, tile);
+  if (!(L->uniform && t < L->tmin)) {
+    for (int w = 0; w < LW; ++w) {
+      const int64_t n = t < L->tl[w] ? L->nl[w] : 0;
+      for (int64_t j = n; j < nmax; ++j) tile[j * LW + w] = 0;
+    }
+  }
+  UINT nonfinite = 0;
+  for (int w = 0; w < LW; ++w) {
+    REAL v = t < L->tl[w] ? job->cost[(L->mrow[w] * T + t) * N + L->nl[w] - 1] * job->sp : 0;
+    UINT u;
+    memcpy(&u, &v, sizeof u);
+    nonfinite |= (UINT)((u & EXP_MASK) == EXP_MASK);
+    last[w] = v;
+  }
+  for (int64_t k = 0; k < nmax * LW; ++k) {
+    REAL v = tile[k] * job->sq;
+    UINT u;
+    memcpy(&u, &v, sizeof u);
+    nonfinite |= (UINT)((u & EXP_MASK) == EXP_MASK);
+    tile[k] = v;
+  }
+  return nonfinite != 0;
+}
+
+/* One row of S: a = row t-1 (state), out = row t (may alias a), q = scaled tile. */
+static void SFN(sm_row_)(const SFN(sm_lanes_) *L, const REAL *a, REAL *out, const REAL *q, REAL *rec) {
+  const int64_t nmax = L->nmax;
+  REAL x[LW];
+  for (int w = 0; w < LW; ++w) {
+    x[w] = SFN(lae_)(a[w], q[w]);
+    out[w] = x[w];
+    rec[w] = x[w];
+  }
+  for (int64_t j = 1; j < nmax - 1; ++j) {
+    const REAL *aj = a + j * LW, *qj = q + j * LW;
+    REAL *oj = out + j * LW;
+    for (int w = 0; w < LW; ++w) {
+      x[w] = SFN(lae_)(aj[w], x[w] + qj[w]);
+      oj[w] = x[w];
+      rec[w] = (L->nm2[w] == (int32_t)j) ? x[w] : rec[w];
+    }
+  }
+}
+
+static void SFN(sm_fwd_block_)(SFN(sm_job_) *job, int64_t blk, REAL *state, REAL *tile) {
+  const int64_t T = job->T, N = job->N, m0 = blk * LW, K = job->K;
+  SFN(sm_lanes_) L;
+  SFN(sm_setup_)(job, blk, &L);
+  const int64_t nseg = (T + K - 1) / K;
+  for (int64_t k = 0; k < N * LW; ++k) { state[k] = -INFINITY; tile[k] = 0; }
+  int bad = 0;
+  REAL last[LW], rec[LW];
+  for (int64_t t = 0; t < L.tmax; ++t) {
+    if (job->ckpt && t % K == 0)
+      memcpy(job->ckpt + ((blk * nseg + t / K) * N) * LW, state, sizeof(REAL) * N * LW);
+    bad |= SFN(sm_fill_)(job, &L, blk, t, tile, last);
+    SFN(sm_row_)(&L, state, state, tile, rec);
+    for (int w = 0; w < L.lanes; ++w) {
+      REAL *o = job->out + (m0 + w) * T + t;
+      if (t >= L.tl[w]) { *o = -INFINITY; continue; }
+      *o = L.nl[w] == 1 ? last[w] : job->gamma * rec[w] + last[w];
+      bad |= !(*o > -INFINITY && *o < INFINITY);
+    }
+  }
+  for (int w = 0; w < L.lanes; ++w) {
+    REAL *o = job->out + (m0 + w) * T;
+    for (int64_t t = L.tmax; t < T; ++t) o[t] = -INFINITY;
+    if (job->want_exp)
+      for (int64_t t = 0; t < T; ++t) o[t] = OUT_EXP(o[t]);
+  }
+  if (bad) job->bad = ORCA_NONFINITE;
+}
+
+static void *SFN(sm_fwd_worker_)(void *arg) {
+  SFN(sm_job_) *job = (SFN(sm_job_) *)arg;
+  REAL *buf = (REAL *)malloc(sizeof(REAL) * 2 * job->N * LW);
+  if (!buf) { job->bad = ORCA_NOMEM; return NULL; }
+  for (int64_t b = job->b0; b < job->b1; ++b) SFN(sm_fwd_block_)(job, b, buf, buf + job->N * LW);
+  free(buf);
+  return NULL;
+}
+
+/* scratch: S rows (K x N x LW), q rows (K x N x LW), carry (N x LW), out tile (N x LW) */
+static void SFN(sm_bwd_block_)(SFN(sm_job_) *job, int64_t blk, REAL *S, REAL *Q, REAL *carry,
+                               REAL *otile) {
+  const int64_t T = job->T, N = job->N, m0 = blk * LW, K = job->K, NW = N * LW;
+  SFN(sm_lanes_) L;
+  SFN(sm_setup_)(job, blk, &L);
+  for (int w = L.lanes; w < LW; ++w) L.tl[w] = 0; /* replayed lanes: no gradient */
+  int64_t tmax = 0;
+  for (int w = 0; w < LW; ++w) if (L.tl[w] > tmax) tmax = L.tl[w];
+  const int64_t nseg = (T + K - 1) / K, nmax = L.nmax;
+  for (int w = 0; w < L.lanes; ++w)
+    for (int64_t t = tmax; t < T; ++t) memset(job->grad + ((m0 + w) * T + t) * N, 0, sizeof(REAL) * N);
+  for (int64_t k = 0; k < NW; ++k) carry[k] = 0;
+  REAL last[LW], rec[LW], g[LW], dv[LW];
+  for (int64_t s = (tmax + K - 1) / K - 1; s >= 0; --s) {
+    const int64_t t0 = s * K, t1 = (t0 + K < tmax) ? t0 + K : tmax;
+    const REAL *ck = job->ckpt + ((blk * nseg + s) * N) * LW;
+    for (int64_t t = t0; t < t1; ++t) { /* recompute the segment's rows */
+      REAL *q = Q + (t - t0) * NW;
+      SFN(sm_fill_)(job, &L, blk, t, q, last);
+      SFN(sm_row_)(&L, t == t0 ? ck : S + (t - t0 - 1) * NW, S + (t - t0) * NW, q, rec);
+    }
+    for (int64_t t = t1 - 1; t >= t0; --t) {
+      const REAL *A = t == t0 ? ck : S + (t - t0 - 1) * NW;
+      const REAL *X = S + (t - t0) * NW, *q = Q + (t - t0) * NW;
+      for (int w = 0; w < LW; ++w) {
+        g[w] = t < L.tl[w] ? job->gin[(m0 + (w < L.lanes ? w : 0)) * T + t] : (REAL)0;
+        dv[w] = L.uniform ? g[w] * job->gamma : (REAL)0;
+      }
+      for (int64_t j = nmax - 2; j >= 0; --j) {
+        const REAL *aj = A + j * LW, *qj = q + j * LW, *xl = X + (j > 0 ? j - 1 : 0) * LW;
+        REAL *cj = carry + j * LW, *oj = otile + j * LW;
+        const REAL keep = j > 0 ? (REAL)1 : (REAL)0; /* column 0 has no left neighbour */
+        for (int w = 0; w < LW; ++w) {
+          REAL e = (!L.uniform && L.nm2[w] == (int32_t)j) ? dv[w] + g[w] * job->gamma : dv[w];
+          REAL G = cj[w] + e;
+          REAL a = aj[w], b = keep != 0 ? xl[w] + qj[w] : qj[w];
+          REAL hi = a > b ? a : b, lo = a > b ? b : a;
+          REAL ex = EXPF(lo - hi);
+          REAL r = (REAL)1 / ((REAL)1 + ex);
+          REAL wa = a > b ? r : ex * r, wb = a > b ? ex * r : r;
+          cj[w] = G * wa;
+          REAL d = G * wb;
+          oj[w] = d * job->sq;
+          dv[w] = d;
+        }
+      }
+      for (int64_t k = (nmax - 1) * LW; k < NW; ++k) otile[k] = 0;
+      for (int w = 0; w < LW; ++w) otile[(L.nl[w] - 1) * LW + w] = g[w] * job->sp;
+      SUNFILL(otile, job->grad + (m0 * T + t) * N, L.off, N, L.lanes);
+    }
+  }
+}
+
+static void *SFN(sm_bwd_worker_)(void *arg) {
+  SFN(sm_job_) *job = (SFN(sm_job_) *)arg;
+  const int64_t NW = job->N * LW;
+  REAL *buf = (REAL *)malloc(sizeof(REAL) * (2 * job->K + 2) * NW);
+  if (!buf) { job->bad = ORCA_NOMEM; return NULL; }
+  for (int64_t b = job->b0; b < job->b1; ++b)
+    SFN(sm_bwd_block_)(job, b, buf, buf + job->K * NW, buf + 2 * job->K * NW,
+                       buf + (2 * job->K + 1) * NW);
+  free(buf);
+  return NULL;
+}
+
+/* Forward: out (M, T) log rewards (rewards with want_exp); ckpt NULL or
+ * ceil(M / LW) * ceil(T / K) * N * LW values. */
+int SFN(orca_smooth_fwd_)(const REAL *cost, int64_t M, int64_t T, int64_t N, const int64_t *nlen,
+                          const int64_t *tlen, REAL tau, REAL gamma, REAL *out, REAL *ckpt, int64_t K,
+                          int want_exp, int n_threads) {
+  if (!sizes_ok(M, T, N) || K < 1 || !(tau > 0) || !(gamma > 0)) return ORCA_BADARG;
+  if (!lengths_ok(nlen, M, N) || !lengths_ok(tlen, M, T)) return ORCA_BADARG;
+  const int64_t blocks = (M + LW - 1) / LW;
+  if (blocks == 0) return ORCA_OK;
+  const int nt = clamp_threads(n_threads, blocks);
+  SFN(sm_job_) jobs[MAX_THREADS];
+  const REAL sp = (REAL)(-1.0 / (double)tau), sq = (REAL)(-1.0 / ((double)tau * (double)gamma));
+  for (int i = 0; i < nt; ++i)
+    jobs[i] = (SFN(sm_job_)){cost, nlen, tlen, out, ckpt, NULL, NULL, M, T, N, K,
+                             blocks * i / nt, blocks * (i + 1) / nt, sq, sp, gamma, want_exp, 0};
+  run_threads(SFN(sm_fwd_worker_), jobs, sizeof jobs[0], nt);
+  int bad = 0;
+  for (int i = 0; i < nt; ++i) if (jobs[i].bad > bad) bad = jobs[i].bad;
+  return bad;
+}
+
+/* Backward: gin (M, T) gradient of the log rewards -> grad (M, T, N) of the cost. */
+int SFN(orca_smooth_bwd_)(const REAL *cost, int64_t M, int64_t T, int64_t N, const int64_t *nlen,
+                          const int64_t *tlen, REAL tau, REAL gamma, const REAL *ckpt, int64_t K,
+                          const REAL *gin, REAL *grad, int n_threads) {
+  if (!sizes_ok(M, T, N) || K < 1 || !(tau > 0) || !(gamma > 0) || !ckpt) return ORCA_BADARG;
+  if (!lengths_ok(nlen, M, N) || !lengths_ok(tlen, M, T)) return ORCA_BADARG;
+  const int64_t blocks = (M + LW - 1) / LW;
+  if (blocks == 0) return ORCA_OK;
+  const int nt = clamp_threads(n_threads, blocks);
+  SFN(sm_job_) jobs[MAX_THREADS];
+  const REAL sp = (REAL)(-1.0 / (double)tau), sq = (REAL)(-1.0 / ((double)tau * (double)gamma));
+  for (int i = 0; i < nt; ++i)
+    jobs[i] = (SFN(sm_job_)){cost, nlen, tlen, NULL, (REAL *)ckpt, gin, grad, M, T, N, K,
+                             blocks * i / nt, blocks * (i + 1) / nt, sq, sp, gamma, 0, 0};
+  run_threads(SFN(sm_bwd_worker_), jobs, sizeof jobs[0], nt);
+  int bad = 0;
+  for (int i = 0; i < nt; ++i) if (jobs[i].bad > bad) bad = jobs[i].bad;
+  return bad;
+}
