@@ -132,3 +132,21 @@ def test_replay_buffer_dumps_round_trip_and_survive_a_swap(tmp_path, storage):
     other = make("c")
     load_replay_buffer(other, tmp_path / "buffer.ckpt")
     assert len(other) == 25
+
+
+def test_tensorboard_rows_after_the_checkpoint_are_purged_on_resume(tmp_path):
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    log = RunLogger(tmp_path, "tensorboard", name="run")
+    for step in (100, 200, 300):
+        log.write({"step": step, "norm_return": step / 1000})
+    log.close()
+    resumed = RunLogger(tmp_path, "tensorboard", name="run")  # resumed from step 200
+    resumed.truncate(200)
+    resumed.write({"step": 300, "norm_return": 0.9})
+    resumed.close()
+    acc = EventAccumulator(str(tmp_path / "tensorboard" / "run"))
+    acc.Reload()
+    assert [(e.step, round(e.value, 3)) for e in acc.Scalars("norm_return")] == [
+        (100, 0.1), (200, 0.2), (300, 0.9)]
