@@ -243,3 +243,26 @@ def test_damaged_demo_file_fails_with_exit_1_naming_it(tmp_path, capsys):
     code, err = _main(capsys, "demos", "show", str(bad))
     assert code == 1 and "demo.pt" in err and "damaged" in err
     assert len(err.strip().splitlines()) <= 2
+
+
+def test_tiny_protocol_through_a_local_ray_instance(tmp_path):
+    """Two runs of a few hundred steps as Ray tasks; result files, then the report from
+    them alone; a second call skips the finished runs."""
+    pytest.importorskip("ray")
+    from orca_torch.training.protocol import protocol_configs, protocol_report, run_protocol
+
+    configs = protocol_configs(str(tmp_path), tasks=["door-close-v3"], rewards=["orca", "env"],
+                               seeds=[0], steps=125, eval_every=125, eval_episodes=1,
+                               agent_options={"random_steps": 125, "hidden": 16,
+                                              "batch_size": 16})
+    table = run_protocol(configs, str(tmp_path), launcher="ray", jobs=2)
+    for reward in ("orca", "env"):
+        result = json.loads((tmp_path / "door-close-v3" / reward / "seed0" /
+                             "result.json").read_text())
+        assert result["step"] == 125 and result["config"]["reward"] == reward
+    assert "| door-close-v3 |" in table and "IQM" in table
+    assert (tmp_path / "table.md").read_text().strip() == table.strip()
+    assert protocol_report(configs, str(tmp_path), plots=False) == table  # files alone
+    mtime = (tmp_path / "door-close-v3" / "orca" / "seed0" / "result.json").stat().st_mtime
+    run_protocol(configs, str(tmp_path), launcher="serial")  # finished runs are skipped
+    assert (tmp_path / "door-close-v3" / "orca" / "seed0" / "result.json").stat().st_mtime == mtime
