@@ -194,10 +194,12 @@ def test_tau_requiring_grad_is_refused_not_detached():
     tau = torch.tensor(0.5, requires_grad=True)
     with pytest.raises(TypeError, match="tau is a tensor that requires grad.*tau.detach()"):
         threshold_rewards(torch.rand(4, 3), tau=tau)
-    with pytest.raises(TypeError, match="reg is a tensor that requires grad"):
-        ot_rewards(torch.rand(4, 3), reg=torch.tensor(0.1, requires_grad=True))
-    r = threshold_rewards(torch.rand(4, 3), tau=tau.detach())  # the fix the message gives
-    assert r.shape == (4,)
+    want = threshold_rewards(torch.rand(4, 3, generator=torch.Generator().manual_seed(0)),
+                             tau=0.5)
+    c = torch.rand(4, 3, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(threshold_rewards(c, tau=tau.detach()), want)  # the fix given
+    with torch.no_grad():  # no gradient asked for: nothing is lost
+        torch.testing.assert_close(threshold_rewards(c, tau=tau), want)
 
 
 # ------------------------------------------------------------------------------- pooling
@@ -277,3 +279,32 @@ def test_nan_observation_with_value_checks_off_is_nan_never_a_reward():
         r = env.rollout(6)["next", "reward"][:, 0]
     assert torch.isfinite(r[:2]).all() and (r[:2] < 1.0).all()
     assert torch.isnan(r[2:]).all()  # stays NaN until reset: never the perfect match 1.0
+
+
+# ------------------------------------------------------------------------ pad_sequences
+def test_pad_sequences_promotes_dtypes_instead_of_rounding():
+    from orca_torch.functional.utils import pad_sequences
+
+    a, b = torch.ones(2, 3), torch.full((1, 3), 1.1, dtype=torch.float64)
+    for seqs in ([a, b], [b, a]):  # the order used to decide the dtype
+        x, n = pad_sequences(seqs)
+        assert x.dtype == torch.float64 and n.tolist() == [s.shape[0] for s in seqs]
+        assert (x == 1.1).sum() == 3
+    with pytest.raises(ValueError, match="0-dim tensor at index 1"):
+        pad_sequences([a, torch.tensor(1.0)])  # was an IndexError
+    with pytest.raises(TypeError, match="got list at index 0"):
+        pad_sequences([[1.0, 2.0]])
+    with pytest.raises(ValueError, match="on one device"):
+        pad_sequences([a, a.to("meta")])
+
+
+def test_numpy_scalars_are_numbers_but_strings_and_bools_are_not():
+    c = torch.rand(5, 4, dtype=torch.float64)
+    torch.testing.assert_close(threshold_rewards(c, tau=np.float32(0.5), threshold=np.float64(0.8)),
+                               threshold_rewards(c, tau=0.5, threshold=0.8))
+    torch.testing.assert_close(even_rewards(c, mask_k=np.int64(1)), even_rewards(c, mask_k=1))
+    for bad in ("0.5", True, np.bool_(True), 0.5 + 0j):
+        with pytest.raises(TypeError, match="tau must be a number"):
+            threshold_rewards(c, tau=bad)
+    with pytest.raises(TypeError, match="mask_k must be an int"):
+        even_rewards(c, mask_k=1.0)

@@ -147,8 +147,10 @@ def check_nonnegative_scalar(value: object, name: str) -> float:
 
 
 def check_int(value: object, name: str, *, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
+    """An integer >= minimum: an int or a numpy integer, never a float or a bool."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
         raise TypeError(f"{name} must be an int, got {type(value).__name__} ({value!r}).")
+    value = int(value)
     if value < minimum:
         raise ValueError(f"{name} must be >= {minimum}, got {value}.")
     return value
@@ -172,16 +174,19 @@ def _as_float(value: object, name: str) -> float:
     if isinstance(value, Tensor):
         if value.numel() != 1:
             raise ValueError(f"{name} must be a scalar, got a tensor of {describe(value)}.")
-        if value.requires_grad:
+        if value.requires_grad and torch.is_grad_enabled():
+            # a gradient was asked for but cannot flow through a number: say so instead
+            # of detaching (functions that differentiate tau handle it before this check)
             raise TypeError(
-                f"{name} is a tensor that requires grad, but {name} is a hyperparameter: it "
-                f"is read as a number and no gradient would reach it. Pass "
-                f"{name}.detach() (or a float) if no gradient is wanted."
+                f"{name} is a tensor that requires grad, but here {name} is a "
+                f"hyperparameter: it is read as a number and no gradient would reach it. "
+                f"Pass {name}.detach() (or a float), or call under torch.no_grad()."
             )
         if value.dtype.is_complex:
             raise TypeError(f"{name} must be a real number, got a tensor of {describe(value)}.")
         return float(value.detach().cpu())
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
+    # numbers.Real: Python and numpy ints and floats (not complex, strings or bools)
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise TypeError(f"{name} must be a number, got {type(value).__name__} ({value!r}).")
     return float(value)
 

@@ -125,12 +125,14 @@ def pad_sequences(seqs: list[Tensor], *, value: float = 0.0) -> tuple[Tensor, Te
     a batch). Padding holds ``value``; every consumer masks it with the lengths.
 
     Args:
-        seqs: a non-empty list of tensors with equal trailing shapes, on one device.
+        seqs: a non-empty list of tensors (at least 1 dim) with equal trailing shapes, on
+            one device.
         value: the fill of the padding.
 
     Returns:
-        ``(padded, lengths)``: ``(S, L_max, ...)`` in the dtype of ``seqs[0]``, and ``(S,)``
-        int64 lengths on the same device.
+        ``(padded, lengths)``: ``(S, L_max, ...)`` in the promoted dtype of ``seqs`` (a
+        float64 sequence is never rounded to float32 because another one is float32), and
+        ``(S,)`` int64 lengths on the same device.
 
     Example:
         >>> x, n = pad_sequences([torch.ones(2, 3), torch.ones(1, 3)])
@@ -139,15 +141,38 @@ def pad_sequences(seqs: list[Tensor], *, value: float = 0.0) -> tuple[Tensor, Te
     """
     if not seqs:
         raise ValueError("pad_sequences needs at least one tensor, got an empty list.")
+    for i, s in enumerate(seqs):
+        if not isinstance(s, Tensor):
+            raise TypeError(
+                f"pad_sequences needs tensors, got {type(s).__name__} at index {i}: convert "
+                f"it with torch.as_tensor(...)."
+            )
+        if s.dim() == 0:
+            raise ValueError(
+                f"pad_sequences needs tensors of shape (L, ...), got a 0-dim tensor at index "
+                f"{i}: a sequence of one frame has shape (1, ...)."
+            )
     trail = {tuple(s.shape[1:]) for s in seqs}
     if len(trail) > 1:
         raise ValueError(
             f"pad_sequences needs tensors that differ in their first dim only, got trailing "
             f"shapes {sorted(trail)}."
         )
+    devices = {s.device for s in seqs}
+    if len(devices) > 1:
+        raise ValueError(
+            f"pad_sequences needs tensors on one device, got {sorted(map(str, devices))}: "
+            f"move them first, e.g. [s.to(device) for s in seqs]."
+        )
     first = seqs[0]
+    dtype = first.dtype
+    for s in seqs[1:]:
+        dtype = torch.promote_types(dtype, s.dtype)
     lengths = torch.tensor([s.shape[0] for s in seqs], dtype=torch.long, device=first.device)
-    out = first.new_full((len(seqs), int(lengths.max()), *first.shape[1:]), value)
+    out = torch.full(
+        (len(seqs), int(lengths.max()), *first.shape[1:]), value, dtype=dtype,
+        device=first.device,
+    )
     for i, s in enumerate(seqs):
         out[i, : s.shape[0]] = s
     return out, lengths
