@@ -244,8 +244,8 @@ def _check_memory(
         # copies of its (b, D, T, N) block
         return b * per_rollout + 6 * min(b, rollouts_per_chunk) * per_rollout
 
-    if need(B) <= _MEMORY_CHECK_BYTES:
-        return
+    if need(B) <= _MEMORY_CHECK_BYTES or torch.compiler.is_compiling():
+        return  # (a compiled graph cannot read the free memory; it is traced once anyway)
     available = _available_bytes(device)
     if available is None or need(B) <= available:
         return
