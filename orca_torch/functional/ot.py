@@ -6,7 +6,13 @@ import torch
 from torch import Tensor
 
 from orca_torch.functional._checks import check_int, check_positive_scalar
-from orca_torch.functional._sinkhorn import sinkhorn, uniform_marginals
+from orca_torch.functional._sinkhorn import (
+    neg_inverse,
+    sinkhorn,
+    sinkhorn_potentials,
+    split_grad_scalar,
+    uniform_marginals,
+)
 from orca_torch.functional.registry import register_reward_fn
 from orca_torch.functional.utils import check_problem_finite, prepare_problem
 
@@ -16,7 +22,7 @@ __all__ = ["ot_rewards"]
 def ot_rewards(
     cost: Tensor,
     *,
-    reg: float = 0.01,
+    reg: float | Tensor = 0.01,
     iters: int = 1000,
     tol: float | None = 1e-9,
     demo_lengths: Tensor | None = None,
@@ -32,9 +38,16 @@ def ot_rewards(
 
         v = log b - LSE_i(-C / reg + u);   u = log a - LSE_j(-C / reg + v)   (from u = v = 0)
 
+    Gradients (a cost or ``reg`` that requires grad) go *through the Sinkhorn iterations*
+    (reverse mode through every update, the plan not held fixed), so they are the exact
+    derivatives of the computed rewards: they match finite differences. The iterations a
+    problem runs are decided in the forward (``tol``) and are piecewise constant in the
+    cost. The backward keeps the potentials of every 10th iteration.
+
     Args:
-        cost: ``(..., T, N)`` cost.
-        reg: entropic regularisation > 0 (default 0.01).
+        cost: ``(..., T, N)`` cost (empty leading dims give empty results).
+        reg: entropic regularisation > 0 (default 0.01), a number or a one-element tensor
+            (differentiated if it requires grad).
         iters: maximum number of iterations, each one v update then one u update
             (default 1000, POT's ``numItermax``).
         tol: after iterations 0, 10, 20, ... a problem stops once the L2 norm of its plan's
@@ -54,14 +67,29 @@ def ot_rewards(
         >>> ot_rewards(c.flip(0)).round(decimals=4).tolist()  # order does not matter to OT
         [-0.3333, -0.3333]
     """
-    reg = check_positive_scalar(reg, "reg")
+    reg_value, reg_t = split_grad_scalar(reg, "reg")
+    reg = check_positive_scalar(reg_value, "reg")
     iters = check_int(iters, "iters", minimum=1)
     if tol is not None:
         tol = check_positive_scalar(tol, "tol")
     p = prepare_problem(cost, demo_lengths, learner_lengths)
     c = p.cost
     B, T, N = p.shape
+    if B == 0:
+        empty = c.new_zeros((0, T))
+        return p.finish(empty) if not return_assignment else (p.finish(empty), p.finish(c))
     a, b = uniform_marginals(B, T, N, p.n, p.m, c.dtype, c.device)
+    grad = torch.is_grad_enabled() and (c.requires_grad or reg_t is not None)
+    if grad:
+        logk = c * neg_inverse(reg, reg_t, c)
+        f, g = sinkhorn_potentials(logk, a, b, iters=iters, tol=tol)
+        plan = (logk + f[:, :, None] + g[:, None, :]).exp()  # 0 on padded rows / columns
+        rowsum = torch.where(a > 0, plan.sum(-1), 1.0)
+        plan = plan / rowsum[:, :, None]
+        rewards = -(plan * c).sum(-1)
+        check_problem_finite(p, rewards)
+        return p.finish(rewards) if not return_assignment else (p.finish(rewards),
+                                                                 p.finish(plan))
     logk = c * (-1.0 / reg)
     K, u, v = sinkhorn(logk, a, b, iters=iters, tol=tol)
     # Row normalisation cancels u: plan[t] / plan[t].sum() = K[t] v / (K v)[t].

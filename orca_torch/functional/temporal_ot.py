@@ -5,8 +5,15 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from orca_torch.functional import _native
 from orca_torch.functional._checks import check_int, check_positive_scalar
-from orca_torch.functional._sinkhorn import sinkhorn, uniform_marginals
+from orca_torch.functional._sinkhorn import (
+    neg_inverse,
+    sinkhorn,
+    sinkhorn_potentials,
+    split_grad_scalar,
+    uniform_marginals,
+)
 from orca_torch.functional.registry import register_reward_fn
 from orca_torch.functional.simple import problem_band
 from orca_torch.functional.utils import check_problem_finite, prepare_problem
@@ -18,7 +25,7 @@ def temporal_ot_rewards(
     cost: Tensor,
     *,
     mask_k: int = 10,
-    reg: float = 0.01,
+    reg: float | Tensor = 0.01,
     iters: int = 100,
     demo_lengths: Tensor | None = None,
     learner_lengths: Tensor | None = None,
@@ -39,13 +46,20 @@ def temporal_ot_rewards(
     column-marginal error is below 1e-9 at iterations 0, 10, ...; its plan then differs from
     the fixed-iteration one by less than that error.
 
+    On CPU without gradients the iterations run on the band only in a C kernel (in float64
+    whatever the cost's dtype; :mod:`orca_torch.functional._native`), when every valid
+    column has a band entry. Gradients (a cost or ``reg`` that requires grad) go *through
+    the Sinkhorn iterations* (the plan is not held fixed), so they equal finite differences
+    of the computed rewards; that path is the dense torch one.
+
     The cost is used as given: the reference feeds TemporalOT the context-smoothed cost
     (``cost_matrix(..., context=3)``).
 
     Args:
-        cost: ``(..., T, N)`` cost.
+        cost: ``(..., T, N)`` cost (empty leading dims give empty results).
         mask_k: half-width of the band, >= 0 (default 10).
-        reg: entropic regularisation > 0 (default 0.01).
+        reg: entropic regularisation > 0 (default 0.01), a number or a one-element tensor
+            (differentiated if it requires grad).
         iters: number of Sinkhorn iterations, >= 1 (default 100).
         demo_lengths: optional int lengths broadcastable to the leading dims (the band and
             the marginals are those of each problem's m x n matrix).
@@ -61,16 +75,27 @@ def temporal_ot_rewards(
         [-0.0, -0.0]
     """
     mask_k = check_int(mask_k, "mask_k", minimum=0)
-    reg = check_positive_scalar(reg, "reg")
+    reg_value, reg_t = split_grad_scalar(reg, "reg")
+    reg = check_positive_scalar(reg_value, "reg")
     iters = check_int(iters, "iters", minimum=1)
     p = prepare_problem(cost, demo_lengths, learner_lengths)
     c = p.cost
     B, T, N = p.shape
+    if B == 0:
+        empty = c.new_zeros((0, T))
+        return p.finish(empty) if not return_assignment else (p.finish(empty), p.finish(c))
     a, b = uniform_marginals(B, T, N, p.n, p.m, c.dtype, c.device)
     band = problem_band(p, mask_k)  # (B or 1, T, N); False on padding
+    grad = torch.is_grad_enabled() and (c.requires_grad or reg_t is not None)
     empty_col = ~band.any(-2, keepdim=True)  # (B or 1, 1, N)
+    if not return_assignment and not grad:
+        rewards = _native_band(c, band, empty_col, p.n, reg, iters)
+        if rewards is not None:
+            check_problem_finite(p, rewards)
+            return p.finish(rewards)
     if (
         not return_assignment
+        and not grad
         and band.shape[0] == 1
         and 8 * int(band.sum()) < T * N
         and not bool(empty_col.any())
@@ -89,6 +114,13 @@ def temporal_ot_rewards(
         cs = c[rows]
         bs = band if band.shape[0] == 1 else band[rows]
         os = off_band if off_band.shape[0] == 1 else off_band[rows]
+        if grad:
+            logk = torch.where(bs, cs * neg_inverse(reg, reg_t, cs), os)
+            f, g = sinkhorn_potentials(logk, a[rows], b[rows], iters=iters)
+            plan = (logk + f[:, :, None] + g[:, None, :]).exp()
+            rewards.append(-(plan * cs).sum(-1))
+            plans.append(plan)
+            continue
         logk = torch.where(bs, cs * (-1.0 / reg), os)
         K, u, v = sinkhorn(logk, a[rows], b[rows], iters=iters)
         Kc = torch.mul(K, cs, out=logk)
@@ -101,6 +133,34 @@ def temporal_ot_rewards(
         return p.finish(rewards)
     plan = torch.cat(plans) if len(plans) > 1 else plans[0]
     return p.finish(rewards), p.finish(plan)
+
+
+def _native_band(
+    c: Tensor, band: Tensor, empty_col: Tensor, n: Tensor | None, reg: float, iters: int
+) -> Tensor | None:
+    """Rewards by the C band kernel, or None where it does not apply (not CPU, no kernel,
+    tracing, or a valid column without a band entry: the reference spreads such a column
+    over every row, which the band-only iterations do not do)."""
+    if (
+        c.device.type != "cpu"
+        or c.dtype not in (torch.float32, torch.float64)
+        or torch.compiler.is_compiling()
+        or not _native.available()
+    ):
+        return None
+    N = c.shape[-1]
+    if n is None:
+        if bool(empty_col.any()):
+            return None
+    else:
+        valid_col = torch.arange(N) < n[:, None]  # (B, N)
+        if bool((empty_col[:, 0] & valid_col).any()):
+            return None
+    width = band.sum(-1)  # (B or 1, T)
+    start = band.to(torch.int8).argmax(-1)  # first band column of each row (0 if none)
+    return _native.temporal_ot_band(
+        c.contiguous(), start.contiguous(), width.contiguous(), band.shape[0] != 1, reg, iters
+    )
 
 
 def _band_windows(band: Tensor) -> tuple[Tensor, Tensor, int]:

@@ -160,4 +160,34 @@ static inline double orca_log1p(double y) { /* y in [0, 1] */
   return lg + corr;
 }
 
+/* log(x) for finite x > 0 (double): x = 2^e m, m in [0.707, 1.414], then the series of
+ * log1p's. Vectorisable. */
+static inline double orca_log(double x) {
+  int64_t bits;
+  memcpy(&bits, &x, sizeof bits);
+  int64_t e = ((bits >> 52) & 0x7ff) - 1023;
+  int64_t mbits = (bits & 0x000fffffffffffffLL) | 0x3ff0000000000000LL;
+  double m;
+  memcpy(&m, &mbits, sizeof m);
+  int big = m > 1.4142135623730951;
+  m = big ? m * 0.5 : m;
+  double ef = (double)(big ? e + 1 : e);
+  double z = (m - 1.0) / (m + 1.0), z2 = z * z, z4 = z2 * z2, z8 = z4 * z4;
+  double s01 = MADD(z2, 1.0 / 3.0, 1.0), s23 = MADD(z2, 1.0 / 7.0, 1.0 / 5.0);
+  double s45 = MADD(z2, 1.0 / 11.0, 1.0 / 9.0), s67 = MADD(z2, 1.0 / 15.0, 1.0 / 13.0);
+  double s89 = MADD(z2, 1.0 / 19.0, 1.0 / 17.0);
+  double s03 = MADD(z4, s23, s01), s47 = MADD(z4, s67, s45), s8a = MADD(z4, 1.0 / 21.0, s89);
+  double sr = MADD(z8, MADD(z8, s8a, s47), s03);
+  return MADD(ef, 0.69314718055994530942, 2.0 * z * sr);
+}
+
+/* Sum of a[k] * b[k] (n a multiple of 8) in 8 interleaved partial sums, so that it
+ * vectorises without reassociating one sum (no -ffast-math). */
+static inline double dot8(const double *a, const double *b, int64_t n) {
+  double acc[8] = {0, 0, 0, 0, 0, 0, 0, 0};
+  for (int64_t k = 0; k < n; k += 8)
+    for (int l = 0; l < 8; ++l) acc[l] += a[k + l] * b[k + l];
+  return ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
+}
+
 #endif

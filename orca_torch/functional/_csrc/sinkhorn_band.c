@@ -7,7 +7,7 @@
  *   g_j = log b_j - LSE_t(logk[t][j]),   f_t = log a_t - LSE_j(logk[t][j] + g_j),
  * then K = exp(max(logk + f + g, -700)), u = v = 1 and, for it = 1 .. iters - 1,
  *   v_j = b_j / sum_t K[t][j] u_t,   u_t = a_t / sum_j K[t][j] v_j,
- * folding u, v back into f, g (and recomputing K) every 10 iterations. The reward is
+ * folding u, v back into f, g (and recomputing K) every ABSORB iterations. The reward is
  * r_t = -u_t sum_j K[t][j] cost[t][j] v_j. logk = -cost / reg on the band, -inf off it
  * (the caller guarantees that every valid column has a band entry, so off-band entries
  * carry exactly nothing in the reference either).
@@ -21,6 +21,11 @@
 #include "common.h"
 
 #define PAD8(x) (((x) + 7) & ~(int64_t)7)
+/* Iterations between absorptions of u, v into f, g (the torch path: 10, for float32). In
+ * double, one iteration changes u or v by at most a factor max(T, N) (after iteration 0
+ * every column sum lies in [b_j / T, 1], every row sum is a_t), so 25 iterations stay far
+ * from overflow; the result is the same up to rounding. */
+#define ABSORB 25
 
 /* The run of rows of every column: first row cst[j] (-1: none) and height cht[j]. */
 static void col_runs(const int64_t *st, const int64_t *wd, int64_t T, int64_t N, int64_t *cst,
@@ -43,26 +48,22 @@ typedef struct {
   int f64, bad;
 } tob_job;
 
-static inline double dot(const double *a, const double *b, int64_t n) {
-  double s = 0;
-  for (int64_t k = 0; k < n; ++k) s += a[k] * b[k];
-  return s;
-}
-
 static void tob_problem(const tob_job *job, int64_t p, double *buf, int64_t Wp, int64_t Hp) {
   const int64_t T = job->T, N = job->N;
   const int64_t *st = job->start + p * job->stride, *wd = job->width + p * job->stride;
-  /* scratch layout */
-  double *ckr = buf;              /* T x Wp costs on the row windows */
-  double *lkr = ckr + T * Wp;     /* T x Wp log kernel, row windows */
-  double *Kr = lkr + T * Wp;      /* T x Wp */
-  double *lkc = Kr + T * Wp;      /* N x Hp log kernel, column windows */
-  double *Kc = lkc + N * Hp;      /* N x Hp */
-  double *f = Kc + N * Hp, *g = f + T;
-  double *uext = g + N;           /* Hp zeros, T values, Hp zeros */
-  double *vext = uext + T + 2 * Hp; /* Wp zeros, N values, Wp zeros */
-  int64_t *cst = (int64_t *)(vext + N + 2 * Wp), *cht = cst + N;
-  double *u = uext + Hp, *v = vext + Wp;
+  /* scratch layout (every window padded to a multiple of 8 with zeros) */
+  double *ckr = buf;               /* T x Wp costs on the row windows */
+  double *lkr = ckr + T * Wp;      /* T x Wp log kernel, row windows (-inf beyond) */
+  double *Kr = lkr + T * Wp;       /* T x Wp */
+  double *lkc = Kr + T * Wp;       /* N x Hp log kernel, column windows */
+  double *Kc = lkc + N * Hp;       /* N x Hp */
+  double *fext = Kc + N * Hp;      /* Hp pad, T values, Hp pad */
+  double *gext = fext + T + 2 * Hp; /* Wp pad, N values, Wp pad */
+  double *uext = gext + N + 2 * Wp; /* the same layouts for u and v */
+  double *vext = uext + T + 2 * Hp;
+  double *tmp = vext + N + 2 * Wp; /* max(T, N, Wp, Hp) values */
+  int64_t *cst = (int64_t *)(tmp + (T > N ? T : N) + Wp + Hp), *cht = cst + N;
+  double *f = fext + Hp, *g = gext + Wp, *u = uext + Hp, *v = vext + Wp;
   const double neg = -1.0 / job->reg;
   int64_t m = 0, n = 0;
   col_runs(st, wd, T, N, cst, cht);
@@ -73,15 +74,18 @@ static void tob_problem(const tob_job *job, int64_t p, double *buf, int64_t Wp, 
     }
   }
   const double loga = -log((double)m), logb = -log((double)n), a = 1.0 / m, b = 1.0 / n;
-  /* costs and log kernel by rows and by columns (zeros beyond each window) */
+  memset(fext, 0, sizeof(double) * (T + 2 * Hp));
+  memset(gext, 0, sizeof(double) * (N + 2 * Wp));
+  memset(uext, 0, sizeof(double) * (T + 2 * Hp));
+  memset(vext, 0, sizeof(double) * (N + 2 * Wp));
+  /* costs and log kernel by rows and by columns */
   for (int64_t t = 0; t < T; ++t) {
     double *cr = ckr + t * Wp, *lr = lkr + t * Wp;
+    const int64_t row = (p * T + t) * N + st[t];
     for (int64_t k = 0; k < Wp; ++k) {
       double c = 0;
-      if (k < wd[t]) {
-        const int64_t idx = (p * T + t) * N + st[t] + k;
-        c = job->f64 ? ((const double *)job->cost)[idx] : (double)((const float *)job->cost)[idx];
-      }
+      if (k < wd[t])
+        c = job->f64 ? ((const double *)job->cost)[row + k] : (double)((const float *)job->cost)[row + k];
       cr[k] = c;
       lr[k] = k < wd[t] ? c * neg : -INFINITY;
     }
@@ -99,51 +103,47 @@ static void tob_problem(const tob_job *job, int64_t p, double *buf, int64_t Wp, 
   }
   /* iteration 0 in log space (f = 0 on the rows with a band) */
   for (int64_t j = 0; j < N; ++j) {
-    if (cht[j] == 0) { g[j] = -INFINITY; continue; }
+    if (cht[j] == 0) continue;
     const double *lc = lkc + j * Hp;
-    double mx = -INFINITY, s = 0;
-    for (int64_t h = 0; h < cht[j]; ++h) mx = lc[h] > mx ? lc[h] : mx;
-    for (int64_t h = 0; h < cht[j]; ++h) s += orca_exp(lc[h] - mx);
+    double mx = -INFINITY;
+    for (int64_t h = 0; h < Hp; ++h) mx = lc[h] > mx ? lc[h] : mx;
+    for (int64_t h = 0; h < Hp; ++h) tmp[h] = orca_exp(lc[h] - mx);
+    double s = 0;
+    for (int64_t h = 0; h < Hp; ++h) s += tmp[h];
     g[j] = logb - (mx + log(s));
   }
   for (int64_t t = 0; t < T; ++t) {
-    if (wd[t] == 0) { f[t] = -INFINITY; continue; }
-    const double *lr = lkr + t * Wp;
-    double mx = -INFINITY, s = 0;
-    for (int64_t k = 0; k < wd[t]; ++k) {
-      double x = lr[k] + g[st[t] + k];
-      mx = x > mx ? x : mx;
-    }
-    for (int64_t k = 0; k < wd[t]; ++k) s += orca_exp(lr[k] + g[st[t] + k] - mx);
+    if (wd[t] == 0) continue;
+    const double *lr = lkr + t * Wp, *gw = g + st[t];
+    double mx = -INFINITY;
+    for (int64_t k = 0; k < Wp; ++k) tmp[k] = lr[k] + gw[k];
+    for (int64_t k = 0; k < Wp; ++k) mx = tmp[k] > mx ? tmp[k] : mx;
+    for (int64_t k = 0; k < Wp; ++k) tmp[k] = orca_exp(tmp[k] - mx);
+    double s = 0;
+    for (int64_t k = 0; k < Wp; ++k) s += tmp[k];
     f[t] = loga - (mx + log(s));
   }
-  for (int64_t k = 0; k < Hp; ++k) { uext[k] = 0; uext[Hp + T + k] = 0; }
-  for (int64_t k = 0; k < Wp; ++k) { vext[k] = 0; vext[Wp + N + k] = 0; }
   const int64_t iters = job->iters;
   for (int64_t it = 0; it < iters; ++it) {
-    if (it == 0 || (it % 10 == 1 && it > 1)) { /* (re)compute K from f, g; u = v = 1 */
+    if (it == 0 || (it % ABSORB == 1 && it > 1)) { /* (re)compute K from f, g; u = v = 1 */
       for (int64_t t = 0; t < T; ++t) {
-        double *K = Kr + t * Wp;
-        const double *lr = lkr + t * Wp;
-        const double *gw = g + st[t];
+        double *restrict K = Kr + t * Wp;
+        const double *restrict lr = lkr + t * Wp, *restrict gw = g + st[t];
         const double ft = f[t];
-        if (wd[t] == 0) { for (int64_t k = 0; k < Wp; ++k) K[k] = 0; continue; }
         for (int64_t k = 0; k < Wp; ++k) {
-          double x = k < wd[t] ? lr[k] + ft + gw[k < wd[t] ? k : 0] : -INFINITY;
+          double x = lr[k] + ft + gw[k];
           x = x < -700.0 ? -700.0 : x;
-          K[k] = k < wd[t] ? orca_exp(x) : 0.0;
+          double e = orca_exp(x);
+          K[k] = k < wd[t] ? e : 0.0;
         }
       }
-      for (int64_t j = 0; j < N; ++j) {
+      for (int64_t j = 0; j < N; ++j) { /* the same entries, read by columns */
         double *K = Kc + j * Hp;
         const double *lc = lkc + j * Hp;
-        const double gj = g[j];
-        if (cht[j] == 0) { for (int64_t h = 0; h < Hp; ++h) K[h] = 0; continue; }
-        const double *fw = f + cst[j];
+        const int64_t t0 = cht[j] > 0 ? cst[j] : 0;
         for (int64_t h = 0; h < Hp; ++h) {
-          double x = h < cht[j] ? lc[h] + fw[h < cht[j] ? h : 0] + gj : -INFINITY;
-          x = x < -700.0 ? -700.0 : x;
-          K[h] = h < cht[j] ? orca_exp(x) : 0.0;
+          const int64_t t = t0 + h < T ? t0 + h : T - 1, k = j - st[t];
+          K[h] = (lc[h] > -INFINITY && k >= 0 && k < Wp) ? Kr[t * Wp + k] : 0.0;
         }
       }
       for (int64_t t = 0; t < T; ++t) u[t] = wd[t] > 0 ? 1.0 : 0.0;
@@ -152,17 +152,19 @@ static void tob_problem(const tob_job *job, int64_t p, double *buf, int64_t Wp, 
     }
     for (int64_t j = 0; j < N; ++j) {
       if (cht[j] == 0) continue;
-      double s = dot(Kc + j * Hp, u + cst[j], Hp);
+      double s = dot8(Kc + j * Hp, u + cst[j], Hp);
       v[j] = b / (s > 1e-300 ? s : 1e-300);
     }
     for (int64_t t = 0; t < T; ++t) {
       if (wd[t] == 0) continue;
-      double s = dot(Kr + t * Wp, v + st[t], Wp);
+      double s = dot8(Kr + t * Wp, v + st[t], Wp);
       u[t] = a / (s > 1e-300 ? s : 1e-300);
     }
-    if (it % 10 == 0 && it + 1 < iters) { /* absorb u, v into the potentials */
-      for (int64_t t = 0; t < T; ++t) if (wd[t] > 0) f[t] += log(u[t]);
-      for (int64_t j = 0; j < N; ++j) if (cht[j] > 0) g[j] += log(v[j]);
+    if (it % ABSORB == 0 && it + 1 < iters) { /* absorb u, v into the potentials */
+      for (int64_t t = 0; t < T; ++t) tmp[t] = wd[t] > 0 ? orca_log(u[t]) : 0.0;
+      for (int64_t t = 0; t < T; ++t) f[t] += tmp[t];
+      for (int64_t j = 0; j < N; ++j) tmp[j] = cht[j] > 0 ? orca_log(v[j]) : 0.0;
+      for (int64_t j = 0; j < N; ++j) g[j] += tmp[j];
     }
   }
   /* rewards */
@@ -171,9 +173,8 @@ static void tob_problem(const tob_job *job, int64_t p, double *buf, int64_t Wp, 
     double r = 0;
     if (wd[t] > 0) {
       const double *K = Kr + t * Wp, *cr = ckr + t * Wp, *vw = v + st[t];
-      double s = 0;
-      for (int64_t k = 0; k < Wp; ++k) s += K[k] * cr[k] * vw[k];
-      r = -u[t] * s;
+      for (int64_t k = 0; k < Wp; ++k) tmp[k] = K[k] * cr[k];
+      r = -u[t] * dot8(tmp, vw, Wp);
       bad |= !(r > -INFINITY && r < INFINITY);
     }
     if (job->f64) ((double *)job->out)[p * T + t] = r;
@@ -202,7 +203,8 @@ static void *tob_worker(void *arg) {
   }
   free(runs);
   const int64_t Hp = PAD8(hmax);
-  const size_t doubles = 3 * T * Wp + 2 * N * Hp + T + N + (T + 2 * Hp) + (N + 2 * Wp);
+  const size_t doubles = 3 * T * Wp + 2 * N * Hp + 2 * (T + 2 * Hp) + 2 * (N + 2 * Wp) +
+                         (T > N ? T : N) + Wp + Hp;
   double *buf = (double *)malloc(sizeof(double) * doubles + sizeof(int64_t) * 2 * N);
   if (!buf) { job->bad = ORCA_NOMEM; return NULL; }
   for (int64_t p = job->b0; p < job->b1; ++p) tob_problem(job, p, buf, Wp, Hp);
