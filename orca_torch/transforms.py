@@ -442,9 +442,10 @@ class TrajectoryRewardTransform(Transform):
     **n-step returns** (``n_steps > 1``, e.g. DrQ-v2's 3) are computed here, per trajectory,
     after relabelling: the stored transition at step t gets ``("next", reward)`` =
     ``sum_{j<k} gamma^j r_{t+j}`` with ``k = min(n_steps, L - t)`` steps left in its
-    trajectory, every other ``"next"`` entry (observation, done, terminated, ...) from step
-    ``t + k - 1``, ``"steps_to_next_obs"`` = k, and the one-step reward kept at
-    ``("next", "original_reward")``. A loss then bootstraps with
+    trajectory, every other ``"next"`` entry (observation, terminated, ...) from step
+    ``t + k - 1`` except ``done`` and ``truncated``, which stay one-step so that they still
+    mark where each stored episode ends, ``"steps_to_next_obs"`` = k, and the one-step
+    reward kept at ``("next", "original_reward")``. A loss then bootstraps with
     ``(1 - terminated) * gamma^k * Q(next)``. Because every trajectory is complete, nothing
     is carried from one ``extend`` to the next: there is no state to checkpoint and the last
     steps of an episode are stored with it. (TorchRL's ``MultiStepTransform`` also works if
@@ -621,7 +622,10 @@ class TrajectoryRewardTransform(Transform):
         reward_key = _tuple(self.reward_key)
         if reward_key[0] != "next":
             raise ValueError(f"n-step returns need a reward under 'next', got {self.reward_key!r}.")
-        skip = {reward_key[1:]}
+        # done / truncated stay one-step: they keep marking where each stored episode ends
+        # (for anything that segments the storage again); terminated moves with the next
+        # state, since it decides whether the n-step target bootstraps
+        skip = {reward_key[1:], ("done",), ("truncated",)}
         env_key = getattr(self.reward_module, "env_reward_key", None)
         if env_key is not None and _tuple(env_key)[0] == "next":
             skip.add(_tuple(env_key)[1:])

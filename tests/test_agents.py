@@ -3,6 +3,7 @@ replay buffer, SAC round trips."""
 
 from __future__ import annotations
 
+import io
 import os
 
 import pytest
@@ -54,11 +55,14 @@ def test_drqv2_updates_are_finite_and_train_the_encoder_through_the_critic_only(
         stats = agent.update(batch)
     assert all(torch.isfinite(torch.tensor(v)) for v in stats.values())
     assert any(not torch.equal(a, b) for a, b in zip(enc0, agent.encoder.parameters(), strict=True))
-    # the actor's loss does not reach the encoder (the actor sees detached features)
-    agent.opt_encoder.zero_grad(set_to_none=True)
-    h = agent.encoder(batch["pixels"].permute(0, 3, 1, 2).float()).detach()
-    agent.actor(h).sum().backward()
+    # the actor's loss reaches neither the encoder nor the critic, only the actor
+    for p in agent.parameters():
+        p.grad = None
+    h = agent.encoder(batch["pixels"].permute(0, 3, 1, 2).float())  # not detached here
+    agent.loss.actor_loss(h).backward()
     assert all(p.grad is None for p in agent.encoder.parameters())
+    assert all(p.grad is None for p in agent.loss.qvalue_network_params.values(True, True))
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in agent.actor.parameters())
 
 
 def test_drqv2_noise_schedule_and_deterministic_policy():
@@ -74,10 +78,19 @@ def test_drqv2_noise_schedule_and_deterministic_policy():
         a1 = agent.policy(td.clone())["action"]
         a2 = agent.policy(td.clone())["action"]
     torch.testing.assert_close(a1, a2)
-    noisy = agent.policy(td.clone())["action"]
-    assert not torch.equal(noisy, a1)
-    assert (noisy - a1).abs().max() <= TINY.std_clip + 1e-6
-    assert noisy.abs().max() <= 1.0
+    agent.set_step(0)  # std 1: acting noise is not clipped to std_clip (DrQ-v2's act)
+    noisy = torch.stack([agent.policy(td.clone())["action"] for _ in range(20)])
+    with set_interaction_type(InteractionType.DETERMINISTIC):
+        mean = agent.policy(td.clone())["action"]
+    inside = (mean.abs() < 0.5)[None].expand_as(noisy)
+    assert (noisy - mean)[inside].abs().max() > TINY.std_clip + 0.1
+    assert noisy.abs().max() < 1.0
+    # the losses' noise is clipped, and the bound clamp passes the gradient straight through
+    mu = torch.full((1000, 4), 0.95, requires_grad=True)
+    a = agent.loss.noisy_action(mu)
+    assert ((a - mu).abs() <= TINY.std_clip + 1e-6).all() and a.abs().max() < 1.0
+    a.sum().backward()
+    torch.testing.assert_close(mu.grad, torch.ones_like(mu))
 
 
 def test_drqv2_state_round_trip():
@@ -85,11 +98,23 @@ def test_drqv2_state_round_trip():
     a = DrQv2Agent((16, 16, 9), SPEC, TINY)
     a.update(_pixel_batch())
     b = DrQv2Agent((16, 16, 9), SPEC, TINY)
-    b.load_state_dict(a.state_dict())
-    b.load_optim_state_dict(a.optim_state_dict())
+    buf = io.BytesIO()  # through a file, as a checkpoint (load_state_dict may share tensors)
+    torch.save({"agent": a.state_dict(), "optim": a.optim_state_dict()}, buf)
+    buf.seek(0)
+    saved = torch.load(buf, weights_only=False)
+    b.load_state_dict(saved["agent"])
+    b.load_optim_state_dict(saved["optim"])
     td = _pixel_batch(2).select("pixels")
     with set_interaction_type(InteractionType.DETERMINISTIC):
         torch.testing.assert_close(a.policy(td.clone())["action"], b.policy(td.clone())["action"])
+    # the optimisers and the target critic came along: one more update agrees exactly
+    batch = _pixel_batch()
+    torch.manual_seed(1)
+    a.update(batch)
+    torch.manual_seed(1)
+    b.update(batch)
+    for (name, x), y in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
+        assert torch.equal(x, y), name
 
 
 def test_sac_update_changes_actor_and_is_finite():

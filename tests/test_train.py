@@ -112,9 +112,20 @@ def test_resume_continues_exactly(straight_run, tmp_path):
         train(_cfg(tmp_path, task="button-press-v3"), resume=True)
     with pytest.raises(ValueError, match=r"reward: saved 'orca', given 'temporal_ot'"):
         train(_cfg(tmp_path, reward="temporal_ot"), resume=True, explicit={"reward", "out"})
-    # ... but flags that do not change what the run computes may change
-    train(_cfg(tmp_path, steps=500, task="button-press-v3"), resume=True,
-          explicit={"steps", "out"})
+    # ... but flags that do not change what the run computes may change, and a longer run
+    # keeps its buffer (the checkpoint's capacity, not one sized from the new --steps)
+    longer = train(_cfg(tmp_path, steps=625, task="button-press-v3"), resume=True,
+                   explicit={"steps", "out"})
+    assert longer["step"] == 625
+    assert json.loads((tmp_path / "config.json").read_text())["steps"] == 625  # persisted
+    ck = load_checkpoint_file(tmp_path / "checkpoint.pt")
+    assert ck["state"]["capacity"] == a["state"]["capacity"] == 625
+
+
+def test_a_fresh_run_into_a_used_directory_is_refused(straight_run):
+    out, _ = straight_run
+    with pytest.raises(FileExistsError, match="holds another run.*--resume.*--overwrite"):
+        train(_cfg(out))
 
 
 def test_reward_schedule_in_training(tmp_path):
@@ -199,6 +210,13 @@ def test_train_flags_are_generated_from_the_config():
         (["--reward", "orcaa"], "unknown reward 'orcaa'"),
         (["--task", "nope-v3"], "unknown task 'nope-v3'"),
         (["--steps", "ten"], "invalid int value"),
+        (["--scale", "bounded", "--reward", "temporal_ot"], "scale='bounded' is ORCA's"),
+        (["--reward", "env", "--tau", "3"], "--tau and --scale set the sequence rewards"),
+        (["--reward", "ot", "--tau", "3"], "no reward of 'ot' has a temperature"),
+        (["--agent-opt", "gamma=2"], "gamma must be in [0, 1]"),
+        (["--agent-opt", "lr=-1"], "lr must be a finite number > 0"),
+        (["--reward", "gaifo", "--gaifo-opt", "reward=bogus"], "reward must be one of"),
+        (["--reward", "gaifo", "--agent", "drqv2"], "needs a one-step agent"),
     ],
 )
 def test_cli_errors_are_short_and_exit_2(args, message, tmp_path, capsys):
@@ -207,6 +225,14 @@ def test_cli_errors_are_short_and_exit_2(args, message, tmp_path, capsys):
     assert message in err
     assert "Traceback" not in err and len(err.strip().splitlines()) <= 2
     assert not (tmp_path / "config.json").exists()  # refused before any setup
+
+
+def test_resume_with_contradicting_flags_is_a_usage_error(straight_run, capsys):
+    out, _ = straight_run
+    code, err = _main(capsys, "train", "--resume", "--out", str(out), "--seed", "3")
+    assert code == 2 and "seed: saved 0, given 3" in err, err
+    code, err = _main(capsys, "train", "--resume", "--out", str(out), "--tau", "-1")
+    assert code == 2 and "--tau must be a finite number > 0" in err
 
 
 def test_cli_failures_exit_1_and_debug_shows_the_traceback(tmp_path, capsys):
@@ -266,3 +292,42 @@ def test_tiny_protocol_through_a_local_ray_instance(tmp_path):
     mtime = (tmp_path / "door-close-v3" / "orca" / "seed0" / "result.json").stat().st_mtime
     run_protocol(configs, str(tmp_path), launcher="serial")  # finished runs are skipped
     assert (tmp_path / "door-close-v3" / "orca" / "seed0" / "result.json").stat().st_mtime == mtime
+    # a finished run made with another config is reported, never reused silently
+    from dataclasses import replace
+
+    from orca_torch.training.protocol import run_one
+
+    other = run_one(replace(configs[0], scale="bounded"))
+    assert "made with another config (scale: 'first_episode' there, 'bounded' asked)" in (
+        other["error"])
+
+
+def test_pixel_buffers_resume_into_their_own_scratch_folder(tmp_path):
+    """DrQ-v2's on-disk buffer: a resumed run builds its storage in the same run directory
+    and refills it from the checkpoint's dump."""
+    from types import SimpleNamespace
+
+    from tensordict import TensorDict
+
+    from orca_torch.agents.drqv2 import DrQv2Config
+    from orca_torch.training.checkpoint import dump_replay_buffer, load_replay_buffer
+    from orca_torch.training.loop import build_replay_buffer
+
+    agent = SimpleNamespace(config=DrQv2Config(buffer_size=50, batch_size=4), n_step=3,
+                            uses_pixels=True)
+    cfg = TrainConfig(agent="drqv2", steps=40)
+    T = 6
+    done = torch.zeros(T, 1, dtype=torch.bool)
+    done[-1] = True
+    episode = TensorDict({
+        "pixels": torch.randint(0, 255, (T, 8, 8, 9), dtype=torch.uint8),
+        "next": {"pixels": torch.randint(0, 255, (T, 8, 8, 9), dtype=torch.uint8),
+                 "reward": torch.randn(T, 1), "done": done, "terminated": done.clone()},
+    }, [T])
+    rb, _ = build_replay_buffer(cfg, agent, None, None, tmp_path, horizon=T)
+    rb.extend(episode)
+    dump_replay_buffer(rb, tmp_path / "buffer-0000000006.ckpt")
+    again, _ = build_replay_buffer(cfg, agent, None, None, tmp_path, horizon=T, capacity=46)
+    load_replay_buffer(again, tmp_path / "buffer-0000000006.ckpt")  # same scratch folder
+    assert len(again) == T
+    torch.testing.assert_close(again[:]["next", "reward"], rb[:]["next", "reward"])

@@ -245,14 +245,14 @@ def test_compose_with_multistep_sees_relabelled_rewards():
     torch.testing.assert_close(stored["next", "original_reward"], relabelled[:, :T_out])
 
 
-def _n_step_reference(r, next_obs, done, n, gamma):
-    """A loop over the steps of one episode: (returns, next obs, done, steps) per step."""
+def _n_step_reference(r, next_obs, terminated, n, gamma):
+    """A loop over the steps of one episode: (returns, next obs, terminated, steps)."""
     L = r.shape[0]
     out = []
     for t in range(L):
         k = min(n, L - t)
         ret = sum(gamma**j * float(r[t + j]) for j in range(k))
-        out.append((ret, next_obs[t + k - 1], bool(done[t + k - 1]), k))
+        out.append((ret, next_obs[t + k - 1], bool(terminated[t + k - 1]), k))
     return out
 
 
@@ -283,11 +283,14 @@ def test_n_step_returns_are_exact_per_episode(layout):
             r1 = module(ep[None].clone())["next", "reward"][0, :, 0]
             rows.append((stored[start : start + L], r1, ep))
     for got, r1, ep in rows:
-        ref = _n_step_reference(r1, ep["next", "observation"], ep["next", "done"][..., 0], n, gamma)
+        ref = _n_step_reference(r1, ep["next", "observation"], ep["next", "terminated"][..., 0],
+                                n, gamma)
         torch.testing.assert_close(got["next", "reward"][..., 0],
                                    torch.tensor([x[0] for x in ref]), rtol=1e-5, atol=1e-7)
         torch.testing.assert_close(got["next", "observation"], torch.stack([x[1] for x in ref]))
-        assert got["next", "done"][..., 0].tolist() == [x[2] for x in ref]
+        assert got["next", "terminated"][..., 0].tolist() == [x[2] for x in ref]
+        # done stays one-step: it still marks the episode's end in the storage
+        assert torch.equal(got["next", "done"], ep["next", "done"])
         assert got["steps_to_next_obs"][..., 0].tolist() == [x[3] for x in ref]
         torch.testing.assert_close(got["next", "original_reward"][..., 0], r1)
         torch.testing.assert_close(got["observation"], ep["observation"])  # roots untouched

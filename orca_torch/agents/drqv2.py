@@ -153,6 +153,10 @@ class DrQv2Loss(LossModule):
         loss_qvalue = (Q1(h, a) - y)^2 + (Q2(h, a) - y)^2          (mean over the batch)
         loss_actor = -min(Q1, Q2)(sg(h), clip(pi(sg(h)) + eps, -1, 1))  (critic held fixed)
 
+    The clamp to the action bounds passes the gradient straight through (DrQ-v2's truncated
+    normal), so actions pushed past a bound still teach the actor; acting uses the same
+    noise unclipped (:meth:`noisy_action`).
+
     where ``r`` is the n-step reward, ``k`` its ``steps_to_next_obs`` (1 when absent) and
     ``Q'`` the target critic. The encoder learns from ``loss_qvalue`` only.
 
@@ -212,10 +216,17 @@ class DrQv2Loss(LossModule):
         """The exploration std at the current step."""
         return linear_std(int(self.step), self.config)
 
-    def _noisy(self, mu: torch.Tensor) -> torch.Tensor:
-        c = self.config.std_clip
-        noise = (torch.randn_like(mu) * self.std()).clamp(-c, c)
-        return (mu + noise).clamp(-1.0, 1.0)
+    def noisy_action(self, mu: torch.Tensor, *, clip_noise: bool = True) -> torch.Tensor:
+        """``mu`` plus Gaussian noise of the scheduled std, clipped to ``+-std_clip`` when
+        ``clip_noise`` (the losses' target smoothing and actor update; acting samples
+        unclipped noise, as DrQ-v2 does), then clamped to ``(-1, 1)`` with a straight-through
+        gradient (the clamp does not cut the actor's gradient at the bounds)."""
+        noise = torch.randn_like(mu) * self.std()
+        if clip_noise:
+            noise = noise.clamp(-self.config.std_clip, self.config.std_clip)
+        x = mu + noise
+        bounded = x.clamp(-1.0 + 1e-6, 1.0 - 1e-6)
+        return x - x.detach() + bounded.detach()
 
     def _pixels(self, td: TensorDictBase, key: NestedKey) -> torch.Tensor:
         x = td.get(key)
@@ -230,7 +241,7 @@ class DrQv2Loss(LossModule):
         """``y`` ``(B, 1)`` of the batch (see the class docstring)."""
         k = self.tensor_keys
         h_next = self.encoder(self._pixels(td, ("next", k.pixels)))
-        a_next = self._noisy(self.actor(h_next))
+        a_next = self.noisy_action(self.actor(h_next))
         tq1, tq2 = self._q(self.target_qvalue_network_params, h_next, a_next)
         reward = td.get(("next", k.reward)).reshape(-1, 1).to(tq1.dtype)
         steps = td.get(k.steps_to_next_obs, None)
@@ -253,7 +264,7 @@ class DrQv2Loss(LossModule):
         """The actor's loss on features ``h`` (detached here: the encoder learns from the
         critic only), against the critic's current parameters held fixed."""
         h = h.detach()
-        a = self._noisy(self.actor(h))
+        a = self.noisy_action(self.actor(h))
         q1, q2 = self._q(self.qvalue_network_params.detach(), h, a)
         return -torch.min(q1, q2).mean()
 
@@ -283,7 +294,7 @@ class _Policy(nn.Module):
         with torch.no_grad():
             mu = agent.actor(agent.encoder(x))
             if interaction_type() != InteractionType.DETERMINISTIC:
-                mu = agent.loss._noisy(mu)
+                mu = agent.loss.noisy_action(mu, clip_noise=False)
         return mu.reshape(*lead, -1)
 
 

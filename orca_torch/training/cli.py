@@ -22,12 +22,18 @@ def _check(fn, *args, **kwargs):
 
 def _train(args: argparse.Namespace) -> int:
     from orca_torch.training.config import config_from_args
-    from orca_torch.training.loop import train
+    from orca_torch.training.loop import resolve_config, train
 
     cfg, explicit = config_from_args(args)
-    if not args.resume:
-        _check(cfg.validate)
-    result = train(cfg, resume=args.resume, explicit=explicit)
+    _check(cfg.validate)
+    if args.resume:  # flags contradicting the saved run are bad arguments too
+        try:
+            cfg = resolve_config(cfg, True, explicit)
+        except ValueError as err:
+            from orca_torch.cli import UsageError
+
+            raise UsageError(str(err)) from None
+    result = train(cfg, resume=args.resume, overwrite=args.overwrite)
     print(json.dumps({k: v for k, v in result.items() if k != "config"}, indent=1))
     return 0
 
@@ -74,6 +80,8 @@ def register(subparsers) -> None:
     add_config_arguments(p)
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out exactly where its checkpoint stopped")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start afresh in an --out that holds another run (deletes its files)")
     p.set_defaults(func=_train)
 
     q = subparsers.add_parser(

@@ -30,7 +30,7 @@ __all__ = [
 ]
 
 LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
-SCALE_NAMES = ("first_episode", "bounded", "none")
+SCALE_NAMES = ("first_episode", "bounded", "calibrated", "progress", "none")
 # fields a resumed run may change (they do not change what the run computes)
 RESUMABLE_CHANGES = frozenset({"steps", "progress", "threads", "logger"})
 
@@ -103,8 +103,10 @@ class TrainConfig:
     scale: str = _opt(
         "first_episode",
         "reward scale: first_episode (the paper's 10 / |first episode's summed reward|), "
-        "bounded (ORCA's per-subgoal geometric mean), none, or a number > 0",
-        metavar="first_episode|bounded|none|FLOAT",
+        "bounded (ORCA's per-subgoal geometric mean), calibrated (ORCA at a temperature set "
+        "by the demo's own costs, in [0, 1]; tau cancels), progress (a sharper calibrated "
+        "ORCA plus the in-order progress so far, in [0, 1]), none, or a number > 0",
+        metavar="first_episode|bounded|calibrated|progress|none|FLOAT",
     )
     reward_limit: float = _opt(
         1e4, "stop with an error when a scaled reward exceeds this (never clipped)"
@@ -118,12 +120,12 @@ class TrainConfig:
         flag="--agent-opt", metavar="KEY=VALUE",
     )
     gaifo_options: dict[str, Any] = _opt(
-        {}, "override a GAIfO option, e.g. updates_per_step=0.5 (repeatable)",
+        {}, "override a GAIfO option, e.g. update_every=2 or grad_penalty=1 (repeatable)",
         flag="--gaifo-opt", metavar="KEY=VALUE",
     )
     fast: bool = _opt(False, "smaller CPU agent (SAC 2x256, batch 256, lr 3e-4, 1 update/step)")
     threads: int | None = _opt(None, "torch threads")
-    progress: bool = _opt(True, "show a progress bar", flag="--no-progress")
+    progress: bool = _opt(True, "hide the progress bar", flag="--no-progress")
     max_abs_q: float = _opt(1e5, "stop with an error when |Q| exceeds this")
     logger: str = _opt("csv", "extra logger beside log.csv (csv: none)", choices=LOGGERS)
     out: str | None = _opt(None, "run directory (default runs/TASK-REWARD-sSEED)")
@@ -134,8 +136,7 @@ class TrainConfig:
         """``out``, or ``runs/TASK-REWARD-sSEED``."""
         if self.out:
             return self.out
-        tag = self.reward.replace(":", "_").replace(",", "+")
-        return f"runs/{self.task}-{tag}-s{self.seed}"
+        return f"runs/{self.task}-{reward_tag(self.reward)}-s{self.seed}"
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=1)
@@ -179,7 +180,8 @@ class TrainConfig:
             isinstance(self.tau, (int, float)) and math.isfinite(self.tau) and self.tau > 0
         ):
             raise ValueError(f"--tau must be a finite number > 0, got {self.tau!r}.")
-        parse_scale(self.scale)
+        scale = parse_scale(self.scale)
+        self._check_reward_options(scale)
         if self.misaligned is not None:
             parse_misaligned(self.misaligned)
         if self.agent not in ("sac", "drqv2"):
@@ -207,12 +209,44 @@ class TrainConfig:
                 raise ValueError(f"--demo {i}: expected a file path, got {path!r}.")
 
 
+    def _check_reward_options(self, scale: str | float | None) -> None:
+        """``--scale`` and ``--tau`` against the rewards they apply to (the modules' own
+        checks, on a two-frame stand-in demo: no demo needed yet)."""
+        import torch
+
+        from orca_torch.functional import reward_fn_defaults
+        from orca_torch.rewards import SequenceReward
+
+        names = reward_names(self.reward)
+        if names[0] in ("env", "gaifo"):
+            if self.tau is not None or self.scale != TrainConfig.scale:
+                raise ValueError(
+                    f"--tau and --scale set the sequence rewards; --reward {names[0]} has none "
+                    f"(drop them)."
+                )
+            return
+        if self.tau is not None and not any("tau" in reward_fn_defaults(n) for n in names):
+            raise ValueError(f"--tau: no reward of {self.reward!r} has a temperature tau.")
+        for name in names:
+            try:
+                SequenceReward(name, torch.zeros(2, 1), scale=scale, context=self.context,
+                               metric=self.metric)
+            except ValueError as err:
+                raise ValueError(f"--scale {self.scale} with --reward {name}: {err}") from None
+
+
 def _flag(name: str) -> str:
     f = next(f for f in dataclasses.fields(TrainConfig) if f.name == name)
     return f.metadata.get("flag", "--" + name.replace("_", "-"))
 
 
 # ------------------------------------------------------------------------------ parsers
+def reward_tag(spec: str) -> str:
+    """``--reward`` as a folder name (``"temporal_ot:500000,orca"`` ->
+    ``"temporal_ot_500000+orca"``)."""
+    return spec.replace(":", "_").replace(",", "+")
+
+
 def reward_names(spec: str) -> list[str]:
     """The reward names of ``--reward`` (one, or a schedule's), checked."""
     from orca_torch.functional import reward_fn_names
@@ -240,20 +274,21 @@ def reward_names(spec: str) -> list[str]:
 
 
 def parse_scale(text: str | float | None) -> str | float | None:
-    """``--scale`` -> the module's ``scale``: ``"first_episode"``, ``"bounded"``, None or a
-    float > 0."""
+    """``--scale`` -> the module's ``scale``: a name of :data:`SCALE_NAMES` (``"none"``
+    gives None) or a float > 0."""
     if text is None or text == "none":
         return None
     if isinstance(text, (int, float)) and not isinstance(text, bool):
         value = float(text)
-    elif text in ("first_episode", "bounded"):
+    elif text in SCALE_NAMES:
         return text
     else:
         try:
             value = float(text)
         except (TypeError, ValueError):
             raise ValueError(
-                f"--scale must be first_episode, bounded, none or a number > 0, got {text!r}."
+                f"--scale must be first_episode, bounded, none or a number > 0, or one of the "
+                f"demo-calibrated scales calibrated, progress; got {text!r}."
             ) from None
     if not (math.isfinite(value) and value > 0):
         raise ValueError(f"--scale must be a finite number > 0 when numeric, got {text!r}.")
@@ -328,18 +363,35 @@ def parse_agent_options(agent: str, items: dict[str, Any], *, fast: bool = False
                 "frame_stack", "channels", "feature_dim"):
         if key in out and out[key] < 1:
             raise ValueError(f"--agent-opt {key} must be >= 1, got {out[key]!r}.")
-    for key in ("random_steps", "pad", "std_steps"):
+    for key in ("random_steps", "pad", "std_steps", "std_clip", "std_start", "std_end"):
         if key in out and out[key] < 0:
             raise ValueError(f"--agent-opt {key} must be >= 0, got {out[key]!r}.")
+    for key in ("lr", "alpha_init"):
+        if key in out and not (math.isfinite(out[key]) and out[key] > 0):
+            raise ValueError(f"--agent-opt {key} must be a finite number > 0, got {out[key]!r}.")
+    if "gamma" in out and not 0 <= out["gamma"] <= 1:
+        raise ValueError(f"--agent-opt gamma must be in [0, 1], got {out['gamma']!r}.")
+    if "target_tau" in out and not 0 < out["target_tau"] <= 1:
+        raise ValueError(f"--agent-opt target_tau must be in (0, 1], got {out['target_tau']!r}.")
     return out
 
 
 def parse_gaifo_options(items: dict[str, Any]) -> dict[str, Any]:
     """Checks ``--gaifo-opt`` keys against :class:`GAIfOConfig` fields and types."""
+    from orca_torch.gaifo import GAIFO_REWARDS
+
     out = _typed_options(GAIfOConfig, items, "GAIfO", "--gaifo-opt")
     for key in ("hidden", "depth", "update_every"):
         if key in out and out[key] < 1:
             raise ValueError(f"--gaifo-opt {key} must be >= 1, got {out[key]!r}.")
+    if "lr" in out and not (math.isfinite(out["lr"]) and out["lr"] > 0):
+        raise ValueError(f"--gaifo-opt lr must be a finite number > 0, got {out['lr']!r}.")
+    if "grad_penalty" in out and not (math.isfinite(out["grad_penalty"])
+                                      and out["grad_penalty"] >= 0):
+        raise ValueError(f"--gaifo-opt grad_penalty must be >= 0, got {out['grad_penalty']!r}.")
+    if "reward" in out and out["reward"] not in GAIFO_REWARDS:
+        raise ValueError(f"--gaifo-opt reward must be one of {sorted(GAIFO_REWARDS)}, got "
+                         f"{out['reward']!r}.")
     return out
 
 

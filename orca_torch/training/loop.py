@@ -29,6 +29,7 @@ import functools
 import json
 import math
 import random
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,6 +41,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 
+from orca_torch.functional import reward_fn_defaults
 from orca_torch.rewards import RewardSanityError, RewardSchedule, SequenceReward
 from orca_torch.training.checkpoint import (
     atomic_save,
@@ -73,7 +75,9 @@ __all__ = [
     "build_reward",
     "collect",
     "evaluate_run",
+    "buffer_capacity",
     "load_checkpoint",
+    "resolve_config",
     "reward_features",
     "save_checkpoint",
     "setup",
@@ -139,7 +143,7 @@ def build_reward(cfg: TrainConfig, demos: list[TensorDictBase]
 
     def make(name: str) -> SequenceReward:
         options = dict(STATE_REWARD_DEFAULTS.get(name, {}))
-        if cfg.tau is not None and name == "orca":
+        if cfg.tau is not None and "tau" in reward_fn_defaults(name):
             options["tau"] = cfg.tau
         return SequenceReward(
             name, states, metric=cfg.metric, context=cfg.context, scale=parse_scale(cfg.scale),
@@ -168,16 +172,26 @@ def build_gaifo(cfg: TrainConfig, demos: list[TensorDictBase]):
     )
 
 
-def build_replay_buffer(cfg: TrainConfig, agent, reward, gaifo, run_dir: Path, horizon: int):
+def buffer_capacity(cfg: TrainConfig, agent, horizon: int) -> int:
+    """Transitions the replay buffer holds: the agent's ``buffer_size``, or fewer when the
+    run is shorter (a storage allocates its whole capacity at the first write)."""
+    return min(agent.config.buffer_size, cfg.steps + horizon * cfg.num_envs)
+
+
+def build_replay_buffer(cfg: TrainConfig, agent, reward, gaifo, run_dir: Path, horizon: int,
+                        *, capacity: int | None = None):
     """The replay buffer and its reward transform.
 
     Sequence rewards relabel complete episodes on ``extend``
     (:class:`~orca_torch.transforms.TrajectoryRewardTransform`, with the agent's n-step
     returns); GAIfO rewards sampled batches; ``env`` keeps the stored reward. Pixel agents
-    store on disk (``LazyMemmapStorage`` under the run directory).
+    store on disk (``LazyMemmapStorage`` in ``run_dir/buffer``, emptied first: a resumed
+    run refills it from its checkpoint). ``capacity`` defaults to :func:`buffer_capacity`;
+    a resumed run passes its checkpoint's, so that a longer ``--steps`` changes nothing.
     """
     acfg = agent.config
-    capacity = min(acfg.buffer_size, cfg.steps + horizon * cfg.num_envs)
+    if capacity is None:
+        capacity = buffer_capacity(cfg, agent, horizon)
     if gaifo is not None:
         from orca_torch.gaifo import GAIfORewardTransform
 
@@ -188,6 +202,7 @@ def build_replay_buffer(cfg: TrainConfig, agent, reward, gaifo, run_dir: Path, h
             reward, n_steps=n, gamma=acfg.gamma if n > 1 else None
         )
     if agent.uses_pixels:
+        shutil.rmtree(run_dir / "buffer", ignore_errors=True)
         storage = LazyMemmapStorage(capacity, scratch_dir=str(run_dir / "buffer"))
     else:
         storage = LazyTensorStorage(capacity)
@@ -282,10 +297,24 @@ class Run:
         return reward_names(self.cfg.reward)[0]
 
 
-def _resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None) -> TrainConfig:
-    run_dir = Path(cfg.run_dir)
+def _comparable(name: str, value: Any) -> Any:
+    if name == "scale":
+        return parse_scale(value)
+    return value
+
+
+def resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None = None
+                   ) -> TrainConfig:
+    """The config a run uses: ``cfg``, or with ``resume`` the saved one of ``cfg.run_dir``
+    with the changes it allows (``steps``, ``progress``, ``threads``, ``logger``).
+
+    Args:
+        explicit: the fields the user gave (CLI flags): those that contradict the saved run
+            raise ``ValueError``, naming them. None: every field counts as given.
+    """
     if not resume:
         return cfg
+    run_dir = Path(cfg.run_dir)
     saved_path = run_dir / "config.json"
     if not saved_path.exists():
         raise FileNotFoundError(f"--resume: no run to resume in {run_dir} (no config.json).")
@@ -295,8 +324,13 @@ def _resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None) -
         raise ValueError(f"--resume: {saved_path} is damaged ({err}).") from None
     names = {f.name for f in dataclasses.fields(TrainConfig)} - {"out"}
     given = names if explicit is None else (set(explicit) & names)
-    clash = {n: (getattr(saved, n), getattr(cfg, n)) for n in sorted(given - RESUMABLE_CHANGES)
-             if getattr(saved, n) != getattr(cfg, n)}
+    clash = {}
+    for name in sorted(given - RESUMABLE_CHANGES):
+        old, new = getattr(saved, name), getattr(cfg, name)
+        if name in ("agent_options", "gaifo_options") and explicit is not None:
+            new = {**old, **new}  # options given again with the same values are fine
+        if _comparable(name, old) != _comparable(name, new):
+            clash[name] = (old, new)
     if clash:
         what = ", ".join(f"{n}: saved {a!r}, given {b!r}" for n, (a, b) in clash.items())
         raise ValueError(
@@ -313,36 +347,61 @@ def _expert_cumulative_success(run_dir: Path, cfg: TrainConfig, demos, horizon: 
     from orca_torch.tasks import TASKS, expert_cumulative_success
 
     path = run_dir / "expert.json"
+    key = {"task": cfg.task, "eval_seed": eval_seed, "episodes": cfg.eval_episodes}
     if path.exists():
-        return float(json.loads(path.read_text())["cum_success"])
+        saved = json.loads(path.read_text())
+        if {k: saved.get(k) for k in key} == key:
+            return float(saved["cum_success"])
     if cfg.task in TASKS:
         value = expert_cumulative_success(cfg.task, seed=eval_seed, episodes=cfg.eval_episodes)
     else:
         succ = demos[0].get("success").float()
         value = float(succ.sum() + max(horizon - succ.numel(), 0) * succ[-1])
-    atomic_write_text(path, json.dumps({"cum_success": value}))
+    atomic_write_text(path, json.dumps({**key, "cum_success": value}))
     return value
 
 
-def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None = None) -> Run:
+# what a run directory holds (removed by overwrite=True)
+_RUN_FILES = ("config.json", "checkpoint.pt", "log.csv", "result.json", "error.txt",
+              "expert.json", "demos.pt", "reward.pt")
+
+
+def _clear_run_dir(run_dir: Path) -> None:
+    for name in _RUN_FILES:
+        (run_dir / name).unlink(missing_ok=True)
+    for sub in ("episodes", "buffer", "tensorboard", "wandb", "mlflow"):
+        shutil.rmtree(run_dir / sub, ignore_errors=True)
+    for old in run_dir.glob("buffer-*.ckpt*"):
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None = None,
+          overwrite: bool = False) -> Run:
     """Builds (or, with ``resume``, restores) everything a run needs.
 
     Args:
         cfg: the run's configuration (validated first, before anything slow).
         resume: continue the run in ``cfg.run_dir`` from its checkpoint.
-        explicit: the config fields the user gave (CLI flags); on resume, those that differ
-            from the saved config are an error (except ``steps``, ``progress``, ``threads``
-            and ``logger``). None: every field counts as given.
+        explicit: see :func:`resolve_config`.
+        overwrite: start afresh in a run directory that holds another run (its files are
+            deleted); without it such a directory is refused.
     """
     cfg.validate()
-    cfg = _resolve_config(cfg, resume, explicit)
+    cfg = resolve_config(cfg, resume, explicit)
     run_dir = Path(cfg.run_dir)
-    ckpt = run_dir / "checkpoint.pt"
-    if resume and not ckpt.exists():
-        raise FileNotFoundError(f"--resume: no checkpoint at {ckpt}.")
+    ckpt_path = run_dir / "checkpoint.pt"
+    ck = None
+    if resume:
+        ck = load_checkpoint_file(ckpt_path)  # first: its buffer capacity sizes the buffer
+    elif (run_dir / "config.json").exists():
+        if not overwrite:
+            raise FileExistsError(
+                f"{run_dir} holds another run (config.json): resume it with --resume, start "
+                f"afresh there with --overwrite, or choose a new --out."
+            )
+        _clear_run_dir(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    if not resume:
-        atomic_write_text(run_dir / "config.json", cfg.to_json())
+    atomic_write_text(run_dir / "config.json", cfg.to_json())  # with a resume's new --steps
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     _seed_all(cfg.seed)
@@ -362,7 +421,9 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
     agent = make_agent(cfg.agent, probe_env, fast=cfg.fast, **options)
     horizon = (TASKS[cfg.task].horizon if cfg.task in TASKS
                else int(demos[0].get_non_tensor(("meta", "horizon"))))
-    rb, transform = build_replay_buffer(cfg, agent, reward, gaifo, run_dir, horizon)
+    capacity = None if ck is None else ck["state"].get("capacity")
+    rb, transform = build_replay_buffer(cfg, agent, reward, gaifo, run_dir, horizon,
+                                        capacity=capacity)
     explore = _ExplorePolicy(agent.policy, probe_env.action_spec)
     probe_env.close()
     eval_seed = cfg.seed + 1_000_003
@@ -373,9 +434,9 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
               expert_cum=expert_cum, eval_seed=eval_seed, logger=logger)
     run.state = {"step": 0, "episodes": 0, "segment": 0, "updates_owed": 0.0, "updates": 0,
                  "next_eval": cfg.eval_every, "wall": 0.0, "last": {}, "recent_reward": [],
-                 "recent_success": [], "q_abs_max": 0.0}
+                 "recent_success": [], "q_abs_max": 0.0, "capacity": rb.storage.max_size}
     if resume:
-        load_checkpoint(run)
+        load_checkpoint(run, ck)
         logger.truncate(run.state["step"])
     (run_dir / "episodes").mkdir(exist_ok=True)
     return run
@@ -479,31 +540,39 @@ def evaluate_run(run: Run) -> dict[str, Any]:
 
 
 def save_checkpoint(run: Run) -> None:
-    """Writes ``checkpoint.pt`` (and, for on-disk buffers, ``buffer.ckpt/``) atomically."""
+    """Writes ``checkpoint.pt`` atomically. An on-disk buffer is dumped first into a folder
+    named after the step (``buffer-<step>.ckpt``) that the checkpoint names, so a kill
+    between the two leaves the previous checkpoint with its own buffer; older folders are
+    removed once the checkpoint is in place."""
     state = run.state
     state["wall"] = time.time() - state["t0"]
     uses_disk = isinstance(run.rb.storage, LazyMemmapStorage)
+    rb_dir = f"buffer-{state['step']:010d}.ckpt" if uses_disk else None
     if uses_disk:
-        dump_replay_buffer(run.rb, run.run_dir / "buffer.ckpt")
+        dump_replay_buffer(run.rb, run.run_dir / rb_dir)
     payload = {
         "agent": run.agent.state_dict(), "optim": run.agent.optim_state_dict(),
-        "rb": None if uses_disk else run.rb.state_dict(),
+        "rb": None if uses_disk else run.rb.state_dict(), "rb_dir": rb_dir,
         "reward": None if run.reward is None else run.reward.state_dict(),
         "gaifo": None if run.gaifo is None else run.gaifo.state_dict(),
-        "state": {k: v for k, v in state.items() if k != "t0"}, "rng": _rng_state(),
+        "state": {k: v for k, v in state.items() if k != "t0"},
+        "train_stats": dict(run.train_stats), "rng": _rng_state(),
     }
     atomic_save(payload, run.run_dir / "checkpoint.pt")
+    for old in run.run_dir.glob("buffer-*.ckpt"):
+        if old.name != rb_dir:
+            shutil.rmtree(old, ignore_errors=True)
 
 
-def load_checkpoint(run: Run) -> None:
-    """Restores what :func:`save_checkpoint` wrote."""
+def load_checkpoint(run: Run, ck: dict | None = None) -> None:
+    """Restores what :func:`save_checkpoint` wrote (``ck``: the loaded checkpoint)."""
     path = run.run_dir / "checkpoint.pt"
-    ck = load_checkpoint_file(path)
+    ck = load_checkpoint_file(path) if ck is None else ck
     try:
         run.agent.load_state_dict(ck["agent"])
         run.agent.load_optim_state_dict(ck["optim"])
         if ck["rb"] is None:
-            load_replay_buffer(run.rb, run.run_dir / "buffer.ckpt")
+            load_replay_buffer(run.rb, run.run_dir / ck["rb_dir"])
         else:
             run.rb.load_state_dict(ck["rb"])
         if run.reward is not None:
@@ -511,12 +580,19 @@ def load_checkpoint(run: Run) -> None:
         if run.gaifo is not None:
             run.gaifo.load_state_dict(ck["gaifo"])
         run.state = ck["state"]
+        run.train_stats = dict(ck.get("train_stats", {}))
         _set_rng_state(ck["rng"])
     except (KeyError, RuntimeError, TypeError) as err:
         raise ValueError(
             f"the checkpoint {path} does not fit this run ({type(err).__name__}: {err}); was "
             f"it written by another version or configuration? Delete it to start afresh."
         ) from None
+    if len(run.rb) > run.state["step"] or (run.state["step"] and len(run.rb) == 0):
+        raise ValueError(
+            f"the replay buffer restored for {path} holds {len(run.rb)} transitions, which "
+            f"does not match the checkpoint's step {run.state['step']}: delete the run "
+            f"directory's checkpoint to start afresh."
+        )
 
 
 def _result(run: Run) -> dict[str, Any]:
@@ -526,14 +602,14 @@ def _result(run: Run) -> dict[str, Any]:
 
 
 def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | None = None,
-          explicit: set[str] | None = None) -> dict:
+          explicit: set[str] | None = None, overwrite: bool = False) -> dict:
     """Trains an agent from the demos with the configured reward; returns the final metrics.
 
     Args:
         cfg: the run's configuration.
         resume: continue from ``cfg.run_dir/checkpoint.pt`` (exactly where it stopped).
         stop_after_segments: stop after this many segments in this call (tests, time limits).
-        explicit: see :func:`setup`.
+        explicit, overwrite: see :func:`setup`.
 
     Returns:
         The last evaluation's metrics plus ``step``, ``run_dir``, ``q_abs_max`` (the largest
@@ -545,7 +621,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
     from torchrl.collectors import Collector
     from tqdm.auto import tqdm
 
-    run = setup(cfg, resume=resume, explicit=explicit)
+    run = setup(cfg, resume=resume, explicit=explicit, overwrite=overwrite)
     cfg, state = run.cfg, run.state
     acfg = run.agent.config
     state["t0"] = time.time() - state["wall"]

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from orca_torch.training.checkpoint import atomic_write_text
-from orca_torch.training.config import TrainConfig
+from orca_torch.training.config import TrainConfig, reward_tag
 from orca_torch.training.loop import train
 
 __all__ = ["protocol_configs", "protocol_report", "read_results", "run_one", "run_protocol"]
@@ -45,28 +45,45 @@ def protocol_configs(
                        eval_every=eval_every, eval_episodes=eval_episodes,
                        checkpoint_every=eval_every, threads=1, progress=False, scale=scale,
                        num_demos=demos, **overrides)
-    configs = [replace(base, task=t, reward=r, seed=s, out=str(Path(out) / t / _tag(r) /
-                                                               f"seed{s}"))
+    configs = [replace(base, task=t, reward=r, seed=s,
+                       out=str(Path(out) / t / reward_tag(r) / f"seed{s}"))
                for t in tasks for r in rewards for s in seeds]
     for cfg in configs:
         cfg.validate()
     return configs
 
 
-def _tag(reward: str) -> str:
-    return reward.replace(":", "_").replace(",", "+")
+# fields that do not change what a run computes: a finished run may differ in these
+_UNCOMPARED = {"progress", "threads", "logger", "out"}
+
+
+def _differences(saved: dict, cfg: TrainConfig) -> dict[str, tuple]:
+    want = dataclasses.asdict(cfg)
+    return {k: (saved.get(k), v) for k, v in want.items()
+            if k not in _UNCOMPARED and saved.get(k) != v}
 
 
 def run_one(cfg: TrainConfig) -> dict:
-    """One run of the sweep: skipped when its ``result.json`` exists, resumed when it has a
-    checkpoint; a failure is written to ``error.txt`` and returned, not raised."""
+    """One run of the sweep: skipped when its ``result.json`` exists (and was made with the
+    same config: a different one is an error, not a silent reuse), resumed when it has a
+    checkpoint, started afresh otherwise; a failure is written to ``error.txt`` and
+    returned, not raised."""
     run_dir = Path(cfg.out)
     done = run_dir / "result.json"
-    if done.exists():
-        return json.loads(done.read_text())
     try:
+        if done.exists():
+            result = json.loads(done.read_text())
+            diff = _differences(result.get("config", {}), cfg)
+            if diff:
+                what = ", ".join(f"{k}: {a!r} there, {b!r} asked" for k, (a, b) in diff.items())
+                raise ValueError(
+                    f"{done} was made with another config ({what}): use a new --out for the "
+                    f"sweep, or delete that run to redo it."
+                )
+            return result
         resume = (run_dir / "checkpoint.pt").exists()
-        result = train(cfg, resume=resume)
+        # a run killed before its first checkpoint left nothing worth keeping
+        result = train(cfg, resume=resume, overwrite=not resume)
     except Exception as err:  # one failed run must not kill the sweep
         run_dir.mkdir(parents=True, exist_ok=True)
         message = f"{type(err).__name__}: {err}"
@@ -178,10 +195,3 @@ def protocol_report(configs: list[TrainConfig], out: str, *, plots: bool = True)
         except ImportError:  # matplotlib (the 'plot' extra) missing: the table still stands
             pass
     return text
-
-
-def config_of(run_dir: str | Path) -> TrainConfig:
-    """The saved config of a run directory."""
-    data = json.loads((Path(run_dir) / "config.json").read_text())
-    return TrainConfig.from_dict({k: v for k, v in data.items()
-                                  if k in {f.name for f in dataclasses.fields(TrainConfig)}})
