@@ -10,9 +10,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import InteractionType, set_interaction_type
-from torchrl.data import Bounded
-
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.objectives import LossModule
 
 from orca_torch.agents import SACAgent
