@@ -54,3 +54,27 @@ def test_native_multithreaded_batches_match_torch():
     # >= 2**16 cost entries: the problems are split over threads
     cost = torch.randint(0, 3, (90, 30, 25), generator=torch.Generator().manual_seed(2)).double()
     assert torch.equal(dtw_rewards(cost), _torch_path(cost))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_gradients_are_exactly_minus_the_weighted_path(dtype):
+    """r_t = -sum_j path[t, j] C[t, j] with the path piecewise constant in C, so the gradient
+    of sum_t w_t r_t is -w_t path[t, j], exactly (ties included: the path is the one the
+    forward chose), also on padded problems (0 on the padding), up to the rounding of the
+    row normalisation."""
+    g = torch.Generator().manual_seed(3)
+    for ties in (False, True):
+        if ties:
+            cost = torch.randint(0, 3, (4, 9, 7), generator=g).to(dtype)
+        else:
+            cost = torch.rand(4, 9, 7, generator=g).to(dtype)
+        n, m = torch.tensor([7, 3, 1, 5]), torch.tensor([9, 4, 2, 9])
+        for kw in ({}, {"demo_lengths": n, "learner_lengths": m}):
+            _, path = dtw_rewards(cost, return_assignment=True, **kw)
+            w = torch.rand(4, 9, generator=g).to(dtype)
+            c = cost.clone().requires_grad_()
+            (dtw_rewards(c, **kw) * w).sum().backward()
+            eps = torch.finfo(dtype).eps  # w / count vs w * (1 / count): an ulp or two
+            torch.testing.assert_close(c.grad, -w[..., None] * path, rtol=4 * eps, atol=0)
+            assert ((c.grad != 0) == (path != 0)).all()  # exactly the path's cells
+            assert path.sum(-1)[:, :1].eq(1).all()  # a real path, row-normalised

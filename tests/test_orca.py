@@ -312,11 +312,18 @@ def test_native_and_torch_agree_on_random_ragged_batches():
                 torch.testing.assert_close(a, b, atol=tol, rtol=tol)
 
 
-def test_value_checks_can_be_disabled():
-    cost = _cost(3, 4, seed=19)
-    with value_checks(False):
-        r = orca_rewards(cost)
-    torch.testing.assert_close(r, orca_rewards(cost))
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_value_checks_can_be_disabled(backend):
+    cost = _cost(2, 6, 4, seed=19)
+    cost[1, 2, 1] = math.nan  # an accumulated column: every later reward of problem 1 uses it
+    with pytest.raises(ValueError, match="cost contains NaN"):
+        orca_rewards(cost, backend=backend)
+    with value_checks(False):  # no scan, no error: but never a number made from a NaN
+        r = orca_rewards(cost, backend=backend)
+    assert torch.isnan(r[1, 2:]).all()
+    # the length bounds stay checked: kernels index memory with them
+    with value_checks(False), pytest.raises(ValueError, match=r"demo_lengths must lie in"):
+        orca_rewards(cost, demo_lengths=torch.tensor([4, 5]), backend=backend)
 
 
 # ------------------------------------------------------------------ in-order beats the rest
@@ -370,3 +377,246 @@ def test_native_multithreaded_batches_match_torch():
         a = orca_rewards(cost, log=True, backend="native", **kw)
         b = orca_rewards(cost, log=True, backend="torch", **kw)
         torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+
+
+# ------------------------------------------------------------------ native gradients
+def _grads(cost, backend, g, **kw):
+    c = cost.clone().requires_grad_()
+    r = orca_rewards(c, backend=backend, **kw)
+    r.backward(g)
+    return r.detach(), c.grad
+
+
+NATIVE = pytest.mark.skipif(not _native.available(), reason="native kernels unavailable")
+
+
+@NATIVE
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("ties", [False, True])
+def test_native_hard_gradient_equals_torch_autograd_of_the_scan(dtype, ties):
+    """Bit for bit, on random and on heavily tied costs (integer costs: many equal
+    entries), with integer upstream gradients (so that no sum is rounded), across the
+    single-rollout rows kernel and the 16/32-lane blocks (M = 1 .. 70), ragged."""
+    rng = np.random.default_rng(30 + ties)
+    for M in (1, 3, 16, 31, 32, 33, 70):
+        T, N = (int(v) for v in rng.integers(1, 20, size=2))
+        raw = rng.integers(0, 3, size=(M, T, N)) if ties else rng.random((M, T, N)) * 2
+        cost = torch.from_numpy(raw).to(dtype)
+        n = torch.from_numpy(rng.integers(1, N + 1, size=M))
+        t = torch.from_numpy(rng.integers(1, T + 1, size=M))
+        for kw in ({}, {"demo_lengths": n, "learner_lengths": t}):
+            g = torch.from_numpy(rng.integers(-2, 3, size=(M, T))).to(dtype)
+            ra, ga = _grads(cost, "native", g, tau=0.5, log=True, **kw)
+            rb, gb = _grads(cost, "torch", g, tau=0.5, log=True, **kw)
+            assert torch.equal(ra, rb), (M, T, N, kw)
+            assert torch.equal(ga, gb), (M, T, N, kw)
+            # probability rewards: the same up to the rounding of exp's gradient
+            g2 = torch.from_numpy(rng.random((M, T))).to(dtype)
+            _, ga = _grads(cost, "native", g2, tau=0.5, **kw)
+            _, gb = _grads(cost, "torch", g2, tau=0.5, **kw)
+            torch.testing.assert_close(ga, gb, rtol=1e-6, atol=1e-12)
+
+
+@NATIVE
+def test_native_hard_gradient_breaks_ties_like_torch_cummax_by_hand():
+    # two equal costs in column 0: cummax keeps the later one, so r_1 depends on c[1, 0]
+    cost = torch.zeros(2, 2, dtype=torch.float64)
+    _, g = _grads(cost, "native", torch.ones(2, dtype=torch.float64), log=True)
+    assert torch.equal(g, -torch.ones(2, 2, dtype=torch.float64))  # not [[-2, -1], [0, -1]]
+    # and a strict maximum does carry over: r_1 = lp[0, 0] + lp[1, 1]
+    cost = torch.tensor([[0.0, 1.0], [3.0, 1.0]], dtype=torch.float64)
+    _, g = _grads(cost, "native", torch.ones(2, dtype=torch.float64), log=True)
+    assert torch.equal(g, -torch.tensor([[2.0, 1.0], [0.0, 1.0]], dtype=torch.float64))
+
+
+@NATIVE
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_native_smooth_forward_and_backward_match_torch(dtype):
+    rng = np.random.default_rng(31)
+    for M in (1, 5, 8, 33, 64, 70):  # narrow blocks below 64 (f32) / 32 (f64), wide above
+        T, N = (int(v) for v in rng.integers(1, 16, size=2))
+        cost = torch.from_numpy(rng.random((M, T, N)) * 2).to(dtype)
+        n = torch.from_numpy(rng.integers(1, N + 1, size=M))
+        t = torch.from_numpy(rng.integers(1, T + 1, size=M))
+        for kw in ({}, {"demo_lengths": n, "learner_lengths": t}):
+            for gamma in (0.05, 1.0):
+                g = torch.from_numpy(rng.random((M, T))).to(dtype)
+                ra, ga = _grads(cost, "native", g, tau=0.7, smooth=gamma, log=True, **kw)
+                # the reference: torch's scan in float64
+                rb, gb = _grads(cost.double(), "torch", g.double(), tau=0.7, smooth=gamma,
+                                log=True, **kw)
+                tol = 1e-5 if dtype == torch.float32 else 1e-12
+                ok = torch.isfinite(rb)
+                err = (ra.double() - rb)[ok].abs().max() / (rb[ok].abs().max() + 1e-30)
+                assert err < tol, (M, T, N, kw, gamma)
+                gerr = (ga.double() - gb).abs().max() / (gb.abs().max() + 1e-30)
+                assert gerr < tol, (M, T, N, kw, gamma)
+
+
+@NATIVE
+def test_native_smooth_matches_loop_reference():
+    for shape in [(1, 1), (3, 1), (1, 4), (5, 4), (9, 13), (30, 7)]:
+        cost = _cost(2, *shape, seed=32)
+        got = orca_rewards(cost, tau=0.5, smooth=0.3, log=True, backend="native")
+        for b in range(2):
+            want = orca_log_reference(cost[b].numpy(), 0.5, smooth=0.3)[:, -1]
+            assert np.abs(got[b].numpy() - want).max() <= 1e-10
+
+
+@NATIVE
+@pytest.mark.parametrize("smooth", [0.0, 0.2])
+def test_native_gradcheck(smooth):
+    cost = _cost(3, 6, 5, seed=33).requires_grad_()
+    lengths = torch.tensor([5, 2, 1])
+    f = lambda c: orca_rewards(c, tau=0.7, smooth=smooth, log=True, backend="native",  # noqa: E731
+                               demo_lengths=lengths)
+    assert torch.autograd.gradcheck(f, (cost,))
+
+
+@NATIVE
+@pytest.mark.parametrize("smooth", [0.0, 0.25])
+def test_native_backward_keeps_at_most_one_byte_per_cell(smooth):
+    """What autograd keeps for the backward: the cost (smooth) and at most one byte per cost
+    entry (hard: the choices, a bit per cell in full lane blocks; smooth: checkpoints)."""
+    for M, T, N in [(1, 125, 50), (37, 100, 100), (64, 60, 40)]:
+        cost = torch.rand(M, T, N, requires_grad=True)
+        saved: list[torch.Tensor] = []
+        with torch.autograd.graph.saved_tensors_hooks(lambda x, s=saved: s.append(x) or x,
+                                                      lambda x: x):
+            r = orca_rewards(cost, smooth=smooth, log=True, backend="native")
+        extra = sum(
+            x.untyped_storage().nbytes() for x in saved
+            if x.untyped_storage().data_ptr() != cost.untyped_storage().data_ptr()
+        )
+        assert extra <= M * T * N, (M, T, N, extra)
+        r.sum().backward()  # and the backward runs from just that
+        assert torch.isfinite(cost.grad).all()
+
+
+# ------------------------------------------------------------------ tau, streaming, empty
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("smooth", [0.0, 0.3])
+def test_tau_that_requires_grad_gets_its_gradient(backend, smooth):
+    cost = _cost(2, 5, 4, seed=34)
+    tau = torch.tensor(0.7, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(
+        lambda tt: orca_rewards(cost, tau=tt, smooth=smooth, log=True, backend=backend), (tau,)
+    )
+    r = orca_rewards(cost, tau=tau, smooth=smooth, backend=backend).sum()
+    (g,) = torch.autograd.grad(r, tau)
+    assert g.abs() > 0
+    # streaming too
+    state, total = None, 0.0
+    for t in range(5):
+        r_t, state = orca_stream_step(state, cost[:, t], tau=tau, smooth=smooth, log=True)
+        total = total + r_t.sum()
+    (gs,) = torch.autograd.grad(total, tau)
+    (go,) = torch.autograd.grad(
+        orca_rewards(cost, tau=tau, smooth=smooth, log=True, backend="torch").sum(), tau
+    )
+    torch.testing.assert_close(gs, go)
+
+
+@pytest.mark.parametrize("smooth", [0.0, 0.3])
+def test_streaming_gradients_are_finite_from_the_first_step_and_equal_offline(smooth):
+    cost = _cost(2, 6, 5, seed=35)
+    c = cost.clone().requires_grad_()
+    state, rs = None, []
+    for t in range(6):
+        r, state = orca_stream_step(state, c[:, t], smooth=smooth, tau=0.5, log=True)
+        rs.append(r)
+    (g_first,) = torch.autograd.grad(rs[0].sum(), c, retain_graph=True)
+    assert torch.isfinite(g_first).all()
+    (g,) = torch.autograd.grad(torch.stack(rs, -1).sum(), c)
+    c2 = cost.clone().requires_grad_()
+    orca_rewards(c2, smooth=smooth, tau=0.5, log=True, backend="torch").sum().backward()
+    torch.testing.assert_close(g, c2.grad)
+
+
+def test_streaming_with_a_tiny_tau_works_in_log_space():
+    cost = _cost(3, 8, 6, seed=36)
+    tau = 1e-4  # log rewards near -1e4: the probabilities are 0 in any float dtype
+    state, logs, probs = None, [], []
+    for t in range(8):
+        p, _ = orca_stream_step(state, cost[:, t], tau=tau)  # from the same state
+        r, state = orca_stream_step(state, cost[:, t], tau=tau, log=True)
+        logs.append(r)
+        probs.append(p)
+    logs = torch.stack(logs, -1)
+    assert torch.isfinite(logs).all() and float(logs.max()) < -100
+    torch.testing.assert_close(logs, orca_rewards(cost, tau=tau, log=True), rtol=1e-12, atol=0)
+    assert (torch.stack(probs, -1) == 0).all()  # exp(-hundreds): 0, as the true value rounds
+
+
+@pytest.mark.parametrize("batch", [(0,), (0, 3), (2, 0)])
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_empty_batches_give_empty_results(batch, backend):
+    cost = torch.rand(*batch, 5, 4)
+    assert orca_rewards(cost, backend=backend).shape == (*batch, 5)
+    r, cov = orca_rewards(cost, backend=backend, return_assignment=True,
+                          demo_lengths=torch.full(batch, 2))
+    assert r.shape == (*batch, 5) and cov.shape == (*batch, 5, 4)
+    assert orca_coverage(cost).shape == (*batch, 5, 4)
+    r_t, state = orca_stream_step(None, cost[..., 0, :])
+    assert r_t.shape == batch and state.shape == (*batch, 3)
+    c = cost.clone().requires_grad_()
+    orca_rewards(c, backend=backend, smooth=0.1).sum().backward()
+    assert c.grad.shape == cost.shape
+
+
+def test_empty_frame_dims_and_wrong_length_counts_are_clear_errors():
+    for fn in (orca_rewards, orca_coverage):
+        with pytest.raises(ValueError, match="at least one learner frame and one demo frame"):
+            fn(torch.rand(2, 0, 4))
+        with pytest.raises(ValueError, match=r"demo_lengths of shape \(3,\).*does not broadcast"):
+            fn(torch.rand(2, 5, 4), demo_lengths=torch.tensor([1, 2, 3]))
+    with pytest.raises(ValueError, match="N >= 1 demo frames"):
+        orca_stream_step(None, torch.rand(3, 0))
+    with pytest.raises(ValueError, match=r"demo_lengths of shape \(3,\).*does not broadcast"):
+        orca_stream_step(None, torch.rand(2, 4), demo_lengths=torch.tensor([1, 2, 3]))
+
+
+# ------------------------------------------------------------------ coverage on padded rows
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_coverage_with_learner_lengths_masks_padded_rows(backend):
+    cost = _cost(3, 9, 5, seed=37)
+    t_len = torch.tensor([9, 4, 1])
+    n_len = torch.tensor([5, 3, 2])
+    padded = cost.masked_fill(torch.arange(9)[None, :, None] >= t_len[:, None, None], math.nan)
+    r, cov = orca_rewards(padded, learner_lengths=t_len, demo_lengths=n_len,
+                          return_assignment=True, backend=backend)
+    L = orca_coverage(padded, learner_lengths=t_len, demo_lengths=n_len)
+    for b in range(3):
+        m, n = int(t_len[b]), int(n_len[b])
+        assert (cov[b, m:] == 0).all() and torch.isneginf(L[b, m:]).all()
+        want = orca_coverage(cost[b, :m, :n])
+        torch.testing.assert_close(L[b, :m, :n], want)
+        torch.testing.assert_close(cov[b, :m, :n], want.exp())
+        assert (cov[b, :, n:] == 0).all() and torch.isneginf(L[b, :, n:]).all()
+        torch.testing.assert_close(cov[b, :m, n - 1], r[b, :m])
+
+
+# ------------------------------------------------------------------ memory guard (13.5)
+def test_torch_path_splits_itself_or_fails_fast_when_memory_is_short(monkeypatch):
+    from orca_torch.functional import orca as orca_mod
+
+    cost = _cost(40, 30, 20, seed=38, dtype=torch.float32)  # 24000 cells: ~1 MB on this path
+    want_r = orca_rewards(cost, backend="torch", log=True)
+    want_cov = orca_coverage(cost)
+    monkeypatch.setattr(orca_mod, "_GUARD_FROM", 0)
+    monkeypatch.setattr(orca_mod, "_available_memory", lambda device: 300_000)
+    calls = []
+    real = orca_mod._torch_log_rewards
+    monkeypatch.setattr(orca_mod, "_torch_log_rewards",
+                        lambda lp, n, s: calls.append(lp.shape[0]) or real(lp, n, s))
+    got = orca_rewards(cost, backend="torch", log=True)
+    assert len(calls) > 1 and max(calls) < 40  # it ran in chunks of problems
+    torch.testing.assert_close(got, want_r, rtol=0, atol=0)
+    torch.testing.assert_close(orca_coverage(cost), want_cov, rtol=0, atol=0)
+    # gradients cannot be chunked inside: a clear error saying how much and how to split
+    with pytest.raises(MemoryError, match=r"GiB.*split the 40 problems.*chunks of at most \d+"):
+        orca_rewards(cost.clone().requires_grad_(), backend="torch")
+    # a result that itself does not fit cannot be chunked either
+    monkeypatch.setattr(orca_mod, "_available_memory", lambda device: 1000)
+    with pytest.raises(MemoryError, match="the ORCA coverage matrix"):
+        orca_coverage(cost)

@@ -41,6 +41,7 @@ _COMMON = ["-O3", "-fno-math-errno", "-ffp-contract=off", "-fPIC", "-shared", "-
 _FLAG_SETS = (["-march=native", *_COMMON], _COMMON)  # tuned, then portable
 _lock = threading.Lock()
 _lib: ctypes.CDLL | None = None
+_lib_path: Path | None = None
 _error: str | None = None
 _tried = False
 
@@ -141,8 +142,16 @@ def _build() -> ctypes.CDLL:
                 errors.append(f"{target}: {e}")
                 continue
         _declare(lib)
+        global _lib_path
+        _lib_path = target
         return lib
     raise RuntimeError("compilation failed: " + " | ".join(errors))
+
+
+def library_path() -> Path | None:
+    """The file of the loaded library (None if none is loaded)."""
+    _load()
+    return _lib_path
 
 
 def _declare(lib: ctypes.CDLL) -> None:
@@ -316,20 +325,22 @@ def orca_hard_backward(
 
 # ------------------------------------------------------------------------------ ORCA, smooth
 def _smooth_layout(M: int, T: int, N: int, dtype: torch.dtype) -> tuple[bool, int, int]:
-    """(small, lanes, K): narrow blocks below a full wide block; segments of K rows chosen
-    so that the checkpoints take at most one byte per cost entry (and about sqrt(T) rows)."""
+    """(small, lanes, K): narrow blocks below a full wide block; segments of K rows, about
+    sqrt(T), long enough that the checkpoints (the state before every segment but the
+    first) take at most one byte per cost entry."""
     small = M < lanes(dtype, smooth=True)
     W = lanes(dtype, small, smooth=True)
     blocks = -(-M // W)
     elem = 8 if dtype == torch.float64 else 4
-    k_min = max(1, -(-(blocks * W * elem) // max(M, 1)))
-    K = max(k_min, math.isqrt(max(T - 1, 0)) + 1)
+    # (ceil(T / K) - 1) * blocks * W * N * elem <= M * T * N
+    cmax = (M * T) // (blocks * W * elem)
+    K = max(-(-T // (cmax + 1)), math.isqrt(max(T - 1, 0)) + 1)
     return small, W, min(K, T)
 
 
 def smooth_checkpoint_numel(M: int, T: int, N: int, dtype: torch.dtype) -> int:
     small, W, K = _smooth_layout(M, T, N, dtype)
-    return -(-M // W) * -(-T // K) * N * W
+    return -(-M // W) * (-(-T // K) - 1) * N * W
 
 
 def orca_smooth(
@@ -342,10 +353,9 @@ def orca_smooth(
     f64 = cost.dtype == torch.float64
     small, _, K = _smooth_layout(M, T, N, cost.dtype)
     out = torch.empty((M, T), dtype=cost.dtype)
-    ck = (
-        torch.empty(smooth_checkpoint_numel(M, T, N, cost.dtype), dtype=cost.dtype)
-        if keep else None
-    )
+    ck = None
+    if keep:  # (at least one element, so that a buffer pointer exists)
+        ck = torch.empty(max(1, smooth_checkpoint_numel(M, T, N, cost.dtype)), dtype=cost.dtype)
     name = f"orca_smooth_fwd_{'f64' if f64 else 'f32'}{'_small' if small else ''}"
     rc = getattr(lib, name)(
         cost.data_ptr(), M, T, N, _ptr(n), _ptr(t), tau, gamma, out.data_ptr(), _ptr(ck), K,

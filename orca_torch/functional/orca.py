@@ -197,6 +197,8 @@ def _choose_backend(backend: str, cost: Tensor) -> str:
             )
         elif not _triton_module().available():
             reason = f"triton is unavailable ({_triton_module().unavailable_reason()})"
+        elif cost.device.type != "cuda" and not _triton_module().interpreted():
+            reason = "triton was imported before TRITON_INTERPRET=1 was set"
         if reason is not None:
             raise ValueError(
                 f"backend='triton' cannot be used because {reason}. Use backend='auto' or "
@@ -219,7 +221,10 @@ def _choose_backend(backend: str, cost: Tensor) -> str:
         return backend
     if reason is None:
         return "native"
-    if cost.device.type == "cuda" and not compiling and _triton_module().available():
+    if (
+        cost.device.type == "cuda" and not compiling and _triton_module().available()
+        and cost.shape[-2] <= _triton_module().MAX_T
+    ):
         return "triton"
     return "torch"
 
@@ -311,7 +316,7 @@ def _chunked(fn, M: int, chunk: int, cost: Tensor, n, t, lead: tuple, T: int, N:
         for s in range(0, M, chunk)
     ]
     if isinstance(parts[0], tuple):
-        return tuple(torch.cat(p).reshape(*lead, *p[0].shape[1:]) for p in zip(*parts))
+        return tuple(torch.cat(p).reshape(*lead, *p[0].shape[1:]) for p in zip(*parts, strict=True))
     return torch.cat(parts).reshape(*lead, *parts[0].shape[1:])
 
 

@@ -14,7 +14,7 @@
  * soft-argmax weights, computed from the forward values. The forward keeps the state (row t0
  * - 1 of S) at the start of every segment of K rows; the backward recomputes one segment at
  * a time (K rows of S and q in scratch), then walks it in reverse. Saved memory: the
- * checkpoints, ceil(T / K) rows per problem.
+ * checkpoints, ceil(T / K) - 1 rows per lane (the first segment starts from -inf).
  */
 
 #define SCAT_(a, b) a##b
@@ -124,8 +124,8 @@ static void SFN(sm_fwd_block_)(SFN(sm_job_) *job, int64_t blk, REAL *state, REAL
   int bad = 0;
   REAL last[LW], rec[LW];
   for (int64_t t = 0; t < L.tmax; ++t) {
-    if (job->ckpt && t % K == 0)
-      memcpy(job->ckpt + ((blk * nseg + t / K) * N) * LW, state, sizeof(REAL) * N * LW);
+    if (job->ckpt && t % K == 0 && t > 0) /* segment 0 starts from -inf: not stored */
+      memcpy(job->ckpt + ((blk * (nseg - 1) + t / K - 1) * N) * LW, state, sizeof(REAL) * N * LW);
     bad |= SFN(sm_fill_)(job, &L, blk, t, tile, last);
     SFN(sm_row_)(&L, state, state, tile, rec);
     for (int w = 0; w < L.lanes; ++w) {
@@ -153,9 +153,10 @@ static void *SFN(sm_fwd_worker_)(void *arg) {
   return NULL;
 }
 
-/* scratch: S rows (K x N x LW), q rows (K x N x LW), carry (N x LW), out tile (N x LW) */
+/* scratch: S rows (K x N x LW), q rows (K x N x LW), carry (N x LW), out tile (N x LW), the
+ * start state (N x LW, -inf) */
 static void SFN(sm_bwd_block_)(SFN(sm_job_) *job, int64_t blk, REAL *S, REAL *Q, REAL *carry,
-                               REAL *otile) {
+                               REAL *otile, const REAL *start) {
   const int64_t T = job->T, N = job->N, m0 = blk * LW, K = job->K, NW = N * LW;
   SFN(sm_lanes_) L;
   SFN(sm_setup_)(job, blk, &L);
@@ -169,7 +170,7 @@ static void SFN(sm_bwd_block_)(SFN(sm_job_) *job, int64_t blk, REAL *S, REAL *Q,
   REAL last[LW], rec[LW], g[LW], dv[LW];
   for (int64_t s = (tmax + K - 1) / K - 1; s >= 0; --s) {
     const int64_t t0 = s * K, t1 = (t0 + K < tmax) ? t0 + K : tmax;
-    const REAL *ck = job->ckpt + ((blk * nseg + s) * N) * LW;
+    const REAL *ck = s == 0 ? start : job->ckpt + ((blk * (nseg - 1) + s - 1) * N) * LW;
     for (int64_t t = t0; t < t1; ++t) { /* recompute the segment's rows */
       REAL *q = Q + (t - t0) * NW;
       SFN(sm_fill_)(job, &L, blk, t, q, last);
@@ -210,17 +211,19 @@ static void SFN(sm_bwd_block_)(SFN(sm_job_) *job, int64_t blk, REAL *S, REAL *Q,
 static void *SFN(sm_bwd_worker_)(void *arg) {
   SFN(sm_job_) *job = (SFN(sm_job_) *)arg;
   const int64_t NW = job->N * LW;
-  REAL *buf = (REAL *)malloc(sizeof(REAL) * (2 * job->K + 2) * NW);
+  REAL *buf = (REAL *)malloc(sizeof(REAL) * (2 * job->K + 3) * NW);
   if (!buf) { job->bad = ORCA_NOMEM; return NULL; }
+  REAL *start = buf + (2 * job->K + 2) * NW;
+  for (int64_t k = 0; k < NW; ++k) start[k] = -INFINITY;
   for (int64_t b = job->b0; b < job->b1; ++b)
     SFN(sm_bwd_block_)(job, b, buf, buf + job->K * NW, buf + 2 * job->K * NW,
-                       buf + (2 * job->K + 1) * NW);
+                       buf + (2 * job->K + 1) * NW, start);
   free(buf);
   return NULL;
 }
 
 /* Forward: out (M, T) log rewards (rewards with want_exp); ckpt NULL or
- * ceil(M / LW) * ceil(T / K) * N * LW values. */
+ * ceil(M / LW) * (ceil(T / K) - 1) * N * LW values. */
 int SFN(orca_smooth_fwd_)(const REAL *cost, int64_t M, int64_t T, int64_t N, const int64_t *nlen,
                           const int64_t *tlen, REAL tau, REAL gamma, REAL *out, REAL *ckpt, int64_t K,
                           int want_exp, int n_threads) {
@@ -244,7 +247,8 @@ int SFN(orca_smooth_fwd_)(const REAL *cost, int64_t M, int64_t T, int64_t N, con
 int SFN(orca_smooth_bwd_)(const REAL *cost, int64_t M, int64_t T, int64_t N, const int64_t *nlen,
                           const int64_t *tlen, REAL tau, REAL gamma, const REAL *ckpt, int64_t K,
                           const REAL *gin, REAL *grad, int n_threads) {
-  if (!sizes_ok(M, T, N) || K < 1 || !(tau > 0) || !(gamma > 0) || !ckpt) return ORCA_BADARG;
+  if (!sizes_ok(M, T, N) || K < 1 || !(tau > 0) || !(gamma > 0) || (!ckpt && K < T))
+    return ORCA_BADARG;
   if (!lengths_ok(nlen, M, N) || !lengths_ok(tlen, M, T)) return ORCA_BADARG;
   const int64_t blocks = (M + LW - 1) / LW;
   if (blocks == 0) return ORCA_OK;
