@@ -60,3 +60,12 @@ __all__ += [
     "temporal_ot_rewards",
     "threshold_rewards",
 ]
+
+# --- ORCA reward shapes with the demo's own cost unit (scale="calibrated" | "progress") ---
+from orca_torch.functional.shaping import (  # noqa: E402
+    calibrated_log_rewards,
+    demo_cost_scale,
+    orca_progress_rewards,
+)
+
+__all__ += ["calibrated_log_rewards", "demo_cost_scale", "orca_progress_rewards"]
