@@ -39,11 +39,24 @@ misaligned demos against every negative; "(c) learner" how often each complete `
 variant beats every negative, with the aligned demo), and the Spearman rank correlation of
 summed reward with progress over all candidates of a trial, averaged over trials.
 
+Two more columns measure the *magnitudes* a training run would see (issue 14):
+
+* growth: ``|return of full| / |return of a random-policy rollout|``, the median over
+  trials and random rollouts. Under the paper's scale (the first, random, episode's
+  return fixed to 10) this is how far rewards can grow by the time the learner completes
+  the demo in order (below 1: they shrink, as for the negative-cost baselines).
+* spread: ``max / min`` of the returns of a trial's random rollouts (median over trials):
+  how much the first-episode factor depends on which random episode came first.
+
 ORCA's temperature comes from the cost scale: ``tau`` = the median Euclidean distance
 between two frames of the demo (its self-cost matrix), so that ``P = exp(-C / tau)`` is
 ``1/e`` for a typical mismatch and near 1 for a match. Rows ``orca (tau=1)`` and
 ``orca (bounded)`` (the per-subgoal geometric mean ``exp(log r_t / N)``, same ``tau``) are
-given beside it. Every other method uses the registry's defaults (the paper's), Threshold
+given beside it, with ``orca (tau=10)`` (training's temperature on these features) and
+``orca (calibrated)`` / ``orca (progress)`` (``ORCAReward(scale=...)``: ORCA at a
+temperature set by the demo's own costs, so ``tau`` cancels, the latter sharper and with an
+in-order progress term; their first-episode factor is one constant per trial and changes
+no ranking). Every other method uses the registry's defaults (the paper's), Threshold
 included (``tau = 1``; with state costs across scenes its ``P > 0.9`` is never reached at
 the first subgoal for any ``tau`` in 0.1..3, so it never advances).
 """
@@ -313,22 +326,18 @@ def tau_from_cost_scale(demo: torch.Tensor) -> float:
     return float(off.median().clamp_min(1e-6)) if off.numel() else 1.0
 
 
-def _bounded_orca(cost: torch.Tensor, tau: float, x: torch.Tensor,
-                  demo: torch.Tensor) -> torch.Tensor:
-    """ORCA's per-subgoal geometric mean ``exp(log r_t / N)``, bounded in (0, 1].
+def _module_orca(scale: str):
+    """``fn(cost, tau, x, demo)``: ORCA through the reward module, ``ORCAReward(scale=scale)``
+    (a fresh module per trial, so a first-episode factor is fixed on the trial's first
+    candidate, the in-order one)."""
+    from orca_torch.rewards import ORCAReward
 
-    Through the reward module (``ORCAReward(scale="bounded")``) when it exists, else
-    computed here from the log rewards.
-    """
-    try:
-        from orca_torch.rewards import ORCAReward
-    except ImportError:
-        from orca_torch.functional import orca_rewards
+    def fn(cost: torch.Tensor, tau: float, x: torch.Tensor, demo: torch.Tensor) -> torch.Tensor:
+        module = ORCAReward(demo, tau=tau, metric="euclidean", scale=scale, reward_limit=None)
+        with torch.no_grad():
+            return module(x)
 
-        return (orca_rewards(cost, tau=tau, log=True) / cost.shape[-1]).exp()
-    module = ORCAReward(demo, tau=tau, metric="euclidean", scale="bounded")
-    with torch.no_grad():
-        return module(x)
+    return fn
 
 
 def methods() -> dict[str, object]:
@@ -339,8 +348,11 @@ def methods() -> dict[str, object]:
     for name in reward_fn_names():
         if name == "orca":
             out[name] = lambda c, tau, *_: get_reward_fn("orca", tau=tau)(c)
-            out["orca (bounded)"] = _bounded_orca
+            out["orca (bounded)"] = _module_orca("bounded")
             out["orca (tau=1)"] = lambda c, tau, *_: get_reward_fn("orca", tau=1.0)(c)
+            out["orca (tau=10)"] = lambda c, tau, *_: get_reward_fn("orca", tau=10.0)(c)
+            out["orca (calibrated)"] = _module_orca("calibrated")
+            out["orca (progress)"] = _module_orca("progress")
         else:
             out[name] = lambda c, tau, *_, n=name: get_reward_fn(n)(c)
     return out
@@ -377,6 +389,8 @@ def summarize(rows: list[dict]) -> dict[str, dict[str, float]]:
     for name in names:
         hits: dict[str, list[float]] = {m: [] for m in (*MODES, "demo", "learner")}
         rho: dict[str, list[float]] = {"aligned": [], "misaligned": []}
+        growth: list[float] = []
+        spread: list[float] = []
         for row in rows:
             s = np.asarray(row["scores"][name], dtype=np.float64)
             kinds = np.asarray(row["kinds"])
@@ -393,11 +407,26 @@ def summarize(rows: list[dict]) -> dict[str, dict[str, float]]:
             r = spearman(s, prog)
             if not math.isnan(r):
                 rho["aligned" if row["demo"] == "aligned" else "misaligned"].append(r)
+            rand = np.abs(s[kinds == "random"])
+            if len(rand):
+                growth += [_log10_ratio(abs(full), v) for v in rand]
+                spread.append(_log10_ratio(float(rand.max()), float(rand.min())))
         out[name] = {
             **{f"top1_{m}": float(np.mean(v)) if v else math.nan for m, v in hits.items()},
             **{f"spearman_{m}": float(np.mean(v)) if v else math.nan for m, v in rho.items()},
+            "log10_growth": float(np.median(growth)) if growth else math.nan,
+            "log10_spread": float(np.median(spread)) if spread else math.nan,
         }
     return out
+
+
+def _log10_ratio(a: float, b: float) -> float:
+    """``log10(a / b)`` for ``a, b >= 0``: +inf when only ``b`` is 0, 0 when both are."""
+    if b == 0.0:
+        return 0.0 if a == 0.0 else math.inf
+    if a == 0.0:
+        return -math.inf
+    return math.log10(a) - math.log10(b)
 
 
 COLUMNS = [
@@ -408,7 +437,20 @@ COLUMNS = [
     ("top1_random", "(d) random policy"),
     ("spearman_aligned", "Spearman, aligned demo"),
     ("spearman_misaligned", "Spearman, misaligned demos"),
+    ("log10_growth", "growth: in order / random"),
+    ("log10_spread", "spread: random / random"),
 ]
+
+
+def _ratio_text(log10: float) -> str:
+    """``10 ** log10`` as ``"0.31x"``, ``"42x"`` or ``"1.9e27x"`` (no float overflow)."""
+    if math.isinf(log10):
+        return "inf" if log10 > 0 else "0"
+    if abs(log10) < 3:
+        v = 10**log10
+        return f"{v:.0f}x" if v >= 10 else f"{v:.2g}x"
+    e = math.floor(log10)
+    return f"{10 ** (log10 - e):.1f}e{e}x"
 
 
 def markdown(summary: dict[str, dict[str, float]]) -> str:
@@ -423,6 +465,8 @@ def markdown(summary: dict[str, dict[str, float]]) -> str:
                 cells.append("-")
             elif key.startswith("top1"):
                 cells.append(f"{100 * v:.0f}%")
+            elif key.startswith("log10"):
+                cells.append(_ratio_text(v))
             else:
                 cells.append(f"{v:+.2f}")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")

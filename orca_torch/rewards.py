@@ -37,7 +37,17 @@ from tensordict import NestedKey, TensorDictBase
 from tensordict.utils import unravel_key
 from torch import Tensor, nn
 
-from orca_torch.functional import cost_matrix, get_reward_fn, pool_demos, reward_fn_names
+from orca_torch.functional import (
+    calibrated_log_rewards,
+    cost_matrix,
+    demo_cost_scale,
+    get_reward_fn,
+    orca_coverage,
+    orca_progress_rewards,
+    pool_demos,
+    reward_fn_defaults,
+    reward_fn_names,
+)
 from orca_torch.functional.utils import describe, pad_sequences
 
 __all__ = [
@@ -55,7 +65,11 @@ __all__ = [
     "EvenReward",
 ]
 
-_NAMED_SCALES = ("first_episode", "bounded")
+_NAMED_SCALES = ("first_episode", "bounded", "calibrated", "progress")
+# ORCA shapes measured in each demo's own cost unit (they hold the demo_cost_scale buffer)
+_DEMO_UNIT_SCALES = ("calibrated", "progress")
+# scales whose factor target_return / |sum| is fixed on the first trajectory rewarded
+_FIRST_EPISODE_SCALES = ("first_episode", *_DEMO_UNIT_SCALES)
 
 
 # ------------------------------------------------------------------------------ helpers
@@ -272,14 +286,21 @@ class SequenceReward(nn.Module):
             largest summed reward (the reference), ``"step"`` the max over demos per step.
         scale: how rewards are scaled (the one place this is defined):
 
-            * ``"first_episode"`` (the paper's): the first trajectory the module rewards
-              fixes the factor ``target_return / |its summed reward|`` (computed in log space,
-              so rewards of 1e-180 give a finite factor), kept for every later call and in the
-              ``state_dict`` (:meth:`reset_scale` forgets it);
+            * ``"first_episode"`` (the paper's choice): the first trajectory the module
+              rewards fixes the factor ``target_return / |its summed reward|`` (computed in
+              log space, so rewards of 1e-180 give a finite factor), kept for every later call
+              and in the ``state_dict`` (:meth:`reset_scale` forgets it);
             * ``"bounded"`` (ORCA only): the per-subgoal geometric mean ``r_t ** (1 / N)``;
+            * ``"calibrated"`` (ORCA only): ORCA at the temperature ``N_d s_d / 5`` set by
+              each demo's own cost unit ``s_d`` (``tau`` cancels), times a first-episode
+              factor fixed as for ``"first_episode"`` (below);
+            * ``"progress"`` (ORCA only): ``0.9`` times ORCA at ``N_d s_d / 10`` plus
+              ``0.1`` times the mean in-order quality of the subgoals reached so far, times
+              a first-episode factor (below);
             * a number: a constant factor;
             * None: the raw rewards.
-        target_return: the summed reward of the first episode under ``"first_episode"``.
+        target_return: the summed reward of the first episode under ``"first_episode"``,
+            ``"calibrated"`` and ``"progress"``.
         reward_limit: the largest |scaled reward| accepted; beyond it the module acts as
             ``on_limit`` says. None: no limit. Non-finite rewards always raise.
         on_limit: ``"raise"`` (:class:`RewardSanityError`, the default; what training
@@ -305,6 +326,43 @@ class SequenceReward(nn.Module):
     time it rewards being *near* the last subgoal for many steps more, relative to being
     there exactly for a few, so trajectory rankings by return can change. With several
     demos each uses its own N, which makes demos of different lengths comparable.
+
+    The calibrated and progress forms measure costs in each demo's own unit ``s_d``: the
+    median cost between two of its frames (:func:`~orca_torch.functional.demo_cost_scale`,
+    with the module's metric and context; kept in the ``demo_cost_scale`` buffer, so in the
+    ``state_dict``, and recomputed by :meth:`set_demos` only). With the hard recursion
+    ``-tau log r_t = D_t`` is the smallest summed cost of matching the ``N_d`` subgoals in
+    order with the last one at step t, and ``mu_t = D_t / (N_d s_d)`` is that cost per
+    subgoal in the demo's unit. The shapes, both in ``[0, 1]`` (1 only for a perfect match):
+
+    * ``"calibrated"``: ``exp(-5 mu_t)``
+      (:func:`~orca_torch.functional.calibrated_log_rewards`), ORCA itself at the
+      temperature ``N_d s_d / 5``: a typical mismatch on every subgoal is paid ``e^-5`` on
+      every task and demo length, where a fixed ``tau`` is as sharp as ``k = N_d s_d / tau``
+      (on the Metaworld state features of ``benchmarks/quality.py``, ``tau = 10`` is
+      ``k = 8`` to ``38`` for demos of 26 to 126 frames, and the in-order expert earns
+      30x to 10^21 times a random policy, median 10^8.5). ``"bounded"`` is ``k = 1``; a
+      larger k ranks trajectories that complete the demo in order further above those
+      that stop short and widens the range from a random to a good trajectory (median
+      130x at ``k = 5``, at most 3600x);
+    * ``"progress"``: ``0.9 exp(-10 mu_t) + 0.1 mean_j exp(-4 c_j / s_d)``
+      (:func:`~orca_torch.functional.orca_progress_rewards`), where ``c_j`` is what
+      covering subgoal j adds to the cheapest in-order cover of the subgoals before it (the
+      last: the current frame's cost to the last subgoal). The mean is a progress in
+      ``[0, 1]`` that does not vanish before the end, which keeps the ranking of the sharper
+      first term with a narrower range (median 42x, at most 380x).
+
+    Each is then multiplied by ``target_return / |summed shaped reward|`` of the first
+    trajectory the module rewards (whatever the call: in training, the first stored
+    episode), fixed then, kept in ``log_scale`` / ``scale_fixed`` for every later call and
+    in the ``state_dict``, and forgotten by :meth:`reset_scale` only, as for
+    ``"first_episode"``: the factor gives early rewards a usable size, and the shape bounds
+    how far rewards can grow past the first episode's (by the range above; raw ORCA's
+    grew 25-120x within 10-15k steps of door-close training). Nothing else depends on the
+    learner, so rewards stored early and late in a run are on one scale. With a smooth
+    recursion the smooth log rewards (coverage) are rescaled the same way. Several demos
+    are pooled on the shaped rewards (``pool="trajectory"``: the demo whose shaped rewards
+    sum highest). Measured on ``benchmarks/quality.py`` with both magnitudes, in README.
 
     Example:
         >>> demo = torch.eye(4)  # (N=4, F=4)
@@ -372,6 +430,12 @@ class SequenceReward(nn.Module):
                 f"method {method!r} gives no log-probability rewards. Use scale=None, "
                 f"'first_episode' or a number."
             )
+        if scale in _DEMO_UNIT_SCALES and method != "orca":
+            raise ValueError(
+                f"scale={scale!r} shapes ORCA's log rewards and ordered coverage with a "
+                f"temperature calibrated on the demo; method {method!r} has neither. Use "
+                f"scale=None, 'first_episode' or a number."
+            )
         self._fn = get_reward_fn(
             method, **method_config, **({"log": True} if self._log_method else {})
         )
@@ -417,6 +481,9 @@ class SequenceReward(nn.Module):
         self.register_buffer("demo_lengths", torch.empty(0, dtype=torch.long))
         self.register_buffer("log_scale", torch.zeros((), dtype=torch.float64))
         self.register_buffer("scale_fixed", torch.zeros((), dtype=torch.bool))
+        if scale in _DEMO_UNIT_SCALES:
+            # only these scales have it, so that other modules' state_dicts keep their keys
+            self.register_buffer("demo_cost_scale", torch.empty(0))
         self.set_demos(demo_list)
 
     @property
@@ -455,6 +522,18 @@ class SequenceReward(nn.Module):
         self.demo_features = padded.to(device)
         self.demo_lengths = lengths.to(device)
         self.frame_shape = tuple(demo_list[0].shape[1:])
+        if "demo_cost_scale" in self._buffers:
+            self.demo_cost_scale = self._demo_cost_scale(feats).to(device)
+
+    def _demo_cost_scale(self, feats: list[Tensor]) -> Tensor:
+        """``(D,)`` each demo's median cost between two of its frames, with this module's
+        metric and context: the unit of the calibrated and progress scales (float64)."""
+        out = []
+        for f in feats:
+            c = cost_matrix(f.double(), f.double(), metric=self.metric, context=self.context,
+                            causal=self.causal_context)  # (N, N)
+            out.append(demo_cost_scale(c))
+        return torch.stack(out)
 
     @property
     def num_demos(self) -> int:
@@ -534,13 +613,14 @@ class SequenceReward(nn.Module):
 
     @property
     def scale_factor(self) -> float | None:
-        """The factor applied to rewards (None while ``"first_episode"`` is not fixed yet,
-        and for ``"bounded"``, which is not a factor)."""
+        """The factor applied to rewards (None while a first-episode factor is not fixed
+        yet, and for ``"bounded"``, which is not a factor; for ``"calibrated"`` and
+        ``"progress"`` the factor applied to the shaped rewards)."""
         if self.scale is None:
             return 1.0
         if isinstance(self.scale, float):
             return self.scale
-        if self.scale == "first_episode" and bool(self.scale_fixed):
+        if self.scale in _FIRST_EPISODE_SCALES and bool(self.scale_fixed):
             log_factor = float(self.log_scale)
             return math.exp(log_factor) if log_factor < 709.0 else math.inf
         return None
@@ -593,17 +673,23 @@ class SequenceReward(nn.Module):
             x_lengths=lengths,
             y_lengths=demo_lengths,
         )  # (B, D, T, N)
-        out = self._fn(
-            cost,
-            demo_lengths=None if demo_lengths is None else demo_lengths[None],
-            learner_lengths=None if lengths is None else lengths[:, None],
-            return_assignment=return_info,
-        )
-        r, assignment = out if return_info else (out, None)  # (B, D, T)
-        log = self._log_method
+        d_lengths = None if demo_lengths is None else demo_lengths[None]
+        l_lengths = None if lengths is None else lengths[:, None]
+        progress = self.scale == "progress"
+        r = assignment = None
+        if return_info or not progress:
+            out = self._fn(cost, demo_lengths=d_lengths, learner_lengths=l_lengths,
+                           return_assignment=return_info)
+            r, assignment = out if return_info else (out, None)  # (B, D, T)
+        log = self._log_method and not progress
         per_demo = r
         if self.scale == "bounded":
             r = r / self.demo_lengths.to(r.dtype)[None, :, None]
+        elif self.scale == "calibrated":
+            r = calibrated_log_rewards(r, self.demo_cost_scale[None], self.demo_lengths[None],
+                                       tau=self._orca_options()[0])
+        elif progress:
+            r = self._progress_rewards(cost, d_lengths, l_lengths)  # (B, D, T) in [0, 1]
         if lengths is not None:
             r = r.masked_fill(~valid[:, None], -math.inf if log else 0.0)
         if r.shape[1] == 1:
@@ -629,6 +715,22 @@ class SequenceReward(nn.Module):
         }
         return rewards, info
 
+    def _orca_options(self) -> tuple[float, float]:
+        """ORCA's ``(tau, smooth)`` as configured (the registry's defaults otherwise)."""
+        opts = {**reward_fn_defaults("orca"), **self.method_config}
+        return float(opts["tau"]), float(opts["smooth"])
+
+    def _progress_rewards(self, cost: Tensor, demo_lengths: Tensor | None,
+                          learner_lengths: Tensor | None) -> Tensor:
+        """The progress shape ``(B, D, T)`` of ORCA's log coverage (see the class doc)."""
+        tau, smooth = self._orca_options()
+        log_cov = orca_coverage(cost, tau=tau, demo_lengths=demo_lengths,
+                                learner_lengths=learner_lengths, smooth=smooth)
+        return orca_progress_rewards(
+            log_cov.double(), self.demo_cost_scale[None], tau=tau,
+            demo_lengths=self.demo_lengths[None],
+        ).to(log_cov.dtype)
+
     def _fix_first_episode_scale(self, pooled: Tensor, valid: Tensor, log: bool) -> None:
         with torch.no_grad():
             first = pooled[0].double()
@@ -639,7 +741,7 @@ class SequenceReward(nn.Module):
             log_sum = float(log_sum)
         if not math.isfinite(log_sum):
             raise RewardSanityError(
-                f"scale='first_episode': the first episode's {self.method!r} rewards sum to "
+                f"scale={self.scale!r}: the first episode's {self.method!r} rewards sum to "
                 f"{'0' if log_sum == -math.inf else log_sum}, so no factor "
                 f"{self.target_return:g}/|sum| exists. The rewards underflow on these "
                 f"features: raise tau (e.g. tau=10 for Metaworld state features), or use "
@@ -650,9 +752,9 @@ class SequenceReward(nn.Module):
 
     def _apply_scale(self, pooled: Tensor, valid: Tensor, log: bool) -> Tensor:
         dtype = pooled.dtype
-        if self.scale == "first_episode" and not bool(self.scale_fixed) and pooled.shape[0]:
+        if self.scale in _FIRST_EPISODE_SCALES and not bool(self.scale_fixed) and pooled.shape[0]:
             self._fix_first_episode_scale(pooled, valid, log)
-        if self.scale == "first_episode":
+        if self.scale in _FIRST_EPISODE_SCALES:
             log_factor = self.log_scale.to(pooled.device)
         elif isinstance(self.scale, float):
             log_factor = torch.tensor(math.log(self.scale), dtype=torch.float64)
@@ -687,7 +789,7 @@ class SequenceReward(nn.Module):
             f"{self.reward_limit if self.reward_limit is None else format(limit, 'g')} "
             f"(scale={self.scale!r}{self._factor_text()}). "
         )
-        if self.scale == "first_episode":
+        if self.scale in _FIRST_EPISODE_SCALES:
             msg += (
                 "The first episode's rewards, which fixed the factor, were tiny next to these: "
                 "raise tau so they underflow less, or use scale='bounded' or a fixed number "

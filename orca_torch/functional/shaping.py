@@ -53,7 +53,9 @@ def _check_lengths(lengths: Tensor | None, size: int | None, what: str) -> None:
     """Integer lengths in ``[1, size]`` (``>= 1`` when size is None)."""
     if lengths is None:
         return
-    if not isinstance(lengths, Tensor) or lengths.is_floating_point() or lengths.dtype == torch.bool:
+    if not isinstance(lengths, Tensor) or lengths.is_floating_point() or (
+        lengths.dtype == torch.bool
+    ):
         got = describe(lengths) if isinstance(lengths, Tensor) else type(lengths).__name__
         raise TypeError(f"{what} must be an integer tensor, got {got}.")
     if not value_checks_enabled() or lengths.numel() == 0:

@@ -104,8 +104,9 @@ class TrainConfig:
         "first_episode",
         "reward scale: first_episode (the paper's 10 / |first episode's summed reward|), "
         "bounded (ORCA's per-subgoal geometric mean), calibrated (ORCA at a temperature set "
-        "by the demo's own costs, in [0, 1]; tau cancels), progress (a sharper calibrated "
-        "ORCA plus the in-order progress so far, in [0, 1]), none, or a number > 0",
+        "by the demo's own costs, tau cancels), progress (a sharper calibrated ORCA plus the "
+        "in-order progress so far; both times a first-episode factor, with a bounded range), "
+        "none, or a number > 0",
         metavar="first_episode|bounded|calibrated|progress|none|FLOAT",
     )
     reward_limit: float = _opt(
