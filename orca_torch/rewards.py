@@ -766,9 +766,9 @@ class SequenceReward(nn.Module):
             out = logs.exp()
         else:
             out = pooled.double() if log_factor is None else pooled.double() * log_factor.exp()
-        out = out.masked_fill(~valid, 0.0)
-        self._check_rewards(out, valid)
-        return out.to(dtype)
+        out = out.masked_fill(~valid, 0.0).to(dtype)  # checked in the returned dtype:
+        self._check_rewards(out, valid)  # a float64 value beyond float32 is inf here
+        return out
 
     def _check_rewards(self, out: Tensor, valid: Tensor) -> None:
         if out.numel() == 0:

@@ -176,6 +176,10 @@ def test_exploding_rewards_raise_or_warn_and_are_never_clipped():
     with pytest.warns(RuntimeWarning, match=r"reached 1e\+06.*reward_limit=10000"):
         r = w(near)
     assert float(r.max()) == pytest.approx(1e6)  # not clipped
+    # a reward beyond float32 is inf in the returned dtype: an error even without a limit
+    huge = ORCAReward(demo, metric="euclidean", tau=1.0, scale=1e39, reward_limit=None)
+    with pytest.raises(RewardSanityError, match="inf"):
+        huge(near)
     # a first episode summing to exactly 0 gives no factor (threshold: P underflows to 0)
     zero = SequenceReward("threshold", demo, metric="euclidean", tau=0.01, scale="first_episode")
     with pytest.raises(RewardSanityError, match=r"sum to 0.*raise tau"):
