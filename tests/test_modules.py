@@ -391,3 +391,30 @@ def test_empty_batches_give_empty_rewards_and_empty_trajectories_a_clear_error(m
     assert not bool(m.scale_fixed)  # nothing to fix the first-episode scale from
     with pytest.raises(ValueError, match="T = 0 steps"):
         m(torch.rand(2, 0, 3))
+
+
+def test_nan_in_valid_data_raises_and_padding_is_masked_never_zeroed():
+    """The relabel path (module and TrajectoryRewardTransform) never turns a NaN into a
+    reward: NaN learner frames or demo frames raise; NaN in padding changes nothing."""
+    from orca_torch.transforms import TrajectoryRewardTransform
+
+    demo = torch.rand(5, 3)
+    m = ORCAReward(demo, metric="euclidean", scale="first_episode")
+    x = torch.rand(2, 4, 3)
+    x[1, 2, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        m(x)
+    td = TensorDict({"next": {"observation": x, "done": torch.zeros(2, 4, 1, dtype=torch.bool)
+                              .index_fill_(1, torch.tensor([3]), True)}}, [2, 4])
+    with pytest.raises(ValueError, match="NaN"):
+        TrajectoryRewardTransform(m).inv(td)
+    assert not bool(m.scale_fixed)  # nothing was fixed from a bad batch
+    bad_demo = ORCAReward(torch.cat([demo, torch.full((1, 3), float("nan"))]),
+                          metric="euclidean")
+    with pytest.raises(ValueError, match="NaN"):
+        bad_demo(torch.rand(1, 4, 3))
+    padded = x.clone()
+    padded[1, 2:] = float("nan")  # NaN in the padding only
+    r = m(padded, lengths=torch.tensor([4, 2]))
+    torch.testing.assert_close(r[1, :2], m(padded[1:, :2])[0])
+    assert (r[1, 2:] == 0).all()
