@@ -50,10 +50,22 @@ def test_gradients_still_flow_through_the_torch_path():
     assert cost.grad is not None and cost.grad.abs().sum() > 0
 
 
-def test_native_multithreaded_batches_match_torch():
-    # >= 2**16 cost entries: the problems are split over threads
-    cost = torch.randint(0, 3, (90, 30, 25), generator=torch.Generator().manual_seed(2)).double()
-    assert torch.equal(dtw_rewards(cost), _torch_path(cost))
+def test_native_multithreaded_batches_match_torch(monkeypatch):
+    # threads take problems from a shared counter
+    monkeypatch.setattr(_native, "THREAD_MIN_WORK", 0)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(threads, 3))
+    try:
+        cost = torch.randint(0, 3, (90, 30, 25), generator=torch.Generator().manual_seed(2))
+        cost = cost.double()
+        assert torch.equal(dtw_rewards(cost), _torch_path(cost))
+        from orca_torch.functional import temporal_ot_rewards
+
+        c = cost[:20, :, :] + torch.rand(20, 30, 25, dtype=torch.float64)
+        dense = temporal_ot_rewards(c, return_assignment=True)[0]
+        torch.testing.assert_close(temporal_ot_rewards(c), dense, rtol=0, atol=1e-12)
+    finally:
+        torch.set_num_threads(threads)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

@@ -367,16 +367,27 @@ def test_torch_compile_fullgraph_matches_eager():
     torch.testing.assert_close(soft, want_soft)
 
 
-def test_native_multithreaded_batches_match_torch():
-    # >= 2**16 cost entries: the native kernel splits the blocks of 32 problems over threads
+def test_native_multithreaded_batches_match_torch(monkeypatch):
+    """Every kernel with threads taking blocks / problems from a shared counter."""
     if not _native.available():
         pytest.skip(f"native kernel unavailable: {_native.unavailable_reason()}")
-    cost = _cost(101, 30, 25, seed=21, dtype=torch.float32)
-    lengths = torch.randint(1, 26, (101,), generator=torch.Generator().manual_seed(0))
-    for kw in ({}, {"demo_lengths": lengths}):
-        a = orca_rewards(cost, log=True, backend="native", **kw)
-        b = orca_rewards(cost, log=True, backend="torch", **kw)
-        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+    monkeypatch.setattr(_native, "THREAD_MIN_WORK", 0)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(threads, 3))
+    try:
+        cost = _cost(101, 30, 25, seed=21, dtype=torch.float32)  # 3 lane blocks + 5 rows
+        lengths = torch.randint(1, 26, (101,), generator=torch.Generator().manual_seed(0))
+        g = torch.randint(-2, 3, (101, 30), generator=torch.Generator().manual_seed(1)).float()
+        for kw in ({}, {"demo_lengths": lengths}):
+            ra, ga = _grads(cost, "native", g, log=True, **kw)
+            rb, gb = _grads(cost, "torch", g, log=True, **kw)
+            assert torch.equal(ra, rb) and torch.equal(ga, gb)
+            ra, ga = _grads(cost, "native", g, log=True, smooth=0.2, **kw)
+            rb, gb = _grads(cost, "torch", g, log=True, smooth=0.2, **kw)
+            torch.testing.assert_close(ra, rb, rtol=1e-5, atol=1e-4)
+            torch.testing.assert_close(ga, gb, rtol=1e-4, atol=1e-4)
+    finally:
+        torch.set_num_threads(threads)
 
 
 # ------------------------------------------------------------------ native gradients

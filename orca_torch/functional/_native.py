@@ -175,6 +175,8 @@ def _declare(lib: ctypes.CDLL) -> None:
         fn = getattr(lib, f"temporal_ot_band_{suf}")
         fn.restype = _INT
         fn.argtypes = [_P, _I64, _I64, _I64, _P, _P, _I64, _F64, _I64, _P, _INT]
+    global _FWD32, _FWD64
+    _FWD32, _FWD64 = lib.orca_hard_fwd_f32, lib.orca_hard_fwd_f64
     lib.orca_lanes.restype = _INT
     lib.orca_lanes.argtypes = [_INT, _INT, _INT]
     for f64, dt in ((0, torch.float32), (1, torch.float64)):  # the Python side agrees
@@ -221,6 +223,39 @@ def unavailable_reason() -> str | None:
     return _error
 
 
+_HUGE = 1 << 21  # a transparent huge page (x86-64, arm64 with 4 KB pages)
+_madvise = None
+
+
+def _empty_large(shape: tuple[int, ...], dtype: torch.dtype) -> Tensor:
+    """``torch.empty``, asking Linux to back a large buffer by huge pages.
+
+    A fresh gradient of the cost is written once by the kernel; with 4 KB pages the first
+    touch of every page is a fault (about 1.4 us each here, a third of the backward at
+    64 x 500 x 500). ``madvise(MADV_HUGEPAGE)`` (a hint: no effect where transparent huge
+    pages are off) makes that one fault per 2 MB.
+    """
+    global _madvise
+    out = torch.empty(shape, dtype=dtype)
+    nbytes = out.numel() * out.element_size()
+    if nbytes < 4 * _HUGE or not platform.system() == "Linux":
+        return out
+    if _madvise is None:
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            _madvise = libc.madvise
+            _madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+            _madvise.restype = ctypes.c_int
+        except (OSError, AttributeError):
+            _madvise = False
+    if _madvise:
+        start = -(-out.data_ptr() // _HUGE) * _HUGE
+        end = (out.data_ptr() + nbytes) // _HUGE * _HUGE
+        if end > start:
+            _madvise(start, end - start, 14)  # MADV_HUGEPAGE
+    return out
+
+
 def _threads(work: int) -> int:
     return torch.get_num_threads() if work >= THREAD_MIN_WORK else 1
 
@@ -245,6 +280,30 @@ def _check_rc(rc: int, what: str) -> None:
 
 
 # ------------------------------------------------------------------------------ ORCA, hard
+_FWD32 = _FWD64 = None
+
+
+def orca_hard_fast(cost: Tensor, scale: float, want_exp: bool) -> tuple[Tensor, bool]:
+    """:func:`orca_hard` for the common call, with as little Python as possible: ``cost``
+    a contiguous ``(M, T, N)`` float32/float64 CPU tensor, no lengths, no choices (for a
+    single rollout the call's overhead is as large as the kernel's work)."""
+    M, T, N = cost.shape
+    if cost.dtype is torch.float32:
+        fn, end = _FWD32, M - M % 32
+        out = torch.empty(M, T) if torch.get_default_dtype() is torch.float32 else None
+    else:
+        fn, end = _FWD64, M - M % 16
+        out = torch.empty(M, T) if torch.get_default_dtype() is torch.float64 else None
+    if out is None:
+        out = torch.empty((M, T), dtype=cost.dtype)
+    work = M * T * N
+    rc = fn(
+        cost.data_ptr(), M, T, N, None, None, scale, out.data_ptr(), None, end, want_exp,
+        torch.get_num_threads() if work >= THREAD_MIN_WORK else 1,
+    )
+    if rc > 1:
+        _check_rc(rc, "ORCA")
+    return out, rc == 1
 def lanes(dtype: torch.dtype, small: bool = False, smooth: bool = False) -> int:
     """Problems per lane block of the kernels for ``dtype`` (the narrow blocks if small;
     the smooth kernels' wide blocks are twice the hard ones, to hide exp/log1p latency)."""
@@ -313,7 +372,7 @@ def orca_hard_backward(
     lib = _lib or _load()
     M, T = grad_out.shape
     f64 = grad_out.dtype == torch.float64
-    grad = torch.empty((M, T, N), dtype=grad_out.dtype)
+    grad = _empty_large((M, T, N), grad_out.dtype)
     fn = lib.orca_hard_bwd_f64 if f64 else lib.orca_hard_bwd_f32
     rc = fn(
         grad_out.data_ptr(), M, T, N, _ptr(n), _ptr(t), scale, choices.data_ptr(),
@@ -373,7 +432,7 @@ def orca_smooth_backward(
     M, T, N = cost.shape
     f64 = cost.dtype == torch.float64
     small, _, K = _smooth_layout(M, T, N, cost.dtype)
-    grad = torch.empty((M, T, N), dtype=cost.dtype)
+    grad = _empty_large((M, T, N), cost.dtype)
     name = f"orca_smooth_bwd_{'f64' if f64 else 'f32'}{'_small' if small else ''}"
     rc = getattr(lib, name)(
         cost.data_ptr(), M, T, N, _ptr(n), _ptr(t), tau, gamma, checkpoints.data_ptr(), K,

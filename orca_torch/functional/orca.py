@@ -428,23 +428,25 @@ def _fast_native(cost: object, tau: object, log: bool) -> Tensor | None:
     with the same checks as the general path but inline: a single rollout's reward costs
     about as much in Python as in the kernel. None when the call is not that case."""
     if (
-        type(cost) is not Tensor or type(tau) not in (float, int) or cost.dim() < 2
-        or cost.dtype not in (torch.float32, torch.float64) or cost.device.type != "cpu"
+        type(cost) is not Tensor or type(tau) is not float or not cost.is_cpu
+        or (cost.dtype is not torch.float32 and cost.dtype is not torch.float64)
         or (cost.requires_grad and torch.is_grad_enabled()) or not cost.is_contiguous()
-        or torch.compiler.is_compiling() or not (0.0 < tau < math.inf)
+        or not 0.0 < tau < math.inf or torch.compiler.is_compiling()
         or not _native.available()
     ):
         return None
-    *lead, T, N = cost.shape
-    M = math.prod(lead)
-    if T == 0 or N == 0 or M == 0:
-        return None  # the general path explains
-    c = cost if cost.dim() == 3 else cost.view(M, T, N)
-    o, _, bad = _native.orca_hard(c, -1.0 / tau, None, None, want_exp=not log,
-                                  keep_choices=False)
-    if bad:
-        return None  # the general path raises the error (or returns NaN)
-    return o if len(lead) == 1 else o.view(*lead, T)
+    shape = cost.shape
+    if len(shape) == 3:
+        if 0 in shape:
+            return None  # the general path explains
+        o, bad = _native.orca_hard_fast(cost, -1.0 / tau, not log)
+    else:
+        if len(shape) < 2 or 0 in shape:
+            return None
+        T, N = shape[-2:]
+        o, bad = _native.orca_hard_fast(cost.view(-1, T, N), -1.0 / tau, not log)
+        o = o.view(*shape[:-1])
+    return None if bad else o  # (bad: the general path raises the error, or gives NaN)
 
 
 # ----------------------------------------------------------------------------- public API
@@ -504,7 +506,7 @@ def orca_rewards(
     """
     if (
         demo_lengths is None and learner_lengths is None and not return_assignment
-        and backend == "auto" and smooth == 0.0
+        and (backend == "auto" or backend == "native") and smooth == 0.0
     ):
         out = _fast_native(cost, tau, log)
         if out is not None:

@@ -39,6 +39,13 @@ static inline void run_threads(worker_fn fn, void *jobs, size_t job_size, int n)
   }
 }
 
+/* Work sharing: threads take the next unit (a lane block, a problem) from a shared counter,
+ * so that on a busy machine a thread that gets descheduled just takes fewer units instead
+ * of holding back a fixed half of the work. */
+static inline int64_t take_next(int64_t *next) {
+  return __atomic_fetch_add(next, 1, __ATOMIC_RELAXED);
+}
+
 static inline int clamp_threads(int n_threads, int64_t units) {
   if (n_threads > units) n_threads = (int)(units > 0 ? units : 1);
   if (n_threads < 1) n_threads = 1;

@@ -37,6 +37,7 @@ typedef struct {
   int64_t M, T, N, b0, b1;
   REAL scale;
   int want_exp, bad;
+  int64_t *next; /* shared: the next block to do (blocks end at b1) */
 } FN(hl_job_);
 
 static void FN(exp_row_)(REAL *o, int64_t T) {
@@ -145,7 +146,7 @@ static void *FN(hl_fwd_worker_)(void *arg) {
   FN(hl_job_) *job = (FN(hl_job_) *)arg;
   REAL *buf = (REAL *)malloc(sizeof(REAL) * 2 * job->N * W);
   if (!buf) { job->bad = ORCA_NOMEM; return NULL; }
-  for (int64_t b = job->b0; b < job->b1; ++b) FN(hl_fwd_block_)(job, b, buf, buf + job->N * W);
+  for (int64_t b; (b = take_next(job->next)) < job->b1;) FN(hl_fwd_block_)(job, b, buf, buf + job->N * W);
   free(buf);
   return NULL;
 }
@@ -159,6 +160,7 @@ typedef struct {
   int64_t M, T, N, b0, b1;
   REAL scale;
   int bad;
+  int64_t *next;
 } FN(hlb_job_);
 
 static void FN(hl_bwd_block_)(FN(hlb_job_) *job, int64_t blk, REAL *carry, REAL *tile) {
@@ -227,7 +229,7 @@ static void *FN(hl_bwd_worker_)(void *arg) {
   FN(hlb_job_) *job = (FN(hlb_job_) *)arg;
   REAL *buf = (REAL *)malloc(sizeof(REAL) * 2 * job->N * W);
   if (!buf) { job->bad = ORCA_NOMEM; return NULL; }
-  for (int64_t b = job->b0; b < job->b1; ++b) FN(hl_bwd_block_)(job, b, buf, buf + job->N * W);
+  for (int64_t b; (b = take_next(job->next)) < job->b1;) FN(hl_bwd_block_)(job, b, buf, buf + job->N * W);
   free(buf);
   return NULL;
 }
@@ -241,6 +243,7 @@ typedef struct {
   int64_t T, N, p0, p1;
   REAL scale;
   int want_exp, bad;
+  int64_t *next; /* shared: the next problem (from p0, up to p1) */
 } FN(hr_job_);
 
 /* One problem (C: T x N, n valid columns, m valid rows). prev: n scratch values. */
@@ -265,31 +268,48 @@ static int FN(hr_fwd_one_)(const REAL *C, int64_t T, int64_t N, int64_t n, int64
     for (int64_t j = 0; j < na; ++j) prev[j] = -INFINITY;
     int64_t t0 = 0;
     if (na >= ROWS_R + 2) {
-      for (; t0 + ROWS_R <= m; t0 += ROWS_R) {
+      for (; t0 < m; t0 += ROWS_R) {
+        const int rows = (int)(m - t0 < ROWS_R ? m - t0 : ROWS_R);
         const REAL *cb = C + t0 * N;
         uint8_t *hb = ch ? ch + t0 * N : NULL;
         REAL x[ROWS_R] = {0};
         /* the skewed strip: step s, row r at column j = s - r; rows descending so that row
-         * r still sees row r-1's value of the previous step (its "up" at column j) */
-#define HR_CELL(r, guard)                                                                  \
+         * r still sees row r-1's value of the previous step (its "up" at column j). The
+         * guarded form handles the strip's first and last steps and a short last strip. */
+#define HR_CELL(r)                                                                         \
   do {                                                                                     \
     const int64_t j = s - (r);                                                             \
-    if (!(guard) || (j >= 0 && j < na)) {                                                  \
+    if ((r) < rows && j >= 0 && j < na) {                                                  \
       const REAL p = cb[(r) * N + j] * scale;                                              \
       const REAL up = (r) == 0 ? prev[j] : x[(r) == 0 ? 0 : (r) - 1];                      \
       const REAL v = j == 0 ? p : x[r] + p;                                                \
       x[r] = up > v ? up : v; /* ties keep the new value */                                \
+      if (hb) hb[(r) * N + j] = (uint8_t)(x[r] == v);                                      \
+      if ((r) == rows - 1) prev[j] = x[r];                                                 \
+      if (j == na - 1) out[t0 + (r)] = x[r] + cb[(r) * N + n - 1] * scale;                 \
+    }                                                                                      \
+  } while (0)
+/* a full strip: every row exists, so only the column range is tested */
+#define HR_CELL_FULL(r)                                                                    \
+  do {                                                                                     \
+    const int64_t j = s - (r);                                                             \
+    if (j >= 0 && j < na) {                                                                \
+      const REAL p = cb[(r) * N + j] * scale;                                              \
+      const REAL up = (r) == 0 ? prev[j] : x[(r) == 0 ? 0 : (r) - 1];                      \
+      const REAL v = j == 0 ? p : x[r] + p;                                                \
+      x[r] = up > v ? up : v;                                                              \
       if (hb) hb[(r) * N + j] = (uint8_t)(x[r] == v);                                      \
       if ((r) == ROWS_R - 1) prev[j] = x[r];                                               \
       if (j == na - 1) out[t0 + (r)] = x[r] + cb[(r) * N + n - 1] * scale;                 \
     }                                                                                      \
   } while (0)
         int64_t s = 0;
-        for (; s < ROWS_R; ++s) {
+        const int64_t fast_end = rows == ROWS_R ? na - 1 : 0;
+        for (; s < ROWS_R && s < fast_end; ++s) {
 #pragma GCC unroll 16
-          for (int r = ROWS_R - 1; r >= 0; --r) HR_CELL(r, 1);
+          for (int r = ROWS_R - 1; r >= 0; --r) HR_CELL_FULL(r);
         }
-        for (; s < na - 1; ++s) { /* every row inside its columns: no guards */
+        for (; s < fast_end; ++s) { /* every row inside its columns: no guards */
           if (hb) {
 #pragma GCC unroll 16
             for (int r = ROWS_R - 1; r >= 0; --r) {
@@ -313,14 +333,22 @@ static int FN(hr_fwd_one_)(const REAL *C, int64_t T, int64_t N, int64_t n, int64
             }
           }
         }
-        for (; s < na + ROWS_R - 1; ++s) {
+        if (rows == ROWS_R) {
+          for (; s < na + ROWS_R - 1; ++s) {
 #pragma GCC unroll 16
-          for (int r = ROWS_R - 1; r >= 0; --r) HR_CELL(r, 1);
+            for (int r = ROWS_R - 1; r >= 0; --r) HR_CELL_FULL(r);
+          }
+        } else {
+          for (; s < na + rows - 1; ++s) {
+#pragma GCC unroll 16
+            for (int r = ROWS_R - 1; r >= 0; --r) HR_CELL(r);
+          }
         }
 #undef HR_CELL
+#undef HR_CELL_FULL
       }
     }
-    for (; t0 < m; ++t0) { /* the remaining rows one at a time */
+    for (; t0 < m; ++t0) { /* few columns: the rows one at a time */
       const REAL *c = C + t0 * N;
       uint8_t *h = ch ? ch + t0 * N : NULL;
       REAL p = c[0] * scale, q = prev[0];
@@ -350,7 +378,7 @@ static void *FN(hr_fwd_worker_)(void *arg) {
   const int64_t T = job->T, N = job->N;
   REAL *prev = (REAL *)malloc(sizeof(REAL) * N);
   if (!prev) { job->bad = ORCA_NOMEM; return NULL; }
-  for (int64_t p = job->p0; p < job->p1; ++p) {
+  for (int64_t p; (p = take_next(job->next)) < job->p1;) {
     const int64_t n = job->nlen ? job->nlen[p] : N, m = job->tlen ? job->tlen[p] : T;
     uint8_t *h = job->ch ? job->ch + (p - job->p0) * T * N : NULL;
     if (FN(hr_fwd_one_)(job->cost + p * T * N, T, N, n, m, job->scale, prev, job->out + p * T, h,
@@ -370,6 +398,7 @@ typedef struct {
   int64_t T, N, p0, p1;
   REAL scale;
   int bad;
+  int64_t *next;
 } FN(hrb_job_);
 
 static void FN(hr_bwd_one_)(const REAL *gin, int64_t T, int64_t N, int64_t n, int64_t m, REAL scale,
@@ -400,7 +429,7 @@ static void *FN(hr_bwd_worker_)(void *arg) {
   const int64_t T = job->T, N = job->N;
   REAL *carry = (REAL *)malloc(sizeof(REAL) * N);
   if (!carry) { job->bad = ORCA_NOMEM; return NULL; }
-  for (int64_t p = job->p0; p < job->p1; ++p) {
+  for (int64_t p; (p = take_next(job->next)) < job->p1;) {
     const int64_t n = job->nlen ? job->nlen[p] : N, m = job->tlen ? job->tlen[p] : T;
     FN(hr_bwd_one_)(job->gin + p * T, T, N, n, m, job->scale, job->ch + (p - job->p0) * T * N, carry,
                     job->grad + p * T * N);
@@ -424,9 +453,10 @@ int FN(orca_hard_fwd_)(const REAL *cost, int64_t M, int64_t T, int64_t N, const 
   if (blocks > 0) {
     const int nt = clamp_threads(n_threads, blocks);
     FN(hl_job_) jobs[MAX_THREADS];
+    int64_t next = 0;
     for (int i = 0; i < nt; ++i)
       jobs[i] = (FN(hl_job_)){cost, nlen, tlen, out, (uint32_t *)choices, M, T, N,
-                              blocks * i / nt, blocks * (i + 1) / nt, scale, want_exp, 0};
+                              0, blocks, scale, want_exp, 0, &next};
     run_threads(FN(hl_fwd_worker_), jobs, sizeof jobs[0], nt);
     for (int i = 0; i < nt; ++i) if (jobs[i].bad > bad) bad = jobs[i].bad;
   }
@@ -435,11 +465,10 @@ int FN(orca_hard_fwd_)(const REAL *cost, int64_t M, int64_t T, int64_t N, const 
     uint8_t *ch = choices ? (uint8_t *)choices + blocks * T * N * 4 : NULL;
     const int nt = clamp_threads(n_threads, rest);
     FN(hr_job_) jobs[MAX_THREADS];
-    for (int i = 0; i < nt; ++i) {
-      const int64_t p0 = lane_end + rest * i / nt, p1 = lane_end + rest * (i + 1) / nt;
-      jobs[i] = (FN(hr_job_)){cost, nlen, tlen, out, ch ? ch + (p0 - lane_end) * T * N : NULL,
-                              T, N, p0, p1, scale, want_exp, 0};
-    }
+    int64_t next = lane_end;
+    for (int i = 0; i < nt; ++i)
+      jobs[i] = (FN(hr_job_)){cost, nlen, tlen, out, ch, T, N, lane_end, M, scale, want_exp, 0,
+                              &next};
     run_threads(FN(hr_fwd_worker_), jobs, sizeof jobs[0], nt);
     for (int i = 0; i < nt; ++i) if (jobs[i].bad > bad) bad = jobs[i].bad;
   }
@@ -457,9 +486,10 @@ int FN(orca_hard_bwd_)(const REAL *gin, int64_t M, int64_t T, int64_t N, const i
   if (blocks > 0) {
     const int nt = clamp_threads(n_threads, blocks);
     FN(hlb_job_) jobs[MAX_THREADS];
+    int64_t next = 0;
     for (int i = 0; i < nt; ++i)
       jobs[i] = (FN(hlb_job_)){gin, nlen, tlen, (const uint32_t *)choices, grad, M, T, N,
-                               blocks * i / nt, blocks * (i + 1) / nt, scale, 0};
+                               0, blocks, scale, 0, &next};
     run_threads(FN(hl_bwd_worker_), jobs, sizeof jobs[0], nt);
     for (int i = 0; i < nt; ++i) if (jobs[i].bad > bad) bad = jobs[i].bad;
   }
@@ -468,11 +498,9 @@ int FN(orca_hard_bwd_)(const REAL *gin, int64_t M, int64_t T, int64_t N, const i
     const uint8_t *ch = (const uint8_t *)choices + blocks * T * N * 4;
     const int nt = clamp_threads(n_threads, rest);
     FN(hrb_job_) jobs[MAX_THREADS];
-    for (int i = 0; i < nt; ++i) {
-      const int64_t p0 = lane_end + rest * i / nt, p1 = lane_end + rest * (i + 1) / nt;
-      jobs[i] = (FN(hrb_job_)){gin, nlen, tlen, ch + (p0 - lane_end) * T * N, grad, T, N, p0, p1,
-                               scale, 0};
-    }
+    int64_t next = lane_end;
+    for (int i = 0; i < nt; ++i)
+      jobs[i] = (FN(hrb_job_)){gin, nlen, tlen, ch, grad, T, N, lane_end, M, scale, 0, &next};
     run_threads(FN(hr_bwd_worker_), jobs, sizeof jobs[0], nt);
     for (int i = 0; i < nt; ++i) if (jobs[i].bad > bad) bad = jobs[i].bad;
   }

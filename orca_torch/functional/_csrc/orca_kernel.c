@@ -121,6 +121,17 @@ TILES_F64(fill_f64_w4, unfill_f64_w4, 4)
 #define EXP_OUT_F32(x) ((float)orca_exp((double)(x)))
 #define EXP_OUT_F64(x) orca_exp(x)
 
+/* The smooth kernels are compute bound (an exp and a log1p per cell): where the machine has
+ * AVX-512, 512-bit vectors make them ~25% faster, while the memory-bound hard kernels are
+ * not (GCC chooses 256 bits by default on such machines). */
+#if defined(__AVX512F__) && defined(__GNUC__) && !defined(__clang__)
+#define SMOOTH_WIDE_BEGIN _Pragma("GCC push_options") _Pragma("GCC target(\"prefer-vector-width=512\")")
+#define SMOOTH_WIDE_END _Pragma("GCC pop_options")
+#else
+#define SMOOTH_WIDE_BEGIN
+#define SMOOTH_WIDE_END
+#endif
+
 /* float32: lane blocks of 32 */
 #define REAL float
 #define UINT uint32_t
@@ -141,7 +152,9 @@ TILES_F64(fill_f64_w4, unfill_f64_w4, 4)
 #define EXPF orca_expf
 #define LOG1PF orca_log1pf
 #define SSUF f32
+SMOOTH_WIDE_BEGIN
 #include "orca_smooth_impl.h"
+SMOOTH_WIDE_END
 #undef LW
 #undef SFILL
 #undef SUNFILL
@@ -150,7 +163,9 @@ TILES_F64(fill_f64_w4, unfill_f64_w4, 4)
 #define SFILL fill_f32_w8
 #define SUNFILL unfill_f32_w8
 #define SSUF f32_small
+SMOOTH_WIDE_BEGIN
 #include "orca_smooth_impl.h"
+SMOOTH_WIDE_END
 #undef LW
 #undef SFILL
 #undef SUNFILL
@@ -182,7 +197,9 @@ TILES_F64(fill_f64_w4, unfill_f64_w4, 4)
 #define EXPF orca_exp
 #define LOG1PF orca_log1p
 #define SSUF f64
+SMOOTH_WIDE_BEGIN
 #include "orca_smooth_impl.h"
+SMOOTH_WIDE_END
 #undef LW
 #undef SFILL
 #undef SUNFILL
@@ -191,7 +208,9 @@ TILES_F64(fill_f64_w4, unfill_f64_w4, 4)
 #define SFILL fill_f64_w4
 #define SUNFILL unfill_f64_w4
 #define SSUF f64_small
+SMOOTH_WIDE_BEGIN
 #include "orca_smooth_impl.h"
+SMOOTH_WIDE_END
 #undef LW
 #undef SFILL
 #undef SUNFILL
@@ -225,6 +244,7 @@ int orca_lanes(int dtype_bits, int smooth, int small) {
     REAL *out;                                                                                \
     int64_t T, N, begin, end;                                                                 \
     int bad;                                                                                  \
+    int64_t *next; /* shared: the next problem (up to end) */                                 \
   } NAME##_job;                                                                               \
                                                                                               \
   static void *NAME##_worker(void *arg) {                                                     \
@@ -234,7 +254,7 @@ int orca_lanes(int dtype_bits, int smooth, int small) {
     REAL *sum = (REAL *)malloc(sizeof(REAL) * T);                                             \
     REAL *cnt = (REAL *)malloc(sizeof(REAL) * T);                                             \
     if (!D || !sum || !cnt) { free(D); free(sum); free(cnt); job->bad = 2; return NULL; }     \
-    for (int64_t p = job->begin; p < job->end; ++p) {                                         \
+    for (int64_t p; (p = take_next(job->next)) < job->end;) {                                 \
       const REAL *C = job->cost + p * T * N;                                                  \
       const int64_t m = job->tlen ? job->tlen[p] : T, n = job->nlen ? job->nlen[p] : N;       \
       for (int64_t j = 0; j < W; ++j) D[j] = INFINITY;                                        \
@@ -276,9 +296,9 @@ int orca_lanes(int dtype_bits, int smooth, int small) {
     if (n_threads > M) n_threads = (int)(M > 0 ? M : 1);                                      \
     if (n_threads > MAX_THREADS) n_threads = MAX_THREADS;                                     \
     NAME##_job jobs[MAX_THREADS];                                                             \
+    int64_t next = 0;                                                                         \
     for (int k = 0; k < n_threads; ++k)                                                       \
-      jobs[k] = (NAME##_job){cost, nlen, tlen, out, T, N, M * k / n_threads,                  \
-                             M * (k + 1) / n_threads, 0};                                     \
+      jobs[k] = (NAME##_job){cost, nlen, tlen, out, T, N, 0, M, 0, &next};                    \
     run_threads(NAME##_worker, jobs, sizeof jobs[0], n_threads);                              \
     int bad = 0;                                                                              \
     for (int k = 0; k < n_threads; ++k)                                                       \

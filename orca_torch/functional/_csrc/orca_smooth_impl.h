@@ -11,9 +11,10 @@
  * torch path's logcumsumexp column scans, read along the rows.
  *
  * Backward: d lae1(a, b) / da = exp(a - x) and / db = exp(b - x) (x = lae1(a, b)), the
- * soft-argmax weights, computed from the forward values. The forward keeps the state (row t0
- * - 1 of S) at the start of every segment of K rows; the backward recomputes one segment at
- * a time (K rows of S and q in scratch), then walks it in reverse. Saved memory: the
+ * soft-argmax weights. The forward keeps the state (row t0 - 1 of S) at the start of every
+ * segment of K rows; the backward recomputes one segment at a time, keeping each cell's
+ * weight (K rows of them in scratch: the exp of the recomputation gives it for a division),
+ * then walks the segment in reverse with one carry per column. Saved memory: the
  * checkpoints, ceil(T / K) - 1 rows per lane (the first segment starts from -inf).
  */
 
@@ -31,6 +32,7 @@ typedef struct {
   int64_t M, T, N, K, b0, b1;
   REAL sq, sp, gamma; /* -1 / (tau gamma), -1 / tau, gamma */
   int want_exp, bad;
+  int64_t *next; /* shared: the next block (blocks end at b1) */
 } SFN(sm_job_);
 
 typedef struct {
@@ -148,15 +150,43 @@ static void *SFN(sm_fwd_worker_)(void *arg) {
   SFN(sm_job_) *job = (SFN(sm_job_) *)arg;
   REAL *buf = (REAL *)malloc(sizeof(REAL) * 2 * job->N * LW);
   if (!buf) { job->bad = ORCA_NOMEM; return NULL; }
-  for (int64_t b = job->b0; b < job->b1; ++b) SFN(sm_fwd_block_)(job, b, buf, buf + job->N * LW);
+  for (int64_t b; (b = take_next(job->next)) < job->b1;) SFN(sm_fwd_block_)(job, b, buf, buf + job->N * LW);
   free(buf);
   return NULL;
 }
 
-/* scratch: S rows (K x N x LW), q rows (K x N x LW), carry (N x LW), out tile (N x LW), the
- * start state (N x LW, -inf) */
-static void SFN(sm_bwd_block_)(SFN(sm_job_) *job, int64_t blk, REAL *S, REAL *Q, REAL *carry,
-                               REAL *otile, const REAL *start) {
+/* One row of S as sm_row_ (the same float operations, so the same values), also keeping
+ * each cell's soft-argmax weight of the new input, wb = d lae1(a, b) / db = exp(b - x)
+ * (e / (1 + e) or 1 / (1 + e), e = exp(lo - hi)); the weight of a is 1 - wb. */
+static void SFN(sm_row_w_)(const SFN(sm_lanes_) *L, REAL *state, const REAL *q, REAL *wb) {
+  const int64_t nmax = L->nmax;
+  REAL x[LW];
+  for (int w = 0; w < LW; ++w) {
+    const REAL a = state[w], b = q[w];
+    const REAL hi = a > b ? a : b, lo = a > b ? b : a, e = EXPF(lo - hi);
+    x[w] = hi + LOG1PF(e);
+    const REAL r = (REAL)1 / ((REAL)1 + e);
+    wb[w] = a > b ? e * r : r;
+    state[w] = x[w];
+  }
+  for (int64_t j = 1; j < nmax - 1; ++j) {
+    REAL *sj = state + j * LW, *wj = wb + j * LW;
+    const REAL *qj = q + j * LW;
+    for (int w = 0; w < LW; ++w) {
+      const REAL a = sj[w], b = x[w] + qj[w];
+      const REAL hi = a > b ? a : b, lo = a > b ? b : a, e = EXPF(lo - hi);
+      x[w] = hi + LOG1PF(e);
+      const REAL r = (REAL)1 / ((REAL)1 + e);
+      wj[w] = a > b ? e * r : r;
+      sj[w] = x[w];
+    }
+  }
+}
+
+/* scratch: the running state (N x LW), the weights of a segment (K x N x LW), q (N x LW),
+ * carry (N x LW), out tile (N x LW) */
+static void SFN(sm_bwd_block_)(SFN(sm_job_) *job, int64_t blk, REAL *state, REAL *WB, REAL *q,
+                               REAL *carry, REAL *otile) {
   const int64_t T = job->T, N = job->N, m0 = blk * LW, K = job->K, NW = N * LW;
   SFN(sm_lanes_) L;
   SFN(sm_setup_)(job, blk, &L);
@@ -167,36 +197,32 @@ static void SFN(sm_bwd_block_)(SFN(sm_job_) *job, int64_t blk, REAL *S, REAL *Q,
   for (int w = 0; w < L.lanes; ++w)
     for (int64_t t = tmax; t < T; ++t) memset(job->grad + ((m0 + w) * T + t) * N, 0, sizeof(REAL) * N);
   for (int64_t k = 0; k < NW; ++k) carry[k] = 0;
-  REAL last[LW], rec[LW], g[LW], dv[LW];
+  REAL last[LW], g[LW], dv[LW];
   for (int64_t s = (tmax + K - 1) / K - 1; s >= 0; --s) {
     const int64_t t0 = s * K, t1 = (t0 + K < tmax) ? t0 + K : tmax;
-    const REAL *ck = s == 0 ? start : job->ckpt + ((blk * (nseg - 1) + s - 1) * N) * LW;
-    for (int64_t t = t0; t < t1; ++t) { /* recompute the segment's rows */
-      REAL *q = Q + (t - t0) * NW;
+    if (s == 0) {
+      for (int64_t k = 0; k < NW; ++k) state[k] = -INFINITY;
+    } else {
+      memcpy(state, job->ckpt + ((blk * (nseg - 1) + s - 1) * N) * LW, sizeof(REAL) * NW);
+    }
+    for (int64_t t = t0; t < t1; ++t) { /* recompute the segment, keeping the weights */
       SFN(sm_fill_)(job, &L, blk, t, q, last);
-      SFN(sm_row_)(&L, t == t0 ? ck : S + (t - t0 - 1) * NW, S + (t - t0) * NW, q, rec);
+      SFN(sm_row_w_)(&L, state, q, WB + (t - t0) * NW);
     }
     for (int64_t t = t1 - 1; t >= t0; --t) {
-      const REAL *A = t == t0 ? ck : S + (t - t0 - 1) * NW;
-      const REAL *X = S + (t - t0) * NW, *q = Q + (t - t0) * NW;
+      const REAL *wbt = WB + (t - t0) * NW;
       for (int w = 0; w < LW; ++w) {
         g[w] = t < L.tl[w] ? job->gin[(m0 + (w < L.lanes ? w : 0)) * T + t] : (REAL)0;
         dv[w] = L.uniform ? g[w] * job->gamma : (REAL)0;
       }
       for (int64_t j = nmax - 2; j >= 0; --j) {
-        const REAL *aj = A + j * LW, *qj = q + j * LW, *xl = X + (j > 0 ? j - 1 : 0) * LW;
+        const REAL *wj = wbt + j * LW;
         REAL *cj = carry + j * LW, *oj = otile + j * LW;
-        const REAL keep = j > 0 ? (REAL)1 : (REAL)0; /* column 0 has no left neighbour */
         for (int w = 0; w < LW; ++w) {
           REAL e = (!L.uniform && L.nm2[w] == (int32_t)j) ? dv[w] + g[w] * job->gamma : dv[w];
           REAL G = cj[w] + e;
-          REAL a = aj[w], b = keep != 0 ? xl[w] + qj[w] : qj[w];
-          REAL hi = a > b ? a : b, lo = a > b ? b : a;
-          REAL ex = EXPF(lo - hi);
-          REAL r = (REAL)1 / ((REAL)1 + ex);
-          REAL wa = a > b ? r : ex * r, wb = a > b ? ex * r : r;
-          cj[w] = G * wa;
-          REAL d = G * wb;
+          REAL d = G * wj[w];
+          cj[w] = G - d; /* G * (1 - wb): the weight of the previous row */
           oj[w] = d * job->sq;
           dv[w] = d;
         }
@@ -211,13 +237,11 @@ static void SFN(sm_bwd_block_)(SFN(sm_job_) *job, int64_t blk, REAL *S, REAL *Q,
 static void *SFN(sm_bwd_worker_)(void *arg) {
   SFN(sm_job_) *job = (SFN(sm_job_) *)arg;
   const int64_t NW = job->N * LW;
-  REAL *buf = (REAL *)malloc(sizeof(REAL) * (2 * job->K + 3) * NW);
+  REAL *buf = (REAL *)malloc(sizeof(REAL) * (job->K + 4) * NW);
   if (!buf) { job->bad = ORCA_NOMEM; return NULL; }
-  REAL *start = buf + (2 * job->K + 2) * NW;
-  for (int64_t k = 0; k < NW; ++k) start[k] = -INFINITY;
-  for (int64_t b = job->b0; b < job->b1; ++b)
-    SFN(sm_bwd_block_)(job, b, buf, buf + job->K * NW, buf + 2 * job->K * NW,
-                       buf + (2 * job->K + 1) * NW, start);
+  for (int64_t b; (b = take_next(job->next)) < job->b1;)
+    SFN(sm_bwd_block_)(job, b, buf, buf + NW, buf + (job->K + 1) * NW, buf + (job->K + 2) * NW,
+                       buf + (job->K + 3) * NW);
   free(buf);
   return NULL;
 }
@@ -234,9 +258,10 @@ int SFN(orca_smooth_fwd_)(const REAL *cost, int64_t M, int64_t T, int64_t N, con
   const int nt = clamp_threads(n_threads, blocks);
   SFN(sm_job_) jobs[MAX_THREADS];
   const REAL sp = (REAL)(-1.0 / (double)tau), sq = (REAL)(-1.0 / ((double)tau * (double)gamma));
+  int64_t next = 0;
   for (int i = 0; i < nt; ++i)
     jobs[i] = (SFN(sm_job_)){cost, nlen, tlen, out, ckpt, NULL, NULL, M, T, N, K,
-                             blocks * i / nt, blocks * (i + 1) / nt, sq, sp, gamma, want_exp, 0};
+                             0, blocks, sq, sp, gamma, want_exp, 0, &next};
   run_threads(SFN(sm_fwd_worker_), jobs, sizeof jobs[0], nt);
   int bad = 0;
   for (int i = 0; i < nt; ++i) if (jobs[i].bad > bad) bad = jobs[i].bad;
@@ -255,9 +280,10 @@ int SFN(orca_smooth_bwd_)(const REAL *cost, int64_t M, int64_t T, int64_t N, con
   const int nt = clamp_threads(n_threads, blocks);
   SFN(sm_job_) jobs[MAX_THREADS];
   const REAL sp = (REAL)(-1.0 / (double)tau), sq = (REAL)(-1.0 / ((double)tau * (double)gamma));
+  int64_t next = 0;
   for (int i = 0; i < nt; ++i)
     jobs[i] = (SFN(sm_job_)){cost, nlen, tlen, NULL, (REAL *)ckpt, gin, grad, M, T, N, K,
-                             blocks * i / nt, blocks * (i + 1) / nt, sq, sp, gamma, 0, 0};
+                             0, blocks, sq, sp, gamma, 0, 0, &next};
   run_threads(SFN(sm_bwd_worker_), jobs, sizeof jobs[0], nt);
   int bad = 0;
   for (int i = 0; i < nt; ++i) if (jobs[i].bad > bad) bad = jobs[i].bad;

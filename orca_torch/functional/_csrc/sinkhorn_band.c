@@ -46,6 +46,7 @@ typedef struct {
   int64_t B, T, N, stride, iters, b0, b1;
   double reg;
   int f64, bad;
+  int64_t *next; /* shared: the next problem (up to b1) */
 } tob_job;
 
 static void tob_problem(const tob_job *job, int64_t p, double *buf, int64_t Wp, int64_t Hp) {
@@ -197,7 +198,7 @@ static void *tob_worker(void *arg) {
   int64_t *runs = (int64_t *)malloc(sizeof(int64_t) * 2 * N);
   if (!runs) { job->bad = ORCA_NOMEM; return NULL; }
   int64_t hmax = 1;
-  for (int64_t p = job->stride ? job->b0 : 0; p < (job->stride ? job->b1 : 1); ++p) {
+  for (int64_t p = 0; p < (job->stride ? job->B : 1); ++p) {
     col_runs(job->start + p * job->stride, job->width + p * job->stride, T, N, runs, runs + N);
     for (int64_t j = 0; j < N; ++j) hmax = runs[N + j] > hmax ? runs[N + j] : hmax;
   }
@@ -207,7 +208,7 @@ static void *tob_worker(void *arg) {
                          (T > N ? T : N) + Wp + Hp;
   double *buf = (double *)malloc(sizeof(double) * doubles + sizeof(int64_t) * 2 * N);
   if (!buf) { job->bad = ORCA_NOMEM; return NULL; }
-  for (int64_t p = job->b0; p < job->b1; ++p) tob_problem(job, p, buf, Wp, Hp);
+  for (int64_t p; (p = take_next(job->next)) < job->b1;) tob_problem(job, p, buf, Wp, Hp);
   free(buf);
   return NULL;
 }
@@ -234,9 +235,9 @@ static int temporal_ot_band(const void *cost, int64_t B, int64_t T, int64_t N, c
   if (B == 0) return ORCA_OK;
   const int nt = clamp_threads(n_threads, B);
   tob_job jobs[MAX_THREADS];
+  int64_t next = 0;
   for (int i = 0; i < nt; ++i)
-    jobs[i] = (tob_job){cost, start, width, out, B, T, N, stride, iters, B * i / nt,
-                        B * (i + 1) / nt, reg, f64, 0};
+    jobs[i] = (tob_job){cost, start, width, out, B, T, N, stride, iters, 0, B, reg, f64, 0, &next};
   run_threads(tob_worker, jobs, sizeof jobs[0], nt);
   int bad = 0;
   for (int i = 0; i < nt; ++i) if (jobs[i].bad > bad) bad = jobs[i].bad;
