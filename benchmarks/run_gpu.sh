@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The speed suite on CUDA, one command, under 5 minutes on one GPU:
+# The speed suite on CUDA, one command, under 9 minutes on one GPU:
 #
 #     bash benchmarks/run_gpu.sh [OUT_DIR]        # default OUT_DIR: benchmarks/results
 #
@@ -8,6 +8,8 @@
 #                            float64, the default B/T/N sweep
 #   speed_cuda_misc.json     cost_matrix over F, orca_stream_step for B envs, the encoders
 #   memory_cuda.json (.md)   torch.cuda.max_memory_allocated per memory case
+#   orca_gpu_sweep.json (.md) ORCA: triton vs the torch scan on CUDA vs the native CPU
+#                            kernels, forward and forward+backward, B = 1 .. 65536 at 100x100
 #   speed_cuda_compile.json  eager vs torch.compile (last, with the time that is left)
 #   speed_cuda.md, speed_cuda_*_cuda.png   tables and plots of all of them
 # Each part has its own time limit (SIGINT: pytest still writes the cases done) and JSON,
@@ -34,8 +36,14 @@ ORCA_BENCH_COMPILE=0 suite 60 "$OUT/speed_cuda_misc.json" \
     -k "test_cost_matrix or test_stream_step or encoder"
 timeout 30 python benchmarks/test_memory.py --device cuda --out "$OUT/memory_cuda.json" \
     > /dev/null || echo "memory part stopped or failed (limit 30 s)"
+# ORCA's backends against each other over B (triton needs `pip install -e .[triton]`)
+ORCA_BENCH_GPU=1 timeout -s INT -k 15 240 python -m pytest benchmarks/test_orca_bench.py -q \
+    -p no:cacheprovider -k gpu_batch_sweep --benchmark-json "$OUT/orca_gpu_sweep.json" \
+    --benchmark-columns=median,rounds || echo "ORCA GPU sweep: stopped or failed (limit 240 s)"
+[ -s "$OUT/orca_gpu_sweep.json" ] && python benchmarks/report.py "$OUT/orca_gpu_sweep.json" \
+    > "$OUT/orca_gpu_sweep.md"
 # torch.compile takes 10-60 s per method and shape: last, with what time is left
-left=$(( 285 - ($(date +%s) - start) ))
+left=$(( 525 - ($(date +%s) - start) ))
 if [ "$left" -gt 30 ]; then
     ORCA_BENCH_COMPILE=1 suite "$left" "$OUT/speed_cuda_compile.json" -k test_compile
 fi

@@ -81,7 +81,7 @@ def _sizes() -> list[tuple[int, int, int]]:
 
 SIZES = _sizes()
 REF_SIZES = sorted({(t, n) for _, t, n in SIZES})
-IMPLS = [("orca", "native"), ("orca", "torch")] + [
+IMPLS = [("orca", "native"), ("orca", "torch"), ("orca", "triton")] + [
     (m, "batched") for m in reward_fn_names() if m != "orca"
 ]
 # reference loops per method (float64, one rollout at a time)
@@ -188,6 +188,12 @@ def test_reward(benchmark, method, impl, size, dtype, device):
         if not _native.available():
             pytest.skip(f"native kernel unavailable: {_native.unavailable_reason()}")
         fn = lambda c: orca_rewards(c, backend="native")  # noqa: E731
+    elif impl == "triton":
+        from orca_torch.functional import _triton
+
+        if dev.type != "cuda" or not _triton.available():
+            pytest.skip("the Triton ORCA kernels run on CUDA (triton installed)")
+        fn = lambda c: orca_rewards(c, backend="triton")  # noqa: E731
     elif impl == "torch":
         fn = lambda c: orca_rewards(c, backend="torch")  # noqa: E731
     else:
