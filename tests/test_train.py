@@ -292,6 +292,21 @@ def test_tiny_protocol_through_a_local_ray_instance(tmp_path):
     mtime = (tmp_path / "door-close-v3" / "orca" / "seed0" / "result.json").stat().st_mtime
     run_protocol(configs, str(tmp_path), launcher="serial")  # finished runs are skipped
     assert (tmp_path / "door-close-v3" / "orca" / "seed0" / "result.json").stat().st_mtime == mtime
+    # the small files can be exported and reported from alone
+    from orca_torch.training.protocol import (
+        export_results,
+        read_result_tree,
+        report_results,
+        tree_report,
+    )
+
+    copied = export_results(configs, tmp_path / "docs", label=None)
+    assert sorted(p.name for p in copied[0].iterdir()) == ["config.json", "log.csv",
+                                                           "result.json"]
+    docs = tmp_path / "docs"
+    assert report_results(read_result_tree(docs), docs, labels=["orca", "env"],
+                          plots=False) == table
+    assert "| door-close-v3 |" in tree_report(docs, plots=False)
     # a finished run made with another config is reported, never reused silently
     from dataclasses import replace
 

@@ -52,19 +52,37 @@ def _positive(name: str):
 
 
 def _protocol(args: argparse.Namespace) -> int:
-    from orca_torch.training.protocol import protocol_configs, protocol_report, run_protocol
+    from orca_torch.training.protocol import (
+        export_results,
+        protocol_configs,
+        protocol_report,
+        run_protocol,
+        tree_report,
+    )
 
+    if args.report:
+        from pathlib import Path
+
+        if not Path(args.report).is_dir():
+            from orca_torch.cli import UsageError
+
+            raise UsageError(f"--report: {args.report} is not a directory")
+        print(tree_report(args.report))
+        return 0
     configs = _check(
         protocol_configs, args.out, tasks=args.tasks, rewards=args.rewards,
         seeds=list(range(args.seeds)), steps=args.steps, misaligned=args.misaligned,
         eval_every=args.eval_every, eval_episodes=args.eval_episodes, scale=args.scale,
         demos=args.demos,
     )
-    if args.table_only:
+    if args.table_only or args.export:
         print(protocol_report(configs, args.out))
-        return 0
-    print(run_protocol(configs, args.out, launcher=args.launcher, jobs=args.jobs,
-                       address=args.address))
+    else:
+        print(run_protocol(configs, args.out, launcher=args.launcher, jobs=args.jobs,
+                           address=args.address))
+    if args.export:
+        copied = export_results(configs, args.export, label=args.export_label)
+        print(f"copied the small files of {len(copied)} finished runs to {args.export}")
     return 0
 
 
@@ -110,4 +128,11 @@ def register(subparsers) -> None:
     q.add_argument("--jobs", type=_positive("--jobs"), default=2,
                    help="runs at once with --launcher local (one thread each)")
     q.add_argument("--table-only", action="store_true", help="print the table of what exists")
+    q.add_argument("--export", default=None, metavar="DIR",
+                   help="copy the finished runs' result.json, log.csv and config.json to "
+                        "DIR/<task>/<label>/seed<k> (e.g. to commit them), then report")
+    q.add_argument("--export-label", default=None,
+                   help="the <label> folder of --export (default: the reward)")
+    q.add_argument("--report", default=None, metavar="DIR",
+                   help="only report the results under DIR/<task>/<label>/seed<k>")
     q.set_defaults(func=_protocol)

@@ -27,7 +27,17 @@ from orca_torch.training.checkpoint import atomic_write_text
 from orca_torch.training.config import TrainConfig, reward_tag
 from orca_torch.training.loop import train
 
-__all__ = ["protocol_configs", "protocol_report", "read_results", "run_one", "run_protocol"]
+__all__ = [
+    "export_results",
+    "protocol_configs",
+    "protocol_report",
+    "read_result_tree",
+    "read_results",
+    "report_results",
+    "run_one",
+    "run_protocol",
+    "tree_report",
+]
 
 DEFAULT_TASKS = ("door-close-v3", "button-press-v3")
 DEFAULT_REWARDS = ("orca", "temporal_ot")
@@ -112,26 +122,63 @@ def run_protocol(configs: list[TrainConfig], out: str, *, launcher: str = "local
     return protocol_report(configs, out)
 
 
+def _load_result(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path} is damaged ({err}); delete it to rerun that run.") from None
+
+
 def read_results(configs: list[TrainConfig]) -> dict[str, dict[str, dict[int, dict]]]:
     """``{reward: {task: {seed: result}}}`` of the runs that have a ``result.json``."""
     out: dict[str, dict[str, dict[int, dict]]] = {}
     for cfg in configs:
         path = Path(cfg.out) / "result.json"
-        if not path.exists():
-            continue
-        try:
-            result = json.loads(path.read_text())
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{path} is damaged ({err}); delete it to rerun that run.") from None
-        out.setdefault(cfg.reward, {}).setdefault(cfg.task, {})[cfg.seed] = result
+        if path.exists():
+            out.setdefault(cfg.reward, {}).setdefault(cfg.task, {})[cfg.seed] = (
+                _load_result(path))
     return out
 
 
-def protocol_report(configs: list[TrainConfig], out: str, *, plots: bool = True) -> str:
-    """The markdown report of the finished runs of ``configs``, also written to
-    ``out/table.md`` (with ``curves.png`` and ``profile.png`` when ``plots``).
+def read_result_tree(root: str | Path) -> dict[str, dict[str, dict[int, dict]]]:
+    """``{label: {task: {seed: result}}}`` from ``root/<task>/<label>/seed<k>/result.json``
+    (a sweep directory, or the small files :func:`export_results` copied)."""
+    out: dict[str, dict[str, dict[int, dict]]] = {}
+    for path in sorted(Path(root).glob("*/*/seed*/result.json")):
+        seed_dir = path.parent
+        label, task = seed_dir.parent.name, seed_dir.parent.parent.name
+        seed = int(seed_dir.name[len("seed"):])
+        out.setdefault(label, {}).setdefault(task, {})[seed] = _load_result(path)
+    return out
 
-    Per task and reward: mean ± standard error and IQM of the final normalised return over
+
+def export_results(configs: list[TrainConfig], dest: str | Path, *, label: str | None = None
+                   ) -> list[Path]:
+    """Copies the small files of the finished runs (``result.json``, ``log.csv``,
+    ``config.json``) to ``dest/<task>/<label>/seed<k>/`` (``label``: the reward's tag by
+    default), e.g. to commit the evidence of a sweep without its checkpoints."""
+    copied = []
+    for cfg in configs:
+        src = Path(cfg.out)
+        if not (src / "result.json").exists():
+            continue
+        target = Path(dest) / cfg.task / (label or reward_tag(cfg.reward)) / f"seed{cfg.seed}"
+        target.mkdir(parents=True, exist_ok=True)
+        for name in ("result.json", "log.csv", "config.json"):
+            if (src / name).exists():
+                atomic_write_text(target / name, (src / name).read_text())
+        copied.append(target)
+    return copied
+
+
+def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Path, *,
+                   tasks: list[str] | None = None, labels: list[str] | None = None,
+                   run_dirs: list[Path] | None = None, plots: bool = True) -> str:
+    """The markdown report of ``{label: {task: {seed: result}}}``, written to
+    ``out/table.md`` (with ``profile.png`` and, from ``run_dirs`` with a ``log.csv``,
+    ``curves.png`` when ``plots``).
+
+    Per task and label: mean ± standard error and IQM of the final normalised return over
     seeds with 95% stratified-bootstrap CIs, the final success rate and the largest |Q|;
     then the aggregate IQM over tasks x seeds with its CI.
     """
@@ -142,26 +189,25 @@ def protocol_report(configs: list[TrainConfig], out: str, *, plots: bool = True)
         task_intervals,
     )
 
-    results = read_results(configs)
-    tasks = list(dict.fromkeys(c.task for c in configs))
-    rewards = list(dict.fromkeys(c.reward for c in configs))
-    if not results:
+    if not any(results.values()):
         return "no finished runs yet (no result.json under " + str(out) + ")"
-    done = {r: {t: results.get(r, {}).get(t, {}) for t in tasks} for r in rewards}
+    labels = labels or list(results)
+    tasks = tasks or list(dict.fromkeys(t for r in results.values() for t in r))
+    done = {r: {t: results.get(r, {}).get(t, {}) for t in tasks} for r in labels}
     scores = {r: {t: [v["norm_return"] for v in done[r][t].values()] for t in tasks
-                  if done[r][t]} for r in rewards}
+                  if done[r][t]} for r in labels}
     scores = {r: s for r, s in scores.items() if s}
     per_task = task_intervals(scores, metrics=("mean", "iqm"))
     lines = [
         "Final normalised return over seeds: mean ± SE, IQM [95% stratified-bootstrap CI]; "
         "final success rate; largest |Q| of any run.",
         "",
-        "| task | " + " | ".join(rewards) + " |",
-        "|---|" + "---|" * len(rewards),
+        "| task | " + " | ".join(labels) + " |",
+        "|---|" + "---|" * len(labels),
     ]
     for t in tasks:
         row = [t]
-        for r in rewards:
+        for r in labels:
             runs = done[r][t]
             if not runs:
                 row.append("-")
@@ -173,13 +219,13 @@ def protocol_report(configs: list[TrainConfig], out: str, *, plots: bool = True)
             qmax = max(float(v.get("q_abs_max", math.nan)) for v in runs.values())
             steps = min(int(v["step"]) for v in runs.values())
             row.append(f"{x.mean():.2f} ± {se:.2f}, IQM {iv.value:.2f} [{iv.low:.2f}, "
-                       f"{iv.high:.2f}]; succ {succ:.2f}; |Q| ≤ {qmax:.3g} "
+                       f"{iv.high:.2f}]; succ {succ:.2f}; max \\|Q\\| {qmax:.3g} "
                        f"({len(x)} seeds, {steps} steps)")
         lines.append("| " + " | ".join(row) + " |")
     agg = aggregate_intervals(scores, metrics=("iqm", "mean"))
     lines.append("| **all tasks × seeds** | " + " | ".join(
         f"IQM {agg[r]['iqm'].value:.2f} [{agg[r]['iqm'].low:.2f}, {agg[r]['iqm'].high:.2f}], "
-        f"mean {agg[r]['mean'].value:.2f}" if r in agg else "-" for r in rewards) + " |")
+        f"mean {agg[r]['mean'].value:.2f}" if r in agg else "-" for r in labels) + " |")
     text = "\n".join(lines)
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -190,8 +236,29 @@ def protocol_report(configs: list[TrainConfig], out: str, *, plots: bool = True)
                                      title="performance profile (final normalised return)")
             from orca_torch.plot import plot_curves
 
-            plot_curves([Path(c.out) for c in configs if (Path(c.out) / "log.csv").exists()],
-                        out_dir / "curves.png")
+            runs = [d for d in (run_dirs or []) if (d / "log.csv").exists()
+                    and (d / "config.json").exists()]
+            if runs:
+                plot_curves(runs, out_dir / "curves.png")
         except ImportError:  # matplotlib (the 'plot' extra) missing: the table still stands
             pass
     return text
+
+
+def protocol_report(configs: list[TrainConfig], out: str, *, plots: bool = True) -> str:
+    """:func:`report_results` of the finished runs of ``configs`` (from their result files
+    alone), in ``out``."""
+    return report_results(
+        {reward_tag(r): v for r, v in read_results(configs).items()}, out,
+        tasks=list(dict.fromkeys(c.task for c in configs)),
+        labels=list(dict.fromkeys(reward_tag(c.reward) for c in configs)),
+        run_dirs=[Path(c.out) for c in configs], plots=plots,
+    )
+
+
+def tree_report(root: str | Path, *, plots: bool = True) -> str:
+    """:func:`report_results` of every result under ``root/<task>/<label>/seed<k>/``."""
+    root = Path(root)
+    return report_results(read_result_tree(root), root,
+                          run_dirs=sorted(p.parent for p in root.glob("*/*/seed*/result.json")),
+                          plots=plots)
