@@ -223,39 +223,6 @@ def unavailable_reason() -> str | None:
     return _error
 
 
-_HUGE = 1 << 21  # a transparent huge page (x86-64, arm64 with 4 KB pages)
-_madvise = None
-
-
-def _empty_large(shape: tuple[int, ...], dtype: torch.dtype) -> Tensor:
-    """``torch.empty``, asking Linux to back a large buffer by huge pages.
-
-    A fresh gradient of the cost is written once by the kernel; with 4 KB pages the first
-    touch of every page is a fault (about 1.4 us each here, a third of the backward at
-    64 x 500 x 500). ``madvise(MADV_HUGEPAGE)`` (a hint: no effect where transparent huge
-    pages are off) makes that one fault per 2 MB.
-    """
-    global _madvise
-    out = torch.empty(shape, dtype=dtype)
-    nbytes = out.numel() * out.element_size()
-    if nbytes < 4 * _HUGE or not platform.system() == "Linux":
-        return out
-    if _madvise is None:
-        try:
-            libc = ctypes.CDLL(None, use_errno=True)
-            _madvise = libc.madvise
-            _madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
-            _madvise.restype = ctypes.c_int
-        except (OSError, AttributeError):
-            _madvise = False
-    if _madvise:
-        start = -(-out.data_ptr() // _HUGE) * _HUGE
-        end = (out.data_ptr() + nbytes) // _HUGE * _HUGE
-        if end > start:
-            _madvise(start, end - start, 14)  # MADV_HUGEPAGE
-    return out
-
-
 def _threads(work: int) -> int:
     return torch.get_num_threads() if work >= THREAD_MIN_WORK else 1
 
@@ -372,7 +339,7 @@ def orca_hard_backward(
     lib = _lib or _load()
     M, T = grad_out.shape
     f64 = grad_out.dtype == torch.float64
-    grad = _empty_large((M, T, N), grad_out.dtype)
+    grad = torch.empty((M, T, N), dtype=grad_out.dtype)
     fn = lib.orca_hard_bwd_f64 if f64 else lib.orca_hard_bwd_f32
     rc = fn(
         grad_out.data_ptr(), M, T, N, _ptr(n), _ptr(t), scale, choices.data_ptr(),
@@ -432,7 +399,7 @@ def orca_smooth_backward(
     M, T, N = cost.shape
     f64 = cost.dtype == torch.float64
     small, _, K = _smooth_layout(M, T, N, cost.dtype)
-    grad = _empty_large((M, T, N), cost.dtype)
+    grad = torch.empty((M, T, N), dtype=cost.dtype)
     name = f"orca_smooth_bwd_{'f64' if f64 else 'f32'}{'_small' if small else ''}"
     rc = getattr(lib, name)(
         cost.data_ptr(), M, T, N, _ptr(n), _ptr(t), tau, gamma, checkpoints.data_ptr(), K,
