@@ -28,12 +28,7 @@ from orca_torch.functional import (
 def test_reward_fns_empty_batch_gives_empty_result(name, batch):
     fn = get_reward_fn(name)
     c = torch.rand(*batch, 5, 4)
-    try:
-        r, a = fn(c, return_assignment=True)
-    except IndexError:
-        if name != "temporal_ot":
-            raise
-        pytest.xfail("temporal_ot.py (the kernel engineer's file) raises IndexError at B=0")
+    r, a = fn(c, return_assignment=True)
     assert r.shape == (*batch, 5) and a.shape == (*batch, 5, 4)
     assert r.dtype == c.dtype
     if c.numel():  # the non-empty case of the same call, as a control

@@ -10,7 +10,6 @@ import torch
 from tensordict import TensorDict
 
 from orca_torch import ORCAReward, SequenceReward
-from orca_torch.rewards import RewardSanityError, RewardSchedule, parse_reward_schedule
 from orca_torch.functional import (
     cost_matrix,
     get_reward_fn,
@@ -18,6 +17,7 @@ from orca_torch.functional import (
     orca_rewards,
     reward_fn_names,
 )
+from orca_torch.rewards import RewardSanityError, RewardSchedule, parse_reward_schedule
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
