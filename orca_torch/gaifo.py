@@ -70,6 +70,7 @@ from torchrl.envs.transforms import Compose, MultiStepTransform, Transform
 from torchrl.objectives import GAILLoss
 
 from orca_torch.functional.utils import describe
+from orca_torch.rewards import demo_tensors
 
 __all__ = ["GAIfOReward", "GAIfORewardTransform", "StatePrefix", "GAIFO_REWARDS"]
 
@@ -139,24 +140,8 @@ class _PairMLP(nn.Module):
 
 
 def _demo_list(demos: Any, demo_key: NestedKey) -> list[Tensor]:
-    if isinstance(demos, (Tensor, TensorDictBase)):
-        demos = [demos]
-    if not isinstance(demos, Sequence) or isinstance(demos, str) or len(demos) == 0:
-        raise TypeError(
-            f"demos must be a tensor (N, S) of demo states or a non-empty list of them (or "
-            f"Demo TensorDicts), got {type(demos).__name__}."
-        )
-    out = []
-    for i, d in enumerate(demos):
-        if isinstance(d, TensorDictBase):
-            if demo_key not in d.keys(include_nested=True):
-                raise KeyError(
-                    f"demo {i} has no key {demo_key!r} (it has {sorted(map(str, d.keys()))}); "
-                    f"choose the entry with demo_key=..."
-                )
-            d = d.get(demo_key)
-        if not isinstance(d, Tensor):
-            raise TypeError(f"demo {i} must be a torch.Tensor, got {type(d).__name__}.")
+    out = demo_tensors(demos, demo_key, "(N, S) of demo states")
+    for i, d in enumerate(out):
         if d.dim() != 2 or not d.is_floating_point():
             raise ValueError(
                 f"demo {i} must be float states of shape (N, S), got {describe(d)}."
@@ -168,7 +153,6 @@ def _demo_list(demos: Any, demo_key: NestedKey) -> list[Tensor]:
             )
         if not bool(torch.isfinite(d).all()):
             raise ValueError(f"demo {i} holds NaN or inf states.")
-        out.append(d)
     widths = {d.shape[1] for d in out}
     if len(widths) > 1:
         raise ValueError(

@@ -54,6 +54,7 @@ __all__ = [
     "RewardSanityError",
     "RewardSchedule",
     "SequenceReward",
+    "demo_tensors",
     "parse_reward_schedule",
     "segment_trajectories",
     "ORCAReward",
@@ -73,12 +74,19 @@ _FIRST_EPISODE_SCALES = ("first_episode", *_DEMO_UNIT_SCALES)
 
 
 # ------------------------------------------------------------------------------ helpers
-def _as_demo_list(demos: Any, demo_key: NestedKey) -> list[Tensor]:
+def demo_tensors(demos: Any, demo_key: NestedKey, what: str = "(N, ...)") -> list[Tensor]:
+    """The demos as a list of tensors: one tensor, a non-empty list of them, or Demo
+    TensorDicts read at ``demo_key`` (for the reward modules, learned ones included).
+
+    Raises:
+        TypeError: not a tensor, TensorDict or non-empty list of them.
+        KeyError: a TensorDict without ``demo_key``.
+    """
     if isinstance(demos, (Tensor, TensorDictBase)):
         demos = [demos]
     if not isinstance(demos, Sequence) or isinstance(demos, str) or len(demos) == 0:
         raise TypeError(
-            f"demos must be a tensor (N, ...) or a non-empty list of them (or Demo "
+            f"demos must be a tensor {what} or a non-empty list of them (or Demo "
             f"TensorDicts), got {type(demos).__name__}."
         )
     out = []
@@ -92,6 +100,13 @@ def _as_demo_list(demos: Any, demo_key: NestedKey) -> list[Tensor]:
             d = d.get(demo_key)
         if not isinstance(d, Tensor):
             raise TypeError(f"demo {i} must be a torch.Tensor, got {type(d).__name__}.")
+        out.append(d)
+    return out
+
+
+def _as_demo_list(demos: Any, demo_key: NestedKey) -> list[Tensor]:
+    out = demo_tensors(demos, demo_key)
+    for i, d in enumerate(out):
         if d.dim() < 2:
             raise ValueError(
                 f"demo {i} must have shape (N, F) (features) or (N, H, W, C) / (N, C, H, W) "
@@ -99,7 +114,6 @@ def _as_demo_list(demos: Any, demo_key: NestedKey) -> list[Tensor]:
             )
         if d.shape[0] == 0:
             raise ValueError(f"demo {i} is empty: it has no frames ({describe(d)}).")
-        out.append(d)
     shapes = {tuple(d.shape[1:]) for d in out}
     if len(shapes) > 1:
         raise ValueError(
