@@ -107,7 +107,7 @@ def plot_episode(run: Path, out: Path, episode: Path | None = None) -> Path:
     d = int(info["demo_index"].reshape(-1)[0])
     cost, assignment, rewards = info["cost"][0, d], info["assignment"][0, d], rewards[0]
     fig, axes = plt.subplots(1, 3, figsize=(13, 4))
-    name = f"{method} assignment" + (" (log)" if module.log_space else "")
+    name = f"{method} assignment" + (" (coverage)" if method == "orca" else "")
     for ax, mat, title in ((axes[0], cost, "cost C[t, j]"), (axes[1], assignment, name)):
         im = ax.imshow(mat.T.numpy(), aspect="auto", origin="lower", cmap="viridis")
         ax.set_xlabel("learner step t")

@@ -508,7 +508,8 @@ class SequenceReward(nn.Module):
     @property
     def log_space(self) -> bool:
         """Whether the method works in log space (ORCA): then ``return_info``'s
-        ``demo_rewards`` are log rewards and its ``assignment`` the log coverage."""
+        ``demo_rewards`` are log rewards (its ``assignment`` is ORCA's coverage, in
+        probability space)."""
         return self._log_method
 
     @property
