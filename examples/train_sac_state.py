@@ -30,6 +30,9 @@ class Config:
     task: str = "door-close-v3"
     steps: int = 30_000
     seed: int = 0
+    # ORCA's scale: "calibrated" (the library's default, a temperature set by the demo's own
+    # costs, tau cancels) or "first_episode" (the paper's, at the temperature tau below)
+    scale: str = "calibrated"
     tau: float = 10.0  # ORCA temperature on state features (tau = 1 underflows, see README)
     misaligned: str = "fast"
     level: int = 2
@@ -44,7 +47,7 @@ def main(cfg: Config) -> None:
     demo = misalign(collect_demo(cfg.task, seed=1000, pixels=False), speed=cfg.misaligned,
                     level=cfg.level, seed=0)
     reward = ORCAReward(demo["state"], trajectory_features=MetaworldFeatures(demo),
-                        metric="euclidean", context=3, tau=cfg.tau, scale="first_episode")
+                        metric="euclidean", context=3, tau=cfg.tau, scale=cfg.scale)
 
     env = make_env(cfg.task, seed=cfg.seed)
     agent = SACAgent(env.observation_spec["observation"].shape[-1], env.action_spec, FAST_SAC)

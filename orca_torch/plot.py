@@ -33,7 +33,7 @@ def _read_log(run: Path) -> dict[str, np.ndarray]:
 def _label(run: Path) -> str:
     cfg = json.loads((run / "config.json").read_text())
     extra = ""
-    if cfg.get("scale", "first_episode") != "first_episode":
+    if cfg.get("scale", "auto") != "auto":
         extra += f", scale {cfg['scale']}"
     if cfg.get("num_demos", 1) > 1 or len(cfg.get("demos", [])) > 1:
         extra += f", {max(cfg.get('num_demos', 1), len(cfg.get('demos', [])))} demos"

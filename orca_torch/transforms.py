@@ -170,9 +170,12 @@ class ORCARewardTransform(Transform):
                 f"context=1 or causal_context=True, or relabel whole trajectories with "
                 f"TrajectoryRewardTransform(SequenceReward(..., context={reward_module.context}))."
             )
-        if reward_module.scale == "first_episode":
+        if isinstance(reward_module.scale, str) and reward_module.scale != "bounded":
             raise ValueError(
-                "reward_module.scale='first_episode' cannot stream; see the scale argument."
+                f"reward_module.scale={reward_module.scale!r} cannot stream: it is fixed by a "
+                f"whole first episode. Build the module with scale=None, 'bounded' or a "
+                f"number (e.g. ORCAReward(..., scale=None)), or relabel whole trajectories "
+                f"with TrajectoryRewardTransform."
             )
         if reward_module.uses_trajectory_features:
             raise ValueError(

@@ -30,7 +30,7 @@ def _demos(seed=0):
 def test_single_demo_matches_functional():
     demo = torch.rand(6, 4)
     x = torch.rand(3, 9, 4)
-    m = ORCAReward(demo, tau=0.5)
+    m = ORCAReward(demo, tau=0.5, scale=None)
     expected = orca_rewards(cost_matrix(x, demo), tau=0.5)
     torch.testing.assert_close(m(x), expected)
     torch.testing.assert_close(m(x[0]), expected[0])  # unbatched (T, F)
@@ -52,7 +52,7 @@ def test_every_method_pools_like_a_loop(method):
 def test_step_pooling_is_max_over_demos():
     demos = _demos()
     x = torch.rand(2, 5, 3)
-    r = ORCAReward(demos, pool="step", metric="euclidean")(x)
+    r = ORCAReward(demos, pool="step", metric="euclidean", scale=None)(x)
     per = torch.stack([orca_rewards(cost_matrix(x, d, metric="euclidean")) for d in demos])
     torch.testing.assert_close(r, per.max(0).values)
 
@@ -75,7 +75,7 @@ def test_padding_changes_nothing(method):
 
 def test_tensordict_padded_and_flat():
     demos = _demos(2)
-    m = ORCAReward(demos, metric="euclidean", tau=0.5)
+    m = ORCAReward(demos, metric="euclidean", tau=0.5, scale=None)
     x = torch.rand(2, 6, 3)
     mask = torch.tensor([[1] * 6, [1] * 4 + [0] * 2]).bool()
     env_r = torch.randn(2, 6, 1)
@@ -118,7 +118,7 @@ def test_tensordict_padded_and_flat():
 
 def test_rows_with_several_episodes_are_split_at_done():
     demo = torch.rand(5, 2)
-    m = ORCAReward(demo, metric="euclidean")
+    m = ORCAReward(demo, metric="euclidean", scale=None)
     x = torch.rand(1, 8, 2)
     done = torch.zeros(1, 8, 1, dtype=torch.bool)
     done[0, 2] = True
@@ -131,7 +131,7 @@ def test_rows_with_several_episodes_are_split_at_done():
 def test_return_info():
     demos = _demos(3)
     x = torch.rand(2, 5, 3)
-    r, info = ORCAReward(demos, tau=0.7)(x, return_info=True)
+    r, info = ORCAReward(demos, tau=0.7, scale=None)(x, return_info=True)
     assert info["cost"].shape == (2, 2, 5, 7)
     k = info["demo_index"]
     assert k.shape == (2,)
@@ -216,7 +216,7 @@ def test_trajectory_features_see_the_reset_frame_first():
     g = torch.Generator().manual_seed(0)
     demo = torch.rand(7, 3, generator=g)
     feats = _Relative(2.0)
-    m = ORCAReward(demo, trajectory_features=feats, metric="euclidean", tau=0.5)
+    m = ORCAReward(demo, trajectory_features=feats, metric="euclidean", tau=0.5, scale=None)
     # the demo's features are computed over all its frames, frame 0 its reset frame
     torch.testing.assert_close(m.demo_features[0], (demo - demo[:1]) / 2.0)
     x, x0 = torch.rand(3, 5, 3, generator=g), torch.rand(3, 3, generator=g)
@@ -241,7 +241,7 @@ def test_trajectory_features_see_the_reset_frame_first():
 def test_trajectory_features_from_a_tensordict_read_the_root_observation():
     g = torch.Generator().manual_seed(1)
     demo = torch.rand(6, 2, generator=g)
-    m = ORCAReward(demo, trajectory_features=lambda x: x - x[:, :1], metric="euclidean")
+    m = ORCAReward(demo, trajectory_features=lambda x: x - x[:, :1], metric="euclidean", scale=None)
     obs = torch.rand(2, 5, 2, generator=g)  # the frame each step starts from
     nxt = torch.cat([obs[:, 1:], torch.rand(2, 1, 2, generator=g)], 1)  # the frame reached
     td = TensorDict({"observation": obs, "next": {"observation": nxt}}, [2, 5])

@@ -295,7 +295,7 @@ def test_state_dict_round_trip(scale):
     assert bool(fresh.scale_fixed) and fresh.scale_factor == m.scale_factor
     torch.testing.assert_close(fresh(x), r, rtol=0, atol=0)
     with pytest.raises(RuntimeError, match="demo_cost_scale"):  # a plain ORCA state_dict
-        fresh.load_state_dict(ORCAReward(demos, metric="euclidean").state_dict())
+        fresh.load_state_dict(ORCAReward(demos, metric="euclidean", scale=None).state_dict())
 
 
 def test_other_scales_keep_their_state_dict_keys():

@@ -10,6 +10,7 @@ import sys
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 pytest.importorskip("metaworld")
 
@@ -201,7 +202,7 @@ def test_train_flags_are_generated_from_the_config():
         (["--seed", "-1"], "--seed must be an integer >= 0"),
         (["--num-envs", "0"], "--num-envs must be an integer > 0"),
         (["--scale", "-2"], "--scale must be a finite number > 0"),
-        (["--scale", "big"], "--scale must be first_episode, bounded, none or a number"),
+        (["--scale", "big"], "--scale must be auto, first_episode, bounded, none or a number"),
         (["--misaligned", "fast:9"], "LEVEL must be an integer 1-5"),
         (["--misaligned", "quick:2"], "--misaligned must be SPEED:LEVEL"),
         (["--agent-opt", "widht=3"], "has no option 'widht'"),
@@ -225,6 +226,58 @@ def test_cli_errors_are_short_and_exit_2(args, message, tmp_path, capsys):
     assert message in err
     assert "Traceback" not in err and len(err.strip().splitlines()) <= 2
     assert not (tmp_path / "config.json").exists()  # refused before any setup
+
+
+def test_auto_scale_is_calibrated_for_orca_and_first_episode_for_the_others():
+    from orca_torch.training.config import resolve_scale, scales_of
+
+    assert TrainConfig().scale == "auto"
+    assert resolve_scale("auto", "orca") == "calibrated"
+    assert resolve_scale("auto", "temporal_ot") == "first_episode"
+    assert resolve_scale("bounded", "orca") == "bounded"
+    assert resolve_scale("none", "orca") is None and resolve_scale("2.5", "dtw") == 2.5
+    assert resolve_scale("auto", "env") is None and resolve_scale("calibrated", "gaifo") is None
+    assert scales_of("temporal_ot:500000,orca", "auto") == ("first_episode", "calibrated")
+    # the same choice spelled two ways (the old default, first_episode) for TemporalOT only
+    assert scales_of("temporal_ot", "auto") == scales_of("temporal_ot", "first_episode")
+    assert scales_of("orca", "auto") != scales_of("orca", "first_episode")
+    with pytest.raises(ValueError, match="--scale must be auto"):
+        resolve_scale("biggest", "orca")
+
+
+def test_default_rewards_get_their_auto_scale(tmp_path):
+    from orca_torch.training.loop import build_reward
+
+    demos = [TensorDict({"state": torch.rand(30, 39)}, [30])]
+    tot = build_reward(_cfg(tmp_path, reward="temporal_ot"), demos)
+    orca = build_reward(_cfg(tmp_path, reward="orca"), demos)
+    assert (tot.scale, orca.scale) == ("first_episode", "calibrated")
+    sched = build_reward(_cfg(tmp_path, reward="temporal_ot:1000,orca"), demos)
+    assert [m.scale for m in sched.stages] == ["first_episode", "calibrated"]
+    assert build_reward(_cfg(tmp_path, reward="orca", scale="first_episode"), demos).scale == (
+        "first_episode")
+
+
+def test_resume_compares_scales_as_the_reward_sees_them(tmp_path):
+    """A run saved with the old default (first_episode) resumes under --scale auto where that
+    is the same reward (TemporalOT) and is refused where it is not (ORCA)."""
+    import dataclasses
+    import json
+
+    from orca_torch.training.loop import resolve_config
+
+    for reward, clash in (("temporal_ot", False), ("orca", True), ("env", False)):
+        run = tmp_path / reward
+        run.mkdir()
+        saved = _cfg(run, reward=reward, scale="first_episode")
+        (run / "config.json").write_text(json.dumps(dataclasses.asdict(saved)))
+        given = _cfg(run, reward=reward)  # scale auto
+        if clash:
+            with pytest.raises(ValueError, match="scale: saved 'first_episode', given 'auto'"):
+                resolve_config(given, resume=True, explicit={"scale"})
+        else:
+            assert resolve_config(given, resume=True, explicit={"scale"}).scale == (
+                "first_episode")
 
 
 def test_resume_with_contradicting_flags_is_a_usage_error(straight_run, capsys):
@@ -305,7 +358,8 @@ def test_tiny_protocol_through_a_local_ray_instance(tmp_path):
                                                            "result.json"]
     docs = tmp_path / "docs"
     assert report_results(read_result_tree(docs), docs, labels=["orca", "env"],
-                          plots=False) == table
+                          run_dirs=copied, plots=False) == table
+    assert "| door-close-v3 | orca | 0 |" in table  # the per-run rows
     assert "| door-close-v3 |" in tree_report(docs, plots=False)
     # a finished run made with another config is reported, never reused silently
     from dataclasses import replace
@@ -313,8 +367,52 @@ def test_tiny_protocol_through_a_local_ray_instance(tmp_path):
     from orca_torch.training.protocol import run_one
 
     other = run_one(replace(configs[0], scale="bounded"))
-    assert "made with another config (scale: 'first_episode' there, 'bounded' asked)" in (
+    assert "made with another config (scale: 'auto' there, 'bounded' asked)" in (
         other["error"])
+
+
+def test_reports_list_every_run_with_its_largest_q_and_stopped_runs(tmp_path):
+    """Per-run rows come from the small files alone: the largest |Q| over all evaluations,
+    the training return's growth, and runs that stopped with an error (exported too)."""
+    from types import SimpleNamespace
+
+    from orca_torch.training.logs import LOG_FIELDS
+    from orca_torch.training.protocol import export_results, tree_report
+
+    def run(seed, qs, trains, *, error=None):
+        d = tmp_path / "sweep" / f"s{seed}"
+        d.mkdir(parents=True)
+        rows = [",".join(LOG_FIELDS)]
+        for i, (q, tr) in enumerate(zip(qs, trains, strict=True)):
+            row = {k: "" for k in LOG_FIELDS}
+            row.update(step=str(5000 * (i + 1)), norm_return=str(0.1 * (i + 1)),
+                       q_abs_max=str(q), train_reward=str(tr))
+            rows.append(",".join(row[k] for k in LOG_FIELDS))
+        (d / "log.csv").write_text("\n".join(rows) + "\n")
+        (d / "config.json").write_text(json.dumps({"task": "door-close-v3", "reward": "orca",
+                                                   "agent": "sac", "scale": "calibrated"}))
+        if error:
+            (d / "error.txt").write_text(error + "\n")
+        else:
+            (d / "result.json").write_text(json.dumps({
+                "step": 5000 * len(qs), "norm_return": 0.1 * len(qs), "success_rate": 1.0,
+                "q_abs_max": qs[-1]}))
+        return SimpleNamespace(out=str(d), task="door-close-v3", reward="orca", seed=seed)
+
+    cfgs = [run(0, [2.0, 55.0, 9.0], [10.0, 30.0, 40.0]),
+            run(1, [3.0, 8.0], [10.0, 25.0]),
+            run(2, [4.0, 1.5e4], [10.0, 1e3], error="RewardSanityError: reward 1.04e4")]
+    run(3, [1.0], [1.0], error="x")  # not in the sweep: not exported
+    copied = export_results(cfgs, tmp_path / "docs", label="calibrated")
+    assert len(copied) == 3
+    assert sorted(p.name for p in copied[2].iterdir()) == ["config.json", "error.txt",
+                                                           "log.csv"]
+    text = tree_report(tmp_path / "docs", plots=False)
+    assert "| door-close-v3 | calibrated | 0 | 0.30 | 55 | 4x |" in text  # max over the run
+    assert "| door-close-v3 | calibrated | 1 | 0.20 | 8 | 2.5x |" in text
+    assert ("| door-close-v3 | calibrated | 2 | stopped (RewardSanityError) after step 10000; "
+            "last 0.20 | 1.5e+04 | 100x |") in text
+    assert "(2 seeds, 10000 steps)" in text  # the table's statistics: finished runs only
 
 
 def test_pixel_buffers_resume_into_their_own_scratch_folder(tmp_path):

@@ -164,6 +164,11 @@ def test_only_causal_settings_stream():
         ORCARewardTransform(DEMO, scale="first_batch")
     with pytest.raises(ValueError, match="streams ORCA only"):
         ORCARewardTransform(reward_module=SequenceReward("dtw", DEMO))
+    for scale in ("first_episode", "calibrated", "progress"):  # ORCAReward's default included
+        with pytest.raises(ValueError, match=f"scale='{scale}' cannot stream"):
+            ORCARewardTransform(reward_module=ORCAReward(DEMO, scale=scale))
+    with pytest.raises(ValueError, match="scale='calibrated' cannot stream"):
+        ORCARewardTransform(reward_module=ORCAReward(DEMO))
 
 
 def test_missing_observation_key():

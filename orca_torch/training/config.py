@@ -26,11 +26,17 @@ __all__ = [
     "parse_agent_options",
     "parse_misaligned",
     "parse_scale",
+    "resolve_scale",
     "reward_names",
 ]
 
 LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
-SCALE_NAMES = ("first_episode", "bounded", "calibrated", "progress", "none")
+SCALE_NAMES = ("auto", "first_episode", "bounded", "calibrated", "progress", "none")
+# what ``--scale auto`` (the default) gives each reward: ORCA the demo-calibrated scale, which
+# learned best and stayed bounded in the scale study (README, "Choosing ORCA's scale"); the
+# others the paper's first-episode scale
+AUTO_SCALES = {"orca": "calibrated"}
+AUTO_SCALE_OTHERS = "first_episode"
 # fields a resumed run may change (they do not change what the run computes)
 RESUMABLE_CHANGES = frozenset({"steps", "progress", "threads", "logger"})
 
@@ -101,13 +107,14 @@ class TrainConfig:
         None, "ORCA temperature (default 10 on Metaworld state features)"
     )
     scale: str = _opt(
-        "first_episode",
-        "reward scale: first_episode (the paper's 10 / |first episode's summed reward|), "
+        "auto",
+        "reward scale: auto (calibrated for orca, first_episode for the others), "
+        "first_episode (the paper's 10 / |first episode's summed reward|), "
         "bounded (ORCA's per-subgoal geometric mean), calibrated (ORCA at a temperature set "
         "by the demo's own costs, tau cancels), progress (a sharper calibrated ORCA plus the "
         "in-order progress so far; both times a first-episode factor, with a bounded range), "
         "none, or a number > 0",
-        metavar="first_episode|bounded|calibrated|progress|none|FLOAT",
+        metavar="auto|first_episode|bounded|calibrated|progress|none|FLOAT",
     )
     reward_limit: float = _opt(
         1e4, "stop with an error when a scaled reward exceeds this (never clipped)"
@@ -220,7 +227,8 @@ class TrainConfig:
 
         names = reward_names(self.reward)
         if names[0] in ("env", "gaifo"):
-            if self.tau is not None or self.scale != TrainConfig.scale:
+            # first_episode: the default of earlier versions, still in their saved configs
+            if self.tau is not None or self.scale not in (TrainConfig.scale, "first_episode"):
                 raise ValueError(
                     f"--tau and --scale set the sequence rewards; --reward {names[0]} has none "
                     f"(drop them)."
@@ -230,8 +238,8 @@ class TrainConfig:
             raise ValueError(f"--tau: no reward of {self.reward!r} has a temperature tau.")
         for name in names:
             try:
-                SequenceReward(name, torch.zeros(2, 1), scale=scale, context=self.context,
-                               metric=self.metric)
+                SequenceReward(name, torch.zeros(2, 1), scale=resolve_scale(scale, name),
+                               context=self.context, metric=self.metric)
             except ValueError as err:
                 raise ValueError(f"--scale {self.scale} with --reward {name}: {err}") from None
 
@@ -274,9 +282,28 @@ def reward_names(spec: str) -> list[str]:
     return names
 
 
+def resolve_scale(text: str | float | None, method: str) -> str | float | None:
+    """``--scale`` for the reward ``method``: as :func:`parse_scale`, with ``"auto"`` made
+    :data:`AUTO_SCALES`' choice (``"calibrated"`` for ORCA, ``"first_episode"`` otherwise);
+    None for ``env`` and ``gaifo``, which have no scale."""
+    if method in ("env", "gaifo"):
+        return None
+    scale = parse_scale(text)
+    if scale == "auto":
+        return AUTO_SCALES.get(method, AUTO_SCALE_OTHERS)
+    return scale
+
+
+def scales_of(reward: str, text: str | float | None) -> tuple:
+    """The module scale of each reward of ``reward`` (a name or a schedule): two ``--scale``
+    values are the same choice for a run when these agree (``auto`` and ``first_episode``
+    are for TemporalOT, not for ORCA)."""
+    return tuple(resolve_scale(text, name) for name in reward_names(reward))
+
+
 def parse_scale(text: str | float | None) -> str | float | None:
     """``--scale`` -> the module's ``scale``: a name of :data:`SCALE_NAMES` (``"none"``
-    gives None) or a float > 0."""
+    gives None; ``"auto"`` stays, for :func:`resolve_scale`) or a float > 0."""
     if text is None or text == "none":
         return None
     if isinstance(text, (int, float)) and not isinstance(text, bool):
@@ -288,8 +315,8 @@ def parse_scale(text: str | float | None) -> str | float | None:
             value = float(text)
         except (TypeError, ValueError):
             raise ValueError(
-                f"--scale must be first_episode, bounded, none or a number > 0, or one of the "
-                f"demo-calibrated scales calibrated, progress; got {text!r}."
+                f"--scale must be auto, first_episode, bounded, none or a number > 0, or one "
+                f"of the demo-calibrated scales calibrated, progress; got {text!r}."
             ) from None
     if not (math.isfinite(value) and value > 0):
         raise ValueError(f"--scale must be a finite number > 0 when numeric, got {text!r}.")

@@ -5,13 +5,15 @@ exact resume.
 The reward is the library's own, built the way a user would build it::
 
     reward = ORCAReward(demo_states, trajectory_features=MetaworldFeatures(demos),
-                        metric="euclidean", context=3, tau=10.0, scale="first_episode")
+                        metric="euclidean", context=3, tau=10.0, scale="calibrated")
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(n),
                                 transform=TrajectoryRewardTransform(reward, n_steps=1))
 
-(:func:`build_reward`, :func:`build_replay_buffer`); ``--reward gaifo`` trains a
-discriminator and rewards sampled batches (:class:`~orca_torch.gaifo.GAIfORewardTransform`);
-``--reward env`` keeps the task's own reward (an oracle).
+(:func:`build_reward`, :func:`build_replay_buffer`; ``--scale auto``, the default, is
+``calibrated`` for ORCA and the paper's ``first_episode`` for the others); ``--reward gaifo``
+trains a discriminator and rewards sampled batches
+(:class:`~orca_torch.gaifo.GAIfORewardTransform`); ``--reward env`` keeps the task's own
+reward (an oracle).
 
 A run is cut into *segments* of ``checkpoint_every`` env steps. Each segment builds a fresh
 collector over envs seeded from ``(seed, segment)``, so a run resumed from the checkpoint
@@ -57,8 +59,9 @@ from orca_torch.training.config import (
     parse_agent_options,
     parse_gaifo_options,
     parse_misaligned,
-    parse_scale,
+    resolve_scale,
     reward_names,
+    scales_of,
 )
 from orca_torch.training.evaluate import evaluate
 from orca_torch.training.logs import RunLogger
@@ -146,7 +149,8 @@ def build_reward(cfg: TrainConfig, demos: list[TensorDictBase]
         if cfg.tau is not None and "tau" in reward_fn_defaults(name):
             options["tau"] = cfg.tau
         return SequenceReward(
-            name, states, metric=cfg.metric, context=cfg.context, scale=parse_scale(cfg.scale),
+            name, states, metric=cfg.metric, context=cfg.context,
+            scale=resolve_scale(cfg.scale, name),
             reward_limit=cfg.reward_limit, **features, **options,
         )
 
@@ -297,9 +301,9 @@ class Run:
         return reward_names(self.cfg.reward)[0]
 
 
-def _comparable(name: str, value: Any) -> Any:
+def _comparable(name: str, value: Any, reward: str) -> Any:
     if name == "scale":
-        return parse_scale(value)
+        return scales_of(reward, value)
     return value
 
 
@@ -329,7 +333,7 @@ def resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None = N
         old, new = getattr(saved, name), getattr(cfg, name)
         if name in ("agent_options", "gaifo_options") and explicit is not None:
             new = {**old, **new}  # options given again with the same values are fine
-        if _comparable(name, old) != _comparable(name, new):
+        if _comparable(name, old, saved.reward) != _comparable(name, new, saved.reward):
             clash[name] = (old, new)
     if clash:
         what = ", ".join(f"{n}: saved {a!r}, given {b!r}" for n, (a, b) in clash.items())

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from orca_torch.training.checkpoint import atomic_write_text
-from orca_torch.training.config import TrainConfig, reward_tag
+from orca_torch.training.config import TrainConfig, reward_tag, scales_of
 from orca_torch.training.loop import train
 
 __all__ = [
@@ -46,7 +46,7 @@ DEFAULT_REWARDS = ("orca", "temporal_ot")
 def protocol_configs(
     out: str, *, tasks=DEFAULT_TASKS, rewards=DEFAULT_REWARDS, seeds=(0, 1),
     steps: int = 25_000, misaligned: str | None = "fast:2", eval_every: int = 5_000,
-    eval_episodes: int = 10, scale: str = "first_episode", demos: int = 1,
+    eval_episodes: int = 10, scale: str = "auto", demos: int = 1,
     **overrides: Any,
 ) -> list[TrainConfig]:
     """One validated :class:`TrainConfig` per (task, reward, seed), in
@@ -69,8 +69,17 @@ _UNCOMPARED = {"progress", "threads", "logger", "out"}
 
 def _differences(saved: dict, cfg: TrainConfig) -> dict[str, tuple]:
     want = dataclasses.asdict(cfg)
+
+    def same(k: str, a: Any, b: Any) -> bool:
+        if k == "scale" and a is not None:  # auto and first_episode agree for TemporalOT
+            try:
+                return scales_of(cfg.reward, a) == scales_of(cfg.reward, b)
+            except ValueError:
+                return False
+        return a == b
+
     return {k: (saved.get(k), v) for k, v in want.items()
-            if k not in _UNCOMPARED and saved.get(k) != v}
+            if k not in _UNCOMPARED and not same(k, saved.get(k), v)}
 
 
 def run_one(cfg: TrainConfig) -> dict:
@@ -156,15 +165,17 @@ def export_results(configs: list[TrainConfig], dest: str | Path, *, label: str |
                    ) -> list[Path]:
     """Copies the small files of the finished runs (``result.json``, ``log.csv``,
     ``config.json``) to ``dest/<task>/<label>/seed<k>/`` (``label``: the reward's tag by
-    default), e.g. to commit the evidence of a sweep without its checkpoints."""
+    default), e.g. to commit the evidence of a sweep without its checkpoints. Runs that
+    stopped with an error are copied too (``error.txt`` instead of ``result.json``), so
+    that a report lists them rather than dropping them."""
     copied = []
     for cfg in configs:
         src = Path(cfg.out)
-        if not (src / "result.json").exists():
+        if not ((src / "result.json").exists() or (src / "error.txt").exists()):
             continue
         target = Path(dest) / cfg.task / (label or reward_tag(cfg.reward)) / f"seed{cfg.seed}"
         target.mkdir(parents=True, exist_ok=True)
-        for name in ("result.json", "log.csv", "config.json"):
+        for name in ("result.json", "error.txt", "log.csv", "config.json"):
             if (src / name).exists():
                 atomic_write_text(target / name, (src / name).read_text())
         copied.append(target)
@@ -226,6 +237,13 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
     lines.append("| **all tasks × seeds** | " + " | ".join(
         f"IQM {agg[r]['iqm'].value:.2f} [{agg[r]['iqm'].low:.2f}, {agg[r]['iqm'].high:.2f}], "
         f"mean {agg[r]['mean'].value:.2f}" if r in agg else "-" for r in labels) + " |")
+    per_run = _per_run_rows(run_dirs or [])
+    if per_run:
+        lines += ["", "Per run: the final normalised return, the largest |Q| over the run "
+                  "(every evaluation's), and the mean training return of the last logged "
+                  "evaluation over the first's (how far rewards grew).", "",
+                  "| task | label | seed | final norm | max \\|Q\\| over the run | "
+                  "train return: last / first |", "|---|---|---|---|---|---|", *per_run]
     text = "\n".join(lines)
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -238,11 +256,44 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
 
             runs = [d for d in (run_dirs or []) if (d / "log.csv").exists()
                     and (d / "config.json").exists()]
+            # curves of finished runs (one stopped early would cut its group's mean short)
+            runs = [d for d in runs if (d / "result.json").exists()] or runs
             if runs:
                 plot_curves(runs, out_dir / "curves.png")
         except ImportError:  # matplotlib (the 'plot' extra) missing: the table still stands
             pass
     return text
+
+
+def _per_run_rows(run_dirs: list[Path]) -> list[str]:
+    """One markdown row per run directory with a ``log.csv`` (see :func:`report_results`);
+    a run that stopped with an error says so, with its last logged return."""
+    from orca_torch.training.logs import read_log
+
+    rows = []
+    for d in run_dirs:
+        d = Path(d)
+        if not (d / "log.csv").exists():
+            continue
+        log = read_log(d / "log.csv")
+        if not log:
+            continue
+
+        q, train = ([float(r[k]) for r in log if r.get(k) not in (None, "")]
+                    for k in ("q_abs_max", "train_reward"))
+        growth = (f"{train[-1] / train[0]:.3g}x" if len(train) > 1 and train[0] != 0
+                  else "-")
+        if (d / "result.json").exists():
+            final = f"{_load_result(d / 'result.json')['norm_return']:.2f}"
+        elif (d / "error.txt").exists():
+            reason = (d / "error.txt").read_text().strip().split(":")[0]
+            final = (f"stopped ({reason}) after step {int(float(log[-1]['step']))}; last "
+                     f"{float(log[-1]['norm_return']):.2f}")
+        else:
+            final = f"unfinished (step {int(float(log[-1]['step']))})"
+        rows.append(f"| {d.parent.parent.name} | {d.parent.name} | {d.name[len('seed'):]} | "
+                    f"{final} | {max(q) if q else math.nan:.3g} | {growth} |")
+    return rows
 
 
 def protocol_report(configs: list[TrainConfig], out: str, *, plots: bool = True) -> str:
@@ -260,5 +311,5 @@ def tree_report(root: str | Path, *, plots: bool = True) -> str:
     """:func:`report_results` of every result under ``root/<task>/<label>/seed<k>/``."""
     root = Path(root)
     return report_results(read_result_tree(root), root,
-                          run_dirs=sorted(p.parent for p in root.glob("*/*/seed*/result.json")),
+                          run_dirs=sorted(p.parent for p in root.glob("*/*/seed*/log.csv")),
                           plots=plots)
