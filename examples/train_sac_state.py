@@ -30,9 +30,9 @@ class Config:
     task: str = "door-close-v3"
     steps: int = 30_000
     seed: int = 0
-    # ORCA's scale: "calibrated" (the library's default, a temperature set by the demo's own
-    # costs, tau cancels) or "first_episode" (the paper's, at the temperature tau below)
-    scale: str = "calibrated"
+    # ORCA's scale: "progress" (the library's default: a temperature set by the demo's own
+    # costs, tau cancels, plus in-order progress) or "first_episode" (the paper's, at tau)
+    scale: str = "progress"
     tau: float = 10.0  # ORCA temperature on state features (tau = 1 underflows, see README)
     misaligned: str = "fast"
     level: int = 2

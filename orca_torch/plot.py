@@ -30,42 +30,54 @@ def _read_log(run: Path) -> dict[str, np.ndarray]:
     return cols
 
 
-def _label(run: Path) -> str:
+def _label(run: Path, *, with_task: bool = True) -> str:
     cfg = json.loads((run / "config.json").read_text())
     extra = ""
     if cfg.get("scale", "auto") != "auto":
         extra += f", scale {cfg['scale']}"
     if cfg.get("num_demos", 1) > 1 or len(cfg.get("demos", [])) > 1:
         extra += f", {max(cfg.get('num_demos', 1), len(cfg.get('demos', [])))} demos"
-    return f"{cfg['task']} {cfg['reward']} ({cfg['agent']}{extra})"
+    label = f"{cfg['reward']} ({cfg['agent']}{extra})"
+    return f"{cfg['task']} {label}" if with_task else label
 
 
 def plot_curves(runs: list[Path], out: Path) -> Path:
-    """Normalised return vs steps, grouped by task and reward, to ``out``."""
+    """Normalised return vs steps to ``out``: one panel per task, one curve per reward
+    setting (the mean over its runs, ± the standard error over runs; one run: its
+    evaluation's standard error)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    groups: dict[str, list[dict[str, np.ndarray]]] = defaultdict(list)
+    panels: dict[str, dict[str, list[dict[str, np.ndarray]]]] = defaultdict(
+        lambda: defaultdict(list))
     for run in runs:
         if (run / "log.csv").exists():
-            groups[_label(run)].append(_read_log(run))
-    if not groups:
+            task = json.loads((run / "config.json").read_text())["task"]
+            panels[task][_label(run, with_task=False)].append(_read_log(run))
+    if not panels:
         raise FileNotFoundError(f"no log.csv in {[str(r) for r in runs]}")
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for label, logs in groups.items():
-        n = min(len(log["step"]) for log in logs)
-        steps = logs[0]["step"][:n]
-        vals = np.stack([log["norm_return"][:n] for log in logs])
-        mean = vals.mean(0)
-        se = (vals.std(0, ddof=1) / np.sqrt(len(vals))) if len(vals) > 1 else logs[0]["norm_se"][:n]
-        ax.plot(steps, mean, label=f"{label} [{len(logs)} run{'s' * (len(logs) > 1)}]")
-        ax.fill_between(steps, mean - se, mean + se, alpha=0.25)
-    ax.set_xlabel("env steps")
-    ax.set_ylabel("normalised return")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), squeeze=False,
+                             sharey=True)
+    every = sorted({label for groups in panels.values() for label in groups})
+    colors = {label: f"C{i % 10}" for i, label in enumerate(every)}  # one colour per setting
+    for ax, (task, groups) in zip(axes[0], panels.items(), strict=True):
+        for label, logs in groups.items():
+            n = min(len(log["step"]) for log in logs)
+            steps = logs[0]["step"][:n]
+            vals = np.stack([log["norm_return"][:n] for log in logs])
+            mean = vals.mean(0)
+            se = ((vals.std(0, ddof=1) / np.sqrt(len(vals))) if len(vals) > 1
+                  else logs[0]["norm_se"][:n])
+            ax.plot(steps, mean, color=colors[label],
+                    label=f"{label} [{len(logs)} run{'s' * (len(logs) > 1)}]")
+            ax.fill_between(steps, mean - se, mean + se, color=colors[label], alpha=0.2)
+        ax.set_title(task)
+        ax.set_xlabel("env steps")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[0][0].set_ylabel("normalised return")
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)

@@ -1141,20 +1141,22 @@ class RewardSchedule(nn.Module):
 class ORCAReward(SequenceReward):
     """ORCA rewards (ordered coverage): :class:`SequenceReward` with ``method="orca"``.
 
-    Its default scale is ``"calibrated"``: ORCA at a temperature set by each demo's own
-    cost unit, times the first-episode factor (see :class:`SequenceReward`). It was chosen
-    by measurement (README, "Choosing ORCA's scale"): on door-close and button-press it
-    learned best of the scales tried, with the smallest Q values, and it ranks
-    trajectories as well as raw ORCA on the reward-quality suite. With it, ``tau`` cancels
-    in the hard recursion (it sets the smooth one's sharpness only); ``scale=None`` gives the
-    raw rewards at ``tau``, and ``scale="first_episode"`` is the paper's choice
-    (``10 / |first episode's summed reward|``).
+    Its default scale is ``"progress"``: ORCA at a temperature set by each demo's own cost
+    unit plus a dense in-order progress term, times the first-episode factor (see
+    :class:`SequenceReward`). It was chosen by measurement (README, "Choosing ORCA's
+    scale"): on door-close and button-press (3 seeds each) it learned as well as the best
+    scale tried (aggregate IQM 1.05 against 1.04 for ``"calibrated"`` and 0.90 for the
+    paper's), with the smallest Q values of the scaled forms, and of the forms with a
+    bounded range it ranks trajectories best on the reward-quality suite. With it, ``tau``
+    cancels in the hard recursion (it sets the smooth one's sharpness only);
+    ``scale=None`` gives the raw rewards at ``tau``, and ``scale="first_episode"`` is the
+    paper's choice (``10 / |first episode's summed reward|``).
 
     Args:
         demos: as in :class:`SequenceReward`.
         tau: temperature of ``P = exp(-C / tau)``.
         smooth: 0 for the exact recursion, ``gamma > 0`` for the differentiable soft max.
-        scale: as in :class:`SequenceReward` (default ``"calibrated"``).
+        scale: as in :class:`SequenceReward` (default ``"progress"``).
         **kwargs: the other arguments of :class:`SequenceReward`.
 
     Example:
@@ -1164,7 +1166,7 @@ class ORCAReward(SequenceReward):
     """
 
     def __init__(self, demos, *, tau: float = 1.0, smooth: float = 0.0,
-                 scale: str | float | None = "calibrated", **kwargs: Any) -> None:
+                 scale: str | float | None = "progress", **kwargs: Any) -> None:
         super().__init__("orca", demos, tau=tau, smooth=smooth, scale=scale, **kwargs)
 
 

@@ -228,16 +228,16 @@ def test_cli_errors_are_short_and_exit_2(args, message, tmp_path, capsys):
     assert not (tmp_path / "config.json").exists()  # refused before any setup
 
 
-def test_auto_scale_is_calibrated_for_orca_and_first_episode_for_the_others():
+def test_auto_scale_is_progress_for_orca_and_first_episode_for_the_others():
     from orca_torch.training.config import resolve_scale, scales_of
 
     assert TrainConfig().scale == "auto"
-    assert resolve_scale("auto", "orca") == "calibrated"
+    assert resolve_scale("auto", "orca") == "progress"
     assert resolve_scale("auto", "temporal_ot") == "first_episode"
     assert resolve_scale("bounded", "orca") == "bounded"
     assert resolve_scale("none", "orca") is None and resolve_scale("2.5", "dtw") == 2.5
     assert resolve_scale("auto", "env") is None and resolve_scale("calibrated", "gaifo") is None
-    assert scales_of("temporal_ot:500000,orca", "auto") == ("first_episode", "calibrated")
+    assert scales_of("temporal_ot:500000,orca", "auto") == ("first_episode", "progress")
     # the same choice spelled two ways (the old default, first_episode) for TemporalOT only
     assert scales_of("temporal_ot", "auto") == scales_of("temporal_ot", "first_episode")
     assert scales_of("orca", "auto") != scales_of("orca", "first_episode")
@@ -251,9 +251,9 @@ def test_default_rewards_get_their_auto_scale(tmp_path):
     demos = [TensorDict({"state": torch.rand(30, 39)}, [30])]
     tot = build_reward(_cfg(tmp_path, reward="temporal_ot"), demos)
     orca = build_reward(_cfg(tmp_path, reward="orca"), demos)
-    assert (tot.scale, orca.scale) == ("first_episode", "calibrated")
+    assert (tot.scale, orca.scale) == ("first_episode", "progress")
     sched = build_reward(_cfg(tmp_path, reward="temporal_ot:1000,orca"), demos)
-    assert [m.scale for m in sched.stages] == ["first_episode", "calibrated"]
+    assert [m.scale for m in sched.stages] == ["first_episode", "progress"]
     assert build_reward(_cfg(tmp_path, reward="orca", scale="first_episode"), demos).scale == (
         "first_episode")
 

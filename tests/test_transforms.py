@@ -167,7 +167,7 @@ def test_only_causal_settings_stream():
     for scale in ("first_episode", "calibrated", "progress"):  # ORCAReward's default included
         with pytest.raises(ValueError, match=f"scale='{scale}' cannot stream"):
             ORCARewardTransform(reward_module=ORCAReward(DEMO, scale=scale))
-    with pytest.raises(ValueError, match="scale='calibrated' cannot stream"):
+    with pytest.raises(ValueError, match="scale='progress' cannot stream"):
         ORCARewardTransform(reward_module=ORCAReward(DEMO))
 
 

@@ -119,7 +119,7 @@ def register(subparsers) -> None:
     q.add_argument("--eval-episodes", type=_positive("--eval-episodes"), default=10)
     q.add_argument("--misaligned", default="fast:2", help="SPEED:LEVEL of the demos")
     q.add_argument("--scale", default="auto", help="reward scale (see 'train'; default auto: "
-                   "calibrated for orca, first_episode for the others)")
+                   "progress for orca, first_episode for the others)")
     q.add_argument("--demos", type=_positive("--demos"), default=1,
                    help="demos per run (collected from seeds 1000, 1001, ...)")
     q.add_argument("--launcher", choices=["local", "ray"], default="local",

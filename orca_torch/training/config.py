@@ -32,10 +32,11 @@ __all__ = [
 
 LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
 SCALE_NAMES = ("auto", "first_episode", "bounded", "calibrated", "progress", "none")
-# what ``--scale auto`` (the default) gives each reward: ORCA the demo-calibrated scale, which
-# learned best and stayed bounded in the scale study (README, "Choosing ORCA's scale"); the
+# what ``--scale auto`` (the default) gives each reward: ORCA the progress-shaped scale, which
+# learned as well as the best in the scale study with the smallest Q values and ranks
+# trajectories better than the other bounded forms (README, "Choosing ORCA's scale"); the
 # others the paper's first-episode scale
-AUTO_SCALES = {"orca": "calibrated"}
+AUTO_SCALES = {"orca": "progress"}
 AUTO_SCALE_OTHERS = "first_episode"
 # fields a resumed run may change (they do not change what the run computes)
 RESUMABLE_CHANGES = frozenset({"steps", "progress", "threads", "logger"})
@@ -108,7 +109,7 @@ class TrainConfig:
     )
     scale: str = _opt(
         "auto",
-        "reward scale: auto (calibrated for orca, first_episode for the others), "
+        "reward scale: auto (progress for orca, first_episode for the others), "
         "first_episode (the paper's 10 / |first episode's summed reward|), "
         "bounded (ORCA's per-subgoal geometric mean), calibrated (ORCA at a temperature set "
         "by the demo's own costs, tau cancels), progress (a sharper calibrated ORCA plus the "
@@ -284,7 +285,7 @@ def reward_names(spec: str) -> list[str]:
 
 def resolve_scale(text: str | float | None, method: str) -> str | float | None:
     """``--scale`` for the reward ``method``: as :func:`parse_scale`, with ``"auto"`` made
-    :data:`AUTO_SCALES`' choice (``"calibrated"`` for ORCA, ``"first_episode"`` otherwise);
+    :data:`AUTO_SCALES`' choice (``"progress"`` for ORCA, ``"first_episode"`` otherwise);
     None for ``env`` and ``gaifo``, which have no scale."""
     if method in ("env", "gaifo"):
         return None

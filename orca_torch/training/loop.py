@@ -5,12 +5,12 @@ exact resume.
 The reward is the library's own, built the way a user would build it::
 
     reward = ORCAReward(demo_states, trajectory_features=MetaworldFeatures(demos),
-                        metric="euclidean", context=3, tau=10.0, scale="calibrated")
+                        metric="euclidean", context=3, tau=10.0, scale="progress")
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(n),
                                 transform=TrajectoryRewardTransform(reward, n_steps=1))
 
 (:func:`build_reward`, :func:`build_replay_buffer`; ``--scale auto``, the default, is
-``calibrated`` for ORCA and the paper's ``first_episode`` for the others); ``--reward gaifo``
+``progress`` for ORCA and the paper's ``first_episode`` for the others); ``--reward gaifo``
 trains a discriminator and rewards sampled batches
 (:class:`~orca_torch.gaifo.GAIfORewardTransform`); ``--reward env`` keeps the task's own
 reward (an oracle).
