@@ -33,7 +33,9 @@ class Config:
     # ORCA's scale: "progress" (the library's default: a temperature set by the demo's own
     # costs, tau cancels, plus in-order progress) or "first_episode" (the paper's, at tau)
     scale: str = "progress"
-    tau: float = 10.0  # ORCA temperature on state features (tau = 1 underflows, see README)
+    # ORCA's temperature on state features, used by scale="first_episode" only (there tau = 1
+    # makes random episodes' rewards underflow, see README); "progress" sets its own
+    tau: float = 10.0
     misaligned: str = "fast"
     level: int = 2
     eval_every: int = 5_000

@@ -31,20 +31,34 @@ def _read_log(run: Path) -> dict[str, np.ndarray]:
 
 
 def _label(run: Path, *, with_task: bool = True) -> str:
+    """What sets a run apart: reward, agent, the scale as the reward sees it (``auto`` and
+    its choice alike), tau when given, the misalignment and the number of demos."""
+    from orca_torch.training.config import scales_of
+
     cfg = json.loads((run / "config.json").read_text())
     extra = ""
-    if cfg.get("scale", "auto") != "auto":
-        extra += f", scale {cfg['scale']}"
+    try:
+        scales = [s for s in scales_of(cfg["reward"], cfg.get("scale", "auto")) if s is not None]
+    except ValueError:
+        scales = [cfg.get("scale")]
+    if scales:
+        extra += ", scale " + "+".join(dict.fromkeys(str(s) for s in scales))
+    if cfg.get("tau") is not None:
+        extra += f", tau {cfg['tau']:g}"
+    if cfg.get("misaligned"):
+        extra += f", {cfg['misaligned']}"
     if cfg.get("num_demos", 1) > 1 or len(cfg.get("demos", [])) > 1:
         extra += f", {max(cfg.get('num_demos', 1), len(cfg.get('demos', [])))} demos"
     label = f"{cfg['reward']} ({cfg['agent']}{extra})"
     return f"{cfg['task']} {label}" if with_task else label
 
 
-def plot_curves(runs: list[Path], out: Path) -> Path:
-    """Normalised return vs steps to ``out``: one panel per task, one curve per reward
-    setting (the mean over its runs, ± the standard error over runs; one run: its
-    evaluation's standard error)."""
+def plot_curves(runs: list[Path], out: Path, *, labels: dict | None = None) -> Path:
+    """Normalised return vs steps to ``out``: one panel per task, one curve per setting
+    (the mean over its runs, ± the standard error over runs; one run: its evaluation's
+    standard error). ``labels`` maps a run to its setting's name (a report's folder
+    labels); by default the setting is read from the run's config. Runs with an empty
+    log are left out."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -52,12 +66,17 @@ def plot_curves(runs: list[Path], out: Path) -> Path:
 
     panels: dict[str, dict[str, list[dict[str, np.ndarray]]]] = defaultdict(
         lambda: defaultdict(list))
-    for run in runs:
-        if (run / "log.csv").exists():
-            task = json.loads((run / "config.json").read_text())["task"]
-            panels[task][_label(run, with_task=False)].append(_read_log(run))
+    for run in map(Path, runs):
+        if not (run / "log.csv").exists():
+            continue
+        log = _read_log(run)
+        if not len(log["step"]):
+            continue
+        task = json.loads((run / "config.json").read_text())["task"]
+        label = (labels or {}).get(run) or _label(run, with_task=False)
+        panels[task][label].append(log)
     if not panels:
-        raise FileNotFoundError(f"no log.csv in {[str(r) for r in runs]}")
+        raise FileNotFoundError(f"no log.csv with an evaluation in {[str(r) for r in runs]}")
     fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), squeeze=False,
                              sharey=True)
     every = sorted({label for groups in panels.values() for label in groups})

@@ -17,7 +17,7 @@ Example:
     >>> import torch
     >>> from orca_torch import ORCAReward
     >>> demo = torch.linspace(0, 1, 5)[:, None].repeat(1, 2)  # (N=5, F=2) states
-    >>> reward = ORCAReward(demo, metric="euclidean", tau=0.1)
+    >>> reward = ORCAReward(demo, metric="euclidean")  # scale="progress", the default
     >>> rollouts = torch.stack([demo, demo.flip(0)])  # in order, and reversed
     >>> r = reward(rollouts)  # (B=2, T=5)
     >>> bool(r[0].sum() > r[1].sum())
@@ -804,11 +804,17 @@ class SequenceReward(nn.Module):
             f"{self.reward_limit if self.reward_limit is None else format(limit, 'g')} "
             f"(scale={self.scale!r}{self._factor_text()}). "
         )
-        if self.scale in _FIRST_EPISODE_SCALES:
+        if self.scale in _DEMO_UNIT_SCALES:
+            msg += (
+                "The first episode's rewards, which fixed the factor, were tiny next to these "
+                "(tau cancels under this scale): use scale='bounded' (no factor) or a fixed "
+                "number, or raise reward_limit."
+            )
+        elif self.scale in _FIRST_EPISODE_SCALES:
             msg += (
                 "The first episode's rewards, which fixed the factor, were tiny next to these: "
-                "raise tau so they underflow less, or use scale='bounded' or a fixed number "
-                "(or raise reward_limit)."
+                "raise tau so they underflow less, or use scale='progress', 'bounded' or a "
+                "fixed number (or raise reward_limit)."
             )
         else:
             msg += "Lower the scale, or raise reward_limit."

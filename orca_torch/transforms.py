@@ -52,7 +52,9 @@ class ORCARewardTransform(Transform):
     computes its cost against every demo frame and advances the ORCA coverage by one row
     (``O(N)`` per env and demo). The reward ``r_t = cov[t, N-1]`` is written at ``out_key``
     (the env's own reward moved to ``env_reward_key``); it equals the offline
-    :class:`~orca_torch.ORCAReward` on the same rollout (see :meth:`forward`).
+    :class:`~orca_torch.ORCAReward` with the same ``scale`` (None or ``"bounded"``; not
+    ORCAReward's default ``"progress"``, which needs whole episodes) on the same rollout
+    (see :meth:`forward`).
 
     The state lives in the tensordict under ``state_key`` and is declared in the
     observation and state specs: ``(state_key, "log_cov")`` ``(*batch, D, N-1)`` float64,
@@ -127,9 +129,10 @@ class ORCARewardTransform(Transform):
         if scale not in (None, "bounded"):
             raise ValueError(
                 f"ORCARewardTransform supports scale=None or 'bounded', got {scale!r}: the "
-                f"paper's first-episode scale needs whole episodes. Fit it offline (e.g. "
-                f"ORCAReward(..., scale='first_episode')) and pass reward_scale="
-                f"module.scale_factor, or relabel with TrajectoryRewardTransform."
+                f"first-episode, calibrated and progress scales need whole episodes. For the "
+                f"paper's, fit it offline (ORCAReward(..., scale='first_episode')) and pass "
+                f"reward_scale=module.scale_factor; or relabel whole episodes with "
+                f"TrajectoryRewardTransform."
             )
         if not (
             isinstance(reward_scale, (int, float))

@@ -337,7 +337,7 @@ def test_scale_errors_and_pooling():
         best = torch.stack(single).max(0).values
         torch.testing.assert_close(step(x), best * (10.0 / best[0].sum()))
         _, info = step(x, return_info=True)  # the info keeps ORCA's own log rewards
-        plain = ORCAReward(demos, metric="euclidean")(x, return_info=True)[1]
+        plain = ORCAReward(demos, metric="euclidean", scale=None)(x, return_info=True)[1]
         torch.testing.assert_close(info["demo_rewards"], plain["demo_rewards"])
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -214,6 +215,10 @@ def test_train_flags_are_generated_from_the_config():
         (["--scale", "bounded", "--reward", "temporal_ot"], "scale='bounded' is ORCA's"),
         (["--reward", "env", "--tau", "3"], "--tau and --scale set the sequence rewards"),
         (["--reward", "ot", "--tau", "3"], "no reward of 'ot' has a temperature"),
+        (["--reward", "orca", "--tau", "3"], "--tau 3 would change nothing: --scale auto gives "
+                                             "progress"),
+        (["--reward", "temporal_ot:500,orca", "--scale", "calibrated", "--tau", "3"],
+         "--tau 3 would change nothing"),
         (["--agent-opt", "gamma=2"], "gamma must be in [0, 1]"),
         (["--agent-opt", "lr=-1"], "lr must be a finite number > 0"),
         (["--reward", "gaifo", "--gaifo-opt", "reward=bogus"], "reward must be one of"),
@@ -243,6 +248,8 @@ def test_auto_scale_is_progress_for_orca_and_first_episode_for_the_others():
     assert scales_of("orca", "auto") != scales_of("orca", "first_episode")
     with pytest.raises(ValueError, match="--scale must be auto"):
         resolve_scale("biggest", "orca")
+    TrainConfig(reward="orca", tau=3.0, scale="first_episode").validate()  # tau is used there
+    TrainConfig(reward="orca", tau=3.0, scale="none").validate()
 
 
 def test_default_rewards_get_their_auto_scale(tmp_path):
@@ -372,15 +379,19 @@ def test_tiny_protocol_through_a_local_ray_instance(tmp_path):
 
 
 def test_reports_list_every_run_with_its_largest_q_and_stopped_runs(tmp_path):
-    """Per-run rows come from the small files alone: the largest |Q| over all evaluations,
-    the training return's growth, and runs that stopped with an error (exported too)."""
-    from types import SimpleNamespace
+    """Per-run rows come from the small files alone: the largest |Q|, the training return's
+    growth past the first episode (10), runs that stopped with an error (exported too, with
+    or without an evaluation), and finished runs of another config (neither counted nor
+    exported)."""
+    import dataclasses
 
     from orca_torch.training.logs import LOG_FIELDS
-    from orca_torch.training.protocol import export_results, tree_report
+    from orca_torch.training.protocol import export_results, protocol_report, tree_report
 
-    def run(seed, qs, trains, *, error=None):
-        d = tmp_path / "sweep" / f"s{seed}"
+    def run(seed, qs, trains, *, error=None, scale="calibrated", result_cfg=None):
+        cfg = TrainConfig(task="door-close-v3", reward="orca", seed=seed, scale=scale,
+                          out=str(tmp_path / "sweep" / "door-close-v3" / "orca" / f"seed{seed}"))
+        d = Path(cfg.out)
         d.mkdir(parents=True)
         rows = [",".join(LOG_FIELDS)]
         for i, (q, tr) in enumerate(zip(qs, trains, strict=True)):
@@ -388,23 +399,33 @@ def test_reports_list_every_run_with_its_largest_q_and_stopped_runs(tmp_path):
             row.update(step=str(5000 * (i + 1)), norm_return=str(0.1 * (i + 1)),
                        q_abs_max=str(q), train_reward=str(tr))
             rows.append(",".join(row[k] for k in LOG_FIELDS))
-        (d / "log.csv").write_text("\n".join(rows) + "\n")
-        (d / "config.json").write_text(json.dumps({"task": "door-close-v3", "reward": "orca",
-                                                   "agent": "sac", "scale": "calibrated"}))
+        if qs:
+            (d / "log.csv").write_text("\n".join(rows) + "\n")
+        (d / "config.json").write_text(json.dumps(dataclasses.asdict(cfg)))
         if error:
             (d / "error.txt").write_text(error + "\n")
-        else:
+        if not error or result_cfg is not None:
             (d / "result.json").write_text(json.dumps({
                 "step": 5000 * len(qs), "norm_return": 0.1 * len(qs), "success_rate": 1.0,
-                "q_abs_max": qs[-1]}))
-        return SimpleNamespace(out=str(d), task="door-close-v3", reward="orca", seed=seed)
+                "q_abs_max": qs[-1], "config": dataclasses.asdict(result_cfg or cfg)}))
+        return cfg
 
-    cfgs = [run(0, [2.0, 55.0, 9.0], [10.0, 30.0, 40.0]),
+    cfgs = [run(0, [2.0, 55.0, 9.0], [10.0, 30.0, -40.0]),
             run(1, [3.0, 8.0], [10.0, 25.0]),
-            run(2, [4.0, 1.5e4], [10.0, 1e3], error="RewardSanityError: reward 1.04e4")]
-    run(3, [1.0], [1.0], error="x")  # not in the sweep: not exported
+            run(2, [4.0, 1.5e4], [10.0, 1e3], error="RewardSanityError: reward 1.04e4"),
+            run(3, [], [], error="RewardSanityError: at once"),
+            run(4, [1.0], [0.5], scale="bounded")]
+    old = TrainConfig(task="door-close-v3", reward="orca", seed=5, scale="first_episode",
+                      out=str(tmp_path / "sweep" / "door-close-v3" / "orca" / "seed5"))
+    cfgs.append(run(5, [7.0], [10.0], error="ValueError: made with another config",
+                    result_cfg=old))
+    run(6, [1.0], [1.0], error="x")  # not in the sweep: not exported
+    text = protocol_report(cfgs, str(tmp_path / "sweep"), plots=False)
+    assert "(3 seeds, 15000 steps)" not in text and "(3 seeds, 5000 steps)" in text
+    assert "| door-close-v3 | orca | 5 | not counted (ValueError: made with another config)" in (
+        text)
     copied = export_results(cfgs, tmp_path / "docs", label="calibrated")
-    assert len(copied) == 3
+    assert [p.name for p in copied] == ["seed0", "seed1", "seed2", "seed3", "seed4"]
     assert sorted(p.name for p in copied[2].iterdir()) == ["config.json", "error.txt",
                                                            "log.csv"]
     text = tree_report(tmp_path / "docs", plots=False)
@@ -412,7 +433,47 @@ def test_reports_list_every_run_with_its_largest_q_and_stopped_runs(tmp_path):
     assert "| door-close-v3 | calibrated | 1 | 0.20 | 8 | 2.5x |" in text
     assert ("| door-close-v3 | calibrated | 2 | stopped (RewardSanityError) after step 10000; "
             "last 0.20 | 1.5e+04 | 100x |") in text
-    assert "(2 seeds, 10000 steps)" in text  # the table's statistics: finished runs only
+    assert ("| door-close-v3 | calibrated | 3 | stopped (RewardSanityError) before its first "
+            "evaluation | nan | - |") in text
+    assert "| door-close-v3 | calibrated | 4 | 0.10 | 1 | - |" in text  # bounded: no factor
+    assert "(3 seeds, 5000 steps)" in text  # the statistics: finished runs only
+    # exported again after the run stopped: its old result is removed, not paired with it
+    (Path(cfgs[1].out) / "result.json").unlink()
+    (Path(cfgs[1].out) / "error.txt").write_text("RuntimeError: later\n")
+    export_results(cfgs, tmp_path / "docs", label="calibrated")
+    assert sorted(p.name for p in copied[1].iterdir()) == ["config.json", "error.txt",
+                                                           "log.csv"]
+
+
+def test_curve_labels_tell_settings_apart_and_skip_empty_logs(tmp_path):
+    import dataclasses
+
+    pytest.importorskip("matplotlib")
+    from orca_torch.plot import _label, plot_curves
+    from orca_torch.training.logs import LOG_FIELDS
+
+    def run(name, *, rows=1, **kw):
+        d = tmp_path / name
+        d.mkdir()
+        cfg = TrainConfig(task="door-close-v3", reward="orca", **kw)
+        (d / "config.json").write_text(json.dumps(dataclasses.asdict(cfg)))
+        lines = [",".join(LOG_FIELDS)] + [",".join(
+            {"step": str(5000 * (i + 1)), "norm_return": "0.5", "norm_se": "0.1",
+             "success_rate": "1.0"}.get(k, "") for k in LOG_FIELDS) for i in range(rows)]
+        (d / "log.csv").write_text("\n".join(lines) + "\n")
+        return d
+
+    auto, progress = run("auto"), run("progress", scale="progress")
+    first, tau = run("first", scale="first_episode"), run("tau", scale="first_episode", tau=3.0)
+    assert _label(auto) == _label(progress)  # auto is progress for ORCA
+    assert len({_label(auto), _label(first), _label(tau)}) == 3
+    assert "tau 3" in _label(tau) and "scale first_episode" in _label(first)
+    empty = run("empty", rows=0)
+    out = plot_curves([auto, progress, first, tau, empty], tmp_path / "c.png",
+                      labels={first: "paper"})
+    assert out.stat().st_size > 0
+    with pytest.raises(FileNotFoundError, match="no log.csv with an evaluation"):
+        plot_curves([empty], tmp_path / "d.png")
 
 
 def test_pixel_buffers_resume_into_their_own_scratch_folder(tmp_path):

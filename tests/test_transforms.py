@@ -160,7 +160,7 @@ def test_transform_devices(device):
 def test_only_causal_settings_stream():
     with pytest.raises(ValueError, match="needs a causal cost: context=3"):
         ORCARewardTransform(DEMO, context=3)
-    with pytest.raises(ValueError, match="first-episode scale needs whole episodes"):
+    with pytest.raises(ValueError, match="calibrated and progress scales need whole episodes"):
         ORCARewardTransform(DEMO, scale="first_batch")
     with pytest.raises(ValueError, match="streams ORCA only"):
         ORCARewardTransform(reward_module=SequenceReward("dtw", DEMO))
@@ -210,7 +210,7 @@ def test_replay_buffer_relabels_while_the_batch_is_untouched():
 
 def test_flat_trajectory_batches_and_partial_ones_refused():
     td = _rollouts()
-    module = ORCAReward(DEMO, metric="euclidean", tau=0.3)
+    module = ORCAReward(DEMO, metric="euclidean", tau=0.3, scale=None)
     t = TrajectoryRewardTransform(module)
     flat = td.reshape(-1)
     flat.set(("collector", "traj_ids"), torch.arange(3).repeat_interleave(6))
@@ -232,7 +232,7 @@ def test_flat_trajectory_batches_and_partial_ones_refused():
 
 def test_compose_with_multistep_sees_relabelled_rewards():
     td = _rollouts(n=2, horizon=6)
-    module = ORCAReward(DEMO, metric="euclidean", tau=0.3)
+    module = ORCAReward(DEMO, metric="euclidean", tau=0.3, scale=None)
     relabelled = module(td.clone())["next", "reward"]
     gamma, n = 0.9, 3
     rb = TensorDictReplayBuffer(
@@ -265,7 +265,7 @@ def _n_step_reference(r, next_obs, terminated, n, gamma):
 def test_n_step_returns_are_exact_per_episode(layout):
     n, gamma = 3, 0.9
     td = _rollouts(n=2, horizon=7)
-    module = ORCAReward(DEMO, metric="euclidean", tau=0.3)
+    module = ORCAReward(DEMO, metric="euclidean", tau=0.3, scale=None)
     one_step = module(td.clone())["next", "reward"][..., 0]  # (2, 7)
     if layout == "flat":  # two episodes of different lengths, one after the other
         first, second = td[0], td[1, 2:].clone()  # (the second starts mid-rollout)
@@ -321,7 +321,7 @@ def test_n_step_without_a_reward_module_keeps_the_env_reward():
 
 def test_collector_trajectory_writes_and_postproc():
     torch.manual_seed(7)
-    module = ORCAReward(DEMO, metric="euclidean", tau=0.3)
+    module = ORCAReward(DEMO, metric="euclidean", tau=0.3, scale=None)
     rb = TensorDictReplayBuffer(
         storage=LazyTensorStorage(1000), transform=TrajectoryRewardTransform(module)
     )
@@ -363,7 +363,7 @@ def test_collector_trajectory_writes_and_postproc():
 
 
 def test_collector_rollout_batches_with_partial_trajectories_are_refused():
-    module = ORCAReward(DEMO, metric="euclidean")
+    module = ORCAReward(DEMO, metric="euclidean", scale=None)
     collector = Collector(
         PointEnv(horizon=5),
         None,

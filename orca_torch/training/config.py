@@ -105,7 +105,9 @@ class TrainConfig:
     eval_episodes: int = _opt(10, "episodes per evaluation")
     checkpoint_every: int = _opt(50_000, "env steps between checkpoints")
     tau: float | None = _opt(
-        None, "ORCA temperature (default 10 on Metaworld state features)"
+        None, "ORCA temperature (default 10 on Metaworld state features); only with a scale "
+        "that uses it (first_episode, bounded, none, a number): progress and calibrated set "
+        "the temperature from the demo's costs"
     )
     scale: str = _opt(
         "auto",
@@ -237,6 +239,17 @@ class TrainConfig:
             return
         if self.tau is not None and not any("tau" in reward_fn_defaults(n) for n in names):
             raise ValueError(f"--tau: no reward of {self.reward!r} has a temperature tau.")
+        if self.tau is not None and all(
+            resolve_scale(scale, n) in ("calibrated", "progress")
+            for n in names if "tau" in reward_fn_defaults(n)
+        ):
+            shown = [resolve_scale(scale, n) for n in names if "tau" in reward_fn_defaults(n)]
+            raise ValueError(
+                f"--tau {self.tau:g} would change nothing: --scale {self.scale} gives "
+                f"{' and '.join(dict.fromkeys(shown))}, which sets ORCA's temperature from the "
+                f"demo's own costs (tau cancels). Drop --tau, or pick a scale that uses it "
+                f"(--scale first_episode, the paper's, or bounded, none, a number)."
+            )
         for name in names:
             try:
                 SequenceReward(name, torch.zeros(2, 1), scale=resolve_scale(scale, name),

@@ -5,7 +5,7 @@ exact resume.
 The reward is the library's own, built the way a user would build it::
 
     reward = ORCAReward(demo_states, trajectory_features=MetaworldFeatures(demos),
-                        metric="euclidean", context=3, tau=10.0, scale="progress")
+                        metric="euclidean", context=3)  # scale="progress"
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(n),
                                 transform=TrajectoryRewardTransform(reward, n_steps=1))
 
@@ -509,8 +509,9 @@ def update(run: Run, n_new: int) -> dict[str, float]:
         if not q <= cfg.max_abs_q:
             raise RewardSanityError(
                 f"Q values reached {q:.3g} (--max-abs-q {cfg.max_abs_q:g}) at step "
-                f"{state['step']}: the rewards are too large or the critic diverged; lower "
-                f"the reward scale (--scale), or raise tau (--tau)."
+                f"{state['step']}: the rewards are too large or the critic diverged; use a "
+                f"bounded reward scale (--scale progress or bounded) or a smaller one, or "
+                f"(with --scale first_episode) raise tau (--tau)."
             )
     run.train_stats = stats
     return stats

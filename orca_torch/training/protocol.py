@@ -99,6 +99,7 @@ def run_one(cfg: TrainConfig) -> dict:
                     f"{done} was made with another config ({what}): use a new --out for the "
                     f"sweep, or delete that run to redo it."
                 )
+            (run_dir / "error.txt").unlink(missing_ok=True)  # an earlier refusal's
             return result
         resume = (run_dir / "checkpoint.pt").exists()
         # a run killed before its first checkpoint left nothing worth keeping
@@ -138,14 +139,24 @@ def _load_result(path: Path) -> dict:
         raise ValueError(f"{path} is damaged ({err}); delete it to rerun that run.") from None
 
 
+def finished_result(cfg: TrainConfig) -> dict | None:
+    """The ``result.json`` of ``cfg``'s run when it was made with ``cfg`` (None when the run
+    is unfinished or was made with another config: it is not this sweep's result)."""
+    path = Path(cfg.out) / "result.json"
+    if not path.exists():
+        return None
+    result = _load_result(path)
+    return None if _differences(result.get("config", {}), cfg) else result
+
+
 def read_results(configs: list[TrainConfig]) -> dict[str, dict[str, dict[int, dict]]]:
-    """``{reward: {task: {seed: result}}}`` of the runs that have a ``result.json``."""
+    """``{reward: {task: {seed: result}}}`` of the runs finished with their config (see
+    :func:`finished_result`)."""
     out: dict[str, dict[str, dict[int, dict]]] = {}
     for cfg in configs:
-        path = Path(cfg.out) / "result.json"
-        if path.exists():
-            out.setdefault(cfg.reward, {}).setdefault(cfg.task, {})[cfg.seed] = (
-                _load_result(path))
+        result = finished_result(cfg)
+        if result is not None:
+            out.setdefault(cfg.reward, {}).setdefault(cfg.task, {})[cfg.seed] = result
     return out
 
 
@@ -167,17 +178,28 @@ def export_results(configs: list[TrainConfig], dest: str | Path, *, label: str |
     ``config.json``) to ``dest/<task>/<label>/seed<k>/`` (``label``: the reward's tag by
     default), e.g. to commit the evidence of a sweep without its checkpoints. Runs that
     stopped with an error are copied too (``error.txt`` instead of ``result.json``), so
-    that a report lists them rather than dropping them."""
+    that a report lists them rather than dropping them; runs finished with another config
+    than ``configs`` say are not (they are not this sweep's). A run exported again replaces
+    its earlier files (those the run no longer has are removed)."""
+    names = ("result.json", "error.txt", "log.csv", "config.json")
     copied = []
     for cfg in configs:
         src = Path(cfg.out)
-        if not ((src / "result.json").exists() or (src / "error.txt").exists()):
+        if (src / "result.json").exists():
+            if finished_result(cfg) is None:
+                continue
+            keep = [n for n in names if n != "error.txt" and (src / n).exists()]
+        elif (src / "error.txt").exists():
+            keep = [n for n in names if (src / n).exists()]
+        else:
             continue
         target = Path(dest) / cfg.task / (label or reward_tag(cfg.reward)) / f"seed{cfg.seed}"
         target.mkdir(parents=True, exist_ok=True)
-        for name in ("result.json", "error.txt", "log.csv", "config.json"):
-            if (src / name).exists():
+        for name in names:
+            if name in keep:
                 atomic_write_text(target / name, (src / name).read_text())
+            else:
+                (target / name).unlink(missing_ok=True)
         copied.append(target)
     return copied
 
@@ -201,7 +223,8 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
     )
 
     if not any(results.values()):
-        return "no finished runs yet (no result.json under " + str(out) + ")"
+        return "\n".join(["no finished runs yet (no result.json under " + str(out) + ")",
+                          *_per_run_table(run_dirs)])
     labels = labels or list(results)
     tasks = tasks or list(dict.fromkeys(t for r in results.values() for t in r))
     done = {r: {t: results.get(r, {}).get(t, {}) for t in tasks} for r in labels}
@@ -237,13 +260,7 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
     lines.append("| **all tasks × seeds** | " + " | ".join(
         f"IQM {agg[r]['iqm'].value:.2f} [{agg[r]['iqm'].low:.2f}, {agg[r]['iqm'].high:.2f}], "
         f"mean {agg[r]['mean'].value:.2f}" if r in agg else "-" for r in labels) + " |")
-    per_run = _per_run_rows(run_dirs or [])
-    if per_run:
-        lines += ["", "Per run: the final normalised return, the largest |Q| over the run "
-                  "(every evaluation's), and the mean training return of the last logged "
-                  "evaluation over the first's (how far rewards grew).", "",
-                  "| task | label | seed | final norm | max \\|Q\\| over the run | "
-                  "train return: last / first |", "|---|---|---|---|---|---|", *per_run]
+    lines += _per_run_table(run_dirs)
     text = "\n".join(lines)
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -259,38 +276,72 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
             # curves of finished runs (one stopped early would cut its group's mean short)
             runs = [d for d in runs if (d / "result.json").exists()] or runs
             if runs:
-                plot_curves(runs, out_dir / "curves.png")
+                plot_curves(runs, out_dir / "curves.png",
+                            labels={Path(d): Path(d).parent.name for d in runs})
         except ImportError:  # matplotlib (the 'plot' extra) missing: the table still stands
             pass
     return text
 
 
+#: scales whose first trajectory sums to ``target_return`` (the first-episode factor)
+_FACTOR_SCALES = ("first_episode", "calibrated", "progress")
+
+
+def _first_episode_return() -> float:
+    import inspect
+
+    from orca_torch.rewards import SequenceReward
+
+    return float(inspect.signature(SequenceReward).parameters["target_return"].default)
+
+
+def _per_run_table(run_dirs: list[Path] | None) -> list[str]:
+    rows = _per_run_rows(run_dirs or [])
+    if not rows:
+        return []
+    return ["", "Per run: the final normalised return (or why there is none), the largest "
+            "|Q| of the critic on any sampled batch during training, and the largest mean "
+            "training return (10 episodes) over the first episode's, where a first-episode "
+            "factor fixed it (how far rewards grew).", "",
+            "| task | label | seed | final norm | max \\|Q\\| over the run | "
+            "largest \\|training return\\| / first episode's |", "|---|---|---|---|---|---|",
+            *rows]
+
+
 def _per_run_rows(run_dirs: list[Path]) -> list[str]:
-    """One markdown row per run directory with a ``log.csv`` (see :func:`report_results`);
-    a run that stopped with an error says so, with its last logged return."""
+    """One markdown row per run directory with a ``log.csv`` or an ``error.txt`` (see
+    :func:`report_results`): its final return, or why it stopped or is not counted."""
+    from orca_torch.training.config import scales_of
     from orca_torch.training.logs import read_log
 
     rows = []
-    for d in run_dirs:
-        d = Path(d)
-        if not (d / "log.csv").exists():
+    for d in map(Path, run_dirs):
+        log = read_log(d / "log.csv") if (d / "log.csv").exists() else []
+        error = ((d / "error.txt").read_text().strip() if (d / "error.txt").exists()
+                 else None)
+        if not log and error is None:
             continue
-        log = read_log(d / "log.csv")
-        if not log:
-            continue
-
         q, train = ([float(r[k]) for r in log if r.get(k) not in (None, "")]
                     for k in ("q_abs_max", "train_reward"))
-        growth = (f"{train[-1] / train[0]:.3g}x" if len(train) > 1 and train[0] != 0
-                  else "-")
-        if (d / "result.json").exists():
+        growth = "-"
+        if train and (d / "config.json").exists():
+            cfg = json.loads((d / "config.json").read_text())
+            try:
+                scales = scales_of(cfg.get("reward", ""), cfg.get("scale", "auto"))
+            except ValueError:
+                scales = ()
+            if scales and all(sc in _FACTOR_SCALES for sc in scales):
+                growth = f"{max(abs(v) for v in train) / _first_episode_return():.3g}x"
+        last = (f"after step {int(float(log[-1]['step']))}; last "
+                f"{float(log[-1]['norm_return']):.2f}" if log else "before its first evaluation")
+        if (d / "result.json").exists() and error is None:
             final = f"{_load_result(d / 'result.json')['norm_return']:.2f}"
-        elif (d / "error.txt").exists():
-            reason = (d / "error.txt").read_text().strip().split(":")[0]
-            final = (f"stopped ({reason}) after step {int(float(log[-1]['step']))}; last "
-                     f"{float(log[-1]['norm_return']):.2f}")
+        elif (d / "result.json").exists():
+            final = f"not counted ({error[:80]})"
+        elif error is not None:
+            final = f"stopped ({error.split(':')[0]}) {last}"
         else:
-            final = f"unfinished (step {int(float(log[-1]['step']))})"
+            final = f"unfinished ({last})"
         rows.append(f"| {d.parent.parent.name} | {d.parent.name} | {d.name[len('seed'):]} | "
                     f"{final} | {max(q) if q else math.nan:.3g} | {growth} |")
     return rows
@@ -311,5 +362,6 @@ def tree_report(root: str | Path, *, plots: bool = True) -> str:
     """:func:`report_results` of every result under ``root/<task>/<label>/seed<k>/``."""
     root = Path(root)
     return report_results(read_result_tree(root), root,
-                          run_dirs=sorted(p.parent for p in root.glob("*/*/seed*/log.csv")),
+                          run_dirs=sorted({p.parent for pattern in ("log.csv", "error.txt")
+                                           for p in root.glob(f"*/*/seed*/{pattern}")}),
                           plots=plots)
