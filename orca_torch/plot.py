@@ -77,11 +77,15 @@ def plot_curves(runs: list[Path], out: Path, *, labels: dict | None = None) -> P
         panels[task][label].append(log)
     if not panels:
         raise FileNotFoundError(f"no log.csv with an evaluation in {[str(r) for r in runs]}")
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), squeeze=False,
+    cols = min(3, len(panels))
+    rows = -(-len(panels) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(5.5 * cols, 4 * rows), squeeze=False,
                              sharey=True)
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
     every = sorted({label for groups in panels.values() for label in groups})
     colors = {label: f"C{i % 10}" for i, label in enumerate(every)}  # one colour per setting
-    for ax, (task, groups) in zip(axes[0], panels.items(), strict=True):
+    for ax, (task, groups) in zip(axes.flat, panels.items(), strict=False):
         for label, logs in groups.items():
             n = min(len(log["step"]) for log in logs)
             steps = logs[0]["step"][:n]
@@ -96,7 +100,8 @@ def plot_curves(runs: list[Path], out: Path, *, labels: dict | None = None) -> P
         ax.set_xlabel("env steps")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    axes[0][0].set_ylabel("normalised return")
+    for row in axes:
+        row[0].set_ylabel("normalised return")
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)

@@ -254,7 +254,7 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
             steps = min(int(v["step"]) for v in runs.values())
             row.append(f"{x.mean():.2f} ± {se:.2f}, IQM {iv.value:.2f} [{iv.low:.2f}, "
                        f"{iv.high:.2f}]; succ {succ:.2f}; max \\|Q\\| {qmax:.3g} "
-                       f"({len(x)} seeds, {steps} steps)")
+                       f"({len(x)} seed{'s' * (len(x) != 1)}, {steps} steps)")
         lines.append("| " + " | ".join(row) + " |")
     agg = aggregate_intervals(scores, metrics=("iqm", "mean"))
     lines.append("| **all tasks × seeds** | " + " | ".join(
