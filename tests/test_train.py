@@ -445,6 +445,24 @@ def test_reports_list_every_run_with_its_largest_q_and_stopped_runs(tmp_path):
                                                            "log.csv"]
 
 
+def test_report_of_a_sweep_in_progress_aggregates_over_the_shared_tasks(tmp_path):
+    """Labels that cover different tasks (a sweep half done) get their per-task rows, and the
+    aggregate is over the tasks every label has, said so."""
+    from orca_torch.training.protocol import report_results
+
+    def res(x):
+        return {"norm_return": x, "success_rate": 1.0, "step": 100, "q_abs_max": 1.0}
+
+    results = {"env": {"a": {0: res(1.0)}, "b": {0: res(0.5)}},
+               "orca": {"a": {0: res(0.2), 1: res(0.4)}}}
+    text = report_results(results, tmp_path, plots=True)
+    assert "| b | 0.50 ± 0.00" in text and text.count(" | - |") == 1  # orca has no b
+    assert "| **tasks every label has (a) × seeds** | IQM 1.00 [1.00, 1.00]" in text
+    assert "mean 0.30" in text  # orca's aggregate over a only
+    full = report_results({"env": results["env"]}, tmp_path / "full", plots=False)
+    assert "| **all tasks × seeds** | IQM 0.75" in full
+
+
 def test_curve_labels_tell_settings_apart_and_skip_empty_logs(tmp_path):
     import dataclasses
 

@@ -231,7 +231,12 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
     scores = {r: {t: [v["norm_return"] for v in done[r][t].values()] for t in tasks
                   if done[r][t]} for r in labels}
     scores = {r: s for r, s in scores.items() if s}
-    per_task = task_intervals(scores, metrics=("mean", "iqm"))
+    # per task, each label on its own; aggregates and profiles over the tasks every label
+    # has (a sweep in progress may not have them all yet)
+    per_task = {r: task_intervals({r: s}, metrics=("mean", "iqm"))[r]
+                for r, s in scores.items()}
+    common = [t for t in tasks if all(t in s for s in scores.values())]
+    shared = {r: {t: s[t] for t in common} for r, s in scores.items()}
     lines = [
         "Final normalised return over seeds: mean ± SE, IQM [95% stratified-bootstrap CI]; "
         "final success rate; largest |Q| of any run.",
@@ -256,8 +261,10 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
                        f"{iv.high:.2f}]; succ {succ:.2f}; max \\|Q\\| {qmax:.3g} "
                        f"({len(x)} seed{'s' * (len(x) != 1)}, {steps} steps)")
         lines.append("| " + " | ".join(row) + " |")
-    agg = aggregate_intervals(scores, metrics=("iqm", "mean"))
-    lines.append("| **all tasks × seeds** | " + " | ".join(
+    agg = aggregate_intervals(shared, metrics=("iqm", "mean")) if common else {}
+    what = ("all tasks × seeds" if len(common) == len(tasks)
+            else f"tasks every label has ({', '.join(common) or 'none'}) × seeds")
+    lines.append(f"| **{what}** | " + " | ".join(
         f"IQM {agg[r]['iqm'].value:.2f} [{agg[r]['iqm'].low:.2f}, {agg[r]['iqm'].high:.2f}], "
         f"mean {agg[r]['mean'].value:.2f}" if r in agg else "-" for r in labels) + " |")
     lines += _per_run_table(run_dirs)
@@ -267,8 +274,11 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
     atomic_write_text(out_dir / "table.md", text + "\n")
     if plots:
         try:
-            plot_performance_profile(performance_profile(scores), out_dir / "profile.png",
-                                     title="performance profile (final normalised return)")
+            if common:
+                plot_performance_profile(
+                    performance_profile(shared), out_dir / "profile.png",
+                    title="performance profile (final normalised return)"
+                    + ("" if len(common) == len(tasks) else f", {len(common)} shared tasks"))
             from orca_torch.plot import plot_curves
 
             runs = [d for d in (run_dirs or []) if (d / "log.csv").exists()
