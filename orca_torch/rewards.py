@@ -68,9 +68,11 @@ __all__ = [
 
 _NAMED_SCALES = ("first_episode", "bounded", "calibrated", "progress")
 # ORCA shapes measured in each demo's own cost unit (they hold the demo_cost_scale buffer)
-_DEMO_UNIT_SCALES = ("calibrated", "progress")
+DEMO_UNIT_SCALES = ("calibrated", "progress")
 # scales whose factor target_return / |sum| is fixed on the first trajectory rewarded
-_FIRST_EPISODE_SCALES = ("first_episode", *_DEMO_UNIT_SCALES)
+FIRST_EPISODE_SCALES = ("first_episode", *DEMO_UNIT_SCALES)
+# the summed reward that factor gives the first trajectory, unless told otherwise
+DEFAULT_TARGET_RETURN = 10.0
 
 
 # ------------------------------------------------------------------------------ helpers
@@ -398,7 +400,7 @@ class SequenceReward(nn.Module):
         causal_context: bool = False,
         pool: str = "trajectory",
         scale: str | float | None = None,
-        target_return: float = 10.0,
+        target_return: float = DEFAULT_TARGET_RETURN,
         reward_limit: float | None = 1e4,
         on_limit: str = "raise",
         in_key: NestedKey = ("next", "observation"),
@@ -444,7 +446,7 @@ class SequenceReward(nn.Module):
                 f"method {method!r} gives no log-probability rewards. Use scale=None, "
                 f"'first_episode' or a number."
             )
-        if scale in _DEMO_UNIT_SCALES and method != "orca":
+        if scale in DEMO_UNIT_SCALES and method != "orca":
             raise ValueError(
                 f"scale={scale!r} shapes ORCA's log rewards and ordered coverage with a "
                 f"temperature calibrated on the demo; method {method!r} has neither. Use "
@@ -495,7 +497,7 @@ class SequenceReward(nn.Module):
         self.register_buffer("demo_lengths", torch.empty(0, dtype=torch.long))
         self.register_buffer("log_scale", torch.zeros((), dtype=torch.float64))
         self.register_buffer("scale_fixed", torch.zeros((), dtype=torch.bool))
-        if scale in _DEMO_UNIT_SCALES:
+        if scale in DEMO_UNIT_SCALES:
             # only these scales have it, so that other modules' state_dicts keep their keys
             self.register_buffer("demo_cost_scale", torch.empty(0))
         self.set_demos(demo_list)
@@ -635,7 +637,7 @@ class SequenceReward(nn.Module):
             return 1.0
         if isinstance(self.scale, float):
             return self.scale
-        if self.scale in _FIRST_EPISODE_SCALES and bool(self.scale_fixed):
+        if self.scale in FIRST_EPISODE_SCALES and bool(self.scale_fixed):
             log_factor = float(self.log_scale)
             return math.exp(log_factor) if log_factor < 709.0 else math.inf
         return None
@@ -767,9 +769,9 @@ class SequenceReward(nn.Module):
 
     def _apply_scale(self, pooled: Tensor, valid: Tensor, log: bool) -> Tensor:
         dtype = pooled.dtype
-        if self.scale in _FIRST_EPISODE_SCALES and not bool(self.scale_fixed) and pooled.shape[0]:
+        if self.scale in FIRST_EPISODE_SCALES and not bool(self.scale_fixed) and pooled.shape[0]:
             self._fix_first_episode_scale(pooled, valid, log)
-        if self.scale in _FIRST_EPISODE_SCALES:
+        if self.scale in FIRST_EPISODE_SCALES:
             log_factor = self.log_scale.to(pooled.device)
         elif isinstance(self.scale, float):
             log_factor = torch.tensor(math.log(self.scale), dtype=torch.float64)
@@ -804,13 +806,13 @@ class SequenceReward(nn.Module):
             f"{self.reward_limit if self.reward_limit is None else format(limit, 'g')} "
             f"(scale={self.scale!r}{self._factor_text()}). "
         )
-        if self.scale in _DEMO_UNIT_SCALES:
+        if self.scale in DEMO_UNIT_SCALES:
             msg += (
                 "The first episode's rewards, which fixed the factor, were tiny next to these "
                 "(tau cancels under this scale): use scale='bounded' (no factor) or a fixed "
                 "number, or raise reward_limit."
             )
-        elif self.scale in _FIRST_EPISODE_SCALES:
+        elif self.scale in FIRST_EPISODE_SCALES:
             msg += (
                 "The first episode's rewards, which fixed the factor, were tiny next to these: "
                 "raise tau so they underflow less, or use scale='progress', 'bounded' or a "

@@ -26,6 +26,7 @@ from torchrl.envs.transforms import Transform
 from orca_torch.functional import cost_matrix, is_causal, orca_stream_step
 from orca_torch.functional.utils import describe
 from orca_torch.rewards import (
+    FIRST_EPISODE_SCALES,
     ORCAReward,
     RewardSchedule,
     SequenceReward,
@@ -173,7 +174,7 @@ class ORCARewardTransform(Transform):
                 f"context=1 or causal_context=True, or relabel whole trajectories with "
                 f"TrajectoryRewardTransform(SequenceReward(..., context={reward_module.context}))."
             )
-        if isinstance(reward_module.scale, str) and reward_module.scale != "bounded":
+        if reward_module.scale in FIRST_EPISODE_SCALES:
             raise ValueError(
                 f"reward_module.scale={reward_module.scale!r} cannot stream: it is fixed by a "
                 f"whole first episode. Build the module with scale=None, 'bounded' or a "

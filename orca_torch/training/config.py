@@ -28,6 +28,7 @@ __all__ = [
     "parse_scale",
     "resolve_scale",
     "reward_names",
+    "same_scale",
 ]
 
 LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
@@ -226,7 +227,7 @@ class TrainConfig:
         import torch
 
         from orca_torch.functional import reward_fn_defaults
-        from orca_torch.rewards import SequenceReward
+        from orca_torch.rewards import DEMO_UNIT_SCALES, SequenceReward
 
         names = reward_names(self.reward)
         if names[0] in ("env", "gaifo"):
@@ -239,15 +240,12 @@ class TrainConfig:
             return
         if self.tau is not None and not any("tau" in reward_fn_defaults(n) for n in names):
             raise ValueError(f"--tau: no reward of {self.reward!r} has a temperature tau.")
-        if self.tau is not None and all(
-            resolve_scale(scale, n) in ("calibrated", "progress")
-            for n in names if "tau" in reward_fn_defaults(n)
-        ):
-            shown = [resolve_scale(scale, n) for n in names if "tau" in reward_fn_defaults(n)]
+        tau_scales = [resolve_scale(scale, n) for n in names if "tau" in reward_fn_defaults(n)]
+        if self.tau is not None and all(s in DEMO_UNIT_SCALES for s in tau_scales):
             raise ValueError(
                 f"--tau {self.tau:g} would change nothing: --scale {self.scale} gives "
-                f"{' and '.join(dict.fromkeys(shown))}, which sets ORCA's temperature from the "
-                f"demo's own costs (tau cancels). Drop --tau, or pick a scale that uses it "
+                f"{' and '.join(dict.fromkeys(tau_scales))}, which sets ORCA's temperature from "
+                f"the demo's own costs (tau cancels). Drop --tau, or pick a scale that uses it "
                 f"(--scale first_episode, the paper's, or bounded, none, a number)."
             )
         for name in names:
@@ -313,6 +311,15 @@ def scales_of(reward: str, text: str | float | None) -> tuple:
     values are the same choice for a run when these agree (``auto`` and ``first_episode``
     are for TemporalOT, not for ORCA)."""
     return tuple(resolve_scale(text, name) for name in reward_names(reward))
+
+
+def same_scale(reward: str, a: str | float | None, b: str | float | None) -> bool:
+    """Whether two ``--scale`` values give ``reward`` the same module scales (see
+    :func:`scales_of`); a value that no longer parses (a saved config) is not the same."""
+    try:
+        return scales_of(reward, a) == scales_of(reward, b)
+    except ValueError:
+        return False
 
 
 def parse_scale(text: str | float | None) -> str | float | None:

@@ -61,7 +61,7 @@ from orca_torch.training.config import (
     parse_misaligned,
     resolve_scale,
     reward_names,
-    scales_of,
+    same_scale,
 )
 from orca_torch.training.evaluate import evaluate
 from orca_torch.training.logs import RunLogger
@@ -301,12 +301,6 @@ class Run:
         return reward_names(self.cfg.reward)[0]
 
 
-def _comparable(name: str, value: Any, reward: str) -> Any:
-    if name == "scale":
-        return scales_of(reward, value)
-    return value
-
-
 def resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None = None
                    ) -> TrainConfig:
     """The config a run uses: ``cfg``, or with ``resume`` the saved one of ``cfg.run_dir``
@@ -333,7 +327,7 @@ def resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None = N
         old, new = getattr(saved, name), getattr(cfg, name)
         if name in ("agent_options", "gaifo_options") and explicit is not None:
             new = {**old, **new}  # options given again with the same values are fine
-        if _comparable(name, old, saved.reward) != _comparable(name, new, saved.reward):
+        if not (same_scale(saved.reward, old, new) if name == "scale" else old == new):
             clash[name] = (old, new)
     if clash:
         what = ", ".join(f"{n}: saved {a!r}, given {b!r}" for n, (a, b) in clash.items())

@@ -23,8 +23,9 @@ from typing import Any
 
 import numpy as np
 
+from orca_torch.rewards import DEFAULT_TARGET_RETURN, FIRST_EPISODE_SCALES
 from orca_torch.training.checkpoint import atomic_write_text
-from orca_torch.training.config import TrainConfig, reward_tag, scales_of
+from orca_torch.training.config import TrainConfig, reward_tag, same_scale, scales_of
 from orca_torch.training.loop import train
 
 __all__ = [
@@ -70,13 +71,8 @@ _UNCOMPARED = {"progress", "threads", "logger", "out"}
 def _differences(saved: dict, cfg: TrainConfig) -> dict[str, tuple]:
     want = dataclasses.asdict(cfg)
 
-    def same(k: str, a: Any, b: Any) -> bool:
-        if k == "scale" and a is not None:  # auto and first_episode agree for TemporalOT
-            try:
-                return scales_of(cfg.reward, a) == scales_of(cfg.reward, b)
-            except ValueError:
-                return False
-        return a == b
+    def same(k: str, a: Any, b: Any) -> bool:  # auto and first_episode agree for TemporalOT
+        return same_scale(cfg.reward, a, b) if k == "scale" and a is not None else a == b
 
     return {k: (saved.get(k), v) for k, v in want.items()
             if k not in _UNCOMPARED and not same(k, saved.get(k), v)}
@@ -293,18 +289,6 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
     return text
 
 
-#: scales whose first trajectory sums to ``target_return`` (the first-episode factor)
-_FACTOR_SCALES = ("first_episode", "calibrated", "progress")
-
-
-def _first_episode_return() -> float:
-    import inspect
-
-    from orca_torch.rewards import SequenceReward
-
-    return float(inspect.signature(SequenceReward).parameters["target_return"].default)
-
-
 def _per_run_table(run_dirs: list[Path] | None) -> list[str]:
     rows = _per_run_rows(run_dirs or [])
     if not rows:
@@ -321,7 +305,6 @@ def _per_run_table(run_dirs: list[Path] | None) -> list[str]:
 def _per_run_rows(run_dirs: list[Path]) -> list[str]:
     """One markdown row per run directory with a ``log.csv`` or an ``error.txt`` (see
     :func:`report_results`): its final return, or why it stopped or is not counted."""
-    from orca_torch.training.config import scales_of
     from orca_torch.training.logs import read_log
 
     rows = []
@@ -340,8 +323,8 @@ def _per_run_rows(run_dirs: list[Path]) -> list[str]:
                 scales = scales_of(cfg.get("reward", ""), cfg.get("scale", "auto"))
             except ValueError:
                 scales = ()
-            if scales and all(sc in _FACTOR_SCALES for sc in scales):
-                growth = f"{max(abs(v) for v in train) / _first_episode_return():.3g}x"
+            if scales and all(sc in FIRST_EPISODE_SCALES for sc in scales):
+                growth = f"{max(abs(v) for v in train) / DEFAULT_TARGET_RETURN:.3g}x"
         last = (f"after step {int(float(log[-1]['step']))}; last "
                 f"{float(log[-1]['norm_return']):.2f}" if log else "before its first evaluation")
         if (d / "result.json").exists() and error is None:
