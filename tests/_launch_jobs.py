@@ -14,3 +14,14 @@ def pid(_job) -> int:
     import os
 
     return os.getpid()
+
+
+def sleep_forever(pid_dir: str) -> None:
+    """Writes the worker's pid to ``pid_dir/<pid>`` and sleeps (a job that never ends)."""
+    import os
+    import time
+    from pathlib import Path
+
+    (Path(pid_dir) / str(os.getpid())).touch()
+    while True:
+        time.sleep(0.1)

@@ -55,6 +55,53 @@ def test_launch_on_a_local_ray_instance():
     assert not ray.is_initialized()  # the instance it started is shut down
 
 
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return "\tZ" not in next(line for line in f if line.startswith("State:"))
+    except (FileNotFoundError, StopIteration):
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_killing_a_local_sweep_stops_its_running_workers(tmp_path, sig):
+    """``kill PID`` (or an interrupt) of the launching process ends the jobs it runs instead
+    of leaving them running, orphaned (SIGTERM), or waiting for them to finish (SIGINT)."""
+    import signal
+    import subprocess
+    import time
+
+    script = ("from orca_torch.training.launch import launch\n"
+              "from tests._launch_jobs import sleep_forever\n"
+              f"launch(sleep_forever, [{str(tmp_path)!r}] * 3, launcher='local', "
+              "jobs_at_once=2)\n")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    parent = subprocess.Popen([sys.executable, "-c", script], cwd=root, env=env,
+                              stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while len(list(tmp_path.iterdir())) < 2:
+            assert parent.poll() is None, parent.stderr.read()
+            assert time.monotonic() < deadline, "the workers never started"
+            time.sleep(0.1)
+        workers = [int(p.name) for p in tmp_path.iterdir()]
+        assert all(_alive(w) for w in workers)
+        parent.send_signal(getattr(signal, sig))
+        assert parent.wait(timeout=60) != 0
+        deadline = time.monotonic() + 30
+        while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not any(_alive(w) for w in workers), "workers outlived the killed sweep"
+        assert len(list(tmp_path.iterdir())) == 2  # the third job never started
+    finally:
+        parent.kill()
+        for w in (int(p.name) for p in tmp_path.iterdir()):
+            if _alive(w):
+                os.kill(w, signal.SIGKILL)
+
+
 def test_callback_errors_propagate_and_stop_the_sweep():
     seen = []
 

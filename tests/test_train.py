@@ -315,12 +315,42 @@ def test_cli_failures_exit_1_and_debug_shows_the_traceback(tmp_path, capsys):
         (["plot", "/no/such/run"], "is not a directory"),
         (["protocol", "--seeds", "0"], "--seeds must be > 0"),
         (["protocol", "--rewards", "nope"], "unknown reward 'nope'"),
+        (["protocol", "--agent-opt", "update_every=0"], "update_every must be >= 1"),
+        (["protocol", "--agent-opt", "updat=2"], "has no option 'updat'"),
+        (["protocol", "--agent-opt", "update_every"], "expected KEY=VALUE"),
     ],
 )
 def test_other_commands_refuse_bad_arguments_with_exit_2(args, message, capsys):
     code, err = _main(capsys, *args)
     assert code == 2 and message in err, err
     assert "Traceback" not in err and len(err.strip().splitlines()) <= 2
+
+
+def test_protocol_agent_options_reach_every_run(tmp_path, capsys):
+    """--agent-opt sets the agent of each run; a sweep asking other options does not count
+    the finished runs (their config differs)."""
+    tiny = ["--tasks", "door-close-v3", "--rewards", "env", "--seeds", "1", "--steps", "125",
+            "--eval-every", "125", "--eval-episodes", "1", "--jobs", "1",
+            "--agent-opt", "random_steps=100", "--agent-opt", "hidden=16",
+            "--agent-opt", "batch_size=16"]
+    code, err = _main(capsys, "protocol", "--out", str(tmp_path), *tiny,
+                      "--agent-opt", "update_every=3")
+    assert code == 0, err
+    run = tmp_path / "door-close-v3" / "env" / "seed0"
+    saved = json.loads((run / "config.json").read_text())["agent_options"]
+    assert saved == {"random_steps": 100, "hidden": 16, "batch_size": 16, "update_every": 3}
+    result = json.loads((run / "result.json").read_text())
+    assert result["config"]["agent_options"]["update_every"] == 3
+    from orca_torch.cli import main
+
+    assert main(["protocol", "--out", str(tmp_path), *tiny, "--agent-opt", "update_every=3",
+                 "--table-only"]) == 0
+    counted = capsys.readouterr().out
+    assert "| door-close-v3 | env | 0 | 0." in counted and "no finished runs" not in counted
+    assert main(["protocol", "--out", str(tmp_path), *tiny, "--table-only"]) == 0
+    other = capsys.readouterr().out
+    assert "no finished runs" in other
+    assert "| door-close-v3 | env | 0 | not counted (made with another agent_options" in other
 
 
 def test_damaged_demo_file_fails_with_exit_1_naming_it(tmp_path, capsys):

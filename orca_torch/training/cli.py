@@ -73,7 +73,8 @@ def _protocol(args: argparse.Namespace) -> int:
         protocol_configs, args.out, tasks=args.tasks, rewards=args.rewards,
         seeds=list(range(args.seeds)), steps=args.steps, misaligned=args.misaligned,
         eval_every=args.eval_every, eval_episodes=args.eval_episodes, scale=args.scale,
-        demos=args.demos,
+        demos=args.demos, **({"agent_options": dict(args.agent_options)}
+                             if args.agent_options else {}),
     )
     if args.table_only or args.export:
         print(protocol_report(configs, args.out))
@@ -88,7 +89,7 @@ def _protocol(args: argparse.Namespace) -> int:
 
 def register(subparsers) -> None:
     """Adds ``train`` and ``protocol`` to the ``orca-torch`` command."""
-    from orca_torch.training.config import add_config_arguments
+    from orca_torch.training.config import add_config_arguments, key_value_arg
 
     p = subparsers.add_parser(
         "train", help="train an agent from one (possibly misaligned) demo",
@@ -122,6 +123,10 @@ def register(subparsers) -> None:
                    "progress for orca, first_episode for the others)")
     q.add_argument("--demos", type=_positive("--demos"), default=1,
                    help="demos per run (collected from seeds 1000, 1001, ...)")
+    q.add_argument("--agent-opt", dest="agent_options", action="append", default=[],
+                   type=key_value_arg, metavar="KEY=VALUE",
+                   help="override a SAC hyperparameter of every run, e.g. update_every=2 "
+                        "(repeatable; see 'train --agent-opt')")
     q.add_argument("--launcher", choices=["local", "ray"], default="local",
                    help="local: a process pool; ray: one Ray task per run (num_cpus=1)")
     q.add_argument("--address", default=None,

@@ -444,7 +444,9 @@ def parse_gaifo_options(items: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _key_value(text: str) -> tuple[str, Any]:
+def key_value_arg(text: str) -> tuple[str, Any]:
+    """argparse type of ``KEY=VALUE`` flags: the value parsed as JSON where it is JSON
+    (``2``, ``1e-3``, ``true``), else kept as text."""
     key, sep, value = text.partition("=")
     if not sep or not key:
         raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
@@ -474,7 +476,7 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type = TrainConfi
         elif typing.get_origin(kind) is list:
             kwargs.update(action="append", help=help_text)
         elif typing.get_origin(kind) is dict:
-            kwargs.update(action="append", type=_key_value)
+            kwargs.update(action="append", type=key_value_arg)
         else:
             base = kind
             if isinstance(kind, types.UnionType) or typing.get_origin(kind) is typing.Union:

@@ -30,9 +30,12 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import pickle
+import signal
 import sys
+import threading
 import traceback
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -110,7 +113,7 @@ def _run_local(fn, jobs, emit, jobs_at_once: int, fresh_worker: bool) -> None:
         if sys.version_info < (3, 11):
             raise ValueError("fresh_worker=True with launcher='local' needs Python 3.11+.")
         kwargs["max_tasks_per_child"] = 1
-    with ProcessPoolExecutor(**kwargs) as pool:
+    with _sigterm_as_exit(), ProcessPoolExecutor(**kwargs) as pool:
         futures: dict[Future, int] = {}
         try:
             for i, job in enumerate(jobs):
@@ -127,9 +130,41 @@ def _run_local(fn, jobs, emit, jobs_at_once: int, fresh_worker: bool) -> None:
                     else:
                         emit(JobResult(i, jobs[i], value))
         except BaseException:
-            for fut in futures:  # a failing callback or Ctrl-C: do not start the rest
+            for fut in futures:  # a failing callback, Ctrl-C or kill: do not start the rest
                 fut.cancel()
+            _terminate_workers(pool)
             raise
+
+
+@contextlib.contextmanager
+def _sigterm_as_exit():
+    """SIGTERM (``kill PID``) raises SystemExit in the main thread, so the pool's workers
+    are stopped with it instead of running on, orphaned."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, _frame):
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _terminate_workers(pool: ProcessPoolExecutor) -> None:
+    """Ends the running jobs' worker processes (a pool's exit would wait for them; jobs that
+    checkpoint resume from their last checkpoint). ``ProcessPoolExecutor`` has no public way
+    to do this before Python 3.14's ``terminate_workers``."""
+    terminate = getattr(pool, "terminate_workers", None)
+    if terminate is not None:
+        terminate()
+        return
+    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+        if proc.is_alive():
+            proc.terminate()
 
 
 def _import_ray():

@@ -202,10 +202,12 @@ def export_results(configs: list[TrainConfig], dest: str | Path, *, label: str |
 
 def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Path, *,
                    tasks: list[str] | None = None, labels: list[str] | None = None,
-                   run_dirs: list[Path] | None = None, plots: bool = True) -> str:
+                   run_dirs: list[Path] | None = None, plots: bool = True,
+                   configs: list[TrainConfig] | None = None) -> str:
     """The markdown report of ``{label: {task: {seed: result}}}``, written to
     ``out/table.md`` (with ``profile.png`` and, from ``run_dirs`` with a ``log.csv``,
-    ``curves.png`` when ``plots``).
+    ``curves.png`` when ``plots``). With ``configs`` (the sweep's), a run dir whose result
+    was made with another config is listed as not counted and left out of the curves.
 
     Per task and label: mean ± standard error and IQM of the final normalised return over
     seeds with 95% stratified-bootstrap CIs, the final success rate and the largest |Q|;
@@ -220,7 +222,7 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
 
     if not any(results.values()):
         return "\n".join(["no finished runs yet (no result.json under " + str(out) + ")",
-                          *_per_run_table(run_dirs)])
+                          *_per_run_table(run_dirs, configs)])
     labels = labels or list(results)
     tasks = tasks or list(dict.fromkeys(t for r in results.values() for t in r))
     done = {r: {t: results.get(r, {}).get(t, {}) for t in tasks} for r in labels}
@@ -263,7 +265,7 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
     lines.append(f"| **{what}** | " + " | ".join(
         f"IQM {agg[r]['iqm'].value:.2f} [{agg[r]['iqm'].low:.2f}, {agg[r]['iqm'].high:.2f}], "
         f"mean {agg[r]['mean'].value:.2f}" if r in agg else "-" for r in labels) + " |")
-    lines += _per_run_table(run_dirs)
+    lines += _per_run_table(run_dirs, configs)
     text = "\n".join(lines)
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -280,7 +282,8 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
             runs = [d for d in (run_dirs or []) if (d / "log.csv").exists()
                     and (d / "config.json").exists()]
             # curves of finished runs (one stopped early would cut its group's mean short)
-            runs = [d for d in runs if (d / "result.json").exists()] or runs
+            runs = [d for d in runs if (d / "result.json").exists()
+                    and not _other_config(d, configs)] or runs
             if runs:
                 plot_curves(runs, out_dir / "curves.png",
                             labels={Path(d): Path(d).parent.name for d in runs})
@@ -289,8 +292,19 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
     return text
 
 
-def _per_run_table(run_dirs: list[Path] | None) -> list[str]:
-    rows = _per_run_rows(run_dirs or [])
+def _other_config(run_dir: Path, configs: list[TrainConfig] | None) -> list[str]:
+    """The config fields in which ``run_dir``'s result differs from the sweep's config for
+    that dir (empty when it agrees, has no result or the sweep is not known)."""
+    wanted = {Path(c.out).resolve(): c for c in configs or []}.get(Path(run_dir).resolve())
+    path = Path(run_dir) / "result.json"
+    if wanted is None or not path.exists():
+        return []
+    return sorted(_differences(_load_result(path).get("config", {}), wanted))
+
+
+def _per_run_table(run_dirs: list[Path] | None,
+                   configs: list[TrainConfig] | None = None) -> list[str]:
+    rows = _per_run_rows(run_dirs or [], configs)
     if not rows:
         return []
     return ["", "Per run: the final normalised return (or why there is none), the largest "
@@ -302,7 +316,8 @@ def _per_run_table(run_dirs: list[Path] | None) -> list[str]:
             *rows]
 
 
-def _per_run_rows(run_dirs: list[Path]) -> list[str]:
+def _per_run_rows(run_dirs: list[Path], configs: list[TrainConfig] | None = None
+                  ) -> list[str]:
     """One markdown row per run directory with a ``log.csv`` or an ``error.txt`` (see
     :func:`report_results`): its final return, or why it stopped or is not counted."""
     from orca_torch.training.logs import read_log
@@ -327,7 +342,11 @@ def _per_run_rows(run_dirs: list[Path]) -> list[str]:
                 growth = f"{max(abs(v) for v in train) / DEFAULT_TARGET_RETURN:.3g}x"
         last = (f"after step {int(float(log[-1]['step']))}; last "
                 f"{float(log[-1]['norm_return']):.2f}" if log else "before its first evaluation")
-        if (d / "result.json").exists() and error is None:
+        other = _other_config(d, configs)
+        if other:
+            final = (f"not counted (made with another {', '.join(other)}; last "
+                     f"{_load_result(d / 'result.json')['norm_return']:.2f})")
+        elif (d / "result.json").exists() and error is None:
             final = f"{_load_result(d / 'result.json')['norm_return']:.2f}"
         elif (d / "result.json").exists():
             final = f"not counted ({error[:80]})"
@@ -347,7 +366,7 @@ def protocol_report(configs: list[TrainConfig], out: str, *, plots: bool = True)
         {reward_tag(r): v for r, v in read_results(configs).items()}, out,
         tasks=list(dict.fromkeys(c.task for c in configs)),
         labels=list(dict.fromkeys(reward_tag(c.reward) for c in configs)),
-        run_dirs=[Path(c.out) for c in configs], plots=plots,
+        run_dirs=[Path(c.out) for c in configs], plots=plots, configs=configs,
     )
 
 
