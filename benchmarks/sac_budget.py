@@ -6,10 +6,12 @@ run (state SAC, ``fast``: 2x256, batch 256, one update per step, one thread) thr
 :func:`orca_torch.training.loop.setup`, collects whole episodes with the same collector as
 :func:`~orca_torch.training.loop.train`, and times collection and updates apart, for each
 batch size asked for. The wall time of a 50k-step run under each choice follows from those
-per-step costs (after the 2000 random steps every env step owes ``1 / update_every`` updates).
+per-step costs (after the 2000 random steps every env step owes ``1 / update_every`` updates);
+evaluations (10 episodes every 10k steps, a few percent of the env steps) and setup are left
+out of that projection.
 
     python benchmarks/sac_budget.py --task door-close-v3 --reward orca --episodes 6 \
-        --out benchmarks/results/sac_budget.json
+        --out benchmarks/results/sac_budget.json --note "what else ran"
 
 Other processes on the machine slow both parts alike; the shares are what matter.
 """
@@ -44,17 +46,19 @@ def measure(task: str, reward: str, episodes: int, batch_sizes: list[int],
                               auto_register_policy_transforms=False)
         steps, t_collect = 0, 0.0
         t = time.perf_counter()
-        for i, batch in enumerate(collector):
-            steps += collect(run, batch)  # relabels the episode on the way into the buffer
-            now = time.perf_counter()
-            if i > 0:  # the first episode pays for warm-up
-                t_collect += now - t
-            else:
-                steps = 0
-            t = now
-            if i >= episodes:
-                break
-        collector.shutdown()
+        try:
+            for i, batch in enumerate(collector):
+                steps += collect(run, batch)  # relabels the episode on its way into the buffer
+                now = time.perf_counter()
+                if i > 0:  # the first episode pays for warm-up
+                    t_collect += now - t
+                else:
+                    steps = 0
+                t = now
+                if i >= episodes:
+                    break
+        finally:
+            collector.shutdown()
         per_step = t_collect / steps
         out = {"task": task, "reward": reward, "torch_threads": torch.get_num_threads(),
                "collect_ms_per_step": 1e3 * per_step, "steps_timed": steps, "update_ms": {}}
@@ -83,8 +87,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--batch-sizes", type=int, nargs="+", default=[256, 128])
     p.add_argument("--updates", type=int, default=300, help="updates timed per batch size")
     p.add_argument("--out", help="write the JSON here")
+    p.add_argument("--note", default="", help="what else ran on the machine (kept in the JSON)")
     a = p.parse_args(argv)
+    if a.episodes < 1 or a.updates < 1 or min(a.batch_sizes) < 1:
+        p.error("--episodes, --updates and --batch-sizes must be >= 1")
     res = measure(a.task, a.reward, a.episodes, a.batch_sizes, a.updates)
+    res["conditions"] = a.note
     print(json.dumps(res, indent=1))
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)

@@ -25,3 +25,11 @@ def sleep_forever(pid_dir: str) -> None:
     (Path(pid_dir) / str(os.getpid())).touch()
     while True:
         time.sleep(0.1)
+
+
+def sleep_ignoring_sigterm(pid_dir: str) -> None:
+    """:func:`sleep_forever`, deaf to SIGTERM (a job with its own handling of it)."""
+    import signal
+
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    sleep_forever(pid_dir)

@@ -64,17 +64,21 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
-@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
-def test_killing_a_local_sweep_stops_its_running_workers(tmp_path, sig):
+@pytest.mark.parametrize("sig, job", [("SIGTERM", "sleep_forever"), ("SIGINT", "sleep_forever"),
+                                      ("SIGTERM", "sleep_ignoring_sigterm")])
+def test_killing_a_local_sweep_stops_its_running_workers(tmp_path, sig, job):
     """``kill PID`` (or an interrupt) of the launching process ends the jobs it runs instead
-    of leaving them running, orphaned (SIGTERM), or waiting for them to finish (SIGINT)."""
+    of leaving them running, orphaned (SIGTERM), or waiting for them to finish (SIGINT);
+    a job deaf to SIGTERM is killed."""
     import signal
     import subprocess
     import time
 
-    script = ("from orca_torch.training.launch import launch\n"
-              "from tests._launch_jobs import sleep_forever\n"
-              f"launch(sleep_forever, [{str(tmp_path)!r}] * 3, launcher='local', "
+    script = ("import signal\n"  # Ctrl-C handling even where the runner ignores SIGINT
+              "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
+              "from orca_torch.training.launch import launch\n"
+              f"from tests._launch_jobs import {job}\n"
+              f"launch({job}, [{str(tmp_path)!r}] * 3, launcher='local', "
               "jobs_at_once=2)\n")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}

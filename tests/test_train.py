@@ -5,6 +5,7 @@ the CLI's generated flags and its errors."""
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -265,6 +266,23 @@ def test_default_rewards_get_their_auto_scale(tmp_path):
         "first_episode")
 
 
+def test_options_compare_as_the_settings_they_give():
+    from orca_torch.agents import FAST_SAC, SACConfig
+    from orca_torch.training.config import same_options
+
+    fast, full = {"agent": "sac", "fast": True}, {"agent": "sac", "fast": False}
+    assert same_options("agent_options", fast, {}, fast, {"update_every": FAST_SAC.update_every})
+    assert not same_options("agent_options", fast, {}, fast, {"update_every": 2})
+    assert same_options("agent_options", full, {}, full, {"update_every": SACConfig().update_every})
+    # each side over its own defaults (a different ``fast`` is a difference of its own)
+    assert not same_options("agent_options", fast, {}, full, {"update_every": 1})
+    drq = {"agent": "drqv2", "fast": False}
+    assert same_options("agent_options", drq, {"batch_size": 512}, drq, {})
+    assert same_options("gaifo_options", fast, {"grad_penalty": 0.0}, fast, {})
+    assert not same_options("gaifo_options", fast, {"grad_penalty": 1.0}, fast, {})
+    assert not same_options("agent_options", fast, {"nope": 1}, fast, {})  # does not parse
+
+
 def test_resume_compares_scales_as_the_reward_sees_them(tmp_path):
     """A run saved with the old default (first_episode) resumes under --scale auto where that
     is the same reward (TemporalOT) and is refused where it is not (ORCA)."""
@@ -346,11 +364,20 @@ def test_protocol_agent_options_reach_every_run(tmp_path, capsys):
     assert main(["protocol", "--out", str(tmp_path), *tiny, "--agent-opt", "update_every=3",
                  "--table-only"]) == 0
     counted = capsys.readouterr().out
-    assert "| door-close-v3 | env | 0 | 0." in counted and "no finished runs" not in counted
+    assert re.search(r"\| door-close-v3 \| env \| 0 \| -?\d+\.\d\d \|", counted)
+    assert "no finished runs" not in counted
     assert main(["protocol", "--out", str(tmp_path), *tiny, "--table-only"]) == 0
     other = capsys.readouterr().out
-    assert "no finished runs" in other
+    assert "no finished runs made with this sweep's config (1 result.json made with" in other
     assert "| door-close-v3 | env | 0 | not counted (made with another agent_options" in other
+    # options equal to the defaults are no other config: update_every=1 is the fast SAC's
+    assert main(["protocol", "--out", str(tmp_path), *tiny, "--agent-opt", "update_every=3",
+                 "--agent-opt", "alpha_init=0.1", "--table-only"]) == 0
+    assert "no finished runs" not in capsys.readouterr().out
+    # an unfinished run started with other options says so
+    (run / "result.json").unlink()
+    assert main(["protocol", "--out", str(tmp_path), *tiny, "--table-only"]) == 0
+    assert "| 0 | not counted (started with another agent_options" in capsys.readouterr().out
 
 
 def test_damaged_demo_file_fails_with_exit_1_naming_it(tmp_path, capsys):

@@ -28,6 +28,7 @@ __all__ = [
     "parse_scale",
     "resolve_scale",
     "reward_names",
+    "same_options",
     "same_scale",
 ]
 
@@ -423,6 +424,40 @@ def parse_agent_options(agent: str, items: dict[str, Any], *, fast: bool = False
     if "target_tau" in out and not 0 < out["target_tau"] <= 1:
         raise ValueError(f"--agent-opt target_tau must be in (0, 1], got {out['target_tau']!r}.")
     return out
+
+
+def same_options(field_name: str, saved: dict[str, Any], saved_options: Any,
+                 cfg: dict[str, Any], options: Any) -> bool:
+    """Whether two runs' ``agent_options`` or ``gaifo_options`` give the same settings: the
+    options over their defaults (``fast``'s for the agent), so ``update_every=1`` given for
+    the fast SAC, whose default it is, matches no option at all. ``saved`` / ``cfg``: the
+    two configs as dicts (for ``agent`` and ``fast``). Options that do not parse compare
+    as given."""
+    if saved_options == options:
+        return True
+    try:
+        if field_name == "gaifo_options":
+            return (dataclasses.asdict(GAIfOConfig(**(saved_options or {})))
+                    == dataclasses.asdict(GAIfOConfig(**(options or {}))))
+        return (_agent_settings(saved.get("agent", "sac"), saved_options or {},
+                                bool(saved.get("fast")))
+                == _agent_settings(cfg.get("agent", "sac"), options or {}, bool(cfg.get("fast"))))
+    except (TypeError, ValueError):
+        return False
+
+
+def _agent_settings(agent: str, options: dict[str, Any], fast: bool) -> dict[str, Any]:
+    if agent == "sac":
+        from orca_torch.agents.sac import FAST_SAC, SACConfig
+
+        base = FAST_SAC if fast else SACConfig()
+    elif agent == "drqv2":
+        from orca_torch.agents.drqv2 import DrQv2Config
+
+        base = DrQv2Config()
+    else:
+        raise ValueError(f"unknown agent {agent!r}")
+    return {"agent": agent, **dataclasses.asdict(dataclasses.replace(base, **options))}
 
 
 def parse_gaifo_options(items: dict[str, Any]) -> dict[str, Any]:

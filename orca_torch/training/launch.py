@@ -9,7 +9,8 @@ Launchers:
 
 - ``"local"`` (default): a ``ProcessPoolExecutor`` with the ``spawn`` start method, up to
   ``jobs_at_once`` processes (what ``orca-torch protocol`` has always used). ``fn`` and
-  the jobs must pickle: a module-level function, plain data.
+  the jobs must pickle: a module-level function, plain data. Ctrl-C or ``kill`` of the
+  launching process (SIGINT, SIGTERM) ends the running jobs' workers too.
 - ``"ray"``: each job is a Ray task with ``num_cpus=1`` (``pip install 'orca_torch[cluster]'``).
   With no ``address`` a local Ray instance is started for the call (``jobs_at_once`` CPUs,
   no dashboard, a 128 MiB object store, worker logs not forwarded) and shut down
@@ -36,6 +37,7 @@ import pickle
 import signal
 import sys
 import threading
+import time
 import traceback
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -130,41 +132,51 @@ def _run_local(fn, jobs, emit, jobs_at_once: int, fresh_worker: bool) -> None:
                     else:
                         emit(JobResult(i, jobs[i], value))
         except BaseException:
-            for fut in futures:  # a failing callback, Ctrl-C or kill: do not start the rest
-                fut.cancel()
+            # a failing callback, Ctrl-C or kill: end the running jobs (the pool's exit would
+            # wait for them) and start no others
             _terminate_workers(pool)
+            for fut in futures:
+                fut.cancel()
             raise
 
 
 @contextlib.contextmanager
 def _sigterm_as_exit():
     """SIGTERM (``kill PID``) raises SystemExit in the main thread, so the pool's workers
-    are stopped with it instead of running on, orphaned."""
-    if threading.current_thread() is not threading.main_thread():
+    are stopped with it instead of running on, orphaned. Signals reach only the main
+    thread: a launch from another thread keeps the process's own SIGTERM handling."""
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.getsignal(signal.SIGTERM)
+    if previous is None:  # another thread, or a handler not set from Python
         yield
         return
 
     def handler(signum, _frame):
         raise SystemExit(128 + signum)
 
-    previous = signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGTERM, handler)
     try:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
 
 
-def _terminate_workers(pool: ProcessPoolExecutor) -> None:
-    """Ends the running jobs' worker processes (a pool's exit would wait for them; jobs that
-    checkpoint resume from their last checkpoint). ``ProcessPoolExecutor`` has no public way
-    to do this before Python 3.14's ``terminate_workers``."""
-    terminate = getattr(pool, "terminate_workers", None)
-    if terminate is not None:
-        terminate()
-        return
-    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+def _terminate_workers(pool: ProcessPoolExecutor, grace_s: float = 5.0) -> None:
+    """Ends the pool's worker processes: SIGTERM, then SIGKILL for any still alive after
+    ``grace_s`` (a job may catch SIGTERM). Jobs that checkpoint resume from their last
+    checkpoint. ``ProcessPoolExecutor`` has no public way to do this before Python 3.14
+    (``terminate_workers``), hence its private ``_processes``."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    for proc in procs:
         if proc.is_alive():
             proc.terminate()
+    deadline = time.monotonic() + grace_s
+    for proc in procs:
+        proc.join(timeout=max(0.0, deadline - time.monotonic()))
+        if proc.is_alive():
+            proc.kill()
+            proc.join(timeout=grace_s)
 
 
 def _import_ray():
@@ -251,8 +263,9 @@ def launch(
         address: a Ray cluster to connect to (``launcher="ray"`` only); None starts a
             local instance.
         on_result: called in this process with each :class:`JobResult` as its job
-            finishes (completion order). If it raises, jobs not yet started are cancelled
-            and the exception propagates.
+            finishes (completion order). If it raises, jobs not yet started are cancelled,
+            running ``"local"`` jobs are ended (their worker processes terminated) and the
+            exception propagates; so are they when this process gets Ctrl-C or SIGTERM.
         fresh_worker: run every job in a new worker process (no state kept between jobs;
             costs an interpreter start per job). Default False.
         ray_init: extra ``ray.init`` keyword arguments (override the defaults).

@@ -61,6 +61,7 @@ from orca_torch.training.config import (
     parse_misaligned,
     resolve_scale,
     reward_names,
+    same_options,
     same_scale,
 )
 from orca_torch.training.evaluate import evaluate
@@ -327,7 +328,14 @@ def resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None = N
         old, new = getattr(saved, name), getattr(cfg, name)
         if name in ("agent_options", "gaifo_options") and explicit is not None:
             new = {**old, **new}  # options given again with the same values are fine
-        if not (same_scale(saved.reward, old, new) if name == "scale" else old == new):
+        if name == "scale":
+            same = same_scale(saved.reward, old, new)
+        elif name in ("agent_options", "gaifo_options"):
+            ctx = dataclasses.asdict(saved)  # agent and fast, if given, are checked apart
+            same = same_options(name, ctx, old, ctx, new)
+        else:
+            same = old == new
+        if not same:
             clash[name] = (old, new)
     if clash:
         what = ", ".join(f"{n}: saved {a!r}, given {b!r}" for n, (a, b) in clash.items())

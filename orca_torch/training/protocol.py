@@ -25,7 +25,14 @@ import numpy as np
 
 from orca_torch.rewards import DEFAULT_TARGET_RETURN, FIRST_EPISODE_SCALES
 from orca_torch.training.checkpoint import atomic_write_text
-from orca_torch.training.config import TrainConfig, reward_tag, same_scale, scales_of
+from orca_torch.training.config import (
+    RESUMABLE_CHANGES,
+    TrainConfig,
+    reward_tag,
+    same_options,
+    same_scale,
+    scales_of,
+)
 from orca_torch.training.loop import train
 
 __all__ = [
@@ -72,7 +79,11 @@ def _differences(saved: dict, cfg: TrainConfig) -> dict[str, tuple]:
     want = dataclasses.asdict(cfg)
 
     def same(k: str, a: Any, b: Any) -> bool:  # auto and first_episode agree for TemporalOT
-        return same_scale(cfg.reward, a, b) if k == "scale" and a is not None else a == b
+        if k == "scale" and a is not None:
+            return same_scale(cfg.reward, a, b)
+        if k in ("agent_options", "gaifo_options"):  # options equal to the defaults
+            return same_options(k, saved, a, want, b)
+        return a == b
 
     return {k: (saved.get(k), v) for k, v in want.items()
             if k not in _UNCOMPARED and not same(k, saved.get(k), v)}
@@ -221,8 +232,12 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
     )
 
     if not any(results.values()):
-        return "\n".join(["no finished runs yet (no result.json under " + str(out) + ")",
-                          *_per_run_table(run_dirs, configs)])
+        wanted = _by_dir(configs)
+        others = sum(_other_config(d, wanted)[0] == "made" for d in run_dirs or [])
+        head = (f"no finished runs made with this sweep's config ({others} result.json made "
+                f"with another, listed below)" if others else
+                "no finished runs yet (no result.json under " + str(out) + ")")
+        return "\n".join([head, *_per_run_table(run_dirs, configs)])
     labels = labels or list(results)
     tasks = tasks or list(dict.fromkeys(t for r in results.values() for t in r))
     done = {r: {t: results.get(r, {}).get(t, {}) for t in tasks} for r in labels}
@@ -282,8 +297,9 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
             runs = [d for d in (run_dirs or []) if (d / "log.csv").exists()
                     and (d / "config.json").exists()]
             # curves of finished runs (one stopped early would cut its group's mean short)
-            runs = [d for d in runs if (d / "result.json").exists()
-                    and not _other_config(d, configs)] or runs
+            wanted = _by_dir(configs)
+            runs = [d for d in runs if not _other_config(d, wanted)[1]]
+            runs = [d for d in runs if (d / "result.json").exists()] or runs
             if runs:
                 plot_curves(runs, out_dir / "curves.png",
                             labels={Path(d): Path(d).parent.name for d in runs})
@@ -292,14 +308,30 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
     return text
 
 
-def _other_config(run_dir: Path, configs: list[TrainConfig] | None) -> list[str]:
-    """The config fields in which ``run_dir``'s result differs from the sweep's config for
-    that dir (empty when it agrees, has no result or the sweep is not known)."""
-    wanted = {Path(c.out).resolve(): c for c in configs or []}.get(Path(run_dir).resolve())
-    path = Path(run_dir) / "result.json"
-    if wanted is None or not path.exists():
-        return []
-    return sorted(_differences(_load_result(path).get("config", {}), wanted))
+def _other_config(run_dir: Path, wanted: dict[Path, TrainConfig]) -> tuple[str, list[str]]:
+    """How ``run_dir``'s run differs from the sweep's config for that dir (``wanted``: the
+    sweep's configs by resolved dir): ``("made", fields)`` for a result made with another
+    config, ``("started", fields)`` for an unfinished run started with one, ``("", [])``
+    when it agrees, has no files or the sweep is not known."""
+    cfg = wanted.get(Path(run_dir).resolve())
+    if cfg is None:
+        return "", []
+    result, started = Path(run_dir) / "result.json", Path(run_dir) / "config.json"
+    if result.exists():
+        diff = _differences(_load_result(result).get("config", {}), cfg)
+        return ("made", sorted(diff)) if diff else ("", [])
+    if started.exists():
+        try:
+            diff = _differences(json.loads(started.read_text()), cfg)
+        except json.JSONDecodeError:
+            return "", []
+        diff = {k: v for k, v in diff.items() if k not in RESUMABLE_CHANGES}  # --steps
+        return ("started", sorted(diff)) if diff else ("", [])
+    return "", []
+
+
+def _by_dir(configs: list[TrainConfig] | None) -> dict[Path, TrainConfig]:
+    return {Path(c.out).resolve(): c for c in configs or []}
 
 
 def _per_run_table(run_dirs: list[Path] | None,
@@ -322,7 +354,7 @@ def _per_run_rows(run_dirs: list[Path], configs: list[TrainConfig] | None = None
     :func:`report_results`): its final return, or why it stopped or is not counted."""
     from orca_torch.training.logs import read_log
 
-    rows = []
+    rows, wanted = [], _by_dir(configs)
     for d in map(Path, run_dirs):
         log = read_log(d / "log.csv") if (d / "log.csv").exists() else []
         error = ((d / "error.txt").read_text().strip() if (d / "error.txt").exists()
@@ -342,10 +374,12 @@ def _per_run_rows(run_dirs: list[Path], configs: list[TrainConfig] | None = None
                 growth = f"{max(abs(v) for v in train) / DEFAULT_TARGET_RETURN:.3g}x"
         last = (f"after step {int(float(log[-1]['step']))}; last "
                 f"{float(log[-1]['norm_return']):.2f}" if log else "before its first evaluation")
-        other = _other_config(d, configs)
-        if other:
-            final = (f"not counted (made with another {', '.join(other)}; last "
+        how, other = _other_config(d, wanted)
+        if how == "made":
+            final = (f"not counted (made with another {', '.join(other)}; its final "
                      f"{_load_result(d / 'result.json')['norm_return']:.2f})")
+        elif how == "started":
+            final = f"not counted (started with another {', '.join(other)}; {last})"
         elif (d / "result.json").exists() and error is None:
             final = f"{_load_result(d / 'result.json')['norm_return']:.2f}"
         elif (d / "result.json").exists():
