@@ -479,8 +479,8 @@ def test_reports_list_every_run_with_its_largest_q_and_stopped_runs(tmp_path):
     run(6, [1.0], [1.0], error="x")  # not in the sweep: not exported
     text = protocol_report(cfgs, str(tmp_path / "sweep"), plots=False)
     assert "(3 seeds, 15000 steps)" not in text and "(3 seeds, 5000 steps)" in text
-    assert "| door-close-v3 | orca | 5 | not counted (ValueError: made with another config)" in (
-        text)
+    assert ("| door-close-v3 | orca | 5 | not counted (made with another scale; its final "
+            "0.10)") in text
     copied = export_results(cfgs, tmp_path / "docs", label="calibrated")
     assert [p.name for p in copied] == ["seed0", "seed1", "seed2", "seed3", "seed4"]
     assert sorted(p.name for p in copied[2].iterdir()) == ["config.json", "error.txt",
