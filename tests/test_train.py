@@ -266,6 +266,16 @@ def test_default_rewards_get_their_auto_scale(tmp_path):
         "first_episode")
 
 
+def test_protocol_gaifo_options_reach_only_the_gaifo_runs(tmp_path):
+    from orca_torch.training.protocol import protocol_configs
+
+    configs = protocol_configs(str(tmp_path), tasks=["door-close-v3"], rewards=["orca", "gaifo"],
+                               seeds=[0, 1], gaifo_options={"grad_penalty": 10.0})
+    assert {(c.reward, c.seed): c.gaifo_options for c in configs} == {
+        ("orca", 0): {}, ("orca", 1): {}, ("gaifo", 0): {"grad_penalty": 10.0},
+        ("gaifo", 1): {"grad_penalty": 10.0}}
+
+
 def test_options_compare_as_the_settings_they_give():
     from orca_torch.agents import FAST_SAC, SACConfig
     from orca_torch.training.config import same_options
@@ -336,6 +346,8 @@ def test_cli_failures_exit_1_and_debug_shows_the_traceback(tmp_path, capsys):
         (["protocol", "--agent-opt", "update_every=0"], "update_every must be >= 1"),
         (["protocol", "--agent-opt", "updat=2"], "has no option 'updat'"),
         (["protocol", "--agent-opt", "update_every"], "expected KEY=VALUE"),
+        (["protocol", "--gaifo-opt", "grad_penalty=1"], "--gaifo-opt is for gaifo runs"),
+        (["protocol", "--rewards", "gaifo", "--gaifo-opt", "nope=1"], "no option 'nope'"),
     ],
 )
 def test_other_commands_refuse_bad_arguments_with_exit_2(args, message, capsys):

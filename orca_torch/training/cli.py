@@ -73,8 +73,9 @@ def _protocol(args: argparse.Namespace) -> int:
         protocol_configs, args.out, tasks=args.tasks, rewards=args.rewards,
         seeds=list(range(args.seeds)), steps=args.steps, misaligned=args.misaligned,
         eval_every=args.eval_every, eval_episodes=args.eval_episodes, scale=args.scale,
-        demos=args.demos, **({"agent_options": dict(args.agent_options)}
-                             if args.agent_options else {}),
+        demos=args.demos,
+        **{k: dict(v) for k, v in (("agent_options", args.agent_options),
+                                   ("gaifo_options", args.gaifo_options)) if v},
     )
     if args.table_only or args.export:
         print(protocol_report(configs, args.out))
@@ -127,6 +128,10 @@ def register(subparsers) -> None:
                    type=key_value_arg, metavar="KEY=VALUE",
                    help="override a SAC hyperparameter of every run, e.g. update_every=2 "
                         "(repeatable; see 'train --agent-opt')")
+    q.add_argument("--gaifo-opt", dest="gaifo_options", action="append", default=[],
+                   type=key_value_arg, metavar="KEY=VALUE",
+                   help="override a GAIfO option of every gaifo run, e.g. grad_penalty=10 "
+                        "(repeatable; see 'train --gaifo-opt')")
     q.add_argument("--launcher", choices=["local", "ray"], default="local",
                    help="local: a process pool; ray: one Ray task per run (num_cpus=1)")
     q.add_argument("--address", default=None,

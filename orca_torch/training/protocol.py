@@ -28,6 +28,7 @@ from orca_torch.training.checkpoint import atomic_write_text
 from orca_torch.training.config import (
     RESUMABLE_CHANGES,
     TrainConfig,
+    reward_names,
     reward_tag,
     same_options,
     same_scale,
@@ -58,7 +59,12 @@ def protocol_configs(
     **overrides: Any,
 ) -> list[TrainConfig]:
     """One validated :class:`TrainConfig` per (task, reward, seed), in
-    ``out/<task>/<reward>/seed<k>``; ``overrides`` set any other config field."""
+    ``out/<task>/<reward>/seed<k>``; ``overrides`` set any other config field
+    (``gaifo_options`` only that of the gaifo runs)."""
+    gaifo_options = overrides.pop("gaifo_options", None)
+    if gaifo_options and not any(reward_names(r)[0] == "gaifo" for r in rewards):
+        raise ValueError(f"--gaifo-opt is for gaifo runs, and the rewards are {list(rewards)}: "
+                         f"add gaifo to --rewards or drop --gaifo-opt.")
     base = TrainConfig(agent="sac", fast=True, steps=steps, misaligned=misaligned,
                        eval_every=eval_every, eval_episodes=eval_episodes,
                        checkpoint_every=eval_every, threads=1, progress=False, scale=scale,
@@ -66,6 +72,9 @@ def protocol_configs(
     configs = [replace(base, task=t, reward=r, seed=s,
                        out=str(Path(out) / t / reward_tag(r) / f"seed{s}"))
                for t in tasks for r in rewards for s in seeds]
+    if gaifo_options:
+        configs = [replace(c, gaifo_options=dict(gaifo_options))
+                   if reward_names(c.reward)[0] == "gaifo" else c for c in configs]
     for cfg in configs:
         cfg.validate()
     return configs
