@@ -58,6 +58,12 @@ class GAIfOConfig:
             or ``"log_d"`` (log D); see :data:`orca_torch.gaifo.GAIFO_REWARDS`.
         update_every: policy updates per discriminator update (each on a fresh learner
             batch sampled from the replay buffer).
+
+    On Metaworld from one demo these defaults learn nothing: the discriminator separates
+    learner from demo at accuracy 1.0 within 10k steps and the GAIL reward falls to ~1e-14
+    (door-close, 3 seeds, README). ``grad_penalty=10, reward="airl"`` (as in DAC, Kostrikov
+    et al. 2019) keeps a signal and learned door-close; the protocol's comparison uses it.
+    The defaults stay as they are because saved configs record only the options given.
     """
 
     hidden: int = 256
