@@ -278,19 +278,27 @@ def test_protocol_gaifo_options_reach_only_the_gaifo_runs(tmp_path):
 
 def test_options_compare_as_the_settings_they_give():
     from orca_torch.agents import FAST_SAC, SACConfig
-    from orca_torch.training.config import same_options
+    from orca_torch.training.config import same_setting
+
+    def same(name, ctx_a, a, ctx_b, b):
+        return same_setting(name, {**ctx_a, name: a}, {**ctx_b, name: b})
 
     fast, full = {"agent": "sac", "fast": True}, {"agent": "sac", "fast": False}
-    assert same_options("agent_options", fast, {}, fast, {"update_every": FAST_SAC.update_every})
-    assert not same_options("agent_options", fast, {}, fast, {"update_every": 2})
-    assert same_options("agent_options", full, {}, full, {"update_every": SACConfig().update_every})
+    assert same("agent_options", fast, {}, fast, {"update_every": FAST_SAC.update_every})
+    assert not same("agent_options", fast, {}, fast, {"update_every": 2})
+    assert same("agent_options", full, {}, full, {"update_every": SACConfig().update_every})
     # each side over its own defaults (a different ``fast`` is a difference of its own)
-    assert not same_options("agent_options", fast, {}, full, {"update_every": 1})
+    assert not same("agent_options", fast, {}, full, {"update_every": 1})
     drq = {"agent": "drqv2", "fast": False}
-    assert same_options("agent_options", drq, {"batch_size": 512}, drq, {})
-    assert same_options("gaifo_options", fast, {"grad_penalty": 0.0}, fast, {})
-    assert not same_options("gaifo_options", fast, {"grad_penalty": 1.0}, fast, {})
-    assert not same_options("agent_options", fast, {"nope": 1}, fast, {})  # does not parse
+    assert same("agent_options", drq, {"batch_size": 512}, drq, {})
+    assert same("gaifo_options", fast, {"grad_penalty": 0.0}, fast, {})
+    assert not same("gaifo_options", fast, {"grad_penalty": 1.0}, fast, {})
+    assert not same("agent_options", fast, {"nope": 1}, fast, {})  # does not parse
+    # other fields: scales as the reward sees them, the rest as they are
+    tot, orca = {"reward": "temporal_ot"}, {"reward": "orca"}
+    assert same("scale", tot, "auto", tot, "first_episode")
+    assert not same("scale", orca, "auto", orca, "first_episode")
+    assert not same("seed", fast, 0, fast, 1) and same("seed", fast, 3, fast, 3)
 
 
 def test_resume_compares_scales_as_the_reward_sees_them(tmp_path):

@@ -6,9 +6,23 @@ from typing import Any
 
 from orca_torch.agents.sac import FAST_SAC, SACAgent, SACConfig
 
-__all__ = ["FAST_SAC", "SACAgent", "SACConfig", "make_agent", "AGENTS"]
+__all__ = ["FAST_SAC", "SACAgent", "SACConfig", "agent_config", "make_agent", "AGENTS"]
 
 AGENTS = ("sac", "drqv2")
+
+
+def agent_config(name: str, *, fast: bool = False, **options: Any):
+    """The config :func:`make_agent` builds ``name`` with: the paper's defaults (or, for SAC
+    with ``fast``, :data:`FAST_SAC`) with ``options`` over them."""
+    from dataclasses import replace
+
+    if name == "sac":
+        return replace(FAST_SAC if fast else SACConfig(), **options)
+    if name == "drqv2":
+        from orca_torch.agents.drqv2 import DrQv2Config
+
+        return replace(DrQv2Config(), **options)
+    raise ValueError(f"unknown agent {name!r}; expected one of {AGENTS}")
 
 
 def make_agent(name: str, env, *, fast: bool = False, **options: Any):
@@ -20,15 +34,10 @@ def make_agent(name: str, env, *, fast: bool = False, **options: Any):
         fast: start from the smaller CPU settings (:data:`FAST_SAC`).
         **options: config fields to override (``hidden=256``, ``batch_size=128``, ...).
     """
-    from dataclasses import replace
-
+    cfg = agent_config(name, fast=fast, **options)
     if name == "sac":
-        cfg = replace(FAST_SAC if fast else SACConfig(), **options)
         obs_dim = env.observation_spec["observation"].shape[-1]
         return SACAgent(obs_dim, env.action_spec, cfg)
-    if name == "drqv2":
-        from orca_torch.agents.drqv2 import DrQv2Agent, DrQv2Config
+    from orca_torch.agents.drqv2 import DrQv2Agent
 
-        cfg = replace(DrQv2Config(), **options)
-        return DrQv2Agent(env.observation_spec["pixels"].shape, env.action_spec, cfg)
-    raise ValueError(f"unknown agent {name!r}; expected one of {AGENTS}")
+    return DrQv2Agent(env.observation_spec["pixels"].shape, env.action_spec, cfg)

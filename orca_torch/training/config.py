@@ -28,8 +28,8 @@ __all__ = [
     "parse_scale",
     "resolve_scale",
     "reward_names",
-    "same_options",
     "same_scale",
+    "same_setting",
 ]
 
 LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
@@ -432,38 +432,31 @@ def parse_agent_options(agent: str, items: dict[str, Any], *, fast: bool = False
     return out
 
 
-def same_options(field_name: str, saved: dict[str, Any], saved_options: Any,
-                 cfg: dict[str, Any], options: Any) -> bool:
-    """Whether two runs' ``agent_options`` or ``gaifo_options`` give the same settings: the
-    options over their defaults (``fast``'s for the agent), so ``update_every=1`` given for
-    the fast SAC, whose default it is, matches no option at all. ``saved`` / ``cfg``: the
-    two configs as dicts (for ``agent`` and ``fast``). Options that do not parse compare
-    as given."""
-    if saved_options == options:
+def same_setting(name: str, saved: dict[str, Any], wanted: dict[str, Any]) -> bool:
+    """Whether field ``name`` of two configs (as dicts: a saved run's and the one asked for)
+    gives the same run. ``scale`` compares as the rewards see it (:func:`same_scale`, with
+    the saved run's reward); ``agent_options`` / ``gaifo_options`` compare as the settings
+    they give over their defaults (each config's own ``agent`` and ``fast``), so
+    ``update_every=1`` for the fast SAC, whose default it is, is no option at all; options
+    that no longer parse compare as given. Every other field compares as it is."""
+    old, new = saved.get(name), wanted.get(name)
+    if old == new:
         return True
+    if name == "scale" and old is not None:
+        return same_scale(saved.get("reward", wanted.get("reward", "")), old, new)
+    if name not in ("agent_options", "gaifo_options"):
+        return False
+    from orca_torch.agents import agent_config
+
     try:
-        if field_name == "gaifo_options":
-            return (dataclasses.asdict(GAIfOConfig(**(saved_options or {})))
-                    == dataclasses.asdict(GAIfOConfig(**(options or {}))))
-        return (_agent_settings(saved.get("agent", "sac"), saved_options or {},
-                                bool(saved.get("fast")))
-                == _agent_settings(cfg.get("agent", "sac"), options or {}, bool(cfg.get("fast"))))
+        if name == "gaifo_options":
+            return GAIfOConfig(**(old or {})) == GAIfOConfig(**(new or {}))
+        return (agent_config(saved.get("agent", "sac"), fast=bool(saved.get("fast")),
+                             **(old or {}))
+                == agent_config(wanted.get("agent", "sac"), fast=bool(wanted.get("fast")),
+                                **(new or {})))
     except (TypeError, ValueError):
         return False
-
-
-def _agent_settings(agent: str, options: dict[str, Any], fast: bool) -> dict[str, Any]:
-    if agent == "sac":
-        from orca_torch.agents.sac import FAST_SAC, SACConfig
-
-        base = FAST_SAC if fast else SACConfig()
-    elif agent == "drqv2":
-        from orca_torch.agents.drqv2 import DrQv2Config
-
-        base = DrQv2Config()
-    else:
-        raise ValueError(f"unknown agent {agent!r}")
-    return {"agent": agent, **dataclasses.asdict(dataclasses.replace(base, **options))}
 
 
 def parse_gaifo_options(items: dict[str, Any]) -> dict[str, Any]:

@@ -61,8 +61,7 @@ from orca_torch.training.config import (
     parse_misaligned,
     resolve_scale,
     reward_names,
-    same_options,
-    same_scale,
+    same_setting,
 )
 from orca_torch.training.evaluate import evaluate
 from orca_torch.training.logs import RunLogger
@@ -323,20 +322,13 @@ def resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None = N
         raise ValueError(f"--resume: {saved_path} is damaged ({err}).") from None
     names = {f.name for f in dataclasses.fields(TrainConfig)} - {"out"}
     given = names if explicit is None else (set(explicit) & names)
-    clash = {}
-    for name in sorted(given - RESUMABLE_CHANGES):
-        old, new = getattr(saved, name), getattr(cfg, name)
-        if name in ("agent_options", "gaifo_options") and explicit is not None:
-            new = {**old, **new}  # options given again with the same values are fine
-        if name == "scale":
-            same = same_scale(saved.reward, old, new)
-        elif name in ("agent_options", "gaifo_options"):
-            ctx = dataclasses.asdict(saved)  # agent and fast, if given, are checked apart
-            same = same_options(name, ctx, old, ctx, new)
-        else:
-            same = old == new
-        if not same:
-            clash[name] = (old, new)
+    old = dataclasses.asdict(saved)
+    wanted = {**old, **{n: getattr(cfg, n) for n in given}}  # the saved run, as asked for
+    if explicit is not None:  # options given again with the same values are fine
+        for name in ("agent_options", "gaifo_options"):
+            wanted[name] = {**old[name], **wanted[name]}
+    clash = {name: (old[name], wanted[name]) for name in sorted(given - RESUMABLE_CHANGES)
+             if not same_setting(name, old, wanted)}
     if clash:
         what = ", ".join(f"{n}: saved {a!r}, given {b!r}" for n, (a, b) in clash.items())
         raise ValueError(

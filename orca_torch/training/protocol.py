@@ -30,8 +30,7 @@ from orca_torch.training.config import (
     TrainConfig,
     reward_names,
     reward_tag,
-    same_options,
-    same_scale,
+    same_setting,
     scales_of,
 )
 from orca_torch.training.loop import train
@@ -86,16 +85,8 @@ _UNCOMPARED = {"progress", "threads", "logger", "out"}
 
 def _differences(saved: dict, cfg: TrainConfig) -> dict[str, tuple]:
     want = dataclasses.asdict(cfg)
-
-    def same(k: str, a: Any, b: Any) -> bool:  # auto and first_episode agree for TemporalOT
-        if k == "scale" and a is not None:
-            return same_scale(cfg.reward, a, b)
-        if k in ("agent_options", "gaifo_options"):  # options equal to the defaults
-            return same_options(k, saved, a, want, b)
-        return a == b
-
     return {k: (saved.get(k), v) for k, v in want.items()
-            if k not in _UNCOMPARED and not same(k, saved.get(k), v)}
+            if k not in _UNCOMPARED and not same_setting(k, saved, want)}
 
 
 def run_one(cfg: TrainConfig) -> dict:
