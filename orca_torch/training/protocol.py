@@ -231,13 +231,14 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
         task_intervals,
     )
 
+    run_dirs = [Path(d) for d in run_dirs or []]
+    other = _other_configs(run_dirs, configs)
     if not any(results.values()):
-        wanted = _by_dir(configs)
-        others = sum(_other_config(d, wanted)[0] == "made" for d in run_dirs or [])
-        head = (f"no finished runs made with this sweep's config ({others} result.json made "
-                f"with another, listed below)" if others else
+        made = sum(how == "made" for how, _ in other.values())
+        head = (f"no finished runs made with this sweep's config ({made} result.json made "
+                f"with another, listed below)" if made else
                 "no finished runs yet (no result.json under " + str(out) + ")")
-        return "\n".join([head, *_per_run_table(run_dirs, configs)])
+        return "\n".join([head, *_per_run_table(run_dirs, other)])
     labels = labels or list(results)
     tasks = tasks or list(dict.fromkeys(t for r in results.values() for t in r))
     done = {r: {t: results.get(r, {}).get(t, {}) for t in tasks} for r in labels}
@@ -280,7 +281,7 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
     lines.append(f"| **{what}** | " + " | ".join(
         f"IQM {agg[r]['iqm'].value:.2f} [{agg[r]['iqm'].low:.2f}, {agg[r]['iqm'].high:.2f}], "
         f"mean {agg[r]['mean'].value:.2f}" if r in agg else "-" for r in labels) + " |")
-    lines += _per_run_table(run_dirs, configs)
+    lines += _per_run_table(run_dirs, other)
     text = "\n".join(lines)
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -294,11 +295,9 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
                     + ("" if len(common) == len(tasks) else f", {len(common)} shared tasks"))
             from orca_torch.plot import plot_curves
 
-            runs = [d for d in (run_dirs or []) if (d / "log.csv").exists()
-                    and (d / "config.json").exists()]
+            runs = [d for d in run_dirs if (d / "log.csv").exists()
+                    and (d / "config.json").exists() and d not in other]
             # curves of finished runs (one stopped early would cut its group's mean short)
-            wanted = _by_dir(configs)
-            runs = [d for d in runs if not _other_config(d, wanted)[1]]
             runs = [d for d in runs if (d / "result.json").exists()] or runs
             if runs:
                 plot_curves(runs, out_dir / "curves.png",
@@ -308,35 +307,38 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
     return text
 
 
-def _other_config(run_dir: Path, wanted: dict[Path, TrainConfig]) -> tuple[str, list[str]]:
-    """How ``run_dir``'s run differs from the sweep's config for that dir (``wanted``: the
-    sweep's configs by resolved dir): ``("made", fields)`` for a result made with another
-    config, ``("started", fields)`` for an unfinished run started with one, ``("", [])``
-    when it agrees, has no files or the sweep is not known."""
-    cfg = wanted.get(Path(run_dir).resolve())
-    if cfg is None:
-        return "", []
-    result, started = Path(run_dir) / "result.json", Path(run_dir) / "config.json"
-    if result.exists():
-        diff = _differences(_load_result(result).get("config", {}), cfg)
-        return ("made", sorted(diff)) if diff else ("", [])
-    if started.exists():
-        try:
-            diff = _differences(json.loads(started.read_text()), cfg)
-        except json.JSONDecodeError:
-            return "", []
-        diff = {k: v for k, v in diff.items() if k not in RESUMABLE_CHANGES}  # --steps
-        return ("started", sorted(diff)) if diff else ("", [])
-    return "", []
+def _other_configs(run_dirs: list[Path], configs: list[TrainConfig] | None
+                   ) -> dict[Path, tuple[str, list[str]]]:
+    """The run dirs whose run differs from the sweep's config for that dir: ``("made",
+    fields)`` for a result made with another config, ``("started", fields)`` for an
+    unfinished run started with one. Dirs that agree, hold no config or are not the
+    sweep's (``configs`` None: not known) are left out."""
+    wanted = {Path(c.out).resolve(): c for c in configs or []}
+    out = {}
+    for d in run_dirs:
+        cfg = wanted.get(d.resolve())
+        if cfg is None:
+            continue
+        if (d / "result.json").exists():
+            how, saved = "made", _load_result(d / "result.json").get("config", {})
+        elif (d / "config.json").exists():
+            try:
+                how, saved = "started", json.loads((d / "config.json").read_text())
+            except json.JSONDecodeError:
+                continue
+        else:
+            continue
+        diff = set(_differences(saved, cfg))
+        if how == "started":
+            diff -= RESUMABLE_CHANGES  # a resume may change --steps
+        if diff:
+            out[d] = (how, sorted(diff))
+    return out
 
 
-def _by_dir(configs: list[TrainConfig] | None) -> dict[Path, TrainConfig]:
-    return {Path(c.out).resolve(): c for c in configs or []}
-
-
-def _per_run_table(run_dirs: list[Path] | None,
-                   configs: list[TrainConfig] | None = None) -> list[str]:
-    rows = _per_run_rows(run_dirs or [], configs)
+def _per_run_table(run_dirs: list[Path],
+                   other: dict[Path, tuple[str, list[str]]]) -> list[str]:
+    rows = _per_run_rows(run_dirs, other)
     if not rows:
         return []
     return ["", "Per run: the final normalised return (or why there is none), the largest "
@@ -348,14 +350,15 @@ def _per_run_table(run_dirs: list[Path] | None,
             *rows]
 
 
-def _per_run_rows(run_dirs: list[Path], configs: list[TrainConfig] | None = None
+def _per_run_rows(run_dirs: list[Path], other: dict[Path, tuple[str, list[str]]]
                   ) -> list[str]:
     """One markdown row per run directory with a ``log.csv`` or an ``error.txt`` (see
-    :func:`report_results`): its final return, or why it stopped or is not counted."""
+    :func:`report_results`): its final return, or why it stopped or is not counted
+    (``other``: :func:`_other_configs`)."""
     from orca_torch.training.logs import read_log
 
-    rows, wanted = [], _by_dir(configs)
-    for d in map(Path, run_dirs):
+    rows = []
+    for d in run_dirs:
         log = read_log(d / "log.csv") if (d / "log.csv").exists() else []
         error = ((d / "error.txt").read_text().strip() if (d / "error.txt").exists()
                  else None)
@@ -374,12 +377,12 @@ def _per_run_rows(run_dirs: list[Path], configs: list[TrainConfig] | None = None
                 growth = f"{max(abs(v) for v in train) / DEFAULT_TARGET_RETURN:.3g}x"
         last = (f"after step {int(float(log[-1]['step']))}; last "
                 f"{float(log[-1]['norm_return']):.2f}" if log else "before its first evaluation")
-        how, other = _other_config(d, wanted)
+        how, fields = other.get(d, ("", []))
         if how == "made":
-            final = (f"not counted (made with another {', '.join(other)}; its final "
+            final = (f"not counted (made with another {', '.join(fields)}; its final "
                      f"{_load_result(d / 'result.json')['norm_return']:.2f})")
         elif how == "started":
-            final = f"not counted (started with another {', '.join(other)}; {last})"
+            final = f"not counted (started with another {', '.join(fields)}; {last})"
         elif (d / "result.json").exists() and error is None:
             final = f"{_load_result(d / 'result.json')['norm_return']:.2f}"
         elif (d / "result.json").exists():
