@@ -188,3 +188,16 @@ def test_bad_arguments():
         aggregate_intervals(scores, confidence=95)
     with pytest.raises(ValueError, match="n_resamples must be"):
         task_intervals(scores, n_resamples=0)
+
+
+def test_intervals_do_not_depend_on_the_order_tasks_are_listed_in():
+    # the protocol's report lists tasks as found on disk, benchmarks/rebuttal_table.py in
+    # the rebuttal's order: the same runs must give the same CI in both tables
+    rng = np.random.default_rng(3)
+    tasks = {t: rng.random(n) for t, n in zip("cab", (3, 4, 5), strict=True)}
+    reordered = {t: tasks[t] for t in reversed(list(tasks))}
+    assert list(reordered) != list(tasks)
+    assert aggregate_intervals({"m": tasks}) == aggregate_intervals({"m": reordered})
+    p, q = performance_profile({"m": tasks})["m"], performance_profile({"m": reordered})["m"]
+    np.testing.assert_array_equal(p.low, q.low)
+    np.testing.assert_array_equal(p.high, q.high)

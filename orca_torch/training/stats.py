@@ -321,6 +321,12 @@ def task_intervals(
     }
 
 
+def _strata(tasks: dict[str, np.ndarray]) -> list[np.ndarray]:
+    # by task name, so a method's resamples (and its CI) do not depend on the order the
+    # caller listed its tasks in: two tables of the same runs agree to the digit
+    return [tasks[t] for t in sorted(tasks)]
+
+
 def aggregate_intervals(
     scores: Scores,
     *,
@@ -353,7 +359,7 @@ def aggregate_intervals(
     fns = _metric_fns(metrics)
     return {
         method: {
-            m: _interval(list(tasks.values()), fn, n_resamples, confidence, seed)
+            m: _interval(_strata(tasks), fn, n_resamples, confidence, seed)
             for m, fn in fns.items()
         }
         for method, tasks in data.items()
@@ -412,7 +418,7 @@ def performance_profile(
     out = {}
     for method, tasks in data.items():
         point, low, high = stratified_bootstrap(
-            list(tasks.values()), above, n_resamples=n_resamples, confidence=confidence,
+            _strata(tasks), above, n_resamples=n_resamples, confidence=confidence,
             seed=seed,
         )
         out[method] = Profile(taus.copy(), point, low, high)
