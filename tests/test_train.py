@@ -600,3 +600,26 @@ def test_pixel_buffers_resume_into_their_own_scratch_folder(tmp_path):
     load_replay_buffer(again, tmp_path / "buffer-0000000006.ckpt")  # same scratch folder
     assert len(again) == T
     torch.testing.assert_close(again[:]["next", "reward"], rb[:]["next", "reward"])
+
+
+def test_reward_ranking_scores_experts_and_eval_episodes_with_the_runs_module(straight_run):
+    from benchmarks.reward_ranking import rank_run
+
+    out, _ = straight_run
+    res = rank_run(Path(out), [7, 8], ["temporal_ot", "orca"])
+    assert set(res["rewards"]) == {"orca", "temporal_ot (--also)"}  # orca not scored twice
+    # ORCA's rewards are divided by the experts' mean; TemporalOT's costs divide it
+    assert sum(res["rewards"]["orca"]["expert_relative"].values()) / 2 == pytest.approx(1.0)
+    for r in res["rewards"].values():
+        assert all(0.5 < v < 2 for v in r["expert_relative"].values())
+        assert sorted(r["eval_relative"]) == [250, 500]  # one entry per saved evaluation
+        # a 500-step agent is far from the scripted expert under either reward
+        assert all(0 < v < 0.9 for v in r["eval_relative"].values())
+
+
+def test_reward_ranking_refuses_a_run_without_a_reward_module(tmp_path):
+    from benchmarks.reward_ranking import rank_run
+
+    (tmp_path / "config.json").write_text(json.dumps(_cfg(tmp_path, reward="env").__dict__))
+    with pytest.raises(SystemExit, match="no reward.pt"):
+        rank_run(tmp_path, [7], [])
