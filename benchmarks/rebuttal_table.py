@@ -3,8 +3,9 @@
     python benchmarks/rebuttal_table.py docs/protocol
 
 Per task: mean (SE), IQM [95% stratified-bootstrap CI] and seeds for gaifo, temporal_ot and
-orca, then the rebuttal's mean (SE) (misaligned, pixels, 1M steps); then the aggregate over
-the tasks where every reward has 3 seeds.
+orca, and for the paper's schedule (TemporalOT for the first half of the steps, then ORCA)
+when the directory has it; then the rebuttal's mean (SE) (misaligned, pixels, 1M steps); then
+the aggregate over the tasks where every reward has 3 seeds.
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ REBUTTAL = {
 }
 REBUTTAL_TOTAL = ((0.21, 0.03), (0.14, 0.01), (0.70, 0.05))
 LABELS = ("gaifo", "temporal_ot", "orca")
+TITLES = {"gaifo": "GAIfO", "temporal_ot": "TemporalOT", "orca": "ORCA"}
+SCHEDULE = "temporal_ot_25000+orca"  # the paper's schedule at half of our 50k steps
 TASKS = ("door-close-v3", "button-press-v3", "window-open-v3")
 
 
@@ -45,20 +48,22 @@ def _cell(x: list[float], label: str, task: str) -> str:
 
 def table(root: str) -> str:
     results = read_result_tree(root)
+    labels = LABELS + ((SCHEDULE,) if SCHEDULE in results else ())
+    titles = {**TITLES, SCHEDULE: "TemporalOT 25k, then ORCA"}
     scores = {r: {t: [v["norm_return"] for v in runs.values()]
-                  for t, runs in results.get(r, {}).items()} for r in LABELS}
-    lines = ["| task | GAIfO (ours) | TemporalOT (ours) | ORCA (ours) | "
-             "rebuttal GAIfO / TemporalOT / ORCA |", "|---|---|---|---|---|"]
+                  for t, runs in results.get(r, {}).items()} for r in labels}
+    lines = ["| task | " + " | ".join(f"{titles[r]} (ours)" for r in labels)
+             + " | rebuttal GAIfO / TemporalOT / ORCA |", "|---|" + "---|" * (len(labels) + 1)]
     for t in TASKS:
-        cells = [_cell(scores[r].get(t, []), r, t) for r in LABELS]
+        cells = [_cell(scores[r].get(t, []), r, t) for r in labels]
         lines.append(f"| {t} | " + " | ".join(cells) + " | "
                      + " / ".join(map(_pair, REBUTTAL[t])) + " |")
-    full = [t for t in TASKS if all(len(scores[r].get(t, [])) >= 3 for r in LABELS)]
+    full = [t for t in TASKS if all(len(scores[r].get(t, [])) >= 3 for r in labels)]
     if full:
-        agg = aggregate_intervals({r: {t: scores[r][t] for t in full} for r in LABELS},
+        agg = aggregate_intervals({r: {t: scores[r][t] for t in full} for r in labels},
                                   metrics=("iqm", "mean"))
         cells = [f"IQM {agg[r]['iqm'].value:.2f} [{agg[r]['iqm'].low:.2f}, "
-                 f"{agg[r]['iqm'].high:.2f}], mean {agg[r]['mean'].value:.2f}" for r in LABELS]
+                 f"{agg[r]['iqm'].high:.2f}], mean {agg[r]['mean'].value:.2f}" for r in labels]
         lines.append(f"| **aggregate over {', '.join(full)}** | " + " | ".join(cells)
                      + " | total " + " / ".join(map(_pair, REBUTTAL_TOTAL)) + " |")
     return "\n".join(lines)

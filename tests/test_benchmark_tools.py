@@ -177,3 +177,29 @@ def test_memory_case_script_runs_in_process():
     """The per-case script (run in a subprocess on CPU, in-process on CUDA) runs and reports."""
     case = {**memory.DEFAULTS, "B": 2, "T": 5, "N": 4, "F": 3, "rollout_chunk": 1}
     assert memory.measure(case, "cpu", threads=1, in_process=True) >= 0
+
+
+def test_rebuttal_table_columns_and_aggregate(tmp_path):
+    from benchmarks import rebuttal_table
+
+    def write(task, label, seed, x):
+        d = tmp_path / task / label / f"seed{seed}"
+        d.mkdir(parents=True)
+        (d / "result.json").write_text(json.dumps({"norm_return": x}))
+
+    for s, x in enumerate((0.2, 0.4, 0.6)):
+        for label, shift in (("gaifo", 0.0), ("temporal_ot", 0.1), ("orca", 0.3)):
+            write("door-close-v3", label, s, x + shift)
+    text = rebuttal_table.table(str(tmp_path))
+    rows = text.splitlines()
+    assert rows[0].count("(ours)") == 3  # no schedule column without its runs
+    door = next(r for r in rows if r.startswith("| door-close-v3"))
+    assert "0.70 (0.12); IQM 0.70" in door and "0.40 (0.12); IQM 0.40" in door
+    assert "0.34 (0.04) / 0.19 (0.01) / 0.88 (0.01)" in door  # the rebuttal's numbers
+    assert "| window-open-v3 | not run yet |" in text
+    assert "aggregate over door-close-v3**" in text
+    for s, x in enumerate((1.0, 1.1, 1.2)):
+        write("door-close-v3", rebuttal_table.SCHEDULE, s, x)
+    rows = rebuttal_table.table(str(tmp_path)).splitlines()
+    assert rows[0].count("(ours)") == 4 and "TemporalOT 25k, then ORCA" in rows[0]
+    assert all(r.count("|") == rows[0].count("|") for r in rows)  # every row has every column
