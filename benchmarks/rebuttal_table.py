@@ -58,12 +58,17 @@ def table(root: str) -> str:
         cells = [_cell(scores[r].get(t, []), r, t) for r in labels]
         lines.append(f"| {t} | " + " | ".join(cells) + " | "
                      + " / ".join(map(_pair, REBUTTAL[t])) + " |")
-    full = [t for t in TASKS if all(len(scores[r].get(t, [])) >= 3 for r in labels)]
+    # the aggregate spans the tasks where the three rewards have 3 seeds; the schedule joins
+    # it only where it has them on every one of those tasks (never narrowing the others')
+    full = [t for t in TASKS if all(len(scores[r].get(t, [])) >= 3 for r in LABELS)]
     if full:
-        agg = aggregate_intervals({r: {t: scores[r][t] for t in full} for r in labels},
+        agg_labels = [r for r in labels
+                      if all(len(scores[r].get(t, [])) >= 3 for t in full)]
+        agg = aggregate_intervals({r: {t: scores[r][t] for t in full} for r in agg_labels},
                                   metrics=("iqm", "mean"))
         cells = [f"IQM {agg[r]['iqm'].value:.2f} [{agg[r]['iqm'].low:.2f}, "
-                 f"{agg[r]['iqm'].high:.2f}], mean {agg[r]['mean'].value:.2f}" for r in labels]
+                 f"{agg[r]['iqm'].high:.2f}], mean {agg[r]['mean'].value:.2f}" if r in agg
+                 else "not 3 seeds on each of these tasks yet" for r in labels]
         lines.append(f"| **aggregate over {', '.join(full)}** | " + " | ".join(cells)
                      + " | total " + " / ".join(map(_pair, REBUTTAL_TOTAL)) + " |")
     return "\n".join(lines)

@@ -198,8 +198,22 @@ def test_rebuttal_table_columns_and_aggregate(tmp_path):
     assert "0.34 (0.04) / 0.19 (0.01) / 0.88 (0.01)" in door  # the rebuttal's numbers
     assert "| window-open-v3 | not run yet |" in text
     assert "aggregate over door-close-v3**" in text
-    for s, x in enumerate((1.0, 1.1, 1.2)):
+    agg = next(r for r in rows if "aggregate" in r)
+    for s, x in enumerate((0.2, 0.4, 0.6)):  # three rewards on a second task
+        for label, shift in (("gaifo", 0.0), ("temporal_ot", 0.1), ("orca", 0.3)):
+            write("button-press-v3", label, s, x + shift)
+    for s, x in enumerate((1.0, 1.1, 1.2)):  # the schedule on the first task only
         write("door-close-v3", rebuttal_table.SCHEDULE, s, x)
     rows = rebuttal_table.table(str(tmp_path)).splitlines()
     assert rows[0].count("(ours)") == 4 and "TemporalOT 25k, then ORCA" in rows[0]
     assert all(r.count("|") == rows[0].count("|") for r in rows)  # every row has every column
+    door = next(r for r in rows if r.startswith("| door-close-v3"))
+    assert "1.10 (0.06); IQM 1.10" in door
+    # the others' aggregate still spans both tasks; the schedule is not in it yet
+    agg2 = next(r for r in rows if "aggregate" in r)
+    assert "door-close-v3, button-press-v3" in agg2 and agg2 != agg
+    assert "not 3 seeds on each of these tasks yet" in agg2
+    for s, x in enumerate((1.0, 1.1, 1.2)):
+        write("button-press-v3", rebuttal_table.SCHEDULE, s, x)
+    agg3 = next(r for r in rebuttal_table.table(str(tmp_path)).splitlines() if "aggregate" in r)
+    assert "not 3 seeds" not in agg3 and "mean 1.10" in agg3

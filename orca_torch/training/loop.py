@@ -78,6 +78,7 @@ __all__ = [
     "build_reward",
     "collect",
     "evaluate_run",
+    "evaluation_seed",
     "buffer_capacity",
     "load_checkpoint",
     "resolve_config",
@@ -340,6 +341,13 @@ def resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None = N
     return dataclasses.replace(saved, out=cfg.out or saved.out, **changes)
 
 
+def evaluation_seed(cfg: TrainConfig) -> int:
+    """The seed of a run's evaluation env: its episodes (the first is saved under
+    ``episodes/``) are on the scenes an env seeded with it draws, away from the training
+    seeds and the demos' (1000, 1001, ...)."""
+    return cfg.seed + 1_000_003
+
+
 def _expert_cumulative_success(run_dir: Path, cfg: TrainConfig, demos, horizon: int,
                                eval_seed: int) -> float:
     from orca_torch.tasks import TASKS, expert_cumulative_success
@@ -424,7 +432,7 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
                                         capacity=capacity)
     explore = _ExplorePolicy(agent.policy, probe_env.action_spec)
     probe_env.close()
-    eval_seed = cfg.seed + 1_000_003
+    eval_seed = evaluation_seed(cfg)
     expert_cum = _expert_cumulative_success(run_dir, cfg, demos, horizon, eval_seed)
     logger = RunLogger(run_dir, cfg.logger, name=run_dir.name)
     run = Run(cfg=cfg, run_dir=run_dir, demos=demos, reward=reward, gaifo=gaifo, agent=agent,
