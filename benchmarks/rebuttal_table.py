@@ -10,11 +10,9 @@ the aggregate over the tasks where every reward has 3 seeds.
 
 from __future__ import annotations
 
-import math
 import sys
 
-import numpy as np
-
+from orca_torch.training.evaluate import summarise
 from orca_torch.training.protocol import read_result_tree
 from orca_torch.training.stats import aggregate_intervals, task_intervals
 
@@ -41,8 +39,8 @@ def _cell(x: list[float], label: str, task: str) -> str:
     if not x:
         return "not run yet"
     iqm = task_intervals({label: {task: x}}, metrics=("iqm",))[label][task]["iqm"]
-    se = float(np.std(x, ddof=1)) / math.sqrt(len(x)) if len(x) > 1 else 0.0
-    return (f"{np.mean(x):.2f} ({se:.2f}); IQM {iqm.value:.2f} [{iqm.low:.2f}, "
+    s = summarise(x)
+    return (f"{s['norm_return']:.2f} ({s['norm_se']:.2f}); IQM {iqm.value:.2f} [{iqm.low:.2f}, "
             f"{iqm.high:.2f}]; {len(x)} seed{'s' * (len(x) != 1)}")
 
 
