@@ -13,7 +13,7 @@ import math
 
 import torch
 
-from orca_torch.functional import cost_matrix, get_reward_fn, reward_fn_names
+from orca_torch.functional import cost_matrix, get_reward_fn, native_info, reward_fn_names
 
 
 def synthetic_demo(num_frames: int = 20) -> torch.Tensor:
@@ -85,7 +85,17 @@ def _main(args: argparse.Namespace) -> int:
     ranking = sorted(table, key=lambda k: -table[k]["orca"])
     print("\nORCA's ranking: " + " > ".join(ranking))
     print("It rewards reaching every subgoal in order and then staying at the last one.")
+    print("\n" + backend_line())
     return 0
+
+
+def backend_line() -> str:
+    """Which CPU backend computed the table (the native C kernels or the torch fallback)."""
+    native = native_info()
+    if native.available:
+        return f"Backend: native C kernels ({native.build})."
+    return (f"Backend: torch, the slower fallback: the native kernels are unavailable "
+            f"({native.reason}).")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -5,6 +5,8 @@ holds no state; the modules and TorchRL transforms of :mod:`orca_torch` call the
 """
 
 from orca_torch.functional._checks import set_value_checks, value_checks, value_checks_enabled
+from orca_torch.functional._native import NativeInfo
+from orca_torch.functional._native import info as native_info
 from orca_torch.functional.cost import cost_matrix
 from orca_torch.functional.orca import (
     orca_coverage,
@@ -24,9 +26,11 @@ from orca_torch.functional.registry import (
 register_reward_fn("orca", orca_rewards, defaults={"tau": 1.0, "smooth": 0.0}, causal=True)
 
 __all__ = [
+    "NativeInfo",
     "cost_matrix",
     "get_reward_fn",
     "is_causal",
+    "native_info",
     "orca_coverage",
     "orca_rewards",
     "orca_stream_init",

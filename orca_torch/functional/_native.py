@@ -30,6 +30,7 @@ import subprocess
 import tempfile
 import threading
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -37,13 +38,23 @@ from torch import Tensor
 
 _CSRC = Path(__file__).with_name("_csrc")
 _SOURCES = ("orca_kernel.c", "sinkhorn_band.c")
+# the headers the sources include: they ship in the wheel beside them (pyproject's
+# package-data), and a test checks this list against the #include lines
+_HEADERS = ("common.h", "orca_hard_impl.h", "orca_smooth_impl.h")
 _COMMON = ["-O3", "-fno-math-errno", "-ffp-contract=off", "-fPIC", "-shared", "-pthread"]
 _FLAG_SETS = (["-march=native", *_COMMON], _COMMON)  # tuned, then portable
 _lock = threading.Lock()
 _lib: ctypes.CDLL | None = None
 _lib_path: Path | None = None
+_build_command: str | None = None
 _error: str | None = None
 _tried = False
+
+# What the torch fallback costs (README's benchmark tables, 2-core CPU, per rollout).
+SLOWDOWN = (
+    "which are 20-50x slower on a batch (ORCA at 256x100x100: 5 us a rollout natively, 113 us "
+    "on torch) and up to 400x with gradients"
+)
 
 # Work (cost entries) from which the kernels start threads; below, one thread is faster
 # than starting another (~20-50 us each).
@@ -66,7 +77,7 @@ def _compiler() -> str | None:
 
 
 def _source_bytes() -> bytes:
-    files = sorted(_CSRC.glob("*.h")) + [_CSRC / name for name in _SOURCES]
+    files = [_CSRC / name for name in (*_HEADERS, *_SOURCES)]
     return b"".join(f.name.encode() + b"\0" + f.read_bytes() for f in files)
 
 
@@ -94,8 +105,14 @@ def _compile(cc: str, flags: list[str], target: Path) -> str | None:
 
     Returns None on success, else the compiler's complaint.
     """
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=target.name + ".", suffix=".tmp", dir=target.parent)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=target.name + ".", suffix=".tmp", dir=target.parent)
+    except OSError as err:
+        raise RuntimeError(
+            f"cannot write the kernel cache folder {target.parent} ({err}); set "
+            f"ORCA_TORCH_CACHE to a writable folder"
+        ) from err
     os.close(fd)
     try:
         proc = subprocess.run(
@@ -104,7 +121,7 @@ def _compile(cc: str, flags: list[str], target: Path) -> str | None:
             text=True,
         )
         if proc.returncode != 0:
-            return f"{cc} {' '.join(flags)}: {proc.stderr.strip()[-500:]}"
+            return f"{cc} {' '.join(flags)} failed: {_compiler_complaint(proc.stderr)}"
         digest = hashlib.sha256(Path(tmp).read_bytes()).hexdigest()
         fd2, tmp_digest = tempfile.mkstemp(
             prefix=target.name + ".", suffix=".sha.tmp", dir=target.parent
@@ -119,10 +136,25 @@ def _compile(cc: str, flags: list[str], target: Path) -> str | None:
             os.unlink(tmp)
 
 
+def _compiler_complaint(stderr: str) -> str:
+    """The compiler's error lines (the first few), else the tail of what it printed."""
+    errors = [line.strip() for line in stderr.splitlines() if "error" in line.lower()]
+    return " / ".join(errors[:3]) if errors else stderr.strip()[-500:]
+
+
 def _build() -> ctypes.CDLL:
     cc = _compiler()
     if cc is None:
-        raise RuntimeError("no C compiler found (set $CC or install gcc)")
+        raise RuntimeError(
+            "no C compiler found (tried $CC, cc, gcc and clang on PATH); install one "
+            "(Debian/Ubuntu: apt-get install gcc) or point $CC at it"
+        )
+    missing = [name for name in (*_SOURCES, *_HEADERS) if not (_CSRC / name).is_file()]
+    if missing:
+        raise RuntimeError(
+            f"the kernel sources {', '.join(missing)} are missing from {_CSRC}: this install "
+            f"of orca_torch is incomplete; reinstall it from a complete wheel or checkout"
+        )
     source = _source_bytes()
     errors = []
     for flags in _FLAG_SETS:
@@ -142,8 +174,9 @@ def _build() -> ctypes.CDLL:
                 errors.append(f"{target}: {e}")
                 continue
         _declare(lib)
-        global _lib_path
+        global _lib_path, _build_command
         _lib_path = target
+        _build_command = " ".join([cc, *flags])
         return lib
     raise RuntimeError("compilation failed: " + " | ".join(errors))
 
@@ -203,13 +236,45 @@ def _load() -> ctypes.CDLL | None:
             except Exception as err:  # noqa: BLE001 - any failure means: use torch
                 _error = str(err)
                 warnings.warn(
-                    f"orca_torch: the native kernels are unavailable ({_error}); using the "
-                    f"slower torch paths.",
+                    f"orca_torch: the native C kernels are unavailable: {_error}. ORCA, DTW "
+                    f"and TemporalOT fall back to the torch paths, {SLOWDOWN}. Fix the cause "
+                    f"above, then check with orca_torch.functional.native_info(); set "
+                    f"ORCA_TORCH_NATIVE=0 to choose the torch paths without this warning.",
                     RuntimeWarning,
                     stacklevel=3,
                 )
         _tried = True
     return _lib
+
+
+@dataclass(frozen=True)
+class NativeInfo:
+    """Whether the C kernels are in use on CPU, and how they were built.
+
+    Attributes:
+        available: True when the kernels are compiled and loaded: ``backend="auto"`` then
+            runs ORCA, DTW and TemporalOT in C on CPU tensors.
+        reason: why they are not (None when available).
+        library: the compiled library's path in the cache folder.
+        build: the compiler and flags it was built with (``-march=native`` when the tuned
+            build worked, else the portable flags).
+    """
+
+    available: bool
+    reason: str | None
+    library: Path | None
+    build: str | None
+
+    @property
+    def backend(self) -> str:
+        """The CPU backend that ``backend="auto"`` chooses: ``"native"`` or ``"torch"``."""
+        return "native" if self.available else "torch"
+
+
+def info() -> NativeInfo:
+    """:class:`NativeInfo` of this process (compiles the kernels on the first call)."""
+    lib = _load()
+    return NativeInfo(lib is not None, _error, _lib_path, _build_command)
 
 
 def available() -> bool:
