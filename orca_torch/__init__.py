@@ -3,11 +3,9 @@
 The maths lives in :mod:`orca_torch.functional` (pure tensor functions); the reward modules
 (:class:`SequenceReward`, :class:`ORCAReward`, ...) in :mod:`orca_torch.rewards`, the encoders
 in :mod:`orca_torch.encoders`, the TorchRL transforms in :mod:`orca_torch.transforms` and the
-learned GAIfO reward in :mod:`orca_torch.gaifo` (imported lazily: ``import orca_torch`` does
-not import TensorDict or TorchRL).
+learned GAIfO reward in :mod:`orca_torch.gaifo`. Everything is imported on first use:
+``import orca_torch`` imports no torch, so the command line starts in a fraction of a second.
 """
-
-from orca_torch import functional
 
 __version__ = "0.1.0"
 
@@ -38,7 +36,7 @@ def __getattr__(name: str):
         value = getattr(importlib.import_module(_LAZY[name]), name)
         globals()[name] = value
         return value
-    if name in ("rewards", "encoders", "transforms", "gaifo"):
+    if name in ("functional", "rewards", "encoders", "transforms", "gaifo"):
         import importlib
 
         return importlib.import_module(f"orca_torch.{name}")

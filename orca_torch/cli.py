@@ -1,14 +1,14 @@
 """The ``orca-torch`` command line.
 
 Each sub-command lives in the module that owns its work and registers itself through a
-``register(subparsers)`` function; this file only wires them together, importing each one
-lazily so that ``orca-torch --help`` stays fast and an optional extra that is not installed
-only breaks the sub-command that needs it.
+``register(subparsers)`` function. This file wires them together and imports only the
+module of the command being run, so ``orca-torch --help`` imports no torch and an optional
+extra that is not installed only breaks the commands that need it, with the install line.
 
 Errors are one or two lines, without a traceback: exit code 2 for bad arguments (argparse's
 and the ``ValueError`` / ``TypeError`` of a sub-command's own checks, raised as
-:class:`UsageError`), 1 for failures while running. ``--debug`` (or ``ORCA_TORCH_DEBUG=1``)
-shows the traceback instead.
+:class:`~orca_torch.errors.UsageError`), 1 for failures while running. ``--debug`` (or
+``ORCA_TORCH_DEBUG=1``) shows the traceback instead.
 """
 
 from __future__ import annotations
@@ -17,20 +17,22 @@ import argparse
 import importlib
 import os
 import sys
+from collections.abc import Sequence
+
+from orca_torch.errors import UsageError, missing_extra
 
 __all__ = ["UsageError", "build_parser", "main"]
 
-# sub-command name -> module defining ``register(subparsers)``
+# sub-command -> (module defining ``register(subparsers)``, the line ``--help`` shows)
 _SUBCOMMANDS = {
-    "quickstart": "orca_torch.quickstart",
-    "demos": "orca_torch.tasks.cli",
-    "train": "orca_torch.training.cli",
-    "plot": "orca_torch.plot",
+    "quickstart": ("orca_torch.quickstart",
+                   "ORCA vs the baselines on synthetic trajectories (no simulator, a second)"),
+    "demos": ("orca_torch.tasks.cli", "collect, misalign and show demonstrations"),
+    "train": ("orca_torch.training.cli", "train an agent to imitate one demo"),
+    "protocol": ("orca_torch.training.cli",
+                 "sweep tasks x rewards x seeds and report the statistics"),
+    "plot": ("orca_torch.plot", "training curves and reward heatmaps of runs"),
 }
-
-
-class UsageError(Exception):
-    """Bad arguments found after parsing (exit code 2)."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -40,7 +42,17 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n(see '{self.prog} --help')\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _command_of(argv: Sequence[str]) -> str | None:
+    """The sub-command named in ``argv`` (its first word that is not an option)."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The parser, with the full arguments of the command named in ``argv`` only.
+
+    The other commands get a placeholder that lists them in ``--help``; with ``argv=None``
+    every command's module is imported (the whole parser, as documentation tools want it).
+    """
     parser = _Parser(
         prog="orca-torch",
         description="ORCA rewards for imitation from a single temporally misaligned demonstration.",
@@ -48,15 +60,32 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true",
                         help="show tracebacks on errors (also ORCA_TORCH_DEBUG=1)")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for name, module_name in _SUBCOMMANDS.items():
-        try:
-            module = importlib.import_module(module_name)
-        except ImportError as err:  # an optional extra is missing: keep the rest usable
-            sub = subparsers.add_parser(name, help=f"(unavailable: {err})")
-            sub.set_defaults(_unavailable=str(err))
+    wanted = set(_SUBCOMMANDS) if argv is None else {_command_of(argv)}
+    registered: set[str] = set()
+    for name, (module_name, help_line) in _SUBCOMMANDS.items():
+        if name in registered:
             continue
-        module.register(subparsers)
+        if name in wanted:
+            try:
+                module = importlib.import_module(module_name)
+            except ImportError as err:  # an optional extra is missing: say which
+                reason = missing_extra(err) or f"cannot import {module_name} ({err})"
+                _placeholder(subparsers, name, help_line, reason)
+                registered.add(name)
+                continue
+            before = set(subparsers.choices)
+            module.register(subparsers)
+            registered |= set(subparsers.choices) - before
+        else:
+            _placeholder(subparsers, name, help_line, None)
+            registered.add(name)
     return parser
+
+
+def _placeholder(subparsers, name: str, help_line: str, unavailable: str | None) -> None:
+    sub = subparsers.add_parser(name, help=help_line, add_help=unavailable is None)
+    sub.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    sub.set_defaults(_unavailable=unavailable or "internal error: command not loaded")
 
 
 def _one_line(err: BaseException) -> str:
@@ -67,11 +96,14 @@ def _one_line(err: BaseException) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     debug = args.debug or os.environ.get("ORCA_TORCH_DEBUG", "") not in ("", "0")
     if getattr(args, "_unavailable", None):
-        parser.error(f"'{args.command}' cannot run here: {args._unavailable}")
+        print(f"orca-torch {args.command}: error: '{args.command}' {args._unavailable}",
+              file=sys.stderr)
+        return 2
     if not hasattr(args, "func"):
         parser.print_help()
         return 0
@@ -89,6 +121,10 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as err:
         if debug:
             raise
+        extra = missing_extra(err)
+        if extra is not None:
+            print(f"{prog}: error: '{args.command}' {extra}", file=sys.stderr)
+            return 2
         print(f"{prog}: {type(err).__name__}: {_one_line(err)}\n(rerun with --debug for the "
               f"traceback)", file=sys.stderr)
         return 1

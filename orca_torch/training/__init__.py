@@ -4,58 +4,51 @@ launchers and the statistics.
 It is a user of the reward modules and transforms like any researcher's own loop: the
 reward of a run is a :class:`~orca_torch.SequenceReward` relabelling complete episodes in
 the replay buffer through :class:`~orca_torch.transforms.TrajectoryRewardTransform`.
-Importing is light; :func:`train` pulls in TorchRL's collectors when called.
+Importing is light: each name below is imported on first use (``orca-torch train --help``
+imports no torch).
 """
 
-from orca_torch.rewards import RewardSanityError, RewardSchedule, parse_reward_schedule
-from orca_torch.training.config import GAIfOConfig, TrainConfig
-from orca_torch.training.evaluate import evaluate, summarise
-from orca_torch.training.launch import JobResult, launch
-from orca_torch.training.loop import (
-    build_demos,
-    build_gaifo,
-    build_replay_buffer,
-    build_reward,
-    reward_features,
-    setup,
-    train,
-)
-from orca_torch.training.stats import (
-    Interval,
-    Profile,
-    aggregate_intervals,
-    interval_table,
-    iqm,
-    performance_profile,
-    plot_interval_estimates,
-    plot_performance_profile,
-    task_intervals,
-)
+_LAZY = {
+    "RewardSanityError": "orca_torch.rewards",
+    "RewardSchedule": "orca_torch.rewards",
+    "parse_reward_schedule": "orca_torch.rewards",
+    "GAIfOConfig": "orca_torch.training.config",
+    "TrainConfig": "orca_torch.training.config",
+    "evaluate": "orca_torch.training.evaluate",
+    "summarise": "orca_torch.training.evaluate",
+    "JobResult": "orca_torch.training.launch",
+    "launch": "orca_torch.training.launch",
+    "build_demos": "orca_torch.training.loop",
+    "build_gaifo": "orca_torch.training.loop",
+    "build_replay_buffer": "orca_torch.training.loop",
+    "build_reward": "orca_torch.training.loop",
+    "reward_features": "orca_torch.training.loop",
+    "setup": "orca_torch.training.loop",
+    "train": "orca_torch.training.loop",
+    "Interval": "orca_torch.training.stats",
+    "Profile": "orca_torch.training.stats",
+    "aggregate_intervals": "orca_torch.training.stats",
+    "interval_table": "orca_torch.training.stats",
+    "iqm": "orca_torch.training.stats",
+    "performance_profile": "orca_torch.training.stats",
+    "plot_interval_estimates": "orca_torch.training.stats",
+    "plot_performance_profile": "orca_torch.training.stats",
+    "task_intervals": "orca_torch.training.stats",
+}
 
-__all__ = [
-    "GAIfOConfig",
-    "Interval",
-    "Profile",
-    "interval_table",
-    "plot_interval_estimates",
-    "JobResult",
-    "RewardSanityError",
-    "RewardSchedule",
-    "TrainConfig",
-    "aggregate_intervals",
-    "build_demos",
-    "build_gaifo",
-    "build_replay_buffer",
-    "build_reward",
-    "evaluate",
-    "iqm",
-    "launch",
-    "parse_reward_schedule",
-    "performance_profile",
-    "plot_performance_profile",
-    "reward_features",
-    "setup",
-    "summarise",
-    "task_intervals",
-    "train",
-]
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'orca_torch.training' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted([*globals(), *_LAZY])
+
+
+__all__ = sorted(_LAZY)
