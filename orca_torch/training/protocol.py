@@ -79,8 +79,9 @@ def protocol_configs(
     return configs
 
 
-# fields that do not change what a run computes: a finished run may differ in these
-_UNCOMPARED = {"progress", "threads", "logger", "out"}
+# fields that do not change what a run computes: a finished run may differ in these (and
+# saved configs of earlier versions lack checkpoint_minutes)
+_UNCOMPARED = {"progress", "threads", "logger", "out", "checkpoint_minutes"}
 
 
 def _differences(saved: dict, cfg: TrainConfig) -> dict[str, tuple]:
@@ -302,8 +303,12 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
             if runs:
                 plot_curves(runs, out_dir / "curves.png",
                             labels={Path(d): Path(d).parent.name for d in runs})
-        except ImportError:  # matplotlib (the 'plot' extra) missing: the table still stands
-            pass
+        except ImportError as err:  # matplotlib (the 'plot' extra) missing: the table stands
+            import warnings
+
+            from orca_torch.errors import missing_extra
+
+            warnings.warn(f"report plots skipped: {missing_extra(err) or err}", stacklevel=2)
     return text
 
 

@@ -4,8 +4,8 @@ The reporting of Agarwal et al. 2021 ("Deep RL at the edge of the statistical pr
 interquartile means (IQM), per-task and aggregate point estimates with 95% stratified
 bootstrap confidence intervals, and performance profiles with CI bands. ``rliable``, the
 authors' library, does not import in this environment (its ``arch`` dependency breaks with
-current numpy/pandas), so this module implements the method on numpy and
-``scipy.stats.trim_mean``.
+current numpy/pandas), so this module implements the method on numpy alone (its trimmed
+mean computes what ``scipy.stats.trim_mean`` does, in the same operations).
 
 **Input.** One layout everywhere: ``scores[method][task]`` is a 1-D sequence of scores, one
 per run (seed), e.g. final normalised returns. Tasks may have different numbers of seeds
@@ -51,7 +51,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.stats import trim_mean
 
 __all__ = [
     "Interval",
@@ -95,6 +94,25 @@ class Profile:
     fraction: np.ndarray  # (K,)
     low: np.ndarray  # (K,)
     high: np.ndarray  # (K,)
+
+
+def trim_mean(x: np.ndarray, proportion: float, axis: int | None = None) -> np.ndarray:
+    """The mean after cutting ``floor(proportion * n)`` values from each end along ``axis``.
+
+    The operations of ``scipy.stats.trim_mean`` (a partition, then the mean of the middle
+    slice), so the results agree bit for bit; numpy only, so the statistics need no scipy.
+    """
+    x = np.asarray(x)
+    if axis is None:
+        x, axis = x.ravel(), 0
+    n = x.shape[axis]
+    cut = int(proportion * n)
+    if cut >= n - cut:
+        raise ValueError(f"proportion {proportion} cuts all {n} values; use one below 0.5")
+    part = np.partition(x, (cut, n - cut - 1), axis=axis)
+    keep = [slice(None)] * x.ndim
+    keep[axis] = slice(cut, n - cut)
+    return np.mean(part[tuple(keep)], axis=axis)
 
 
 def iqm(values: Sequence[float] | np.ndarray, axis: int | None = None) -> float | np.ndarray:
