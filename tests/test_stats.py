@@ -201,3 +201,15 @@ def test_intervals_do_not_depend_on_the_order_tasks_are_listed_in():
     p, q = performance_profile({"m": tasks})["m"], performance_profile({"m": reordered})["m"]
     np.testing.assert_array_equal(p.low, q.low)
     np.testing.assert_array_equal(p.high, q.high)
+
+
+@pytest.mark.parametrize("shape,axis", [((1,), None), ((7,), None), ((3, 9), 1), ((4, 5, 6), 0),
+                                        ((200, 13), -1), ((8,), 0)])
+def test_trim_mean_is_scipys_bit_for_bit(shape, axis):
+    """The numpy trimmed mean behind iqm equals scipy.stats.trim_mean exactly."""
+    from orca_torch.training.stats import trim_mean
+
+    x = np.random.default_rng(sum(shape)).standard_normal(shape)
+    assert np.array_equal(trim_mean(x, 0.25, axis), sps.trim_mean(x, 0.25, axis=axis))
+    with pytest.raises(ValueError, match="cuts all 4 values"):
+        trim_mean(np.arange(4.0), 0.5)
