@@ -60,25 +60,21 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true",
                         help="show tracebacks on errors (also ORCA_TORCH_DEBUG=1)")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    wanted = set(_SUBCOMMANDS) if argv is None else {_command_of(argv)}
-    registered: set[str] = set()
-    for name, (module_name, help_line) in _SUBCOMMANDS.items():
-        if name in registered:
+    wanted = list(_SUBCOMMANDS) if argv is None else [_command_of(argv)]
+    for name in wanted:  # the modules of the commands run first (one may register several)
+        if name not in _SUBCOMMANDS or name in subparsers.choices:
             continue
-        if name in wanted:
-            try:
-                module = importlib.import_module(module_name)
-            except ImportError as err:  # an optional extra is missing: say which
-                reason = missing_extra(err) or f"cannot import {module_name} ({err})"
-                _placeholder(subparsers, name, help_line, reason)
-                registered.add(name)
-                continue
-            before = set(subparsers.choices)
-            module.register(subparsers)
-            registered |= set(subparsers.choices) - before
-        else:
+        module_name, help_line = _SUBCOMMANDS[name]
+        try:
+            module = importlib.import_module(module_name)
+        except ImportError as err:  # an optional extra is missing: say which
+            reason = missing_extra(err) or f"cannot import {module_name} ({err})"
+            _placeholder(subparsers, name, help_line, reason)
+            continue
+        module.register(subparsers)
+    for name, (_, help_line) in _SUBCOMMANDS.items():  # the others, listed in --help
+        if name not in subparsers.choices:
             _placeholder(subparsers, name, help_line, None)
-            registered.add(name)
     return parser
 
 

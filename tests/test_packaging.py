@@ -188,3 +188,19 @@ def test_quickstart_prints_readmes_table_and_its_backend():
     info = _native.info()
     expected = "Backend: native C kernels" if info.available else "Backend: torch, the slower"
     assert expected in out
+
+
+def test_every_command_builds_its_parser_alone_and_all_together():
+    """A module that registers several commands (train and protocol) does not clash with
+    the placeholders of the others."""
+    from orca_torch import cli
+
+    for name in cli._SUBCOMMANDS:
+        parser = cli.build_parser([name])
+        sub = next(a for a in parser._actions if a.dest == "command")
+        assert set(sub.choices) == set(cli._SUBCOMMANDS), name
+        # the command's own parser, not a placeholder (which has only the hidden 'rest')
+        assert [a.dest for a in sub.choices[name]._actions] != ["rest"], name
+    everything = cli.build_parser()
+    sub = next(a for a in everything._actions if a.dest == "command")
+    assert set(sub.choices) == set(cli._SUBCOMMANDS)
