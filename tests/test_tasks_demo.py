@@ -111,6 +111,29 @@ def test_cli_collect_misalign_show(tmp_path, capsys):
     assert (tmp_path / "pix.gif").exists()
 
 
+def test_show_of_a_demo_without_frames_plots_its_states(tmp_path, capsys):
+    """``demos show`` of a state-only demo writes a plot of its states (not nothing, with
+    exit 0); a video of it is refused, saying how to get frames."""
+    pytest.importorskip("matplotlib")
+    from orca_torch.cli import main
+
+    g = torch.Generator().manual_seed(0)
+    demo = make_demo(torch.randn(30, 39, generator=g), success=torch.arange(30) >= 20,
+                     meta={"task": "door-close-v3", "suite": "metaworld"})
+    path = save_demo(demo, tmp_path / "state.pt", video=False)
+    assert _cli(["demos", "show", str(path)]) == 0
+    default = tmp_path / "state_states.png"
+    assert f"wrote a plot of the states over time to {default}" in capsys.readouterr().out
+    assert imageio.imread(default).ndim == 3
+    assert _cli(["demos", "show", str(path), "--out", str(tmp_path / "s.png")]) == 0
+    assert (tmp_path / "s.png").stat().st_size > 0
+    assert main(["demos", "show", str(path), "--out", str(tmp_path / "s.gif")]) == 2
+    err = capsys.readouterr().err
+    assert "the demo has no frames (collected without --pixels)" in err
+    assert "orca-torch demos collect --pixels" in err and "--out NAME.png" in err
+    assert not (tmp_path / "s.gif").exists() and len(err.strip().splitlines()) <= 2
+
+
 def test_cli_rejects_bad_choices():
     with pytest.raises(SystemExit):
         _cli(["demos", "misalign", "x.pt", "--speed", "faster"])

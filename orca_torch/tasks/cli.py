@@ -95,10 +95,27 @@ def _show(args: argparse.Namespace) -> int:
     print(", ".join(f"{k}={v}" for k, v in meta.items()))
     print(f"{demo.batch_size[0]} frames, state dim {demo.get('state').shape[-1]}, "
           f"success at {demo.get('success').nonzero().flatten().tolist()[:3]}...")
-    if "pixels" not in demo.keys():
-        print("no frames stored (collected without --pixels): nothing to draw")
-        return 0
     src = Path(args.path)
+    if "pixels" not in demo.keys():
+        target = Path(args.out) if args.out else src.with_name(f"{src.stem}_states.png")
+        if target.suffix in (".gif", ".mp4"):
+            raise _usage(
+                f"--out {target}: the demo has no frames (collected without --pixels), so "
+                f"there is no video to write: collect it again with 'orca-torch demos collect "
+                f"--pixels', or pass --out NAME.png for a plot of its states over time"
+            )
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            raise _usage(
+                "the demo has no frames (collected without --pixels) and matplotlib, which "
+                "plots its states instead, is not installed: pip install matplotlib, or "
+                "collect the demo again with 'orca-torch demos collect --pixels'"
+            ) from None
+        plot_states(demo, target)
+        print(f"no frames stored (collected without --pixels): wrote a plot of the states "
+              f"over time to {target}")
+        return 0
     target = Path(args.out) if args.out else src.with_name(f"{src.stem}.gif")
     if target.suffix in (".gif", ".mp4"):
         write_video(demo, target)
@@ -106,6 +123,56 @@ def _show(args: argparse.Namespace) -> int:
         write_strip(demo, target, num_frames=args.frames)
     print(f"wrote {target}")
     return 0
+
+
+def _state_groups(demo) -> list[tuple[str, slice]]:
+    """The state entries to plot: Metaworld's hand, gripper and object positions by name;
+    for other demos the first 12 entries."""
+    from orca_torch.tasks.demo import demo_meta
+
+    dim = demo.get("state").shape[-1]
+    if demo_meta(demo).get("suite") == "metaworld" and dim >= 7:
+        return [("hand xyz", slice(0, 3)), ("gripper", slice(3, 4)),
+                ("object xyz", slice(4, 7))]
+    return [(f"state[0:{min(dim, 12)}]", slice(0, min(dim, 12)))]
+
+
+def plot_states(demo, path) -> Path:
+    """A demo's states against its frames (one panel per group of :func:`_state_groups`),
+    its successful frames shaded: what ``demos show`` draws of a demo without frames."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from orca_torch.tasks.demo import demo_meta
+
+    state = demo.get("state").float().cpu().numpy()
+    success = demo.get("success").reshape(-1).cpu().numpy()
+    groups = _state_groups(demo)
+    fig, axes = plt.subplots(len(groups), 1, figsize=(8, 2.2 * len(groups) + 0.6),
+                             sharex=True, squeeze=False)
+    for ax, (title, sl) in zip(axes[:, 0], groups, strict=True):
+        values = state[:, sl]
+        for j in range(values.shape[1]):
+            label = "xyz"[j] if title.endswith("xyz") else f"[{sl.start + j}]"
+            ax.plot(values[:, j], label=label, lw=1)
+        ax.fill_between(np.arange(len(success)), 0, 1, where=success, step="mid",
+                        transform=ax.get_xaxis_transform(), color="green", alpha=0.12, lw=0)
+        ax.set_ylabel(title)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper right", ncol=min(values.shape[1], 6))
+    axes[-1, 0].set_xlabel("demo frame (green: success)")
+    meta = demo_meta(demo)
+    fig.suptitle(f"{meta.get('task', 'demo')} ({meta.get('kind', '?')}): {len(state)} frames, "
+                 f"states only")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
 
 
 def register(subparsers) -> None:
@@ -143,9 +210,13 @@ def register(subparsers) -> None:
     mis.add_argument("--out", default=None, help="output path (default: beside the input)")
     mis.set_defaults(func=_misalign)
 
-    show = sub.add_parser("show", help="write a GIF (or a strip image) of a demo")
+    show = sub.add_parser("show", help="write a GIF (or a strip image) of a demo; a plot of "
+                                       "its states for a demo without frames")
     show.add_argument("path")
     show.add_argument("--out", default=None,
-                      help="a .gif/.mp4 for a video, .png/.jpg for a strip of frames")
+                      help="a .gif/.mp4 for a video, .png/.jpg for a strip of frames (default "
+                           "NAME.gif beside the demo); a demo without frames (collected "
+                           "without --pixels): a .png plot of its states over time (default "
+                           "NAME_states.png)")
     show.add_argument("--frames", type=int, default=8, help="frames in a strip image")
     show.set_defaults(func=_show)
