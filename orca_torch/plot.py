@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 import torch
 
-__all__ = ["plot_curves", "plot_episode", "register"]
+__all__ = ["curves_figure", "plot_curves", "plot_episode", "plots_name", "register"]
 
 
 def _read_log(run: Path) -> dict[str, np.ndarray]:
@@ -56,9 +57,19 @@ def _label(run: Path, *, with_task: bool = True) -> str:
 def plot_curves(runs: list[Path], out: Path, *, labels: dict | None = None) -> Path:
     """Normalised return vs steps to ``out``: one panel per task, one curve per setting
     (the mean over its runs, ± the standard error over runs; one run: its evaluation's
-    standard error). ``labels`` maps a run to its setting's name (a report's folder
-    labels); by default the setting is read from the run's config. Runs with an empty
-    log are left out."""
+    standard error), each evaluation a marker (so a run evaluated once shows a point).
+    ``labels`` maps a run to its setting's name (a report's folder labels); by default the
+    setting is read from the run's config. Runs with an empty log are left out."""
+    import matplotlib.pyplot as plt
+
+    fig = curves_figure(runs, labels=labels)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
+
+
+def curves_figure(runs: list[Path], *, labels: dict | None = None):
+    """The figure of :func:`plot_curves` (a matplotlib ``Figure``, not saved)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -93,9 +104,12 @@ def plot_curves(runs: list[Path], out: Path, *, labels: dict | None = None) -> P
             mean = vals.mean(0)
             se = ((vals.std(0, ddof=1) / np.sqrt(len(vals))) if len(vals) > 1
                   else logs[0]["norm_se"][:n])
-            ax.plot(steps, mean, color=colors[label],
+            ax.plot(steps, mean, color=colors[label], marker="o", markersize=3,
                     label=f"{label} [{len(logs)} run{'s' * (len(logs) > 1)}]")
-            ax.fill_between(steps, mean - se, mean + se, color=colors[label], alpha=0.2)
+            if n == 1:  # no band to fill: the standard error as an error bar
+                ax.errorbar(steps, mean, yerr=se, color=colors[label], capsize=3, lw=1)
+            else:
+                ax.fill_between(steps, mean - se, mean + se, color=colors[label], alpha=0.2)
         ax.set_title(task)
         ax.set_xlabel("env steps")
         ax.grid(alpha=0.3)
@@ -103,9 +117,21 @@ def plot_curves(runs: list[Path], out: Path, *, labels: dict | None = None) -> P
     for row in axes:
         row[0].set_ylabel("normalised return")
     fig.tight_layout()
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    return fig
+
+
+def plots_name(runs: list[str | Path]) -> str:
+    """The name of the plotted runs in file names: the folder names given, joined by
+    ``+`` (``door-close-v3-orca-s0``, ``a+b``); a long list is shortened, made unique by
+    a hash of all of them."""
+    import hashlib
+
+    names = [Path(r).resolve().name or "root" for r in runs]
+    joined = "+".join(dict.fromkeys(names))
+    if len(joined) <= 80:
+        return joined
+    digest = hashlib.sha1("\n".join(str(Path(r).resolve()) for r in runs).encode()).hexdigest()
+    return f"{names[0][:40]}+{len(names) - 1}-more-{digest[:8]}"
 
 
 def plot_episode(run: Path, out: Path, episode: Path | None = None) -> Path:
@@ -176,15 +202,22 @@ def _main(args: argparse.Namespace) -> int:
     if not expanded:
         raise UsageError(f"no run directories (with config.json) under {args.runs}")
     expanded = [r for r in expanded if (r / "log.csv").exists()] or expanded
-    out = Path(args.out)
+    # beside the runs (their common parent's plots/), named after them: plotting another
+    # run never overwrites this one's
+    if args.out is not None:
+        out = Path(args.out)
+    else:
+        parent = Path(os.path.commonpath([str(r.resolve().parent) for r in runs]))
+        out = parent / "plots"
     out.mkdir(parents=True, exist_ok=True)
-    print(plot_curves(expanded, out / "curves.png"))
+    path = plot_curves(expanded, out / f"curves_{plots_name(runs)}.png")
+    print(f"wrote {path}")
     for run in expanded:
         episodes = run / "episodes"
         if (not args.no_episodes and episodes.exists() and any(episodes.iterdir())
                 and (run / "reward.pt").exists()):
-            name = "_".join(run.parts[-3:]).replace("/", "_")
-            print(plot_episode(run, out / f"episode_{name}.png"))
+            name = "_".join(run.resolve().parts[-3:]).replace("/", "_")
+            print(f"wrote {plot_episode(run, out / f'episode_{name}.png')}")
     return 0
 
 
@@ -194,6 +227,9 @@ def register(subparsers) -> None:
                               description=__doc__.split("\n\n")[1])
     p.add_argument("runs", nargs="+", metavar="RUN_DIR",
                    help="run directories (or a directory holding several, e.g. runs/protocol)")
-    p.add_argument("--out", default="runs/plots", help="where to write the PNGs")
+    p.add_argument("--out", default=None,
+                   help="folder of the PNGs (default: plots/ beside the runs, i.e. in their "
+                        "common parent); files are named after the runs plotted "
+                        "(curves_RUN.png, episode_*.png)")
     p.add_argument("--no-episodes", action="store_true", help="curves only")
     p.set_defaults(func=_main)

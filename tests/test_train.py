@@ -571,6 +571,45 @@ def test_curve_labels_tell_settings_apart_and_skip_empty_logs(tmp_path):
         plot_curves([empty], tmp_path / "d.png")
 
 
+def _logged_run(d: Path, rows: int = 1, **kw) -> Path:
+    """A run directory with a config and ``rows`` evaluations in its log (no training)."""
+    import dataclasses
+
+    from orca_torch.training.logs import LOG_FIELDS
+
+    d.mkdir(parents=True)
+    cfg = TrainConfig(task="door-close-v3", reward="orca", **kw)
+    (d / "config.json").write_text(json.dumps(dataclasses.asdict(cfg)))
+    lines = [",".join(LOG_FIELDS)] + [",".join(
+        {"step": str(5000 * (i + 1)), "norm_return": "0.5", "norm_se": "0.1",
+         "success_rate": "1.0"}.get(k, "") for k in LOG_FIELDS) for i in range(rows)]
+    (d / "log.csv").write_text("\n".join(lines) + "\n")
+    return d
+
+
+def test_plot_names_its_file_after_the_runs_and_shows_a_single_evaluation(tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    from orca_torch.cli import main
+    from orca_torch.plot import curves_figure
+
+    a = _logged_run(tmp_path / "runs" / "door-close-v3-orca-s0")
+    b = _logged_run(tmp_path / "runs" / "door-close-v3-orca-s1", rows=3)
+    plots = tmp_path / "runs" / "plots"
+    assert main(["plot", str(a)]) == 0
+    assert capsys.readouterr().out.strip() == f"wrote {plots / 'curves_door-close-v3-orca-s0.png'}"
+    assert main(["plot", str(b)]) == 0  # another run: another file, the first one stays
+    assert capsys.readouterr().out.strip() == f"wrote {plots / 'curves_door-close-v3-orca-s1.png'}"
+    assert sorted(p.name for p in plots.iterdir()) == ["curves_door-close-v3-orca-s0.png",
+                                                        "curves_door-close-v3-orca-s1.png"]
+    assert main(["plot", str(a), str(b), "--out", str(tmp_path / "mine")]) == 0
+    both = tmp_path / "mine" / "curves_door-close-v3-orca-s0+door-close-v3-orca-s1.png"
+    assert capsys.readouterr().out.strip() == f"wrote {both}" and both.stat().st_size > 0
+    # one evaluation is a point (a marker with its error bar), not an empty axis
+    fig = curves_figure([a])
+    line = fig.axes[0].lines[0]
+    assert line.get_marker() == "o" and len(line.get_xdata()) == 1
+
+
 def test_pixel_buffers_resume_into_their_own_scratch_folder(tmp_path):
     """DrQ-v2's on-disk buffer: a resumed run builds its storage in the same run directory
     and refills it from the checkpoint's dump."""
