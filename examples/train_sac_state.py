@@ -41,6 +41,13 @@ class Config:
     eval_every: int = 5_000
 
 
+def critic_loss_text(stats: dict[str, float]) -> str:
+    """The last update's critic loss, or that no update has run yet (the random warm-up)."""
+    if "loss_qvalue" not in stats:
+        return "critic loss - (no update yet)"
+    return f"critic loss {stats['loss_qvalue']:.3f}"
+
+
 def main(cfg: Config) -> None:
     torch.manual_seed(cfg.seed)
     horizon = TASKS[cfg.task].horizon
@@ -62,7 +69,7 @@ def main(cfg: Config) -> None:
                           init_random_frames=FAST_SAC.random_steps,
                           auto_register_policy_transforms=False)
     eval_env = make_env(cfg.task, seed=cfg.seed + 10_000)
-    steps, stats = 0, {"loss_qvalue": float("nan")}
+    steps, stats = 0, {}
     for episode in collector:  # one complete episode per batch
         buffer.extend(episode)
         steps += episode.numel()
@@ -76,7 +83,7 @@ def main(cfg: Config) -> None:
             print(f"step {steps}: eval success rate "
                   f"{torch.stack([s[-1] for s in success]).mean():.2f}, "
                   f"successful steps {torch.stack([s.sum() for s in success]).mean():.1f}, "
-                  f"critic loss {stats['loss_qvalue']:.3f}")
+                  f"{critic_loss_text(stats)}")
     collector.shutdown()
 
 

@@ -159,6 +159,18 @@ def test_env_oracle_and_gaifo_runs(tmp_path, reward):
         assert storage["next", "reward"][:n].abs().sum() > 0
 
 
+def test_example_prints_no_critic_loss_before_an_update(monkeypatch):
+    import importlib.util
+
+    path = Path(__file__).parents[1] / "examples" / "train_sac_state.py"
+    spec = importlib.util.spec_from_file_location("train_sac_state", path)
+    example = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "train_sac_state", example)  # for its dataclass
+    spec.loader.exec_module(example)
+    assert example.critic_loss_text({}) == "critic loss - (no update yet)"
+    assert example.critic_loss_text({"loss_qvalue": 0.25}) == "critic loss 0.250"
+
+
 # ------------------------------------------------------------------------------ the CLI
 def _cli(*args, check=False):
     return subprocess.run([sys.executable, "-m", "orca_torch", *args], capture_output=True,
