@@ -129,6 +129,97 @@ def test_a_fresh_run_into_a_used_directory_is_refused(straight_run):
     out, _ = straight_run
     with pytest.raises(FileExistsError, match="holds another run.*--resume.*--overwrite"):
         train(_cfg(out))
+    with pytest.raises(FileExistsError, match="finished at step 500.*--resume and a larger "
+                                              "--steps"):
+        train(_cfg(out))
+
+
+def test_resume_errors_say_what_to_do(tmp_path, capsys):
+    """A run killed before its first checkpoint: a new run there is refused and --resume
+    finds nothing; both say what to do instead of sending the user to the other."""
+    import dataclasses
+
+    run = tmp_path / "killed"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps(dataclasses.asdict(_cfg(run))))
+    with pytest.raises(FileExistsError) as err:
+        train(_cfg(run))
+    assert "left no checkpoint" in str(err.value) and "--overwrite" in str(err.value)
+    assert "resume it with --resume" not in str(err.value)
+    code, err = _main(capsys, "train", "--resume", "--out", str(run))
+    assert code == 1, err
+    assert "left no checkpoint yet" in err and "start it again with --overwrite" in err
+    assert "point --out at the run you meant" in err
+    assert "every 250 steps or 10 minutes" in err and len(err.strip().splitlines()) <= 2
+    code, err = _main(capsys, "train", "--resume", "--out", str(tmp_path / "nothing"))
+    assert code == 1 and "point --out at the run's directory, or drop --resume" in err
+
+
+def test_a_checkpoint_by_wall_time_inside_a_segment_resumes_exactly(straight_run, tmp_path):
+    """--checkpoint-minutes (here: after every episode) writes checkpoints inside a segment;
+    a run stopped at one (step 375, one episode into its second segment) and resumed ends
+    exactly as the uninterrupted run (checkpoints by steps only) does."""
+    out, _ = straight_run
+    train(_cfg(tmp_path, checkpoint_minutes=1e-9), stop_after_checkpoints=3)  # 125, 250, 375
+    ck = load_checkpoint_file(tmp_path / "checkpoint.pt")
+    assert (ck["state"]["step"], ck["state"]["segment"], ck["state"]["segment_batches"]) == (
+        375, 1, 1)
+    assert not (tmp_path / "result.json").exists()
+    train(_cfg(tmp_path), resume=True)  # the default checkpoint_minutes: a resumable change
+    a = load_checkpoint_file(out / "checkpoint.pt")
+    b = load_checkpoint_file(tmp_path / "checkpoint.pt")
+    for key, value in a["agent"].items():
+        assert torch.equal(value, b["agent"][key]), key
+    for key, value in a["reward"].items():
+        assert torch.equal(value, b["reward"][key]), key
+    sa, n = _storage(a)
+    sb, _ = _storage(b)
+    for key in ("observation", "action", ("next", "reward")):
+        assert torch.equal(sa[key][:n], sb[key][:n]), key
+    rows_a = [{k: v for k, v in r.items() if k != "wall_s"} for r in read_log(out / "log.csv")]
+    rows_b = [{k: v for k, v in r.items() if k != "wall_s"}
+              for r in read_log(tmp_path / "log.csv")]
+    assert rows_a == rows_b
+
+
+def test_checkpoint_minutes_does_not_make_another_run(tmp_path):
+    """checkpoint_minutes changes no result: a resume may change it, and a sweep counts a
+    finished run saved without it (an earlier version) or with another value as its own."""
+    import dataclasses
+
+    from orca_torch.training.config import RESUMABLE_CHANGES
+    from orca_torch.training.loop import resolve_config
+    from orca_torch.training.protocol import _differences
+
+    assert "checkpoint_minutes" in RESUMABLE_CHANGES
+    cfg = _cfg(tmp_path)
+    saved = dataclasses.asdict(cfg)
+    del saved["checkpoint_minutes"]
+    assert _differences(saved, dataclasses.replace(cfg, checkpoint_minutes=0.5)) == {}
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    again = resolve_config(dataclasses.replace(cfg, checkpoint_minutes=3.0), True,
+                           {"checkpoint_minutes"})
+    assert again.checkpoint_minutes == 3.0
+
+
+def test_a_level_less_misalignment_is_refused_but_saved_ones_still_resume(tmp_path):
+    import dataclasses
+
+    from orca_torch.training.config import parse_misaligned, same_setting
+    from orca_torch.training.loop import resolve_config
+
+    with pytest.raises(ValueError, match="has no level: write SPEED:LEVEL"):
+        parse_misaligned("slow")
+    assert parse_misaligned("slow", saved=True) == ("slow", 1)  # what earlier versions did
+    assert parse_misaligned("mixed:3") == ("mixed", 3)
+    assert same_setting("misaligned", {"misaligned": "fast"}, {"misaligned": "fast:1"})
+    assert not same_setting("misaligned", {"misaligned": "fast"}, {"misaligned": "fast:2"})
+    saved = dataclasses.asdict(_cfg(tmp_path))
+    saved["misaligned"] = "fast"  # a run saved by an earlier version
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    assert resolve_config(_cfg(tmp_path), True, {"out"}).misaligned == "fast"
+    assert resolve_config(_cfg(tmp_path, misaligned="fast:1"), True,
+                          {"out", "misaligned"}).misaligned == "fast"
 
 
 def test_reward_schedule_in_training(tmp_path):
@@ -157,6 +248,87 @@ def test_env_oracle_and_gaifo_runs(tmp_path, reward):
         assert ck["gaifo"] is not None
         assert 0.0 <= result["disc_accuracy"] <= 1.0
         assert storage["next", "reward"][:n].abs().sum() > 0
+
+
+# ------------------------------------------------------------------------------ progress
+def test_eta_counts_the_steps_with_updates_and_the_evaluations_to_come():
+    from orca_torch.training.loop import _eta, _eta_text, _evals_left
+
+    # 3000 steps, eval every 1000 and at the end: after those at 1000 and 2000, one to come
+    assert _evals_left(2000, 3000, 1000, 3000) == 1
+    assert _evals_left(0, 1000, 1000, 3000) == 3
+    assert _evals_left(3000, 3000, 1000, 3000) == 1  # all steps taken: the final one to come
+    assert _evals_left(3000, 4000, 1000, 3000, final_done=True) == 0
+    assert _evals_left(0, 250, 250, 510) == 3  # at 250, 500 and the final one (>= 510)
+    # the issue's run: warm-up at 31 steps/s says nothing of the 1.5 s steps after it
+    before = _eta(warmup_left=0, update_left=1000, evals_left=1, warmup_s=1 / 31,
+                  update_s=None, eval_s=None)
+    assert before == (0.0, ["updates", "evaluations"])
+    assert _eta_text(*before) == "ETA unknown (no update timed yet)"
+    seconds, unknown = _eta(warmup_left=500, update_left=1000, evals_left=2, warmup_s=0.1,
+                            update_s=1.5, eval_s=None)
+    assert (seconds, unknown) == (pytest.approx(50 + 1500), ["evaluations"])
+    assert _eta_text(seconds, unknown) == "ETA > 25:50 (evaluations not timed yet)"
+    done = _eta(warmup_left=0, update_left=1000, evals_left=2, warmup_s=None, update_s=1.5,
+                eval_s=60.0)
+    assert done == (pytest.approx(1620.0), []) and _eta_text(*done) == "ETA 27:00"
+
+
+def test_progress_bar_says_what_the_run_is_doing():
+    from orca_torch.training.loop import _Progress
+
+    cfg = _cfg("unused", steps=3000, eval_every=1000, progress=True)
+    state = {"step": 0, "next_eval": 1000}
+    progress = _Progress(cfg, state, random_steps=2000)
+    try:
+        state["step"] = 1000
+        progress.timed_steps(1000, 32.0, updated=False)
+        assert "warm-up (random actions)" in progress.bar.postfix
+        assert "ETA unknown (no update timed yet)" in progress.bar.postfix
+        progress.evaluating(3, 10)
+        assert "evaluating 3/10 episodes" in progress.bar.postfix
+        progress.evaluated({"success_rate": 0.5, "norm_return": 0.25}, 30.0)
+        state.update(step=2000, next_eval=3000)
+        progress.timed_steps(1000, 1500.0, updated=True)  # 1.5 s a step with updates
+        # 1000 steps at 1.5 s and the final evaluation at 30 s
+        assert "training, ETA 25:30, succ 0.50 norm 0.25" in progress.bar.postfix
+    finally:
+        progress.bar.close()
+
+
+def test_torchrl_log_lines_go_above_the_bar():
+    """torchrl's logger (coloured lines on its own stream, which land inside the bar) writes
+    through tqdm.write, plain, on the same stream while the bar is shown; then it is back."""
+    import io
+    import logging
+
+    from tqdm import tqdm
+
+    from orca_torch.training.loop import _torchrl_logs_above
+
+    logger = logging.getLogger("torchrl")
+    saved = list(logger.handlers)
+    stream = io.StringIO()
+    own = logging.StreamHandler(stream)  # stands for torchrl's handler (stdout, ANSI colours)
+    own.setFormatter(logging.Formatter("\033[92m%(message)s\033[0m"))
+    for h in saved:
+        logger.removeHandler(h)
+    logger.addHandler(own)
+    try:
+        bar = tqdm(total=10, file=stream)
+        with _torchrl_logs_above(bar):
+            assert own not in logger.handlers
+            logger.info("a line from torchrl")
+        bar.close()
+        assert logger.handlers == [own]  # its own handler is back
+        text = stream.getvalue()
+        assert "torchrl [INFO] a line from torchrl\n" in text and "\033[" not in text
+        with _torchrl_logs_above(tqdm(total=1, disable=True)):  # no bar: left as it is
+            assert logger.handlers == [own]
+    finally:
+        logger.removeHandler(own)
+        for h in saved:
+            logger.addHandler(h)
 
 
 def test_example_prints_no_critic_loss_before_an_update(monkeypatch):
@@ -236,6 +408,15 @@ def test_train_flags_are_generated_from_the_config():
         (["--agent-opt", "lr=-1"], "lr must be a finite number > 0"),
         (["--reward", "gaifo", "--gaifo-opt", "reward=bogus"], "reward must be one of"),
         (["--reward", "gaifo", "--agent", "drqv2"], "needs a one-step agent"),
+        (["--steps", "1000"], "--steps 1000 ends inside the agent's random warm-up of 2000 "
+                              "steps (random actions, no update), so the run would train "
+                              "nothing: pass --steps 2000 or more, or shorten the warm-up with "
+                              "--agent-opt random_steps=N (N <= 1000)"),
+        (["--steps", "300", "--fast", "--agent-opt", "random_steps=400"],
+         "random warm-up of 400 steps"),
+        (["--misaligned", "fast"], "--misaligned fast has no level: write SPEED:LEVEL with "
+                                   "LEVEL 1-5 (1 the mildest), e.g. --misaligned fast:2"),
+        (["--checkpoint-minutes", "-1"], "--checkpoint-minutes must be a finite number >= 0"),
     ],
 )
 def test_cli_errors_are_short_and_exit_2(args, message, tmp_path, capsys):
@@ -341,6 +522,9 @@ def test_resume_with_contradicting_flags_is_a_usage_error(straight_run, capsys):
     assert code == 2 and "seed: saved 0, given 3" in err, err
     code, err = _main(capsys, "train", "--resume", "--out", str(out), "--tau", "-1")
     assert code == 2 and "--tau must be a finite number > 0" in err
+    # --steps against the saved run's warm-up (125 steps), not the default agent's (2000)
+    code, err = _main(capsys, "train", "--resume", "--out", str(out), "--steps", "100")
+    assert code == 2 and "--steps 100 ends inside the agent's random warm-up of 125" in err, err
 
 
 def test_cli_failures_exit_1_and_debug_shows_the_traceback(tmp_path, capsys):

@@ -25,7 +25,7 @@ def _train(args: argparse.Namespace) -> int:
     from orca_torch.training.loop import resolve_config, train
 
     cfg, explicit = config_from_args(args)
-    _check(cfg.validate)
+    _check(cfg.validate, check_steps=not args.resume)
     if args.resume:  # flags contradicting the saved run are bad arguments too
         try:
             cfg = resolve_config(cfg, True, explicit)
@@ -33,6 +33,7 @@ def _train(args: argparse.Namespace) -> int:
             from orca_torch.cli import UsageError
 
             raise UsageError(str(err)) from None
+        _check(cfg.check_steps)  # with the saved run's warm-up
     result = train(cfg, resume=args.resume, overwrite=args.overwrite)
     print(json.dumps({k: v for k, v in result.items() if k != "config"}, indent=1))
     return 0

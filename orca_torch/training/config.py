@@ -41,7 +41,7 @@ SCALE_NAMES = ("auto", "first_episode", "bounded", "calibrated", "progress", "no
 AUTO_SCALES = {"orca": "progress"}
 AUTO_SCALE_OTHERS = "first_episode"
 # fields a resumed run may change (they do not change what the run computes)
-RESUMABLE_CHANGES = frozenset({"steps", "progress", "threads", "logger"})
+RESUMABLE_CHANGES = frozenset({"steps", "progress", "threads", "logger", "checkpoint_minutes"})
 
 
 @dataclass(frozen=True)
@@ -112,6 +112,13 @@ class TrainConfig:
     eval_every: int = _opt(10_000, "env steps between evaluations")
     eval_episodes: int = _opt(10, "episodes per evaluation")
     checkpoint_every: int = _opt(50_000, "env steps between checkpoints")
+    checkpoint_minutes: float = _opt(
+        10.0, "also checkpoint after this many minutes of training since the last checkpoint "
+        "(whichever of this and --checkpoint-every comes first; 0: steps only). It does not "
+        "change what the run learns: a resume replays the rest of the segment exactly. "
+        "Metaworld tasks only (their episodes have a fixed length)",
+        metavar="MINUTES",
+    )
     tau: float | None = _opt(
         None, "ORCA temperature (default 10 on Metaworld state features); only with a scale "
         "that uses it (first_episode, bounded, none, a number): progress and calibrated set "
@@ -172,8 +179,13 @@ class TrainConfig:
             )
         return cls(**data)
 
-    def validate(self) -> None:
-        """Checks every value; raises ``ValueError`` naming the flag and what it expects."""
+    def validate(self, *, check_steps: bool = True) -> None:
+        """Checks every value; raises ``ValueError`` naming the flag and what it expects.
+
+        Args:
+            check_steps: also :meth:`check_steps` (a resume checks its resolved config
+                instead: fields it was not given come from the saved run).
+        """
         from orca_torch.tasks import task_names
 
         if self.task not in task_names():
@@ -191,6 +203,12 @@ class TrainConfig:
             raise ValueError(f"--context must be an integer >= 1, got {self.context!r}.")
         if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):
             raise ValueError(f"--threads must be an integer >= 1, got {self.threads!r}.")
+        if isinstance(self.checkpoint_minutes, bool) or not (
+            isinstance(self.checkpoint_minutes, (int, float))
+            and math.isfinite(self.checkpoint_minutes) and self.checkpoint_minutes >= 0
+        ):
+            raise ValueError(f"--checkpoint-minutes must be a finite number >= 0 (0: checkpoint "
+                             f"by --checkpoint-every only), got {self.checkpoint_minutes!r}.")
         for name in ("reward_limit", "max_abs_q"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -208,6 +226,8 @@ class TrainConfig:
         if self.agent == "drqv2" and self.fast:
             raise ValueError("--fast is the small state-SAC setting; drop it with --agent drqv2.")
         parse_agent_options(self.agent, self.agent_options, fast=self.fast)
+        if check_steps:
+            self.check_steps()
         if "gaifo" in reward_names(self.reward):
             if self.agent != "sac":
                 raise ValueError(
@@ -227,6 +247,21 @@ class TrainConfig:
             if not isinstance(path, str) or not path:
                 raise ValueError(f"--demo {i}: expected a file path, got {path!r}.")
 
+
+    def check_steps(self) -> None:
+        """``--steps`` against the agent's random warm-up: a run that ends inside it would
+        never update the agent (it trains nothing)."""
+        from orca_torch.agents import agent_config
+
+        options = parse_agent_options(self.agent, self.agent_options, fast=self.fast)
+        warmup = agent_config(self.agent, fast=self.fast, **options).random_steps
+        if self.steps < warmup:
+            raise ValueError(
+                f"--steps {self.steps} ends inside the agent's random warm-up of {warmup} steps "
+                f"(random actions, no update), so the run would train nothing: pass --steps "
+                f"{warmup} or more, or shorten the warm-up with --agent-opt random_steps=N "
+                f"(N <= {self.steps})."
+            )
 
     def _check_reward_options(self, scale: str | float | None) -> None:
         """``--scale`` and ``--tau`` against the rewards they apply to (the modules' own
@@ -351,15 +386,24 @@ def parse_scale(text: str | float | None) -> str | float | None:
     return value
 
 
-def parse_misaligned(text: str) -> tuple[str, int]:
-    """``"fast:2"`` -> ``("fast", 2)``; ``"fast"`` means level 1."""
+def parse_misaligned(text: str, *, saved: bool = False) -> tuple[str, int]:
+    """``"fast:2"`` -> ``("fast", 2)``.
+
+    A speed without a level is refused (which level was meant?), except with ``saved``: a
+    config saved by an earlier version, which read ``"fast"`` as level 1, still means that.
+    """
     speed, sep, level = str(text).partition(":")
     if speed not in ("fast", "slow", "mixed"):
         raise ValueError(
             f"--misaligned must be SPEED:LEVEL with SPEED fast, slow or mixed, got {text!r}."
         )
     if not sep:
-        return speed, 1
+        if saved:
+            return speed, 1
+        raise ValueError(
+            f"--misaligned {text} has no level: write SPEED:LEVEL with LEVEL 1-5 (1 the "
+            f"mildest), e.g. --misaligned {speed}:2."
+        )
     if not level.isdigit() or not 1 <= int(level) <= 5:
         raise ValueError(f"--misaligned: LEVEL must be an integer 1-5, got {text!r}.")
     return speed, int(level)
@@ -438,10 +482,17 @@ def same_setting(name: str, saved: dict[str, Any], wanted: dict[str, Any]) -> bo
     the saved run's reward); ``agent_options`` / ``gaifo_options`` compare as the settings
     they give over their defaults (each config's own ``agent`` and ``fast``), so
     ``update_every=1`` for the fast SAC, whose default it is, is no option at all; options
-    that no longer parse compare as given. Every other field compares as it is."""
+    that no longer parse compare as given; ``misaligned`` compares as the speed and level it
+    gives (an earlier version's saved ``"fast"`` is ``"fast:1"``). Every other field
+    compares as it is."""
     old, new = saved.get(name), wanted.get(name)
     if old == new:
         return True
+    if name == "misaligned" and old is not None and new is not None:
+        try:  # a saved level-less "fast" is "fast:1"
+            return parse_misaligned(old, saved=True) == parse_misaligned(new, saved=True)
+        except ValueError:
+            return False
     if name == "scale" and old is not None:
         return same_scale(saved.get("reward", wanted.get("reward", "")), old, new)
     if name not in ("agent_options", "gaifo_options"):

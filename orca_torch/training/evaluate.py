@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
@@ -22,8 +22,12 @@ def summarise(norm: Sequence[float]) -> dict[str, float]:
 
 
 @torch.no_grad()
-def evaluate(env, policy, *, episodes: int, horizon: int, expert_cum_success: float) -> dict:
+def evaluate(env, policy, *, episodes: int, horizon: int, expert_cum_success: float,
+             on_episode: Callable[[int, int], None] | None = None) -> dict:
     """Runs ``episodes`` deterministic episodes of ``policy`` in ``env``.
+
+    ``on_episode(i, episodes)``, when given, is called as episode ``i`` (from 1) starts (a
+    progress bar's "evaluating i/episodes").
 
     Returns:
         ``success_rate`` (success at the last step), ``cum_success`` (mean number of
@@ -35,6 +39,8 @@ def evaluate(env, policy, *, episodes: int, horizon: int, expert_cum_success: fl
     first = None
     with torch.random.fork_rng(), set_interaction_type(InteractionType.DETERMINISTIC):
         for i in range(episodes):
+            if on_episode is not None:
+                on_episode(i + 1, episodes)
             td = env.rollout(horizon, policy, break_when_any_done=True)
             succ = td.get(("next", "success")).reshape(-1).float()
             cum.append(float(succ.sum()))

@@ -18,7 +18,12 @@ reward (an oracle).
 A run is cut into *segments* of ``checkpoint_every`` env steps. Each segment builds a fresh
 collector over envs seeded from ``(seed, segment)``, so a run resumed from the checkpoint
 written at the end of segment k replays segment k+1 exactly as an uninterrupted run would
-(the agent, optimisers, replay buffer, reward scales and RNG states are all restored). The
+(the agent, optimisers, replay buffer, reward scales and RNG states are all restored). On
+Metaworld a checkpoint is also written inside a segment once ``checkpoint_minutes`` have
+passed: it records the episode batches the segment took, and a resume resets the segment's
+fresh envs that many times (the scenes those batches drew) before collecting on, which
+replays the rest of the segment exactly (Metaworld's episodes have a fixed length, so after
+each batch the env has just been reset and the collector holds nothing). The
 pieces are small functions: :func:`setup`, :func:`collect`, :func:`update`,
 :func:`evaluate_run`, :func:`save_checkpoint` / :func:`load_checkpoint`; :func:`train`
 strings them together.
@@ -26,13 +31,16 @@ strings them together.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
+import logging
 import math
 import random
 import shutil
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -118,7 +126,9 @@ def build_demos(cfg: TrainConfig) -> list[TensorDictBase]:
         if cfg.task in TASKS:
             check_metaworld_states(demo.get("state"), f"the states of demo {path}")
     if cfg.misaligned:
-        speed, level = parse_misaligned(cfg.misaligned)
+        # saved=True: a config saved by an earlier version may read "fast" (level 1); the
+        # command line refuses that (TrainConfig.validate)
+        speed, level = parse_misaligned(cfg.misaligned, saved=True)
         demos = [misalign(d, speed=speed, level=level, seed=cfg.demo_seed + i)
                  for i, d in enumerate(demos)]
     return demos
@@ -316,7 +326,10 @@ def resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None = N
     run_dir = Path(cfg.run_dir)
     saved_path = run_dir / "config.json"
     if not saved_path.exists():
-        raise FileNotFoundError(f"--resume: no run to resume in {run_dir} (no config.json).")
+        raise FileNotFoundError(
+            f"--resume: no run to resume in {run_dir} (no config.json): point --out at the "
+            f"run's directory, or drop --resume to start a new run there."
+        )
     try:
         saved = TrainConfig.from_dict(json.loads(saved_path.read_text()))
     except (json.JSONDecodeError, TypeError) as err:
@@ -372,6 +385,43 @@ _RUN_FILES = ("config.json", "checkpoint.pt", "log.csv", "result.json", "error.t
               "expert.json", "demos.pt", "reward.pt")
 
 
+def _no_checkpoint_message(run_dir: Path, cfg: TrainConfig) -> str:
+    """What ``--resume`` says of a run directory without a checkpoint, and what to do."""
+    when = f"every {cfg.checkpoint_every} steps"
+    if _timed_checkpoints(cfg):
+        when += f" or {cfg.checkpoint_minutes:g} minutes"
+    return (
+        f"--resume: the run in {run_dir} left no checkpoint yet (no checkpoint.pt; one is "
+        f"written {when}), so there is nothing to resume: start it again with --overwrite "
+        f"(drop --resume), or point --out at the run you meant."
+    )
+
+
+def _used_directory_message(run_dir: Path) -> str:
+    """Why a new run is refused in ``run_dir`` (it holds one), and the way out that fits."""
+    if (run_dir / "result.json").exists():
+        try:
+            step = json.loads((run_dir / "result.json").read_text()).get("step")
+        except (json.JSONDecodeError, OSError, AttributeError):
+            step = None
+        done = f"finished at step {step}" if step is not None else "finished"
+        return (
+            f"{run_dir} holds another run ({done}, result.json): train it longer with "
+            f"--resume and a larger --steps, start afresh there with --overwrite, or choose a "
+            f"new --out."
+        )
+    if (run_dir / "checkpoint.pt").exists():
+        return (
+            f"{run_dir} holds another run (config.json, checkpoint.pt): resume it with "
+            f"--resume, start afresh there with --overwrite, or choose a new --out."
+        )
+    return (
+        f"{run_dir} holds another run that left no checkpoint (config.json, no "
+        f"checkpoint.pt: nothing to --resume): start it again with --overwrite, or choose a "
+        f"new --out."
+    )
+
+
 def _clear_run_dir(run_dir: Path) -> None:
     for name in _RUN_FILES:
         (run_dir / name).unlink(missing_ok=True)
@@ -392,19 +442,20 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
         overwrite: start afresh in a run directory that holds another run (its files are
             deleted); without it such a directory is refused.
     """
-    cfg.validate()
+    cfg.validate(check_steps=not resume)
     cfg = resolve_config(cfg, resume, explicit)
+    if resume:
+        cfg.check_steps()  # the resolved steps against the saved run's warm-up
     run_dir = Path(cfg.run_dir)
     ckpt_path = run_dir / "checkpoint.pt"
     ck = None
     if resume:
+        if not ckpt_path.exists():
+            raise FileNotFoundError(_no_checkpoint_message(run_dir, cfg))
         ck = load_checkpoint_file(ckpt_path)  # first: its buffer capacity sizes the buffer
     elif (run_dir / "config.json").exists():
         if not overwrite:
-            raise FileExistsError(
-                f"{run_dir} holds another run (config.json): resume it with --resume, start "
-                f"afresh there with --overwrite, or choose a new --out."
-            )
+            raise FileExistsError(_used_directory_message(run_dir))
         _clear_run_dir(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(run_dir / "config.json", cfg.to_json())  # with a resume's new --steps
@@ -438,7 +489,10 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
     run = Run(cfg=cfg, run_dir=run_dir, demos=demos, reward=reward, gaifo=gaifo, agent=agent,
               rb=rb, transform=transform, explore=explore, horizon=horizon,
               expert_cum=expert_cum, eval_seed=eval_seed, logger=logger)
-    run.state = {"step": 0, "episodes": 0, "segment": 0, "updates_owed": 0.0, "updates": 0,
+    # segment_batches: episode batches of the current segment stored (a checkpoint by wall
+    # time is written inside a segment: a resume replays the segment's scenes past them)
+    run.state = {"step": 0, "episodes": 0, "segment": 0, "segment_start": 0,
+                 "segment_batches": 0, "updates_owed": 0.0, "updates": 0,
                  "next_eval": cfg.eval_every, "wall": 0.0, "last": {}, "recent_reward": [],
                  "recent_success": [], "q_abs_max": 0.0, "capacity": rb.storage.max_size}
     if resume:
@@ -480,10 +534,12 @@ def collect(run: Run, batch: TensorDictBase) -> int:
     return n
 
 
-def update(run: Run, n_new: int) -> dict[str, float]:
+def update(run: Run, n_new: int, on_update: Callable[[int, int], None] | None = None
+           ) -> dict[str, float]:
     """The agent updates owed for ``n_new`` new env steps (``update_every``), with GAIfO's
     discriminator steps between them; raises :class:`RewardSanityError` on non-finite
-    losses or exploding Q values."""
+    losses or exploding Q values. ``on_update(i, k)``, when given, is called after the
+    ``i``-th of the ``k`` updates (a progress bar's)."""
     cfg, state, agent = run.cfg, run.state, run.agent
     acfg = agent.config
     if state["step"] < acfg.random_steps or len(run.rb) < acfg.batch_size:
@@ -494,7 +550,7 @@ def update(run: Run, n_new: int) -> dict[str, float]:
     gaifo_every = GAIfOConfig(**parse_gaifo_options(cfg.gaifo_options)).update_every
     stats = run.train_stats
     sample = None
-    for _ in range(k):
+    for i in range(k):
         if run.gaifo is not None and state["updates"] % gaifo_every == 0:
             disc = run.gaifo.update(run.rb.sample())
             stats = {**stats, "disc_accuracy": float(disc["accuracy"])}
@@ -504,6 +560,8 @@ def update(run: Run, n_new: int) -> dict[str, float]:
         bad = {key: v for key, v in stats.items() if not math.isfinite(v)}
         if bad:
             raise RewardSanityError(f"non-finite losses at step {state['step']}: {bad}")
+        if on_update is not None:
+            on_update(i + 1, k)
     if sample is not None:
         q = agent.q_abs(sample)
         stats["q_abs"] = q
@@ -519,13 +577,15 @@ def update(run: Run, n_new: int) -> dict[str, float]:
     return stats
 
 
-def evaluate_run(run: Run) -> dict[str, Any]:
+def evaluate_run(run: Run, on_episode: Callable[[int, int], None] | None = None
+                 ) -> dict[str, Any]:
     """Deterministic evaluation episodes on the eval scenes; logs a row and saves the first
-    episode's states (for ``orca-torch plot``)."""
+    episode's states (for ``orca-torch plot``). ``on_episode``: see
+    :func:`~orca_torch.training.evaluate.evaluate`."""
     cfg, state = run.cfg, run.state
     env = _make_one_env(cfg, run.eval_seed, run.agent.uses_pixels)
     m = evaluate(env, run.agent.policy, episodes=cfg.eval_episodes, horizon=run.horizon,
-                 expert_cum_success=run.expert_cum)
+                 expert_cum_success=run.expert_cum, on_episode=on_episode)
     env.close()
     ep = m.pop("first_episode")
     m.pop("episodes_norm")
@@ -602,20 +662,199 @@ def load_checkpoint(run: Run, ck: dict | None = None) -> None:
         )
 
 
+# ---------------------------------------------------------------------------- progress
+def _evals_left(step: int, next_eval: int, eval_every: int, steps: int,
+                final_done: bool = False) -> int:
+    """Evaluations a run at ``step`` still makes: one at each ``next_eval + k * eval_every``
+    below ``steps``, and the final one (unless ``final_done``)."""
+    if step >= steps:
+        return 0 if final_done else 1
+    return len(range(next_eval, steps, eval_every)) + 1
+
+
+def _eta(*, warmup_left: int, update_left: int, evals_left: int, warmup_s: float | None,
+         update_s: float | None, eval_s: float | None) -> tuple[float, list[str]]:
+    """The seconds a run still needs: ``warmup_left`` random-action steps at ``warmup_s``
+    seconds a step, ``update_left`` steps with agent updates at ``update_s`` (timed apart:
+    once updates start a step can take a hundred times longer) and ``evals_left``
+    evaluations at ``eval_s`` each. A None time is one not measured yet.
+
+    Returns:
+        The seconds of the parts measured, and the names of the parts still to come without
+        a measurement (``"warm-up"``, ``"updates"``, ``"evaluations"``): while there are
+        any, the seconds are only a lower bound.
+    """
+    seconds, unknown = 0.0, []
+    for name, count, each in (("warm-up", warmup_left, warmup_s),
+                              ("updates", update_left, update_s),
+                              ("evaluations", evals_left, eval_s)):
+        if count <= 0:
+            continue
+        if each is None:
+            unknown.append(name)
+        else:
+            seconds += count * each
+    return seconds, unknown
+
+
+def _eta_text(seconds: float, unknown: list[str]) -> str:
+    """:func:`_eta` for a progress bar: ``"ETA 12:30"``; ``"ETA unknown (...)"`` before any
+    update was timed (warm-up steps say nothing of the steps after); ``"ETA > 12:30 (...)"``
+    while the evaluations are not timed yet."""
+    from tqdm import tqdm
+
+    if "updates" in unknown:
+        return "ETA unknown (no update timed yet)"
+    if unknown:
+        return f"ETA > {tqdm.format_interval(seconds)} ({' and '.join(unknown)} not timed yet)"
+    return f"ETA {tqdm.format_interval(seconds)}"
+
+
+class _Progress:
+    """A run's tqdm bar: env steps, what the run is doing (warm-up, updates, evaluation
+    episodes, a checkpoint), the last evaluation, and an ETA (:func:`_eta`) from the times
+    this call measured: warm-up steps, steps with updates and evaluations, each apart."""
+
+    def __init__(self, cfg: TrainConfig, state: dict[str, Any], random_steps: int):
+        from tqdm.auto import tqdm
+
+        self.cfg, self.state, self.random_steps = cfg, state, random_steps
+        self.step = state["step"]  # steps collected and updated on (the bar's count)
+        # tqdm's own "<remaining" is left out: it extrapolates the mean rate so far
+        self.bar = tqdm(total=cfg.steps, initial=state["step"], disable=not cfg.progress,
+                        unit="step", dynamic_ncols=True,
+                        desc=f"{cfg.task} {cfg.reward} s{cfg.seed}",
+                        bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} "
+                                   "[{elapsed}, {rate_fmt}{postfix}]")
+        self.timed = {"warm-up": [0.0, 0], "updates": [0.0, 0], "evaluations": [0.0, 0]}
+        self.last_eval = ""
+        self.final_done = False
+        self._drawn = 0.0
+
+    def _each(self, name: str) -> float | None:
+        seconds, count = self.timed[name]
+        return seconds / count if count else None
+
+    def eta(self) -> str:
+        cfg, step = self.cfg, self.step
+        left = max(cfg.steps - step, 0)
+        warmup_left = min(max(self.random_steps - step, 0), left)
+        return _eta_text(*_eta(
+            warmup_left=warmup_left, update_left=left - warmup_left,
+            evals_left=_evals_left(step, self.state["next_eval"], cfg.eval_every, cfg.steps,
+                                   final_done=self.final_done),
+            warmup_s=self._each("warm-up"), update_s=self._each("updates"),
+            eval_s=self._each("evaluations")))
+
+    def show(self, doing: str | None = None, *, every: float = 0.0) -> None:
+        """Redraws the postfix (at most once in ``every`` seconds)."""
+        if self.bar.disable or time.monotonic() - self._drawn < every:
+            return
+        self._drawn = time.monotonic()
+        if doing is None:
+            doing = ("warm-up (random actions)" if self.step < self.random_steps
+                     else "training")
+        self.bar.set_postfix_str(", ".join(p for p in (doing, self.eta(), self.last_eval) if p))
+
+    def timed_steps(self, n: int, seconds: float, updated: bool) -> None:
+        """``n`` more steps are done; they took ``seconds`` (collecting and, when
+        ``updated``, the agent's updates)."""
+        entry = self.timed["updates" if updated else "warm-up"]
+        entry[0] += seconds
+        entry[1] += n
+        self.step += n
+        self.bar.update(n)
+        self.show()
+
+    def evaluated(self, row: dict[str, Any], seconds: float) -> None:
+        entry = self.timed["evaluations"]
+        entry[0] += seconds
+        entry[1] += 1
+        self.final_done = self.step >= self.cfg.steps
+        self.last_eval = f"succ {row['success_rate']:.2f} norm {row['norm_return']:.2f}"
+        self.show()
+
+    def updating(self, i: int, k: int) -> None:
+        self.show(f"update {i}/{k}", every=0.5)
+
+    def evaluating(self, i: int, episodes: int) -> None:
+        self.show(f"evaluating {i}/{episodes} episodes")
+
+
+class _TqdmHandler(logging.Handler):
+    """Writes log records above a tqdm bar (``tqdm.write``), plain text, on ``stream``."""
+
+    def __init__(self, tqdm_cls, stream):
+        super().__init__()
+        self.tqdm_cls, self.stream = tqdm_cls, stream
+        self.setFormatter(logging.Formatter("%(name)s [%(levelname)s] %(message)s"))
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            self.tqdm_cls.write(self.format(record), file=self.stream)
+        except Exception:  # noqa: BLE001 - logging must never break the run
+            self.handleError(record)
+
+
+@contextlib.contextmanager
+def _torchrl_logs_above(bar) -> Iterator[None]:
+    """While ``bar`` is shown, torchrl's log lines (its handler writes coloured lines on
+    stdout, which land inside the bar) go above the bar as plain text through
+    ``tqdm.write``, on the stream torchrl's own handler uses; its handlers come back after.
+    """
+    if bar.disable:
+        yield
+        return
+    import sys
+
+    logger = logging.getLogger("torchrl")
+    handlers = list(logger.handlers)
+    stream = next((h.stream for h in handlers if isinstance(h, logging.StreamHandler)),
+                  sys.stdout)
+    ours = _TqdmHandler(type(bar), stream)
+    ours.setLevel(min((h.level for h in handlers), default=logging.NOTSET))
+    for h in handlers:
+        logger.removeHandler(h)
+    logger.addHandler(ours)
+    try:
+        yield
+    finally:
+        logger.removeHandler(ours)
+        for h in handlers:
+            logger.addHandler(h)
+
+
 def _result(run: Run) -> dict[str, Any]:
     last = {k: v for k, v in run.state["last"].items()}
     return {**last, "step": run.state["step"], "run_dir": str(run.run_dir),
             "q_abs_max": run.state["q_abs_max"], "config": dataclasses.asdict(run.cfg)}
 
 
+def _timed_checkpoints(cfg: TrainConfig) -> bool:
+    """Whether the run checkpoints by wall time too (``checkpoint_minutes``): only where a
+    resume can replay the rest of a segment exactly, Metaworld's fixed-length episodes
+    (each batch one episode per env, the env reset after it, nothing in flight)."""
+    from orca_torch.tasks import TASKS
+
+    return bool(cfg.checkpoint_minutes) and cfg.task in TASKS
+
+
 def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | None = None,
-          explicit: set[str] | None = None, overwrite: bool = False) -> dict:
+          stop_after_checkpoints: int | None = None, explicit: set[str] | None = None,
+          overwrite: bool = False) -> dict:
     """Trains an agent from the demos with the configured reward; returns the final metrics.
+
+    A checkpoint is written at the end of each segment (``checkpoint_every`` steps) and,
+    within one, after an episode batch once ``checkpoint_minutes`` have passed since the
+    last. Such a checkpoint records the batches already taken in the segment; a resume
+    builds the segment's envs again and resets them that many times (the scenes those
+    batches drew), so the run goes on as if never stopped.
 
     Args:
         cfg: the run's configuration.
         resume: continue from ``cfg.run_dir/checkpoint.pt`` (exactly where it stopped).
         stop_after_segments: stop after this many segments in this call (tests, time limits).
+        stop_after_checkpoints: stop after this many checkpoints of any kind in this call.
         explicit, overwrite: see :func:`setup`.
 
     Returns:
@@ -626,48 +865,81 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
         RewardSanityError: rewards or Q values left a sane range (the message says why).
     """
     from torchrl.collectors import Collector
-    from tqdm.auto import tqdm
 
     run = setup(cfg, resume=resume, explicit=explicit, overwrite=overwrite)
     cfg, state = run.cfg, run.state
     acfg = run.agent.config
     state["t0"] = time.time() - state["wall"]
-    bar = tqdm(total=cfg.steps, initial=state["step"], disable=not cfg.progress, unit="step",
-               dynamic_ncols=True, desc=f"{cfg.task} {cfg.reward} s{cfg.seed}")
-    segments_done = 0
+    progress = _Progress(cfg, state, acfg.random_steps)
+    every_s = cfg.checkpoint_minutes * 60 if _timed_checkpoints(cfg) else math.inf
+    last_checkpoint = time.monotonic()
+    segments_done = checkpoints = 0
+    stop = False
+
+    def checkpoint() -> bool:
+        """Saves; True when this call should stop now."""
+        nonlocal last_checkpoint, checkpoints
+        progress.show("saving a checkpoint")
+        save_checkpoint(run)
+        last_checkpoint = time.monotonic()
+        checkpoints += 1
+        return stop_after_checkpoints is not None and checkpoints >= stop_after_checkpoints
+
     try:
-        while state["step"] < cfg.steps:
-            seg_end = state["step"] + min(cfg.checkpoint_every, cfg.steps - state["step"])
-            # set before the collector exists: it may call the policy to read its outputs
-            run.explore.random = state["step"] < acfg.random_steps
-            env = make_envs(cfg, cfg.seed * 100_003 + state["segment"], run.agent.uses_pixels)
-            collector = Collector(
-                env, run.explore, frames_per_batch=run.horizon * cfg.num_envs, total_frames=-1,
-                trajs_per_batch=cfg.num_envs, traj_format="cat",
-                auto_register_policy_transforms=False,
-            )
-            try:
-                for batch in collector:
-                    n = collect(run, batch)
-                    bar.update(n)
-                    update(run, n)
-                    if state["step"] >= state["next_eval"] or state["step"] >= cfg.steps:
-                        row = evaluate_run(run)
-                        state["next_eval"] += cfg.eval_every
-                        bar.set_postfix(succ=f"{row['success_rate']:.2f}",
-                                        norm=f"{row['norm_return']:.2f}")
-                    run.explore.random = state["step"] < acfg.random_steps  # next batch
-                    if state["step"] >= seg_end:
-                        break
-            finally:
-                collector.shutdown()
-            state["segment"] += 1
-            save_checkpoint(run)
-            segments_done += 1
-            if stop_after_segments is not None and segments_done >= stop_after_segments:
-                break
+        with _torchrl_logs_above(progress.bar):
+            while state["step"] < cfg.steps and not stop:
+                taken = state.get("segment_batches", 0)  # >0: resumed inside the segment
+                if not taken:
+                    state["segment_start"] = state["step"]
+                start = state["segment_start"]
+                seg_end = start + min(cfg.checkpoint_every, cfg.steps - start)
+                # set before the collector exists: it may call the policy to read its outputs
+                run.explore.random = state["step"] < acfg.random_steps
+                rng = _rng_state()
+                env = make_envs(cfg, cfg.seed * 100_003 + state["segment"],
+                                run.agent.uses_pixels)
+                for _ in range(taken):  # the scenes of the batches already taken
+                    env.reset()
+                collector = Collector(
+                    env, run.explore, frames_per_batch=run.horizon * cfg.num_envs,
+                    total_frames=-1, trajs_per_batch=cfg.num_envs, traj_format="cat",
+                    auto_register_policy_transforms=False,
+                )
+                if taken:  # the random numbers as they were when the checkpoint was saved
+                    _set_rng_state(rng)
+                try:
+                    t_batch = time.monotonic()
+                    for batch in collector:
+                        n = collect(run, batch)
+                        state["segment_batches"] = state.get("segment_batches", 0) + 1
+                        updates = state["updates"]
+                        update(run, n, on_update=progress.updating)
+                        progress.timed_steps(n, time.monotonic() - t_batch,
+                                             state["updates"] > updates)
+                        if state["step"] >= state["next_eval"] or state["step"] >= cfg.steps:
+                            t_eval = time.monotonic()
+                            row = evaluate_run(run, on_episode=progress.evaluating)
+                            state["next_eval"] += cfg.eval_every
+                            progress.evaluated(row, time.monotonic() - t_eval)
+                        run.explore.random = state["step"] < acfg.random_steps  # next batch
+                        if state["step"] >= seg_end:
+                            break
+                        if time.monotonic() - last_checkpoint >= every_s and checkpoint():
+                            stop = True
+                            break
+                        t_batch = time.monotonic()
+                finally:
+                    collector.shutdown()
+                if stop:
+                    break
+                state["segment"] += 1
+                state["segment_batches"] = 0
+                stop = checkpoint()
+                segments_done += 1
+                if stop_after_segments is not None and segments_done >= stop_after_segments:
+                    break
     finally:
-        bar.close()
+        progress.bar.close()
         run.logger.close()
     result = _result(run)
     if state["step"] >= cfg.steps:
