@@ -26,8 +26,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-TINY_AGENT = ["--fast", "--agent-opt", "random_steps=100", "--agent-opt", "hidden=16",
-              "--agent-opt", "batch_size=16", "--eval-episodes", "1", "--threads", "1"]
+TINY_AGENT = ["--agent-opt", "random_steps=100", "--agent-opt", "hidden=16",
+              "--agent-opt", "batch_size=16", "--eval-episodes", "1"]
 
 
 def fail(message: str) -> None:
@@ -154,7 +154,8 @@ def part_envs(work: Path) -> None:
     run(cli, "demos", "misalign", str(demo), "--speed", "fast", "--level", "2", "--seed", "0")
     out = work / "run"
     run(cli, "train", "--task", "door-close-v3", "--reward", "orca", "--misaligned", "fast:2",
-        "--steps", "200", "--eval-every", "200", "--out", str(out), *TINY_AGENT)
+        "--steps", "200", "--eval-every", "200", "--out", str(out), "--fast", "--threads", "1",
+        *TINY_AGENT)
     result = json.loads((out / "result.json").read_text())
     print(f"orca-torch train: normalised return {result['norm_return']:.3g}, success rate "
           f"{result['success_rate']:.3g} after {result['step']} steps")
@@ -171,10 +172,11 @@ def part_plot(work: Path, checkout: Path | None) -> None:
     if checkout is None:
         fail("the plot check needs --checkout (it plots a committed run)")
     run_dir = checkout / "docs" / "protocol" / "door-close-v3" / "orca" / "seed0"
-    png = work / "curves.png"
-    run(command("orca-torch"), "plot", str(run_dir), "--out", str(png))
-    if not png.exists() or png.read_bytes()[:8] != b"\x89PNG\r\n\x1a\n":
-        fail(f"orca-torch plot wrote no PNG at {png}")
+    out = work / "plots"
+    printed = run(command("orca-torch"), "plot", str(run_dir), "--out", str(out)).stdout
+    pngs = sorted(out.glob("curves_*.png"))
+    if not pngs or any(p.read_bytes()[:8] != b"\x89PNG\r\n\x1a\n" for p in pngs):
+        fail(f"orca-torch plot wrote no curves PNG into {out}; it printed:\n{printed}")
     print("orca-torch plot of a committed run: ok")
 
 

@@ -25,8 +25,24 @@ import time
 from pathlib import Path
 
 
+def machine() -> dict:
+    """The CPU model, its vector ISA, the torch version: every result file records them."""
+    import platform
+
+    import torch
+
+    info = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    model = next((line.split(":", 1)[1].strip() for line in info.splitlines()
+                  if line.startswith("model name")), platform.processor())
+    flags = set(next((line.split(":", 1)[1].split() for line in info.splitlines()
+                      if line.startswith("flags")), []))
+    isa = [f for f in ("avx512f", "avx2", "fma") if f in flags]
+    return {"model": model, "isa": isa, "torch": torch.__version__,
+            "threads": torch.get_num_threads()}
+
+
 def measure(task: str, reward: str, episodes: int, batch_sizes: list[int],
-            updates: int) -> dict:
+            updates: int, fast: bool = True) -> dict:
     import torch
     from torchrl.collectors import Collector
 
@@ -34,7 +50,7 @@ def measure(task: str, reward: str, episodes: int, batch_sizes: list[int],
     from orca_torch.training.loop import collect, make_envs, setup
 
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = TrainConfig(task=task, reward=reward, agent="sac", fast=True, steps=10**6,
+        cfg = TrainConfig(task=task, reward=reward, agent="sac", fast=fast, steps=10**6,
                           misaligned="fast:2", threads=1, progress=False, logger="csv",
                           out=str(Path(tmp) / "run"))
         cfg.validate()
@@ -60,7 +76,10 @@ def measure(task: str, reward: str, episodes: int, batch_sizes: list[int],
         finally:
             collector.shutdown()
         per_step = t_collect / steps
+        acfg = run.agent.config
         out = {"task": task, "reward": reward, "torch_threads": torch.get_num_threads(),
+               "agent": {"fast": fast, "hidden": acfg.hidden, "depth": acfg.depth,
+                         "update_every": acfg.update_every},
                "collect_ms_per_step": 1e3 * per_step, "steps_timed": steps, "update_ms": {}}
         for bs in batch_sizes:
             run.agent.update(run.rb.sample(bs))  # warm-up
@@ -69,6 +88,7 @@ def measure(task: str, reward: str, episodes: int, batch_sizes: list[int],
                 run.agent.update(run.rb.sample(bs))
             out["update_ms"][str(bs)] = 1e3 * (time.perf_counter() - t) / updates
     random_steps, total = run.agent.config.random_steps, 50_000
+    out["cpu"] = machine()
     out["projected_50k_min"] = {
         f"batch{bs}_every{k}": round((total * per_step
                                       + (total - random_steps) / k * ms / 1e3) / 60, 1)
@@ -88,10 +108,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--updates", type=int, default=300, help="updates timed per batch size")
     p.add_argument("--out", help="write the JSON here")
     p.add_argument("--note", default="", help="what else ran on the machine (kept in the JSON)")
+    p.add_argument("--paper-agent", action="store_true",
+                   help="time the default (paper) SAC, 2x1024, instead of --fast's 2x256")
     a = p.parse_args(argv)
     if a.episodes < 1 or a.updates < 1 or min(a.batch_sizes) < 1:
         p.error("--episodes, --updates and --batch-sizes must be >= 1")
-    res = measure(a.task, a.reward, a.episodes, a.batch_sizes, a.updates)
+    res = measure(a.task, a.reward, a.episodes, a.batch_sizes, a.updates, fast=not a.paper_agent)
     res["conditions"] = a.note
     print(json.dumps(res, indent=1))
     if a.out:

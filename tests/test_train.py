@@ -890,3 +890,18 @@ def test_reward_ranking_bad_input(straight_run, tmp_path):
         relative(1.0, -4.0)
     with pytest.raises(ValueError, match="nothing to compare"):
         relative(1.0, 0.0)
+
+
+def test_train_says_what_the_paper_defaults_cost_on_a_cpu(monkeypatch):
+    """The default run is the paper's 1M-step, 2x1024 SAC: on a CPU the plan line says how
+    long that takes and which setting README's CPU runs use; --fast runs say nothing more."""
+    from orca_torch.training import cli as train_cli
+
+    monkeypatch.setattr(train_cli, "torch_cuda", lambda: False)
+    text = train_cli.plan(TrainConfig(reward="gaifo"))
+    assert "1,000,000 steps, sac hidden 1024, batch 512, an update every 2 steps" in text
+    assert "about 44 h" in text and "--fast --steps 50000" in text
+    fast = train_cli.plan(TrainConfig(fast=True, steps=50_000))
+    assert "50,000 steps, sac hidden 256" in fast and "\n" not in fast
+    monkeypatch.setattr(train_cli, "torch_cuda", lambda: True)
+    assert "\n" not in train_cli.plan(TrainConfig(reward="gaifo"))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 
 def _check(fn, *args, **kwargs):
@@ -34,9 +35,48 @@ def _train(args: argparse.Namespace) -> int:
 
             raise UsageError(str(err)) from None
         _check(cfg.check_steps)  # with the saved run's warm-up
+    print(plan(cfg), file=sys.stderr)
     result = train(cfg, resume=args.resume, overwrite=args.overwrite)
     print(json.dumps({k: v for k, v in result.items() if k != "config"}, indent=1))
     return 0
+
+
+# measured on a 2-core CPU (README, "Training"): the paper's SAC update on one thread
+# (benchmarks/results/sac_budget_paper_agent.json), DrQ-v2's at its defaults
+_PAPER_SAC_UPDATE_S = 0.32
+_DRQV2_UPDATE_S = 10
+
+
+def plan(cfg) -> str:
+    """One line of what the run will do and what that costs on a CPU, before it starts.
+
+    The defaults are the paper's (1M steps, SAC 2x1024 with batch 512), which suit a GPU;
+    on a CPU they take days, so the line says so and names the setting README's CPU runs use.
+    """
+    from orca_torch.agents import agent_config
+    from orca_torch.training.config import parse_agent_options
+
+    options = parse_agent_options(cfg.agent, cfg.agent_options, fast=cfg.fast)
+    acfg = agent_config(cfg.agent, fast=cfg.fast, **options)
+    every = acfg.update_every
+    agent = (f"{cfg.agent} hidden {acfg.hidden}, batch {acfg.batch_size}, an update every "
+             f"{every} step{'s' if every > 1 else ''}")
+    line = (f"training {cfg.task} with reward {cfg.reward}: {cfg.steps:,} steps, {agent} "
+            f"-> {cfg.run_dir}")
+    slow = {"sac": _PAPER_SAC_UPDATE_S, "drqv2": _DRQV2_UPDATE_S}[cfg.agent]
+    if not cfg.fast and acfg.hidden >= 1024 and not torch_cuda():
+        hours = max(cfg.steps - acfg.random_steps, 0) / every * slow / 3600
+        line += (f"\n  these are the paper's settings, for a GPU: at about {slow} s an update on "
+                 f"this kind of CPU the run needs about {hours:,.0f} h. README's CPU runs use "
+                 f"--agent sac --fast --steps 50000 (18-23 min a run; 9-19 with --agent-opt "
+                 f"update_every=2).")
+    return line
+
+
+def torch_cuda() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
 
 
 def _positive(name: str):
