@@ -1,27 +1,5 @@
-"""Reward modules: demos as buffers, an encoder, and a method of the functional core.
-
-``SequenceReward(method, demos)`` rewards whole learner trajectories for following the demos
-(any method of :func:`orca_torch.functional.reward_fn_names`); ``ORCAReward(demos)`` and one
-shortcut per baseline fix the method. The module holds the demo embeddings (padded, with
-their lengths) as buffers, so ``.to(device)``, ``state_dict()`` and ``torch.save`` work, and
-it calls the pure functions of :mod:`orca_torch.functional` for the maths.
-
-Input is a tensor ``(B, T, ...)`` of frames or features, or a TensorDict with batch dims
-``[B, T]`` (padded, with a mask such as ``("collector", "mask")``) or flat ``[M]``
-(trajectories delimited by ``("collector", "traj_ids")`` or ``("next", "done")``); the
-rewards come back as ``(B, T)`` or are written into the TensorDict. Features that need a
-whole trajectory from its reset frame (Metaworld's object displacement since reset) come
-from ``trajectory_features``; :class:`RewardSchedule` switches modules by env step.
-
-Example:
-    >>> import torch
-    >>> from orca_torch import ORCAReward
-    >>> demo = torch.linspace(0, 1, 5)[:, None].repeat(1, 2)  # (N=5, F=2) states
-    >>> reward = ORCAReward(demo, metric="euclidean")  # scale="progress", the default
-    >>> rollouts = torch.stack([demo, demo.flip(0)])  # in order, and reversed
-    >>> r = reward(rollouts)  # (B=2, T=5)
-    >>> bool(r[0].sum() > r[1].sum())
-    True
+"""SequenceReward: demos as buffers, features, a method of the functional core, pooling
+and scale; ORCAReward and one shortcut per baseline.
 """
 
 from __future__ import annotations
@@ -49,217 +27,29 @@ from orca_torch.functional import (
     reward_fn_names,
 )
 from orca_torch.functional.utils import describe, pad_sequences
-
-__all__ = [
-    "RewardSanityError",
-    "RewardSchedule",
-    "SequenceReward",
-    "demo_tensors",
-    "parse_reward_schedule",
-    "segment_trajectories",
-    "ORCAReward",
-    "OTReward",
-    "TemporalOTReward",
-    "DTWReward",
-    "ThresholdReward",
-    "FinalFrameReward",
-    "EvenReward",
-]
-
-_NAMED_SCALES = ("first_episode", "bounded", "calibrated", "progress")
-# ORCA shapes measured in each demo's own cost unit (they hold the demo_cost_scale buffer)
-DEMO_UNIT_SCALES = ("calibrated", "progress")
-# scales whose factor target_return / |sum| is fixed on the first trajectory rewarded
-FIRST_EPISODE_SCALES = ("first_episode", *DEMO_UNIT_SCALES)
-# the summed reward that factor gives the first trajectory, unless told otherwise
-DEFAULT_TARGET_RETURN = 10.0
+from orca_torch.rewards.inputs import (
+    _accepts_lengths,
+    _as_demo_list,
+    _check_mask,
+    _key_error,
+    _no_valid_step_error,
+    _strip_next,
+    segment_trajectories,
+)
+from orca_torch.rewards.spec import (
+    DEFAULT_TARGET_RETURN,
+    DEMO_UNIT_SCALES,
+    FIRST_EPISODE_SCALES,
+    check_scale,
+)
 
 
-# ------------------------------------------------------------------------------ helpers
-def demo_tensors(demos: Any, demo_key: NestedKey, what: str = "(N, ...)") -> list[Tensor]:
-    """The demos as a list of tensors: one tensor, a non-empty list of them, or Demo
-    TensorDicts read at ``demo_key`` (for the reward modules, learned ones included).
-
-    Raises:
-        TypeError: not a tensor, TensorDict or non-empty list of them.
-        KeyError: a TensorDict without ``demo_key``.
-    """
-    if isinstance(demos, (Tensor, TensorDictBase)):
-        demos = [demos]
-    if not isinstance(demos, Sequence) or isinstance(demos, str) or len(demos) == 0:
-        raise TypeError(
-            f"demos must be a tensor {what} or a non-empty list of them (or Demo "
-            f"TensorDicts), got {type(demos).__name__}."
-        )
-    out = []
-    for i, d in enumerate(demos):
-        if isinstance(d, TensorDictBase):
-            if demo_key not in d.keys(include_nested=True):
-                raise KeyError(
-                    f"demo {i} has no key {demo_key!r} (it has {sorted(map(str, d.keys()))}); "
-                    f"choose the entry with demo_key=..."
-                )
-            d = d.get(demo_key)
-        if not isinstance(d, Tensor):
-            raise TypeError(f"demo {i} must be a torch.Tensor, got {type(d).__name__}.")
-        out.append(d)
-    return out
-
-
-def _as_demo_list(demos: Any, demo_key: NestedKey) -> list[Tensor]:
-    out = demo_tensors(demos, demo_key)
-    for i, d in enumerate(out):
-        if d.dim() < 2:
-            raise ValueError(
-                f"demo {i} must have shape (N, F) (features) or (N, H, W, C) / (N, C, H, W) "
-                f"(frames), got {describe(d)}."
-            )
-        if d.shape[0] == 0:
-            raise ValueError(f"demo {i} is empty: it has no frames ({describe(d)}).")
-    shapes = {tuple(d.shape[1:]) for d in out}
-    if len(shapes) > 1:
-        raise ValueError(
-            f"all demos must have the same frame shape, got {sorted(shapes)}; demos may "
-            f"differ in length only."
-        )
-    return out
-
-
-def _key_error(td: TensorDictBase, keys: Sequence[NestedKey], what: str) -> KeyError:
-    have = sorted(str(k) for k in td.keys(include_nested=True, leaves_only=True))
-    return KeyError(f"the TensorDict has no {what} {list(keys)}; its keys are {have}.")
-
-
-def _check_mask(mask: Tensor, shape: tuple[int, int]) -> Tensor:
-    if not isinstance(mask, Tensor) or mask.dtype != torch.bool:
-        got = describe(mask) if isinstance(mask, Tensor) else type(mask).__name__
-        raise TypeError(f"mask must be a bool tensor of shape {shape}, got {got}.")
-    if mask.dim() == 3 and mask.shape[-1] == 1:
-        mask = mask[..., 0]
-    if tuple(mask.shape) != tuple(shape):
-        raise ValueError(f"mask must have shape {shape} (B, T), got {describe(mask)}.")
-    return mask
-
-
-def _no_valid_step_error() -> ValueError:
-    return ValueError(
-        "the mask has a trajectory with no valid step (or no True entry at all): every "
-        "trajectory needs at least one valid step; drop empty rows before computing rewards."
-    )
-
-
-def segment_trajectories(
-    td: TensorDictBase,
-    *,
-    mask_key: NestedKey | None = ("collector", "mask"),
-    traj_key: NestedKey | None = ("collector", "traj_ids"),
-    done_key: NestedKey | None = ("next", "done"),
-) -> tuple[Tensor, Tensor, Tensor]:
-    """Finds the trajectories of a TensorDict batch.
-
-    A trajectory is a maximal run of consecutive valid steps (``mask_key`` True where the
-    entry exists) along the last batch dim, within one row, with one trajectory id
-    (``traj_key``, where it exists) and not crossing a done step (``done_key``).
-
-    Args:
-        td: batch dims ``[B, T]`` (rows of padded or consecutive steps) or ``[M]`` (flat,
-            trajectories one after another; needs ``traj_key`` or ``done_key``).
-
-    Returns:
-        ``(index, lengths, last)``: ``index`` ``(S, T_max)`` int64 positions of the steps of
-        each of the S trajectories in the flattened batch (``-1`` on padding),
-        ``lengths`` ``(S,)``, and ``last`` ``(S,)`` the flat position of each one's last step.
-    """
-    if td.batch_dims not in (1, 2):
-        raise ValueError(
-            f"the TensorDict must have batch dims [B, T] (padded trajectories) or [M] (flat, "
-            f"with {traj_key!r} or {done_key!r}), got batch size {tuple(td.batch_size)}."
-        )
-    shape = tuple(td.batch_size)
-    M = math.prod(shape)
-    T = shape[-1]
-    keys = td.keys(include_nested=True)
-    device = td.device if td.device is not None else torch.device("cpu")
-    valid = torch.ones(shape, dtype=torch.bool)
-    if mask_key is not None and mask_key in keys:
-        valid = td.get(mask_key)
-        valid = valid.reshape(shape) if valid.numel() == M else valid
-        if valid.dtype != torch.bool or tuple(valid.shape) != shape:
-            raise ValueError(f"{mask_key!r} must be bool of shape {shape}, got {describe(valid)}.")
-    valid = valid.reshape(-1).cpu()
-    tid = td.get(traj_key).reshape(-1).cpu() if traj_key is not None and traj_key in keys else None
-    done = td.get(done_key).reshape(-1).cpu() if done_key is not None and done_key in keys else None
-    if done is not None and done.numel() != M:
-        raise ValueError(
-            f"{done_key!r} must have one entry per step, got {describe(td.get(done_key))}."
-        )
-    if len(shape) == 1 and tid is None and done is None:
-        raise _key_error(
-            td, [traj_key, done_key], "trajectory delimiter: a flat batch needs one of"
-        )
-    pos = torch.nonzero(valid).reshape(-1)
-    if pos.numel() == 0:
-        raise _no_valid_step_error()
-    if len(shape) == 2 and not bool(valid.reshape(shape).any(-1).all()):
-        raise _no_valid_step_error()
-    start = torch.ones_like(pos, dtype=torch.bool)
-    if pos.numel() > 1:
-        prev, cur = pos[:-1], pos[1:]
-        b = cur != prev + 1
-        b |= (cur // T) != (prev // T)
-        if tid is not None:
-            b |= tid[cur] != tid[prev]
-        if done is not None:
-            b |= done[prev].bool()
-        start[1:] = b
-    seg = torch.cumsum(start.long(), 0) - 1
-    S = int(seg[-1]) + 1
-    lengths = torch.bincount(seg, minlength=S)
-    first = torch.nonzero(start).reshape(-1)
-    offset = torch.arange(pos.numel()) - first[seg]
-    index = torch.full((S, int(lengths.max())), -1, dtype=torch.long)
-    index[seg, offset] = pos
-    last = pos[first + lengths - 1]
-    return index.to(device), lengths.to(device), last.to(device)
-
-
-# ------------------------------------------------------------------------------ module
 class RewardSanityError(RuntimeError):
     """Rewards (or the value estimates trained on them) left a sane range.
 
     Raised instead of clipping: the message names the value, the limit and the knob to turn
     (``tau``, ``scale``, ``reward_limit``).
     """
-
-
-def _check_scale(scale: Any) -> str | float | None:
-    if scale is None or scale in _NAMED_SCALES:
-        return scale
-    if isinstance(scale, bool) or not isinstance(scale, (int, float)):
-        raise ValueError(
-            f"scale must be None, one of {list(_NAMED_SCALES)} or a number > 0, got {scale!r}."
-        )
-    if not (math.isfinite(scale) and scale > 0):
-        raise ValueError(f"a numeric scale must be finite and > 0, got {scale!r}.")
-    return float(scale)
-
-
-def _accepts_lengths(fn: Any) -> bool:
-    target = fn.forward if isinstance(fn, nn.Module) else fn
-    try:
-        params = inspect.signature(target).parameters
-    except (TypeError, ValueError):
-        return False
-    return "lengths" in params or any(
-        p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()
-    )
-
-
-def _strip_next(key: NestedKey) -> NestedKey | None:
-    key = unravel_key(key)
-    if isinstance(key, tuple) and len(key) > 1 and key[0] == "next":
-        return key[1] if len(key) == 2 else key[1:]
-    return None
 
 
 class SequenceReward(nn.Module):
@@ -418,7 +208,7 @@ class SequenceReward(nn.Module):
             raise ValueError(
                 f"unknown reward method {method!r}; expected one of {reward_fn_names()}."
             )
-        scale = _check_scale(scale)
+        scale = check_scale(scale)
         if pool not in ("trajectory", "step"):
             raise ValueError(f"pool must be 'trajectory' or 'step', got {pool!r}.")
         if not (isinstance(context, int) and context >= 1):
@@ -996,153 +786,6 @@ class SequenceReward(nn.Module):
             f"metric={self.metric!r}, context={self.context}, pool={self.pool!r}, "
             f"scale={self.scale!r}"
         )
-
-
-# ------------------------------------------------------------------------------ schedule
-def parse_reward_schedule(spec: str) -> list[tuple[str, int | None]]:
-    """``"temporal_ot:500000,orca"`` -> ``[("temporal_ot", 500000), ("orca", None)]``.
-
-    Each entry is ``name[:steps]``: the method is used for that many env steps, the last
-    one for the rest of the run. Names are checked against ``known`` methods by
-    :class:`RewardSchedule`'s callers; this parser checks the syntax only.
-    """
-    if not isinstance(spec, str) or not spec.strip():
-        raise ValueError(
-            f"a reward schedule is a method name or a list like 'temporal_ot:500000,orca', "
-            f"got {spec!r}."
-        )
-    out: list[tuple[str, int | None]] = []
-    parts = [p.strip() for p in spec.split(",")]
-    for i, part in enumerate(parts):
-        name, sep, steps = part.partition(":")
-        if not name:
-            raise ValueError(f"empty method name in the reward schedule {spec!r}.")
-        if sep:
-            if not steps.isdigit() or int(steps) <= 0:
-                raise ValueError(
-                    f"steps of {name!r} in {spec!r} must be a positive integer, got {steps!r}."
-                )
-            if i == len(parts) - 1:
-                raise ValueError(
-                    f"the last method of {spec!r} runs for the rest of the run: drop its "
-                    f"':{steps}'."
-                )
-            out.append((name, int(steps)))
-        elif i < len(parts) - 1:
-            raise ValueError(
-                f"every method but the last needs a step count, e.g. '{name}:500000', in "
-                f"{spec!r}."
-            )
-        else:
-            out.append((name, None))
-    return out
-
-
-_SHARED_KEYS = ("in_key", "initial_key", "out_key", "env_reward_key", "mask_key", "traj_key",
-                "done_key")
-
-
-class RewardSchedule(nn.Module):
-    """Several reward modules used one after the other, by env step.
-
-    The paper pretrains with TemporalOT and then switches to ORCA
-    (``"temporal_ot:500000,orca"``). Each stage is a :class:`SequenceReward` with its own
-    scale; :meth:`set_step` picks the stage, and the schedule is used wherever a
-    :class:`SequenceReward` is (e.g. :class:`~orca_torch.transforms.TrajectoryRewardTransform`).
-    Its ``state_dict`` holds every stage's state (demos, features, fixed scales), the step and
-    the active stage.
-
-    Args:
-        stages: ``[(module, steps), ..., (module, None)]``: each module but the last is
-            used for ``steps`` env steps; the last for the rest. The stages must share their
-            TensorDict keys.
-
-    Example:
-        >>> demo = torch.rand(6, 2)
-        >>> s = RewardSchedule([(SequenceReward("temporal_ot", demo), 100),
-        ...                     (ORCAReward(demo), None)])
-        >>> s.set_step(99); s.active.method
-        'temporal_ot'
-        >>> s.set_step(100); s.active.method
-        'orca'
-    """
-
-    def __init__(self, stages: Sequence[tuple[SequenceReward, int | None]]) -> None:
-        super().__init__()
-        if not isinstance(stages, Sequence) or len(stages) == 0:
-            raise ValueError("RewardSchedule needs a non-empty list of (module, steps) pairs.")
-        modules, bounds, acc = [], [], 0
-        for i, stage in enumerate(stages):
-            if not (isinstance(stage, tuple) and len(stage) == 2):
-                raise TypeError(f"stage {i} must be a (module, steps) pair, got {stage!r}.")
-            module, steps = stage
-            if not isinstance(module, SequenceReward):
-                raise TypeError(
-                    f"stage {i} must hold a SequenceReward, got {type(module).__name__}."
-                )
-            last = i == len(stages) - 1
-            if last and steps is not None:
-                raise ValueError("the last stage runs for the rest of the run: give it None.")
-            if not last and not (isinstance(steps, int) and steps > 0):
-                raise ValueError(f"stage {i} needs a step count > 0, got {steps!r}.")
-            for key in _SHARED_KEYS:
-                if getattr(module, key) != getattr(stages[0][0], key):
-                    raise ValueError(
-                        f"every stage must use the same {key}: stage 0 has "
-                        f"{getattr(stages[0][0], key)!r}, stage {i} {getattr(module, key)!r}."
-                    )
-            acc = math.inf if steps is None else acc + steps
-            modules.append(module)
-            bounds.append(acc)
-        self.stages = nn.ModuleList(modules)
-        self.bounds = bounds
-        self.register_buffer("step", torch.zeros((), dtype=torch.long))
-        self.register_buffer("active_index", torch.zeros((), dtype=torch.long))
-
-    @classmethod
-    def from_spec(cls, spec: str, make: Callable[[str], SequenceReward]) -> RewardSchedule:
-        """A schedule from ``"name[:steps],...,name"`` and ``make(name) -> module``."""
-        return cls([(make(name), steps) for name, steps in parse_reward_schedule(spec)])
-
-    def index_at(self, step: int) -> int:
-        """The stage in use at env step ``step``."""
-        for i, bound in enumerate(self.bounds):
-            if step < bound:
-                return i
-        return len(self.bounds) - 1
-
-    def set_step(self, step: int) -> None:
-        """Env steps so far: selects the active stage."""
-        self.step.fill_(int(step))
-        self.active_index.fill_(self.index_at(int(step)))
-
-    @property
-    def active(self) -> SequenceReward:
-        """The stage in use."""
-        return self.stages[int(self.active_index)]
-
-    def __getattr__(self, name: str) -> Any:
-        # the shared keys and the active stage's settings, so that the schedule can stand
-        # wherever a SequenceReward does
-        if name in _SHARED_KEYS or name in ("method", "uses_trajectory_features", "scale",
-                                            "scale_factor", "feature_dim", "num_demos"):
-            return getattr(self.active, name)
-        return super().__getattr__(name)
-
-    def forward(self, x, **kwargs):
-        """The active stage's :meth:`SequenceReward.forward`."""
-        return self.active(x, **kwargs)
-
-    def reward_tensordict(self, td: TensorDictBase, **kwargs):
-        """The active stage's :meth:`SequenceReward.reward_tensordict`."""
-        return self.active.reward_tensordict(td, **kwargs)
-
-    def extra_repr(self) -> str:
-        spans = ", ".join(
-            f"{m.method} until {'end' if b == math.inf else int(b)}"
-            for m, b in zip(self.stages, self.bounds, strict=True)
-        )
-        return f"{spans}; active {self.active.method!r} at step {int(self.step)}"
 
 
 # ------------------------------------------------------------------------------ shortcuts

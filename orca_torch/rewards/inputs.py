@@ -1,0 +1,185 @@
+"""Inputs of the reward modules: demos as tensors, trajectories from TensorDict batches.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+from tensordict.utils import unravel_key
+from torch import Tensor, nn
+
+from orca_torch.functional.utils import describe
+
+
+# ------------------------------------------------------------------------------ helpers
+def demo_tensors(demos: Any, demo_key: NestedKey, what: str = "(N, ...)") -> list[Tensor]:
+    """The demos as a list of tensors: one tensor, a non-empty list of them, or Demo
+    TensorDicts read at ``demo_key`` (for the reward modules, learned ones included).
+
+    Raises:
+        TypeError: not a tensor, TensorDict or non-empty list of them.
+        KeyError: a TensorDict without ``demo_key``.
+    """
+    if isinstance(demos, (Tensor, TensorDictBase)):
+        demos = [demos]
+    if not isinstance(demos, Sequence) or isinstance(demos, str) or len(demos) == 0:
+        raise TypeError(
+            f"demos must be a tensor {what} or a non-empty list of them (or Demo "
+            f"TensorDicts), got {type(demos).__name__}."
+        )
+    out = []
+    for i, d in enumerate(demos):
+        if isinstance(d, TensorDictBase):
+            if demo_key not in d.keys(include_nested=True):
+                raise KeyError(
+                    f"demo {i} has no key {demo_key!r} (it has {sorted(map(str, d.keys()))}); "
+                    f"choose the entry with demo_key=..."
+                )
+            d = d.get(demo_key)
+        if not isinstance(d, Tensor):
+            raise TypeError(f"demo {i} must be a torch.Tensor, got {type(d).__name__}.")
+        out.append(d)
+    return out
+
+
+def _as_demo_list(demos: Any, demo_key: NestedKey) -> list[Tensor]:
+    out = demo_tensors(demos, demo_key)
+    for i, d in enumerate(out):
+        if d.dim() < 2:
+            raise ValueError(
+                f"demo {i} must have shape (N, F) (features) or (N, H, W, C) / (N, C, H, W) "
+                f"(frames), got {describe(d)}."
+            )
+        if d.shape[0] == 0:
+            raise ValueError(f"demo {i} is empty: it has no frames ({describe(d)}).")
+    shapes = {tuple(d.shape[1:]) for d in out}
+    if len(shapes) > 1:
+        raise ValueError(
+            f"all demos must have the same frame shape, got {sorted(shapes)}; demos may "
+            f"differ in length only."
+        )
+    return out
+
+
+def _key_error(td: TensorDictBase, keys: Sequence[NestedKey], what: str) -> KeyError:
+    have = sorted(str(k) for k in td.keys(include_nested=True, leaves_only=True))
+    return KeyError(f"the TensorDict has no {what} {list(keys)}; its keys are {have}.")
+
+
+def _check_mask(mask: Tensor, shape: tuple[int, int]) -> Tensor:
+    if not isinstance(mask, Tensor) or mask.dtype != torch.bool:
+        got = describe(mask) if isinstance(mask, Tensor) else type(mask).__name__
+        raise TypeError(f"mask must be a bool tensor of shape {shape}, got {got}.")
+    if mask.dim() == 3 and mask.shape[-1] == 1:
+        mask = mask[..., 0]
+    if tuple(mask.shape) != tuple(shape):
+        raise ValueError(f"mask must have shape {shape} (B, T), got {describe(mask)}.")
+    return mask
+
+
+def _no_valid_step_error() -> ValueError:
+    return ValueError(
+        "the mask has a trajectory with no valid step (or no True entry at all): every "
+        "trajectory needs at least one valid step; drop empty rows before computing rewards."
+    )
+
+
+def segment_trajectories(
+    td: TensorDictBase,
+    *,
+    mask_key: NestedKey | None = ("collector", "mask"),
+    traj_key: NestedKey | None = ("collector", "traj_ids"),
+    done_key: NestedKey | None = ("next", "done"),
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Finds the trajectories of a TensorDict batch.
+
+    A trajectory is a maximal run of consecutive valid steps (``mask_key`` True where the
+    entry exists) along the last batch dim, within one row, with one trajectory id
+    (``traj_key``, where it exists) and not crossing a done step (``done_key``).
+
+    Args:
+        td: batch dims ``[B, T]`` (rows of padded or consecutive steps) or ``[M]`` (flat,
+            trajectories one after another; needs ``traj_key`` or ``done_key``).
+
+    Returns:
+        ``(index, lengths, last)``: ``index`` ``(S, T_max)`` int64 positions of the steps of
+        each of the S trajectories in the flattened batch (``-1`` on padding),
+        ``lengths`` ``(S,)``, and ``last`` ``(S,)`` the flat position of each one's last step.
+    """
+    if td.batch_dims not in (1, 2):
+        raise ValueError(
+            f"the TensorDict must have batch dims [B, T] (padded trajectories) or [M] (flat, "
+            f"with {traj_key!r} or {done_key!r}), got batch size {tuple(td.batch_size)}."
+        )
+    shape = tuple(td.batch_size)
+    M = math.prod(shape)
+    T = shape[-1]
+    keys = td.keys(include_nested=True)
+    device = td.device if td.device is not None else torch.device("cpu")
+    valid = torch.ones(shape, dtype=torch.bool)
+    if mask_key is not None and mask_key in keys:
+        valid = td.get(mask_key)
+        valid = valid.reshape(shape) if valid.numel() == M else valid
+        if valid.dtype != torch.bool or tuple(valid.shape) != shape:
+            raise ValueError(f"{mask_key!r} must be bool of shape {shape}, got {describe(valid)}.")
+    valid = valid.reshape(-1).cpu()
+    tid = td.get(traj_key).reshape(-1).cpu() if traj_key is not None and traj_key in keys else None
+    done = td.get(done_key).reshape(-1).cpu() if done_key is not None and done_key in keys else None
+    if done is not None and done.numel() != M:
+        raise ValueError(
+            f"{done_key!r} must have one entry per step, got {describe(td.get(done_key))}."
+        )
+    if len(shape) == 1 and tid is None and done is None:
+        raise _key_error(
+            td, [traj_key, done_key], "trajectory delimiter: a flat batch needs one of"
+        )
+    pos = torch.nonzero(valid).reshape(-1)
+    if pos.numel() == 0:
+        raise _no_valid_step_error()
+    if len(shape) == 2 and not bool(valid.reshape(shape).any(-1).all()):
+        raise _no_valid_step_error()
+    start = torch.ones_like(pos, dtype=torch.bool)
+    if pos.numel() > 1:
+        prev, cur = pos[:-1], pos[1:]
+        b = cur != prev + 1
+        b |= (cur // T) != (prev // T)
+        if tid is not None:
+            b |= tid[cur] != tid[prev]
+        if done is not None:
+            b |= done[prev].bool()
+        start[1:] = b
+    seg = torch.cumsum(start.long(), 0) - 1
+    S = int(seg[-1]) + 1
+    lengths = torch.bincount(seg, minlength=S)
+    first = torch.nonzero(start).reshape(-1)
+    offset = torch.arange(pos.numel()) - first[seg]
+    index = torch.full((S, int(lengths.max())), -1, dtype=torch.long)
+    index[seg, offset] = pos
+    last = pos[first + lengths - 1]
+    return index.to(device), lengths.to(device), last.to(device)
+
+
+# ------------------------------------------------------------------------------ module
+def _accepts_lengths(fn: Any) -> bool:
+    target = fn.forward if isinstance(fn, nn.Module) else fn
+    try:
+        params = inspect.signature(target).parameters
+    except (TypeError, ValueError):
+        return False
+    return "lengths" in params or any(
+        p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()
+    )
+
+
+def _strip_next(key: NestedKey) -> NestedKey | None:
+    key = unravel_key(key)
+    if isinstance(key, tuple) and len(key) > 1 and key[0] == "next":
+        return key[1] if len(key) == 2 else key[1:]
+    return None
+
+

@@ -1,0 +1,123 @@
+"""RewardSchedule: several reward modules one after the other, by env step.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from orca_torch.rewards.sequence import SequenceReward
+from orca_torch.rewards.spec import parse_reward_schedule
+
+_SHARED_KEYS = ("in_key", "initial_key", "out_key", "env_reward_key", "mask_key", "traj_key",
+                "done_key")
+
+
+class RewardSchedule(nn.Module):
+    """Several reward modules used one after the other, by env step.
+
+    The paper pretrains with TemporalOT and then switches to ORCA
+    (``"temporal_ot:500000,orca"``). Each stage is a :class:`SequenceReward` with its own
+    scale; :meth:`set_step` picks the stage, and the schedule is used wherever a
+    :class:`SequenceReward` is (e.g. :class:`~orca_torch.transforms.TrajectoryRewardTransform`).
+    Its ``state_dict`` holds every stage's state (demos, features, fixed scales), the step and
+    the active stage.
+
+    Args:
+        stages: ``[(module, steps), ..., (module, None)]``: each module but the last is
+            used for ``steps`` env steps; the last for the rest. The stages must share their
+            TensorDict keys.
+
+    Example:
+        >>> demo = torch.rand(6, 2)
+        >>> s = RewardSchedule([(SequenceReward("temporal_ot", demo), 100),
+        ...                     (ORCAReward(demo), None)])
+        >>> s.set_step(99); s.active.method
+        'temporal_ot'
+        >>> s.set_step(100); s.active.method
+        'orca'
+    """
+
+    def __init__(self, stages: Sequence[tuple[SequenceReward, int | None]]) -> None:
+        super().__init__()
+        if not isinstance(stages, Sequence) or len(stages) == 0:
+            raise ValueError("RewardSchedule needs a non-empty list of (module, steps) pairs.")
+        modules, bounds, acc = [], [], 0
+        for i, stage in enumerate(stages):
+            if not (isinstance(stage, tuple) and len(stage) == 2):
+                raise TypeError(f"stage {i} must be a (module, steps) pair, got {stage!r}.")
+            module, steps = stage
+            if not isinstance(module, SequenceReward):
+                raise TypeError(
+                    f"stage {i} must hold a SequenceReward, got {type(module).__name__}."
+                )
+            last = i == len(stages) - 1
+            if last and steps is not None:
+                raise ValueError("the last stage runs for the rest of the run: give it None.")
+            if not last and not (isinstance(steps, int) and steps > 0):
+                raise ValueError(f"stage {i} needs a step count > 0, got {steps!r}.")
+            for key in _SHARED_KEYS:
+                if getattr(module, key) != getattr(stages[0][0], key):
+                    raise ValueError(
+                        f"every stage must use the same {key}: stage 0 has "
+                        f"{getattr(stages[0][0], key)!r}, stage {i} {getattr(module, key)!r}."
+                    )
+            acc = math.inf if steps is None else acc + steps
+            modules.append(module)
+            bounds.append(acc)
+        self.stages = nn.ModuleList(modules)
+        self.bounds = bounds
+        self.register_buffer("step", torch.zeros((), dtype=torch.long))
+        self.register_buffer("active_index", torch.zeros((), dtype=torch.long))
+
+    @classmethod
+    def from_spec(cls, spec: str, make: Callable[[str], SequenceReward]) -> RewardSchedule:
+        """A schedule from ``"name[:steps],...,name"`` and ``make(name) -> module``."""
+        return cls([(make(name), steps) for name, steps in parse_reward_schedule(spec)])
+
+    def index_at(self, step: int) -> int:
+        """The stage in use at env step ``step``."""
+        for i, bound in enumerate(self.bounds):
+            if step < bound:
+                return i
+        return len(self.bounds) - 1
+
+    def set_step(self, step: int) -> None:
+        """Env steps so far: selects the active stage."""
+        self.step.fill_(int(step))
+        self.active_index.fill_(self.index_at(int(step)))
+
+    @property
+    def active(self) -> SequenceReward:
+        """The stage in use."""
+        return self.stages[int(self.active_index)]
+
+    def __getattr__(self, name: str) -> Any:
+        # the shared keys and the active stage's settings, so that the schedule can stand
+        # wherever a SequenceReward does
+        if name in _SHARED_KEYS or name in ("method", "uses_trajectory_features", "scale",
+                                            "scale_factor", "feature_dim", "num_demos"):
+            return getattr(self.active, name)
+        return super().__getattr__(name)
+
+    def forward(self, x, **kwargs):
+        """The active stage's :meth:`SequenceReward.forward`."""
+        return self.active(x, **kwargs)
+
+    def reward_tensordict(self, td: TensorDictBase, **kwargs):
+        """The active stage's :meth:`SequenceReward.reward_tensordict`."""
+        return self.active.reward_tensordict(td, **kwargs)
+
+    def extra_repr(self) -> str:
+        spans = ", ".join(
+            f"{m.method} until {'end' if b == math.inf else int(b)}"
+            for m, b in zip(self.stages, self.bounds, strict=True)
+        )
+        return f"{spans}; active {self.active.method!r} at step {int(self.step)}"
+
+
