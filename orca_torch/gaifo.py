@@ -33,6 +33,14 @@ Inputs go through ``features`` (a fixed callable on states, e.g. :class:`StatePr
 the elapsed-time entry that orca_torch's envs append) and, by default, a standardisation
 with the demo's mean and standard deviation (buffers), before the discriminator.
 
+Every state it is given is checked first (a float tensor of the demos' width; with
+:func:`~orca_torch.functional.value_checks` on, the default, finite in the entries the
+discriminator sees): a NaN or inf state is a ``ValueError`` naming the key and its first bad
+index, raised before anything changes. :meth:`GAIfOReward.update` also refuses to step on a
+non-finite output, loss or gradient (:class:`~orca_torch.rewards.RewardSanityError`, with
+the value checks on or off): the parameters and the Adam state stay as they were, so one bad
+batch can never turn every later reward NaN.
+
 GAIfO needs one-step transitions ``(s_t, s_{t+1})`` and rewards that are recomputed at
 sampling: it works with one-step agents (state SAC). An n-step return
 (``MultiStepTransform``) is summed when the data is *stored*, from rewards GAIfO only
@@ -69,8 +77,9 @@ from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Compose, MultiStepTransform, Transform
 from torchrl.objectives import GAILLoss
 
+from orca_torch.functional import value_checks_enabled
 from orca_torch.functional.utils import describe
-from orca_torch.rewards import demo_tensors
+from orca_torch.rewards import RewardSanityError, demo_tensors
 
 __all__ = ["GAIfOReward", "GAIfORewardTransform", "StatePrefix", "GAIFO_REWARDS"]
 
@@ -160,6 +169,31 @@ def _demo_list(demos: Any, demo_key: NestedKey) -> list[Tensor]:
             f"differ in length only."
         )
     return out
+
+
+def _check_finite_inputs(out: Tensor, states: Tensor, what: str) -> None:
+    """Raises when the discriminator's inputs ``out`` (``(..., F)``, from ``states``
+    ``(..., S)``) are not all finite, naming the first bad index and the cause."""
+    finite = torch.isfinite(out)
+    if bool(finite.all()):
+        return
+    row = tuple(torch.nonzero(~finite.all(-1))[0].tolist())  # leading index of the first
+    raw = states[row] if row else states
+    raw_bad = ~torch.isfinite(raw)
+    if bool(raw_bad.any()):
+        entry = int(torch.nonzero(raw_bad.reshape(-1))[0])
+        kind = "NaN" if bool(torch.isnan(raw).any()) else "inf"
+        cause = (f"{kind} at state index {row + (entry,)} of {describe(states)}")
+        fix = ("Fix the env or transform that produced it, or end the episode / drop such "
+               "transitions before they reach the replay buffer or the reward.")
+    else:
+        cause = (f"finite states at index {row} of {describe(states)} whose features are not "
+                 f"finite in float32 (too large for float32, or the features map gives NaN)")
+        fix = "Rescale the states or fix the features map."
+    raise ValueError(
+        f"{what} must be finite (a single NaN or inf state would make every later GAIfO "
+        f"reward NaN), got {cause}. {fix} Nothing was changed."
+    )
 
 
 class GAIfOReward(nn.Module):
@@ -321,10 +355,20 @@ class GAIfOReward(nn.Module):
         return out
 
     def _features(self, states: Tensor, what: str) -> Tensor:
-        """Checked, featurised, standardised float32 inputs ``(..., F)``."""
+        """Checked, featurised, standardised float32 inputs ``(..., F)``.
+
+        Structural checks (a float tensor of at least one dim, the demos' width) always run;
+        the value check (every input the discriminator sees is finite) follows
+        :func:`~orca_torch.functional.value_checks`.
+        """
         if not isinstance(states, Tensor):
             raise TypeError(f"{what} must be a torch.Tensor, got {type(states).__name__}.")
-        if not states.is_floating_point() or states.dim() < 1:
+        if not states.is_floating_point():
+            raise TypeError(
+                f"{what} must be floating-point states (..., S), got {describe(states)}. "
+                f"Convert them first, e.g. states.float()."
+            )
+        if states.dim() < 1:
             raise ValueError(f"{what} must be float states (..., S), got {describe(states)}.")
         with torch.no_grad():
             f = self._raw_features(states.to(self.feature_mean.device, torch.float32), what)
@@ -339,7 +383,10 @@ class GAIfOReward(nn.Module):
                 f"state width mismatch: {raw}. Pass learner states like the demo's, or a "
                 f"features map (e.g. StatePrefix({self.state_dim}) to drop a time entry)."
             )
-        return ((f - self.feature_mean) / self.feature_std).to(torch.float32)
+        out = ((f - self.feature_mean) / self.feature_std).to(torch.float32)
+        if value_checks_enabled():
+            _check_finite_inputs(out, states, what)
+        return out
 
     def _logits(self, s: Tensor, s_next: Tensor) -> Tensor:
         loss = self.loss_module
@@ -359,6 +406,12 @@ class GAIfOReward(nn.Module):
                 f"{have}. Set obs_key / next_obs_key to where the states are."
             )
         s, s_next = td.get(self.obs_key), td.get(self.next_obs_key)
+        for key, x in ((self.obs_key, s), (self.next_obs_key, s_next)):
+            if not isinstance(x, Tensor):
+                raise TypeError(
+                    f"{where}: the learner states at {key!r} must be a tensor, got "
+                    f"{type(x).__name__}."
+                )
         if s.shape != s_next.shape:
             raise ValueError(
                 f"{where}: {self.obs_key!r} is {describe(s)} but {self.next_obs_key!r} is "
@@ -371,31 +424,34 @@ class GAIfOReward(nn.Module):
         """The discriminator's logit ``log D - log(1 - D)`` of transitions, no gradients.
 
         Args:
-            obs: ``(..., S)`` states.
-            next_obs: ``(..., S)`` next states.
+            obs: ``(..., S)`` finite float states (NaN or inf is a ``ValueError`` naming the
+                first bad index, unless :func:`~orca_torch.functional.value_checks` is off).
+            next_obs: ``(..., S)`` next states, likewise.
 
         Returns:
             ``(...)`` logits; ``torch.sigmoid`` of them is ``D``.
         """
+        return self._checked_logits(obs, next_obs, "obs", "next_obs")
+
+    def _checked_logits(self, obs: Tensor, next_obs: Tensor, what: str, what_next: str
+                        ) -> Tensor:
         if isinstance(obs, Tensor) and isinstance(next_obs, Tensor) and obs.shape != next_obs.shape:
             raise ValueError(
-                f"obs is {describe(obs)} but next_obs is {describe(next_obs)}; they must match."
+                f"{what} is {describe(obs)} but {what_next} is {describe(next_obs)}; they "
+                f"must match."
             )
-        s, s_next = self._features(obs, "obs"), self._features(next_obs, "next_obs")
+        s, s_next = self._features(obs, what), self._features(next_obs, what_next)
         with torch.no_grad():
-            return self._logits(s, s_next)
+            logits = self._logits(s, s_next)
+        if value_checks_enabled() and not bool(torch.isfinite(logits).all()):
+            raise ValueError(
+                f"GAIfOReward: the discriminator gives non-finite logits on finite inputs "
+                f"({what}: {describe(obs)}){self._bad_parameters_text()}. Load a checkpoint "
+                f"written before the discriminator was damaged, or start it afresh."
+            )
+        return logits
 
-    def compute(self, obs: Tensor, next_obs: Tensor) -> Tensor:
-        """Rewards of transitions ``(obs, next_obs)``: ``scale * r(D)``.
-
-        Args:
-            obs: ``(..., S)`` states.
-            next_obs: ``(..., S)`` next states.
-
-        Returns:
-            ``(...)`` float32 rewards.
-        """
-        logit = self.discriminator_logits(obs, next_obs)
+    def _reward_of(self, logit: Tensor) -> Tensor:
         if self.reward_type == "gail":
             r = F.softplus(logit)
         elif self.reward_type == "airl":
@@ -404,22 +460,45 @@ class GAIfOReward(nn.Module):
             r = -F.softplus(-logit)
         return r * self.scale
 
+    def compute(self, obs: Tensor, next_obs: Tensor) -> Tensor:
+        """Rewards of transitions ``(obs, next_obs)``: ``scale * r(D)``.
+
+        Args:
+            obs: ``(..., S)`` finite float states (see :meth:`discriminator_logits`).
+            next_obs: ``(..., S)`` next states.
+
+        Returns:
+            ``(...)`` float32 rewards.
+        """
+        return self._reward_of(self.discriminator_logits(obs, next_obs))
+
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         """Writes the rewards of ``td``'s transitions at ``out_key`` (in place).
 
         Args:
             td: a TensorDict with batch dims ``(*batch)`` holding ``obs_key`` and
-                ``next_obs_key`` states ``(*batch, S)``.
+                ``next_obs_key`` finite float states ``(*batch, S)``.
 
         Returns:
             ``td``, with ``out_key`` set to ``(*batch, 1)`` rewards (the shape of the reward
             already there, if any) and the old reward kept at ``env_reward_key``.
         """
-        s, s_next = self._pairs(td, "GAIfOReward")
-        r = self.compute(s, s_next)  # (*lead)
+        return self._write_rewards(td, "GAIfOReward")
+
+    def _write_rewards(self, td: TensorDictBase, where: str) -> TensorDictBase:
+        s, s_next = self._pairs(td, where)
+        r = self._reward_of(self._checked_logits(
+            s, s_next, f"{where}: the states at {self.obs_key!r}",
+            f"{where}: the next states at {self.next_obs_key!r}"))  # (*lead)
         keys = td.keys(include_nested=True)
         old = td.get(self.out_key) if self.out_key in keys else None
         if old is not None:
+            if old.numel() != r.numel():
+                raise ValueError(
+                    f"{where}: the reward at {self.out_key!r} is {describe(old)} but the "
+                    f"states give {r.numel()} transitions ({describe(s)}): one reward per "
+                    f"transition is needed."
+                )
             if self.env_reward_key is not None and self.env_reward_key not in keys:
                 td.set(self.env_reward_key, old)
             r = r.to(old.dtype).reshape(old.shape)
@@ -451,10 +530,21 @@ class GAIfOReward(nn.Module):
             ``loss`` (the BCE, plus the penalty), ``gp_loss`` (0 without a penalty),
             ``d_demo`` and ``d_learner`` (mean ``D`` on each side, before the step) and
             ``accuracy`` (the fraction of both sides classified right at ``D = 0.5``).
+
+        Raises:
+            ValueError: a NaN or inf learner state (value checks on), naming its key and
+                first index; TypeError / ValueError: states of a wrong dtype or shape. Both
+                before anything changes.
+            RewardSanityError: the discriminator's output, loss or a gradient is not finite
+                (checked with the value checks on or off): the step is refused, parameters
+                and optimiser state unchanged.
         """
-        s, s_next = self._pairs(batch, "GAIfOReward.update")
-        ls = self._features(s, "learner states").reshape(-1, self.feature_dim)  # (M, F)
-        lsn = self._features(s_next, "learner next states").reshape(-1, self.feature_dim)
+        where = "GAIfOReward.update"
+        s, s_next = self._pairs(batch, where)
+        # every input is checked before anything changes (random state included)
+        ls = self._features(s, f"{where}: the learner states at {self.obs_key!r}")
+        lsn = self._features(s_next, f"{where}: the learner next states at {self.next_obs_key!r}")
+        ls, lsn = ls.reshape(-1, self.feature_dim), lsn.reshape(-1, self.feature_dim)  # (M, F)
         m = ls.shape[0]
         if m == 0:
             raise ValueError("GAIfOReward.update got an empty batch.")
@@ -465,21 +555,56 @@ class GAIfOReward(nn.Module):
             d_demo = torch.sigmoid(self._logits(ds, dsn))  # (M,)
             d_learner = torch.sigmoid(self._logits(ls, lsn))  # (M,)
         td = TensorDict({_S: ds, _S_NEXT: dsn, _L_S: ls, _L_S_NEXT: lsn}, batch_size=[m])
+        named = [(n, p) for n, p in self.loss_module.named_parameters() if p.requires_grad]
+        for _, p in named:
+            p.grad = None
+        # the step is taken only on finite outputs, a finite loss and finite gradients
+        # (always checked: one NaN step would turn every later reward NaN); the optimiser is
+        # made (or loaded) only then, so a refused step leaves parameters and Adam state
+        bad, loss = [], torch.tensor(math.nan)
+        if not bool(torch.isfinite(d_demo).all() & torch.isfinite(d_learner).all()):
+            bad = ["the discriminator's output"]
+        else:
+            out = self.loss_module(td)
+            loss = out["loss"]
+            if not bool(torch.isfinite(loss.detach()).all()):
+                bad = ["the loss"]
+        if not bad:
+            loss.backward()
+            bad = [f"the gradient of {n}" for n, p in named
+                   if p.grad is not None and not bool(torch.isfinite(p.grad).all())]
+        if bad:
+            for _, p in named:
+                p.grad = None
+            checked = ("finite" if value_checks_enabled() else
+                       "not checked (value_checks is off): look for NaN or inf states")
+            raise RewardSanityError(
+                f"{where}: {', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''} is not finite "
+                f"(loss {float(loss.detach()):.6g}), so the discriminator step was refused: its "
+                f"parameters and optimiser state are unchanged. The learner states were "
+                f"{checked}; a discriminator that diverges on finite data needs a smaller lr or a "
+                f"gradient penalty (grad_penalty)."
+            )
         optim = self._optimizer()
-        out = self.loss_module(td)
-        optim.zero_grad(set_to_none=True)
-        out["loss"].backward()
         optim.step()
+        optim.zero_grad(set_to_none=True)
         self.num_updates += 1
         accuracy = 0.5 * ((d_demo > 0.5).float().mean() + (d_learner < 0.5).float().mean())
         gp = out.get("gp_loss", None)
         return {
-            "loss": float(out["loss"].detach()),
+            "loss": float(loss.detach()),
             "gp_loss": 0.0 if gp is None else float(gp),
             "d_demo": float(d_demo.mean()),
             "d_learner": float(d_learner.mean()),
             "accuracy": float(accuracy),
         }
+
+    def _bad_parameters_text(self) -> str:
+        bad = [n for n, p in self.loss_module.named_parameters()
+               if not bool(torch.isfinite(p).all())]
+        if not bad:
+            return ""
+        return f" (non-finite parameters: {', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''})"
 
     # ------------------------------------------------------------------ state
     def get_extra_state(self) -> dict[str, Any]:
@@ -591,7 +716,8 @@ class GAIfORewardTransform(Transform):
         steps = tensordict.get("steps_to_next_obs", None)
         if steps is not None and bool((steps > 1).any()):
             raise ValueError(self.MULTISTEP_ERR)
-        return self.reward_module(tensordict.clone(False))
+        return self.reward_module._write_rewards(
+            tensordict.clone(False), "GAIfORewardTransform (a sampled batch)")
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         return tensordict  # extend: store the env's data as it is
