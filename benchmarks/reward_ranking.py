@@ -65,9 +65,10 @@ def relative(value: float, reference: float) -> float | None:
 def rank_run(run_dir: Path, expert_seeds: list[int], also: list[str]) -> dict:
     import torch
 
+    from orca_torch.rewards.spec import RewardSpec
     from orca_torch.tasks import collect_demo
     from orca_torch.training import loop
-    from orca_torch.training.config import TrainConfig, reward_names
+    from orca_torch.training.config import TrainConfig
 
     run_dir = Path(run_dir)
     cfg_dict = json.loads((run_dir / "config.json").read_text())
@@ -79,7 +80,7 @@ def rank_run(run_dir: Path, expert_seeds: list[int], also: list[str]) -> dict:
     own = {m.method for _, m in modules}
     demos = None
     for name in also:
-        names = reward_names(name)  # checked: an unknown name raises with the known ones
+        names = RewardSpec.parse(name).methods  # an unknown name raises with the known ones
         if len(names) != 1 or names[0] in ("gaifo", "env"):
             raise SystemExit(f"--also {name!r}: give single sequence rewards (orca, "
                              f"temporal_ot, ...), not gaifo, env or a schedule.")

@@ -11,11 +11,11 @@ import re
 import shutil
 import subprocess
 import sys
-import tomllib
 import warnings
 from pathlib import Path
 
 import pytest
+import tomllib
 
 from orca_torch.functional import _native
 
@@ -75,7 +75,8 @@ def test_missing_header_warning_names_the_file_the_cost_and_the_fix(fresh_native
     message = _warning_of_load()
     assert "common.h" in message and str(partial) in message
     assert "20-50x slower" in message and "us a rollout" in message
-    assert "reinstall" in message and "native_info()" in message and "ORCA_TORCH_NATIVE=0" in message
+    assert "reinstall" in message and "native_info()" in message
+    assert "ORCA_TORCH_NATIVE=0" in message
     info = _native.info()
     assert not info.available and info.backend == "torch" and "common.h" in info.reason
 
@@ -174,7 +175,8 @@ def test_missing_extra_messages():
 
     assert missing_extra(ModuleNotFoundError("x", name="matplotlib.pyplot")) == (
         "needs the 'plot' extra (x): pip install 'orca_torch[plot]'")
-    assert missing_extra(ModuleNotFoundError("x", name="wandb")) == "needs wandb (x): pip install wandb"
+    wandb = missing_extra(ModuleNotFoundError("x", name="wandb"))
+    assert wandb == "needs wandb (x): pip install wandb"
     assert missing_extra(ModuleNotFoundError("x", name="not_an_extra")) is None
     assert missing_extra(ValueError("gymnasium")) is None
 

@@ -27,7 +27,9 @@ from orca_torch.functional.shaping import (
     PROGRESS_WEIGHT,
 )
 from orca_torch.rewards import RewardSchedule
-from orca_torch.training.config import SCALE_NAMES, TrainConfig, parse_scale
+from orca_torch.rewards.spec import SCALE_CHOICES as SCALE_NAMES
+from orca_torch.rewards.spec import parse_scale
+from orca_torch.training.config import TrainConfig
 from tests.reference import cost_reference, orca_log_reference, orca_reference
 
 KC, KP = CALIBRATED_SHARPNESS, PROGRESS_SHARPNESS

@@ -428,7 +428,10 @@ def test_cli_errors_are_short_and_exit_2(args, message, tmp_path, capsys):
 
 
 def test_auto_scale_is_progress_for_orca_and_first_episode_for_the_others():
-    from orca_torch.training.config import resolve_scale, scales_of
+    from orca_torch.rewards.spec import RewardSpec, resolve_scale
+
+    def scales_of(reward, scale):
+        return RewardSpec.parse(reward, scale).module_scales
 
     assert TrainConfig().scale == "auto"
     assert resolve_scale("auto", "orca") == "progress"
@@ -740,7 +743,8 @@ def test_curve_labels_tell_settings_apart_and_skip_empty_logs(tmp_path):
     import dataclasses
 
     pytest.importorskip("matplotlib")
-    from orca_torch.plot import _label, plot_curves
+    from orca_torch.training.curves import plot_curves
+    from orca_torch.training.curves import run_label as _label
     from orca_torch.training.logs import LOG_FIELDS
 
     def run(name, *, rows=1, **kw):

@@ -26,25 +26,32 @@ Example:
 
 from __future__ import annotations
 
-from orca_torch.rewards.inputs import demo_tensors, segment_trajectories
-from orca_torch.rewards.schedule import RewardSchedule
-from orca_torch.rewards.sequence import (
-    DTWReward,
-    EvenReward,
-    FinalFrameReward,
-    ORCAReward,
-    OTReward,
-    RewardSanityError,
-    SequenceReward,
-    TemporalOTReward,
-    ThresholdReward,
-)
-from orca_torch.rewards.spec import (
-    DEFAULT_TARGET_RETURN,
-    DEMO_UNIT_SCALES,
-    FIRST_EPISODE_SCALES,
-    parse_reward_schedule,
-)
+# name -> the module of this package that defines it; imported on first use, so that the
+# reward spec (``orca_torch.rewards.spec``) is importable without torch
+_LAZY = {
+    **dict.fromkeys(("demo_tensors", "segment_trajectories"), "inputs"),
+    "RewardSchedule": "schedule",
+    **dict.fromkeys(("DTWReward", "EvenReward", "FinalFrameReward", "ORCAReward", "OTReward",
+                     "RewardSanityError", "SequenceReward", "TemporalOTReward",
+                     "ThresholdReward"), "sequence"),
+    **dict.fromkeys(("DEFAULT_TARGET_RETURN", "DEMO_UNIT_SCALES", "FIRST_EPISODE_SCALES",
+                     "RewardSpec", "parse_reward_schedule"), "spec"),
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(f"orca_torch.rewards.{_LAZY[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'orca_torch.rewards' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted([*globals(), *_LAZY])
+
 
 __all__ = [
     "DEFAULT_TARGET_RETURN",
@@ -52,6 +59,7 @@ __all__ = [
     "FIRST_EPISODE_SCALES",
     "RewardSanityError",
     "RewardSchedule",
+    "RewardSpec",
     "SequenceReward",
     "demo_tensors",
     "parse_reward_schedule",

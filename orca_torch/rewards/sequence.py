@@ -41,6 +41,7 @@ from orca_torch.rewards.spec import (
     DEMO_UNIT_SCALES,
     FIRST_EPISODE_SCALES,
     check_scale,
+    check_scale_for,
 )
 
 
@@ -230,18 +231,7 @@ class SequenceReward(nn.Module):
         self.method_config = dict(method_config)
         probe = get_reward_fn(method, **method_config)  # checks the option names
         self._log_method = "log" in inspect.signature(probe).parameters
-        if scale == "bounded" and not self._log_method:
-            raise ValueError(
-                f"scale='bounded' is ORCA's per-subgoal geometric mean of probabilities; "
-                f"method {method!r} gives no log-probability rewards. Use scale=None, "
-                f"'first_episode' or a number."
-            )
-        if scale in DEMO_UNIT_SCALES and method != "orca":
-            raise ValueError(
-                f"scale={scale!r} shapes ORCA's log rewards and ordered coverage with a "
-                f"temperature calibrated on the demo; method {method!r} has neither. Use "
-                f"scale=None, 'first_episode' or a number."
-            )
+        check_scale_for(method, scale, log_method=self._log_method)
         self._fn = get_reward_fn(
             method, **method_config, **({"log": True} if self._log_method else {})
         )

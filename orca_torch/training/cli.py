@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 
 def _check(fn, *args, **kwargs):
@@ -35,7 +34,7 @@ def _train(args: argparse.Namespace) -> int:
 
             raise UsageError(str(err)) from None
         _check(cfg.check_steps)  # with the saved run's warm-up
-    print(plan(cfg), file=sys.stderr)
+    print(plan(cfg), flush=True)
     result = train(cfg, resume=args.resume, overwrite=args.overwrite)
     print(json.dumps({k: v for k, v in result.items() if k != "config"}, indent=1))
     return 0

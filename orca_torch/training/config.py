@@ -18,6 +18,8 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
+from orca_torch.rewards.spec import RewardSpec
+
 __all__ = [
     "GAIfOConfig",
     "TrainConfig",
@@ -25,21 +27,10 @@ __all__ = [
     "config_from_args",
     "parse_agent_options",
     "parse_misaligned",
-    "parse_scale",
-    "resolve_scale",
-    "reward_names",
-    "same_scale",
     "same_setting",
 ]
 
 LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
-SCALE_NAMES = ("auto", "first_episode", "bounded", "calibrated", "progress", "none")
-# what ``--scale auto`` (the default) gives each reward: ORCA the progress-shaped scale, which
-# learned as well as the best in the scale study with the smallest Q values and ranks
-# trajectories better than the other bounded forms (README, "Choosing ORCA's scale"); the
-# others the paper's first-episode scale
-AUTO_SCALES = {"orca": "progress"}
-AUTO_SCALE_OTHERS = "first_episode"
 # fields a resumed run may change (they do not change what the run computes)
 RESUMABLE_CHANGES = frozenset({"steps", "progress", "threads", "logger", "checkpoint_minutes"})
 
@@ -158,11 +149,31 @@ class TrainConfig:
 
     # ------------------------------------------------------------------------------ helpers
     @property
+    def reward_spec(self) -> RewardSpec:
+        """``reward`` and ``scale`` parsed (once per value: the run's strings are parsed
+        here and nowhere else)."""
+        return self._parsed("reward_spec", (self.reward, self.scale),
+                            lambda: RewardSpec.parse(self.reward, self.scale))
+
+    @property
+    def gaifo(self) -> GAIfOConfig:
+        """The GAIfO options of ``--gaifo-opt`` over :class:`GAIfOConfig`'s defaults."""
+        key = tuple(sorted(self.gaifo_options.items(), key=lambda kv: kv[0]))
+        return self._parsed("gaifo", repr(key),
+                            lambda: GAIfOConfig(**parse_gaifo_options(self.gaifo_options)))
+
+    def _parsed(self, name: str, key: Any, parse: Any) -> Any:
+        cache = self.__dict__.setdefault("_parsed_cache", {})
+        if name not in cache or cache[name][0] != key:
+            cache[name] = (key, parse())
+        return cache[name][1]
+
+    @property
     def run_dir(self) -> str:
         """``out``, or ``runs/TASK-REWARD-sSEED``."""
         if self.out:
             return self.out
-        return f"runs/{self.task}-{reward_tag(self.reward)}-s{self.seed}"
+        return f"runs/{self.task}-{self.reward_spec.tag}-s{self.seed}"
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=1)
@@ -191,7 +202,7 @@ class TrainConfig:
         if self.task not in task_names():
             raise ValueError(f"--task: unknown task {self.task!r}; expected one of "
                              f"{task_names()}.")
-        reward_names(self.reward)
+        spec = self.reward_spec  # parses --reward and --scale (ValueError naming the flag)
         for name in ("steps", "num_envs", "eval_every", "eval_episodes", "checkpoint_every",
                      "pixel_size", "num_demos"):
             value = getattr(self, name)
@@ -217,8 +228,7 @@ class TrainConfig:
             isinstance(self.tau, (int, float)) and math.isfinite(self.tau) and self.tau > 0
         ):
             raise ValueError(f"--tau must be a finite number > 0, got {self.tau!r}.")
-        scale = parse_scale(self.scale)
-        self._check_reward_options(scale)
+        spec.check(tau=self.tau)
         if self.misaligned is not None:
             parse_misaligned(self.misaligned)
         if self.agent not in ("sac", "drqv2"):
@@ -228,13 +238,13 @@ class TrainConfig:
         parse_agent_options(self.agent, self.agent_options, fast=self.fast)
         if check_steps:
             self.check_steps()
-        if "gaifo" in reward_names(self.reward):
+        if spec.kind == "gaifo":
             if self.agent != "sac":
                 raise ValueError(
                     "--reward gaifo needs a one-step agent (--agent sac): its reward is "
                     "recomputed when a batch is sampled, which n-step returns cannot follow."
                 )
-            parse_gaifo_options(self.gaifo_options)
+            _ = self.gaifo  # parses --gaifo-opt
         elif self.gaifo_options:
             raise ValueError("--gaifo-opt is for --reward gaifo only.")
         if self.metric not in ("euclidean", "sqeuclidean", "cosine"):
@@ -263,40 +273,6 @@ class TrainConfig:
                 f"(N <= {self.steps})."
             )
 
-    def _check_reward_options(self, scale: str | float | None) -> None:
-        """``--scale`` and ``--tau`` against the rewards they apply to (the modules' own
-        checks, on a two-frame stand-in demo: no demo needed yet)."""
-        import torch
-
-        from orca_torch.functional import reward_fn_defaults
-        from orca_torch.rewards import DEMO_UNIT_SCALES, SequenceReward
-
-        names = reward_names(self.reward)
-        if names[0] in ("env", "gaifo"):
-            # first_episode: the default of earlier versions, still in their saved configs
-            if self.tau is not None or self.scale not in (TrainConfig.scale, "first_episode"):
-                raise ValueError(
-                    f"--tau and --scale set the sequence rewards; --reward {names[0]} has none "
-                    f"(drop them)."
-                )
-            return
-        if self.tau is not None and not any("tau" in reward_fn_defaults(n) for n in names):
-            raise ValueError(f"--tau: no reward of {self.reward!r} has a temperature tau.")
-        tau_scales = [resolve_scale(scale, n) for n in names if "tau" in reward_fn_defaults(n)]
-        if self.tau is not None and all(s in DEMO_UNIT_SCALES for s in tau_scales):
-            raise ValueError(
-                f"--tau {self.tau:g} would change nothing: --scale {self.scale} gives "
-                f"{' and '.join(dict.fromkeys(tau_scales))}, which sets ORCA's temperature from "
-                f"the demo's own costs (tau cancels). Drop --tau, or pick a scale that uses it "
-                f"(--scale first_episode, the paper's, or bounded, none, a number)."
-            )
-        for name in names:
-            try:
-                SequenceReward(name, torch.zeros(2, 1), scale=resolve_scale(scale, name),
-                               context=self.context, metric=self.metric)
-            except ValueError as err:
-                raise ValueError(f"--scale {self.scale} with --reward {name}: {err}") from None
-
 
 def _flag(name: str) -> str:
     f = next(f for f in dataclasses.fields(TrainConfig) if f.name == name)
@@ -304,88 +280,6 @@ def _flag(name: str) -> str:
 
 
 # ------------------------------------------------------------------------------ parsers
-def reward_tag(spec: str) -> str:
-    """``--reward`` as a folder name (``"temporal_ot:500000,orca"`` ->
-    ``"temporal_ot_500000+orca"``)."""
-    return spec.replace(":", "_").replace(",", "+")
-
-
-def reward_names(spec: str) -> list[str]:
-    """The reward names of ``--reward`` (one, or a schedule's), checked."""
-    from orca_torch.functional import reward_fn_names
-    from orca_torch.rewards import parse_reward_schedule
-
-    try:
-        schedule = parse_reward_schedule(spec)
-    except ValueError as err:
-        raise ValueError(f"--reward: {err}") from None
-    known = reward_fn_names()
-    names = [name for name, _ in schedule]
-    for name in names:
-        if name in ("env", "gaifo"):
-            if len(names) > 1:
-                raise ValueError(
-                    f"--reward: {name!r} cannot be part of a schedule ({spec!r}); schedules "
-                    f"switch between the sequence rewards {known}."
-                )
-        elif name not in known:
-            raise ValueError(
-                f"--reward: unknown reward {name!r} in {spec!r}; expected one of "
-                f"{known + ['gaifo', 'env']} or a schedule such as 'temporal_ot:500000,orca'."
-            )
-    return names
-
-
-def resolve_scale(text: str | float | None, method: str) -> str | float | None:
-    """``--scale`` for the reward ``method``: as :func:`parse_scale`, with ``"auto"`` made
-    :data:`AUTO_SCALES`' choice (``"progress"`` for ORCA, ``"first_episode"`` otherwise);
-    None for ``env`` and ``gaifo``, which have no scale."""
-    if method in ("env", "gaifo"):
-        return None
-    scale = parse_scale(text)
-    if scale == "auto":
-        return AUTO_SCALES.get(method, AUTO_SCALE_OTHERS)
-    return scale
-
-
-def scales_of(reward: str, text: str | float | None) -> tuple:
-    """The module scale of each reward of ``reward`` (a name or a schedule): two ``--scale``
-    values are the same choice for a run when these agree (``auto`` and ``first_episode``
-    are for TemporalOT, not for ORCA)."""
-    return tuple(resolve_scale(text, name) for name in reward_names(reward))
-
-
-def same_scale(reward: str, a: str | float | None, b: str | float | None) -> bool:
-    """Whether two ``--scale`` values give ``reward`` the same module scales (see
-    :func:`scales_of`); a value that no longer parses (a saved config) is not the same."""
-    try:
-        return scales_of(reward, a) == scales_of(reward, b)
-    except ValueError:
-        return False
-
-
-def parse_scale(text: str | float | None) -> str | float | None:
-    """``--scale`` -> the module's ``scale``: a name of :data:`SCALE_NAMES` (``"none"``
-    gives None; ``"auto"`` stays, for :func:`resolve_scale`) or a float > 0."""
-    if text is None or text == "none":
-        return None
-    if isinstance(text, (int, float)) and not isinstance(text, bool):
-        value = float(text)
-    elif text in SCALE_NAMES:
-        return text
-    else:
-        try:
-            value = float(text)
-        except (TypeError, ValueError):
-            raise ValueError(
-                f"--scale must be auto, first_episode, bounded, none or a number > 0, or one "
-                f"of the demo-calibrated scales calibrated, progress; got {text!r}."
-            ) from None
-    if not (math.isfinite(value) and value > 0):
-        raise ValueError(f"--scale must be a finite number > 0 when numeric, got {text!r}.")
-    return value
-
-
 def parse_misaligned(text: str, *, saved: bool = False) -> tuple[str, int]:
     """``"fast:2"`` -> ``("fast", 2)``.
 
@@ -478,9 +372,10 @@ def parse_agent_options(agent: str, items: dict[str, Any], *, fast: bool = False
 
 def same_setting(name: str, saved: dict[str, Any], wanted: dict[str, Any]) -> bool:
     """Whether field ``name`` of two configs (as dicts: a saved run's and the one asked for)
-    gives the same run. ``scale`` compares as the rewards see it (:func:`same_scale`, with
-    the saved run's reward); ``agent_options`` / ``gaifo_options`` compare as the settings
-    they give over their defaults (each config's own ``agent`` and ``fast``), so
+    gives the same run. ``scale`` compares as the rewards see it (the module scales of
+    :class:`~orca_torch.rewards.spec.RewardSpec`, with the saved run's reward);
+    ``agent_options`` / ``gaifo_options`` compare as the settings they give over their
+    defaults (each config's own ``agent`` and ``fast``), so
     ``update_every=1`` for the fast SAC, whose default it is, is no option at all; options
     that no longer parse compare as given; ``misaligned`` compares as the speed and level it
     gives (an earlier version's saved ``"fast"`` is ``"fast:1"``). Every other field
@@ -493,8 +388,13 @@ def same_setting(name: str, saved: dict[str, Any], wanted: dict[str, Any]) -> bo
             return parse_misaligned(old, saved=True) == parse_misaligned(new, saved=True)
         except ValueError:
             return False
-    if name == "scale" and old is not None:
-        return same_scale(saved.get("reward", wanted.get("reward", "")), old, new)
+    if name == "scale" and old is not None:  # as the rewards see it (the saved run's reward)
+        reward = saved.get("reward", wanted.get("reward", ""))
+        try:
+            return (RewardSpec.parse(reward, old).module_scales
+                    == RewardSpec.parse(reward, new).module_scales)
+        except ValueError:  # a value that no longer parses (a saved config) is not the same
+            return False
     if name not in ("agent_options", "gaifo_options"):
         return False
     from orca_torch.agents import agent_config

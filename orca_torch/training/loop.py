@@ -62,13 +62,9 @@ from orca_torch.training.checkpoint import (
 )
 from orca_torch.training.config import (
     RESUMABLE_CHANGES,
-    GAIfOConfig,
     TrainConfig,
     parse_agent_options,
-    parse_gaifo_options,
     parse_misaligned,
-    resolve_scale,
-    reward_names,
     same_setting,
 )
 from orca_torch.training.evaluate import evaluate
@@ -149,25 +145,28 @@ def build_reward(cfg: TrainConfig, demos: list[TensorDictBase]
     """The sequence reward of ``cfg.reward`` (a :class:`~orca_torch.SequenceReward`, or a
     :class:`~orca_torch.rewards.RewardSchedule` for a schedule); None for ``gaifo`` and
     ``env``, which have no sequence reward."""
-    names = reward_names(cfg.reward)
-    if names[0] in ("env", "gaifo"):
+    spec = cfg.reward_spec
+    if spec.kind != "sequence":
         return None
     features = reward_features(cfg.task, demos)
     states = [d.get("state") for d in demos]
 
-    def make(name: str) -> SequenceReward:
+    def make(name: str, scale: str | float | None) -> SequenceReward:
         options = dict(STATE_REWARD_DEFAULTS.get(name, {}))
         if cfg.tau is not None and "tau" in reward_fn_defaults(name):
             options["tau"] = cfg.tau
         return SequenceReward(
             name, states, metric=cfg.metric, context=cfg.context,
-            scale=resolve_scale(cfg.scale, name),
+            scale=scale,
             reward_limit=cfg.reward_limit, **features, **options,
         )
 
-    if len(names) == 1:
-        return make(names[0])
-    return RewardSchedule.from_spec(cfg.reward, make)
+    modules = [make(name, scale) for name, scale in zip(spec.methods, spec.module_scales,
+                                                         strict=True)]
+    if not spec.is_schedule:
+        return modules[0]
+    return RewardSchedule([(m, steps) for m, (_, steps) in zip(modules, spec.stages,
+                                                                strict=True)])
 
 
 def build_gaifo(cfg: TrainConfig, demos: list[TensorDictBase]):
@@ -178,7 +177,7 @@ def build_gaifo(cfg: TrainConfig, demos: list[TensorDictBase]):
     from orca_torch.tasks.humanoid import STATE_DIM as HUMANOID_DIM
     from orca_torch.tasks.metaworld import STATE_DIM as METAWORLD_DIM
 
-    opts = GAIfOConfig(**parse_gaifo_options(cfg.gaifo_options))
+    opts = cfg.gaifo
     dim = METAWORLD_DIM if cfg.task in TASKS else HUMANOID_DIM
     return GAIfOReward(
         [d.get("state") for d in demos], features=StatePrefix(dim),
@@ -309,7 +308,7 @@ class Run:
         """The reward in use now."""
         if self.reward is not None:
             return self.reward.method
-        return reward_names(self.cfg.reward)[0]
+        return self.cfg.reward_spec.methods[0]
 
 
 def resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None = None
@@ -469,7 +468,7 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
     demos = build_demos(cfg)
     atomic_save({"demo_states": [d.get("state") for d in demos]}, run_dir / "demos.pt")
     reward = build_reward(cfg, demos)
-    gaifo = build_gaifo(cfg, demos) if reward_names(cfg.reward)[0] == "gaifo" else None
+    gaifo = build_gaifo(cfg, demos) if cfg.reward_spec.kind == "gaifo" else None
     if reward is not None:
         atomic_save(reward, run_dir / "reward.pt")  # for plots: the module, demos and all
     pixels = cfg.agent != "sac"
@@ -547,7 +546,7 @@ def update(run: Run, n_new: int, on_update: Callable[[int, int], None] | None = 
     state["updates_owed"] += n_new / acfg.update_every
     k = int(state["updates_owed"])
     state["updates_owed"] -= k
-    gaifo_every = GAIfOConfig(**parse_gaifo_options(cfg.gaifo_options)).update_every
+    gaifo_every = cfg.gaifo.update_every
     stats = run.train_stats
     sample = None
     for i in range(k):

@@ -23,15 +23,12 @@ from typing import Any
 
 import numpy as np
 
-from orca_torch.rewards import DEFAULT_TARGET_RETURN, FIRST_EPISODE_SCALES
+from orca_torch.rewards.spec import DEFAULT_TARGET_RETURN, FIRST_EPISODE_SCALES, RewardSpec
 from orca_torch.training.checkpoint import atomic_write_text
 from orca_torch.training.config import (
     RESUMABLE_CHANGES,
     TrainConfig,
-    reward_names,
-    reward_tag,
     same_setting,
-    scales_of,
 )
 from orca_torch.training.loop import train
 
@@ -61,7 +58,7 @@ def protocol_configs(
     ``out/<task>/<reward>/seed<k>``; ``overrides`` set any other config field
     (``gaifo_options`` only that of the gaifo runs)."""
     gaifo_options = overrides.pop("gaifo_options", None)
-    if gaifo_options and not any(reward_names(r)[0] == "gaifo" for r in rewards):
+    if gaifo_options and not any(RewardSpec.parse(r).kind == "gaifo" for r in rewards):
         raise ValueError(f"--gaifo-opt is for gaifo runs, and the rewards are {list(rewards)}: "
                          f"add gaifo to --rewards or drop --gaifo-opt.")
     base = TrainConfig(agent="sac", fast=True, steps=steps, misaligned=misaligned,
@@ -69,11 +66,11 @@ def protocol_configs(
                        checkpoint_every=eval_every, threads=1, progress=False, scale=scale,
                        num_demos=demos, **overrides)
     configs = [replace(base, task=t, reward=r, seed=s,
-                       out=str(Path(out) / t / reward_tag(r) / f"seed{s}"))
+                       out=str(Path(out) / t / RewardSpec.parse(r).tag / f"seed{s}"))
                for t in tasks for r in rewards for s in seeds]
     if gaifo_options:
         configs = [replace(c, gaifo_options=dict(gaifo_options))
-                   if reward_names(c.reward)[0] == "gaifo" else c for c in configs]
+                   if c.reward_spec.kind == "gaifo" else c for c in configs]
     for cfg in configs:
         cfg.validate()
     return configs
@@ -201,7 +198,7 @@ def export_results(configs: list[TrainConfig], dest: str | Path, *, label: str |
             keep = [n for n in names if (src / n).exists()]
         else:
             continue
-        target = Path(dest) / cfg.task / (label or reward_tag(cfg.reward)) / f"seed{cfg.seed}"
+        target = Path(dest) / cfg.task / (label or cfg.reward_spec.tag) / f"seed{cfg.seed}"
         target.mkdir(parents=True, exist_ok=True)
         for name in names:
             if name in keep:
@@ -294,7 +291,7 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
                     performance_profile(shared), out_dir / "profile.png",
                     title="performance profile (final normalised return)"
                     + ("" if len(common) == len(tasks) else f", {len(common)} shared tasks"))
-            from orca_torch.plot import plot_curves
+            from orca_torch.training.curves import plot_curves
 
             runs = [d for d in run_dirs if (d / "log.csv").exists()
                     and (d / "config.json").exists() and d not in other]
@@ -375,7 +372,7 @@ def _per_run_rows(run_dirs: list[Path], other: dict[Path, tuple[str, list[str]]]
         if train and (d / "config.json").exists():
             cfg = json.loads((d / "config.json").read_text())
             try:
-                scales = scales_of(cfg.get("reward", ""), cfg.get("scale", "auto"))
+                scales = RewardSpec.of_saved(cfg).module_scales
             except ValueError:
                 scales = ()
             if scales and all(sc in FIRST_EPISODE_SCALES for sc in scales):
@@ -405,9 +402,9 @@ def protocol_report(configs: list[TrainConfig], out: str, *, plots: bool = True)
     """:func:`report_results` of the finished runs of ``configs`` (from their result files
     alone), in ``out``."""
     return report_results(
-        {reward_tag(r): v for r, v in read_results(configs).items()}, out,
+        {RewardSpec.parse(r).tag: v for r, v in read_results(configs).items()}, out,
         tasks=list(dict.fromkeys(c.task for c in configs)),
-        labels=list(dict.fromkeys(reward_tag(c.reward) for c in configs)),
+        labels=list(dict.fromkeys(c.reward_spec.tag for c in configs)),
         run_dirs=[Path(c.out) for c in configs], plots=plots, configs=configs,
     )
 
