@@ -26,12 +26,12 @@ from torchrl.envs.transforms import Transform
 from orca_torch.functional import cost_matrix, is_causal, orca_stream_step
 from orca_torch.functional.utils import describe
 from orca_torch.rewards import (
-    FIRST_EPISODE_SCALES,
     ORCAReward,
     RewardSchedule,
     SequenceReward,
     segment_trajectories,
 )
+from orca_torch.rewards.spec import NAMED_SCALES, streams
 
 __all__ = ["ORCARewardTransform", "TrajectoryRewardTransform"]
 
@@ -83,7 +83,8 @@ class ORCARewardTransform(Transform):
         env_reward_key: where the env's reward is kept; None drops it.
         encoder, metric, context, causal_context, demo_key: as in
             :class:`~orca_torch.SequenceReward`.
-        tau, smooth: ORCA's temperature and soft-max temperature.
+        tau, smooth: ORCA's temperature and soft-max temperature (None: the defaults of
+            :func:`~orca_torch.functional.orca_rewards`).
         scale: None (raw ORCA rewards) or ``"bounded"`` (``r_t ** (1/N)``, see
             :class:`~orca_torch.SequenceReward`). The paper's first-episode scale needs
             whole episodes: compute it offline and pass the factor as ``reward_scale``.
@@ -113,8 +114,8 @@ class ORCARewardTransform(Transform):
         metric: str = "cosine",
         context: int = 1,
         causal_context: bool = False,
-        tau: float = 1.0,
-        smooth: float = 0.0,
+        tau: float | None = None,
+        smooth: float | None = None,
         scale: str | None = None,
         reward_scale: float = 1.0,
         progress: bool = False,
@@ -127,9 +128,10 @@ class ORCARewardTransform(Transform):
         self.reward_key = unravel_key(out_key)
         self.env_reward_key = None if env_reward_key is None else unravel_key(env_reward_key)
         super().__init__(in_keys=[self.in_key_obs], out_keys=[self.reward_key])
-        if scale not in (None, "bounded"):
+        if not (scale is None or (scale in NAMED_SCALES and streams(scale))):
             raise ValueError(
-                f"ORCARewardTransform supports scale=None or 'bounded', got {scale!r}: the "
+                f"ORCARewardTransform supports scale=None or "
+                f"{' or '.join(repr(n) for n in NAMED_SCALES if streams(n))}, got {scale!r}: the "
                 f"first-episode, calibrated and progress scales need whole episodes. For the "
                 f"paper's, fit it offline (ORCAReward(..., scale='first_episode')) and pass "
                 f"reward_scale=module.scale_factor; or relabel whole episodes with "
@@ -144,10 +146,10 @@ class ORCARewardTransform(Transform):
         if reward_module is None:
             if demos is None:
                 raise TypeError("ORCARewardTransform needs demos (or a reward_module).")
+            options = {k: v for k, v in (("tau", tau), ("smooth", smooth)) if v is not None}
             reward_module = ORCAReward(
                 demos,
-                tau=tau,
-                smooth=smooth,
+                **options,
                 encoder=encoder,
                 metric=metric,
                 context=context,
@@ -174,7 +176,7 @@ class ORCARewardTransform(Transform):
                 f"context=1 or causal_context=True, or relabel whole trajectories with "
                 f"TrajectoryRewardTransform(SequenceReward(..., context={reward_module.context}))."
             )
-        if reward_module.scale in FIRST_EPISODE_SCALES:
+        if not streams(reward_module.scale):
             raise ValueError(
                 f"reward_module.scale={reward_module.scale!r} cannot stream: it is fixed by a "
                 f"whole first episode. Build the module with scale=None, 'bounded' or a "
@@ -190,8 +192,8 @@ class ORCARewardTransform(Transform):
         if isinstance(reward_module.scale, float):
             reward_scale = reward_scale * reward_module.scale
         self.reward_module = reward_module
-        self.tau = float(reward_module.method_config.get("tau", 1.0))
-        self.smooth = float(reward_module.method_config.get("smooth", 0.0))
+        options = reward_module.method_options
+        self.tau, self.smooth = float(options["tau"]), float(options["smooth"])
         self.log_reward_scale = math.log(reward_scale)
         self.progress = bool(progress)
         self.progress_key = unravel_key(progress_key)

@@ -23,7 +23,7 @@ from orca_torch.functional.registry import (
     reward_fn_names,
 )
 
-register_reward_fn("orca", orca_rewards, defaults={"tau": 1.0, "smooth": 0.0}, causal=True)
+register_reward_fn("orca", orca_rewards, options=("tau", "smooth"), causal=True)
 
 __all__ = [
     "NativeInfo",

@@ -160,4 +160,4 @@ def dtw_rewards(
     return p.finish(rewards), p.finish(ind)
 
 
-register_reward_fn("dtw", dtw_rewards, defaults={}, causal=False)
+register_reward_fn("dtw", dtw_rewards, causal=False)

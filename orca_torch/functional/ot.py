@@ -105,6 +105,4 @@ def ot_rewards(
     return p.finish(rewards), p.finish(plan)
 
 
-register_reward_fn(
-    "ot", ot_rewards, defaults={"reg": 0.01, "iters": 1000, "tol": 1e-9}, causal=False
-)
+register_reward_fn("ot", ot_rewards, options=("reg", "iters", "tol"), causal=False)

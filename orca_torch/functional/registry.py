@@ -33,18 +33,28 @@ _REGISTRY: dict[str, _Entry] = {}
 
 
 def register_reward_fn(
-    name: str, fn: Callable[..., Any], *, defaults: dict[str, Any] | None = None, causal: bool
+    name: str, fn: Callable[..., Any], *, options: tuple[str, ...] = (),
+    defaults: dict[str, Any] | None = None, causal: bool,
 ) -> None:
     """Registers ``fn`` under ``name`` with its default configuration.
 
     Args:
         name: the method's name (``"orca"``, ``"temporal_ot"``, ...).
         fn: a function following the module's calling convention.
-        defaults: configuration used when ``get_reward_fn`` does not override it.
+        options: the method's hyperparameters (keyword-only arguments of ``fn``): their
+            defaults are read from ``fn``'s signature, so each is written once.
+        defaults: configuration over those (for a registration whose defaults differ
+            from its function's).
         causal: whether ``r_t`` depends on learner frames ``<= t`` only (needed by the
             streaming env transform).
     """
-    _REGISTRY[name] = _Entry(fn, dict(defaults or {}), causal)
+    params = inspect.signature(fn).parameters
+    missing = [o for o in options if o not in params or params[o].default is params[o].empty]
+    if missing:
+        raise TypeError(f"{name}: options {missing} are not keyword arguments of {fn.__name__} "
+                        f"with a default.")
+    base = {o: params[o].default for o in options}
+    _REGISTRY[name] = _Entry(fn, {**base, **(defaults or {})}, causal)
 
 
 def reward_fn_names() -> list[str]:

@@ -271,8 +271,6 @@ def even_rewards(
     return p.finish(rewards), p.finish(weights.expand_as(c))
 
 
-register_reward_fn(
-    "threshold", threshold_rewards, defaults={"threshold": 0.9, "tau": 1.0}, causal=True
-)
-register_reward_fn("final_frame", final_frame_rewards, defaults={}, causal=True)
-register_reward_fn("even", even_rewards, defaults={"mask_k": 10}, causal=False)
+register_reward_fn("threshold", threshold_rewards, options=("threshold", "tau"), causal=True)
+register_reward_fn("final_frame", final_frame_rewards, causal=True)
+register_reward_fn("even", even_rewards, options=("mask_k",), causal=False)

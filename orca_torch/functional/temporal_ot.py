@@ -236,6 +236,6 @@ def _windows_2d(c: Tensor, start: Tensor, W: int) -> Tensor:
 register_reward_fn(
     "temporal_ot",
     temporal_ot_rewards,
-    defaults={"mask_k": 10, "reg": 0.01, "iters": 100},
+    options=("mask_k", "reg", "iters"),
     causal=False,
 )

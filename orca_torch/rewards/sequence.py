@@ -42,6 +42,7 @@ from orca_torch.rewards.spec import (
     FIRST_EPISODE_SCALES,
     check_scale,
     check_scale_for,
+    default_scale,
 )
 
 
@@ -228,7 +229,7 @@ class SequenceReward(nn.Module):
                 f"{type(trajectory_features).__name__}."
             )
         self.method = method
-        self.method_config = dict(method_config)
+        self.method_config = dict(method_config)  # the options given
         probe = get_reward_fn(method, **method_config)  # checks the option names
         self._log_method = "log" in inspect.signature(probe).parameters
         check_scale_for(method, scale, log_method=self._log_method)
@@ -281,6 +282,11 @@ class SequenceReward(nn.Module):
             # only these scales have it, so that other modules' state_dicts keep their keys
             self.register_buffer("demo_cost_scale", torch.empty(0))
         self.set_demos(demo_list)
+
+    @property
+    def method_options(self) -> dict[str, Any]:
+        """Every option of the method: its registered defaults with the ones given over them."""
+        return {**reward_fn_defaults(self.method), **self.method_config}
 
     @property
     def _features_fn(self) -> Callable[..., Tensor] | None:
@@ -514,7 +520,7 @@ class SequenceReward(nn.Module):
 
     def _orca_options(self) -> tuple[float, float]:
         """ORCA's ``(tau, smooth)`` as configured (the registry's defaults otherwise)."""
-        opts = {**reward_fn_defaults("orca"), **self.method_config}
+        opts = self.method_options
         return float(opts["tau"]), float(opts["smooth"])
 
     def _progress_rewards(self, cost: Tensor, demo_lengths: Tensor | None,
@@ -795,10 +801,12 @@ class ORCAReward(SequenceReward):
 
     Args:
         demos: as in :class:`SequenceReward`.
-        tau: temperature of ``P = exp(-C / tau)``.
-        smooth: 0 for the exact recursion, ``gamma > 0`` for the differentiable soft max.
-        scale: as in :class:`SequenceReward` (default ``"progress"``).
-        **kwargs: the other arguments of :class:`SequenceReward`.
+        scale: as in :class:`SequenceReward` (default ``"progress"``,
+            :data:`~orca_torch.rewards.spec.DEFAULT_SCALE`).
+        **kwargs: the other arguments of :class:`SequenceReward` and ORCA's options:
+            ``tau``, the temperature of ``P = exp(-C / tau)``, and ``smooth``, 0 for the
+            exact recursion or ``gamma > 0`` for the differentiable soft max (defaults: those
+            of :func:`~orca_torch.functional.orca_rewards`).
 
     Example:
         >>> m = ORCAReward(torch.eye(3), tau=0.1, scale="bounded")
@@ -806,9 +814,9 @@ class ORCAReward(SequenceReward):
         torch.Size([1, 3])
     """
 
-    def __init__(self, demos, *, tau: float = 1.0, smooth: float = 0.0,
-                 scale: str | float | None = "progress", **kwargs: Any) -> None:
-        super().__init__("orca", demos, tau=tau, smooth=smooth, scale=scale, **kwargs)
+    def __init__(self, demos, *, scale: str | float | None = default_scale("orca"),
+                 **kwargs: Any) -> None:
+        super().__init__("orca", demos, scale=scale, **kwargs)
 
 
 def _shortcut(name: str, method: str, doc: str, **defaults: Any) -> type:

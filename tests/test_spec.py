@@ -1,0 +1,94 @@
+"""The reward spec and the registries: each decision is made in one place, and every layer
+reads it from there."""
+
+from __future__ import annotations
+
+import inspect
+
+import pytest
+import torch
+
+from orca_torch.functional import get_reward_fn, reward_fn_defaults, reward_fn_names
+from orca_torch.functional.registry import register_reward_fn
+from orca_torch.rewards import ORCAReward, SequenceReward
+from orca_torch.rewards.spec import (
+    DEFAULT_SCALE,
+    DEMO_UNIT_SCALES,
+    FIRST_EPISODE_SCALES,
+    SCALES,
+    RewardSpec,
+    default_scale,
+    streams,
+)
+
+
+def test_defaults_come_from_the_functions_signatures():
+    for name in reward_fn_names():
+        fn = get_reward_fn(name).func  # the registered function
+        params = inspect.signature(fn).parameters
+        for key, value in reward_fn_defaults(name).items():
+            assert params[key].default == value, (name, key)
+
+
+def test_register_refuses_an_option_the_function_does_not_have():
+    def fn(cost, *, demo_lengths=None, learner_lengths=None, return_assignment=False, a=1):
+        return cost[..., 0]
+
+    with pytest.raises(TypeError, match=r"options \['b'\] are not keyword arguments"):
+        register_reward_fn("_nope", fn, options=("a", "b"), causal=True)
+
+
+def test_scale_groups_are_read_off_the_registry():
+    assert DEMO_UNIT_SCALES == ("calibrated", "progress")
+    assert FIRST_EPISODE_SCALES == ("first_episode", "calibrated", "progress")
+    assert [n for n in SCALES if streams(n)] == ["bounded"]
+    assert streams(None) and streams(2.5) and not streams("progress")
+
+
+def test_orca_reward_defaults_to_the_spec_default_and_the_function_tau():
+    demo = torch.rand(6, 2)
+    m = ORCAReward(demo)
+    assert m.scale == DEFAULT_SCALE["orca"] == default_scale("orca") == "progress"
+    assert m.method_options["tau"] == inspect.signature(
+        get_reward_fn("orca").func).parameters["tau"].default
+    assert SequenceReward("orca", demo, tau=3.0).method_options == {"tau": 3.0, "smooth": 0.0}
+
+
+@pytest.mark.parametrize("reward,scale,methods,scales,kind", [
+    ("orca", "auto", ("orca",), ("progress",), "sequence"),
+    ("temporal_ot", "auto", ("temporal_ot",), ("first_episode",), "sequence"),
+    ("temporal_ot:25000,orca", "auto", ("temporal_ot", "orca"), ("first_episode", "progress"),
+     "sequence"),
+    ("dtw", "2.5", ("dtw",), (2.5,), "sequence"),
+    ("orca", "none", ("orca",), (None,), "sequence"),
+    ("gaifo", "auto", ("gaifo",), (None,), "gaifo"),
+    ("env", "first_episode", ("env",), (None,), "env"),
+])
+def test_spec_parses_once_into_typed_fields(reward, scale, methods, scales, kind):
+    spec = RewardSpec.parse(reward, scale)
+    assert spec.methods == methods and spec.module_scales == scales and spec.kind == kind
+    assert RewardSpec.of_saved({"reward": reward, "scale": scale}) == spec
+    spec.check()
+
+
+@pytest.mark.parametrize("reward,scale,tau,message", [
+    ("orca,dtw", "auto", None, "every method but the last needs a step count"),
+    ("gaifo:10,orca", "auto", None, "cannot be part of a schedule"),
+    ("orcaa", "auto", None, "unknown reward 'orcaa'"),
+    ("orca", "biggest", None, "--scale must be auto"),
+    ("dtw", "bounded", None, "gives no log-probability rewards"),
+    ("temporal_ot", "progress", None, "shapes ORCA's log rewards"),
+    ("orca", "auto", 5.0, "--tau 5 would change nothing"),
+    ("dtw", "auto", 5.0, "no reward of 'dtw' has a temperature"),
+    ("gaifo", "bounded", None, "--reward gaifo has none"),
+])
+def test_spec_refuses_what_cannot_work(reward, scale, tau, message):
+    with pytest.raises(ValueError, match=message):
+        RewardSpec.parse(reward, scale).check(tau=tau)
+
+
+def test_the_module_checks_its_scale_with_the_spec():
+    with pytest.raises(ValueError, match="gives no log-probability rewards"):
+        SequenceReward("dtw", torch.rand(5, 2), scale="bounded")
+    with pytest.raises(ValueError, match="shapes ORCA's log rewards"):
+        SequenceReward("ot", torch.rand(5, 2), scale="calibrated")
