@@ -92,3 +92,24 @@ def test_the_module_checks_its_scale_with_the_spec():
         SequenceReward("dtw", torch.rand(5, 2), scale="bounded")
     with pytest.raises(ValueError, match="shapes ORCA's log rewards"):
         SequenceReward("ot", torch.rand(5, 2), scale="calibrated")
+
+
+def test_task_specs_hold_each_tasks_facts():
+    from orca_torch.tasks import HUMANOID_TASKS, TASKS, task_names, task_spec
+    from orca_torch.tasks.humanoid import STATE_DIM as HUMANOID_DIM
+    from orca_torch.tasks.metaworld import STATE_DIM as METAWORLD_DIM
+
+    for name in task_names():
+        spec = task_spec(name)
+        if name in TASKS:
+            assert (spec.family, spec.horizon, spec.state_dim, spec.fixed_length) == (
+                "metaworld", TASKS[name].horizon, METAWORLD_DIM, True)
+        else:
+            assert (spec.family, spec.horizon, spec.state_dim, spec.fixed_length) == (
+                "humanoid", HUMANOID_TASKS[name].horizon, HUMANOID_DIM, False)
+        assert spec.options_for("orca") == {"tau": 10.0} and spec.options_for("dtw") == {}
+    with pytest.raises(ValueError, match="renamed it 'door-open-v3'"):
+        task_spec("door-open-v2")
+    bad = torch.zeros(5, 41)
+    with pytest.raises(ValueError):
+        task_spec("door-close-v3").check_states(bad, "the states of a test demo")

@@ -35,7 +35,7 @@ from orca_torch.tasks.metaworld import (
     metaworld_reward_features,
 )
 from orca_torch.tasks.misalign import misalign, misalign_index, pause, trim_after_success
-from orca_torch.tasks.registry import collect_demo, make_env, task_names
+from orca_torch.tasks.registry import TaskSpec, collect_demo, make_env, task_names, task_spec
 
 __all__ = [
     "HUMANOID_TASKS",
@@ -48,12 +48,14 @@ __all__ = [
     "collect_demo",
     "collect_humanoid_demo",
     "humanoid_reward_features",
+    "TaskSpec",
     "make_env",
     "misalign",
     "misalign_index",
     "pause",
     "pose_progress",
     "task_names",
+    "task_spec",
     "trim_after_success",
     "check_demo",
     "collect_metaworld_demo",

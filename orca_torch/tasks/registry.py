@@ -1,16 +1,106 @@
-"""One entry point for every task: Metaworld names and Humanoid pose tasks alike."""
+"""One entry point for every task: Metaworld names and Humanoid pose tasks alike.
+
+:func:`task_spec` gives a task's :class:`TaskSpec`: everything training needs to know of a
+task (its horizon, state size, reward features and their options, the check of its demo
+states, the expert's success), so callers ask the spec and never branch on the family.
+"""
 
 from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any
 
 import torch
 
 from orca_torch.tasks.humanoid import HUMANOID_TASKS
 from orca_torch.tasks.metaworld import TASKS
 
+__all__ = ["TaskSpec", "collect_demo", "make_env", "task_names", "task_spec"]
+
 
 def task_names() -> list[str]:
     """All task names: the paper's Metaworld tasks, then the Humanoid pose tasks."""
     return list(TASKS) + list(HUMANOID_TASKS)
+
+
+# options of each reward method on state features (Euclidean cost, demo spread 1): with the
+# paper's tau = 1 ORCA's random-episode rewards underflow to 1e-29..1e-44 on Metaworld, so
+# the first-episode scale explodes; tau = 10 was measured to learn there. Humanoid's pose
+# features use the same value, which was not measured on them.
+_STATE_REWARD_OPTIONS = MappingProxyType({"orca": MappingProxyType({"tau": 10.0})})
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """A task's facts, in one place.
+
+    Attributes:
+        name: the task's name.
+        family: ``"metaworld"`` or ``"humanoid"`` (for messages; callers ask the fields).
+        horizon: episode length in agent steps.
+        state_dim: simulator state entries of the observation (before the elapsed-time
+            entry) and of the demos' states.
+        fixed_length: every episode lasts ``horizon`` steps (Metaworld's truncate, never
+            terminate), so a checkpoint inside a segment can be resumed exactly.
+        reward_options: per reward method, the options its state-feature reward uses.
+    """
+
+    name: str
+    family: str
+    horizon: int
+    state_dim: int
+    fixed_length: bool
+    reward_options: Mapping[str, Mapping[str, Any]] = field(
+        default_factory=lambda: _STATE_REWARD_OPTIONS)
+
+    def options_for(self, method: str) -> dict[str, Any]:
+        """The options of ``method``'s state-feature reward on this task (a copy)."""
+        return dict(self.reward_options.get(method, {}))
+
+    def reward_features(self, demos: list) -> dict[str, Any]:
+        """The reward's embedding of states: ``trajectory_features`` (Metaworld:
+        :class:`~orca_torch.tasks.MetaworldFeatures`) or an ``encoder`` (Humanoid joints)."""
+        if self.family == "metaworld":
+            from orca_torch.tasks.metaworld import MetaworldFeatures
+
+            return {"trajectory_features": MetaworldFeatures(demos)}
+        from orca_torch.tasks.humanoid import HumanoidFeatures
+
+        return {"encoder": HumanoidFeatures(self.name)}
+
+    def check_states(self, states: torch.Tensor, what: str) -> None:
+        """Raises ``ValueError`` when demo ``states`` are not this task's (Metaworld: 39
+        entries per frame, or 40 with the time feature, never cut; Humanoid demos are
+        checked when loaded)."""
+        if self.family == "metaworld":
+            from orca_torch.tasks.metaworld import check_metaworld_states
+
+            check_metaworld_states(states, what)
+
+    def expert_cumulative_success(self, demos: list, *, seed: int, episodes: int) -> float:
+        """The scripted expert's cumulative success on the scenes an eval env with ``seed``
+        draws (Metaworld), or the first demo's held for the horizon (Humanoid: the demo is
+        the expert): the denominator of the normalised return."""
+        if self.family == "metaworld":
+            from orca_torch.tasks.metaworld import expert_cumulative_success
+
+            return expert_cumulative_success(self.name, seed=seed, episodes=episodes)
+        succ = demos[0].get("success").float()
+        return float(succ.sum() + max(self.horizon - succ.numel(), 0) * succ[-1])
+
+
+def task_spec(task: str) -> TaskSpec:
+    """The :class:`TaskSpec` of ``task`` (``ValueError`` naming the known tasks otherwise)."""
+    if _suite(task) == "metaworld":
+        from orca_torch.tasks.metaworld import STATE_DIM
+
+        return TaskSpec(task, "metaworld", TASKS[task].horizon, STATE_DIM, fixed_length=True)
+    from orca_torch.tasks.humanoid import STATE_DIM
+
+    return TaskSpec(task, "humanoid", HUMANOID_TASKS[task].horizon, STATE_DIM,
+                    fixed_length=False)
 
 
 def _suite(task: str) -> str:

@@ -73,7 +73,6 @@ from orca_torch.transforms import TrajectoryRewardTransform
 
 __all__ = [
     "Run",
-    "STATE_REWARD_DEFAULTS",
     "TrainConfig",
     "RewardSanityError",
     "build_demos",
@@ -93,18 +92,13 @@ __all__ = [
     "update",
 ]
 
-# options of each reward method on Metaworld state features (Euclidean cost, demo spread 1):
-# with the paper's tau = 1 ORCA's random-episode rewards underflow to 1e-29..1e-44, so the
-# first-episode scale explodes; tau = 10 was measured to learn.
-STATE_REWARD_DEFAULTS: dict[str, dict[str, Any]] = {"orca": {"tau": 10.0}}
 
 
 # ---------------------------------------------------------------------------- demos, rewards
 def build_demos(cfg: TrainConfig) -> list[TensorDictBase]:
     """The run's demos: loaded from ``cfg.demos`` (checked to be of ``cfg.task``) or
     collected from the scripted expert, then misaligned when ``cfg.misaligned`` is set."""
-    from orca_torch.tasks import TASKS, collect_demo, demo_meta, load_demo, misalign
-    from orca_torch.tasks.metaworld import check_metaworld_states
+    from orca_torch.tasks import collect_demo, demo_meta, load_demo, misalign, task_spec
 
     demos = []
     for path in cfg.demos:
@@ -119,8 +113,7 @@ def build_demos(cfg: TrainConfig) -> list[TensorDictBase]:
         demos = [collect_demo(cfg.task, seed=cfg.demo_seed + i, pixels=False)
                  for i in range(cfg.num_demos)]
     for path, demo in zip(cfg.demos or ["(collected)"] * len(demos), demos, strict=True):
-        if cfg.task in TASKS:
-            check_metaworld_states(demo.get("state"), f"the states of demo {path}")
+        task_spec(cfg.task).check_states(demo.get("state"), f"the states of demo {path}")
     if cfg.misaligned:
         # saved=True: a config saved by an earlier version may read "fast" (level 1); the
         # command line refuses that (TrainConfig.validate)
@@ -131,13 +124,10 @@ def build_demos(cfg: TrainConfig) -> list[TensorDictBase]:
 
 
 def reward_features(task: str, demos: list[TensorDictBase]) -> dict[str, Any]:
-    """The reward's embedding of states for ``task``: ``trajectory_features`` (Metaworld:
-    :class:`~orca_torch.tasks.MetaworldFeatures`) or an ``encoder`` (Humanoid joints)."""
-    from orca_torch.tasks import TASKS, HumanoidFeatures, MetaworldFeatures
+    """The reward's embedding of states for ``task`` (:meth:`TaskSpec.reward_features`)."""
+    from orca_torch.tasks import task_spec
 
-    if task in TASKS:
-        return {"trajectory_features": MetaworldFeatures(demos)}
-    return {"encoder": HumanoidFeatures(task)}
+    return task_spec(task).reward_features(demos)
 
 
 def build_reward(cfg: TrainConfig, demos: list[TensorDictBase]
@@ -148,11 +138,14 @@ def build_reward(cfg: TrainConfig, demos: list[TensorDictBase]
     spec = cfg.reward_spec
     if spec.kind != "sequence":
         return None
-    features = reward_features(cfg.task, demos)
+    from orca_torch.tasks import task_spec
+
+    task = task_spec(cfg.task)
+    features = task.reward_features(demos)
     states = [d.get("state") for d in demos]
 
     def make(name: str, scale: str | float | None) -> SequenceReward:
-        options = dict(STATE_REWARD_DEFAULTS.get(name, {}))
+        options = task.options_for(name)
         if cfg.tau is not None and "tau" in reward_fn_defaults(name):
             options["tau"] = cfg.tau
         return SequenceReward(
@@ -173,12 +166,10 @@ def build_gaifo(cfg: TrainConfig, demos: list[TensorDictBase]):
     """The GAIfO discriminator reward of ``--reward gaifo`` (on the task's states, without the
     elapsed-time entry)."""
     from orca_torch.gaifo import GAIfOReward, StatePrefix
-    from orca_torch.tasks import TASKS
-    from orca_torch.tasks.humanoid import STATE_DIM as HUMANOID_DIM
-    from orca_torch.tasks.metaworld import STATE_DIM as METAWORLD_DIM
+    from orca_torch.tasks import task_spec
 
     opts = cfg.gaifo
-    dim = METAWORLD_DIM if cfg.task in TASKS else HUMANOID_DIM
+    dim = task_spec(cfg.task).state_dim
     return GAIfOReward(
         [d.get("state") for d in demos], features=StatePrefix(dim),
         hidden=(opts.hidden,) * opts.depth, lr=opts.lr, grad_penalty=opts.grad_penalty,
@@ -360,9 +351,9 @@ def evaluation_seed(cfg: TrainConfig) -> int:
     return cfg.seed + 1_000_003
 
 
-def _expert_cumulative_success(run_dir: Path, cfg: TrainConfig, demos, horizon: int,
-                               eval_seed: int) -> float:
-    from orca_torch.tasks import TASKS, expert_cumulative_success
+def _expert_cumulative_success(run_dir: Path, cfg: TrainConfig, demos, eval_seed: int
+                               ) -> float:
+    from orca_torch.tasks import task_spec
 
     path = run_dir / "expert.json"
     key = {"task": cfg.task, "eval_seed": eval_seed, "episodes": cfg.eval_episodes}
@@ -370,11 +361,8 @@ def _expert_cumulative_success(run_dir: Path, cfg: TrainConfig, demos, horizon: 
         saved = json.loads(path.read_text())
         if {k: saved.get(k) for k in key} == key:
             return float(saved["cum_success"])
-    if cfg.task in TASKS:
-        value = expert_cumulative_success(cfg.task, seed=eval_seed, episodes=cfg.eval_episodes)
-    else:
-        succ = demos[0].get("success").float()
-        value = float(succ.sum() + max(horizon - succ.numel(), 0) * succ[-1])
+    value = task_spec(cfg.task).expert_cumulative_success(demos, seed=eval_seed,
+                                                          episodes=cfg.eval_episodes)
     atomic_write_text(path, json.dumps({**key, "cum_success": value}))
     return value
 
@@ -463,7 +451,7 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
     _seed_all(cfg.seed)
 
     from orca_torch.agents import make_agent
-    from orca_torch.tasks import TASKS
+    from orca_torch.tasks import task_spec
 
     demos = build_demos(cfg)
     atomic_save({"demo_states": [d.get("state") for d in demos]}, run_dir / "demos.pt")
@@ -475,15 +463,14 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
     probe_env = _make_one_env(cfg, cfg.seed, pixels)
     options = parse_agent_options(cfg.agent, cfg.agent_options, fast=cfg.fast)
     agent = make_agent(cfg.agent, probe_env, fast=cfg.fast, **options)
-    horizon = (TASKS[cfg.task].horizon if cfg.task in TASKS
-               else int(demos[0].get_non_tensor(("meta", "horizon"))))
+    horizon = task_spec(cfg.task).horizon
     capacity = None if ck is None else ck["state"].get("capacity")
     rb, transform = build_replay_buffer(cfg, agent, reward, gaifo, run_dir, horizon,
                                         capacity=capacity)
     explore = _ExplorePolicy(agent.policy, probe_env.action_spec)
     probe_env.close()
     eval_seed = evaluation_seed(cfg)
-    expert_cum = _expert_cumulative_success(run_dir, cfg, demos, horizon, eval_seed)
+    expert_cum = _expert_cumulative_success(run_dir, cfg, demos, eval_seed)
     logger = RunLogger(run_dir, cfg.logger, name=run_dir.name)
     run = Run(cfg=cfg, run_dir=run_dir, demos=demos, reward=reward, gaifo=gaifo, agent=agent,
               rb=rb, transform=transform, explore=explore, horizon=horizon,
@@ -833,9 +820,9 @@ def _timed_checkpoints(cfg: TrainConfig) -> bool:
     """Whether the run checkpoints by wall time too (``checkpoint_minutes``): only where a
     resume can replay the rest of a segment exactly, Metaworld's fixed-length episodes
     (each batch one episode per env, the env reset after it, nothing in flight)."""
-    from orca_torch.tasks import TASKS
+    from orca_torch.tasks import task_spec
 
-    return bool(cfg.checkpoint_minutes) and cfg.task in TASKS
+    return bool(cfg.checkpoint_minutes) and task_spec(cfg.task).fixed_length
 
 
 def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | None = None,
