@@ -24,6 +24,7 @@ __all__ = [
     "GAIfOConfig",
     "TrainConfig",
     "add_config_arguments",
+    "config_differences",
     "config_from_args",
     "parse_agent_options",
     "parse_misaligned",
@@ -31,8 +32,11 @@ __all__ = [
 ]
 
 LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
-# fields a resumed run may change (they do not change what the run computes)
-RESUMABLE_CHANGES = frozenset({"steps", "progress", "threads", "logger", "checkpoint_minutes"})
+# fields that never change what a run computes: two runs differing only in these are one
+# run (and saved configs of earlier versions lack checkpoint_minutes)
+RUN_INDEPENDENT = frozenset({"progress", "threads", "logger", "checkpoint_minutes", "out"})
+# fields a resumed run may change: those, and steps (a resume may run longer)
+RESUMABLE_CHANGES = (RUN_INDEPENDENT - {"out"}) | {"steps"}
 
 
 @dataclass(frozen=True)
@@ -408,6 +412,19 @@ def same_setting(name: str, saved: dict[str, Any], wanted: dict[str, Any]) -> bo
                                 **(new or {})))
     except (TypeError, ValueError):
         return False
+
+
+def config_differences(saved: dict[str, Any], wanted: dict[str, Any],
+                       names: Any = None) -> dict[str, tuple[Any, Any]]:
+    """The fields in which two configs (as dicts) give different runs: ``{name: (saved,
+    wanted)}`` by :func:`same_setting`, over ``names`` (default: every field but those of
+    :data:`RUN_INDEPENDENT`). The one comparison behind ``--resume`` and a sweep's
+    finished-run and started-run checks."""
+    if names is None:
+        names = [f.name for f in dataclasses.fields(TrainConfig)
+                 if f.name not in RUN_INDEPENDENT]
+    return {n: (saved.get(n), wanted.get(n)) for n in sorted(names)
+            if not same_setting(n, saved, wanted)}
 
 
 def parse_gaifo_options(items: dict[str, Any]) -> dict[str, Any]:

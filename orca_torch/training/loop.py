@@ -65,7 +65,7 @@ from orca_torch.training.config import (
     TrainConfig,
     parse_agent_options,
     parse_misaligned,
-    same_setting,
+    config_differences,
 )
 from orca_torch.training.evaluate import evaluate
 from orca_torch.training.logs import RunLogger
@@ -331,8 +331,7 @@ def resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None = N
     if explicit is not None:  # options given again with the same values are fine
         for name in ("agent_options", "gaifo_options"):
             wanted[name] = {**old[name], **wanted[name]}
-    clash = {name: (old[name], wanted[name]) for name in sorted(given - RESUMABLE_CHANGES)
-             if not same_setting(name, old, wanted)}
+    clash = config_differences(old, wanted, given - RESUMABLE_CHANGES)
     if clash:
         what = ", ".join(f"{n}: saved {a!r}, given {b!r}" for n, (a, b) in clash.items())
         raise ValueError(

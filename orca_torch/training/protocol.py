@@ -28,7 +28,7 @@ from orca_torch.training.checkpoint import atomic_write_text
 from orca_torch.training.config import (
     RESUMABLE_CHANGES,
     TrainConfig,
-    same_setting,
+    config_differences,
 )
 from orca_torch.training.loop import train
 
@@ -76,15 +76,9 @@ def protocol_configs(
     return configs
 
 
-# fields that do not change what a run computes: a finished run may differ in these (and
-# saved configs of earlier versions lack checkpoint_minutes)
-_UNCOMPARED = {"progress", "threads", "logger", "out", "checkpoint_minutes"}
-
-
 def _differences(saved: dict, cfg: TrainConfig) -> dict[str, tuple]:
-    want = dataclasses.asdict(cfg)
-    return {k: (saved.get(k), v) for k, v in want.items()
-            if k not in _UNCOMPARED and not same_setting(k, saved, want)}
+    """The fields in which a saved run's config gives another run than ``cfg``."""
+    return config_differences(saved, dataclasses.asdict(cfg))
 
 
 def run_one(cfg: TrainConfig) -> dict:
