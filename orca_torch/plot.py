@@ -74,7 +74,7 @@ def plot_episode(run: Path, out: Path, episode: Path | None = None) -> Path:
 
 
 def _main(args: argparse.Namespace) -> int:
-    from orca_torch.cli import UsageError
+    from orca_torch.errors import UsageError
 
     runs = [Path(r) for r in args.runs]
     expanded = []

@@ -294,13 +294,6 @@ class SequenceReward(nn.Module):
         return mod if mod is not None else self.__dict__.get("_trajectory_fn")
 
     @property
-    def log_space(self) -> bool:
-        """Whether the method works in log space (ORCA): then ``return_info``'s
-        ``demo_rewards`` are log rewards (its ``assignment`` is ORCA's coverage, in
-        probability space)."""
-        return self._log_method
-
-    @property
     def uses_trajectory_features(self) -> bool:
         """Whether rewards need each trajectory's reset frame (``trajectory_features``)."""
         return self._features_fn is not None

@@ -13,7 +13,7 @@ from pathlib import Path
 
 
 def _usage(message: str):
-    from orca_torch.cli import UsageError
+    from orca_torch.errors import UsageError
 
     return UsageError(message)
 

@@ -12,7 +12,7 @@ import json
 
 def _check(fn, *args, **kwargs):
     """Runs a validation; its ValueError/TypeError become a usage error (exit code 2)."""
-    from orca_torch.cli import UsageError
+    from orca_torch.errors import UsageError
 
     try:
         return fn(*args, **kwargs)
@@ -30,7 +30,7 @@ def _train(args: argparse.Namespace) -> int:
         try:
             cfg = resolve_config(cfg, True, explicit)
         except ValueError as err:
-            from orca_torch.cli import UsageError
+            from orca_torch.errors import UsageError
 
             raise UsageError(str(err)) from None
         _check(cfg.check_steps)  # with the saved run's warm-up
@@ -104,7 +104,7 @@ def _protocol(args: argparse.Namespace) -> int:
         from pathlib import Path
 
         if not Path(args.report).is_dir():
-            from orca_torch.cli import UsageError
+            from orca_torch.errors import UsageError
 
             raise UsageError(f"--report: {args.report} is not a directory")
         print(tree_report(args.report))

@@ -459,14 +459,14 @@ def key_value_arg(text: str) -> tuple[str, Any]:
 
 
 # ------------------------------------------------------------------------------ argparse
-def add_config_arguments(parser: argparse.ArgumentParser, cls: type = TrainConfig) -> None:
-    """Adds one flag per field of ``cls`` (help and defaults from the dataclass).
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """Adds one flag per field of :class:`TrainConfig` (help and defaults from it).
 
     Defaults are not stored in the namespace (``argparse.SUPPRESS``), so
     :func:`config_from_args` knows which flags were given.
     """
-    hints = typing.get_type_hints(cls)
-    for f in dataclasses.fields(cls):
+    hints = typing.get_type_hints(TrainConfig)
+    for f in dataclasses.fields(TrainConfig):
         meta = dict(f.metadata)
         flag = meta.pop("flag", "--" + f.name.replace("_", "-"))
         help_text = meta.pop("help", "")
@@ -493,11 +493,9 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type = TrainConfi
         parser.add_argument(flag, **kwargs)
 
 
-def config_from_args(args: argparse.Namespace, base: TrainConfig | None = None
-                     ) -> tuple[TrainConfig, set[str]]:
-    """The config of parsed ``args`` over ``base`` (default :class:`TrainConfig`), and the
-    names of the fields given on the command line."""
-    base = base or TrainConfig()
+def config_from_args(args: argparse.Namespace) -> tuple[TrainConfig, set[str]]:
+    """The config of parsed ``args`` (over :class:`TrainConfig`'s defaults), and the names
+    of the fields given on the command line."""
     given = {}
     for f in dataclasses.fields(TrainConfig):
         if not hasattr(args, f.name):
@@ -506,4 +504,4 @@ def config_from_args(args: argparse.Namespace, base: TrainConfig | None = None
         if f.name in ("agent_options", "gaifo_options"):
             value = dict(value)
         given[f.name] = value
-    return dataclasses.replace(base, **given), set(given)
+    return TrainConfig(**given), set(given)
