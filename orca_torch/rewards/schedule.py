@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -97,13 +96,42 @@ class RewardSchedule(nn.Module):
         """The stage in use."""
         return self.stages[int(self.active_index)]
 
-    def __getattr__(self, name: str) -> Any:
-        # the shared keys and the active stage's settings, so that the schedule can stand
-        # wherever a SequenceReward does
-        if name in _SHARED_KEYS or name in ("method", "uses_trajectory_features", "scale",
-                                            "scale_factor", "feature_dim", "num_demos"):
-            return getattr(self.active, name)
-        return super().__getattr__(name)
+    # what the schedule shares with a SequenceReward, so that it stands wherever one does:
+    # the TensorDict keys (the same in every stage) and the active stage's settings
+    in_key = property(lambda self: self.stages[0].in_key)
+    initial_key = property(lambda self: self.stages[0].initial_key)
+    out_key = property(lambda self: self.stages[0].out_key)
+    env_reward_key = property(lambda self: self.stages[0].env_reward_key)
+    mask_key = property(lambda self: self.stages[0].mask_key)
+    traj_key = property(lambda self: self.stages[0].traj_key)
+    done_key = property(lambda self: self.stages[0].done_key)
+
+    @property
+    def method(self) -> str:
+        """The active stage's method."""
+        return self.active.method
+
+    @property
+    def scale(self) -> str | float | None:
+        """The active stage's scale."""
+        return self.active.scale
+
+    @property
+    def scale_factor(self) -> float | None:
+        """The active stage's scale factor (None until its first episode fixes it)."""
+        return self.active.scale_factor
+
+    @property
+    def uses_trajectory_features(self) -> bool:
+        return self.active.uses_trajectory_features
+
+    @property
+    def feature_dim(self) -> int:
+        return self.active.feature_dim
+
+    @property
+    def num_demos(self) -> int:
+        return self.active.num_demos
 
     def forward(self, x, **kwargs):
         """The active stage's :meth:`SequenceReward.forward`."""
