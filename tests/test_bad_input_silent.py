@@ -1,4 +1,4 @@
-"""Issue 13.2, no silent wrong result: bad or extreme input gives the right number or a clear
+"""No silent wrong result: bad or extreme input gives the right number or a clear
 error, never a wrong number, a silent truncation or a NaN turned into a reward.
 
 Covers the cosine / Euclidean cost at huge and tiny scales, the threshold rule with a tiny

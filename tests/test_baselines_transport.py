@@ -125,7 +125,7 @@ def test_batched_equals_per_sample_and_ragged_equals_unpadded(name, device, dtyp
             assert (a[b, d, mm:].abs() < 1e-30).all() and (a[b, d, :, nn:].abs() < 1e-30).all()
 
 
-# ------------------------------------------------------------------ gradients (issue 11)
+# ------------------------------------------------------------------------------ gradients
 @pytest.mark.parametrize("name", ["ot", "temporal_ot"])
 @pytest.mark.parametrize("T,N", [(1, 1), (4, 1), (1, 3), (5, 3), (3, 6)])
 def test_transport_gradients_equal_finite_differences(name, T, N):

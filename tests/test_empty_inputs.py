@@ -1,4 +1,4 @@
-"""Issue 13.4, empty input and a wrong number of lengths: every function answers the same way.
+"""Empty input and a wrong number of lengths: every function answers the same way.
 
 The convention (see ``orca_torch.functional._checks``): an empty *batch* dim (B = 0
 rollouts, D = 0 demos) gives an empty result of the usual shape; an empty *frame* dim

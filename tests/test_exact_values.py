@@ -1,4 +1,4 @@
-"""Issue 13.6, tests that would miss a bug: exact values where they are known.
+"""Tests that would miss a bug: exact values where they are known.
 
 The threshold rule at the boundary (strict ``>``), and the gradients of ``cost_matrix``
 against their closed forms and ``torch.autograd.gradcheck`` in float64.

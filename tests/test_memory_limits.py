@@ -1,4 +1,4 @@
-"""Issue 13.5 for cost_matrix: a call too large for the machine fails at once with a message
+"""Memory, for cost_matrix: a call too large for the machine fails at once with a message
 saying how much it needs and how to chunk; one that fits is chunked over rollouts so that
 only its (B, D, T, N) result is full-size, with the same values and gradients."""
 

@@ -1,4 +1,4 @@
-"""Issue 13.1: no input, flag or cache state makes a kernel touch memory outside its buffers.
+"""Memory safety: no input, flag or cache state makes a kernel touch memory outside its buffers.
 
 Every dangerous call runs in a child process, so that a crash (segfault, double free, bus
 error) fails the test instead of killing pytest. The children check the outcome themselves

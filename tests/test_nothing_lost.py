@@ -1,5 +1,5 @@
 """Nothing lost: run files are written atomically, and damaged files get an error that names
-them and says what to do (issue 13, class 3)."""
+them and says what to do."""
 
 from __future__ import annotations
 

@@ -260,7 +260,7 @@ def test_eta_counts_the_steps_with_updates_and_the_evaluations_to_come():
     assert _evals_left(3000, 3000, 1000, 3000) == 1  # all steps taken: the final one to come
     assert _evals_left(3000, 4000, 1000, 3000, final_done=True) == 0
     assert _evals_left(0, 250, 250, 510) == 3  # at 250, 500 and the final one (>= 510)
-    # the run: warm-up at 31 steps/s says nothing of the 1.5 s steps after it
+    # a run whose warm-up at 31 steps/s says nothing of the 1.5 s steps after it
     before = _eta(warmup_left=0, update_left=1000, evals_left=1, warmup_s=1 / 31,
                   update_s=None, eval_s=None)
     assert before == (0.0, ["updates", "evaluations"])
