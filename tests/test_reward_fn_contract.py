@@ -1,4 +1,7 @@
-"""Empty input and a wrong number of lengths: every function answers the same way.
+"""The contract every registered reward function keeps, checked for each of
+``reward_fn_names()``: empty input and a wrong number of lengths answer the same way,
+a ragged batch (padded, with lengths) equals each problem computed unpadded, and a batch
+equals its problems computed one at a time.
 
 The convention (see ``orca_torch.functional._checks``): an empty *batch* dim (B = 0
 rollouts, D = 0 demos) gives an empty result of the usual shape; an empty *frame* dim
@@ -144,3 +147,25 @@ def test_band_sizes_and_lengths():
         stretched_identity_band(4, 4, learner_lengths=[4, 2], demo_lengths=[1, 2, 3])
     assert stretched_identity_band(4, 3, learner_lengths=[4, 2], demo_lengths=3).shape == (
         2, 4, 3)
+
+
+@pytest.mark.parametrize("name", reward_fn_names())
+def test_ragged_equals_unpadded_and_batch_equals_one_at_a_time(name):
+    """Padding beyond the lengths (filled with garbage) changes nothing, and each problem
+    of a batch gets what it gets alone."""
+    g = torch.Generator().manual_seed(7)
+    fn = get_reward_fn(name)
+    T, N = 9, 7
+    cost = torch.rand(4, T, N, generator=g, dtype=torch.float64) * 2
+    demo_lengths = torch.tensor([7, 3, 1, 5])
+    learner_lengths = torch.tensor([9, 4, 6, 1])
+    padded = cost.clone()
+    for i in range(4):
+        padded[i, :, demo_lengths[i]:] = 1e3  # garbage where no demo frame is
+        padded[i, learner_lengths[i]:] = 1e3  # and where no learner frame is
+    batched = fn(padded, demo_lengths=demo_lengths, learner_lengths=learner_lengths)
+    for i in range(4):
+        t, n = int(learner_lengths[i]), int(demo_lengths[i])
+        alone = fn(cost[i, :t, :n])
+        torch.testing.assert_close(batched[i, :t], alone, rtol=1e-6, atol=1e-9,
+                                   msg=lambda m, i=i: f"{name}, problem {i}: {m}")
