@@ -30,6 +30,7 @@ import contextlib
 import math
 import numbers
 from collections.abc import Callable, Iterator, Sequence
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -296,14 +297,17 @@ def check_same_device(*pairs: tuple[str, Tensor | None]) -> None:
 
 
 def raise_if_nonfinite(
-    out: Tensor, cost: Tensor | Callable[[], Tensor], name: str = "cost"
+    out: Tensor, cost: Tensor | Callable[[], Tensor], name: str = "cost",
+    temperature: tuple[str, Any] | None = ("tau", None),
 ) -> None:
     """Raises a clear error when ``out`` is not finite, blaming ``cost`` if it is the cause.
 
     Called on a (small) result rather than on the full cost so that the common, valid case
     costs one reduction over the result only; ``cost`` may be a callable producing the
     tensor to inspect (e.g. the cost with its padding masked), evaluated only on failure.
-    Skipped when value checks are off.
+    ``temperature`` names the parameter the costs are divided by and its value (``("reg",
+    0.01)``; None: the method has none), so that the advice names the right knob. Skipped
+    when value checks are off.
     """
     if not _VALUE_CHECKS or bool(torch.isfinite(out).all()):
         return
@@ -319,7 +323,22 @@ def raise_if_nonfinite(
             f"Costs must be finite: check the features (e.g. zero vectors, NaN observations) "
             f"or mask invalid frames with the lengths arguments instead."
         )
+    wider = "" if cost.dtype == torch.float64 else " or float64"
+    if temperature is None:
+        raise ValueError(
+            f"the result is not finite although {name} is ({describe(cost)}): the costs "
+            f"overflow {cost.dtype}. Use smaller costs (e.g. normalised features){wider}."
+        )
+    param, value = temperature
+    given = "" if value is None else f"={_scalar_text(value)}"
     raise ValueError(
         f"the result is not finite although {name} is ({describe(cost)}): the costs are too "
-        f"large for {cost.dtype} once divided by tau. Use a larger tau or float64."
+        f"large for {cost.dtype} once divided by {param}{given}. Use a larger {param}{wider}."
     )
+
+
+def _scalar_text(value: Any) -> str:
+    try:
+        return f"{float(value):g}"
+    except (TypeError, ValueError):
+        return repr(value)

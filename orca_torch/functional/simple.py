@@ -185,7 +185,7 @@ def threshold_rewards(
     rv = row_valid(p)
     if rv is not None:
         rewards = rewards.masked_fill(~rv, 0.0)
-    check_problem_finite(p, rewards)
+    check_problem_finite(p, rewards, ("tau", tau))
     if not return_assignment:
         return p.finish(rewards)
     assign = torch.zeros_like(c).scatter_(2, subgoals[:, :, None], 1.0)

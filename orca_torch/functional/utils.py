@@ -16,6 +16,7 @@ writing their own reward function for the registry) need no private names:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -97,8 +98,10 @@ def row_valid(p: Problem) -> Tensor | None:
     return torch.arange(T, device=p.cost.device) < p.m[:, None]
 
 
-def check_problem_finite(p: Problem, rewards: Tensor) -> None:
-    """Raises on NaN/inf anywhere in the (valid part of the) cost, or in the result.
+def check_problem_finite(p: Problem, rewards: Tensor,
+                         temperature: tuple[str, Any] | None = None) -> None:
+    """Raises on NaN/inf anywhere in the (valid part of the) cost, or in the result
+    (``temperature``: the method's ``(name, value)`` the costs are divided by, if any).
 
     Every baseline reads the whole cost, but some (final frame, threshold, DTW off the path)
     would let a NaN off the used cells pass silently; one min/max reduction catches it
@@ -107,7 +110,8 @@ def check_problem_finite(p: Problem, rewards: Tensor) -> None:
     if not value_checks_enabled() or p.cost.numel() == 0:
         return
     lo, hi = torch.aminmax(p.cost)
-    raise_if_nonfinite(torch.cat([rewards.reshape(-1), lo[None], hi[None]]), p.cost)
+    raise_if_nonfinite(torch.cat([rewards.reshape(-1), lo[None], hi[None]]), p.cost,
+                       temperature=temperature)
 
 
 def lengths_or_full(p: Problem) -> tuple[Tensor, Tensor]:

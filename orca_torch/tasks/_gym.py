@@ -21,6 +21,20 @@ from torchrl.envs.gym_like import BaseInfoDictReader
 from orca_torch.tasks._render import camera_is_upside_down, ensure_rendering
 
 
+def gym_seed(seed: int | None) -> int | None:
+    """``seed`` in the range Gymnasium takes, ``[0, 2**32)``.
+
+    A run derives its env seeds from its own (``seed * 100_003 + segment``, ``* 7919 + i``
+    for parallel envs), which pass 2**32 for seeds from 42,949 (from 6 with parallel envs);
+    they are reduced modulo 2**32, which leaves every seed below it as it was.
+    """
+    if seed is None:
+        return None
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"an env seed must be an integer >= 0, got {seed!r}.")
+    return seed % 2**32
+
+
 def check_env_options(size: int, action_repeat: int) -> None:
     """Checks the pixel size and action repeat shared by every task suite's env factory."""
     if not isinstance(size, int) or size < 8:

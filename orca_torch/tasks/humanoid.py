@@ -232,7 +232,7 @@ def make_gym_env(
     """The gymnasium-level env behind :func:`make_env` (also renders the demos)."""
     import gymnasium as gym
 
-    from orca_torch.tasks._gym import TaskAdapter, check_env_options
+    from orca_torch.tasks._gym import TaskAdapter, check_env_options, gym_seed
 
     spec = get_pose_task(task)
     check_env_options(size, action_repeat)
@@ -257,6 +257,7 @@ def make_gym_env(
         pixels=pixels,
     )
     if seed is not None:
+        seed = gym_seed(seed)
         adapter.reset(seed=seed)  # seeds the initial-state noise generator
         adapter.action_space.seed(seed)
     return adapter

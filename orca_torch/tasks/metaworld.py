@@ -113,7 +113,7 @@ def make_gym_env(
     import gymnasium as gym
     import metaworld  # noqa: F401  (registers the Meta-World/* ids)
 
-    from orca_torch.tasks._gym import TaskAdapter, check_env_options
+    from orca_torch.tasks._gym import TaskAdapter, check_env_options, gym_seed
 
     spec = get_task(task)
     check_env_options(size, action_repeat)
@@ -130,7 +130,7 @@ def make_gym_env(
         env = gym.make(
             "Meta-World/MT1",
             env_name=spec.name,
-            seed=seed,
+            seed=gym_seed(seed),
             max_episode_steps=max_env_steps,
             disable_env_checker=True,
             **kwargs,

@@ -71,13 +71,24 @@ class TaskSpec:
         return {"encoder": HumanoidFeatures(self.name)}
 
     def check_states(self, states: torch.Tensor, what: str) -> None:
-        """Raises ``ValueError`` when demo ``states`` are not this task's (Metaworld: 39
-        entries per frame, or 40 with the time feature, never cut; Humanoid demos are
-        checked when loaded)."""
+        """Raises ``ValueError`` when demo ``states`` are not this task's: not finite (the
+        first bad frame and entry named), or not of its shape (Metaworld: 39 entries per
+        frame, or 40 with the time feature, never cut)."""
         if self.family == "metaworld":
             from orca_torch.tasks.metaworld import check_metaworld_states
 
             check_metaworld_states(states, what)
+        if not isinstance(states, torch.Tensor):
+            raise TypeError(f"{what} must be a torch.Tensor, got {type(states).__name__}")
+        if states.is_floating_point():
+            bad = ~torch.isfinite(states)
+            if bool(bad.any()):
+                index = tuple(torch.nonzero(bad)[0].tolist())
+                value = states[index].item()
+                raise ValueError(
+                    f"{what} hold {value} at index {index} (frame {index[0]}, entry "
+                    f"{index[-1]}) of shape {tuple(states.shape)}: a demo's states must be "
+                    f"finite. Record the demo again, or drop the frames from {index[0]} on.")
 
     def expert_cumulative_success(self, demos: list, *, seed: int, episodes: int) -> float:
         """The scripted expert's cumulative success on the scenes an eval env with ``seed``

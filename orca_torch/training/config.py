@@ -13,6 +13,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import types
 import typing
 from dataclasses import dataclass, field
@@ -32,6 +33,9 @@ __all__ = [
 ]
 
 LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
+MAX_SEED = 2**32 - 1
+# parallel envs are one process each (TorchRL's ParallelEnv)
+MAX_ENVS = 64
 # fields that never change what a run computes: two runs differing only in these are one
 # run (and saved configs of earlier versions lack checkpoint_minutes)
 RUN_INDEPENDENT = frozenset({"progress", "threads", "logger", "checkpoint_minutes", "out"})
@@ -212,8 +216,17 @@ class TrainConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
                 raise ValueError(f"{_flag(name)} must be an integer > 0, got {value!r}.")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"--seed must be an integer >= 0, got {self.seed!r}.")
+        for name in ("seed", "demo_seed"):  # numpy's and Gymnasium's seed range
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not (
+                    0 <= value <= MAX_SEED):
+                raise ValueError(f"{_flag(name)} must be an integer >= 0 and below 2**32, got "
+                                 f"{value!r}.")
+        if self.num_envs > MAX_ENVS:
+            raise ValueError(
+                f"--num-envs {self.num_envs} would start {self.num_envs} env processes; at most "
+                f"{MAX_ENVS} are supported (about one per CPU core is fastest: this machine has "
+                f"{os.cpu_count()}).")
         if isinstance(self.context, bool) or not isinstance(self.context, int) or self.context < 1:
             raise ValueError(f"--context must be an integer >= 1, got {self.context!r}.")
         if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):

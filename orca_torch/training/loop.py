@@ -443,8 +443,6 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
         if not overwrite:
             raise FileExistsError(_used_directory_message(run_dir))
         _clear_run_dir(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(run_dir / "config.json", cfg.to_json())  # with a resume's new --steps
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     _seed_all(cfg.seed)
@@ -452,17 +450,21 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
     from orca_torch.agents import make_agent
     from orca_torch.tasks import task_spec
 
+    # everything that can fail on the run's inputs (demo files, the reward, an env) comes
+    # first: a run that fails there leaves no file behind, so the corrected retry starts
     demos = build_demos(cfg)
-    atomic_save({"demo_states": [d.get("state") for d in demos]}, run_dir / "demos.pt")
     reward = build_reward(cfg, demos)
     gaifo = build_gaifo(cfg, demos) if cfg.reward_spec.kind == "gaifo" else None
-    if reward is not None:
-        atomic_save(reward, run_dir / "reward.pt")  # for plots: the module, demos and all
     pixels = cfg.agent != "sac"
     probe_env = _make_one_env(cfg, cfg.seed, pixels)
     options = parse_agent_options(cfg.agent, cfg.agent_options, fast=cfg.fast)
     agent = make_agent(cfg.agent, probe_env, fast=cfg.fast, **options)
     horizon = task_spec(cfg.task).horizon
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(run_dir / "config.json", cfg.to_json())  # with a resume's new --steps
+    atomic_save({"demo_states": [d.get("state") for d in demos]}, run_dir / "demos.pt")
+    if reward is not None:
+        atomic_save(reward, run_dir / "reward.pt")  # for plots: the module, demos and all
     capacity = None if ck is None else ck["state"].get("capacity")
     rb, transform = build_replay_buffer(cfg, agent, reward, gaifo, run_dir, horizon,
                                         capacity=capacity)
