@@ -10,7 +10,10 @@ Launchers:
 - ``"local"`` (default): a ``ProcessPoolExecutor`` with the ``spawn`` start method, up to
   ``jobs_at_once`` processes (what ``orca-torch protocol`` has always used). ``fn`` and
   the jobs must pickle: a module-level function, plain data. Ctrl-C or ``kill`` of the
-  launching process (SIGINT, SIGTERM) ends the running jobs' workers too.
+  launching process (SIGINT, SIGTERM) ends the running jobs' workers too, and so does its
+  death by any other means (``kill -9``, a crash): each worker asks Linux for SIGKILL when
+  its parent dies (``prctl(PR_SET_PDEATHSIG)``) and, on any platform, a watchdog thread in
+  it exits within a second of its parent's pid changing. No job runs on, orphaned.
 - ``"ray"``: each job is a Ray task with ``num_cpus=1`` (``pip install 'orca_torch[cluster]'``).
   With no ``address`` a local Ray instance is started for the call (``jobs_at_once`` CPUs,
   no dashboard, a 128 MiB object store, worker logs not forwarded) and shut down
@@ -32,7 +35,9 @@ Example:
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import multiprocessing
+import os
 import pickle
 import signal
 import sys
@@ -108,9 +113,39 @@ def _run_serial(fn, jobs, emit) -> None:
             emit(JobResult(i, job, value))
 
 
+#: how often a local worker's watchdog checks that its parent is alive (seconds)
+PARENT_WATCH_S = 1.0
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """The local launcher's worker initializer: the worker ends when the process that
+    launched it does, however that dies. On Linux the kernel sends it SIGKILL at once
+    (``prctl(PR_SET_PDEATHSIG)``); everywhere a daemon thread checks every
+    :data:`PARENT_WATCH_S` seconds that its parent pid is still ``parent_pid``."""
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):
+            pass  # the watchdog below still ends it
+    if os.getppid() != parent_pid:  # the parent died before the request above
+        os._exit(1)
+    threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True,
+                     name="orca-torch-parent-watch").start()
+
+
+def _watch_parent(parent_pid: int) -> None:
+    while True:
+        time.sleep(PARENT_WATCH_S)
+        if os.getppid() != parent_pid:  # orphaned: re-parented to init or a subreaper
+            os._exit(1)
+
+
 def _run_local(fn, jobs, emit, jobs_at_once: int, fresh_worker: bool) -> None:
     kwargs: dict[str, Any] = {"max_workers": jobs_at_once,
-                              "mp_context": multiprocessing.get_context("spawn")}
+                              "mp_context": multiprocessing.get_context("spawn"),
+                              "initializer": _die_with_parent, "initargs": (os.getpid(),)}
     if fresh_worker:
         if sys.version_info < (3, 11):
             raise ValueError("fresh_worker=True with launcher='local' needs Python 3.11+.")

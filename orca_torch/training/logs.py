@@ -16,7 +16,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from orca_torch.training.checkpoint import atomic_write_text
+from orca_torch.training.checkpoint import DamagedFileError, atomic_write_text
 
 __all__ = ["LOG_FIELDS", "RunLogger", "read_log"]
 
@@ -28,14 +28,70 @@ LOG_FIELDS = [
 ]
 
 
-def read_log(path: str | Path) -> list[dict[str, str]]:
-    """The rows of a ``log.csv``; a clear error when it is unreadable."""
+#: the columns that hold text; every other column is a number or empty
+_TEXT_FIELDS = {"reward_method"}
+_LOG_FIX = ("Restore a good copy of it, or start the run afresh (train --overwrite; in a sweep, "
+            "delete the run's directory to redo it).")
+
+
+def read_log(path: str | Path, *, fix: str = _LOG_FIX) -> list[dict[str, str]]:
+    """The rows of a ``log.csv``, checked: a damaged log is a
+    :class:`~orca_torch.training.checkpoint.DamagedFileError` naming the file and ending with
+    ``fix``, never an empty table or a cut number.
+
+    Checked: the file is text and not empty; it ends with a line end (a file cut inside a
+    line, in the header or in a number, does not); the header is a set of
+    :data:`LOG_FIELDS` (an earlier version may have logged fewer) holding ``step``; every
+    row has a value per column; ``step`` is an integer and every other column but the text
+    ones is empty or a number.
+    """
     path = Path(path)
     try:
-        with path.open(newline="") as f:
-            return list(csv.DictReader(f))
-    except (OSError, csv.Error, UnicodeDecodeError) as err:
-        raise ValueError(f"cannot read the run log {path}: {err}") from None
+        with path.open(newline="", encoding="utf-8") as f:
+            text = f.read()
+    except FileNotFoundError:
+        raise
+    except (OSError, UnicodeDecodeError) as err:
+        raise DamagedFileError(
+            f"cannot read the run log {path} ({type(err).__name__}: {err}). {fix}") from None
+
+    def damaged(why: str) -> DamagedFileError:
+        return DamagedFileError(f"the run log {path} is damaged: {why}. {fix}")
+
+    if not text:
+        raise damaged("it is empty (not even the header)")
+    if not text.endswith("\n"):
+        last = text.splitlines()[-1] if text.splitlines() else text
+        raise damaged(f"its last line is cut off (no line end after {last[-40:]!r}): the "
+                      f"file was truncated")
+    try:
+        lines = [row for row in csv.reader(io.StringIO(text, newline="")) if row]
+    except csv.Error as err:
+        raise damaged(f"not a CSV table ({err})") from None
+    if not lines:
+        raise damaged("it holds no header")
+    header = lines[0]
+    unknown = [c for c in header if c not in LOG_FIELDS]
+    if unknown or "step" not in header or len(set(header)) != len(header):
+        why = (f"unknown columns {unknown}" if unknown else
+               "no 'step' column" if "step" not in header else "repeated columns")
+        raise damaged(f"its header {','.join(header)[:80]!r} is not a log's ({why})")
+    rows = []
+    for number, values in enumerate(lines[1:], start=2):
+        if len(values) != len(header):
+            raise damaged(f"line {number} has {len(values)} values for {len(header)} columns")
+        row = dict(zip(header, values, strict=True))
+        for name, value in row.items():
+            if name in _TEXT_FIELDS or (value == "" and name != "step"):
+                continue
+            try:
+                x = float(value)
+            except ValueError:
+                raise damaged(f"line {number}: {name} is {value!r}, not a number") from None
+            if name == "step" and not (math.isfinite(x) and x == int(x)):
+                raise damaged(f"line {number}: step is {value!r}, not a whole number")
+        rows.append(row)
+    return rows
 
 
 class RunLogger:
@@ -60,9 +116,27 @@ class RunLogger:
             log_dir = str(self.run_dir / backend)
             self.extra = get_logger(backend, logger_name=log_dir, experiment_name=name)
 
-    def truncate(self, step: int) -> None:
-        """Drops the rows logged after ``step`` (written after the checkpoint a resume uses)."""
-        self.rows = [r for r in self.rows if int(float(r["step"])) <= step]
+    def truncate(self, step: int, last_logged: int | None = None) -> None:
+        """Drops the rows logged after ``step`` (written after the checkpoint a resume uses).
+
+        Args:
+            step: the checkpoint's step.
+            last_logged: the step of the last row logged before that checkpoint (its last
+                evaluation), when known: a log that does not reach it lost rows (a truncated
+                or older copy) and is a ``DamagedFileError``, not rewritten without them.
+        """
+        rows = [r for r in self.rows if int(float(r["step"])) <= step]
+        if last_logged is not None:
+            end = int(float(rows[-1]["step"])) if rows else None
+            if end != int(last_logged):
+                what = ("is missing" if not self.path.exists() else
+                        "holds no row" if not rows else f"ends at step {end}")
+                raise DamagedFileError(
+                    f"the run log {self.path} {what}, but the checkpoint's last evaluation "
+                    f"was logged at step {int(last_logged)}: rows were lost (a truncated, "
+                    f"deleted or older copy). {_LOG_FIX}"
+                )
+        self.rows = rows
         self._flush()
         if self.backend == "tensorboard" and self.extra is not None:
             from torch.utils.tensorboard import SummaryWriter

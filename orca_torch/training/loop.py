@@ -54,11 +54,14 @@ from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayB
 from orca_torch.functional import reward_fn_defaults
 from orca_torch.rewards import RewardSanityError, RewardSchedule, SequenceReward
 from orca_torch.training.checkpoint import (
+    CHECKPOINT_KEYS,
     atomic_save,
     atomic_write_text,
     dump_replay_buffer,
     load_checkpoint_file,
     load_replay_buffer,
+    read_config_json,
+    read_json,
 )
 from orca_torch.training.config import (
     RESUMABLE_CHANGES,
@@ -69,6 +72,7 @@ from orca_torch.training.config import (
 )
 from orca_torch.training.evaluate import evaluate
 from orca_torch.training.logs import RunLogger
+from orca_torch.training.runlock import holds_run_dir
 from orca_torch.transforms import TrajectoryRewardTransform
 
 __all__ = [
@@ -320,10 +324,9 @@ def resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None = N
             f"--resume: no run to resume in {run_dir} (no config.json): point --out at the "
             f"run's directory, or drop --resume to start a new run there."
         )
-    try:
-        saved = TrainConfig.from_dict(json.loads(saved_path.read_text()))
-    except (json.JSONDecodeError, TypeError) as err:
-        raise ValueError(f"--resume: {saved_path} is damaged ({err}).") from None
+    saved = TrainConfig.from_dict(read_config_json(
+        saved_path, TrainConfig, fix="Restore a good copy, or start the run afresh there "
+        "with --overwrite (drop --resume)."))
     names = {f.name for f in dataclasses.fields(TrainConfig)} - {"out"}
     given = names if explicit is None else (set(explicit) & names)
     old = dataclasses.asdict(saved)
@@ -357,7 +360,8 @@ def _expert_cumulative_success(run_dir: Path, cfg: TrainConfig, demos, eval_seed
     path = run_dir / "expert.json"
     key = {"task": cfg.task, "eval_seed": eval_seed, "episodes": cfg.eval_episodes}
     if path.exists():
-        saved = json.loads(path.read_text())
+        saved = read_json(path, "expert score", fields={"cum_success": float}, fix="Delete "
+                          "it: the run then measures the expert's score again.")
         if {k: saved.get(k) for k in key} == key:
             return float(saved["cum_success"])
     value = task_spec(cfg.task).expert_cumulative_success(demos, seed=eval_seed,
@@ -438,7 +442,8 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
     if resume:
         if not ckpt_path.exists():
             raise FileNotFoundError(_no_checkpoint_message(run_dir, cfg))
-        ck = load_checkpoint_file(ckpt_path)  # first: its buffer capacity sizes the buffer
+        # first: its buffer capacity sizes the buffer
+        ck = load_checkpoint_file(ckpt_path, keys=CHECKPOINT_KEYS)
     elif (run_dir / "config.json").exists():
         if not overwrite:
             raise FileExistsError(_used_directory_message(run_dir))
@@ -484,7 +489,7 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
                  "recent_success": [], "q_abs_max": 0.0, "capacity": rb.storage.max_size}
     if resume:
         load_checkpoint(run, ck)
-        logger.truncate(run.state["step"])
+        logger.truncate(run.state["step"], last_logged=run.state["last"].get("step"))
     (run_dir / "episodes").mkdir(exist_ok=True)
     return run
 
@@ -826,6 +831,7 @@ def _timed_checkpoints(cfg: TrainConfig) -> bool:
     return bool(cfg.checkpoint_minutes) and task_spec(cfg.task).fixed_length
 
 
+@holds_run_dir  # one writer per run directory: a second one fails at once (RunDirLocked)
 def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | None = None,
           stop_after_checkpoints: int | None = None, explicit: set[str] | None = None,
           overwrite: bool = False) -> dict:

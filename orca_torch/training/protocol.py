@@ -15,7 +15,6 @@ aggregate IQM over tasks x seeds, learning curves and a performance profile
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -24,13 +23,14 @@ from typing import Any
 import numpy as np
 
 from orca_torch.rewards.spec import DEFAULT_TARGET_RETURN, FIRST_EPISODE_SCALES, RewardSpec
-from orca_torch.training.checkpoint import atomic_write_text
+from orca_torch.training.checkpoint import atomic_write_text, read_json
 from orca_torch.training.config import (
     RESUMABLE_CHANGES,
     TrainConfig,
     config_differences,
 )
 from orca_torch.training.loop import train
+from orca_torch.training.runlock import RunDirLocked
 
 __all__ = [
     "export_results",
@@ -45,6 +45,9 @@ __all__ = [
 ]
 
 DEFAULT_TASKS = ("door-close-v3", "button-press-v3")
+# what a finished run's result.json must hold, and what to do about a damaged config.json
+_RESULT_FIELDS = {"config": dict, "step": int, "norm_return": float, "success_rate": float}
+_CONFIG_FIX = "Restore a good copy, or delete the run's directory to redo that run."
 DEFAULT_REWARDS = ("orca", "temporal_ot")
 
 
@@ -90,7 +93,7 @@ def run_one(cfg: TrainConfig) -> dict:
     done = run_dir / "result.json"
     try:
         if done.exists():
-            result = json.loads(done.read_text())
+            result = _load_result(done)
             diff = _differences(result.get("config", {}), cfg)
             if diff:
                 what = ", ".join(f"{k}: {a!r} there, {b!r} asked" for k, (a, b) in diff.items())
@@ -103,6 +106,8 @@ def run_one(cfg: TrainConfig) -> dict:
         resume = (run_dir / "checkpoint.pt").exists()
         # a run killed before its first checkpoint left nothing worth keeping
         result = train(cfg, resume=resume, overwrite=not resume)
+    except RunDirLocked as err:  # another process trains it: leave its files alone
+        return {"skipped": f"skipped: {err}"}
     except Exception as err:  # one failed run must not kill the sweep
         run_dir.mkdir(parents=True, exist_ok=True)
         message = f"{type(err).__name__}: {err}"
@@ -121,7 +126,7 @@ def run_protocol(configs: list[TrainConfig], out: str, *, launcher: str = "local
     def report(res) -> None:
         cfg = res.job
         value = res.value or {}
-        status = res.error or value.get("error") or (
+        status = res.error or value.get("error") or value.get("skipped") or (
             f"norm {value.get('norm_return', math.nan):.2f}, "
             f"success {value.get('success_rate', math.nan):.2f}")
         print(f"[protocol] {cfg.task} {cfg.reward} seed {cfg.seed}: {status}", flush=True)
@@ -132,10 +137,8 @@ def run_protocol(configs: list[TrainConfig], out: str, *, launcher: str = "local
 
 
 def _load_result(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path} is damaged ({err}); delete it to rerun that run.") from None
+    return read_json(path, "run result", fields=_RESULT_FIELDS, fix="Delete it to rerun that "
+                     "run (a sweep resumes it from its checkpoint).")
 
 
 def finished_result(cfg: TrainConfig) -> dict | None:
@@ -318,10 +321,7 @@ def _other_configs(run_dirs: list[Path], configs: list[TrainConfig] | None
         if (d / "result.json").exists():
             how, saved = "made", _load_result(d / "result.json").get("config", {})
         elif (d / "config.json").exists():
-            try:
-                how, saved = "started", json.loads((d / "config.json").read_text())
-            except json.JSONDecodeError:
-                continue
+            how, saved = "started", read_json(d / "config.json", "run config", fix=_CONFIG_FIX)
         else:
             continue
         diff = set(_differences(saved, cfg))
@@ -364,7 +364,7 @@ def _per_run_rows(run_dirs: list[Path], other: dict[Path, tuple[str, list[str]]]
                     for k in ("q_abs_max", "train_reward"))
         growth = "-"
         if train and (d / "config.json").exists():
-            cfg = json.loads((d / "config.json").read_text())
+            cfg = read_json(d / "config.json", "run config", fix=_CONFIG_FIX)
             try:
                 scales = RewardSpec.of_saved(cfg).module_scales
             except ValueError:

@@ -1,0 +1,537 @@
+"""Run files are never damaged in silence, and a run directory has one writer.
+
+Every file a run reads (log.csv, checkpoint.pt, config.json, result.json, expert.json, a
+replay-buffer dump) is checked when read: a damaged one is an error naming it and saying
+what to do. A run holds a lock on its directory for its lifetime, released by the kernel
+when its process dies; a sweep's local workers die with the sweep."""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import io
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+
+from orca_torch.training.checkpoint import (
+    BUFFER_MANIFEST,
+    CHECKPOINT_KEYS,
+    DamagedFileError,
+    atomic_save,
+    atomic_write_text,
+    dump_replay_buffer,
+    load_checkpoint_file,
+    load_replay_buffer,
+)
+from orca_torch.training.logs import RunLogger, read_log
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY_FLAGS = ["--task", "door-close-v3", "--misaligned", "fast:2", "--steps", "500",
+              "--eval-every", "250", "--eval-episodes", "1", "--checkpoint-every", "250",
+              "--fast", "--threads", "1", "--no-progress", "--agent-opt", "random_steps=125",
+              "--agent-opt", "hidden=32", "--agent-opt", "batch_size=32"]
+
+
+def _cfg(out, **kw):
+    from orca_torch.training import TrainConfig
+
+    base = dict(task="door-close-v3", misaligned="fast:2", steps=500, eval_every=250,
+                eval_episodes=1, checkpoint_every=250, fast=True, threads=1, progress=False,
+                agent_options={"random_steps": 125, "hidden": 32, "batch_size": 32},
+                out=str(out))
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    """A tiny finished run (500 steps, evaluations at 250 and 500); tests damage copies."""
+    pytest.importorskip("metaworld")
+    from orca_torch.training import train
+
+    out = tmp_path_factory.mktemp("finished") / "run"
+    train(_cfg(out))
+    return out
+
+
+def _copy(run: Path, tmp_path: Path) -> Path:
+    dest = tmp_path / "run"
+    shutil.copytree(run, dest)
+    return dest
+
+
+def _re(path) -> str:
+    return re.escape(str(path))
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+
+
+# ---------------------------------------------------------------------------- log.csv
+def _log(tmp_path: Path) -> Path:
+    log = RunLogger(tmp_path)
+    for step in (250, 500):
+        log.write({"step": step, "episodes": step // 500, "reward_method": "orca",
+                   "norm_return": 0.123456789, "success_rate": 0.5})
+    return tmp_path / "log.csv"
+
+
+_LOG_DAMAGE = {
+    "empty": (lambda t: "", "empty"),
+    "header cut": (lambda t: t[:30], r"last line is cut off.*truncated"),
+    "header cut at a comma": (lambda t: t[:t.index("norm_return")], "last line is cut off"),
+    "row cut in a number": (lambda t: t[:t.rindex("0.123") + 4], r"last line is cut off"),
+    "unknown column": (lambda t: t.replace("episodes", "episodez", 1),
+                       r"unknown columns \['episodez'\]"),
+    "a value missing": (lambda t: t[:t.rindex(",")] + "\r\n",
+                        r"line 3 has 19 values for 20 columns"),
+    "not a number": (lambda t: t.replace("0.123456789", "0.12x", 1),
+                     r"line 2: norm_return is '0.12x'"),
+    "a cut step": (lambda t: t.replace("\r\n500,", "\r\n5e,", 1), r"line 3: step is '5e'"),
+}
+
+
+@pytest.mark.parametrize("damage", sorted(_LOG_DAMAGE))
+def test_a_damaged_log_csv_is_an_error_naming_it(tmp_path, damage):
+    path = _log(tmp_path)
+    assert [r["step"] for r in read_log(path)] == ["250", "500"]
+    cut, why = _LOG_DAMAGE[damage]
+    path.write_bytes(cut(path.read_bytes().decode()).encode())
+    with pytest.raises(DamagedFileError, match=rf"run log {_re(path)} is damaged: .*{why}.*Restore "
+                                               r"a good copy.*--overwrite"):
+        read_log(path)
+    with pytest.raises(DamagedFileError, match=_re(path)):
+        RunLogger(tmp_path)  # what a resume reads
+
+
+def test_a_log_csv_of_garbage_bytes_is_an_error_naming_it(tmp_path):
+    path = _log(tmp_path)
+    path.write_bytes(b"\xff\xfe\x00garbage")
+    with pytest.raises(DamagedFileError, match=rf"cannot read the run log {_re(path)}.*Restore"):
+        read_log(path)
+
+
+def test_a_log_that_lost_rows_after_the_checkpoint_is_not_rewritten_without_them(tmp_path):
+    path = _log(tmp_path)
+    text = path.read_text()
+    path.write_text(text[: text.index("500,")].replace("\r\n", "\n"))  # whole rows gone
+    logger = RunLogger(tmp_path)
+    with pytest.raises(DamagedFileError, match=r"ends at step 250, but the checkpoint's last "
+                                               r"evaluation was logged at step 500"):
+        logger.truncate(500, last_logged=500)
+    assert path.read_text() == text[: text.index("500,")].replace("\r\n", "\n")  # untouched
+    RunLogger(tmp_path).truncate(300, last_logged=250)  # a consistent one is fine
+    assert [r["step"] for r in read_log(path)] == ["250"]
+
+
+@pytest.mark.parametrize("damage", ["header cut", "last row gone", "deleted"])
+def test_resume_of_a_finished_run_with_a_damaged_log_exits_1_naming_it(finished_run, tmp_path,
+                                                                       damage, capsys):
+    """It exited 0 with an empty log (a truncated header) or a shorter one."""
+    from orca_torch.cli import main
+
+    run = _copy(finished_run, tmp_path)
+    log = run / "log.csv"
+    text = log.read_text()
+    if damage == "header cut":
+        log.write_text(text[:25])
+        why = "is damaged: its last line is cut off"
+    elif damage == "last row gone":
+        log.write_text(text[: text.index("\n500,") + 1])
+        why = "ends at step 250, but the checkpoint's last evaluation was logged at step 500"
+    else:
+        log.unlink()
+        why = "is missing, but the checkpoint's last evaluation was logged at step 500"
+    before = log.read_bytes() if log.exists() else None
+    capsys.readouterr()
+    assert main(["train", "--out", str(run), "--resume", "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert f"the run log {log} {why}" in err.replace("\n", " "), err
+    assert (log.read_bytes() if log.exists() else None) == before  # not rewritten
+
+
+# ---------------------------------------------------------------------------- JSON files
+_JSON_DAMAGE = {
+    "truncated": lambda t: t[: len(t) // 2],
+    "empty": lambda t: "",
+    "garbage": lambda t: "\x00\x01 not json",
+    "not an object": lambda t: "[1, 2]",
+}
+
+
+@pytest.mark.parametrize("damage", sorted(_JSON_DAMAGE))
+def test_a_damaged_config_json_stops_a_resume_naming_it(finished_run, tmp_path, damage):
+    from orca_torch.training import train
+
+    run = _copy(finished_run, tmp_path)
+    path = run / "config.json"
+    path.write_text(_JSON_DAMAGE[damage](path.read_text()))
+    with pytest.raises(DamagedFileError, match=rf"run config {_re(path)} .*Restore a good copy, or "
+                                               r"start the run afresh there with --overwrite"):
+        train(_cfg(run), resume=True)
+
+
+@pytest.mark.parametrize("edit, why", [
+    ({"steps": "500"}, r"its 'steps' is '500', not an integer"),
+    ({"fast": 1}, r"its 'fast' is 1, not true/false"),
+    ({"agent_options": [1]}, r"its 'agent_options' is \[1\], not an object"),
+    ({"task": None}, r"its 'task' is None, not a string"),
+    ({"no_such": 1}, r"fields this version does not know: \['no_such'\]"),
+])
+def test_a_config_json_with_wrong_fields_stops_a_resume_naming_it(finished_run, tmp_path, edit,
+                                                                  why):
+    """Valid JSON, but not a run's config (it resumed as the default task, or failed later)."""
+    from orca_torch.training import train
+
+    run = _copy(finished_run, tmp_path)
+    path = run / "config.json"
+    data = {**json.loads(path.read_text()), **edit}
+    path.write_text(json.dumps(data))
+    with pytest.raises(DamagedFileError, match=rf"run config {_re(path)} .*{why}.*Restore"):
+        train(_cfg(run), resume=True)
+    data = {k: v for k, v in data.items() if k not in ("task", "reward", *edit)}
+    path.write_text(json.dumps(data))
+    with pytest.raises(DamagedFileError, match=r"lacks the fields \['task', 'reward'[\],]"):
+        train(_cfg(run), resume=True)
+
+
+@pytest.mark.parametrize("damage", ["truncated", "not an object", "no score"])
+def test_a_damaged_expert_json_stops_a_resume_naming_it(finished_run, tmp_path, damage):
+    from orca_torch.training import train
+
+    run = _copy(finished_run, tmp_path)
+    path = run / "expert.json"
+    text = path.read_text()
+    path.write_text({"truncated": text[:-10], "not an object": "3.5",
+                     "no score": json.dumps({k: v for k, v in json.loads(text).items()
+                                             if k != "cum_success"})}[damage])
+    with pytest.raises(DamagedFileError, match=rf"expert score {_re(path)} .*Delete it: the run "
+                                               r"then measures the expert's score again"):
+        train(_cfg(run), resume=True)
+
+
+@pytest.mark.parametrize("damage", ["truncated", "not an object", "no norm_return"])
+def test_a_damaged_sweep_result_json_is_reported_naming_it(finished_run, tmp_path, damage):
+    from orca_torch.training.protocol import protocol_report, run_one, tree_report
+
+    root = tmp_path / "sweep"
+    run = root / "door-close-v3" / "orca" / "seed0"
+    shutil.copytree(finished_run, run)
+    cfg = _cfg(run)
+    path = run / "result.json"
+    text = path.read_text()
+    path.write_text({"truncated": text[: len(text) // 2], "not an object": '"done"',
+                     "no norm_return": json.dumps({k: v for k, v in json.loads(text).items()
+                                                   if k != "norm_return"})}[damage])
+    message = rf"run result {_re(path)} .*Delete it to rerun that run"
+    out = run_one(cfg)  # the sweep's step: reported in the run's error.txt, not raised
+    assert "DamagedFileError" in out["error"] and str(path) in out["error"], out
+    assert str(path) in (run / "error.txt").read_text()
+    for report in (lambda: protocol_report([cfg], str(root), plots=False),
+                   lambda: tree_report(root, plots=False)):
+        with pytest.raises(DamagedFileError, match=message):
+            report()
+
+
+# ---------------------------------------------------------------------------- checkpoint.pt
+def test_garbage_inside_a_checkpoint_is_refused_not_loaded_as_wrong_numbers(tmp_path):
+    path = tmp_path / "checkpoint.pt"
+    atomic_save({"x": torch.arange(100_000.0)}, path)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2: len(data) // 2 + 16] = b"\xff" * 16  # same size, bytes of a tensor
+    path.write_bytes(bytes(data))
+    with pytest.raises(DamagedFileError, match=rf"checkpoint {_re(path)} is damaged: its entry "
+                                               r"'\S+' does not match the CRC-32.*Delete it"):
+        load_checkpoint_file(path)
+
+
+def test_a_checkpoint_of_another_kind_is_refused_naming_it(finished_run, tmp_path):
+    from orca_torch.training import train
+
+    run = _copy(finished_run, tmp_path)
+    atomic_save({"agent": {}, "state": {}}, run / "checkpoint.pt")  # a torch file, not ours
+    with pytest.raises(DamagedFileError, match=rf"checkpoint {_re(run / 'checkpoint.pt')} is not "
+                                               r"one: it holds a dict without \['optim'"):
+        train(_cfg(run), resume=True)
+    atomic_save([1, 2], run / "checkpoint.pt")
+    with pytest.raises(DamagedFileError, match="holds a list, where a dict with "
+                                               + _re(list(CHECKPOINT_KEYS))):
+        train(_cfg(run), resume=True)
+
+
+# ---------------------------------------------------------------------------- buffer dumps
+def _memmap_rb(folder: Path) -> TensorDictReplayBuffer:
+    return TensorDictReplayBuffer(storage=LazyMemmapStorage(50, scratch_dir=str(folder)),
+                                  batch_size=4)
+
+
+def _dump(tmp_path: Path) -> Path:
+    rb = _memmap_rb(tmp_path / "scratch")
+    rb.extend(TensorDict({"pixels": torch.randint(1, 255, (20, 3, 4, 4), dtype=torch.uint8),
+                          "next": {"reward": torch.arange(1.0, 21.0)[:, None]}}, [20]))
+    path = tmp_path / "buffer-0000000020.ckpt"
+    dump_replay_buffer(rb, path)
+    return path
+
+
+_DUMP_DAMAGE = {
+    "empty": (lambda b: b"", r"is 0 bytes, where 2400 were written"),
+    "truncated": (lambda b: b[:1000], r"is 1000 bytes, where 2400 were written"),
+    "garbage": (lambda b: os.urandom(len(b)), r"does not match the SHA-256"),
+    "deleted": (None, r"is missing"),
+}
+
+
+@pytest.mark.parametrize("damage", sorted(_DUMP_DAMAGE))
+def test_a_damaged_buffer_dump_is_refused_not_loaded_as_zeros(tmp_path, damage):
+    path = _dump(tmp_path)
+    assert (path / BUFFER_MANIFEST).exists()
+    good = _memmap_rb(tmp_path / "good")
+    load_replay_buffer(good, path)
+    assert len(good) == 20 and bool((good[:]["pixels"] > 0).all())
+    memmap = path / "storage" / "pixels.memmap"
+    change, why = _DUMP_DAMAGE[damage]
+    if change is None:
+        memmap.unlink()
+    else:
+        memmap.write_bytes(change(memmap.read_bytes()))
+    with pytest.raises(DamagedFileError, match=rf"replay buffer {_re(path)} is damaged: "
+                                               rf"{_re(memmap)} {why}.*restore that folder"):
+        load_replay_buffer(_memmap_rb(tmp_path / "again"), path)
+
+
+def test_a_dump_without_its_manifest_still_gets_its_sizes_checked(tmp_path):
+    """A dump of an earlier version (no manifest): each memmap against its meta.json."""
+    path = _dump(tmp_path)
+    (path / BUFFER_MANIFEST).unlink()
+    load_replay_buffer(_memmap_rb(tmp_path / "ok"), path)
+    memmap = path / "storage" / "next" / "reward.memmap"
+    memmap.write_bytes(b"")
+    with pytest.raises(DamagedFileError, match=rf"{_re(memmap)} is 0 bytes, where its shape "
+                                               r"\[50, 1\] of torch.float32 takes 200"):
+        load_replay_buffer(_memmap_rb(tmp_path / "again"), path)
+    (path / BUFFER_MANIFEST).write_text("{not json")
+    with pytest.raises(DamagedFileError, match=r"its manifest \S+ is unreadable"):
+        load_replay_buffer(_memmap_rb(tmp_path / "third"), path)
+
+
+# ---------------------------------------------------------------------------- atomic writes
+def test_an_atomic_replace_leaves_a_reader_of_the_old_file_whole(tmp_path):
+    """Deterministic: a reader that opened the old file still reads all of it after the
+    replace, and the path is a new file (a new inode), not the old one rewritten."""
+    text_path, torch_path = tmp_path / "log.csv", tmp_path / "checkpoint.pt"
+    old_text = "step\n" + "".join(f"{i}\n" for i in range(10_000))
+    atomic_write_text(text_path, old_text)
+    atomic_save({"x": torch.arange(50_000.0)}, torch_path)
+    with text_path.open() as text_reader, torch_path.open("rb") as torch_reader:
+        inodes = text_path.stat().st_ino, torch_path.stat().st_ino
+        text_reader.read(7)  # part-way through
+        atomic_write_text(text_path, "step\n1\n")
+        atomic_save({"x": torch.zeros(3)}, torch_path)
+        assert (text_path.stat().st_ino, torch_path.stat().st_ino) != inodes
+        assert text_path.stat().st_ino != inodes[0] and torch_path.stat().st_ino != inodes[1]
+        text_reader.seek(0)
+        assert text_reader.read() == old_text  # the old file, whole
+        old = torch.load(io.BytesIO(torch_reader.read()), weights_only=True)
+        torch.testing.assert_close(old["x"], torch.arange(50_000.0))
+    assert text_path.read_text() == "step\n1\n"
+    assert torch.equal(load_checkpoint_file(torch_path)["x"], torch.zeros(3))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt", "log.csv"]
+    # a buffer dump is a folder swapped in by renames: an open file of the old one stays whole
+    path = _dump(tmp_path)
+    memmap = path / "storage" / "pixels.memmap"
+    with memmap.open("rb") as reader:
+        before, inode = memmap.read_bytes(), memmap.stat().st_ino
+        rb = _memmap_rb(tmp_path / "other")
+        rb.extend(TensorDict({"pixels": torch.zeros(5, 3, 4, 4, dtype=torch.uint8),
+                              "next": {"reward": torch.zeros(5, 1)}}, [5]))
+        dump_replay_buffer(rb, path)
+        assert memmap.stat().st_ino != inode
+        assert reader.read() == before
+
+
+# ---------------------------------------------------------------------------- one writer
+def _runlock_module():
+    """runlock.py loaded on its own (stdlib only), as a holder subprocess loads it."""
+    import orca_torch.training.runlock as module
+
+    return module
+
+
+def _hold_lock(run_dir: Path) -> subprocess.Popen:
+    """A process that takes ``run_dir``'s lock and sleeps (runlock.py loaded alone: fast)."""
+    module = _runlock_module()
+    script = textwrap.dedent(f"""
+        import importlib.util, sys, time
+        spec = importlib.util.spec_from_file_location("runlock", {module.__file__!r})
+        runlock = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(runlock)
+        lock = runlock.RunLock({str(run_dir)!r}).acquire()
+        print("held", flush=True)
+        time.sleep(600)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "held"
+    return proc
+
+
+def test_the_lock_names_its_holder_and_dies_with_its_process(tmp_path):
+    from orca_torch.training.runlock import LOCK_NAME, RunDirLocked, RunLock
+
+    run_dir = tmp_path / "run"
+    holder = _hold_lock(run_dir)
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(RunDirLocked, match=rf"{_re(run_dir)} is being written by another "
+                                               rf"process: pid {holder.pid}, since .* holds its "
+                                               rf"lock .*{LOCK_NAME}.*kill {holder.pid}"):
+            RunLock(run_dir).acquire()
+        assert time.monotonic() - t0 < 2  # at once, never waiting
+    finally:
+        os.kill(holder.pid, signal.SIGKILL)  # kill -9: no cleanup runs in the holder
+        holder.wait()
+    assert (run_dir / LOCK_NAME).exists()  # the stale file stays, but its lock died
+    with RunLock(run_dir) as lock:
+        assert lock.held
+        assert json.loads((run_dir / LOCK_NAME).read_text())["pid"] == os.getpid()
+        with pytest.raises(RunDirLocked, match=f"pid {os.getpid()}"):
+            RunLock(run_dir).acquire()  # one writer even within a process
+    assert not (run_dir / LOCK_NAME).exists()
+    fresh = tmp_path / "made" / "run"
+    with RunLock(fresh):
+        assert fresh.is_dir()
+    assert not (tmp_path / "made").exists()  # folders the lock made, left empty, go again
+    with RunLock(fresh):
+        (fresh / "config.json").write_text("{}")
+    assert sorted(p.name for p in fresh.iterdir()) == ["config.json"]
+
+
+def test_a_second_writer_of_a_training_run_fails_at_once_and_changes_nothing(tmp_path, capsys):
+    """The second ``train`` (even with --overwrite) or sweep used to clear the first's files
+    and train the same directory at the same time."""
+    pytest.importorskip("metaworld")
+    from orca_torch.cli import main
+    from orca_torch.training import train
+    from orca_torch.training.protocol import run_one
+    from orca_torch.training.runlock import RunDirLocked
+
+    run_dir = tmp_path / "run"
+    first = subprocess.Popen([sys.executable, "-m", "orca_torch", "train", "--out", str(run_dir),
+                              *TINY_FLAGS], cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not (run_dir / "config.json").exists():
+            assert first.poll() is None, first.communicate()
+            assert time.monotonic() < deadline, "the first run never started"
+            time.sleep(0.1)
+        files = sorted(p.name for p in run_dir.iterdir())
+        t0 = time.monotonic()
+        with pytest.raises(RunDirLocked, match=rf"{_re(run_dir)} is being written by another "
+                                               rf"process: pid {first.pid}"):
+            train(_cfg(run_dir), overwrite=True)
+        assert time.monotonic() - t0 < 5
+        capsys.readouterr()
+        assert main(["train", "--out", str(run_dir), *TINY_FLAGS, "--overwrite"]) == 1
+        assert f"pid {first.pid}" in capsys.readouterr().err
+        out = run_one(_cfg(run_dir))  # a sweep's run: skipped and said so, no error.txt
+        assert out == {"skipped": out["skipped"]} and f"pid {first.pid}" in out["skipped"], out
+        assert not (run_dir / "error.txt").exists()
+        assert set(files) <= {p.name for p in run_dir.iterdir()}  # nothing cleared
+        assert first.wait(timeout=300) == 0, first.communicate()
+    finally:
+        if first.poll() is None:
+            first.kill()
+            first.wait()
+    assert [r["step"] for r in read_log(run_dir / "log.csv")] == ["250", "500"]
+    assert json.loads((run_dir / "result.json").read_text())["step"] == 500
+    assert not (run_dir / "run.lock").exists()
+
+
+def test_a_sweep_says_it_skipped_a_run_another_process_holds(tmp_path, capsys):
+    from orca_torch.training.protocol import run_protocol
+
+    run_dir = tmp_path / "sweep" / "door-close-v3" / "orca" / "seed0"
+    run_dir.mkdir(parents=True)
+    (run_dir / "config.json").write_text(_cfg(run_dir).to_json())  # a run without checkpoint
+    holder = _hold_lock(run_dir)
+    try:
+        run_protocol([_cfg(run_dir)], str(tmp_path / "sweep"), launcher="serial")
+    finally:
+        os.kill(holder.pid, signal.SIGKILL)
+        holder.wait()
+    out = capsys.readouterr().out
+    assert (f"[protocol] door-close-v3 orca seed 0: skipped: {run_dir} is being written by "
+            f"another process: pid {holder.pid}") in out, out
+    assert sorted(p.name for p in run_dir.iterdir()) == ["config.json", "run.lock"]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return "\tZ" not in next(line for line in f if line.startswith("State:"))
+    except (FileNotFoundError, StopIteration):
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_kill_9_of_a_local_sweep_ends_its_workers(tmp_path):
+    """SIGKILL runs no handler in the sweep: its workers used to train on, orphaned, and a
+    rerun then trained the same run directories beside them."""
+    script = ("from orca_torch.training.launch import launch\n"
+              "from tests._launch_jobs import sleep_forever\n"
+              f"launch(sleep_forever, [{str(tmp_path)!r}] * 3, launcher='local', "
+              "jobs_at_once=2)\n")
+    parent = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, env=_env(),
+                              stderr=subprocess.PIPE, text=True)
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 120
+        while len(list(tmp_path.iterdir())) < 2:
+            assert parent.poll() is None, parent.stderr.read()
+            assert time.monotonic() < deadline, "the workers never started"
+            time.sleep(0.1)
+        workers = [int(p.name) for p in tmp_path.iterdir()]
+        assert all(_alive(w) for w in workers)
+        parent.kill()
+        parent.wait(timeout=60)
+        deadline = time.monotonic() + 10
+        while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not any(_alive(w) for w in workers), "workers outlived the killed sweep"
+    finally:
+        parent.kill()
+        for w in workers:
+            with contextlib.suppress(ProcessLookupError):
+                if _alive(w):
+                    os.kill(w, signal.SIGKILL)
+
+
+def test_a_worker_whose_sweep_died_before_it_started_exits(tmp_path):
+    """The worker's own check: orphaned before it could ask for its parent's death signal."""
+    module = importlib.util.find_spec("orca_torch.training.launch").origin
+    script = textwrap.dedent(f"""
+        import importlib.util, os, sys
+        spec = importlib.util.spec_from_file_location("launch", {module!r})
+        launch = sys.modules["launch"] = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(launch)
+        launch._die_with_parent(os.getppid() + 100000)  # not its parent: exits at once
+        print("still alive")
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=60)
+    assert (proc.returncode, proc.stdout, proc.stderr) == (1, "", ""), proc  # no traceback
