@@ -21,7 +21,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from orca_torch import ORCAReward
 from orca_torch.agents import FAST_SAC, SACAgent
-from orca_torch.tasks import TASKS, MetaworldFeatures, collect_demo, make_env, misalign
+from orca_torch.tasks import MetaworldFeatures, collect_demo, make_env, misalign, task_spec
 from orca_torch.transforms import TrajectoryRewardTransform
 
 
@@ -50,7 +50,7 @@ def critic_loss_text(stats: dict[str, float]) -> str:
 
 def main(cfg: Config) -> None:
     torch.manual_seed(cfg.seed)
-    horizon = TASKS[cfg.task].horizon
+    horizon = task_spec(cfg.task).horizon
 
     # one misaligned expert demo; the reward compares scene-invariant state features
     demo = misalign(collect_demo(cfg.task, seed=1000, pixels=False), speed=cfg.misaligned,

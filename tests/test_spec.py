@@ -95,15 +95,15 @@ def test_the_module_checks_its_scale_with_the_spec():
 
 
 def test_task_specs_hold_each_tasks_facts():
-    from orca_torch.tasks import HUMANOID_TASKS, TASKS, task_names, task_spec
+    from orca_torch.tasks import HUMANOID_TASKS, METAWORLD_TASKS, task_names, task_spec
     from orca_torch.tasks.humanoid import STATE_DIM as HUMANOID_DIM
     from orca_torch.tasks.metaworld import STATE_DIM as METAWORLD_DIM
 
     for name in task_names():
         spec = task_spec(name)
-        if name in TASKS:
+        if name in METAWORLD_TASKS:
             assert (spec.family, spec.horizon, spec.state_dim, spec.fixed_length) == (
-                "metaworld", TASKS[name].horizon, METAWORLD_DIM, True)
+                "metaworld", METAWORLD_TASKS[name].horizon, METAWORLD_DIM, True)
         else:
             assert (spec.family, spec.horizon, spec.state_dim, spec.fixed_length) == (
                 "humanoid", HUMANOID_TASKS[name].horizon, HUMANOID_DIM, False)

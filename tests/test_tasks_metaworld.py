@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from orca_torch.tasks import (
-    TASKS,
+    METAWORLD_TASKS,
     collect_demo,
     demo_meta,
     make_env,
@@ -41,7 +41,7 @@ def demos():
 
 def test_task_table_matches_the_paper():
     grouped: dict[str, set] = {}
-    for name, task in TASKS.items():
+    for name, task in METAWORLD_TASKS.items():
         assert task.name == name
         grouped.setdefault(task.difficulty, set()).add(name)
         assert 125 <= task.horizon <= 175
@@ -72,7 +72,7 @@ def test_make_env_specs_time_feature_and_horizon():
 
     env = make_env("door-open-v3", seed=0)
     check_env_specs(env, seed=0)
-    horizon = TASKS["door-open-v3"].horizon
+    horizon = METAWORLD_TASKS["door-open-v3"].horizon
     roll = env.rollout(horizon + 10, break_when_any_done=True)
     assert roll.batch_size[0] == horizon  # truncated exactly at the task's horizon
     assert roll["next", "truncated"][-1].item() and not roll["next", "done"][:-1].any()
@@ -137,7 +137,7 @@ def test_success_is_read_into_the_torchrl_env():
 @pytest.mark.parametrize("task", DEMO_TASKS)
 def test_expert_demos_succeed_and_hold(demos, task):
     demo = demos[task]
-    spec = TASKS[task]
+    spec = METAWORLD_TASKS[task]
     n = demo.batch_size[0]
     hold = success_hold_steps(spec.horizon)
     assert 20 < n <= spec.horizon + 1
@@ -155,7 +155,7 @@ def test_expert_demos_succeed_and_hold(demos, task):
 def test_lever_pull_expert_holds_still_after_success(demos):
     demo = demos["lever-pull-v3"]
     first = int(demo["success"].float().argmax())
-    assert TASKS["lever-pull-v3"].zero_action_after_success
+    assert METAWORLD_TASKS["lever-pull-v3"].zero_action_after_success
     assert (demo["action"][first:] == 0).all()
     assert demo["action"][:first].abs().sum() > 0
     assert (demos["door-open-v3"]["action"][:-1].abs().sum(-1) > 0).all()
@@ -170,7 +170,7 @@ def test_demo_is_deterministic_by_seed(demos):
 
 def test_full_episode_runs_to_the_horizon():
     demo = collect_demo("button-press-v3", seed=0, pixels=False, full_episode=True)
-    assert demo.batch_size[0] == TASKS["button-press-v3"].horizon + 1
+    assert demo.batch_size[0] == METAWORLD_TASKS["button-press-v3"].horizon + 1
 
 
 def test_collect_argument_errors():

@@ -24,7 +24,7 @@ from orca_torch.tasks.humanoid import (
     pose_progress,
 )
 from orca_torch.tasks.metaworld import (
-    TASKS,
+    METAWORLD_TASKS,
     MetaworldFeatures,
     MetaworldTask,
     check_metaworld_states,
@@ -40,7 +40,7 @@ from orca_torch.tasks.registry import TaskSpec, collect_demo, make_env, task_nam
 __all__ = [
     "HUMANOID_TASKS",
     "HumanoidFeatures",
-    "TASKS",
+    "METAWORLD_TASKS",
     "MetaworldFeatures",
     "MetaworldTask",
     "check_metaworld_states",

@@ -60,7 +60,7 @@ class MetaworldTask:
 
 # Horizons sit in the paper's 125-175 range and leave the scripted expert (which succeeds
 # in 20-50 agent steps at action repeat 2) at least ~3x its time.
-TASKS: dict[str, MetaworldTask] = {
+METAWORLD_TASKS: dict[str, MetaworldTask] = {
     task.name: task
     for task in (
         MetaworldTask("button-press-v3", "easy", 125, "corner"),
@@ -85,14 +85,14 @@ def get_task(task: str | MetaworldTask) -> MetaworldTask:
         return task
     if not isinstance(task, str):
         raise TypeError(f"task must be a task name (str), got {type(task).__name__}")
-    if task not in TASKS:
+    if task not in METAWORLD_TASKS:
         hint = ""
-        if task.endswith("-v2") and task[:-3] + "-v3" in TASKS:
+        if task.endswith("-v2") and task[:-3] + "-v3" in METAWORLD_TASKS:
             hint = f" (metaworld 3.x renamed it {task[:-3] + '-v3'!r})"
         raise ValueError(
-            f"unknown Metaworld task {task!r}{hint}; expected one of {sorted(TASKS)}"
+            f"unknown Metaworld task {task!r}{hint}; expected one of {sorted(METAWORLD_TASKS)}"
         )
-    return TASKS[task]
+    return METAWORLD_TASKS[task]
 
 
 def make_gym_env(
@@ -173,7 +173,7 @@ def make_env(
     summed over the repeated steps), ``"done"`` / ``"terminated"`` / ``"truncated"``.
 
     Args:
-        task: a name from :data:`TASKS`.
+        task: a name from :data:`METAWORLD_TASKS`.
         pixels: also render frames offscreen from the task's camera.
         size: frame height and width in pixels.
         action_repeat: env steps per agent step (the paper: 2).
@@ -379,7 +379,7 @@ def collect_metaworld_demo(
     ``zero_action_after_success`` the expert holds still after its first success.
 
     Args:
-        task: a name from :data:`TASKS`.
+        task: a name from :data:`METAWORLD_TASKS`.
         seed: seeds the env's configurations, hence the demo.
         pixels: render frames.
         size: frame height and width.

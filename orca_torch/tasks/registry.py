@@ -15,14 +15,14 @@ from typing import Any
 import torch
 
 from orca_torch.tasks.humanoid import HUMANOID_TASKS
-from orca_torch.tasks.metaworld import TASKS
+from orca_torch.tasks.metaworld import METAWORLD_TASKS
 
 __all__ = ["TaskSpec", "collect_demo", "make_env", "task_names", "task_spec"]
 
 
 def task_names() -> list[str]:
     """All task names: the paper's Metaworld tasks, then the Humanoid pose tasks."""
-    return list(TASKS) + list(HUMANOID_TASKS)
+    return list(METAWORLD_TASKS) + list(HUMANOID_TASKS)
 
 
 # options of each reward method on state features (Euclidean cost, demo spread 1): with the
@@ -107,7 +107,8 @@ def task_spec(task: str) -> TaskSpec:
     if _suite(task) == "metaworld":
         from orca_torch.tasks.metaworld import STATE_DIM
 
-        return TaskSpec(task, "metaworld", TASKS[task].horizon, STATE_DIM, fixed_length=True)
+        return TaskSpec(task, "metaworld", METAWORLD_TASKS[task].horizon, STATE_DIM,
+                        fixed_length=True)
     from orca_torch.tasks.humanoid import STATE_DIM
 
     return TaskSpec(task, "humanoid", HUMANOID_TASKS[task].horizon, STATE_DIM,
@@ -117,12 +118,12 @@ def task_spec(task: str) -> TaskSpec:
 def _suite(task: str) -> str:
     if not isinstance(task, str):
         raise TypeError(f"task must be a task name (str), got {type(task).__name__}")
-    if task in TASKS:
+    if task in METAWORLD_TASKS:
         return "metaworld"
     if task in HUMANOID_TASKS:
         return "humanoid"
     hint = ""
-    if task.endswith("-v2") and task[:-3] + "-v3" in TASKS:
+    if task.endswith("-v2") and task[:-3] + "-v3" in METAWORLD_TASKS:
         hint = f" (metaworld 3.x renamed it {task[:-3] + '-v3'!r})"
     raise ValueError(f"unknown task {task!r}{hint}; expected one of {task_names()}")
 
