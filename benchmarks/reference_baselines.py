@@ -1,6 +1,6 @@
 """The loop references the baseline benchmarks compare against: one rollout at a time.
 
-They are the float64 numpy loops of ``tests/ref_baselines.py`` (written from ORCA_SPEC.md in
+They are the float64 numpy loops of ``orca_torch/testing/baselines.py`` (written from ORCA_SPEC.md in
 the style of the paper's code: numpy log-domain Sinkhorn with scipy-free logsumexp, a Python
 double loop for DTW), run here on float32 costs, one (T, N) problem per call.
 """
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tests import ref_baselines as _ref
+from orca_torch.testing import baselines as _ref
 
 LOOPS = {
     "ot": _ref.ot,

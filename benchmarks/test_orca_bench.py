@@ -16,7 +16,7 @@ reported per rollout. Implementations:
   cost), native autograd Function / torch autograd of the scan;
 * ``*-smooth`` / ``*-smooth-fwdbwd``: the smooth variant (gamma = 0.1), log rewards;
 * ``floor``: one read of the cost tensor (a sum), the DRAM bound of any method;
-* ``reference``: the float64 Python double loop of ``tests/reference.py`` (hard, the
+* ``reference``: the float64 Python double loop of ``orca_torch/testing/reference.py`` (hard, the
   paper's code style), on a few rollouts; every speed-up in the report is against it.
   ``reference-smooth`` is the smooth loop (``orca_log_reference``), slower still.
 """
@@ -30,7 +30,7 @@ import pytest
 import torch
 
 from orca_torch.functional import _native, orca_rewards, value_checks
-from tests.reference import orca_log_reference, orca_reference
+from orca_torch.testing.reference import orca_log_reference, orca_reference
 
 SIZES = [
     (1, 125, 50), (8, 125, 50), (1, 100, 100), (256, 100, 100), (1024, 100, 100),

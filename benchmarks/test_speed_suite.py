@@ -6,7 +6,7 @@
 
 Every batched method (from the registry; ORCA with both its backends) is timed over B, T
 and N sweeps, in float32 and float64, on CPU and on CUDA when present; its loop reference
-(``tests/reference.py``, ``tests/ref_baselines.py``: one rollout at a time, float64) and the
+(``orca_torch/testing/reference.py``, ``orca_torch/testing/baselines.py``: one rollout at a time, float64) and the
 DRAM floor (one read of the cost tensor, a ``sum``) at the same (T, N). Every round gets a
 fresh input made in the untimed setup (on CPU followed by a 64 MB write, so that the input
 is read cold from DRAM as the floor assumes); one warm-up call first, which also picks the number
@@ -51,8 +51,8 @@ from orca_torch.functional import (
     reward_fn_names,
     value_checks,
 )
-from tests import ref_baselines
-from tests.reference import cost_reference, orca_reference
+from orca_torch.testing import baselines as ref_baselines
+from orca_torch.testing.reference import cost_reference, orca_reference
 
 pytestmark = pytest.mark.benchmark
 

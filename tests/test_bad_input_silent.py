@@ -31,8 +31,8 @@ from orca_torch.functional import (
     threshold_rewards,
     value_checks,
 )
+from orca_torch.testing import baselines as ref
 from orca_torch.transforms import ORCARewardTransform
-from tests import ref_baselines as ref
 
 
 def _feats(*shape, seed=0, dtype=torch.float64):

@@ -12,7 +12,7 @@ from orca_torch.functional.simple import (
     stretched_identity_band,
     threshold_rewards,
 )
-from tests import ref_baselines as ref
+from orca_torch.testing import baselines as ref
 
 SHAPES = [(1, 1), (1, 5), (5, 1), (2, 2), (3, 7), (7, 3), (12, 5), (5, 12), (30, 100), (40, 9)]
 DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(

@@ -10,7 +10,7 @@ from orca_torch.functional import _native
 from orca_torch.functional.dtw import dtw_rewards
 from orca_torch.functional.ot import ot_rewards
 from orca_torch.functional.temporal_ot import temporal_ot_rewards
-from tests import ref_baselines as ref
+from orca_torch.testing import baselines as ref
 
 SHAPES = [(1, 1), (1, 5), (5, 1), (2, 2), (3, 7), (7, 3), (6, 40), (30, 100), (64, 64), (90, 25)]
 DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(

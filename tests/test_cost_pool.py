@@ -16,7 +16,7 @@ from orca_torch.functional import (
     reward_fn_defaults,
     reward_fn_names,
 )
-from tests.reference import cost_reference
+from orca_torch.testing.reference import cost_reference
 
 METRICS = ["cosine", "euclidean", "sqeuclidean"]
 

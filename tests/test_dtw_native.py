@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from orca_torch.functional import _native, dtw_rewards
-from tests import ref_baselines as ref
+from orca_torch.testing import baselines as ref
 
 pytestmark = pytest.mark.skipif(not _native.available(), reason="native kernel unavailable")
 

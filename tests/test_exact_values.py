@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from orca_torch.functional import cost_matrix, threshold_rewards
-from tests import ref_baselines as ref
+from orca_torch.testing import baselines as ref
 
 # ------------------------------------------------------------- threshold: strictly above
 

@@ -19,7 +19,7 @@ from orca_torch.functional import (
     orca_stream_step,
     value_checks,
 )
-from tests.reference import orca_log_reference, orca_reference
+from orca_torch.testing.reference import orca_log_reference, orca_reference
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 # the native kernel only runs on CPU; "auto" picks it there, "torch" forces the fallback

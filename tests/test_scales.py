@@ -29,8 +29,8 @@ from orca_torch.functional.shaping import (
 from orca_torch.rewards import RewardSchedule
 from orca_torch.rewards.spec import SCALE_CHOICES as SCALE_NAMES
 from orca_torch.rewards.spec import parse_scale
+from orca_torch.testing.reference import cost_reference, orca_log_reference, orca_reference
 from orca_torch.training.config import TrainConfig
-from tests.reference import cost_reference, orca_log_reference, orca_reference
 
 KC, KP = CALIBRATED_SHARPNESS, PROGRESS_SHARPNESS
 KQ, W = PROGRESS_SUBGOAL_SHARPNESS, PROGRESS_WEIGHT

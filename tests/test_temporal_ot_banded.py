@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from orca_torch.functional import stretched_identity_band, temporal_ot_rewards
-from tests import ref_baselines as ref
+from orca_torch.testing import baselines as ref
 
 # (T, N, mask_k): every case has a band under 1/8 dense and no empty column (T >= N)
 CASES = [(60, 60, 2), (90, 45, 1), (41, 40, 1), (200, 120, 5), (70, 33, 0)]

@@ -1,4 +1,4 @@
-"""Slow, obviously-correct loop references written from ORCA_SPEC.md (tests only)."""
+"""Slow, obviously-correct loop references of ORCA and the cost, written from ORCA_SPEC.md."""
 
 from __future__ import annotations
 
