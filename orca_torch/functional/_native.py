@@ -1,4 +1,5 @@
-"""Loader and thin wrappers for the C kernels behind ORCA, DTW and TemporalOT on CPU.
+"""Loader and thin wrappers for the C kernels behind ORCA, DTW, TemporalOT and the cost
+matrix on CPU.
 
 The kernels (``_csrc/*.c``) are plain C with no Python or torch headers. They are compiled
 on first use with the system C compiler (``$CC``, else ``cc``/``gcc``/``clang``) into a cache
@@ -37,7 +38,7 @@ import torch
 from torch import Tensor
 
 _CSRC = Path(__file__).with_name("_csrc")
-_SOURCES = ("orca_kernel.c", "sinkhorn_band.c")
+_SOURCES = ("orca_kernel.c", "sinkhorn_band.c", "dist_kernel.c")
 # the headers the sources include: they ship in the wheel beside them (pyproject's
 # package-data), and a test checks this list against the #include lines
 _HEADERS = ("common.h", "orca_hard_impl.h", "orca_smooth_impl.h")
@@ -208,6 +209,12 @@ def _declare(lib: ctypes.CDLL) -> None:
         fn = getattr(lib, f"temporal_ot_band_{suf}")
         fn.restype = _INT
         fn.argtypes = [_P, _I64, _I64, _I64, _P, _P, _I64, _F64, _I64, _P, _INT]
+        fn = getattr(lib, f"euclid_fwd_{suf}")
+        fn.restype = _INT
+        fn.argtypes = [_P, _I64, _P, _I64, _I64, _F64, _INT, _P, _INT]
+        fn = getattr(lib, f"euclid_bwd_{suf}")
+        fn.restype = _INT
+        fn.argtypes = [_P, _I64, _P, _I64, _I64, _P, _P, _P, _INT]
     global _FWD32, _FWD64
     _FWD32, _FWD64 = lib.orca_hard_fwd_f32, lib.orca_hard_fwd_f64
     lib.orca_lanes.restype = _INT
@@ -236,9 +243,9 @@ def _load() -> ctypes.CDLL | None:
             except Exception as err:  # noqa: BLE001 - any failure means: use torch
                 _error = str(err)
                 warnings.warn(
-                    f"orca_torch: the native C kernels are unavailable: {_error}. ORCA, DTW "
-                    f"and TemporalOT fall back to the torch paths, {SLOWDOWN}. Fix the cause "
-                    f"above, then check with orca_torch.functional.native_info(); set "
+                    f"orca_torch: the native C kernels are unavailable: {_error}. ORCA, DTW, "
+                    f"TemporalOT and cost_matrix fall back to the torch paths, {SLOWDOWN}. Fix "
+                    f"the cause above, then check with orca_torch.functional.native_info(); set "
                     f"ORCA_TORCH_NATIVE=0 to choose the torch paths without this warning.",
                     RuntimeWarning,
                     stacklevel=3,
@@ -253,7 +260,7 @@ class NativeInfo:
 
     Attributes:
         available: True when the kernels are compiled and loaded: ``backend="auto"`` then
-            runs ORCA, DTW and TemporalOT in C on CPU tensors.
+            runs ORCA, DTW, TemporalOT and cost_matrix in C on CPU tensors.
         reason: why they are not (None when available).
         library: the compiled library's path in the cache folder.
         build: the compiler and flags it was built with (``-march=native`` when the tuned
@@ -302,6 +309,7 @@ def _ptr(x: Tensor | None) -> int | None:
 
 
 def _check_rc(rc: int, what: str) -> None:
+    """Raises for the kernels' error codes 2 (no memory) and 3 (bad arguments)."""
     if rc == 2:
         raise MemoryError(f"the native {what} kernel could not allocate its scratch buffers")
     if rc == 3:
@@ -511,3 +519,41 @@ def temporal_ot_band(
     )
     _check_rc(rc, "TemporalOT")
     return out
+
+
+# ------------------------------------------------------------------------------ distances
+def euclid(x: Tensor, y: Tensor, *, mode: str, recheck: float = 0.0) -> Tensor:
+    """Distances ``(R, C)`` between the rows of ``x`` ``(R, F)`` and ``y`` ``(C, F)`` from
+    the differences, in the inputs' dtype (see ``_csrc/dist_kernel.c``).
+
+    ``mode``: ``"squared"`` (``|x - y|^2``), ``"root"`` (``|x - y|``) or ``"cosine"``
+    (``1 - cos = |u - v|^2 / 2`` of the unit rows, which the kernel computes from the
+    rows, scaled by the caller into the safe range; clamped to [0, 2], 1 where a row is
+    zero). ``recheck``: pairs whose fast sum is below it are recomputed in double.
+    """
+    lib = _lib or _load()
+    R, F = x.shape
+    C = y.shape[0]
+    out = torch.empty((R, C), dtype=x.dtype)
+    fn = lib.euclid_fwd_f64 if x.dtype == torch.float64 else lib.euclid_fwd_f32
+    rc = fn(_ptr(x), R, _ptr(y), C, F, recheck, _DIST_MODES[mode], out.data_ptr(),
+            _threads(R * C * F // 8))
+    _check_rc(rc, "distance")
+    return out
+
+
+_DIST_MODES = {"squared": 0, "root": 1, "cosine": 2}
+
+
+def euclid_backward(x: Tensor, y: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
+    """``(gx, gy)``: ``gx[r] = sum_c w[r, c] (x_r - y_c)``, ``gy[c] = sum_r w[r, c] (y_c - x_r)``."""
+    lib = _lib or _load()
+    R, F = x.shape
+    C = y.shape[0]
+    gx = torch.empty((R, F), dtype=x.dtype)
+    gy = torch.empty((C, F), dtype=x.dtype)
+    fn = lib.euclid_bwd_f64 if x.dtype == torch.float64 else lib.euclid_bwd_f32
+    rc = fn(_ptr(x), R, _ptr(y), C, F, _ptr(w), gx.data_ptr(), gy.data_ptr(),
+            _threads(R * C * F // 8))
+    _check_rc(rc, "distance backward")
+    return gx, gy

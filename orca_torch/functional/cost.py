@@ -7,10 +7,20 @@ them of learner frames, so that the temporaries stay bounded for large feature d
 in the memory left on the device it fails at once with a ``MemoryError`` that says how much
 it needs and how to chunk. It is differentiable with respect to both inputs.
 
-Exactness at any scale: the cosine distance normalises each vector after scaling it by a
+Exact at every feature width and every spread of scales: every metric is computed from
+the differences ``x_f - y_f`` (by the C kernel of ``_csrc/dist_kernel.c`` on CPU, else by
+``torch.cdist``'s direct mode in float64), never from the expansion
+``|x|^2 + |y|^2 - 2 x.y``, which cancels the digits of near matches (it lost 6-23% of them
+in float32 for F > 64, and all of them once one frame was far larger than the rest). Each
+entry is within float32 rounding of a float64 reference: ``|got - ref| <= 16 eps |ref|``
+(``eps = 2**-23``), which ``tests/test_cost_exactness.py`` checks for every metric, F up to
+2048, float32 and float64, with and without the context window, and spreads of 1e5 between
+frames and 1e±20 (float64: 1e±150) between frames or features. Pairs that could over- or
+underflow are summed in double (float64: after a power-of-two scaling of the pair). The
+cosine distance is ``|x/|x| - y/|y||^2 / 2``, equal to ``1 - cos`` but without its
+cancellation for near-parallel vectors; each vector is normalised after scaling it by a
 power of two (exact), so it is scale-invariant and right for huge (1e30) and tiny (1e-30)
-norms alike; the Euclidean distances scale both inputs by one common power of two before
-squaring, so that the squares neither overflow nor underflow.
+norms alike. Gradients are computed from differences too.
 """
 
 from __future__ import annotations
@@ -20,8 +30,9 @@ import os
 
 import torch
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
-from orca_torch.functional import _checks
+from orca_torch.functional import _checks, _native
 
 __all__ = ["cost_matrix", "METRICS"]
 
@@ -31,9 +42,6 @@ METRICS = ("cosine", "euclidean", "sqeuclidean")
 _CHUNK_ELEMENTS = 1 << 24
 # Results (with their temporaries) under this many bytes skip the free-memory look-up.
 _MEMORY_CHECK_BYTES = 64 << 20
-# Below this feature dim, Euclidean distances are computed from differences (exact);
-# above it, from the matmul expansion |x|^2 + |y|^2 - 2 x.y after centring on the demo mean.
-_DIRECT_MAX_FEATURES = 64
 
 
 def _check_features(x: object, name: str, allowed_dims: tuple[int, int]) -> Tensor:
@@ -85,28 +93,34 @@ def _host_range(t: Tensor) -> tuple[float, float] | None:
 _SAFE_LOW, _SAFE_HIGH = 2.0**-40, 2.0**40
 
 
+def _scale_factors(v: Tensor) -> tuple[Tensor, Tensor] | None:
+    """Two ``(R, 1)`` powers of two whose product brings each row's largest entry into
+    [0.5, 1), or None when every norm is known (on CPU, for free) to be in the safe range,
+    where scaling would change no bit. Scaling by them, one after the other, is exact (two
+    factors: ``2**-e`` alone overflows for subnormal rows, e down to -148 in float32)."""
+    n = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+    known = _host_range(n)
+    if known is not None and _SAFE_LOW < known[0] and known[1] < _SAFE_HIGH:
+        return None
+    with torch.no_grad():
+        e = _max_exponent(_abs_max(v))
+        h = torch.div(e, 2, rounding_mode="floor")
+        return _pow2(-h, v.dtype), _pow2(h - e, v.dtype)
+
+
 def _unit_rows(v: Tensor) -> Tensor:
     """``v / |v|`` along the last dim, exact for any norm; zero rows stay zero.
 
     F.normalize's ``|v|^2`` overflows beyond about 1e19 and underflows under about 1e-19
     in float32, which made the cosine distance of such vectors wrong. Rows whose norm is
     out of the safe range are first scaled by a power of two that brings their largest
-    entry into [0.5, 1): exact in floating point, so the norm of the scaled row is right,
-    and since normalisation is invariant to that scale, treating it as a constant gives the
-    exact gradient. For rows in range the scaling would change no bit, so it is skipped
-    (on CPU, where checking that is free). A zero row maps to zero (cosine distance 1 to
-    everything) with the finite gradient of ``u / 1``.
+    entry into [0.5, 1) (:func:`_scale_factors`): exact in floating point, so the norm of
+    the scaled row is right, and since normalisation is invariant to that scale, treating
+    it as a constant gives the exact gradient. A zero row maps to zero (cosine distance 1
+    to everything) with the finite gradient of ``u / 1``.
     """
-    n = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
-    known = _host_range(n)
-    if known is not None and _SAFE_LOW < known[0] and known[1] < _SAFE_HIGH:
-        return v / n
-    with torch.no_grad():
-        e = _max_exponent(_abs_max(v))
-        # two factors: 2**-e alone overflows for subnormal rows (e down to -148 in float32)
-        h = torch.div(e, 2, rounding_mode="floor")
-        f1, f2 = _pow2(-h, v.dtype), _pow2(h - e, v.dtype)
-    u = v * f1 * f2
+    s = _scale_factors(v)
+    u = v if s is None else v * s[0] * s[1]
     n = torch.linalg.vector_norm(u, dim=-1, keepdim=True)
     return u / torch.where(n > 0, n, torch.ones_like(n))
 
@@ -144,46 +158,158 @@ def _euclid_exponent(
         return _max_exponent(amax).clamp(-limit, limit)
 
 
-def _pair_distance(
-    xc: Tensor, y: Tensor, metric: str, y_mean: Tensor | None, e: Tensor | None
-) -> Tensor:
-    """``(R, F) x (D, N, F) -> (R, D, N)`` base distances of R learner frames.
+class _CosineRows:
+    """One side of a native cosine distance, rows ``(R, F)``, without gradients: ``scaled``,
+    the rows after their power-of-two rescale into the safe range (``factors``, or None),
+    which the C kernel normalises itself."""
 
-    For the cosine metric ``y`` holds unit rows; for the Euclidean metrics ``y`` (and
-    ``y_mean``) are already divided by ``2**e`` (None: not scaled), and so is ``xc`` here.
+    def __init__(self, v: Tensor):
+        with torch.no_grad():
+            v = v.detach()
+            self.factors = _scale_factors(v)
+            s = self.factors
+            self.scaled = (v if s is None else v * s[0] * s[1]).contiguous()
+
+    def unit64(self) -> tuple[Tensor, Tensor]:
+        """``(unit rows, 1 / |v|)`` in float64; a zero row: ``(0, 1)`` (the gradient
+        convention of ``u / 1``)."""
+        v = self.scaled.double()
+        n = torch.linalg.vector_norm(v, dim=-1)
+        zero = n == 0
+        inv = torch.where(zero, 1.0, 1.0 / torch.where(zero, 1.0, n))
+        u = v * torch.where(zero, 0.0, inv)[:, None]
+        if self.factors is not None:
+            inv = inv * (self.factors[0].double() * self.factors[1].double())[:, 0]
+        return u, inv
+
+
+class _NativeCosine(torch.autograd.Function):
+    """Cosine distances ``(R, C)`` as ``|u - v|^2 / 2`` of the unit rows, by the C kernel.
+
+    A zero vector is at distance exactly 1. The backward, from differences in float64:
+    with ``C = |u - v|^2 / 2`` and ``u = x / |x|``, ``dC/dx = ((u - v) - u C) / |x|``
+    (for a zero x, the ``u / 1`` convention: ``-v``), summed over the pairs; it keeps its
+    digits for near-parallel vectors, where ``-(v - cos u) / |x|`` cancels.
+    """
+
+    @staticmethod
+    def forward(ctx, x, y, ys):
+        xs = _CosineRows(x)
+        # float32 unit rows round (eps per entry): close pairs are recomputed in double
+        recheck = _COSINE_RECHECK if x.dtype == torch.float32 else 0.0
+        out = _native.euclid(xs.scaled, ys.scaled, mode="cosine", recheck=recheck)
+        ctx.rows = (xs, ys)
+        ctx.save_for_backward(out)
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g):
+        (out,) = ctx.saved_tensors
+        xs, ys = ctx.rows
+        g64 = g.double()
+        (ux, inv_x), (uy, inv_y) = xs.unit64(), ys.unit64()
+        gu, gv = _native.euclid_backward(ux, uy, g64.contiguous())  # sum g (u - v), sum g (v - u)
+        gc = g64 * out.double()
+        gx = (gu - ux * gc.sum(1)[:, None]) * inv_x[:, None]
+        gy = (gv - uy * gc.sum(0)[:, None]) * inv_y[:, None]
+        return gx.to(g.dtype), gy.to(g.dtype), None
+
+
+class _NativeEuclid(torch.autograd.Function):
+    """Squared distances (or distances with ``root``) by the C kernel, from differences;
+    the backward, ``sum_c w (x_r - y_c)``, is also computed from differences (the
+    expansion's gradient cancels as its value does)."""
+
+    @staticmethod
+    def forward(ctx, x, y, root):
+        out = _native.euclid(x, y, mode="root" if root else "squared",
+                             recheck=_EUCLID_RECHECK[x.dtype])
+        ctx.root = root
+        ctx.save_for_backward(x, y, out if root else None)
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g):
+        x, y, out = ctx.saved_tensors
+        if ctx.root:  # d|x - y| = (x - y) / |x - y|: the subgradient 0 at identical frames
+            w = torch.where(out > 0, g / torch.where(out > 0, out, 1.0), 0.0)
+        else:
+            w = 2.0 * g
+        gx, gy = _native.euclid_backward(x, y, w.contiguous())
+        return gx, gy, None
+
+
+# float32 cosine: pairs of unit rows closer than this (|u - v|^2, i.e. cosine distances
+# under 2^-13) are recomputed in float64: the rounding of the float32 unit rows (eps per
+# entry) costs about eps / |u - v| relative (measured 6 eps at 2^-14, 2 eps at 2^-8)
+_COSINE_RECHECK = 2.0**-12
+# Euclidean: sums below this may have lost digits to squares that underflowed
+_EUCLID_RECHECK = {torch.float32: 2.0**-80, torch.float64: 2.0**-900}
+
+
+def _native_ok(t: Tensor) -> bool:
+    return (
+        t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64)
+        and not torch.compiler.is_compiling() and _native.available()
+    )
+
+
+def _pair_distance(xc: Tensor, y: object, metric: str, e: Tensor | None) -> Tensor:
+    """``(R, F) x prepared demo rows -> (R, D * N)`` base distances of R learner frames.
+
+    Every metric is computed from differences, never from the expansion
+    ``|x|^2 + |y|^2 - 2 x.y`` (which cancels the digits of near matches): by the C kernel on
+    CPU (:func:`orca_torch.functional._native.euclid`), else by ``torch.cdist``'s direct
+    mode in float64. The cosine distance is ``|x/|x| - y/|y||^2 / 2``, equal to
+    ``1 - cos`` and exact for near-parallel vectors, where ``1 - cos`` itself cancels.
+    ``y`` is what :func:`_prepare_demo` returned; ``e`` the common power of two of the
+    float64 fallback.
     """
     if metric == "cosine":
-        xn = _unit_rows(xc)
-        # rounding can put the dot of two unit vectors a hair outside [-1, 1]
-        return torch.rsub(torch.einsum("rf,dnf->rdn", xn, y), 1.0).clamp_(0.0, 2.0)
-    if e is None:
-        restore = None
-    else:
+        flat_y, rows_y = y
+        if rows_y is not None:
+            return _NativeCosine.apply(xc.contiguous(), flat_y, rows_y)
+        # fallback: unit rows in float64 (the demo's were prepared so), then differences
+        ux, uy = _unit_rows(xc.double()), flat_y
+        sq = torch.cdist(ux, uy, compute_mode="donot_use_mm_for_euclid_dist").square()
+        d = (sq * 0.5).clamp(0.0, 2.0)
+        zero = (ux.detach().abs().amax(-1) == 0)[:, None] | (uy.detach().abs().amax(-1) == 0)
+        # a zero vector is at distance exactly 1, with the gradient of 1 - u.v at u = 0
+        d = torch.where(zero, d - d.detach() + 1.0, d)
+        return d.to(xc.dtype)
+    root = metric == "euclidean"
+    if _native_ok(xc):
+        return _NativeEuclid.apply(xc.contiguous(), y, root)
+    if xc.dtype != torch.float64:
+        # float32 values square within float64's range: no scaling, no cancellation
+        d = torch.cdist(xc.double(), y.double(), compute_mode="donot_use_mm_for_euclid_dist")
+        return (d if root else d.square()).to(xc.dtype)
+    restore = None
+    if e is not None:
         xc = xc * _pow2(-e, xc.dtype)
-        restore = _pow2(2 * e if metric == "sqeuclidean" else e, xc.dtype)
-    d = _euclid_distance(xc, y, metric, y_mean)
+        restore = _pow2(e if root else 2 * e, xc.dtype)
+    d = torch.cdist(xc, y, compute_mode="donot_use_mm_for_euclid_dist")
+    d = d if root else d.square()
     return d if restore is None else d * restore
 
 
-def _euclid_distance(xc: Tensor, y: Tensor, metric: str, y_mean: Tensor | None) -> Tensor:
-    R, Fd = xc.shape
-    D, N, _ = y.shape
-    if Fd <= _DIRECT_MAX_FEATURES:
-        d = torch.cdist(
-            xc[None], y.reshape(1, D * N, Fd), compute_mode="donot_use_mm_for_euclid_dist"
-        ).reshape(R, D, N)
-        return d.square() if metric == "sqeuclidean" else d
-    xm = xc - y_mean
-    ym = y - y_mean
-    sq = (
-        xm.square().sum(-1)[:, None, None]
-        + ym.square().sum(-1)[None]
-        - 2.0 * torch.einsum("rf,dnf->rdn", xm, ym)
-    ).clamp(min=0.0)
-    if metric == "sqeuclidean":
-        return sq
-    # sqrt has an infinite slope at 0: keep the gradient finite at identical frames
-    return torch.where(sq > 0, sq.clamp(min=1e-30).sqrt(), torch.zeros_like(sq))
+def _prepare_demo(
+    yb: Tensor, xb: Tensor, valid_x: Tensor | None, metric: str, dtype: torch.dtype
+) -> tuple[object, Tensor | None]:
+    """The demo rows ``(D * N, F)`` as :func:`_pair_distance` takes them, and the common
+    power of two of the float64 fallback (None: not needed)."""
+    flat = yb.reshape(-1, yb.shape[-1])
+    native = _native_ok(flat)
+    if metric == "cosine":
+        if native:
+            return (flat.contiguous(), _CosineRows(flat)), None
+        return (_unit_rows(flat.double()), None), None
+    if native or dtype != torch.float64:
+        return flat.contiguous(), None
+    e = _euclid_exponent(xb, valid_x, yb, dtype, metric == "sqeuclidean")
+    return (flat if e is None else flat * _pow2(-e, dtype)), e
 
 
 def _available_bytes(device: torch.device) -> int | None:
@@ -395,17 +521,11 @@ def cost_matrix(
     if valid_y is not None:  # padding must not leak into the demo mean or the scale
         yb = yb.masked_fill(~valid_y[..., None], 0.0)
 
-    y_mean = e = None
+    e = None
     if B == 0 or D == 0:
         y_prepared = yb
-    elif metric == "cosine":
-        y_prepared = _unit_rows(yb)
     else:
-        e = _euclid_exponent(xb, valid_x, yb, dtype, metric == "sqeuclidean")
-        y_prepared = yb if e is None else yb * _pow2(-e, dtype)
-        if Fd > _DIRECT_MAX_FEATURES:
-            count = y_len.sum() if y_len is not None else torch.tensor(D * N, device=y.device)
-            y_mean = y_prepared.sum(dim=(0, 1)) / count.clamp(min=1)
+        y_prepared, e = _prepare_demo(yb, xb, valid_x, metric, dtype)
 
     def block(b0: int, b1: int) -> Tensor:
         """``(b1 - b0, D, T, N)``: the cost of rollouts b0..b1-1."""
@@ -416,10 +536,10 @@ def cost_matrix(
             xs = xs.masked_fill(~valid_x[b0:b1, :, None], 1.0 if metric == "cosine" else 0.0)
         flat = xs.reshape(-1, Fd)
         parts = [
-            _pair_distance(flat[r0 : r0 + chunk_frames], y_prepared, metric, y_mean, e)
+            _pair_distance(flat[r0 : r0 + chunk_frames], y_prepared, metric, e)
             for r0 in range(0, flat.shape[0], chunk_frames)
         ]
-        d = torch.cat(parts, dim=0) if len(parts) > 1 else parts[0]  # (b*T, D, N)
+        d = torch.cat(parts, dim=0) if len(parts) > 1 else parts[0]  # (b*T, D*N)
         xl = None if x_len is None else x_len[b0:b1]
         d = _context_average(d.reshape(b1 - b0, T, D, N), K, causal, xl, y_len)
         d = d.permute(0, 2, 1, 3)  # (b, D, T, N)
