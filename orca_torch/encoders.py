@@ -9,7 +9,8 @@ and on every batch of learner frames, so any ``nn.Module`` with that contract ca
   by default).
 * :class:`ResNetEncoder` is the paper's encoder: an ImageNet ResNet50 cut after ``layer4``,
   its ``2048 x 7 x 7`` spatial features flattened (or average-pooled to 2048), on frames
-  resized to 224x224 and ImageNet-normalised. It needs torchvision (an optional extra).
+  resized to 224x224 and ImageNet-normalised: the package's own ResNet-50
+  (:mod:`orca_torch.resnet`) loaded from torchvision's weight files, no torchvision needed.
 
 Frames may be ``uint8`` channels-last ``(..., H, W, C)`` (what TorchRL's pixel envs give),
 ``uint8`` channels-first or float channels-first ``(..., C, H, W)`` in ``[0, 1]``; with
@@ -20,6 +21,7 @@ reference does.
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -191,58 +193,78 @@ class StateEncoder(nn.Module):
 
 
 # ------------------------------------------------------------------------------- ResNet
-def _import_torchvision():
+# the indices of the nn.Sequential trunk earlier versions of ResNetEncoder kept as backbone
+_OLD_TRUNK = {"0": "conv1", "1": "bn1", "4": "layer1", "5": "layer2", "6": "layer3", "7": "layer4"}
+
+
+def _imagenet_file(name: str) -> Path:
+    """torchvision's ImageNet ResNet-50 checkpoint ``name`` in torch's hub cache, downloaded
+    there (its sha256 checked) when it is not there yet."""
+    from orca_torch.resnet import IMAGENET_WEIGHTS
+
+    url = IMAGENET_WEIGHTS[name]
+    file_name = url.rsplit("/", 1)[1]
+    path = Path(torch.hub.get_dir()) / "checkpoints" / file_name
+    if path.is_file():
+        return path
     try:
-        import torchvision  # noqa: F401
-        from torchvision.models import ResNet50_Weights, resnet50
-    except Exception as err:  # ImportError, or a RuntimeError from a mismatched build
-        raise ImportError(
-            "ResNetEncoder needs torchvision, which could not be imported "
-            f"({type(err).__name__}: {err}). Install the build matching your torch, e.g. "
-            "`pip install 'orca_torch[vision]'` or `pip install torchvision` (see "
-            "https://pytorch.org/get-started/locally/), or pass your own module as "
-            "ResNetEncoder(backbone=...)."
-        ) from err
-    return resnet50, ResNet50_Weights
+        path.parent.mkdir(parents=True, exist_ok=True)
+        hash_prefix = file_name.rsplit("-", 1)[1].split(".", 1)[0]
+        torch.hub.download_url_to_file(url, str(path), hash_prefix=hash_prefix)
+    except Exception as err:  # offline, refused, or a bad download (nothing is left behind)
+        raise OSError(
+            f"ResNetEncoder(weights={name!r}) needs torchvision's ImageNet ResNet-50 weights "
+            f"{file_name}, which are not in torch's cache ({path.parent}) and could not be "
+            f"downloaded from {url} ({type(err).__name__}: {err}). Download that file where "
+            f"you can and pass weights=PATH (or copy it to {path}); weights=None gives random "
+            f"weights (rewards that are not the paper's)."
+        ) from None
+    return path
 
 
-def _trunk(model: nn.Module) -> nn.Sequential:
-    """A torchvision ResNet cut after ``layer4`` (no average pool, no fc)."""
-    return nn.Sequential(
-        model.conv1,
-        model.bn1,
-        model.relu,
-        model.maxpool,
-        model.layer1,
-        model.layer2,
-        model.layer3,
-        model.layer4,
-    )
+def _backbone_state(state: dict[str, Tensor], backbone: nn.Module) -> dict[str, Tensor]:
+    """A weights file's entries under the backbone's names: an encoder's own state_dict
+    (``backbone.*``) and an earlier version's trunk (``0.*``, ``4.*``, ...) are renamed."""
+    from orca_torch.resnet import ResNet50
+
+    if any(k.startswith("backbone.") for k in state):
+        state = {k[len("backbone."):]: v for k, v in state.items() if k.startswith("backbone.")}
+    if isinstance(backbone, ResNet50) and all(k.split(".", 1)[0] in _OLD_TRUNK for k in state):
+        state = {_OLD_TRUNK[k.split(".", 1)[0]] + "." + k.split(".", 1)[1]: v
+                 for k, v in state.items()}
+    return state
 
 
 class ResNetEncoder(nn.Module):
-    """The paper's frame encoder: ImageNet ResNet50 features after ``layer4``.
+    """The paper's frame encoder: ImageNet ResNet-50 features after ``layer4``.
 
-    Frames are converted to float RGB (the last of stacked frames), resized to
+    The network is the package's own :class:`~orca_torch.resnet.ResNet50` (torchvision's
+    architecture and parameter names; torchvision is not needed), loaded from torchvision's
+    weight files. Frames are converted to float RGB (the last of stacked frames), resized to
     ``size x size`` (bilinear, antialiased) and normalised with the ImageNet mean and std,
-    then encoded in chunks of ``chunk_size`` frames to bound memory. The output is the
-    flattened ``2048 x 7 x 7`` spatial map (100352 features, as the reference) or, with
-    ``pool=True``, its spatial mean (2048).
+    then encoded ``batch_size`` frames at a time (each batch moved to the module's device
+    as it is). The output is the flattened ``2048 x 7 x 7`` layer-4 map of a 224x224 frame
+    (100352 features, as the reference) or, with ``pool=True``, its spatial mean (2048).
 
     Args:
-        weights: ``"DEFAULT"`` (or any ``torchvision.models.ResNet50_Weights`` member name,
-            downloaded by torchvision on first use), a path to a local ``state_dict`` file
-            (a full ResNet50's, its ``fc.*`` entries ignored, or this encoder's own), or
-            None for random weights.
+        weights: a local weights file: a torchvision ``resnet50`` ``state_dict`` such as
+            ``resnet50-11ad3fa6.pth`` (the IMAGENET1K_V2 weights; its ``fc.*`` entries are
+            not used), or a ``state_dict`` of this encoder; ``"DEFAULT"``, ``"IMAGENET1K_V2"``
+            or ``"IMAGENET1K_V1"``: that torchvision checkpoint from torch's hub cache
+            (``torch.hub.get_dir()/checkpoints``), downloaded there once if it is missing;
+            None: random weights, with a warning (the rewards are then not the paper's). A
+            file that does not fit is an error naming it and its first bad key.
         pool: average-pool the spatial map instead of flattening it.
         size: the resize target (224 as in the paper); None keeps the input size.
         normalize: apply the ImageNet normalisation.
-        chunk_size: frames per forward pass of the backbone.
+        batch_size: frames per forward pass of the backbone (bounds the memory).
         trainable: False (default) keeps the backbone in eval mode and runs it without
             gradients; True lets gradients reach it (e.g. to fine-tune with smooth ORCA)
             and lets ``.train()`` switch its batch norms.
         backbone: a module mapping ``(M, 3, size, size)`` to ``(M, C, h, w)`` used instead
-            of torchvision's ResNet50 (no torchvision needed).
+            of the ResNet-50 (``weights`` then names a file of its ``state_dict``, or is
+            ignored).
+        chunk_size: the former name of ``batch_size`` (deprecated).
 
     Example:
         >>> enc = ResNetEncoder(backbone=torch.nn.Conv2d(3, 4, 32, stride=32), size=64)
@@ -257,35 +279,66 @@ class ResNetEncoder(nn.Module):
         pool: bool = False,
         size: int | None = 224,
         normalize: bool = True,
-        chunk_size: int = 32,
+        batch_size: int = 32,
         trainable: bool = False,
         backbone: nn.Module | None = None,
+        chunk_size: int | None = None,
     ) -> None:
         super().__init__()
-        if backbone is None:
-            resnet50, weights_enum = _import_torchvision()
-            if weights is not None and not Path(weights).is_file():
+        from orca_torch.resnet import (
+            IMAGENET_WEIGHTS,
+            ResNet50,
+            load_resnet_weights,
+            read_weights_file,
+        )
+
+        if chunk_size is not None:
+            warnings.warn("ResNetEncoder(chunk_size=) is now batch_size=", DeprecationWarning,
+                          stacklevel=2)
+            batch_size = chunk_size
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}.")
+        if size is not None and (isinstance(size, bool) or not isinstance(size, int)
+                                 or size < 1):
+            raise ValueError(f"size must be None or an int >= 1, got {size!r}.")
+        path = None
+        if weights is not None and not isinstance(weights, (str, os.PathLike)):
+            raise TypeError(f"weights must be None, a file path or a weights name, got "
+                            f"{type(weights).__name__}.")
+        if weights is not None and Path(weights).is_file():
+            path = Path(weights)
+        own = backbone is None
+        if own:
+            if weights is None:
+                warnings.warn(
+                    "ResNetEncoder(weights=None): the ResNet-50 has random weights, so its "
+                    "features and the rewards computed from them are not the paper's. For "
+                    "the paper's encoder pass weights=PATH to torchvision's ImageNet "
+                    "resnet50 file (resnet50-11ad3fa6.pth) or weights='DEFAULT'.",
+                    UserWarning, stacklevel=2,
+                )
+            elif path is None:
                 name = str(weights)
-                if name not in weights_enum.__members__:
+                if name not in IMAGENET_WEIGHTS:
                     raise ValueError(
                         f"weights must be None, a local file or one of "
-                        f"{list(weights_enum.__members__)}, got {name!r} (no such file)."
+                        f"{list(IMAGENET_WEIGHTS)}, got {name!r} (no such file)."
                     )
-                model = resnet50(weights=weights_enum[name])
-            else:
-                model = resnet50(weights=None)
-            backbone = _trunk(model)
-            if weights is not None and Path(weights).is_file():
-                self._load_local(backbone, Path(weights))
-        elif weights not in (None, "DEFAULT") and Path(weights).is_file():
-            self._load_local(backbone, Path(weights))
+                path = _imagenet_file(name)
+            # no initialisation to overwrite: built on "meta", then given the file's tensors
+            with torch.device("meta" if path is not None else "cpu"):
+                backbone = ResNet50(num_classes=None)
+        elif path is None and weights not in (None, "DEFAULT"):
+            raise FileNotFoundError(f"no weights file at {str(weights)!r} for the backbone.")
+        if path is not None:
+            state = _backbone_state(read_weights_file(path), backbone)
+            load_resnet_weights(backbone, path, state=state, assign=own)
         self.backbone = backbone
+        self.weights = None if path is None else str(path)
         self.pool = bool(pool)
         self.size = size
         self.normalize = bool(normalize)
-        if chunk_size < 1:
-            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}.")
-        self.chunk_size = int(chunk_size)
+        self.batch_size = int(batch_size)
         self.trainable = bool(trainable)
         self.register_buffer(
             "mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False
@@ -295,36 +348,10 @@ class ResNetEncoder(nn.Module):
             self.backbone.requires_grad_(False)
             self.backbone.eval()
 
-    @staticmethod
-    def _load_local(backbone: nn.Module, path: Path) -> None:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-        if (
-            isinstance(state, dict)
-            and "state_dict" in state
-            and isinstance(state["state_dict"], dict)
-        ):
-            state = state["state_dict"]
-        if not isinstance(state, dict):
-            raise ValueError(f"{path} does not hold a state_dict (got {type(state).__name__}).")
-        if isinstance(backbone, nn.Sequential) and any(k.startswith("conv1.") for k in state):
-            # a full torchvision ResNet50 state_dict: rename to the trunk's indices
-            names = ["conv1", "bn1", "relu", "maxpool", "layer1", "layer2", "layer3", "layer4"]
-            rename = {n: str(i) for i, n in enumerate(names)}
-            state = {
-                rename[k.split(".", 1)[0]] + "." + k.split(".", 1)[1]: v
-                for k, v in state.items()
-                if k.split(".", 1)[0] in rename
-            }
-        elif any(k.startswith("backbone.") for k in state):
-            state = {
-                k[len("backbone.") :]: v for k, v in state.items() if k.startswith("backbone.")
-            }
-        missing, unexpected = backbone.load_state_dict(state, strict=False)
-        if missing or unexpected:
-            raise ValueError(
-                f"weights file {path} does not match the backbone: missing {missing[:5]}, "
-                f"unexpected {unexpected[:5]} (first 5 of each shown)."
-            )
+    @property
+    def chunk_size(self) -> int:
+        """The former name of :attr:`batch_size`."""
+        return self.batch_size
 
     def train(self, mode: bool = True) -> ResNetEncoder:
         super().train(mode)
@@ -344,17 +371,20 @@ class ResNetEncoder(nn.Module):
 
     def forward(self, frames: Tensor) -> Tensor:
         """Encodes frames ``(..., H, W, C)`` or ``(..., C, H, W)`` into ``(..., F)``."""
-        lead_dims = frames.dim() - 3
-        lead = frames.shape[:lead_dims]
-        param = next(self.backbone.parameters(), None)
-        device = param.device if param is not None else frames.device
-        x = frames_to_chw(frames).to(device)
-        with torch.set_grad_enabled(torch.is_grad_enabled() and self.trainable):
-            parts = [
-                self._encode(x[i : i + self.chunk_size])
-                for i in range(0, x.shape[0], self.chunk_size)
-            ]
-        if not parts:
+        if not isinstance(frames, Tensor) or frames.dim() < 3:
+            frames_to_chw(frames)  # raises the error that says what is wrong
+        lead = frames.shape[:-3]
+        flat = frames.reshape(-1, *frames.shape[-3:])
+        if flat.shape[0] == 0:
+            frames_to_chw(frames)
             raise ValueError(f"no frames to encode ({describe(frames)}).")
+        param = next(self.backbone.parameters(), None)
+        device = param.device if param is not None else self.mean.device
+        dtype = param.dtype if param is not None and param.is_floating_point() else None
+        with torch.set_grad_enabled(torch.is_grad_enabled() and self.trainable):
+            parts = []
+            for i in range(0, flat.shape[0], self.batch_size):
+                x = frames_to_chw(flat[i : i + self.batch_size].to(device))
+                parts.append(self._encode(x if dtype is None else x.to(dtype)))
         out = torch.cat(parts, 0) if len(parts) > 1 else parts[0]
         return out.reshape(*lead, out.shape[-1])

@@ -1,4 +1,5 @@
-"""Encoders: pixel layouts, StateEncoder, ResNetEncoder's logic with an injected backbone."""
+"""Encoders: pixel layouts, StateEncoder, ResNetEncoder's logic with an injected backbone
+(the package's ResNet-50 itself: tests/test_resnet.py)."""
 
 from __future__ import annotations
 
@@ -74,7 +75,7 @@ class _Tiny(nn.Module):
 def test_resnet_encoder_preprocessing_and_chunks():
     torch.manual_seed(0)
     backbone = _Tiny()
-    enc = ResNetEncoder(backbone=backbone, size=32, chunk_size=3)
+    enc = ResNetEncoder(backbone=backbone, size=32, batch_size=3)
     frames = torch.randint(0, 256, (2, 4, 20, 20, 3), dtype=torch.uint8)
     out = enc(frames)
     assert out.shape == (2, 4, 4 * 4 * 4)  # flattened C x h x w
@@ -106,7 +107,7 @@ def test_resnet_encoder_local_weights(tmp_path):
     enc = ResNetEncoder(path, backbone=_Tiny(), size=16)
     torch.testing.assert_close(enc.backbone.conv.weight, src.conv.weight)
     torch.save({"bogus": torch.zeros(1)}, path)
-    with pytest.raises(ValueError, match="does not match the backbone"):
+    with pytest.raises(ValueError, match=r"w\.pt.*does not fit the model.*unexpected key 'bogus'"):
         ResNetEncoder(path, backbone=_Tiny(), size=16)
 
 
@@ -122,10 +123,17 @@ def test_reward_module_on_pixels_with_another_resolution():
     assert float(m(demo[None]).sum()) > float(m(demo.flip(0)[None]).sum())
 
 
-def test_clear_error_without_torchvision(monkeypatch):
+def test_resnet50_needs_no_torchvision(monkeypatch):
     monkeypatch.setitem(sys.modules, "torchvision", None)  # makes `import torchvision` fail
-    with pytest.raises(ImportError, match=r"ResNetEncoder needs torchvision.*pip install"):
-        ResNetEncoder(weights=None)
+    with pytest.warns(UserWarning, match="random weights"):
+        enc = ResNetEncoder(weights=None, size=32)
+    assert enc(torch.zeros(1, 8, 8, 3, dtype=torch.uint8)).shape == (1, 2048)
+
+
+def test_chunk_size_is_the_old_name_of_batch_size():
+    with pytest.deprecated_call():
+        enc = ResNetEncoder(backbone=_Tiny(), size=16, chunk_size=2)
+    assert enc.batch_size == enc.chunk_size == 2
 
 
 def test_torchvision_resnet50_from_local_file(tmp_path):
@@ -136,7 +144,7 @@ def test_torchvision_resnet50_from_local_file(tmp_path):
     model = models.resnet50(weights=None)
     path = tmp_path / "resnet50.pt"
     torch.save(model.state_dict(), path)
-    enc = ResNetEncoder(path, chunk_size=2)
+    enc = ResNetEncoder(path, batch_size=2)  # the package's ResNet-50, torchvision's weights
     frames = torch.randint(0, 256, (3, 64, 64, 3), dtype=torch.uint8)
     out = enc(frames)
     assert out.shape == (3, 2048 * 7 * 7)
