@@ -117,6 +117,13 @@ def test_encoder_from_weights_file_matches_the_model(model, weights_file):
     path = weights_file.with_name("encoder.pt")
     torch.save(enc.state_dict(), path)
     torch.testing.assert_close(ResNetEncoder(weights=path, size=32)(frames), out)
+    # and so does the nn.Sequential trunk earlier versions kept (indices for names)
+    index = {"conv1": "0", "bn1": "1", "layer1": "4", "layer2": "5", "layer3": "6",
+             "layer4": "7"}
+    old = {index[k.split(".", 1)[0]] + "." + k.split(".", 1)[1]: v
+           for k, v in model.state_dict().items() if not k.startswith("fc.")}
+    torch.save(old, path)
+    torch.testing.assert_close(ResNetEncoder(weights=path, size=32)(frames), out)
 
 
 def test_paper_output_at_224(weights_file):

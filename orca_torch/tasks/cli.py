@@ -1,6 +1,7 @@
-"""``orca-torch demos``: collect, misalign and look at demonstrations.
+"""``orca-torch demos``: collect, import, misalign and look at demonstrations.
 
     orca-torch demos collect --task door-open-v3 [--pixels] [--seeds 0 1 2] [--out demos/]
+    orca-torch demos import video.mp4 --task door-open-v3 [--out demos/x.pt] [--fps 20]
     orca-torch demos misalign demos/door-open-v3_seed0.pt --speed fast --level 3 --seed 0
     orca-torch demos show demos/door-open-v3_seed0.pt [--out strip.png]
 """
@@ -54,6 +55,33 @@ def _collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _import(args: argparse.Namespace) -> int:
+    from orca_torch.tasks.demo import demo_meta, save_demo
+    from orca_torch.tasks.registry import task_names
+    from orca_torch.tasks.video import import_video
+
+    if not args.task.strip():
+        raise _usage("--task must name the task the video shows")
+    if args.size < 8:
+        raise _usage(f"--size must be >= 8 pixels, got {args.size}")
+    if args.fps is not None and not args.fps > 0:
+        raise _usage(f"--fps must be > 0, got {args.fps}")
+    demo = import_video(args.video, task=args.task, size=args.size, fps=args.fps)
+    src = Path(args.video)
+    target = Path(args.out) if args.out else Path("demos") / f"{args.task}_{src.stem}.pt"
+    save_demo(demo, target)
+    meta = demo_meta(demo)
+    rate = f"{meta['source_fps']:g} fps" if meta.get("source_fps") else "no frame rate"
+    fps = f", {meta['fps']:g} fps" if meta.get("fps") else ""
+    print(f"{target}: {demo.batch_size[0]} frames of {args.size}x{args.size}{fps} from {src} "
+          f"({meta['source_frames']} frames of {meta['source_width']}x"
+          f"{meta['source_height']}, {rate}); a video-only demo (no states)")
+    if args.task not in task_names():
+        print(f"note: {args.task!r} is not one of this package's tasks ({len(task_names())}: "
+              f"orca-torch train --task needs one of them)")
+    return 0
+
+
 def _misalign(args: argparse.Namespace) -> int:
     from orca_torch.tasks.demo import load_demo, save_demo
     from orca_torch.tasks.misalign import misalign, pause
@@ -93,7 +121,9 @@ def _show(args: argparse.Namespace) -> int:
     demo = load_demo(args.path)
     meta = demo_meta(demo)
     print(", ".join(f"{k}={v}" for k, v in meta.items()))
-    print(f"{demo.batch_size[0]} frames, state dim {demo.get('state').shape[-1]}, "
+    states = (f"state dim {demo.get('state').shape[-1]}" if "state" in demo.keys()
+              else "no states (a video-only demo)")
+    print(f"{demo.batch_size[0]} frames, {states}, "
           f"success at {demo.get('success').nonzero().flatten().tolist()[:3]}...")
     src = Path(args.path)
     if "pixels" not in demo.keys():
@@ -176,10 +206,11 @@ def plot_states(demo, path) -> Path:
 
 
 def register(subparsers) -> None:
-    """Adds ``demos`` (with ``collect`` / ``misalign`` / ``show``) to the CLI."""
+    """Adds ``demos`` (with ``collect`` / ``import`` / ``misalign`` / ``show``) to the CLI."""
     parser = subparsers.add_parser(
-        "demos", help="collect, misalign and look at demonstrations",
-        description="Collect expert demos, misalign them, look at them.",
+        "demos", help="collect, import, misalign and look at demonstrations",
+        description="Collect expert demos or import one from a video, misalign them, look at "
+                    "them.",
     )
     sub = parser.add_subparsers(dest="demos_command", metavar="ACTION")
     parser.set_defaults(func=lambda args: parser.print_help() or 0)
@@ -195,8 +226,26 @@ def register(subparsers) -> None:
                          help="'.pt' file, or '' for a memory-mapped TensorDict folder")
     collect.set_defaults(func=_collect)
 
+    imp = sub.add_parser(
+        "import", help="make a video-only demo (frames, no states) from a video",
+        description="Reads an mp4 (needs imageio[ffmpeg]), a GIF or a folder of PNG/JPEG "
+                    "frames (in the order of their names), centre-crops and resizes the "
+                    "frames to --size, and saves a demo of them without states: for rewards "
+                    "from pixels (ResNetEncoder). Its success flags are all False.",
+    )
+    imp.add_argument("video", help="a video file, or a folder of frames")
+    imp.add_argument("--task", required=True, help="the task the video shows")
+    imp.add_argument("--out", default=None,
+                     help="output demo path (default: demos/TASK_NAME.pt, NAME the video's)")
+    imp.add_argument("--fps", type=float, default=None,
+                     help="resample a timed video (mp4, GIF) to this frame rate (the last "
+                          "frame kept); for a folder, the frames' rate (default: every frame)")
+    imp.add_argument("--size", type=int, default=224,
+                     help="frame size in pixels (224: the ResNet-50 encoder's)")
+    imp.set_defaults(func=_import)
+
     mis = sub.add_parser("misalign", help="make a temporally misaligned copy of a demo")
-    mis.add_argument("path", help="a demo saved by 'demos collect'")
+    mis.add_argument("path", help="a demo saved by 'demos collect' or 'demos import'")
     mis.add_argument("--speed", choices=["fast", "slow", "mixed"], default="fast")
     mis.add_argument("--level", type=int, default=1, help="1..5: every 2*level-th frame "
                      "(fast) or level extra copies of each frame (slow)")

@@ -2,8 +2,9 @@
 
 A Demo is a ``TensorDict`` with batch size ``(N,)`` (one entry per demo frame)::
 
-    "state"    (N, S) float32   the task state at each frame (no time feature)
-    "pixels"   (N, H, W, 3) uint8, when rendered
+    "state"    (N, S) float32   the task state at each frame (no time feature); absent in
+                                a video-only demo (imported from a video, see below)
+    "pixels"   (N, H, W, 3) uint8, when rendered (always in a video-only demo)
     "success"  (N,) bool        the task's success signal at each frame
     "action"   (N, A) float32   the action taken at that frame (zeros at the last one)
     "index"    (N,) int64       the frame of the *source* expert demo each frame shows
@@ -12,6 +13,11 @@ A Demo is a ``TensorDict`` with batch size ``(N,)`` (one entry per demo frame)::
                kind ("expert", "misaligned", "paused"), and how it was made
 
 Frame ``i`` is the state reached after ``i`` agent steps from reset.
+
+A *video-only* demo (:func:`orca_torch.tasks.video.import_video`, ``orca-torch demos
+import``) has ``"pixels"`` and no ``"state"``: it is rewarded from frames (e.g. with
+:class:`~orca_torch.encoders.ResNetEncoder`); :func:`demo_states` and
+``check_demo(demo, states=True)`` refuse it with :class:`VideoOnlyDemoError`.
 """
 
 from __future__ import annotations
@@ -28,8 +34,12 @@ DEMO_FORMAT = "orca_torch.demo/1"
 _TENSOR_KEYS = ("state", "pixels", "success", "action", "index")
 
 
+class VideoOnlyDemoError(ValueError):
+    """A demo without states (imported from a video) where states are needed."""
+
+
 def make_demo(
-    state: torch.Tensor,
+    state: torch.Tensor | None,
     *,
     success: torch.Tensor,
     action: torch.Tensor | None = None,
@@ -40,7 +50,7 @@ def make_demo(
     """Builds a Demo TensorDict from its tensors (see the module docstring for the layout).
 
     Args:
-        state: ``(N, S)`` float states.
+        state: ``(N, S)`` float states; None for a video-only demo (``pixels`` required).
         success: ``(N,)`` bool success flags.
         action: ``(N, A)`` actions (default: none stored).
         pixels: ``(N, H, W, 3)`` uint8 frames (default: none stored).
@@ -56,13 +66,21 @@ def make_demo(
         >>> demo.batch_size, demo_meta(demo)["task"]
         (torch.Size([4]), 'toy')
     """
-    state = torch.as_tensor(state)
-    if state.ndim != 2:
-        raise ValueError(f"state must have shape (N, S), got {tuple(state.shape)}")
-    n = state.shape[0]
+    entries: dict[str, torch.Tensor] = {}
+    if state is None:
+        if pixels is None:
+            raise ValueError("a demo needs states or pixels; got neither (state=None and "
+                             "pixels=None)")
+        pixels = torch.as_tensor(pixels)
+        n = pixels.shape[0] if pixels.ndim else 0
+    else:
+        state = torch.as_tensor(state)
+        if state.ndim != 2:
+            raise ValueError(f"state must have shape (N, S), got {tuple(state.shape)}")
+        n = state.shape[0]
+        entries["state"] = state.to(torch.float32)
     if n < 1:
         raise ValueError("a demo needs at least one frame, got N = 0")
-    entries: dict[str, torch.Tensor] = {"state": state.to(torch.float32)}
     success = torch.as_tensor(success).to(torch.bool).reshape(-1)
     if success.shape != (n,):
         raise ValueError(f"success must have shape ({n},), got {tuple(success.shape)}")
@@ -114,17 +132,46 @@ def set_demo_meta(demo: TensorDictBase, **updates: Any) -> TensorDictBase:
     return demo
 
 
-def check_demo(demo: Any) -> TensorDictBase:
-    """Validates a Demo at a public boundary; returns it."""
+def check_demo(demo: Any, *, states: bool = False, what: str = "the demo") -> TensorDictBase:
+    """Validates a Demo at a public boundary; returns it.
+
+    A demo needs ``"success"``, ``"index"`` and ``"state"`` or ``"pixels"`` (a video-only
+    demo has pixels alone). With ``states=True`` a video-only demo is refused with
+    :class:`VideoOnlyDemoError` (``what`` names the demo in the message).
+    """
     if not isinstance(demo, TensorDictBase):
         raise TypeError(f"demo must be a TensorDict (see orca_torch.tasks.demo), got "
                         f"{type(demo).__name__}")
-    missing = [key for key in ("state", "success", "index") if key not in demo.keys()]
+    keys = set(demo.keys())
+    missing = [key for key in ("success", "index") if key not in keys]
+    if "state" not in keys and "pixels" not in keys:
+        missing.insert(0, "state")
     if missing:
-        raise KeyError(f"demo is missing the keys {missing}; it has {sorted(demo.keys())}")
+        raise KeyError(f"demo is missing the keys {missing}; it has {sorted(keys)}")
     if demo.batch_dims != 1:
         raise ValueError(f"demo must have batch size (N,), got {tuple(demo.batch_size)}")
+    if states:
+        demo_states(demo, what=what)
     return demo
+
+
+def is_video_only(demo: TensorDictBase) -> bool:
+    """True for a demo of frames without states (imported from a video)."""
+    return "state" not in demo.keys() and "pixels" in demo.keys()
+
+
+def demo_states(demo: TensorDictBase, *, what: str = "the demo") -> torch.Tensor:
+    """The demo's ``(N, S)`` states; :class:`VideoOnlyDemoError` for a video-only demo."""
+    if "state" in demo.keys():
+        return demo.get("state")
+    meta = demo_meta(demo)
+    source = f" (imported from {meta['source']!r})" if meta.get("source") else ""
+    raise VideoOnlyDemoError(
+        f"{what} is a video-only demo{source}: it has frames and no states, so it can be "
+        f"used only by rewards computed from pixels, e.g. SequenceReward('orca', "
+        f"demo['pixels'], encoder=ResNetEncoder(weights=PATH)); state-based rewards, GAIfO "
+        f"and state plots need a demo with states (orca-torch demos collect --task TASK)."
+    )
 
 
 # ------------------------------------------------------------------------------------------
@@ -188,12 +235,14 @@ def load_demo(path: str | os.PathLike) -> TensorDict:
             f"{DEMO_FORMAT!r})"
         )
     tensors = payload.get("tensors")
-    if not isinstance(tensors, dict) or "state" not in tensors or "success" not in tensors:
+    if (not isinstance(tensors, dict) or "success" not in tensors
+            or ("state" not in tensors and "pixels" not in tensors)):
         raise ValueError(
-            f"the demo file {str(path)!r} lacks its 'state' or 'success' tensors; {hint}."
+            f"the demo file {str(path)!r} lacks its 'state' (or, for a video-only demo, "
+            f"'pixels') or 'success' tensors; {hint}."
         )
     return make_demo(
-        tensors["state"],
+        tensors.get("state"),
         success=tensors["success"],
         action=tensors.get("action"),
         pixels=tensors.get("pixels"),

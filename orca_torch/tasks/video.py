@@ -1,0 +1,260 @@
+"""Demos from a video: an mp4 (or any format imageio reads), a GIF, or a folder of frames.
+
+:func:`import_video` reads the frames with imageio, centre-crops each one to a square and
+resizes it to ``size x size`` (the reward encoder's resolution, 224 for the paper's
+ResNet-50), and returns a *video-only* Demo (see :mod:`orca_torch.tasks.demo`): ``"pixels"``
+``(N, size, size, 3)`` uint8, no ``"state"``, ``"success"`` all False (a video carries no
+success signal; the misalignment protocol's trimming then keeps the whole video), ``"index"``
+``arange(N)``, and ``meta`` with ``task``, ``kind="video"``, ``source`` (the absolute path),
+``fps``, ``source_fps``, ``source_frames``, ``source_width`` and ``source_height``.
+
+Reading an mp4 needs an imageio video plugin (``pip install imageio[ffmpeg]`` or
+``imageio[pyav]``); GIFs and PNG/JPEG frames need only Pillow.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict
+
+from orca_torch.tasks.demo import make_demo
+
+__all__ = ["FRAME_SUFFIXES", "import_video", "read_frames"]
+
+FRAME_SUFFIXES = (".png", ".jpg", ".jpeg")
+MIN_FRAMES = 2
+
+
+def _natural_key(path: Path) -> list:
+    """Sorts ``frame2.png`` before ``frame10.png`` (numbers compared as numbers)."""
+    return [int(part) if part.isdigit() else part.lower()
+            for part in re.split(r"(\d+)", path.name)]
+
+
+def _as_rgb(frame: np.ndarray, where: str) -> np.ndarray:
+    """An ``(H, W, 3)`` uint8 view of a frame imageio read (gray, RGBA, 16-bit, bool)."""
+    frame = np.asarray(frame)
+    if frame.ndim == 2:
+        frame = frame[..., None]
+    if frame.ndim != 3 or frame.shape[-1] not in (1, 2, 3, 4):
+        raise ValueError(f"{where}: a frame of shape {frame.shape} is not an image "
+                         f"(expected (H, W), (H, W, 3) or (H, W, 4))")
+    if frame.shape[-1] in (1, 2):  # gray (with alpha)
+        frame = np.repeat(frame[..., :1], 3, axis=-1)
+    frame = frame[..., :3]  # RGBA: the alpha channel is dropped
+    if frame.dtype == np.bool_:
+        return frame.astype(np.uint8) * 255
+    if frame.dtype == np.uint16:
+        return (frame >> 8).astype(np.uint8)
+    if frame.dtype != np.uint8:
+        raise ValueError(f"{where}: frames of dtype {frame.dtype} are not supported (expected "
+                         f"8- or 16-bit images)")
+    return frame
+
+
+def _square(frame: np.ndarray, size: int) -> torch.Tensor:
+    """The centred largest square of ``frame``, resized to ``size x size`` (uint8)."""
+    h, w = frame.shape[:2]
+    side = min(h, w)
+    top, left = (h - side) // 2, (w - side) // 2
+    x = torch.from_numpy(np.ascontiguousarray(frame[top:top + side, left:left + side]))
+    if side == size:
+        return x
+    x = x.permute(2, 0, 1)[None].float()
+    x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False,
+                      antialias=True)
+    return x[0].permute(1, 2, 0).round_().clamp_(0, 255).to(torch.uint8)
+
+
+def _folder_frames(path: Path):
+    files = sorted((p for p in path.iterdir()
+                    if p.is_file() and p.suffix.lower() in FRAME_SUFFIXES), key=_natural_key)
+    if not files:
+        raise ValueError(
+            f"the folder {str(path)!r} holds no frames: expected image files named in order "
+            f"with the suffixes {list(FRAME_SUFFIXES)}"
+        )
+    import imageio.v3 as iio
+
+    for file in files:
+        try:
+            with warnings.catch_warnings():  # imageio's deprecated plugins, tried in turn
+                warnings.simplefilter("ignore", DeprecationWarning)
+                frame = iio.imread(file)
+        except Exception as err:
+            raise ValueError(f"cannot read the frame {str(file)!r} ({type(err).__name__}: "
+                             f"{_line(err)})") from None
+        if frame.ndim == 4 and frame.shape[0] == 1:  # some readers give a batch of one
+            frame = frame[0]
+        yield str(file), frame, None
+
+
+def _line(err: BaseException) -> str:
+    return " ".join(str(err).split())[:400]
+
+
+def _video_frames(path: Path):
+    """``(where, frame, duration in s or None)`` of each frame of a video file."""
+    import imageio.v3 as iio
+
+    try:
+        with warnings.catch_warnings():  # imageio's deprecated plugins, tried in turn
+            warnings.simplefilter("ignore", DeprecationWarning)
+            reader = iio.imopen(path, "r")
+    except Exception as err:
+        raise ValueError(
+            f"cannot read {str(path)!r} as a video ({type(err).__name__}: {_line(err)}): it "
+            f"is damaged or not a video, or imageio lacks the plugin for its format (an mp4 "
+            f"needs pip install 'imageio[ffmpeg]')"
+        ) from None
+    with reader:
+        try:
+            meta = reader.metadata()
+        except Exception:
+            meta = {}
+        try:
+            rate = float(meta.get("fps") or 0.0)
+        except (TypeError, ValueError):
+            rate = 0.0
+        rate = rate if math.isfinite(rate) and rate > 0 else None
+        per_frame = rate is None and "duration" in meta  # Pillow (GIF, APNG): ms per frame
+        i = -1
+        try:
+            for i, frame in enumerate(reader.iter()):
+                duration = None if rate is None else 1.0 / rate
+                if per_frame:
+                    ms = reader.metadata(index=i).get("duration")
+                    duration = float(ms) / 1000.0 if ms else None
+                yield f"{path} (frame {i})", frame, duration
+        except Exception as err:
+            raise ValueError(f"cannot read {str(path)!r} as a video: frame {i + 1} fails "
+                             f"({type(err).__name__}: {_line(err)})") from None
+
+
+def read_frames(path: str | os.PathLike, *, size: int) -> tuple[torch.Tensor, dict]:
+    """Every frame of a video file or frame folder, as ``(N, size, size, 3)`` uint8.
+
+    Returns:
+        ``(frames, info)``; ``info`` holds ``durations`` (seconds per frame, or None when
+        the source has no timing), ``width`` and ``height`` (the source's frame size).
+
+    Raises:
+        FileNotFoundError: nothing at ``path``.
+        ValueError: an unreadable file, a folder without frames, frames of different sizes.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no video or frame folder at {str(path)!r}")
+    source = _folder_frames(path) if path.is_dir() else _video_frames(path)
+    frames, durations, first = [], [], None
+    for where, raw, duration in source:
+        rgb = _as_rgb(raw, where)
+        if first is None:
+            first = (where, rgb.shape[:2])
+        elif rgb.shape[:2] != first[1]:
+            (h0, w0), (h, w) = first[1], rgb.shape[:2]
+            raise ValueError(
+                f"frames of different sizes in {str(path)!r}: {where} is {w}x{h}, the first "
+                f"({first[0]}) {w0}x{h0}; every frame of a demo must have one size"
+            )
+        frames.append(_square(rgb, size))
+        durations.append(duration)
+    if first is None:
+        raise ValueError(f"{str(path)!r} holds no frames: a demo needs at least "
+                         f"{MIN_FRAMES}")
+    timed = all(d is not None and d > 0 for d in durations)
+    h, w = first[1]
+    return torch.stack(frames), {
+        "durations": durations if timed else None, "width": int(w), "height": int(h),
+    }
+
+
+def resample_index(durations: list[float], fps: float) -> torch.Tensor:
+    """The source frame shown at each tick of a ``fps`` clock over the video's duration
+    (frames dropped or repeated), always ending with the last source frame.
+
+    Example:
+        >>> resample_index([0.1] * 6, 5.0).tolist()  # 10 fps -> 5 fps
+        [0, 2, 4, 5]
+    """
+    starts = np.concatenate([[0.0], np.cumsum(durations)[:-1]])
+    total = float(np.sum(durations))
+    ticks = np.arange(0.0, total - 1e-9, 1.0 / fps)
+    index = np.searchsorted(starts, ticks + 1e-9, side="right") - 1
+    index = np.clip(index, 0, len(durations) - 1)
+    if index[-1] != len(durations) - 1:
+        index = np.append(index, len(durations) - 1)
+    return torch.as_tensor(index, dtype=torch.int64)
+
+
+def import_video(
+    path: str | os.PathLike, *, task: str, size: int = 224, fps: float | None = None
+) -> TensorDict:
+    """A video-only Demo from a video file (mp4, GIF, ...) or a folder of frames.
+
+    Args:
+        path: a video file imageio reads, or a folder of PNG/JPEG frames taken in the
+            order of their names (numbers in names compared as numbers: ``f2`` before
+            ``f10``).
+        task: the task the video shows (recorded in ``meta.task``; ``orca-torch train``
+            refuses a demo of another task).
+        size: frames are centre-cropped to a square and resized to ``size x size``.
+        fps: the demo's frame rate. For a video with timing (mp4, GIF) its frames are
+            resampled to it: the frame shown at each tick is kept (frames dropped or
+            repeated), and the last frame always ends the demo. None keeps every frame.
+            A folder of frames (or a GIF without frame durations) has no timing: its
+            frames are kept one for one and ``fps`` is recorded as their rate.
+
+    Returns:
+        The Demo (see the module docstring): ``"pixels"``, ``"success"`` (all False),
+        ``"index"``, ``meta``; no ``"state"``.
+
+    Raises:
+        FileNotFoundError: nothing at ``path``.
+        ValueError: an unreadable video, a folder without frames, frames of different
+            sizes, fewer than 2 frames, or a bad ``task``, ``size`` or ``fps``.
+    """
+    if not isinstance(task, str) or not task.strip():
+        raise ValueError(f"task must be a non-empty string, got {task!r}")
+    if isinstance(size, bool) or not isinstance(size, int) or size < 8:
+        raise ValueError(f"size must be an int >= 8 pixels, got {size!r}")
+    if fps is not None:
+        if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not (
+            math.isfinite(fps) and fps > 0
+        ):
+            raise ValueError(f"fps must be None or a number > 0, got {fps!r}")
+        fps = float(fps)
+    path = Path(path)
+    frames, info = read_frames(path, size=size)
+    source_frames = frames.shape[0]
+    if source_frames < MIN_FRAMES:
+        raise ValueError(
+            f"{str(path)!r} has {source_frames} frame; a demo needs at least {MIN_FRAMES} "
+            f"(a start and a goal)"
+        )
+    durations = info["durations"]
+    source_fps = None if durations is None else source_frames / float(sum(durations))
+    if fps is not None and durations is not None:
+        frames = frames[resample_index(durations, fps)]
+    n = frames.shape[0]
+    meta = {
+        "task": task,
+        "kind": "video",
+        "source": str(path.resolve()),
+        "fps": fps if fps is not None else (None if source_fps is None
+                                            else round(source_fps, 6)),
+        "source_fps": None if source_fps is None else round(source_fps, 6),
+        "source_frames": int(source_frames),
+        "source_width": info["width"],
+        "source_height": info["height"],
+    }
+    return make_demo(None, success=torch.zeros(n, dtype=torch.bool), pixels=frames,
+                     meta=meta)
