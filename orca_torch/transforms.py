@@ -21,9 +21,11 @@ from tensordict.utils import unravel_key
 from torch import Tensor, nn
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import EnvBase
-from torchrl.envs.transforms import Transform
+from torchrl.envs.transforms import Compose, Transform
 
-from orca_torch.functional import cost_matrix, is_causal, orca_stream_step
+from orca_torch.functional import cost_matrix, is_causal, orca_stream_step, value_checks_enabled
+from orca_torch.functional.cost import _context_average
+from orca_torch.functional.shaping import pool_scaled_log_rewards
 from orca_torch.functional.utils import describe
 from orca_torch.rewards import (
     ORCAReward,
@@ -31,7 +33,7 @@ from orca_torch.rewards import (
     SequenceReward,
     segment_trajectories,
 )
-from orca_torch.rewards.spec import NAMED_SCALES, streams
+from orca_torch.rewards.spec import NAMED_SCALES, check_scale, streams
 
 __all__ = ["ORCARewardTransform", "TrajectoryRewardTransform"]
 
@@ -53,49 +55,63 @@ class ORCARewardTransform(Transform):
     computes its cost against every demo frame and advances the ORCA coverage by one row
     (``O(N)`` per env and demo). The reward ``r_t = cov[t, N-1]`` is written at ``out_key``
     (the env's own reward moved to ``env_reward_key``); it equals the offline
-    :class:`~orca_torch.ORCAReward` with the same ``scale`` (None or ``"bounded"``; not
-    ORCAReward's default ``"progress"``, which needs whole episodes) on the same rollout
-    (see :meth:`forward`).
+    :class:`~orca_torch.ORCAReward` (``pool="step"``) with the same ``scale`` (None,
+    ``"bounded"`` or a number; not ORCAReward's default ``"progress"``, which needs whole
+    episodes) on the same rollout (see :meth:`forward`). The scale, the pooling over demos
+    and the causal context window are computed by the same functions as offline
+    (:func:`~orca_torch.functional.shaping.pool_scaled_log_rewards`, the module's factor,
+    ``cost_matrix``'s window average), and the module's checks apply to every step as to a
+    whole episode: a reward beyond its ``reward_limit`` raises
+    :class:`~orca_torch.rewards.RewardSanityError` (warns with ``on_limit="warn"``), a
+    non-finite one always raises.
 
     The state lives in the tensordict under ``state_key`` and is declared in the
     observation and state specs: ``(state_key, "log_cov")`` ``(*batch, D, N-1)`` float64,
     the log coverage of the last row; ``(state_key, "step")`` ``(*batch, 1)``; with a causal
-    context K > 1, ``(state_key, "dist")`` ``(*batch, K-1, D, N)``, the last K-1 distance
-    rows. Envs flagged by ``"_reset"`` start afresh, the others keep their state.
+    context K > 1, ``(state_key, "dist")`` ``(*batch, K-1, D, N)`` float64 (whatever the
+    observations' dtype), the last K-1 distance rows. Envs flagged by ``"_reset"`` start
+    afresh, the others keep their state.
 
     Only causal settings can stream: ``context=1``, or ``causal_context=True`` (the window
     looks at the current and K-1 *past* frames). With several demos the rewards are pooled
     **per step** (max over demos at each step), not per trajectory as the reference does:
     the trajectory-level choice needs the whole episode; relabel with
-    :class:`TrajectoryRewardTransform` for it.
+    :class:`TrajectoryRewardTransform` for it (a ``reward_module`` with several demos and
+    ``pool="trajectory"`` is refused). It is an env transform only: in a replay buffer
+    (whose samples are steps of random episodes) it raises ``ValueError`` at the first
+    ``extend`` or ``sample``; relabel stored episodes with :class:`TrajectoryRewardTransform`.
 
     Non-finite observations: padded demo frames are masked, never ``nan_to_num``'ed (that
     made a NaN observation a perfect match, reward 1). An observation whose cost against
     the demos is NaN or inf raises a ``ValueError`` naming ``in_key`` and the env's batch
     index, mid-rollout: a broken env or encoder must not train on made-up rewards. With
-    :func:`~orca_torch.functional.value_checks` off (no per-step check) the reward of such
-    a step is NaN, and stays NaN until that env is reset; it is never a high reward.
+    :func:`~orca_torch.functional.value_checks` off (no per-step cost check) the reward of
+    such a step is NaN, which the module's own check refuses as offline
+    (:class:`~orca_torch.rewards.RewardSanityError`): it is never a reward.
 
     Args:
-        demos: as in :class:`~orca_torch.SequenceReward` (ignored with ``reward_module``).
+        demos: as in :class:`~orca_torch.SequenceReward` (not with ``reward_module``).
         in_key: the observation encoded (read from the step's ``"next"`` entry).
         out_key: the reward key written (default ``"reward"``).
         env_reward_key: where the env's reward is kept; None drops it.
         encoder, metric, context, causal_context, demo_key: as in
-            :class:`~orca_torch.SequenceReward`.
+            :class:`~orca_torch.SequenceReward` (not with ``reward_module``).
         tau, smooth: ORCA's temperature and soft-max temperature (None: the defaults of
             :func:`~orca_torch.functional.orca_rewards`).
-        scale: None (raw ORCA rewards) or ``"bounded"`` (``r_t ** (1/N)``, see
-            :class:`~orca_torch.SequenceReward`). The paper's first-episode scale needs
+        scale: None (raw ORCA rewards), ``"bounded"`` (``r_t ** (1/N)``, see
+            :class:`~orca_torch.SequenceReward`) or a number > 0 (not with
+            ``reward_module``). The paper's first-episode scale needs
             whole episodes: compute it offline and pass the factor as ``reward_scale``.
-        reward_scale: a constant factor applied to the rewards (in log space).
+        reward_scale: a constant factor applied to the rewards (in log space), after the
+            module's scale and before its ``reward_limit`` check.
         progress: also write ``progress_key``, the expected number of demo subgoals
             covered in order so far (``sum_j cov[t, j]``; the max over demos), an
             observation a policy can condition on.
         progress_key: its key (default ``("orca", "progress")``).
         state_key: the root of the state entries (default ``"orca"``).
         reward_module: an existing :class:`~orca_torch.ORCAReward` to share (its demos,
-            encoder and settings); it must be causal.
+            encoder and settings, which are then not given again); it must be causal,
+            with a scale that streams, and with ``pool="step"`` when it has several demos.
 
     Example:
         >>> t = ORCARewardTransform(demo, metric="euclidean", progress=True)  # doctest: +SKIP
@@ -128,9 +144,14 @@ class ORCARewardTransform(Transform):
         self.reward_key = unravel_key(out_key)
         self.env_reward_key = None if env_reward_key is None else unravel_key(env_reward_key)
         super().__init__(in_keys=[self.in_key_obs], out_keys=[self.reward_key])
-        if not (scale is None or (scale in NAMED_SCALES and streams(scale))):
+        try:
+            scale = check_scale(scale)
+            ok = streams(scale)
+        except ValueError:
+            ok = False
+        if not ok:
             raise ValueError(
-                f"ORCARewardTransform supports scale=None or "
+                f"ORCARewardTransform supports scale=None, a number or "
                 f"{' or '.join(repr(n) for n in NAMED_SCALES if streams(n))}, got {scale!r}: the "
                 f"first-episode, calibrated and progress scales need whole episodes. For the "
                 f"paper's, fit it offline (ORCAReward(..., scale='first_episode')) and pass "
@@ -143,7 +164,28 @@ class ORCARewardTransform(Transform):
             and math.isfinite(reward_scale)
         ):
             raise ValueError(f"reward_scale must be a finite number > 0, got {reward_scale!r}.")
-        if reward_module is None:
+        if reward_module is not None:
+            # the module's settings are the reward's: a second, different value here would
+            # be ignored (streaming would then differ from the module offline)
+            given = {
+                name: value
+                for name, value, default in (
+                    ("demos", demos, None), ("encoder", encoder, None),
+                    ("metric", metric, "cosine"), ("context", context, 1),
+                    ("causal_context", causal_context, False), ("tau", tau, None),
+                    ("smooth", smooth, None), ("scale", scale, None), ("demo_key", demo_key, None),
+                )
+                if not (value is default or (isinstance(value, (str, int, float)) and
+                                             value == default))
+            }
+            if given:
+                raise ValueError(
+                    f"ORCARewardTransform(reward_module=...) takes the reward's settings from "
+                    f"the module; {sorted(given)} were given too. Set them on the module "
+                    f"(e.g. ORCAReward(demos, scale=..., tau=...)) and pass only "
+                    f"reward_module (and the transform's own keys, progress, reward_scale)."
+                )
+        else:
             if demos is None:
                 raise TypeError("ORCARewardTransform needs demos (or a reward_module).")
             options = {k: v for k, v in (("tau", tau), ("smooth", smooth)) if v is not None}
@@ -189,8 +231,15 @@ class ORCARewardTransform(Transform):
                 "trajectory_features (features of whole trajectories from their reset frame): "
                 "relabel whole trajectories with TrajectoryRewardTransform instead."
             )
-        if isinstance(reward_module.scale, float):
-            reward_scale = reward_scale * reward_module.scale
+        if reward_module.pool != "step" and reward_module.num_demos > 1:
+            raise ValueError(
+                f"reward_module pools its {reward_module.num_demos} demos with "
+                f"pool={reward_module.pool!r} (the demo whose rewards sum highest over the "
+                f"whole trajectory), which a step-by-step env cannot know: streaming would "
+                f"pool per step and differ from the module. Build the module with "
+                f"pool='step', or relabel whole trajectories with "
+                f"TrajectoryRewardTransform(module)."
+            )
         self.reward_module = reward_module
         options = reward_module.method_options
         self.tau, self.smooth = float(options["tau"]), float(options["smooth"])
@@ -211,7 +260,8 @@ class ORCARewardTransform(Transform):
             (self.state_key, "step"): ((1,), torch.int64),
         }
         if self._K > 1:
-            shapes[(self.state_key, "dist")] = ((self._K - 1, D, N), torch.float32)
+            # float64 whatever the observations' dtype (float32 distances are kept exactly)
+            shapes[(self.state_key, "dist")] = ((self._K - 1, D, N), torch.float64)
         return shapes
 
     def _batch_and_device(self):
@@ -322,7 +372,8 @@ class ORCARewardTransform(Transform):
                 f"ORCARewardTransform reads the observation {self.in_key_obs!r} of each step, "
                 f"which is missing; the step's keys are {have}. Set in_key=..."
             )
-        missing = [k for k in self._state_shapes() if k not in tensordict.keys(True)]
+        have = tensordict.keys(True)
+        missing = [k for k in self._state_shapes() if k not in have]
         if missing:
             raise KeyError(
                 f"the ORCA state {missing} is missing from the input tensordict: reset the env "
@@ -345,39 +396,37 @@ class ORCARewardTransform(Transform):
         d = cost_matrix(feats[:, None], m.demo_features, metric=m.metric, y_lengths=lengths)
         d = d[:, :, 0]  # (M, D, N), NaN at the padded demo columns
         # Padding is masked, never nan_to_num'ed: that turned a NaN observation into a
-        # perfect match (reward 1). A non-finite cost at a valid column raises (value
-        # checks on, the default); with them off it stays NaN, so the reward is NaN
-        # (never a high reward) until the env is reset.
-        from orca_torch.functional import value_checks_enabled
-
+        # perfect match (reward 1). A non-finite cost at a valid column raises here (value
+        # checks on, the default), naming the env; with them off the reward is NaN, which
+        # the module's own check refuses below (RewardSanityError, as offline).
         pad = torch.arange(N, device=d.device) >= lengths.to(d.device)[:, None]  # (D, N)
-        if value_checks_enabled():
-            bad = (~torch.isfinite(d) & ~pad).flatten(1).any(1)  # (M,)
-            if bool(bad.any()):
-                envs = [tuple(i) for i in torch.nonzero(bad.reshape(batch)).tolist()]
-                raise ValueError(
-                    f"ORCARewardTransform: the observation {self.in_key_obs!r} of env(s) at "
-                    f"batch index {envs[:5]}{' ...' if len(envs) > 5 else ''} gives a "
-                    f"non-finite cost against the demos (NaN or inf features, or features "
-                    f"too large for float32; {describe(obs)}). An ORCA reward needs finite "
-                    f"observations: fix the env or encoder, or end the episode before such "
-                    f"an observation is rewarded."
-                )
         d = d.masked_fill(pad, 0.0)
+        if value_checks_enabled() and not bool(torch.isfinite(d).all()):
+            bad = (~torch.isfinite(d)).flatten(1).any(1)  # (M,)
+            envs = [tuple(i) for i in torch.nonzero(bad.reshape(batch)).tolist()]
+            raise ValueError(
+                f"ORCARewardTransform: the observation {self.in_key_obs!r} of env(s) at "
+                f"batch index {envs[:5]}{' ...' if len(envs) > 5 else ''} gives a "
+                f"non-finite cost against the demos (NaN or inf features, or features "
+                f"too large for float32; {describe(obs)}). An ORCA reward needs finite "
+                f"observations: fix the env or encoder, or end the episode before such "
+                f"an observation is rewarded."
+            )
         step = tensordict.get((self.state_key, "step")).reshape(M).to(d.device)
         K = self._K
         new = {}
         if K > 1:
-            hist = tensordict.get((self.state_key, "dist")).reshape(M, K - 1, D, N).to(d)
+            # the last K-1 distance rows, oldest first (kept in float64: exact for float32
+            # and float64 distances alike); a fresh episode repeats its first frame, as the
+            # offline causal window clamps t - k at 0
+            hist = tensordict.get((self.state_key, "dist")).reshape(M, K - 1, D, N)
+            hist = hist.to(device=d.device, dtype=d.dtype)
             hist = torch.where((step == 0)[:, None, None, None], d[:, None].expand_as(hist), hist)
-            cost = d.clone()
-            for k in range(1, K):
-                row = hist[:, k - 1]  # d_{t-k}
-                idx = (torch.arange(N, device=d.device) - k).clamp(min=0)
-                cost = cost + row[..., idx]
-            cost = cost / K
-            new[(self.state_key, "dist")] = torch.cat([d[:, None], hist[:, :-1]], 1).reshape(
-                *batch, K - 1, D, N
+            window = torch.cat([hist, d[:, None]], 1)  # (M, K, D, N): frames t-K+1 .. t
+            # the offline cost's own causal window average (cost_matrix's), its last row
+            cost = _context_average(window, K, True, None, lengths)[:, -1]
+            new[(self.state_key, "dist")] = (
+                window[:, 1:].reshape(*batch, K - 1, D, N).to(torch.float64)
             )
         else:
             cost = d
@@ -385,10 +434,15 @@ class ORCARewardTransform(Transform):
         logr, state = orca_stream_step(
             state, cost, tau=self.tau, demo_lengths=lengths, smooth=self.smooth, log=True
         )  # (M, D)
-        if m.scale == "bounded":
-            logr = logr / lengths.to(logr.dtype)
-        pooled = logr.double().max(-1).values + self.log_reward_scale  # (M,)
-        reward = pooled.exp().float().reshape(*batch, 1)
+        # the module's own scale and pooling (pool_scaled_log_rewards, as offline), then its
+        # factor and checks (reward_limit / on_limit, NaN, inf), on this one step
+        pooled, _ = pool_scaled_log_rewards(
+            logr[:, :, None], scale=m.scale, demo_lengths=lengths, pool="step"
+        )  # (M, 1)
+        if self.log_reward_scale != 0.0:
+            pooled = pooled + self.log_reward_scale
+        valid = torch.ones((M, 1), dtype=torch.bool, device=pooled.device)
+        reward = m._apply_scale(pooled, valid, True).float().reshape(*batch, 1)
         new[(self.state_key, "log_cov")] = state.reshape(*batch, D, N - 1)
         new[(self.state_key, "step")] = (step + 1).reshape(*batch, 1)
         if self.env_reward_key is not None and self.reward_key in keys:
@@ -400,16 +454,42 @@ class ORCARewardTransform(Transform):
         if self.progress:
             cols = torch.arange(N - 1, device=state.device)
             acc = state.exp().masked_fill(cols >= (lengths - 1)[:, None], 0.0).sum(-1)  # (M, D)
-            last = torch.exp(
-                logr.double() * (lengths.to(logr.dtype) if m.scale == "bounded" else 1.0)
-            )
+            last = logr.double().exp()
             prog = (acc + last).max(-1).values.float().reshape(*batch, 1)
             next_tensordict.set(self.progress_key, prog.to(out_device))
         return next_tensordict
 
+    REPLAY_BUFFER_ERR = (
+        "ORCARewardTransform streams ORCA inside an env (TransformedEnv(env, transform)), one "
+        "step after the other of each episode. In a replay buffer it would see sampled "
+        "steps from random episodes and stitch them into a made-up trajectory. To reward "
+        "stored episodes use TrajectoryRewardTransform(reward_module) there (it relabels "
+        "whole trajectories at extend), e.g. TensorDictReplayBuffer(storage=..., "
+        "transform=TrajectoryRewardTransform(transform.reward_module))."
+    )
+
+    def _outside_env(self) -> bool:
+        """Whether the transform sits in a Compose that no env holds (a replay buffer's)."""
+        ref = self.__dict__.get("_container")
+        container = ref() if ref is not None else None
+        if container is None:
+            return False  # standalone: forward() rewards whole rollouts offline
+        while isinstance(container, Compose):
+            ref = container.__dict__.get("_container")
+            container = ref() if ref is not None else None
+        return not isinstance(container, EnvBase)
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self._outside_env():  # a replay buffer's extend
+            raise ValueError(self.REPLAY_BUFFER_ERR)
+        return super()._inv_call(tensordict)
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Offline: the same rewards for whole rollouts ``[B, T]`` with the shared module
-        (reading ``("next", in_key)``, writing ``("next", out_key)``)."""
+        (reading ``("next", in_key)``, writing ``("next", out_key)``). Refused in a replay
+        buffer (use :class:`TrajectoryRewardTransform` there)."""
+        if self._outside_env():  # a replay buffer's sample
+            raise ValueError(self.REPLAY_BUFFER_ERR)
         return self.reward_module(tensordict)
 
     def __repr__(self) -> str:

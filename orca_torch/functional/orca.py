@@ -622,6 +622,33 @@ def _state_dtype(device) -> torch.dtype:
     return torch.float32 if torch.device(device or "cpu").type == "mps" else torch.float64
 
 
+def _check_stream_state(state: Tensor, smooth: float) -> None:
+    """Refuses a state no step can return: NaN or ``+inf`` anywhere, and with the hard
+    recursion a log coverage above 0 (a coverage probability above 1). ``-inf`` (nothing
+    covered yet) is valid. The smooth recursion's soft max may exceed 0, so only NaN and
+    ``+inf`` are refused there."""
+    top = float(state.max())  # one reduction: NaN propagates through max
+    if top <= (0.0 if smooth == 0.0 else math.inf) and top != math.inf:
+        return
+    bad = torch.isnan(state) | (state == math.inf)
+    if smooth == 0.0:
+        bad = bad | (state > 0)
+    where = tuple(torch.nonzero(bad)[0].tolist())
+    value = float(state[where])
+    rule = "-inf <= state <= 0 (-inf: nothing covered yet)" if smooth == 0.0 else (
+        "finite or -inf")
+    hint = "" if value != value or value == math.inf else (
+        " A state above 0 also comes from negative costs, whose probabilities "
+        "exp(-C / tau) exceed 1: costs are distances >= 0."
+    )
+    raise ValueError(
+        f"state holds {value!r} at index {where} ({_checks.describe(state)}): the state is the "
+        f"log coverage of the previous step, a log probability, so {rule}; never NaN or "
+        f"+inf. Pass the state the previous step returned, or state=None "
+        f"(orca_stream_init) to start an episode.{hint}"
+    )
+
+
 def orca_stream_step(
     state: Tensor | None,
     cost_t: Tensor,
@@ -646,7 +673,10 @@ def orca_stream_step(
 
     Args:
         state: ``None`` to start an episode, else the state returned by the previous step,
-            ``(..., N-1)`` float64 (the accumulated log coverage of the previous row).
+            ``(..., N-1)`` float64 (the accumulated log coverage of the previous row). It is
+            checked: a floating tensor (``TypeError`` otherwise) and, with the value checks
+            on (:func:`~orca_torch.functional.value_checks`), no NaN, no ``+inf`` and, for
+            ``smooth=0``, no value above 0 (``ValueError``); ``-inf`` is valid.
         cost_t: ``(..., N)`` cost of the new learner frame against the N demo frames (empty
             leading dims give empty results).
         tau, demo_lengths, smooth, log: as in :func:`orca_rewards` (gradients reach
@@ -691,7 +721,15 @@ def orca_stream_step(
                 f"state must have shape {(*batch_shape, N - 1)} (the cost_t leading dims and "
                 f"N-1 = {N - 1}), got {tuple(state.shape)}. Start episodes with state=None."
             )
+        if not state.dtype.is_floating_point:
+            raise TypeError(
+                f"state must be the floating log coverage returned by the previous step (or "
+                f"orca_stream_init), got {_checks.describe(state)}: an integer or bool "
+                f"tensor is no log coverage. Start episodes with state=None."
+            )
         state = state.to(sd)
+        if _checks.value_checks_enabled() and state.numel():
+            _check_stream_state(state, smooth_f)
     if tau_t is None:
         b = cost_t.to(sd) * (-1.0 / tau_f)  # (..., N)
     else:

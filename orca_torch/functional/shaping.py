@@ -14,7 +14,11 @@ functions here remove those dependencies:
 * :func:`calibrated_log_rewards` gives ORCA's log rewards at the temperature ``n s / k``:
   ``-k`` times the in-order cost per subgoal in that unit, whatever ``tau`` and N;
 * :func:`orca_progress_rewards` mixes that (sharper) reward with the mean in-order quality
-  of every subgoal reached so far, a dense progress term.
+  of every subgoal reached so far, a dense progress term;
+* :func:`pool_scaled_log_rewards` gives per-demo log rewards the shape of a named scale
+  (``"bounded"``: ``log r / n``, ``"calibrated"``) and pools them over demos: the one step
+  between ORCA's per-demo log rewards and a module's constant factor, for whole episodes
+  and for one streamed step alike.
 
 Both shapes are in ``[0, 1]`` (1 for a perfect match). They are pure functions of tensors
 with any leading batch dims; the reward modules call them and multiply them by a
@@ -29,9 +33,19 @@ import torch
 from torch import Tensor
 
 from orca_torch.functional._checks import value_checks_enabled
+from orca_torch.functional.pool import POOL_MODES, pool_demos
 from orca_torch.functional.utils import describe
 
-__all__ = ["calibrated_log_rewards", "demo_cost_scale", "orca_progress_rewards"]
+__all__ = [
+    "LOG_SHAPED_SCALES",
+    "calibrated_log_rewards",
+    "demo_cost_scale",
+    "orca_progress_rewards",
+    "pool_scaled_log_rewards",
+]
+
+#: the named scales :func:`pool_scaled_log_rewards` shapes (None and numbers have no shape)
+LOG_SHAPED_SCALES = ("bounded", "calibrated")
 
 #: ``k`` of :func:`calibrated_log_rewards`: a typical mismatch on every subgoal is paid
 #: ``e^-k``. Chosen on the reward-quality suite (benchmarks/quality.py, context 1 / 3):
@@ -289,3 +303,95 @@ def orca_progress_rewards(
     q = (step * _factor(s, torch.ones_like(nf), kq, tau)[..., None, None]).exp()
     progress = q.sum(-1) / nf[..., None]
     return (1.0 - w) * complete + w * progress
+
+
+def pool_scaled_log_rewards(
+    log_rewards: Tensor,
+    *,
+    scale: str | float | None = None,
+    demo_lengths: Tensor | None = None,
+    cost_scale: Tensor | float | None = None,
+    tau: float = 1.0,
+    pool: str = "step",
+    learner_mask: Tensor | None = None,
+) -> tuple[Tensor, Tensor]:
+    """Per-demo log rewards, shaped as ``scale`` says and pooled over demos.
+
+    The step between ORCA's log rewards against every demo and a module's constant factor
+    (:class:`~orca_torch.SequenceReward` multiplies the result by it and checks it): the
+    same for whole episodes ``(B, D, T)`` and for one streamed step ``(M, D, 1)``
+    (:class:`~orca_torch.transforms.ORCARewardTransform`).
+
+    * ``scale=None`` or a number: the log rewards as they are (a number is a factor,
+      applied after pooling);
+    * ``"bounded"``: ``log r / n_d``, each demo's per-subgoal geometric mean;
+    * ``"calibrated"``: :func:`calibrated_log_rewards` with ``cost_scale`` and ``tau``.
+
+    Then padded learner steps (``learner_mask`` False) are set to ``-inf`` and the demos are
+    pooled with :func:`~orca_torch.functional.pool_demos` (``pool="step"``: the max per
+    step; ``"trajectory"``: the demo whose rewards sum highest); one demo is kept as it is.
+
+    Args:
+        log_rewards: ``(..., D, T)`` log rewards against D demos.
+        scale: None, a number, ``"bounded"`` or ``"calibrated"`` (the first-episode factor
+            of ``"calibrated"`` is the caller's; ``"progress"`` is shaped from the coverage,
+            :func:`orca_progress_rewards`, not from log rewards).
+        demo_lengths: integer tensor broadcastable to ``(..., D)``, each demo's length
+            ``n_d``; needed by ``"bounded"`` and ``"calibrated"``.
+        cost_scale: each demo's cost unit, broadcastable to ``(..., D)``; ``"calibrated"``.
+        tau: the temperature the log rewards were computed at; ``"calibrated"``.
+        pool: ``"step"`` or ``"trajectory"``.
+        learner_mask: ``(..., T)`` bool, True at valid steps; None: all valid.
+
+    Returns:
+        ``(pooled, demo_index)``: pooled log rewards ``(..., T)`` (``-inf`` on padding) in
+        ``log_rewards``' dtype, and the demo chosen, ``(...)`` for ``"trajectory"`` or
+        ``(..., T)`` for ``"step"``.
+
+    Example:
+        >>> import torch
+        >>> logr = torch.tensor([[[-6.0, -3.0], [-3.0, -2.0]]])  # (B=1, D=2, T=2)
+        >>> pooled, index = pool_scaled_log_rewards(
+        ...     logr, scale="bounded", demo_lengths=torch.tensor([6, 2]))
+        >>> pooled, index                                         # -6/6, then -2/2
+        (tensor([[-1.0000, -0.5000]]), tensor([[0, 0]]))
+    """
+    if not isinstance(log_rewards, Tensor) or not log_rewards.is_floating_point():
+        got = describe(log_rewards) if isinstance(log_rewards, Tensor) else type(
+            log_rewards).__name__
+        raise TypeError(f"log_rewards must be a floating tensor (..., D, T), got {got}.")
+    if log_rewards.dim() < 2 or 0 in log_rewards.shape[-2:]:
+        raise ValueError(
+            f"log_rewards must have shape (..., D, T) with D >= 1 demos and T >= 1 steps, "
+            f"got {describe(log_rewards)}."
+        )
+    if pool not in POOL_MODES:
+        raise ValueError(f"pool must be one of {list(POOL_MODES)}, got {pool!r}.")
+    lead = log_rewards.shape[:-1]  # (..., D)
+    numeric = isinstance(scale, (int, float)) and not isinstance(scale, bool)
+    if scale is None or numeric:
+        r = log_rewards
+    elif scale in LOG_SHAPED_SCALES:
+        if demo_lengths is None:
+            raise ValueError(f"scale={scale!r} needs demo_lengths (each demo's length n_d).")
+        if scale == "bounded":
+            n = _lengths(demo_lengths, lead, None, log_rewards.device)
+            r = log_rewards / n.to(log_rewards.dtype)[..., None]
+        else:
+            if cost_scale is None:
+                raise ValueError("scale='calibrated' needs cost_scale (demo_cost_scale).")
+            r = calibrated_log_rewards(log_rewards, cost_scale, demo_lengths, tau=tau)
+    else:
+        raise ValueError(
+            f"scale must be None, a number or one of {list(LOG_SHAPED_SCALES)}, got "
+            f"{scale!r} (scale='progress' is shaped from the coverage: "
+            f"orca_progress_rewards)."
+        )
+    mask = None
+    if learner_mask is not None:
+        mask = torch.broadcast_to(learner_mask, (*lead[:-1], log_rewards.shape[-1]))
+        r = r.masked_fill(~mask[..., None, :], -math.inf)
+    if r.shape[-2] == 1:
+        shape = lead[:-1] if pool == "trajectory" else (*lead[:-1], r.shape[-1])
+        return r[..., 0, :], torch.zeros(shape, dtype=torch.long, device=r.device)
+    return pool_demos(r, mode=pool, learner_mask=mask, log=True)
