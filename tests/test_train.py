@@ -252,7 +252,7 @@ def test_env_oracle_and_gaifo_runs(tmp_path, reward):
 
 # ------------------------------------------------------------------------------ progress
 def test_eta_counts_the_steps_with_updates_and_the_evaluations_to_come():
-    from orca_torch.training.loop import _eta, _eta_text, _evals_left
+    from orca_torch.training.progress import _eta, _eta_text, _evals_left
 
     # 3000 steps, eval every 1000 and at the end: after those at 1000 and 2000, one to come
     assert _evals_left(2000, 3000, 1000, 3000) == 1
@@ -275,7 +275,7 @@ def test_eta_counts_the_steps_with_updates_and_the_evaluations_to_come():
 
 
 def test_progress_bar_says_what_the_run_is_doing():
-    from orca_torch.training.loop import _Progress
+    from orca_torch.training.progress import _Progress
 
     cfg = _cfg("unused", steps=3000, eval_every=1000, progress=True)
     state = {"step": 0, "next_eval": 1000}
@@ -304,7 +304,7 @@ def test_torchrl_log_lines_go_above_the_bar():
 
     from tqdm import tqdm
 
-    from orca_torch.training.loop import _torchrl_logs_above
+    from orca_torch.training.progress import _torchrl_logs_above
 
     logger = logging.getLogger("torchrl")
     saved = list(logger.handlers)

@@ -27,8 +27,12 @@ def _train(args: argparse.Namespace) -> int:
     cfg, explicit = config_from_args(args)
     _check(cfg.validate, check_steps=not args.resume)
     if args.resume:  # flags contradicting the saved run are bad arguments too
+        from orca_torch.training.checkpoint import DamagedFileError
+
         try:
             cfg = resolve_config(cfg, True, explicit)
+        except DamagedFileError:
+            raise  # a damaged run file is a failure (exit 1), not a bad argument
         except ValueError as err:
             from orca_torch.errors import UsageError
 

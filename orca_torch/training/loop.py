@@ -31,16 +31,11 @@ strings them together.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import functools
 import json
-import logging
 import math
-import random
-import shutil
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -48,30 +43,46 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
-from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import TensorDictReplayBuffer
 
-from orca_torch.functional import reward_fn_defaults
 from orca_torch.rewards import RewardSanityError, RewardSchedule, SequenceReward
+from orca_torch.training.build import (
+    _ExplorePolicy,
+    _make_one_env,
+    _rng_state,
+    _seed_all,
+    _set_rng_state,
+    buffer_capacity,
+    build_demos,
+    build_gaifo,
+    build_replay_buffer,
+    build_reward,
+    make_envs,
+    reward_features,
+)
 from orca_torch.training.checkpoint import (
     CHECKPOINT_KEYS,
     atomic_save,
     atomic_write_text,
-    dump_replay_buffer,
     load_checkpoint_file,
-    load_replay_buffer,
-    read_config_json,
     read_json,
 )
 from orca_torch.training.config import (
-    RESUMABLE_CHANGES,
     TrainConfig,
     parse_agent_options,
-    parse_misaligned,
-    config_differences,
 )
 from orca_torch.training.evaluate import evaluate
 from orca_torch.training.logs import RunLogger
+from orca_torch.training.progress import _Progress, _torchrl_logs_above
+from orca_torch.training.resume import (
+    _clear_run_dir,
+    _no_checkpoint_message,
+    _timed_checkpoints,
+    _used_directory_message,
+    load_checkpoint,
+    resolve_config,
+    save_checkpoint,
+)
 from orca_torch.training.runlock import holds_run_dir
 from orca_torch.transforms import TrajectoryRewardTransform
 
@@ -96,185 +107,6 @@ __all__ = [
     "update",
 ]
 
-
-
-# ---------------------------------------------------------------------------- demos, rewards
-def build_demos(cfg: TrainConfig) -> list[TensorDictBase]:
-    """The run's demos: loaded from ``cfg.demos`` (checked to be of ``cfg.task``) or
-    collected from the scripted expert, then misaligned when ``cfg.misaligned`` is set."""
-    from orca_torch.tasks import collect_demo, demo_meta, load_demo, misalign, task_spec
-
-    demos = []
-    for path in cfg.demos:
-        demo = load_demo(path)
-        task = demo_meta(demo).get("task")
-        if task is not None and task != cfg.task:
-            raise ValueError(
-                f"--demo {path} was recorded on task {task!r}, not --task {cfg.task!r}."
-            )
-        demos.append(demo)
-    if not demos:
-        demos = [collect_demo(cfg.task, seed=cfg.demo_seed + i, pixels=False)
-                 for i in range(cfg.num_demos)]
-    for path, demo in zip(cfg.demos or ["(collected)"] * len(demos), demos, strict=True):
-        task_spec(cfg.task).check_states(demo.get("state"), f"the states of demo {path}")
-    if cfg.misaligned:
-        # saved=True: a config saved by an earlier version may read "fast" (level 1); the
-        # command line refuses that (TrainConfig.validate)
-        speed, level = parse_misaligned(cfg.misaligned, saved=True)
-        demos = [misalign(d, speed=speed, level=level, seed=cfg.demo_seed + i)
-                 for i, d in enumerate(demos)]
-    return demos
-
-
-def reward_features(task: str, demos: list[TensorDictBase]) -> dict[str, Any]:
-    """The reward's embedding of states for ``task`` (:meth:`TaskSpec.reward_features`)."""
-    from orca_torch.tasks import task_spec
-
-    return task_spec(task).reward_features(demos)
-
-
-def build_reward(cfg: TrainConfig, demos: list[TensorDictBase]
-                 ) -> SequenceReward | RewardSchedule | None:
-    """The sequence reward of ``cfg.reward`` (a :class:`~orca_torch.SequenceReward`, or a
-    :class:`~orca_torch.rewards.RewardSchedule` for a schedule); None for ``gaifo`` and
-    ``env``, which have no sequence reward."""
-    spec = cfg.reward_spec
-    if spec.kind != "sequence":
-        return None
-    from orca_torch.tasks import task_spec
-
-    task = task_spec(cfg.task)
-    features = task.reward_features(demos)
-    states = [d.get("state") for d in demos]
-
-    def make(name: str, scale: str | float | None) -> SequenceReward:
-        options = task.options_for(name)
-        if cfg.tau is not None and "tau" in reward_fn_defaults(name):
-            options["tau"] = cfg.tau
-        return SequenceReward(
-            name, states, metric=cfg.metric, context=cfg.context,
-            scale=scale,
-            reward_limit=cfg.reward_limit, **features, **options,
-        )
-
-    modules = [make(name, scale) for name, scale in zip(spec.methods, spec.module_scales,
-                                                         strict=True)]
-    if not spec.is_schedule:
-        return modules[0]
-    return RewardSchedule([(m, steps) for m, (_, steps) in zip(modules, spec.stages,
-                                                                strict=True)])
-
-
-def build_gaifo(cfg: TrainConfig, demos: list[TensorDictBase]):
-    """The GAIfO discriminator reward of ``--reward gaifo`` (on the task's states, without the
-    elapsed-time entry)."""
-    from orca_torch.gaifo import GAIfOReward, StatePrefix
-    from orca_torch.tasks import task_spec
-
-    opts = cfg.gaifo
-    dim = task_spec(cfg.task).state_dim
-    return GAIfOReward(
-        [d.get("state") for d in demos], features=StatePrefix(dim),
-        hidden=(opts.hidden,) * opts.depth, lr=opts.lr, grad_penalty=opts.grad_penalty,
-        reward=opts.reward,
-    )
-
-
-def buffer_capacity(cfg: TrainConfig, agent, horizon: int) -> int:
-    """Transitions the replay buffer holds: the agent's ``buffer_size``, or fewer when the
-    run is shorter (a storage allocates its whole capacity at the first write)."""
-    return min(agent.config.buffer_size, cfg.steps + horizon * cfg.num_envs)
-
-
-def build_replay_buffer(cfg: TrainConfig, agent, reward, gaifo, run_dir: Path, horizon: int,
-                        *, capacity: int | None = None):
-    """The replay buffer and its reward transform.
-
-    Sequence rewards relabel complete episodes on ``extend``
-    (:class:`~orca_torch.transforms.TrajectoryRewardTransform`, with the agent's n-step
-    returns); GAIfO rewards sampled batches; ``env`` keeps the stored reward. Pixel agents
-    store on disk (``LazyMemmapStorage`` in ``run_dir/buffer``, emptied first: a resumed
-    run refills it from its checkpoint). ``capacity`` defaults to :func:`buffer_capacity`;
-    a resumed run passes its checkpoint's, so that a longer ``--steps`` changes nothing.
-    """
-    acfg = agent.config
-    if capacity is None:
-        capacity = buffer_capacity(cfg, agent, horizon)
-    if gaifo is not None:
-        from orca_torch.gaifo import GAIfORewardTransform
-
-        transform = GAIfORewardTransform(gaifo)
-    else:
-        n = agent.n_step
-        transform = TrajectoryRewardTransform(
-            reward, n_steps=n, gamma=acfg.gamma if n > 1 else None
-        )
-    if agent.uses_pixels:
-        shutil.rmtree(run_dir / "buffer", ignore_errors=True)
-        storage = LazyMemmapStorage(capacity, scratch_dir=str(run_dir / "buffer"))
-    else:
-        storage = LazyTensorStorage(capacity)
-    rb = TensorDictReplayBuffer(storage=storage, batch_size=acfg.batch_size, transform=transform)
-    return rb, transform
-
-
-# ---------------------------------------------------------------------------- envs, agents
-def _make_one_env(cfg: TrainConfig, seed: int, pixels: bool):
-    from orca_torch.tasks import make_env
-
-    env = make_env(cfg.task, seed=seed, pixels=pixels, size=cfg.pixel_size)
-    if pixels:
-        from orca_torch.agents.drqv2 import DrQv2Config, pixel_transforms
-
-        frame_stack = cfg.agent_options.get("frame_stack", DrQv2Config.frame_stack)
-        env = pixel_transforms(env, frame_stack=int(frame_stack))
-    return env
-
-
-def make_envs(cfg: TrainConfig, seed: int, pixels: bool):
-    """One env, or TorchRL's ``ParallelEnv`` of ``cfg.num_envs`` (one process each)."""
-    if cfg.num_envs <= 1:
-        return _make_one_env(cfg, seed, pixels)
-    from torchrl.envs import ParallelEnv
-
-    fns = [functools.partial(_make_one_env, cfg, seed * 7919 + i, pixels)
-           for i in range(cfg.num_envs)]
-    return ParallelEnv(cfg.num_envs, fns)
-
-
-class _ExplorePolicy(TensorDictModuleBase):
-    """The agent's exploration policy, or uniform random actions while ``random`` is set."""
-
-    def __init__(self, policy, action_spec):
-        super().__init__()
-        self.policy = policy
-        self.action_spec = action_spec
-        self.in_keys = list(policy.in_keys)
-        self.out_keys = ["action"]
-        self.random = True
-
-    def forward(self, td):
-        if self.random:
-            return td.set("action", self.action_spec.rand(td.batch_size))
-        return self.policy(td)
-
-
-def _rng_state() -> dict[str, Any]:
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
-            "python": random.getstate()}
-
-
-def _set_rng_state(state: dict[str, Any]) -> None:
-    torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
-
-
-def _seed_all(seed: int) -> None:
-    torch.manual_seed(seed)
-    np.random.seed(seed % 2**32)
-    random.seed(seed)
 
 
 # ---------------------------------------------------------------------------- the run
@@ -306,46 +138,6 @@ class Run:
         return self.cfg.reward_spec.methods[0]
 
 
-def resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None = None
-                   ) -> TrainConfig:
-    """The config a run uses: ``cfg``, or with ``resume`` the saved one of ``cfg.run_dir``
-    with the changes it allows (``steps``, ``progress``, ``threads``, ``logger``).
-
-    Args:
-        explicit: the fields the user gave (CLI flags): those that contradict the saved run
-            raise ``ValueError``, naming them. None: every field counts as given.
-    """
-    if not resume:
-        return cfg
-    run_dir = Path(cfg.run_dir)
-    saved_path = run_dir / "config.json"
-    if not saved_path.exists():
-        raise FileNotFoundError(
-            f"--resume: no run to resume in {run_dir} (no config.json): point --out at the "
-            f"run's directory, or drop --resume to start a new run there."
-        )
-    saved = TrainConfig.from_dict(read_config_json(
-        saved_path, TrainConfig, fix="Restore a good copy, or start the run afresh there "
-        "with --overwrite (drop --resume)."))
-    names = {f.name for f in dataclasses.fields(TrainConfig)} - {"out"}
-    given = names if explicit is None else (set(explicit) & names)
-    old = dataclasses.asdict(saved)
-    wanted = {**old, **{n: getattr(cfg, n) for n in given}}  # the saved run, as asked for
-    if explicit is not None:  # options given again with the same values are fine
-        for name in ("agent_options", "gaifo_options"):
-            wanted[name] = {**old[name], **wanted[name]}
-    clash = config_differences(old, wanted, given - RESUMABLE_CHANGES)
-    if clash:
-        what = ", ".join(f"{n}: saved {a!r}, given {b!r}" for n, (a, b) in clash.items())
-        raise ValueError(
-            f"--resume continues the run saved in {run_dir} with its own settings, but "
-            f"different ones were given ({what}). Drop those flags to resume, or pass a new "
-            f"--out to start another run."
-        )
-    changes = {n: getattr(cfg, n) for n in given & RESUMABLE_CHANGES}
-    return dataclasses.replace(saved, out=cfg.out or saved.out, **changes)
-
-
 def evaluation_seed(cfg: TrainConfig) -> int:
     """The seed of a run's evaluation env: its episodes (the first is saved under
     ``episodes/``) are on the scenes an env seeded with it draws, away from the training
@@ -368,57 +160,6 @@ def _expert_cumulative_success(run_dir: Path, cfg: TrainConfig, demos, eval_seed
                                                           episodes=cfg.eval_episodes)
     atomic_write_text(path, json.dumps({**key, "cum_success": value}))
     return value
-
-
-# what a run directory holds (removed by overwrite=True)
-_RUN_FILES = ("config.json", "checkpoint.pt", "log.csv", "result.json", "error.txt",
-              "expert.json", "demos.pt", "reward.pt")
-
-
-def _no_checkpoint_message(run_dir: Path, cfg: TrainConfig) -> str:
-    """What ``--resume`` says of a run directory without a checkpoint, and what to do."""
-    when = f"every {cfg.checkpoint_every} steps"
-    if _timed_checkpoints(cfg):
-        when += f" or {cfg.checkpoint_minutes:g} minutes"
-    return (
-        f"--resume: the run in {run_dir} left no checkpoint yet (no checkpoint.pt; one is "
-        f"written {when}), so there is nothing to resume: start it again with --overwrite "
-        f"(drop --resume), or point --out at the run you meant."
-    )
-
-
-def _used_directory_message(run_dir: Path) -> str:
-    """Why a new run is refused in ``run_dir`` (it holds one), and the way out that fits."""
-    if (run_dir / "result.json").exists():
-        try:
-            step = json.loads((run_dir / "result.json").read_text()).get("step")
-        except (json.JSONDecodeError, OSError, AttributeError):
-            step = None
-        done = f"finished at step {step}" if step is not None else "finished"
-        return (
-            f"{run_dir} holds another run ({done}, result.json): train it longer with "
-            f"--resume and a larger --steps, start afresh there with --overwrite, or choose a "
-            f"new --out."
-        )
-    if (run_dir / "checkpoint.pt").exists():
-        return (
-            f"{run_dir} holds another run (config.json, checkpoint.pt): resume it with "
-            f"--resume, start afresh there with --overwrite, or choose a new --out."
-        )
-    return (
-        f"{run_dir} holds another run that left no checkpoint (config.json, no "
-        f"checkpoint.pt: nothing to --resume): start it again with --overwrite, or choose a "
-        f"new --out."
-    )
-
-
-def _clear_run_dir(run_dir: Path) -> None:
-    for name in _RUN_FILES:
-        (run_dir / name).unlink(missing_ok=True)
-    for sub in ("episodes", "buffer", "tensorboard", "wandb", "mlflow"):
-        shutil.rmtree(run_dir / sub, ignore_errors=True)
-    for old in run_dir.glob("buffer-*.ckpt*"):
-        shutil.rmtree(old, ignore_errors=True)
 
 
 def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None = None,
@@ -598,237 +339,10 @@ def evaluate_run(run: Run, on_episode: Callable[[int, int], None] | None = None
     return row
 
 
-def save_checkpoint(run: Run) -> None:
-    """Writes ``checkpoint.pt`` atomically. An on-disk buffer is dumped first into a folder
-    named after the step (``buffer-<step>.ckpt``) that the checkpoint names, so a kill
-    between the two leaves the previous checkpoint with its own buffer; older folders are
-    removed once the checkpoint is in place."""
-    state = run.state
-    state["wall"] = time.time() - state["t0"]
-    uses_disk = isinstance(run.rb.storage, LazyMemmapStorage)
-    rb_dir = f"buffer-{state['step']:010d}.ckpt" if uses_disk else None
-    if uses_disk:
-        dump_replay_buffer(run.rb, run.run_dir / rb_dir)
-    payload = {
-        "agent": run.agent.state_dict(), "optim": run.agent.optim_state_dict(),
-        "rb": None if uses_disk else run.rb.state_dict(), "rb_dir": rb_dir,
-        "reward": None if run.reward is None else run.reward.state_dict(),
-        "gaifo": None if run.gaifo is None else run.gaifo.state_dict(),
-        "state": {k: v for k, v in state.items() if k != "t0"},
-        "train_stats": dict(run.train_stats), "rng": _rng_state(),
-    }
-    atomic_save(payload, run.run_dir / "checkpoint.pt")
-    for old in run.run_dir.glob("buffer-*.ckpt"):
-        if old.name != rb_dir:
-            shutil.rmtree(old, ignore_errors=True)
-
-
-def load_checkpoint(run: Run, ck: dict | None = None) -> None:
-    """Restores what :func:`save_checkpoint` wrote (``ck``: the loaded checkpoint)."""
-    path = run.run_dir / "checkpoint.pt"
-    ck = load_checkpoint_file(path) if ck is None else ck
-    try:
-        run.agent.load_state_dict(ck["agent"])
-        run.agent.load_optim_state_dict(ck["optim"])
-        if ck["rb"] is None:
-            load_replay_buffer(run.rb, run.run_dir / ck["rb_dir"])
-        else:
-            run.rb.load_state_dict(ck["rb"])
-        if run.reward is not None:
-            run.reward.load_state_dict(ck["reward"])
-        if run.gaifo is not None:
-            run.gaifo.load_state_dict(ck["gaifo"])
-        run.state = ck["state"]
-        run.train_stats = dict(ck.get("train_stats", {}))
-        _set_rng_state(ck["rng"])
-    except (KeyError, RuntimeError, TypeError) as err:
-        raise ValueError(
-            f"the checkpoint {path} does not fit this run ({type(err).__name__}: {err}); was "
-            f"it written by another version or configuration? Delete it to start afresh."
-        ) from None
-    if len(run.rb) > run.state["step"] or (run.state["step"] and len(run.rb) == 0):
-        raise ValueError(
-            f"the replay buffer restored for {path} holds {len(run.rb)} transitions, which "
-            f"does not match the checkpoint's step {run.state['step']}: delete the run "
-            f"directory's checkpoint to start afresh."
-        )
-
-
-# ---------------------------------------------------------------------------- progress
-def _evals_left(step: int, next_eval: int, eval_every: int, steps: int,
-                final_done: bool = False) -> int:
-    """Evaluations a run at ``step`` still makes: one at each ``next_eval + k * eval_every``
-    below ``steps``, and the final one (unless ``final_done``)."""
-    if step >= steps:
-        return 0 if final_done else 1
-    return len(range(next_eval, steps, eval_every)) + 1
-
-
-def _eta(*, warmup_left: int, update_left: int, evals_left: int, warmup_s: float | None,
-         update_s: float | None, eval_s: float | None) -> tuple[float, list[str]]:
-    """The seconds a run still needs: ``warmup_left`` random-action steps at ``warmup_s``
-    seconds a step, ``update_left`` steps with agent updates at ``update_s`` (timed apart:
-    once updates start a step can take a hundred times longer) and ``evals_left``
-    evaluations at ``eval_s`` each. A None time is one not measured yet.
-
-    Returns:
-        The seconds of the parts measured, and the names of the parts still to come without
-        a measurement (``"warm-up"``, ``"updates"``, ``"evaluations"``): while there are
-        any, the seconds are only a lower bound.
-    """
-    seconds, unknown = 0.0, []
-    for name, count, each in (("warm-up", warmup_left, warmup_s),
-                              ("updates", update_left, update_s),
-                              ("evaluations", evals_left, eval_s)):
-        if count <= 0:
-            continue
-        if each is None:
-            unknown.append(name)
-        else:
-            seconds += count * each
-    return seconds, unknown
-
-
-def _eta_text(seconds: float, unknown: list[str]) -> str:
-    """:func:`_eta` for a progress bar: ``"ETA 12:30"``; ``"ETA unknown (...)"`` before any
-    update was timed (warm-up steps say nothing of the steps after); ``"ETA > 12:30 (...)"``
-    while the evaluations are not timed yet."""
-    from tqdm import tqdm
-
-    if "updates" in unknown:
-        return "ETA unknown (no update timed yet)"
-    if unknown:
-        return f"ETA > {tqdm.format_interval(seconds)} ({' and '.join(unknown)} not timed yet)"
-    return f"ETA {tqdm.format_interval(seconds)}"
-
-
-class _Progress:
-    """A run's tqdm bar: env steps, what the run is doing (warm-up, updates, evaluation
-    episodes, a checkpoint), the last evaluation, and an ETA (:func:`_eta`) from the times
-    this call measured: warm-up steps, steps with updates and evaluations, each apart."""
-
-    def __init__(self, cfg: TrainConfig, state: dict[str, Any], random_steps: int):
-        from tqdm.auto import tqdm
-
-        self.cfg, self.state, self.random_steps = cfg, state, random_steps
-        self.step = state["step"]  # steps collected and updated on (the bar's count)
-        # tqdm's own "<remaining" is left out: it extrapolates the mean rate so far
-        self.bar = tqdm(total=cfg.steps, initial=state["step"], disable=not cfg.progress,
-                        unit="step", dynamic_ncols=True,
-                        desc=f"{cfg.task} {cfg.reward} s{cfg.seed}",
-                        bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} "
-                                   "[{elapsed}, {rate_fmt}{postfix}]")
-        self.timed = {"warm-up": [0.0, 0], "updates": [0.0, 0], "evaluations": [0.0, 0]}
-        self.last_eval = ""
-        self.final_done = False
-        self._drawn = 0.0
-
-    def _each(self, name: str) -> float | None:
-        seconds, count = self.timed[name]
-        return seconds / count if count else None
-
-    def eta(self) -> str:
-        cfg, step = self.cfg, self.step
-        left = max(cfg.steps - step, 0)
-        warmup_left = min(max(self.random_steps - step, 0), left)
-        return _eta_text(*_eta(
-            warmup_left=warmup_left, update_left=left - warmup_left,
-            evals_left=_evals_left(step, self.state["next_eval"], cfg.eval_every, cfg.steps,
-                                   final_done=self.final_done),
-            warmup_s=self._each("warm-up"), update_s=self._each("updates"),
-            eval_s=self._each("evaluations")))
-
-    def show(self, doing: str | None = None, *, every: float = 0.0) -> None:
-        """Redraws the postfix (at most once in ``every`` seconds)."""
-        if self.bar.disable or time.monotonic() - self._drawn < every:
-            return
-        self._drawn = time.monotonic()
-        if doing is None:
-            doing = ("warm-up (random actions)" if self.step < self.random_steps
-                     else "training")
-        self.bar.set_postfix_str(", ".join(p for p in (doing, self.eta(), self.last_eval) if p))
-
-    def timed_steps(self, n: int, seconds: float, updated: bool) -> None:
-        """``n`` more steps are done; they took ``seconds`` (collecting and, when
-        ``updated``, the agent's updates)."""
-        entry = self.timed["updates" if updated else "warm-up"]
-        entry[0] += seconds
-        entry[1] += n
-        self.step += n
-        self.bar.update(n)
-        self.show()
-
-    def evaluated(self, row: dict[str, Any], seconds: float) -> None:
-        entry = self.timed["evaluations"]
-        entry[0] += seconds
-        entry[1] += 1
-        self.final_done = self.step >= self.cfg.steps
-        self.last_eval = f"succ {row['success_rate']:.2f} norm {row['norm_return']:.2f}"
-        self.show()
-
-    def updating(self, i: int, k: int) -> None:
-        self.show(f"update {i}/{k}", every=0.5)
-
-    def evaluating(self, i: int, episodes: int) -> None:
-        self.show(f"evaluating {i}/{episodes} episodes")
-
-
-class _TqdmHandler(logging.Handler):
-    """Writes log records above a tqdm bar (``tqdm.write``), plain text, on ``stream``."""
-
-    def __init__(self, tqdm_cls, stream):
-        super().__init__()
-        self.tqdm_cls, self.stream = tqdm_cls, stream
-        self.setFormatter(logging.Formatter("%(name)s [%(levelname)s] %(message)s"))
-
-    def emit(self, record: logging.LogRecord) -> None:
-        try:
-            self.tqdm_cls.write(self.format(record), file=self.stream)
-        except Exception:  # noqa: BLE001 - logging must never break the run
-            self.handleError(record)
-
-
-@contextlib.contextmanager
-def _torchrl_logs_above(bar) -> Iterator[None]:
-    """While ``bar`` is shown, torchrl's log lines (its handler writes coloured lines on
-    stdout, which land inside the bar) go above the bar as plain text through
-    ``tqdm.write``, on the stream torchrl's own handler uses; its handlers come back after.
-    """
-    if bar.disable:
-        yield
-        return
-    import sys
-
-    logger = logging.getLogger("torchrl")
-    handlers = list(logger.handlers)
-    stream = next((h.stream for h in handlers if isinstance(h, logging.StreamHandler)),
-                  sys.stdout)
-    ours = _TqdmHandler(type(bar), stream)
-    ours.setLevel(min((h.level for h in handlers), default=logging.NOTSET))
-    for h in handlers:
-        logger.removeHandler(h)
-    logger.addHandler(ours)
-    try:
-        yield
-    finally:
-        logger.removeHandler(ours)
-        for h in handlers:
-            logger.addHandler(h)
-
-
 def _result(run: Run) -> dict[str, Any]:
     last = {k: v for k, v in run.state["last"].items()}
     return {**last, "step": run.state["step"], "run_dir": str(run.run_dir),
             "q_abs_max": run.state["q_abs_max"], "config": dataclasses.asdict(run.cfg)}
-
-
-def _timed_checkpoints(cfg: TrainConfig) -> bool:
-    """Whether the run checkpoints by wall time too (``checkpoint_minutes``): only where a
-    resume can replay the rest of a segment exactly, Metaworld's fixed-length episodes
-    (each batch one episode per env, the env reset after it, nothing in flight)."""
-    from orca_torch.tasks import task_spec
-
-    return bool(cfg.checkpoint_minutes) and task_spec(cfg.task).fixed_length
 
 
 @holds_run_dir  # one writer per run directory: a second one fails at once (RunDirLocked)

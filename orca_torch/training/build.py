@@ -1,0 +1,218 @@
+"""Building a run's parts: its demos, reward, replay buffer, envs and exploration policy,
+as a user would build them from the library's modules (see :mod:`orca_torch.training.loop`).
+"""
+
+from __future__ import annotations
+
+import functools
+import random
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+
+from orca_torch.functional import reward_fn_defaults
+from orca_torch.rewards import RewardSchedule, SequenceReward
+from orca_torch.training.config import (
+    TrainConfig,
+    parse_misaligned,
+)
+from orca_torch.transforms import TrajectoryRewardTransform
+
+__all__ = [
+    "build_demos",
+    "build_gaifo",
+    "build_replay_buffer",
+    "build_reward",
+    "buffer_capacity",
+    "make_envs",
+    "reward_features",
+]
+
+
+# ---------------------------------------------------------------------------- demos, rewards
+def build_demos(cfg: TrainConfig) -> list[TensorDictBase]:
+    """The run's demos: loaded from ``cfg.demos`` (checked to be of ``cfg.task``) or
+    collected from the scripted expert, then misaligned when ``cfg.misaligned`` is set."""
+    from orca_torch.tasks import collect_demo, demo_meta, load_demo, misalign, task_spec
+    from orca_torch.tasks.demo import check_demo
+
+    demos = []
+    for path in cfg.demos:
+        demo = load_demo(path)
+        check_demo(demo, states=True, what=f"--demo {path}")  # a video-only demo: say so
+        task = demo_meta(demo).get("task")
+        if task is not None and task != cfg.task:
+            raise ValueError(
+                f"--demo {path} was recorded on task {task!r}, not --task {cfg.task!r}."
+            )
+        demos.append(demo)
+    if not demos:
+        demos = [collect_demo(cfg.task, seed=cfg.demo_seed + i, pixels=False)
+                 for i in range(cfg.num_demos)]
+    for path, demo in zip(cfg.demos or ["(collected)"] * len(demos), demos, strict=True):
+        task_spec(cfg.task).check_states(demo.get("state"), f"the states of demo {path}")
+    if cfg.misaligned:
+        # saved=True: a config saved by an earlier version may read "fast" (level 1); the
+        # command line refuses that (TrainConfig.validate)
+        speed, level = parse_misaligned(cfg.misaligned, saved=True)
+        demos = [misalign(d, speed=speed, level=level, seed=cfg.demo_seed + i)
+                 for i, d in enumerate(demos)]
+    return demos
+
+
+def reward_features(task: str, demos: list[TensorDictBase]) -> dict[str, Any]:
+    """The reward's embedding of states for ``task`` (:meth:`TaskSpec.reward_features`)."""
+    from orca_torch.tasks import task_spec
+
+    return task_spec(task).reward_features(demos)
+
+
+def build_reward(cfg: TrainConfig, demos: list[TensorDictBase]
+                 ) -> SequenceReward | RewardSchedule | None:
+    """The sequence reward of ``cfg.reward`` (a :class:`~orca_torch.SequenceReward`, or a
+    :class:`~orca_torch.rewards.RewardSchedule` for a schedule); None for ``gaifo`` and
+    ``env``, which have no sequence reward."""
+    spec = cfg.reward_spec
+    if spec.kind != "sequence":
+        return None
+    from orca_torch.tasks import task_spec
+
+    task = task_spec(cfg.task)
+    features = task.reward_features(demos)
+    states = [d.get("state") for d in demos]
+
+    def make(name: str, scale: str | float | None) -> SequenceReward:
+        options = task.options_for(name)
+        if cfg.tau is not None and "tau" in reward_fn_defaults(name):
+            options["tau"] = cfg.tau
+        return SequenceReward(
+            name, states, metric=cfg.metric, context=cfg.context,
+            scale=scale,
+            reward_limit=cfg.reward_limit, **features, **options,
+        )
+
+    modules = [make(name, scale) for name, scale in zip(spec.methods, spec.module_scales,
+                                                         strict=True)]
+    if not spec.is_schedule:
+        return modules[0]
+    return RewardSchedule([(m, steps) for m, (_, steps) in zip(modules, spec.stages,
+                                                                strict=True)])
+
+
+def build_gaifo(cfg: TrainConfig, demos: list[TensorDictBase]):
+    """The GAIfO discriminator reward of ``--reward gaifo`` (on the task's states, without the
+    elapsed-time entry)."""
+    from orca_torch.gaifo import GAIfOReward, StatePrefix
+    from orca_torch.tasks import task_spec
+
+    opts = cfg.gaifo
+    dim = task_spec(cfg.task).state_dim
+    return GAIfOReward(
+        [d.get("state") for d in demos], features=StatePrefix(dim),
+        hidden=(opts.hidden,) * opts.depth, lr=opts.lr, grad_penalty=opts.grad_penalty,
+        reward=opts.reward,
+    )
+
+
+def buffer_capacity(cfg: TrainConfig, agent, horizon: int) -> int:
+    """Transitions the replay buffer holds: the agent's ``buffer_size``, or fewer when the
+    run is shorter (a storage allocates its whole capacity at the first write)."""
+    return min(agent.config.buffer_size, cfg.steps + horizon * cfg.num_envs)
+
+
+def build_replay_buffer(cfg: TrainConfig, agent, reward, gaifo, run_dir: Path, horizon: int,
+                        *, capacity: int | None = None):
+    """The replay buffer and its reward transform.
+
+    Sequence rewards relabel complete episodes on ``extend``
+    (:class:`~orca_torch.transforms.TrajectoryRewardTransform`, with the agent's n-step
+    returns); GAIfO rewards sampled batches; ``env`` keeps the stored reward. Pixel agents
+    store on disk (``LazyMemmapStorage`` in ``run_dir/buffer``, emptied first: a resumed
+    run refills it from its checkpoint). ``capacity`` defaults to :func:`buffer_capacity`;
+    a resumed run passes its checkpoint's, so that a longer ``--steps`` changes nothing.
+    """
+    acfg = agent.config
+    if capacity is None:
+        capacity = buffer_capacity(cfg, agent, horizon)
+    if gaifo is not None:
+        from orca_torch.gaifo import GAIfORewardTransform
+
+        transform = GAIfORewardTransform(gaifo)
+    else:
+        n = agent.n_step
+        transform = TrajectoryRewardTransform(
+            reward, n_steps=n, gamma=acfg.gamma if n > 1 else None
+        )
+    if agent.uses_pixels:
+        shutil.rmtree(run_dir / "buffer", ignore_errors=True)
+        storage = LazyMemmapStorage(capacity, scratch_dir=str(run_dir / "buffer"))
+    else:
+        storage = LazyTensorStorage(capacity)
+    rb = TensorDictReplayBuffer(storage=storage, batch_size=acfg.batch_size, transform=transform)
+    return rb, transform
+
+
+# ---------------------------------------------------------------------------- envs, agents
+def _make_one_env(cfg: TrainConfig, seed: int, pixels: bool):
+    from orca_torch.tasks import make_env
+
+    env = make_env(cfg.task, seed=seed, pixels=pixels, size=cfg.pixel_size)
+    if pixels:
+        from orca_torch.agents.drqv2 import DrQv2Config, pixel_transforms
+
+        frame_stack = cfg.agent_options.get("frame_stack", DrQv2Config.frame_stack)
+        env = pixel_transforms(env, frame_stack=int(frame_stack))
+    return env
+
+
+def make_envs(cfg: TrainConfig, seed: int, pixels: bool):
+    """One env, or TorchRL's ``ParallelEnv`` of ``cfg.num_envs`` (one process each)."""
+    if cfg.num_envs <= 1:
+        return _make_one_env(cfg, seed, pixels)
+    from torchrl.envs import ParallelEnv
+
+    fns = [functools.partial(_make_one_env, cfg, seed * 7919 + i, pixels)
+           for i in range(cfg.num_envs)]
+    return ParallelEnv(cfg.num_envs, fns)
+
+
+class _ExplorePolicy(TensorDictModuleBase):
+    """The agent's exploration policy, or uniform random actions while ``random`` is set."""
+
+    def __init__(self, policy, action_spec):
+        super().__init__()
+        self.policy = policy
+        self.action_spec = action_spec
+        self.in_keys = list(policy.in_keys)
+        self.out_keys = ["action"]
+        self.random = True
+
+    def forward(self, td):
+        if self.random:
+            return td.set("action", self.action_spec.rand(td.batch_size))
+        return self.policy(td)
+
+
+def _rng_state() -> dict[str, Any]:
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
+            "python": random.getstate()}
+
+
+def _set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+
+
+def _seed_all(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    random.seed(seed)
+
+

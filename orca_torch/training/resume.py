@@ -1,0 +1,189 @@
+"""Resuming a run: the config it continues with, what its directory may hold, and its
+checkpoints (everything a resume restores: agent, optimisers, buffer, reward scales, RNGs).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from torchrl.data import LazyMemmapStorage
+
+from orca_torch.training.build import _rng_state, _set_rng_state
+from orca_torch.training.checkpoint import (
+    atomic_save,
+    dump_replay_buffer,
+    load_checkpoint_file,
+    load_replay_buffer,
+    read_config_json,
+)
+from orca_torch.training.config import (
+    RESUMABLE_CHANGES,
+    TrainConfig,
+    config_differences,
+)
+
+if TYPE_CHECKING:
+    from orca_torch.training.loop import Run
+
+__all__ = ["load_checkpoint", "resolve_config", "save_checkpoint"]
+
+
+def resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None = None
+                   ) -> TrainConfig:
+    """The config a run uses: ``cfg``, or with ``resume`` the saved one of ``cfg.run_dir``
+    with the changes it allows (``steps``, ``progress``, ``threads``, ``logger``).
+
+    Args:
+        explicit: the fields the user gave (CLI flags): those that contradict the saved run
+            raise ``ValueError``, naming them. None: every field counts as given.
+    """
+    if not resume:
+        return cfg
+    run_dir = Path(cfg.run_dir)
+    saved_path = run_dir / "config.json"
+    if not saved_path.exists():
+        raise FileNotFoundError(
+            f"--resume: no run to resume in {run_dir} (no config.json): point --out at the "
+            f"run's directory, or drop --resume to start a new run there."
+        )
+    saved = TrainConfig.from_dict(read_config_json(
+        saved_path, TrainConfig, fix="Restore a good copy, or start the run afresh there "
+        "with --overwrite (drop --resume)."))
+    names = {f.name for f in dataclasses.fields(TrainConfig)} - {"out"}
+    given = names if explicit is None else (set(explicit) & names)
+    old = dataclasses.asdict(saved)
+    wanted = {**old, **{n: getattr(cfg, n) for n in given}}  # the saved run, as asked for
+    if explicit is not None:  # options given again with the same values are fine
+        for name in ("agent_options", "gaifo_options"):
+            wanted[name] = {**old[name], **wanted[name]}
+    clash = config_differences(old, wanted, given - RESUMABLE_CHANGES)
+    if clash:
+        what = ", ".join(f"{n}: saved {a!r}, given {b!r}" for n, (a, b) in clash.items())
+        raise ValueError(
+            f"--resume continues the run saved in {run_dir} with its own settings, but "
+            f"different ones were given ({what}). Drop those flags to resume, or pass a new "
+            f"--out to start another run."
+        )
+    changes = {n: getattr(cfg, n) for n in given & RESUMABLE_CHANGES}
+    return dataclasses.replace(saved, out=cfg.out or saved.out, **changes)
+
+
+# what a run directory holds (removed by overwrite=True)
+_RUN_FILES = ("config.json", "checkpoint.pt", "log.csv", "result.json", "error.txt",
+              "expert.json", "demos.pt", "reward.pt")
+
+
+def _no_checkpoint_message(run_dir: Path, cfg: TrainConfig) -> str:
+    """What ``--resume`` says of a run directory without a checkpoint, and what to do."""
+    when = f"every {cfg.checkpoint_every} steps"
+    if _timed_checkpoints(cfg):
+        when += f" or {cfg.checkpoint_minutes:g} minutes"
+    return (
+        f"--resume: the run in {run_dir} left no checkpoint yet (no checkpoint.pt; one is "
+        f"written {when}), so there is nothing to resume: start it again with --overwrite "
+        f"(drop --resume), or point --out at the run you meant."
+    )
+
+
+def _used_directory_message(run_dir: Path) -> str:
+    """Why a new run is refused in ``run_dir`` (it holds one), and the way out that fits."""
+    if (run_dir / "result.json").exists():
+        try:
+            step = json.loads((run_dir / "result.json").read_text()).get("step")
+        except (json.JSONDecodeError, OSError, AttributeError):
+            step = None
+        done = f"finished at step {step}" if step is not None else "finished"
+        return (
+            f"{run_dir} holds another run ({done}, result.json): train it longer with "
+            f"--resume and a larger --steps, start afresh there with --overwrite, or choose a "
+            f"new --out."
+        )
+    if (run_dir / "checkpoint.pt").exists():
+        return (
+            f"{run_dir} holds another run (config.json, checkpoint.pt): resume it with "
+            f"--resume, start afresh there with --overwrite, or choose a new --out."
+        )
+    return (
+        f"{run_dir} holds another run that left no checkpoint (config.json, no "
+        f"checkpoint.pt: nothing to --resume): start it again with --overwrite, or choose a "
+        f"new --out."
+    )
+
+
+def _clear_run_dir(run_dir: Path) -> None:
+    for name in _RUN_FILES:
+        (run_dir / name).unlink(missing_ok=True)
+    for sub in ("episodes", "buffer", "tensorboard", "wandb", "mlflow"):
+        shutil.rmtree(run_dir / sub, ignore_errors=True)
+    for old in run_dir.glob("buffer-*.ckpt*"):
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def save_checkpoint(run: Run) -> None:
+    """Writes ``checkpoint.pt`` atomically. An on-disk buffer is dumped first into a folder
+    named after the step (``buffer-<step>.ckpt``) that the checkpoint names, so a kill
+    between the two leaves the previous checkpoint with its own buffer; older folders are
+    removed once the checkpoint is in place."""
+    state = run.state
+    state["wall"] = time.time() - state["t0"]
+    uses_disk = isinstance(run.rb.storage, LazyMemmapStorage)
+    rb_dir = f"buffer-{state['step']:010d}.ckpt" if uses_disk else None
+    if uses_disk:
+        dump_replay_buffer(run.rb, run.run_dir / rb_dir)
+    payload = {
+        "agent": run.agent.state_dict(), "optim": run.agent.optim_state_dict(),
+        "rb": None if uses_disk else run.rb.state_dict(), "rb_dir": rb_dir,
+        "reward": None if run.reward is None else run.reward.state_dict(),
+        "gaifo": None if run.gaifo is None else run.gaifo.state_dict(),
+        "state": {k: v for k, v in state.items() if k != "t0"},
+        "train_stats": dict(run.train_stats), "rng": _rng_state(),
+    }
+    atomic_save(payload, run.run_dir / "checkpoint.pt")
+    for old in run.run_dir.glob("buffer-*.ckpt"):
+        if old.name != rb_dir:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def load_checkpoint(run: Run, ck: dict | None = None) -> None:
+    """Restores what :func:`save_checkpoint` wrote (``ck``: the loaded checkpoint)."""
+    path = run.run_dir / "checkpoint.pt"
+    ck = load_checkpoint_file(path) if ck is None else ck
+    try:
+        run.agent.load_state_dict(ck["agent"])
+        run.agent.load_optim_state_dict(ck["optim"])
+        if ck["rb"] is None:
+            load_replay_buffer(run.rb, run.run_dir / ck["rb_dir"])
+        else:
+            run.rb.load_state_dict(ck["rb"])
+        if run.reward is not None:
+            run.reward.load_state_dict(ck["reward"])
+        if run.gaifo is not None:
+            run.gaifo.load_state_dict(ck["gaifo"])
+        run.state = ck["state"]
+        run.train_stats = dict(ck.get("train_stats", {}))
+        _set_rng_state(ck["rng"])
+    except (KeyError, RuntimeError, TypeError) as err:
+        raise ValueError(
+            f"the checkpoint {path} does not fit this run ({type(err).__name__}: {err}); was "
+            f"it written by another version or configuration? Delete it to start afresh."
+        ) from None
+    if len(run.rb) > run.state["step"] or (run.state["step"] and len(run.rb) == 0):
+        raise ValueError(
+            f"the replay buffer restored for {path} holds {len(run.rb)} transitions, which "
+            f"does not match the checkpoint's step {run.state['step']}: delete the run "
+            f"directory's checkpoint to start afresh."
+        )
+
+
+def _timed_checkpoints(cfg: TrainConfig) -> bool:
+    """Whether the run checkpoints by wall time too (``checkpoint_minutes``): only where a
+    resume can replay the rest of a segment exactly, Metaworld's fixed-length episodes
+    (each batch one episode per env, the env reset after it, nothing in flight)."""
+    from orca_torch.tasks import task_spec
+
+    return bool(cfg.checkpoint_minutes) and task_spec(cfg.task).fixed_length
