@@ -177,6 +177,12 @@ class StateEncoder(nn.Module):
             raise TypeError(f"states must be a torch.Tensor, got {type(states).__name__}.")
         x = states if states.dtype.is_floating_point else states.float()
         if self._slice is not None:
+            stop = self._slice.stop
+            if stop is not None and stop > 0 and x.shape[-1] < stop:
+                raise ValueError(
+                    f"StateEncoder(slice({self._slice.start}, {stop})) keeps entries up to {stop} "
+                    f"but the states have only {x.shape[-1]} ({describe(states)})."
+                )
             x = x[..., self._slice]
         elif self.dims is not None:
             if x.shape[-1] <= int(self.dims.max()):

@@ -29,8 +29,9 @@ and how this module meets it:
   problem (steps of ~0.1 standardised units) 300 steps reach accuracy 1.0 with weight 0,
   0.1 or 1 (mean D on the demo 1.00 / 0.81 / 0.60) and only 0.58 with weight 10.
 
-Inputs go through ``features`` (a fixed callable on states, e.g. :class:`StatePrefix` to drop
-the elapsed-time entry that orca_torch's envs append) and, by default, a standardisation
+Inputs go through ``features`` (a fixed callable on states, e.g.
+``StateEncoder(slice(0, S))`` of :mod:`orca_torch.encoders` to drop the elapsed-time entry
+that orca_torch's envs append) and, by default, a standardisation
 with the demo's mean and standard deviation (buffers), before the discriminator.
 
 Every state it is given is checked first (a float tensor of the demos' width; with
@@ -81,7 +82,7 @@ from orca_torch.functional import value_checks_enabled
 from orca_torch.functional.utils import describe
 from orca_torch.rewards import RewardSanityError, demo_tensors
 
-__all__ = ["GAIfOReward", "GAIfORewardTransform", "StatePrefix", "GAIFO_REWARDS"]
+__all__ = ["GAIfOReward", "GAIfORewardTransform", "GAIFO_REWARDS"]
 
 #: Reward of a learner transition as a function of the discriminator's logit
 #: ``l = log D - log(1 - D)``; each is increasing in ``D``.
@@ -96,39 +97,6 @@ _S, _S_NEXT, _L_S, _L_S_NEXT = "s", "s_next", "learner_s", "learner_s_next"
 _LOGIT, _PROB = "d_logit", "d_prob"
 
 
-class StatePrefix(nn.Module):
-    """Keeps the first ``dim`` entries of each state: ``x[..., :dim]``.
-
-    orca_torch's envs append the elapsed-time fraction ``t / horizon`` to the state, which
-    demos do not hold (``Demo["state"]`` is the bare state); ``StatePrefix(S)`` gives the
-    discriminator the same ``S`` entries from both. A module, not a lambda, so the reward
-    module pickles.
-
-    Args:
-        dim: how many leading entries to keep.
-
-    Example:
-        >>> StatePrefix(2)(torch.arange(6.0).view(2, 3))
-        tensor([[0., 1.],
-                [3., 4.]])
-    """
-
-    def __init__(self, dim: int) -> None:
-        super().__init__()
-        if not isinstance(dim, int) or dim < 1:
-            raise ValueError(f"StatePrefix needs a positive int dim, got {dim!r}.")
-        self.dim = dim
-
-    def forward(self, x: Tensor) -> Tensor:
-        if x.shape[-1] < self.dim:
-            raise ValueError(
-                f"StatePrefix({self.dim}) needs states with at least {self.dim} entries, got "
-                f"{describe(x)}."
-            )
-        return x[..., : self.dim]
-
-    def extra_repr(self) -> str:
-        return f"dim={self.dim}"
 
 
 class _PairMLP(nn.Module):
@@ -221,7 +189,8 @@ class GAIfOReward(nn.Module):
             differ), or Demo TensorDicts read at ``demo_key``.
         features: a fixed map applied to demo and learner states before the
             discriminator, ``(..., S) -> (..., F)`` (an ``nn.Module`` such as
-            :class:`StatePrefix` to keep the module picklable). Default: identity. It is
+            :class:`~orca_torch.encoders.StateEncoder` to keep the module picklable).
+            Default: identity. It is
             run without gradients and not trained.
         hidden: hidden widths of the discriminator MLP on ``[f(s), f(s')]``. Default
             ``(256, 256)``.
@@ -381,7 +350,8 @@ class GAIfOReward(nn.Module):
             )
             raise ValueError(
                 f"state width mismatch: {raw}. Pass learner states like the demo's, or a "
-                f"features map (e.g. StatePrefix({self.state_dim}) to drop a time entry)."
+                f"features map (e.g. StateEncoder(slice(0, {self.state_dim})) to drop a time "
+                f"entry)."
             )
         out = ((f - self.feature_mean) / self.feature_std).to(torch.float32)
         if value_checks_enabled():

@@ -11,7 +11,8 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import SamplerWithoutReplacement
 from torchrl.envs.transforms import Compose, MultiStepTransform
 
-from orca_torch.gaifo import GAIFO_REWARDS, GAIfOReward, GAIfORewardTransform, StatePrefix
+from orca_torch.encoders import StateEncoder
+from orca_torch.gaifo import GAIFO_REWARDS, GAIfOReward, GAIfORewardTransform
 
 
 def _line(n: int, step: float) -> torch.Tensor:
@@ -106,7 +107,7 @@ def test_ragged_demos_pairs_stay_inside_each_demo():
 def test_demo_tensordicts_and_state_prefix_features():
     torch.manual_seed(0)
     demo = TensorDict({"state": torch.randn(12, 3)}, [12])
-    reward = GAIfOReward([demo], features=StatePrefix(3), hidden=(8,))
+    reward = GAIfOReward([demo], features=StateEncoder(slice(0, 3)), hidden=(8,))
     s = torch.randn(6, 4)  # learner states carry a 4th (time) entry
     s_next = torch.randn(6, 4)
     r = reward.compute(s, s_next)
@@ -131,7 +132,7 @@ def test_errors_name_what_is_wrong():
     with pytest.raises(ValueError, match="state width mismatch: obs have 4 entries per state, "
                                          "the demos 3"):
         reward.compute(torch.randn(5, 4), torch.randn(5, 4))
-    with pytest.raises(ValueError, match=r"StatePrefix\(3\)"):
+    with pytest.raises(ValueError, match=r"StateEncoder\(slice\(0, 3\)\)"):
         reward.update(_batch(torch.randn(5, 4), torch.randn(5, 4)))
     with pytest.raises(KeyError, match=r"no learner states at \[\('next', 'observation'\)\]"):
         reward.update(TensorDict({"observation": torch.randn(5, 3)}, [5]))

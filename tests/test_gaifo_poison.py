@@ -11,8 +11,9 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import SamplerWithoutReplacement
 
+from orca_torch.encoders import StateEncoder
 from orca_torch.functional import value_checks
-from orca_torch.gaifo import GAIfOReward, GAIfORewardTransform, StatePrefix
+from orca_torch.gaifo import GAIfOReward, GAIfORewardTransform
 from orca_torch.rewards import RewardSanityError
 
 
@@ -149,7 +150,7 @@ def test_compute_forward_and_the_transform_refuse_nonfinite_states(kind):
 
 def test_a_nonfinite_entry_the_features_drop_is_no_error_but_one_they_keep_is():
     torch.manual_seed(0)
-    reward = GAIfOReward(torch.randn(10, 3), hidden=(8,), features=StatePrefix(3))
+    reward = GAIfOReward(torch.randn(10, 3), hidden=(8,), features=StateEncoder(slice(0, 3)))
     s = torch.randn(4, 4)  # a 4th entry (the elapsed time) that the features drop
     s[1, 3] = float("nan")
     assert bool(torch.isfinite(reward.compute(s, s)).all())

@@ -108,13 +108,14 @@ def build_reward(cfg: TrainConfig, demos: list[TensorDictBase]
 def build_gaifo(cfg: TrainConfig, demos: list[TensorDictBase]):
     """The GAIfO discriminator reward of ``--reward gaifo`` (on the task's states, without the
     elapsed-time entry)."""
-    from orca_torch.gaifo import GAIfOReward, StatePrefix
+    from orca_torch.encoders import StateEncoder
+    from orca_torch.gaifo import GAIfOReward
     from orca_torch.tasks import task_spec
 
     opts = cfg.gaifo
     dim = task_spec(cfg.task).state_dim
     return GAIfOReward(
-        [d.get("state") for d in demos], features=StatePrefix(dim),
+        [d.get("state") for d in demos], features=StateEncoder(slice(0, dim)),
         hidden=(opts.hidden,) * opts.depth, lr=opts.lr, grad_penalty=opts.grad_penalty,
         reward=opts.reward,
     )
