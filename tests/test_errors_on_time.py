@@ -82,3 +82,40 @@ def test_a_tiny_reg_names_reg_and_does_not_advise_the_dtype_it_has():
     with pytest.raises(ValueError, match=r"overflow torch.float32\. Use smaller costs .* or "
                                          r"float64\.$"):
         raise_if_nonfinite(torch.tensor([float("inf")]), cost.float(), temperature=None)
+
+
+def test_a_full_disk_while_checkpointing_says_so_and_keeps_the_old_file(tmp_path, monkeypatch):
+    """torch.save's zip writer fails with 'enforce fail at inline_container.cc' when the disk
+    is full; the error names the file, the free space and what to do, and the file there
+    before is untouched (as for an OSError of a full disk from a text write)."""
+    import errno
+    import os
+
+    from orca_torch.training import checkpoint
+
+    target = tmp_path / "checkpoint.pt"
+    checkpoint.atomic_save({"step": 1}, target)
+    before = target.read_bytes()
+
+    def full(obj, f):
+        raise RuntimeError("[enforce fail at inline_container.cc:778] . PytorchStreamWriter "
+                           "failed writing file data/0: file write failed")
+
+    monkeypatch.setattr(checkpoint.torch, "save", full)
+    with pytest.raises(OSError, match=r"could not write .*checkpoint\.pt \(\d+ MiB free .*"
+                                      r"then resume with --resume") as err:
+        checkpoint.atomic_save({"step": 2}, target)
+    assert err.value.errno == errno.ENOSPC and target.read_bytes() == before
+    monkeypatch.undo()
+
+    def no_space(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(checkpoint.os, "fsync", no_space)
+    with pytest.raises(OSError, match=r"could not write .*log\.csv"):
+        checkpoint.atomic_write_text(tmp_path / "log.csv", "step\n1\n")
+    assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]  # no temporary left
+    monkeypatch.setattr(checkpoint.os, "fsync", os.fsync)
+    with pytest.raises(ValueError, match="unrelated"):  # other errors pass through as they are
+        checkpoint._atomic_write(tmp_path / "x", lambda f: (_ for _ in ()).throw(
+            ValueError("unrelated")), "w")

@@ -17,6 +17,7 @@ file against the sizes and SHA-256 digests written beside it at save time
 from __future__ import annotations
 
 import dataclasses
+import errno
 import hashlib
 import json
 import math
@@ -90,10 +91,36 @@ def _atomic_write(path: str | Path, write: Any, mode: str) -> None:
             os.fsync(f.fileno())
         os.chmod(tmp, _FILE_MODE)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         Path(tmp).unlink(missing_ok=True)
+        if _is_write_failure(err):
+            raise _write_failure(path, err) from err
         raise
     _fsync_dir(path.parent)
+
+
+def _is_write_failure(err: BaseException) -> bool:
+    """Whether ``err`` says the disk refused the bytes (full, quota, I/O): an OSError of
+    writing, or torch.save's RuntimeError from its zip writer ("enforce fail at
+    inline_container.cc ... file write failed")."""
+    if isinstance(err, OSError):
+        return err.errno in (errno.ENOSPC, errno.EDQUOT, errno.EIO, errno.EFBIG)
+    text = str(err)
+    return isinstance(err, RuntimeError) and (
+        "inline_container" in text or "file write failed" in text)
+
+
+def _write_failure(path: Path, err: BaseException) -> OSError:
+    try:
+        free = f"{shutil.disk_usage(path.parent).free / 2**20:.0f} MiB free"
+    except OSError:
+        free = "free space unknown"
+    cause = " ".join(str(err).split())[:200]
+    return OSError(
+        errno.ENOSPC if not isinstance(err, OSError) else err.errno,
+        f"could not write {path} ({free} on its filesystem; {cause}). The file there before "
+        f"is untouched: free some space (or choose another --out), then resume with --resume.",
+    )
 
 
 def atomic_save(obj: Any, path: str | Path) -> None:
