@@ -91,6 +91,37 @@ class RewardSchedule(nn.Module):
         self.step.fill_(int(step))
         self.active_index.fill_(self.index_at(int(step)))
 
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """:meth:`torch.nn.Module.load_state_dict`, after checking that the state's active
+        stage is the one its step gives with this schedule's bounds.
+
+        A state whose ``active_index`` contradicts ``index_at(step)`` (saved by a schedule
+        with other step counts, or damaged) is refused with a ``RuntimeError`` (the error
+        type of a state_dict that does not fit) before anything is loaded: it would reward
+        with one stage while the step says another.
+        """
+        step, index = state_dict.get("step"), state_dict.get("active_index")
+        if step is not None and index is not None:
+            step_i, index_i = int(step), int(index)
+            spans = ", ".join(
+                f"stage {i} ({m.method}) until {'the end' if b == math.inf else int(b)}"
+                for i, (m, b) in enumerate(zip(self.stages, self.bounds, strict=True))
+            )
+            if step_i < 0:
+                raise RuntimeError(
+                    f"RewardSchedule.load_state_dict: the state's step is {step_i}; env steps "
+                    f"count from 0. The state is damaged: use the one the run saved."
+                )
+            if index_i != self.index_at(step_i):
+                raise RuntimeError(
+                    f"RewardSchedule.load_state_dict: the state is at step {step_i} with "
+                    f"active stage {index_i}, but this schedule ({spans}) uses stage "
+                    f"{self.index_at(step_i)} at step {step_i}. The state was saved by a "
+                    f"schedule with other step counts (or is damaged): build the schedule "
+                    f"with the stages and steps of the run that saved it."
+                )
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)
+
     @property
     def active(self) -> SequenceReward:
         """The stage in use."""
