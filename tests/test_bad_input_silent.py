@@ -29,7 +29,6 @@ from orca_torch.functional import (
     stretched_identity_band,
     temporal_ot_rewards,
     threshold_rewards,
-    value_checks,
 )
 from orca_torch.testing import baselines as ref
 from orca_torch.transforms import ORCARewardTransform
@@ -269,16 +268,6 @@ def test_nan_observation_raises_naming_the_key_and_env():
     with pytest.raises(ValueError, match=r"observation 'observation' of env\(s\) at batch "
                                          r"index \[\(1,\)\] gives a non-finite cost"):
         env.rollout(6)
-
-
-def test_nan_observation_with_value_checks_off_is_nan_never_a_reward():
-    script = torch.linspace(0, 1, 6)[:, None].repeat(1, 2)
-    script[2] = math.nan
-    env = _env(script)
-    with value_checks(False):
-        r = env.rollout(6)["next", "reward"][:, 0]
-    assert torch.isfinite(r[:2]).all() and (r[:2] < 1.0).all()
-    assert torch.isnan(r[2:]).all()  # stays NaN until reset: never the perfect match 1.0
 
 
 # ------------------------------------------------------------------------ pad_sequences

@@ -342,3 +342,17 @@ def _scalar_text(value: Any) -> str:
         return f"{float(value):g}"
     except (TypeError, ValueError):
         return repr(value)
+
+
+def split_grad_scalar(value: object, name: str) -> tuple[object, Tensor | None]:
+    """``(value to validate, tensor to differentiate or None)`` for a scalar hyperparameter
+    (ORCA's ``tau``, OT's ``reg``): a one-element floating tensor that requires grad is kept
+    for autograd, so that its gradient is computed; anything else is detached to be checked."""
+    if isinstance(value, Tensor) and value.requires_grad and torch.is_grad_enabled():
+        if value.numel() != 1 or not value.dtype.is_floating_point:
+            raise ValueError(
+                f"{name} must be a floating one-element tensor to be differentiated, got "
+                f"{describe(value)}."
+            )
+        return value.detach(), value
+    return (value.detach() if isinstance(value, Tensor) else value), None

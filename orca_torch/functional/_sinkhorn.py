@@ -242,19 +242,6 @@ def sinkhorn_potentials(
     return _Potentials.apply(logk, a, b, iters, tol, absorb_every)
 
 
-def split_grad_scalar(value: object, name: str) -> tuple[object, Tensor | None]:
-    """``(value to validate, tensor to differentiate or None)`` for a hyperparameter such
-    as ``reg``: a one-element tensor that requires grad is kept for autograd."""
-    if isinstance(value, Tensor) and value.requires_grad and torch.is_grad_enabled():
-        if value.numel() != 1 or not value.dtype.is_floating_point:
-            raise ValueError(
-                f"{name} must be a floating one-element tensor to be differentiated, got "
-                f"a tensor of shape {tuple(value.shape)} and dtype {value.dtype}."
-            )
-        return value.detach(), value
-    return (value.detach() if isinstance(value, Tensor) else value), None
-
-
 def neg_inverse(value: float, tensor: Tensor | None, like: Tensor):
     """``-1 / value``: a Python float, or a tensor (for autograd) when ``tensor`` is given."""
     if tensor is None:

@@ -26,13 +26,13 @@ norms alike. Gradients are computed from differences too.
 from __future__ import annotations
 
 import math
-import os
 
 import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
 from orca_torch.functional import _checks, _native
+from orca_torch.functional.utils import available_memory as _available_bytes
 
 __all__ = ["cost_matrix", "METRICS"]
 
@@ -310,47 +310,6 @@ def _prepare_demo(
         return flat.contiguous(), None
     e = _euclid_exponent(xb, valid_x, yb, dtype, metric == "sqeuclidean")
     return (flat if e is None else flat * _pow2(-e, dtype)), e
-
-
-def _available_bytes(device: torch.device) -> int | None:
-    """Memory a new allocation on ``device`` can still get, or None if unknown."""
-    if device.type == "cuda":
-        free, _ = torch.cuda.mem_get_info(device)
-        cached = torch.cuda.memory_reserved(device) - torch.cuda.memory_allocated(device)
-        return int(free + max(cached, 0))
-    if device.type != "cpu":
-        return None
-    known: list[int] = []
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    known.append(int(line.split()[1]) * 1024)
-                    break
-    except (OSError, ValueError, IndexError):
-        pass
-    # a container's own limit (cgroup v2, then v1) can be far below the host's memory
-    for limit_path, usage_path in (
-        ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
-        ("/sys/fs/cgroup/memory/memory.limit_in_bytes",
-         "/sys/fs/cgroup/memory/memory.usage_in_bytes"),
-    ):
-        try:
-            with open(limit_path) as f:
-                limit = f.read().strip()
-            with open(usage_path) as f:
-                usage = int(f.read().strip())
-        except (OSError, ValueError):
-            continue
-        if limit.isdigit() and int(limit) < 1 << 60:
-            known.append(max(int(limit) - usage, 0))
-        break
-    if not known:
-        try:
-            known.append(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
-        except (ValueError, OSError, AttributeError):
-            return None
-    return min(known)
 
 
 def _gib(n: float) -> str:

@@ -42,6 +42,8 @@ import torch
 from torch import Tensor
 
 from orca_torch.functional import _checks, _native
+from orca_torch.functional._checks import split_grad_scalar
+from orca_torch.functional.utils import available_memory as _available_memory
 
 __all__ = ["orca_rewards", "orca_coverage", "orca_stream_step", "orca_stream_init"]
 
@@ -50,19 +52,6 @@ _HALF = (torch.float16, torch.bfloat16)
 
 
 # ----------------------------------------------------------------------------- helpers
-def _split_tau(tau: object) -> tuple[object, Tensor | None]:
-    """``(value to check, tensor for autograd or None)``: a tau that requires grad is kept
-    as a tensor so that its gradient is computed (every backend supports it)."""
-    if isinstance(tau, Tensor) and tau.requires_grad and torch.is_grad_enabled():
-        if tau.numel() != 1 or not tau.dtype.is_floating_point:
-            raise ValueError(
-                f"tau must be a floating one-element tensor to be differentiated, got "
-                f"{_checks.describe(tau)}."
-            )
-        return tau.detach(), tau
-    return (tau.detach() if isinstance(tau, Tensor) else tau), None
-
-
 def _prepare(
     cost: object,
     tau: object,
@@ -71,7 +60,7 @@ def _prepare(
     smooth: object,
 ) -> tuple[Tensor, float, Tensor | None, Tensor | None, Tensor | None, float]:
     cost, n, t = _checks.check_cost_and_lengths(cost, demo_lengths, learner_lengths)
-    tau_value, tau_t = _split_tau(tau)
+    tau_value, tau_t = split_grad_scalar(tau, "tau")
     tau_f = _checks.check_positive_scalar(tau_value, "tau")
     smooth_f = _checks.check_nonnegative_scalar(smooth, "smooth")
     return cost, tau_f, tau_t, n, t, smooth_f
@@ -251,23 +240,6 @@ def _report_nonfinite(out: Tensor, cost: Tensor, n, t) -> Tensor:
 
 
 # ----------------------------------------------------------------------------- memory guard
-def _available_memory(device: torch.device) -> int | None:
-    """Bytes the device can still give (None: unknown, no guard)."""
-    if device.type == "cuda":
-        free, _ = torch.cuda.mem_get_info(device)
-        idx = device.index if device.index is not None else torch.cuda.current_device()
-        return int(free + torch.cuda.memory_reserved(idx) - torch.cuda.memory_allocated(idx))
-    if device.type == "cpu":
-        try:
-            with open("/proc/meminfo") as f:
-                for line in f:
-                    if line.startswith("MemAvailable:"):
-                        return int(line.split()[1]) * 1024
-        except OSError:
-            return None
-    return None
-
-
 _GUARD_FROM = 1 << 28  # calls needing less than 256 MB are never checked
 
 
@@ -703,7 +675,7 @@ def orca_stream_step(
             f"cost_t must have shape (..., N) with N >= 1 demo frames, got "
             f"{_checks.describe(cost_t)}."
         )
-    tau_value, tau_t = _split_tau(tau)
+    tau_value, tau_t = split_grad_scalar(tau, "tau")
     tau_f = _checks.check_positive_scalar(tau_value, "tau")
     smooth_f = _checks.check_nonnegative_scalar(smooth, "smooth")
     batch_shape, N = cost_t.shape[:-1], cost_t.shape[-1]

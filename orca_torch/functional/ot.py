@@ -5,12 +5,11 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from orca_torch.functional._checks import check_int, check_positive_scalar
+from orca_torch.functional._checks import check_int, check_positive_scalar, split_grad_scalar
 from orca_torch.functional._sinkhorn import (
     neg_inverse,
     sinkhorn,
     sinkhorn_potentials,
-    split_grad_scalar,
     uniform_marginals,
 )
 from orca_torch.functional.registry import register_reward_fn

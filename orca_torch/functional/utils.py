@@ -15,6 +15,7 @@ writing their own reward function for the registry) need no private names:
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -180,3 +181,50 @@ def pad_sequences(seqs: list[Tensor], *, value: float = 0.0) -> tuple[Tensor, Te
     for i, s in enumerate(seqs):
         out[i, : s.shape[0]] = s
     return out, lengths
+
+
+def available_memory(device: torch.device) -> int | None:
+    """Bytes a new allocation on ``device`` can still get, or None if unknown.
+
+    CUDA: the free memory plus what torch's allocator holds unused. CPU: the smallest of
+    ``MemAvailable``, a container's own cgroup limit (v2, then v1) less its usage, and the
+    free physical pages when neither is known. The one memory probe behind every guard
+    that splits a call or fails fast with a ``MemoryError``.
+    """
+    if device.type == "cuda":
+        free, _ = torch.cuda.mem_get_info(device)
+        cached = torch.cuda.memory_reserved(device) - torch.cuda.memory_allocated(device)
+        return int(free + max(cached, 0))
+    if device.type != "cpu":
+        return None
+    known: list[int] = []
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    known.append(int(line.split()[1]) * 1024)
+                    break
+    except (OSError, ValueError, IndexError):
+        pass
+    # a container's own limit (cgroup v2, then v1) can be far below the host's memory
+    for limit_path, usage_path in (
+        ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+        ("/sys/fs/cgroup/memory/memory.limit_in_bytes",
+         "/sys/fs/cgroup/memory/memory.usage_in_bytes"),
+    ):
+        try:
+            with open(limit_path) as f:
+                limit = f.read().strip()
+            with open(usage_path) as f:
+                usage = int(f.read().strip())
+        except (OSError, ValueError):
+            continue
+        if limit.isdigit() and int(limit) < 1 << 60:
+            known.append(max(int(limit) - usage, 0))
+        break
+    if not known:
+        try:
+            known.append(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+        except (ValueError, OSError, AttributeError):
+            return None
+    return min(known)
