@@ -442,7 +442,7 @@ class ORCARewardTransform(Transform):
         if self.log_reward_scale != 0.0:
             pooled = pooled + self.log_reward_scale
         valid = torch.ones((M, 1), dtype=torch.bool, device=pooled.device)
-        reward = m._apply_scale(pooled, valid, True).float().reshape(*batch, 1)
+        reward = m.apply_scale(pooled, valid, True).float().reshape(*batch, 1)
         new[(self.state_key, "log_cov")] = state.reshape(*batch, D, N - 1)
         new[(self.state_key, "step")] = (step + 1).reshape(*batch, 1)
         if self.env_reward_key is not None and self.reward_key in keys:

@@ -292,5 +292,5 @@ def test_pool_scaled_log_rewards_is_the_modules_scale_and_pool(scale, pool):
         cost_scale=getattr(module, "demo_cost_scale", None), tau=0.4, pool=pool,
         learner_mask=valid,
     )
-    assert torch.equal(module._apply_scale(pooled, valid, True), rewards)
+    assert torch.equal(module.apply_scale(pooled, valid, True), rewards)
     assert torch.equal(index, info["demo_index"])

@@ -16,7 +16,6 @@ from tensordict.utils import unravel_key
 from torch import Tensor, nn
 
 from orca_torch.functional import (
-    calibrated_log_rewards,
     cost_matrix,
     demo_cost_scale,
     get_reward_fn,
@@ -26,6 +25,7 @@ from orca_torch.functional import (
     reward_fn_defaults,
     reward_fn_names,
 )
+from orca_torch.functional.shaping import LOG_SHAPED_SCALES, pool_scaled_log_rewards
 from orca_torch.functional.utils import describe, pad_sequences
 from orca_torch.rewards.inputs import (
     _accepts_lengths,
@@ -479,27 +479,29 @@ class SequenceReward(nn.Module):
             r, assignment = out if return_info else (out, None)  # (B, D, T)
         log = self._log_method and not progress
         per_demo = r
-        if self.scale == "bounded":
-            r = r / self.demo_lengths.to(r.dtype)[None, :, None]
-        elif self.scale == "calibrated":
-            r = calibrated_log_rewards(r, self.demo_cost_scale[None], self.demo_lengths[None],
-                                       tau=self._orca_options()[0])
-        elif progress:
-            r = self._progress_rewards(cost, d_lengths, l_lengths)  # (B, D, T) in [0, 1]
-        if lengths is not None:
-            r = r.masked_fill(~valid[:, None], -math.inf if log else 0.0)
-        if r.shape[1] == 1:
-            pooled = r[:, 0]
-            index = torch.zeros(
-                r.shape[0:1] if self.pool == "trajectory" else (B, T),
-                dtype=torch.long,
-                device=device,
-            )
-        else:
-            pooled, index = pool_demos(
-                r, mode=self.pool, learner_mask=None if lengths is None else valid, log=log
+        mask = None if lengths is None else valid
+        if log:  # the one scale-and-pool step, shared with the streaming transform
+            scale = self.scale if self.scale in LOG_SHAPED_SCALES else None  # factors: below
+            pooled, index = pool_scaled_log_rewards(
+                r, scale=scale, demo_lengths=self.demo_lengths[None],
+                cost_scale=self.demo_cost_scale[None] if self.scale == "calibrated" else None,
+                tau=self._orca_options()[0], pool=self.pool, learner_mask=mask,
             )  # (B, T)
-        rewards = self._apply_scale(pooled, valid, log)
+        else:
+            if progress:
+                r = self._progress_rewards(cost, d_lengths, l_lengths)  # (B, D, T) in [0, 1]
+            if lengths is not None:
+                r = r.masked_fill(~valid[:, None], 0.0)
+            if r.shape[1] == 1:
+                pooled = r[:, 0]
+                index = torch.zeros(
+                    r.shape[0:1] if self.pool == "trajectory" else (B, T),
+                    dtype=torch.long,
+                    device=device,
+                )
+            else:
+                pooled, index = pool_demos(r, mode=self.pool, learner_mask=mask, log=False)
+        rewards = self.apply_scale(pooled, valid, log)
         if not return_info:
             return rewards
         info = {
@@ -546,7 +548,11 @@ class SequenceReward(nn.Module):
         self.log_scale.fill_(math.log(self.target_return) - log_sum)
         self.scale_fixed.fill_(True)
 
-    def _apply_scale(self, pooled: Tensor, valid: Tensor, log: bool) -> Tensor:
+    def apply_scale(self, pooled: Tensor, valid: Tensor, log: bool) -> Tensor:
+        """Pooled rewards ``(M, T)`` (log rewards when ``log``) times the module's factor
+        (fixing a first-episode factor on the first call), 0 where ``valid`` is False,
+        checked against ``reward_limit`` / ``on_limit`` and for NaN/inf. The last step of
+        :meth:`compute`, which the streaming transform applies to each step too."""
         dtype = pooled.dtype
         if self.scale in FIRST_EPISODE_SCALES and not bool(self.scale_fixed) and pooled.shape[0]:
             self._fix_first_episode_scale(pooled, valid, log)
