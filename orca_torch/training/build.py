@@ -30,7 +30,9 @@ __all__ = [
     "build_replay_buffer",
     "build_reward",
     "buffer_capacity",
+    "collector_devices",
     "make_envs",
+    "to_run_device",
     "reward_features",
 ]
 
@@ -99,10 +101,13 @@ def build_reward(cfg: TrainConfig, demos: list[TensorDictBase]
 
     modules = [make(name, scale) for name, scale in zip(spec.methods, spec.module_scales,
                                                          strict=True)]
+    # the module and its encoder on the run's device (it moves each batch's states there
+    # and writes the rewards back on the batch's device)
     if not spec.is_schedule:
-        return modules[0]
+        return modules[0].to(cfg.torch_device)
     return RewardSchedule([(m, steps) for m, (_, steps) in zip(modules, spec.stages,
-                                                                strict=True)])
+                                                                strict=True)]
+                          ).to(cfg.torch_device)
 
 
 def build_gaifo(cfg: TrainConfig, demos: list[TensorDictBase]):
@@ -118,7 +123,7 @@ def build_gaifo(cfg: TrainConfig, demos: list[TensorDictBase]):
         [d.get("state") for d in demos], features=StateEncoder(slice(0, dim)),
         hidden=(opts.hidden,) * opts.depth, lr=opts.lr, grad_penalty=opts.grad_penalty,
         reward=opts.reward,
-    )
+    ).to(cfg.torch_device)  # before its first update, which creates the optimiser
 
 
 def buffer_capacity(cfg: TrainConfig, agent, horizon: int) -> int:
@@ -135,7 +140,9 @@ def build_replay_buffer(cfg: TrainConfig, agent, reward, gaifo, run_dir: Path, h
     (:class:`~orca_torch.transforms.TrajectoryRewardTransform`, with the agent's n-step
     returns); GAIfO rewards sampled batches; ``env`` keeps the stored reward. Pixel agents
     store on disk (``LazyMemmapStorage`` in ``run_dir/buffer``, emptied first: a resumed
-    run refills it from its checkpoint). ``capacity`` defaults to :func:`buffer_capacity`;
+    run refills it from its checkpoint) and their samples are moved to the run's device in
+    :func:`to_run_device` (pinned first on CUDA); state agents store on the run's device
+    (``LazyTensorStorage(device=...)``), so their samples are there already. ``capacity`` defaults to :func:`buffer_capacity`;
     a resumed run passes its checkpoint's, so that a longer ``--steps`` changes nothing.
     """
     acfg = agent.config
@@ -150,13 +157,56 @@ def build_replay_buffer(cfg: TrainConfig, agent, reward, gaifo, run_dir: Path, h
         transform = TrajectoryRewardTransform(
             reward, n_steps=n, gamma=acfg.gamma if n > 1 else None
         )
+    device = cfg.torch_device
     if agent.uses_pixels:
         shutil.rmtree(run_dir / "buffer", ignore_errors=True)
         storage = LazyMemmapStorage(capacity, scratch_dir=str(run_dir / "buffer"))
     else:
-        storage = LazyTensorStorage(capacity)
-    rb = TensorDictReplayBuffer(storage=storage, batch_size=acfg.batch_size, transform=transform)
+        storage = LazyTensorStorage(capacity, device=device)
+    # pinned samples of the CPU (memmap) storage: their copy to the GPU can overlap
+    pin = agent.uses_pixels and device.type == "cuda"
+    rb = TensorDictReplayBuffer(storage=storage, batch_size=acfg.batch_size, transform=transform,
+                                pin_memory=pin)
     return rb, transform
+
+
+def to_run_device(td: TensorDictBase, device: torch.device) -> TensorDictBase:
+    """``td`` on ``device`` (itself when it is there): a replay-buffer sample or an env's
+    step for the agent; ``non_blocking`` only for CUDA (from pinned memory)."""
+    if td.device == device:
+        return td
+    return td.to(device, non_blocking=device.type == "cuda")
+
+
+def collector_devices(device: torch.device) -> dict[str, Any]:
+    """A Collector's device arguments for an agent on ``device``: the envs step on the CPU
+    and batches are stored there (the replay buffer moves what it keeps); the policy runs on
+    ``device``. None on the CPU (the collector's defaults, as before)."""
+    if device.type == "cpu":
+        return {}
+    return {"policy_device": device, "env_device": torch.device("cpu"),
+            "storing_device": torch.device("cpu")}
+
+
+class _PolicyOnDevice(TensorDictModuleBase):
+    """``policy`` (on ``device``) for an env on the CPU: each step's observation goes to
+    ``device`` and the policy's outputs come back (an evaluation rollout's)."""
+
+    def __init__(self, policy, device: torch.device):
+        super().__init__()
+        self.policy = policy
+        self.device = device
+        self.in_keys = list(policy.in_keys)
+        self.out_keys = list(policy.out_keys)
+
+    def forward(self, td):
+        out = self.policy(to_run_device(td.select(*self.in_keys, strict=False), self.device))
+        return td.update(out.select(*self.out_keys, strict=False).to(td.device))
+
+
+def policy_for_env(policy, device: torch.device):
+    """``policy`` for a CPU env: itself on the CPU, else wrapped in :class:`_PolicyOnDevice`."""
+    return policy if device.type == "cpu" else _PolicyOnDevice(policy, device)
 
 
 # ---------------------------------------------------------------------------- envs, agents
@@ -201,14 +251,20 @@ class _ExplorePolicy(TensorDictModuleBase):
 
 
 def _rng_state() -> dict[str, Any]:
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
-            "python": random.getstate()}
+    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
+             "python": random.getstate()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():  # CUDA's own generators
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
 
 
 def _set_rng_state(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
     np.random.set_state(state["numpy"])
     random.setstate(state["python"])
+    cuda = state.get("cuda")  # saved on CUDA; a resume on another device has none to set
+    if cuda is not None and torch.cuda.is_available() and len(cuda) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all([s.cpu() for s in cuda])
 
 
 def _seed_all(seed: int) -> None:

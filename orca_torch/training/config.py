@@ -29,6 +29,7 @@ __all__ = [
     "config_from_args",
     "parse_agent_options",
     "parse_misaligned",
+    "resolve_device",
     "same_setting",
 ]
 
@@ -37,8 +38,10 @@ MAX_SEED = 2**32 - 1
 # parallel envs are one process each (TorchRL's ParallelEnv)
 MAX_ENVS = 64
 # fields that never change what a run computes: two runs differing only in these are one
-# run (and saved configs of earlier versions lack checkpoint_minutes)
-RUN_INDEPENDENT = frozenset({"progress", "threads", "logger", "checkpoint_minutes", "out"})
+# run (and saved configs of earlier versions lack checkpoint_minutes and device): a run
+# resumes on another device
+RUN_INDEPENDENT = frozenset({"progress", "threads", "logger", "checkpoint_minutes", "out",
+                             "device"})
 # fields a resumed run may change: those, and steps (a resume may run longer)
 RESUMABLE_CHANGES = (RUN_INDEPENDENT - {"out"}) | {"steps"}
 
@@ -150,6 +153,12 @@ class TrainConfig:
     )
     fast: bool = _opt(False, "smaller CPU agent (SAC 2x256, batch 256, lr 3e-4, 1 update/step)")
     threads: int | None = _opt(None, "torch threads")
+    device: str = _opt(
+        "auto", "where the agent, its updates, the replay buffer's samples (state agents) and "
+        "the reward run: auto (CUDA when available, else the CPU), cpu, cuda or cuda:N. The "
+        "envs step on the CPU; it is not part of the run (a run resumes on another device)",
+        metavar="auto|cpu|cuda|cuda:N",
+    )
     progress: bool = _opt(True, "hide the progress bar", flag="--no-progress")
     max_abs_q: float = _opt(1e5, "stop with an error when |Q| exceeds this")
     logger: str = _opt("csv", "extra logger beside log.csv (csv: none)", choices=LOGGERS)
@@ -175,6 +184,12 @@ class TrainConfig:
         if name not in cache or cache[name][0] != key:
             cache[name] = (key, parse())
         return cache[name][1]
+
+    @property
+    def torch_device(self) -> "torch.device":
+        """``device`` resolved (``auto``: CUDA when available, else the CPU): the one
+        device every part of the run is built on."""
+        return resolve_device(self.device)
 
     @property
     def run_dir(self) -> str:
@@ -231,6 +246,7 @@ class TrainConfig:
             raise ValueError(f"--context must be an integer >= 1, got {self.context!r}.")
         if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):
             raise ValueError(f"--threads must be an integer >= 1, got {self.threads!r}.")
+        resolve_device(self.device)  # an unknown or unavailable device: say which and why
         if isinstance(self.checkpoint_minutes, bool) or not (
             isinstance(self.checkpoint_minutes, (int, float))
             and math.isfinite(self.checkpoint_minutes) and self.checkpoint_minutes >= 0
@@ -297,6 +313,36 @@ def _flag(name: str) -> str:
 
 
 # ------------------------------------------------------------------------------ parsers
+def resolve_device(text: Any) -> "torch.device":
+    """The ``torch.device`` of ``--device``: ``auto`` is CUDA when
+    ``torch.cuda.is_available()``, else the CPU; ``cpu``, ``cuda`` and ``cuda:N`` are
+    checked to exist here. Raises ``ValueError`` (naming the flag and the way out) for
+    anything else."""
+    import torch
+
+    if not isinstance(text, str):
+        raise ValueError(f"--device must be auto, cpu, cuda or cuda:N, got {text!r}.")
+    name = text.strip().lower()
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cpu":
+        return torch.device("cpu")
+    kind, sep, index = name.partition(":")
+    if kind != "cuda" or (sep and not index.isdigit()):
+        raise ValueError(f"--device: unknown device {text!r}; expected auto, cpu, cuda or "
+                         f"cuda:N (N: a GPU index).")
+    if not torch.cuda.is_available():
+        raise ValueError(
+            f"--device {text}: CUDA is not available on this machine (torch "
+            f"{torch.__version__}, torch.cuda.is_available() is False); use --device auto "
+            f"(CUDA when there is one, else the CPU) or --device cpu.")
+    count = torch.cuda.device_count()
+    if sep and int(index) >= count:
+        raise ValueError(f"--device {text}: this machine has {count} CUDA device(s) "
+                         f"(cuda:0 .. cuda:{count - 1}); use one of those, cuda or auto.")
+    return torch.device(name)
+
+
 def parse_misaligned(text: str, *, saved: bool = False) -> tuple[str, int]:
     """``"fast:2"`` -> ``("fast", 2)``.
 

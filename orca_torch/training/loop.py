@@ -57,8 +57,11 @@ from orca_torch.training.build import (
     build_gaifo,
     build_replay_buffer,
     build_reward,
+    collector_devices,
     make_envs,
+    policy_for_env,
     reward_features,
+    to_run_device,
 )
 from orca_torch.training.checkpoint import (
     CHECKPOINT_KEYS,
@@ -129,6 +132,8 @@ class Run:
     logger: RunLogger
     state: dict[str, Any] = field(default_factory=dict)
     train_stats: dict[str, float] = field(default_factory=dict)
+    # cfg.torch_device, resolved once: the agent, its samples, the reward and GAIfO's
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
 
     @property
     def method(self) -> str:
@@ -204,7 +209,8 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
     pixels = cfg.agent != "sac"
     probe_env = _make_one_env(cfg, cfg.seed, pixels)
     options = parse_agent_options(cfg.agent, cfg.agent_options, fast=cfg.fast)
-    agent = make_agent(cfg.agent, probe_env, fast=cfg.fast, **options)
+    device = cfg.torch_device
+    agent = make_agent(cfg.agent, probe_env, fast=cfg.fast, device=device, **options)
     horizon = task_spec(cfg.task).horizon
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(run_dir / "config.json", cfg.to_json())  # with a resume's new --steps
@@ -221,7 +227,7 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
     logger = RunLogger(run_dir, cfg.logger, name=run_dir.name)
     run = Run(cfg=cfg, run_dir=run_dir, demos=demos, reward=reward, gaifo=gaifo, agent=agent,
               rb=rb, transform=transform, explore=explore, horizon=horizon,
-              expert_cum=expert_cum, eval_seed=eval_seed, logger=logger)
+              expert_cum=expert_cum, eval_seed=eval_seed, logger=logger, device=device)
     # segment_batches: episode batches of the current segment stored (a checkpoint by wall
     # time is written inside a segment: a resume replays the segment's scenes past them)
     run.state = {"step": 0, "episodes": 0, "segment": 0, "segment_start": 0,
@@ -285,9 +291,9 @@ def update(run: Run, n_new: int, on_update: Callable[[int, int], None] | None = 
     sample = None
     for i in range(k):
         if run.gaifo is not None and state["updates"] % gaifo_every == 0:
-            disc = run.gaifo.update(run.rb.sample())
+            disc = run.gaifo.update(to_run_device(run.rb.sample(), run.device))
             stats = {**stats, "disc_accuracy": float(disc["accuracy"])}
-        sample = run.rb.sample()
+        sample = to_run_device(run.rb.sample(), run.device)
         stats = {**stats, **agent.update(sample)}
         state["updates"] += 1
         bad = {key: v for key, v in stats.items() if not math.isfinite(v)}
@@ -317,7 +323,8 @@ def evaluate_run(run: Run, on_episode: Callable[[int, int], None] | None = None
     :func:`~orca_torch.training.evaluate.evaluate`."""
     cfg, state = run.cfg, run.state
     env = _make_one_env(cfg, run.eval_seed, run.agent.uses_pixels)
-    m = evaluate(env, run.agent.policy, episodes=cfg.eval_episodes, horizon=run.horizon,
+    m = evaluate(env, policy_for_env(run.agent.policy, run.device),
+                 episodes=cfg.eval_episodes, horizon=run.horizon,
                  expert_cum_success=run.expert_cum, on_episode=on_episode)
     env.close()
     ep = m.pop("first_episode")
@@ -410,7 +417,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
                 collector = Collector(
                     env, run.explore, frames_per_batch=run.horizon * cfg.num_envs,
                     total_frames=-1, trajs_per_batch=cfg.num_envs, traj_format="cat",
-                    auto_register_policy_transforms=False,
+                    auto_register_policy_transforms=False, **collector_devices(run.device),
                 )
                 if taken:  # the random numbers as they were when the checkpoint was saved
                     _set_rng_state(rng)

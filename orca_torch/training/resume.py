@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import torch
 from torchrl.data import LazyMemmapStorage
 
 from orca_torch.training.build import _rng_state, _set_rng_state
@@ -150,7 +151,12 @@ def save_checkpoint(run: Run) -> None:
 
 
 def load_checkpoint(run: Run, ck: dict | None = None) -> None:
-    """Restores what :func:`save_checkpoint` wrote (``ck``: the loaded checkpoint)."""
+    """Restores what :func:`save_checkpoint` wrote (``ck``: the loaded checkpoint).
+
+    The file is read onto the CPU (``map_location="cpu"``: a checkpoint written on a GPU
+    loads on a machine without one) and each part is copied onto the run's device by its
+    ``load_state_dict`` (the agent's and reward's tensors in place, the optimisers' state
+    to their parameters' device, the replay buffer's onto its storage's device)."""
     path = run.run_dir / "checkpoint.pt"
     ck = load_checkpoint_file(path) if ck is None else ck
     try:
@@ -158,8 +164,12 @@ def load_checkpoint(run: Run, ck: dict | None = None) -> None:
         run.agent.load_optim_state_dict(ck["optim"])
         if ck["rb"] is None:
             load_replay_buffer(run.rb, run.run_dir / ck["rb_dir"])
-        else:
-            run.rb.load_state_dict(ck["rb"])
+        else:  # onto the storage's device (the file is read onto the CPU)
+            device = getattr(run.rb.storage, "device", None)
+            rb_state = ck["rb"]
+            if device is not None and torch.device(device).type != "cpu":
+                rb_state = {**rb_state, "_storage": _tensors_to(rb_state["_storage"], device)}
+            run.rb.load_state_dict(rb_state)
         if run.reward is not None:
             run.reward.load_state_dict(ck["reward"])
         if run.gaifo is not None:
@@ -178,6 +188,15 @@ def load_checkpoint(run: Run, ck: dict | None = None) -> None:
             f"does not match the checkpoint's step {run.state['step']}: delete the run "
             f"directory's checkpoint to start afresh."
         )
+
+
+def _tensors_to(obj, device):
+    """The tensors in nested dicts ``obj`` (a storage's state) on ``device``."""
+    if isinstance(obj, torch.Tensor):
+        return obj.to(device)
+    if isinstance(obj, dict):
+        return type(obj)((k, _tensors_to(v, device)) for k, v in obj.items())
+    return obj
 
 
 def _timed_checkpoints(cfg: TrainConfig) -> bool:
