@@ -22,6 +22,23 @@ Conventions shared by every function (so that bad input never turns into a wrong
   value checks off and costs no device synchronisation;
 * a wrong number of lengths (3 lengths for 2 demos) is a ``ValueError`` naming the
   expected shape.
+
+What the value checks off mean, the same on every backend (native C, torch, triton):
+
+* a problem (one ``(T, N)`` cost of the batch) with a NaN or ``-inf`` among its valid
+  entries gets NaN rewards at all its valid steps, whichever cells the method reads, and
+  its padded steps keep 0 (``-inf`` for log rewards); the other problems of the call are
+  untouched. ``-inf`` counts as NaN because no distance is ``-inf``: it would be a
+  probability ``exp(+inf)``. For the methods that divide the cost by a temperature
+  (ORCA, threshold) a ``-C / tau`` that overflows to ``+inf`` counts too;
+* ``+inf`` is well defined: an infinitely bad match, probability ``exp(-inf) = 0``.
+  ORCA gives log rewards ``-inf`` (rewards 0) where no in-order path avoids it and
+  finite ones elsewhere, as its recursion says; threshold never advances on it; DTW's
+  path avoids it where it can (``-inf`` on the rows where it cannot);
+* padding (beyond ``demo_lengths`` / ``learner_lengths``), NaN or not, changes nothing;
+* the length bounds stay checked (kernels index memory with them).
+
+With the value checks on, any NaN or inf in the valid part of a cost is a ``ValueError``.
 """
 
 from __future__ import annotations
@@ -52,6 +69,10 @@ def value_checks_enabled() -> bool:
 @contextlib.contextmanager
 def value_checks(enabled: bool) -> Iterator[None]:
     """Context manager form of :func:`set_value_checks`.
+
+    With the checks off, a NaN or ``-inf`` cost makes its problem's rewards NaN (that
+    problem only) and ``+inf`` is a probability 0, on every backend: see the module
+    docstring.
 
     Example:
         >>> import torch

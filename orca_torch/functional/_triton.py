@@ -19,7 +19,9 @@ reverse linear recurrence of ``logcumsumexp``'s gradient as an associative scan.
 memory: one byte per cell (hard), about ``2 / sqrt(N)`` of the cost (smooth).
 
 The lengths are clamped to ``[1, T]`` and ``[1, N]`` inside the kernels, so no length,
-whatever the value checks, makes a kernel touch memory outside its buffers.
+whatever the value checks, makes a kernel touch memory outside its buffers. With the value
+checks off, a problem whose valid costs hold a NaN or ``-inf`` gets NaN rewards (that problem
+only), as on the other backends; a ``+inf`` cost is a probability 0.
 
 CPU tensors run in Triton's interpreter when ``TRITON_INTERPRET=1`` is set before triton is
 imported (slow: the tests use tiny shapes). Learner lengths up to ``MAX_T`` steps.
@@ -84,7 +86,8 @@ if triton is not None:
     def _lae_fn(a, b):
         hi = tl.maximum(a, b)
         lo = tl.minimum(a, b)
-        e = tl.exp(lo - hi)
+        # lo = -inf (a probability 0): exp(-inf) = 0, also when hi is -inf (lo - hi: NaN)
+        e = tl.where(lo > float("-inf"), tl.exp(lo - hi), 0.0)
         w = 1.0 + e
         return hi + (tl.log(w) - ((w - 1.0) - e) / w)  # log1p(e), corrected for rounding
 
@@ -138,9 +141,12 @@ if triton is not None:
         cell = rows64[:, None] * T * N + steps[None, :].to(tl.int64) * N  # (b, t, 0)
         L = tl.zeros((BLOCK_B, T_PAD), dtype=out_ptr.dtype.element_ty)
         out = tl.zeros((BLOCK_B, T_PAD), dtype=out_ptr.dtype.element_ty)
+        poison = tl.zeros((BLOCK_B,), dtype=tl.int32)  # a valid log probability NaN or +inf
         for j in range(0, N):
             c = tl.load(cost_ptr + cell + j, mask=valid & (j < n[:, None]), other=0.0)
             lp = c.to(out_ptr.dtype.element_ty) * scale
+            poison = tl.maximum(poison, tl.max(((lp != lp) | (lp == float("inf"))).to(tl.int32),
+                                               axis=1))
             v, new = _column(L, lp, j, SMOOTH, gamma, inv_gamma)
             last = (j == n - 1)[:, None]
             out = tl.where(last, tl.where((n == 1)[:, None], lp, L + lp), out)
@@ -155,6 +161,8 @@ if triton is not None:
                              mask=valid & (j < n[:, None]))
             L = tl.where(acc, new, L)
         out = tl.where(valid, out, float("-inf"))
+        # NaN rewards for a problem with a NaN or -inf cost, and for that problem only
+        out = tl.where((poison > 0)[:, None] & valid, float("nan"), out)
         tl.store(out_ptr + rows64[:, None] * T + steps[None, :], out,
                  mask=row_ok[:, None] & (steps[None, :] < T))
 

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
 from orca_torch.functional import _native
+from orca_torch.functional._checks import value_checks_enabled
 from orca_torch.functional.registry import register_reward_fn
 from orca_torch.functional.utils import check_problem_finite, lengths_or_full, prepare_problem
 
@@ -70,11 +73,14 @@ def _backtrack(D: Tensor, m: Tensor, n: Tensor) -> Tensor:
     # (B, 3) rather than (3, B): argmin over a contiguous last dim is ~10x faster on CPU.
     cand = torch.empty((B, 3), dtype=torch.long, device=dev)
     vals = torch.empty((B, 3), dtype=D.dtype, device=dev)
-    # Border cells are inf, so at i = 0 "left" wins and at j = 0 "up" wins, as required.
+    # At i = 0 the path goes left and at j = 0 up, as in the reference: the infinite border
+    # alone would not do it where the costs are +inf too (their ties go to the diagonal).
     for s in range(steps):
         torch.sub(out[s, :, None], offs, out=cand)
         torch.take(Dflat, cand, out=vals)
         best = cand.gather(1, vals.argmin(1, keepdim=True))[:, 0]  # first minimum wins
+        cell = out[s] // B  # i1 * N1 + j1: D row i1 = i + 1, column j1 = j + 1
+        best = torch.where(cell < 2 * N1, cand[:, 2], torch.where(cell % N1 == 1, cand[:, 1], best))
         torch.maximum(best, floor, out=out[s + 1])
         if s % 32 == 31 and s + 1 < steps and bool((out[s + 1] == floor).all()):
             out[s + 2 :] = floor  # every path has reached (0, 0): one sync per 32 steps
@@ -112,6 +118,12 @@ def dtw_rewards(
     Returns:
         Rewards ``(..., T)`` in the cost's dtype.
 
+    With the value checks off (:func:`~orca_torch.functional.value_checks`), the native and
+    torch paths give the same: a problem with a NaN or ``-inf`` among its valid costs gets
+    NaN rewards (and path) at its valid steps, and only that problem; a ``+inf`` cost is an
+    infinitely bad match that the path avoids where it can (the rows where it cannot get
+    ``-inf``); padding changes nothing.
+
     Example:
         >>> c = torch.tensor([[0.0, 1.0, 1.0], [1.0, 0.0, 0.0]])
         >>> dtw_rewards(c).tolist()  # path (0,0) (1,1) (1,2)
@@ -131,9 +143,12 @@ def dtw_rewards(
         and _native.available()
     ):
         # the same accumulation and tie-breaking in C, one problem per loop iteration
+        # (it gives NaN to a problem with a NaN or -inf cost itself)
         rewards = _native.dtw_rewards(c, p.n, p.m)
         check_problem_finite(p, rewards)
         return p.finish(rewards)
+    # value checks off: a problem with a NaN or -inf cost gets NaN (the native kernel's rule)
+    poisoned = None if value_checks_enabled() or B == 0 else ~(c.detach().amin((1, 2)) > -math.inf)
     n, m = lengths_or_full(p)
     # the path is piecewise constant in the cost: find it without autograd, then gather the
     # costs on it with autograd, so gradients reach the cells of the optimal path
@@ -144,20 +159,34 @@ def dtw_rewards(
     i, j = cell // (N + 1) - 1, cell % (N + 1) - 1
     flat = (i * N + j).T  # (B, S) cell index in (T, N); (0, 0) repeats at the end
     first = torch.ones_like(path[:1], dtype=torch.bool)
-    step_ok = torch.cat([first, path[1:] != path[:-1]]).T.to(c.dtype)  # (B, S)
+    step_ok = torch.cat([first, path[1:] != path[:-1]]).T  # (B, S)
     # Rewards from the path cells only: no (B, T, N) indicator unless it is asked for.
+    # (where, not a product: the repeats of (0, 0) must add nothing even if it costs +inf)
     rows = i.T
     sums = torch.zeros((B, T), dtype=c.dtype, device=c.device)
-    sums.scatter_add_(1, rows, c.view(B, T * N).gather(1, flat) * step_ok)
-    counts = torch.zeros_like(sums).scatter_add_(1, rows, step_ok)
+    on_path = c.view(B, T * N).gather(1, flat)
+    sums.scatter_add_(1, rows, torch.where(step_ok, on_path, torch.zeros_like(on_path)))
+    counts = torch.zeros_like(sums).scatter_add_(1, rows, step_ok.to(c.dtype))
     counts.clamp_(min=1.0)
     rewards = -sums / counts
     check_problem_finite(p, rewards)
+    if poisoned is not None:
+        rewards = _poison(rewards, poisoned, p)
     if not return_assignment:
         return p.finish(rewards)
     ind = torch.zeros((B, T * N), dtype=c.dtype, device=c.device).scatter_(1, flat, 1.0)
     ind = ind.view(B, T, N) / counts[:, :, None]
+    if poisoned is not None:
+        ind = ind.masked_fill(poisoned[:, None, None], math.nan)
     return p.finish(rewards), p.finish(ind)
+
+
+def _poison(rewards: Tensor, poisoned: Tensor, p) -> Tensor:
+    """NaN at the valid steps of the problems marked in ``poisoned`` ``(B,)``."""
+    mask = poisoned[:, None]
+    if p.m is not None:
+        mask = mask & (torch.arange(rewards.shape[1], device=rewards.device) < p.m[:, None])
+    return rewards.masked_fill(mask, math.nan)
 
 
 register_reward_fn("dtw", dtw_rewards, causal=False)

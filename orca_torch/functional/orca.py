@@ -233,10 +233,21 @@ def _masked(cost: Tensor, n: Tensor | None, t: Tensor | None) -> Tensor:
 
 def _report_nonfinite(out: Tensor, cost: Tensor, n, t) -> Tensor:
     """A kernel saw a NaN/inf among the valid entries of -cost / tau or in a result: raise
-    the usual error (value checks on), else return NaN everywhere rather than a number."""
+    the usual error (value checks on), else return ``out`` as it is: the kernels already
+    made the rewards of each problem with a NaN or +inf log probability NaN, and a -inf one
+    (probability 0) went through the recursion as in the torch scan."""
     bad = out.new_full((1,), math.nan)
     _checks.raise_if_nonfinite(bad, lambda: _masked(cost, n, t))
-    return out.detach().new_full(out.shape, math.nan)
+    return out
+
+
+def _poisoned(logp: Tensor) -> Tensor | None:
+    """``(...)`` True for the problems of a ``(..., T, N)`` log probability (padding 0)
+    holding a NaN or ``+inf`` (a NaN or -inf cost, or one whose ``-C / tau`` overflows);
+    None while the value checks are on (those raise instead). One reduction, no sync."""
+    if _checks.value_checks_enabled():
+        return None
+    return ~(logp.detach().amax(dim=(-2, -1)) < math.inf)  # (amax keeps a NaN)
 
 
 # ----------------------------------------------------------------------------- memory guard
@@ -386,7 +397,7 @@ def _native_rewards(
             o, _, bad = _native.orca_smooth(cs, tau_f, smooth, ns, ts, want_exp=not log,
                                             keep=False)
         if bad:
-            return _report_nonfinite(o, cost, n, t).new_full((M, T), math.nan)
+            o = _report_nonfinite(o, cost, n, t)
         if chunk == M:
             return o
         if out is None:
@@ -418,7 +429,9 @@ def _fast_native(cost: object, tau: object, log: bool) -> Tensor | None:
         T, N = shape[-2:]
         o, bad = _native.orca_hard_fast(cost.view(-1, T, N), -1.0 / tau, not log)
         o = o.view(*shape[:-1])
-    return None if bad else o  # (bad: the general path raises the error, or gives NaN)
+    if bad and _checks.value_checks_enabled():
+        return None  # the general path raises the error
+    return o  # (value checks off: NaN rewards for a problem with a NaN or -inf cost)
 
 
 # ----------------------------------------------------------------------------- public API
@@ -459,6 +472,14 @@ def orca_rewards(
         Rewards ``(..., T)`` in the cost's dtype, except that log rewards of float16 and
         bfloat16 costs are float32 (float16 ends at -65504, where log rewards often are);
         with ``return_assignment`` a tuple ``(rewards, coverage)``.
+
+    With the value checks off (:func:`~orca_torch.functional.value_checks`), nothing is
+    checked and every backend (native, torch, triton) gives the same: a problem whose valid
+    costs hold a NaN or ``-inf`` (or a cost whose ``-C / tau`` overflows to ``+inf``) gets
+    NaN rewards at all its valid steps, and only that problem; a ``+inf`` cost is a
+    probability 0 and is computed as the recursion says (log rewards ``-inf``, rewards 0,
+    where no in-order path avoids it; finite elsewhere); padding, NaN or not, changes
+    nothing.
 
     Raises:
         TypeError: non-tensor or non-floating cost, lengths of a wrong type.
@@ -509,8 +530,12 @@ def orca_rewards(
                                     smooth=smooth_f, log=log, backend="torch")
             out = _chunked(part, M, chunk, cost, n, t, tuple(lead), T, N)
         else:
-            logr = _torch_log_rewards(_log_probs(cost, tau_f, tau_t, n, t), n, smooth_f)
+            logp = _log_probs(cost, tau_f, tau_t, n, t)
+            logr = _torch_log_rewards(logp, n, smooth_f)
             _checks.raise_if_nonfinite(logr, lambda: _masked(cost, n, t))
+            poisoned = _poisoned(logp)
+            if poisoned is not None:
+                logr = logr.masked_fill(poisoned[..., None], math.nan)
             if t is not None:
                 steps = torch.arange(T, device=cost.device)
                 logr = logr.masked_fill(steps >= t[..., None], -math.inf)
@@ -534,7 +559,14 @@ def _coverage(cost, tau_f, tau_t, n, t, smooth_f, *, log: bool) -> Tensor:
             lambda c, nn, tt: _coverage(c, tau_f, tau_t, nn, tt, smooth_f, log=log),
             M, chunk, cost, n, t, tuple(lead), T, N,
         )
-    L = _torch_log_coverage(_log_probs(cost, tau_f, tau_t, n, t), n, smooth_f)
+    logp = _log_probs(cost, tau_f, tau_t, n, t)
+    L = _torch_log_coverage(logp, n, smooth_f)
+    poisoned = _poisoned(logp)
+    if poisoned is not None:  # NaN on the problem's valid columns (padding stays -inf)
+        mask = poisoned[..., None, None]
+        if n is not None:
+            mask = mask & (torch.arange(N, device=L.device) < n[..., None, None])
+        L = L.masked_fill(mask, math.nan)
     if n is None:
         last = L[..., -1]
     else:

@@ -7,7 +7,9 @@ every baseline shares (validation, flattening, neutralising padding) is in
 All functions follow the calling convention of :mod:`orca_torch.functional.registry`: a cost
 ``(..., T, N)`` with any leading dims gives rewards ``(..., T)``; ``demo_lengths`` and
 ``learner_lengths`` describe problems padded at the end along N and T (padded values, even
-NaN, change nothing; padded learner steps get reward 0).
+NaN, change nothing; padded learner steps get reward 0). With the value checks off, a
+problem with a NaN or ``-inf`` among its valid costs gets NaN rewards at its valid steps
+(that problem only), whichever cells the method reads.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from orca_torch.functional._checks import (
     check_lengths,
     check_positive_scalar,
     check_probability,
+    value_checks_enabled,
 )
 from orca_torch.functional.registry import register_reward_fn
 from orca_torch.functional.utils import (
@@ -40,6 +43,21 @@ __all__ = [
     "stretched_identity_band",
     "threshold_rewards",
 ]
+
+
+def _poison_rewards(p: Problem, rewards: Tensor, tau: float | None = None) -> Tensor:
+    """Value checks off: NaN at the valid steps (padded steps keep 0) of each problem with a
+    NaN or -inf cost (or, given ``tau``, a ``-C / tau`` that overflows to +inf), the rule
+    of every reward function; unchanged while the checks are on (they raise instead)."""
+    if value_checks_enabled() or p.cost.numel() == 0:
+        return rewards
+    lo = p.cost.detach().amin((1, 2))  # (B,); padding is 0; amin keeps a NaN
+    poisoned = ~(lo > -math.inf) if tau is None else ~(lo.double() / -tau < math.inf)
+    mask = poisoned[:, None]
+    rv = row_valid(p)
+    if rv is not None:
+        mask = mask & rv
+    return rewards.masked_fill(mask, math.nan)
 
 
 def stretched_identity_band(
@@ -155,6 +173,11 @@ def threshold_rewards(
     Returns:
         Rewards ``(..., T)`` in the cost's dtype, in [0, 1] (0 on padded steps).
 
+    With the value checks off (:func:`~orca_torch.functional.value_checks`), a problem with
+    a NaN or ``-inf`` among its valid costs (or a ``-C / tau`` that overflows to ``+inf``)
+    gets NaN rewards at its valid steps, and only that problem; a ``+inf`` cost is P = 0,
+    which never advances the tracker (not even with ``threshold = 0``).
+
     Example:
         >>> c = torch.tensor([[0.0, 5.0], [5.0, 0.0], [5.0, 0.0]])
         >>> threshold_rewards(c).tolist()  # s: 0 -> 1 after step 0, then stays at 1
@@ -174,23 +197,27 @@ def threshold_rewards(
     log_probs = torch.empty((B, T), dtype=torch.float64, device=c.device)
     for t in range(T):
         subgoals[:, t : t + 1] = s
-        lp = c[:, t].gather(1, s).double() / -tau  # (B, 1), float64: tiny tau stays > 0
+        ct = c[:, t].gather(1, s)  # (B, 1)
+        lp = ct.double() / -tau  # float64: tiny tau stays > 0
         log_probs[:, t : t + 1] = lp
         if threshold > 0.0:
             advance = lp > log_threshold
-        else:  # P > 0 for every finite cost, even where -C/tau overflows to -inf
-            advance = ~torch.isnan(lp)
+        else:  # P > 0 for every cost below +inf, even where -C/tau overflows to -inf
+            advance = ct < math.inf  # (a +inf cost is P = 0: no advance)
         s = torch.where(advance, torch.minimum(s + 1, last), s)
     rewards = (log_probs.exp() + subgoals) / n[:, None]
     rv = row_valid(p)
     if rv is not None:
         rewards = rewards.masked_fill(~rv, 0.0)
+    rewards = _poison_rewards(p, rewards, tau)
     check_problem_finite(p, rewards, ("tau", tau))
     if not return_assignment:
         return p.finish(rewards)
     assign = torch.zeros_like(c).scatter_(2, subgoals[:, :, None], 1.0)
     if rv is not None:
         assign = assign * rv[:, :, None]
+    # (value checks off: NaN on the valid rows of a problem whose rewards are NaN)
+    assign = assign.masked_fill(torch.isnan(rewards)[:, :, None], math.nan)
     return p.finish(rewards), p.finish(assign)
 
 
@@ -222,6 +249,7 @@ def final_frame_rewards(
     n, _ = lengths_or_full(p)
     idx = (n - 1).view(B, 1, 1).expand(B, T, 1)
     rewards = -c.gather(2, idx)[..., 0]  # padded rows of c are 0 already
+    rewards = _poison_rewards(p, rewards)
     check_problem_finite(p, rewards)
     if not return_assignment:
         return p.finish(rewards)
@@ -265,6 +293,7 @@ def even_rewards(
     band = problem_band(p, mask_k).to(c.dtype)  # (B or 1, T, N)
     weights = band / band.sum(-1, keepdim=True).clamp(min=1.0)
     rewards = -torch.einsum("btn,btn->bt", weights.expand_as(c), c)
+    rewards = _poison_rewards(p, rewards)
     check_problem_finite(p, rewards)
     if not return_assignment:
         return p.finish(rewards)

@@ -85,7 +85,10 @@ static inline int lengths_ok(const int64_t *len, int64_t count, int64_t max) {
 #define MADD(a, b, c) ((a) * (b) + (c))
 #endif
 
-static inline float orca_expf(float x) {
+/* NAN0: a NaN argument gives 0 instead of NaN (the smooth kernels' log-sum-exp of two -inf,
+ * whose difference is NaN, is -inf + log1p(0)); with a constant flag the select is the one
+ * that underflows to 0 anyway, so both variants cost the same. */
+static inline float orca_expf_(float x, const int NAN0) {
   const float lo = -87.3f, hi = 88.0f;
   float xc = x < lo ? lo : (x > hi ? hi : x);
   const float shifter = 12582912.0f; /* 1.5 * 2^23: adding it rounds to an integer */
@@ -104,12 +107,14 @@ static inline float orca_expf(float x) {
   float s;
   memcpy(&s, &sbits, sizeof s);
   float out = p * s;
-  out = x < lo ? 0.0f : out;
+  out = (NAN0 ? !(x >= lo) : x < lo) ? 0.0f : out;
   out = x > hi ? INFINITY : out;
   return out;
 }
+static inline float orca_expf(float x) { return orca_expf_(x, 0); }
+static inline float orca_expf0(float x) { return orca_expf_(x, 1); }
 
-static inline double orca_exp(double x) {
+static inline double orca_exp_(double x, const int NAN0) {
   const double lo = -708.0, hi = 709.0;
   double xc = x < lo ? lo : (x > hi ? hi : x);
   const double shifter = 6755399441055744.0; /* 1.5 * 2^52 */
@@ -133,10 +138,12 @@ static inline double orca_exp(double x) {
   double s;
   memcpy(&s, &sbits, sizeof s);
   double out = p * s;
-  out = x < lo ? 0.0 : out;
+  out = (NAN0 ? !(x >= lo) : x < lo) ? 0.0 : out;
   out = x > hi ? INFINITY : out;
   return out;
 }
+static inline double orca_exp(double x) { return orca_exp_(x, 0); }
+static inline double orca_exp0(double x) { return orca_exp_(x, 1); }
 
 static inline float orca_log1pf(float y) { /* y in [0, 1] (e^d for d <= 0) */
   float w = 1.0f + y;

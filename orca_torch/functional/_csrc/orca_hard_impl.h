@@ -5,6 +5,10 @@
  * For one problem, p[t][j] = cost[t][j] * scale (scale = -1 / tau) and
  *   L[t][0] = max(L[t-1][0], p[t][0]),  L[t][j] = max(L[t-1][j], L[t][j-1] + p[t][j])
  * for j <= n-2 (L[-1][.] = -inf); the log reward is L[t][n-2] + p[t][n-1] (p[t][0] if n = 1).
+ * A problem whose valid p holds a NaN or +inf (a NaN or -inf cost) gets NaN at all its valid
+ * steps, whatever the recursion made of it; -inf (a +inf cost) is a probability 0 and goes
+ * through the recursion as in the torch scan. The return value 1 reports any non-finite
+ * valid p or result, for the error of the value checks.
  * Each max keeps the new value on ties, as torch.cummax does (a later index wins), so the
  * forward values and the backward's choice of which input receives the gradient are those
  * of the torch column scan.
@@ -65,6 +69,8 @@ static void FN(hl_fwd_block_)(FN(hl_job_) *job, int64_t blk, REAL *prev, REAL *t
   const int uniform = (nmin == nmax);
   for (int64_t k = 0; k < N * W; ++k) { prev[k] = -INFINITY; tile[k] = 0; }
   int bad_lane = 0;
+  UINT poison[W]; /* per lane: a valid log probability was NaN or +inf */
+  for (int w = 0; w < W; ++w) poison[w] = 0;
   for (int64_t t = 0; t < tmax; ++t) {
     FILL(job->cost + (m0 * T + t) * N, off, nmax, tile);
     if (!(uniform && t < tmin)) { /* zero the padding and the rows past a lane's end */
@@ -73,7 +79,8 @@ static void FN(hl_fwd_block_)(FN(hl_job_) *job, int64_t blk, REAL *prev, REAL *t
         for (int64_t j = n; j < nmax; ++j) tile[j * W + w] = 0;
       }
     }
-    /* scale, and test for NaN/inf on the bit patterns (an OR reduction: it vectorises) */
+    /* scale, and test for NaN/inf on the bit patterns (OR reductions: they vectorise);
+     * per lane, NaN or +inf (-inf is a probability 0: well defined) */
     UINT nonfinite = 0;
     for (int64_t k = 0; k < nmax * W; ++k) {
       REAL v = tile[k] * job->scale;
@@ -82,7 +89,10 @@ static void FN(hl_fwd_block_)(FN(hl_job_) *job, int64_t blk, REAL *prev, REAL *t
       nonfinite |= (UINT)((u & EXP_MASK) == EXP_MASK);
       tile[k] = v;
     }
-    bad_lane |= nonfinite != 0;
+    if (nonfinite) { /* (rare) which lanes hold a NaN or +inf */
+      bad_lane = 1;
+      for (int64_t k = 0; k < nmax * W; ++k) poison[k % W] |= (UINT)!(tile[k] < (REAL)INFINITY);
+    }
     uint32_t *chrow = job->ch ? job->ch + (blk * T + t) * N : NULL;
     REAL x[W], rec[W];
     uint32_t bits = 0;
@@ -138,6 +148,8 @@ static void FN(hl_fwd_block_)(FN(hl_job_) *job, int64_t blk, REAL *prev, REAL *t
     REAL *o = job->out + (m0 + w) * T;
     for (int64_t t = tmax; t < T; ++t) o[t] = -INFINITY;
     if (job->want_exp) FN(exp_row_)(o, T);
+    if (poison[w]) /* NaN rewards for this problem only: its valid steps, whatever the max */
+      for (int64_t t = 0; t < tl[w]; ++t) o[t] = (REAL)NAN;
   }
   if (bad_lane) job->bad = ORCA_NONFINITE;
 }
@@ -250,6 +262,7 @@ typedef struct {
 static int FN(hr_fwd_one_)(const REAL *C, int64_t T, int64_t N, int64_t n, int64_t m, REAL scale,
                            REAL *prev, REAL *out, uint8_t *ch, int want_exp) {
   int bad = 0;
+  UINT poison = 0; /* a valid log probability was NaN or +inf */
   for (int64_t t = 0; t < m; ++t) {
     const REAL *c = C + t * N;
     UINT nonfinite = 0;
@@ -259,7 +272,10 @@ static int FN(hr_fwd_one_)(const REAL *C, int64_t T, int64_t N, int64_t n, int64
       memcpy(&u, &v, sizeof u);
       nonfinite |= (UINT)((u & EXP_MASK) == EXP_MASK);
     }
-    bad |= nonfinite != 0;
+    if (nonfinite) { /* (rare) a NaN or +inf, or only -inf */
+      bad = 1;
+      for (int64_t j = 0; j < n; ++j) poison |= (UINT)!(c[j] * scale < (REAL)INFINITY);
+    }
   }
   const int64_t na = n - 1; /* accumulated columns */
   if (na == 0) {
@@ -370,6 +386,8 @@ static int FN(hr_fwd_one_)(const REAL *C, int64_t T, int64_t N, int64_t n, int64
   for (int64_t t = 0; t < m; ++t) bad |= !(out[t] > -INFINITY && out[t] < INFINITY);
   for (int64_t t = m; t < T; ++t) out[t] = -INFINITY;
   if (want_exp) FN(exp_row_)(out, T);
+  if (poison)
+    for (int64_t t = 0; t < m; ++t) out[t] = (REAL)NAN;
   return bad;
 }
 

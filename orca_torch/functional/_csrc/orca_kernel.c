@@ -149,7 +149,7 @@ TILES_F64(fill_f64_w4, unfill_f64_w4, 4)
 #define LW SW32
 #define SFILL fill_f32_s
 #define SUNFILL unfill_f32_s
-#define EXPF orca_expf
+#define EXPF orca_expf0 /* NaN (of -inf - -inf) -> 0 */
 #define LOG1PF orca_log1pf
 #define SSUF f32
 SMOOTH_WIDE_BEGIN
@@ -194,7 +194,7 @@ SMOOTH_WIDE_END
 #define LW SW64
 #define SFILL fill_f64_s
 #define SUNFILL unfill_f64_s
-#define EXPF orca_exp
+#define EXPF orca_exp0
 #define LOG1PF orca_log1p
 #define SSUF f64
 SMOOTH_WIDE_BEGIN
@@ -233,11 +233,14 @@ int orca_lanes(int dtype_bits, int smooth, int small) {
  *
  * D[i+1][j+1] = C[i][j] + min(min(D[i][j], D[i][j+1]), D[i+1][j]) with D[0][0] = 0 and the
  * rest of row and column 0 infinite; the path is backtracked from (m-1, n-1) choosing the
- * first minimum of (diagonal, up, left); r_t = -(sum of C on the path in row t) / (number
- * of path cells in row t); rows t >= m get 0. The cost's padding must be finite (it is
- * never read for the valid problem but the accumulation runs over the full T x N).
+ * first minimum of (diagonal, up, left), and along row 0 left, along column 0 up (as the
+ * reference: the infinite border alone would not keep a path of +inf costs, whose ties go
+ * to the diagonal, inside the grid); r_t = -(sum of C on the path in row t) / (number of
+ * path cells in row t); rows t >= m get 0. Only the valid m x n cells are read. A problem
+ * with a NaN or -inf among them gets NaN at its valid steps (and is not backtracked); a
+ * +inf cost is an infinitely bad match: the path avoids it where it can.
  * --------------------------------------------------------------------------------------- */
-#define DEFINE_DTW(NAME, REAL)                                                                \
+#define DEFINE_DTW(NAME, REAL)                                                              \
   typedef struct {                                                                            \
     const REAL *cost;                                                                         \
     const int64_t *nlen, *tlen;                                                               \
@@ -259,7 +262,10 @@ int orca_lanes(int dtype_bits, int smooth, int small) {
       const int64_t m = job->tlen ? job->tlen[p] : T, n = job->nlen ? job->nlen[p] : N;       \
       for (int64_t j = 0; j < W; ++j) D[j] = INFINITY;                                        \
       D[0] = 0;                                                                               \
-      for (int64_t i = 0; i < m; ++i) {                                                       \
+      /* A NaN or -inf cost makes its cell NaN or -inf, and the min with the cell to the */   \
+      /* left (its second operand) carries that to the row's last cell: one test a row. */   \
+      int poison = 0;                                                                         \
+      for (int64_t i = 0; i < m && !poison; ++i) {                                            \
         REAL *prev = D + i * W, *cur = D + (i + 1) * W;                                       \
         const REAL *c = C + i * N;                                                            \
         cur[0] = INFINITY;                                                                    \
@@ -268,6 +274,12 @@ int orca_lanes(int dtype_bits, int smooth, int small) {
           best = best < cur[j] ? best : cur[j];                                               \
           cur[j + 1] = c[j] + best;                                                           \
         }                                                                                     \
+        poison = !(cur[n] > -INFINITY);                                                       \
+      }                                                                                       \
+      REAL *o = job->out + p * T;                                                             \
+      if (poison) {                                                                           \
+        for (int64_t t = 0; t < T; ++t) o[t] = t < m ? (REAL)NAN : (REAL)0;                   \
+        continue;                                                                             \
       }                                                                                       \
       for (int64_t t = 0; t < T; ++t) { sum[t] = 0; cnt[t] = 0; }                             \
       int64_t i = m - 1, j = n - 1;                                                           \
@@ -275,12 +287,13 @@ int orca_lanes(int dtype_bits, int smooth, int small) {
         sum[i] += C[i * N + j];                                                               \
         cnt[i] += 1;                                                                          \
         if (i == 0 && j == 0) break;                                                          \
+        if (i == 0) { --j; continue; }                                                        \
+        if (j == 0) { --i; continue; }                                                        \
         const REAL dg = D[i * W + j], up = D[i * W + j + 1], lf = D[(i + 1) * W + j];        \
         if (dg <= up && dg <= lf) { --i; --j; }                                               \
         else if (up <= lf) { --i; }                                                           \
         else { --j; }                                                                         \
       }                                                                                       \
-      REAL *o = job->out + p * T;                                                             \
       for (int64_t t = 0; t < T; ++t) o[t] = t < m ? -sum[t] / cnt[t] : (REAL)0;              \
     }                                                                                         \
     free(D); free(sum); free(cnt);                                                            \

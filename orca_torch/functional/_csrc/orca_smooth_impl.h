@@ -64,13 +64,15 @@ static void SFN(sm_setup_)(const SFN(sm_job_) *job, int64_t blk, SFN(sm_lanes_) 
 
 static inline REAL SFN(lae_)(REAL a, REAL b) {
   REAL hi = a > b ? a : b, lo = a > b ? b : a;
+  /* both -inf (probabilities 0): lo - hi is NaN, and EXPF gives 0 for it: -inf */
   return hi + LOG1PF(EXPF(lo - hi));
 }
 
 /* q for row t of the block (scaled, 0 on padding) into tile; the last valid column's
- * cost * sp into last[]; returns nonzero if a valid entry is not finite. */
+ * cost * sp into last[]; returns nonzero if a valid entry is not finite, and marks in
+ * poison[] the lanes with a NaN or +inf (a NaN or -inf cost: NaN rewards for that problem). */
 static int SFN(sm_fill_)(const SFN(sm_job_) *job, const SFN(sm_lanes_) *L, int64_t blk, int64_t t,
-                         REAL *tile, REAL *last) {
+                         REAL *tile, REAL *last, UINT *poison) {
   const int64_t T = job->T, N = job->N, m0 = blk * LW, nmax = L->nmax;
   SFILL(job->cost + (m0 * T + t) * N, L->off, nmax, tile);
   if (!(L->uniform && t < L->tmin)) {
@@ -93,6 +95,10 @@ static int SFN(sm_fill_)(const SFN(sm_job_) *job, const SFN(sm_lanes_) *L, int64
     memcpy(&u, &v, sizeof u);
     nonfinite |= (UINT)((u & EXP_MASK) == EXP_MASK);
     tile[k] = v;
+  }
+  if (nonfinite) { /* (rare) which lanes hold a NaN or +inf */
+    for (int w = 0; w < LW; ++w) poison[w] |= (UINT)!(last[w] < (REAL)INFINITY);
+    for (int64_t k = 0; k < nmax * LW; ++k) poison[k % LW] |= (UINT)!(tile[k] < (REAL)INFINITY);
   }
   return nonfinite != 0;
 }
@@ -125,10 +131,12 @@ static void SFN(sm_fwd_block_)(SFN(sm_job_) *job, int64_t blk, REAL *state, REAL
   for (int64_t k = 0; k < N * LW; ++k) { state[k] = -INFINITY; tile[k] = 0; }
   int bad = 0;
   REAL last[LW], rec[LW];
+  UINT poison[LW];
+  for (int w = 0; w < LW; ++w) poison[w] = 0;
   for (int64_t t = 0; t < L.tmax; ++t) {
     if (job->ckpt && t % K == 0 && t > 0) /* segment 0 starts from -inf: not stored */
       memcpy(job->ckpt + ((blk * (nseg - 1) + t / K - 1) * N) * LW, state, sizeof(REAL) * N * LW);
-    bad |= SFN(sm_fill_)(job, &L, blk, t, tile, last);
+    bad |= SFN(sm_fill_)(job, &L, blk, t, tile, last, poison);
     SFN(sm_row_)(&L, state, state, tile, rec);
     for (int w = 0; w < L.lanes; ++w) {
       REAL *o = job->out + (m0 + w) * T + t;
@@ -142,6 +150,8 @@ static void SFN(sm_fwd_block_)(SFN(sm_job_) *job, int64_t blk, REAL *state, REAL
     for (int64_t t = L.tmax; t < T; ++t) o[t] = -INFINITY;
     if (job->want_exp)
       for (int64_t t = 0; t < T; ++t) o[t] = OUT_EXP(o[t]);
+    if (poison[w]) /* NaN rewards for this problem only */
+      for (int64_t t = 0; t < L.tl[w]; ++t) o[t] = (REAL)NAN;
   }
   if (bad) job->bad = ORCA_NONFINITE;
 }
@@ -163,7 +173,7 @@ static void SFN(sm_row_w_)(const SFN(sm_lanes_) *L, REAL *state, const REAL *q, 
   REAL x[LW];
   for (int w = 0; w < LW; ++w) {
     const REAL a = state[w], b = q[w];
-    const REAL hi = a > b ? a : b, lo = a > b ? b : a, e = EXPF(lo - hi);
+    const REAL hi = a > b ? a : b, lo = a > b ? b : a, e = EXPF(lo - hi); /* NaN: 0 */
     x[w] = hi + LOG1PF(e);
     const REAL r = (REAL)1 / ((REAL)1 + e);
     wb[w] = a > b ? e * r : r;
@@ -205,8 +215,9 @@ static void SFN(sm_bwd_block_)(SFN(sm_job_) *job, int64_t blk, REAL *state, REAL
     } else {
       memcpy(state, job->ckpt + ((blk * (nseg - 1) + s - 1) * N) * LW, sizeof(REAL) * NW);
     }
+    UINT poison[LW] = {0}; /* (the forward made these problems' rewards NaN) */
     for (int64_t t = t0; t < t1; ++t) { /* recompute the segment, keeping the weights */
-      SFN(sm_fill_)(job, &L, blk, t, q, last);
+      SFN(sm_fill_)(job, &L, blk, t, q, last, poison);
       SFN(sm_row_w_)(&L, state, q, WB + (t - t0) * NW);
     }
     for (int64_t t = t1 - 1; t >= t0; --t) {

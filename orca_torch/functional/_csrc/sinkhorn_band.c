@@ -12,6 +12,10 @@
  * (the caller guarantees that every valid column has a band entry, so off-band entries
  * carry exactly nothing in the reference either).
  *
+ * A problem with a NaN or -inf among its valid costs (on the band or off it) gets NaN at
+ * its valid rows; a +inf cost on the band is a kernel entry clamped to e^-700, as in the
+ * torch path, so that row's reward is -inf.
+ *
  * Each row's band is one run of columns [start_t, start_t + width_t) (width 0: a padded
  * row), and each column's one run of rows. K is kept twice, by row windows and by column
  * windows (widths rounded up to 8 with zeros), so both products are short dot products
@@ -73,6 +77,29 @@ static void tob_problem(const tob_job *job, int64_t p, double *buf, int64_t Wp, 
       ++m;
       if (st[t] + wd[t] > n) n = st[t] + wd[t];
     }
+  }
+  /* a NaN or -inf among the valid costs (rows with a band, columns < n; off the band too):
+   * NaN rewards for this problem, at its valid rows */
+  int poison = 0;
+  for (int64_t t = 0; t < T; ++t) {
+    if (wd[t] == 0) continue;
+    const int64_t row = (p * T + t) * N;
+    if (job->f64) {
+      const double *c = (const double *)job->cost + row;
+      for (int64_t j = 0; j < n; ++j) poison |= !(c[j] > -INFINITY);
+    } else {
+      const float *c = (const float *)job->cost + row;
+      for (int64_t j = 0; j < n; ++j) poison |= !(c[j] > -INFINITY);
+    }
+  }
+  if (poison) {
+    for (int64_t t = 0; t < T; ++t) {
+      const double r = wd[t] > 0 ? NAN : 0.0;
+      if (job->f64) ((double *)job->out)[p * T + t] = r;
+      else ((float *)job->out)[p * T + t] = (float)r;
+    }
+    ((tob_job *)job)->bad = ORCA_NONFINITE;
+    return;
   }
   const double loga = -log((double)m), logb = -log((double)n), a = 1.0 / m, b = 1.0 / n;
   memset(fext, 0, sizeof(double) * (T + 2 * Hp));
@@ -154,12 +181,12 @@ static void tob_problem(const tob_job *job, int64_t p, double *buf, int64_t Wp, 
     for (int64_t j = 0; j < N; ++j) {
       if (cht[j] == 0) continue;
       double s = dot8(Kc + j * Hp, u + cst[j], Hp);
-      v[j] = b / (s > 1e-300 ? s : 1e-300);
+      v[j] = b / (s < 1e-300 ? 1e-300 : s); /* (a NaN stays NaN) */
     }
     for (int64_t t = 0; t < T; ++t) {
       if (wd[t] == 0) continue;
       double s = dot8(Kr + t * Wp, v + st[t], Wp);
-      u[t] = a / (s > 1e-300 ? s : 1e-300);
+      u[t] = a / (s < 1e-300 ? 1e-300 : s);
     }
     if (it % ABSORB == 0 && it + 1 < iters) { /* absorb u, v into the potentials */
       for (int64_t t = 0; t < T; ++t) tmp[t] = wd[t] > 0 ? orca_log(u[t]) : 0.0;
