@@ -2,6 +2,7 @@
 
     python benchmarks/cost_exactness.py                      # F = 8 64 65 512 2048
     python benchmarks/cost_exactness.py --F 512 --reps 3 --out /tmp/cost.json
+    python benchmarks/cost_exactness.py --threads 1          # CPU time: steadier when shared
 
 At B x T = 64 x 100 learner frames against D x N = 1 x 100 demo frames, float32, for each
 feature width F: the time (best of ``--reps`` after a warm-up) and the largest relative
@@ -61,16 +62,18 @@ def machine() -> dict:
 
 
 def best_ms(fns: dict, reps: int) -> dict:
-    """Best wall time (ms) of each function over ``reps`` rounds; each round calls every
-    function once, so that the noise of a shared machine falls on all of them alike."""
+    """Best time (ms) of each function over ``reps`` rounds; each round calls every function
+    once, so that the noise of a shared machine falls on all of them alike. With one thread
+    the clock is the thread's CPU time (steadier there), else the wall time."""
+    clock = time.thread_time if torch.get_num_threads() == 1 else time.perf_counter
     for fn in fns.values():
         fn()  # warm-up (and the kernels' first compilation)
     best = {k: float("inf") for k in fns}
     for _ in range(reps):
         for k, fn in fns.items():
-            t0 = time.perf_counter()
+            t0 = clock()
             fn()
-            best[k] = min(best[k], 1e3 * (time.perf_counter() - t0))
+            best[k] = min(best[k], 1e3 * (clock() - t0))
     return best
 
 
@@ -138,7 +141,8 @@ def run(widths: list[int], reps: int) -> dict:
                          "max_rel_err": err})
             print(f"F={F:5d} {metric:9s} {name:15s} {ms:9.2f} ms   max rel err {err:.2e}",
                   flush=True)
-    return {"machine": machine(), "shape": {"B": B, "T": T, "D": 1, "N": N},
+    clock = "thread CPU time" if torch.get_num_threads() == 1 else "wall time"
+    return {"machine": machine(), "clock": clock, "shape": {"B": B, "T": T, "D": 1, "N": N},
             "dtype": "float32", "data": "near matches (relative noise 1e-3)",
             "results": rows}
 
@@ -147,9 +151,13 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--F", type=int, nargs="+", default=[8, 64, 65, 512, 2048])
     parser.add_argument("--reps", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch and kernel threads (default: torch's); 1 times CPU time")
     parser.add_argument("--out", type=Path,
                         default=ROOT / "benchmarks" / "results" / "cost_exactness_cpu.json")
     args = parser.parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     result = run(args.F, args.reps)
     print(json.dumps(result["machine"]))
     args.out.parent.mkdir(parents=True, exist_ok=True)
