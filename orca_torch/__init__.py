@@ -7,6 +7,8 @@ learned GAIfO reward in :mod:`orca_torch.gaifo`. Everything is imported on first
 ``import orca_torch`` imports no torch, so the command line starts in a fraction of a second.
 """
 
+from orca_torch._lazy import lazy_attributes
+
 __version__ = "0.1.0"
 
 _LAZY = {
@@ -29,22 +31,7 @@ _LAZY = {
 }
 
 
-def __getattr__(name: str):
-    if name in _LAZY:
-        import importlib
-
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    if name in ("functional", "rewards", "encoders", "transforms", "gaifo"):
-        import importlib
-
-        return importlib.import_module(f"orca_torch.{name}")
-    raise AttributeError(f"module 'orca_torch' has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted([*globals(), *_LAZY])
-
+__getattr__, __dir__ = lazy_attributes(
+    "orca_torch", _LAZY, ("functional", "rewards", "encoders", "transforms", "gaifo"))
 
 __all__ = ["functional", "__version__", *_LAZY]

@@ -6,16 +6,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from orca_torch.training import TrainConfig, train
+from orca_torch.training import train
+from tests._tiny import tiny_config
 
-
-def _cfg(out, **kw) -> TrainConfig:
-    base = dict(task="door-close-v3", misaligned="fast:2", steps=250, eval_every=250,
-                eval_episodes=1, checkpoint_every=250, fast=True, threads=1, progress=False,
-                agent_options={"random_steps": 125, "hidden": 16, "batch_size": 16},
-                out=str(out))
-    base.update(kw)
-    return TrainConfig(**base)
+_cfg = tiny_config
 
 
 def _main(capsys, *args) -> tuple[int, str]:

@@ -37,6 +37,7 @@ from orca_torch.training.checkpoint import (
     load_replay_buffer,
 )
 from orca_torch.training.logs import RunLogger, read_log
+from tests._tiny import tiny_config
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY_FLAGS = ["--task", "door-close-v3", "--misaligned", "fast:2", "--steps", "500",
@@ -45,15 +46,7 @@ TINY_FLAGS = ["--task", "door-close-v3", "--misaligned", "fast:2", "--steps", "5
               "--agent-opt", "hidden=32", "--agent-opt", "batch_size=32"]
 
 
-def _cfg(out, **kw):
-    from orca_torch.training import TrainConfig
-
-    base = dict(task="door-close-v3", misaligned="fast:2", steps=500, eval_every=250,
-                eval_episodes=1, checkpoint_every=250, fast=True, threads=1, progress=False,
-                agent_options={"random_steps": 125, "hidden": 32, "batch_size": 32},
-                out=str(out))
-    base.update(kw)
-    return TrainConfig(**base)
+_cfg = tiny_config
 
 
 @pytest.fixture(scope="module")

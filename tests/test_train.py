@@ -21,15 +21,9 @@ from orca_torch.training import TrainConfig, train  # noqa: E402
 from orca_torch.training.checkpoint import load_checkpoint_file  # noqa: E402
 from orca_torch.training.config import add_config_arguments, config_from_args  # noqa: E402
 from orca_torch.training.logs import read_log  # noqa: E402
+from tests._tiny import tiny_config  # noqa: E402
 
-
-def _cfg(out, **kw) -> TrainConfig:
-    base = dict(task="door-close-v3", misaligned="fast:2", steps=500, eval_every=250,
-                eval_episodes=1, checkpoint_every=250, fast=True, threads=1, progress=False,
-                agent_options={"random_steps": 125, "hidden": 32, "batch_size": 32},
-                out=str(out))
-    base.update(kw)
-    return TrainConfig(**base)
+_cfg = tiny_config
 
 
 @pytest.fixture(scope="module")

@@ -26,6 +26,8 @@ Example:
 
 from __future__ import annotations
 
+from orca_torch._lazy import lazy_attributes
+
 # name -> the module of this package that defines it; imported on first use, so that the
 # reward spec (``orca_torch.rewards.spec``) is importable without torch
 _LAZY = {
@@ -39,19 +41,8 @@ _LAZY = {
 }
 
 
-def __getattr__(name: str):
-    if name in _LAZY:
-        import importlib
-
-        value = getattr(importlib.import_module(f"orca_torch.rewards.{_LAZY[name]}"), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'orca_torch.rewards' has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted([*globals(), *_LAZY])
-
+__getattr__, __dir__ = lazy_attributes(
+    "orca_torch.rewards", {name: f"orca_torch.rewards.{mod}" for name, mod in _LAZY.items()})
 
 __all__ = [
     "DEFAULT_TARGET_RETURN",

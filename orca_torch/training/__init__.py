@@ -8,6 +8,8 @@ Importing is light: each name below is imported on first use (``orca-torch train
 imports no torch).
 """
 
+from orca_torch._lazy import lazy_attributes
+
 _LAZY = {
     "RewardSanityError": "orca_torch.rewards",
     "RewardSchedule": "orca_torch.rewards",
@@ -37,18 +39,6 @@ _LAZY = {
 }
 
 
-def __getattr__(name: str):
-    if name in _LAZY:
-        import importlib
-
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'orca_torch.training' has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted([*globals(), *_LAZY])
-
+__getattr__, __dir__ = lazy_attributes("orca_torch.training", _LAZY)
 
 __all__ = sorted(_LAZY)

@@ -1,0 +1,16 @@
+"""The smallest training run the tests use (a few hundred steps of the fast SAC)."""
+
+from __future__ import annotations
+
+
+def tiny_config(out, **overrides):
+    """A ``TrainConfig`` of 500 door-close steps (warm-up 125, SAC 2x32, batch 32), one
+    evaluation episode every 250 steps and a checkpoint as often, with ``overrides``."""
+    from orca_torch.training import TrainConfig
+
+    base = dict(task="door-close-v3", misaligned="fast:2", steps=500, eval_every=250,
+                eval_episodes=1, checkpoint_every=250, fast=True, threads=1, progress=False,
+                agent_options={"random_steps": 125, "hidden": 32, "batch_size": 32},
+                out=str(out))
+    base.update(overrides)
+    return TrainConfig(**base)
