@@ -1,55 +1,111 @@
 #!/usr/bin/env bash
-# The speed suite on CUDA, one command, under 9 minutes on one GPU:
+# The GPU check, one command (a few minutes on one GPU):
 #
-#     bash benchmarks/run_gpu.sh [OUT_DIR]        # default OUT_DIR: benchmarks/results
+#     bash benchmarks/run_gpu.sh [OUT_DIR]          # default OUT_DIR: benchmarks/results/gpu/<GPU name>
+#     bash benchmarks/run_gpu.sh --dry-run [OUT_DIR] # every part at tiny size on the CPU (CI)
+#     bash benchmarks/run_gpu.sh --suite [OUT_DIR]   # then the full speed suite (below), ~9 min more
 #
-# writes, in OUT_DIR:
-#   speed_cuda.json          every reward method and the DRAM floor on CUDA, float32 and
-#                            float64, the default B/T/N sweep
-#   speed_cuda_misc.json     cost_matrix over F, orca_stream_step for B envs, the encoders
-#   memory_cuda.json (.md)   torch.cuda.max_memory_allocated per memory case
-#   orca_gpu_sweep.json (.md) ORCA: triton vs the torch scan on CUDA vs the native CPU
-#                            kernels, forward and forward+backward, B = 1 .. 65536 at 100x100
-#   speed_cuda_compile.json  eager vs torch.compile (last, with the time that is left)
-#   speed_cuda.md, speed_cuda_*_cuda.png   tables and plots of all of them
-# Each part has its own time limit (SIGINT: pytest still writes the cases done) and JSON,
-# so a slow part cannot lose the others. The
-# loop references are CPU numpy loops and are not re-timed here: a CPU run in
-# OUT_DIR/speed_cpu.json is merged into the tables and plots when present.
+# (a) exactness.json  the Triton ORCA kernels against the torch path on random ragged batches:
+#                     hard forward and backward bit for bit, smooth against float64 torch
+#                     (benchmarks/gpu_check.py exact)
+# (b) timing.json     every reward path (each method; ORCA on torch, triton and native CPU)
+#                     forward and forward+backward, and its ratio to ORCA's torch path
+# (c) train/          a short state-SAC run with --device cuda (result.json, log.csv,
+#                     config.json), train.json (its wall time), then that run resumed with
+#                     --device cpu (a run resumes on another device)
+# (d) device.txt, summary.json  the device and each part's status and seconds
+# The dry run (--dry-run) runs the same parts on the CPU at tiny size: Triton under
+# TRITON_INTERPRET=1, a 500-step training and a 125-step resume, into a temporary folder.
+# Each part has its own time limit; a failed part is reported and the others still run; the
+# exit status is 1 when any part failed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-OUT="${1:-benchmarks/results}"
-mkdir -p "$OUT"
-python -c "import sys, torch; sys.exit(0 if torch.cuda.is_available() else 'CUDA is not available')"
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader || true
-start=$(date +%s)
-export ORCA_BENCH_DEVICES=cuda ORCA_BENCH_REFERENCE=0 ORCA_BENCH_BUDGET="${ORCA_BENCH_BUDGET:-0.25}"
-suite() {  # suite SECONDS JSON PYTEST-ARGS...
-    local limit=$1 json=$2
-    shift 2
-    timeout -s INT -k 15 "$limit" python -m pytest benchmarks/test_speed_suite.py -q -p no:cacheprovider \
-        --benchmark-json "$json" --benchmark-columns=median,rounds "$@" \
-        || echo "part $json: stopped or failed (limit ${limit} s)"
-}
-ORCA_BENCH_COMPILE=0 suite 150 "$OUT/speed_cuda.json" -k "test_reward or test_floor"
-ORCA_BENCH_COMPILE=0 suite 60 "$OUT/speed_cuda_misc.json" \
-    -k "test_cost_matrix or test_stream_step or encoder"
-timeout 30 python benchmarks/test_memory.py --device cuda --out "$OUT/memory_cuda.json" \
-    > /dev/null || echo "memory part stopped or failed (limit 30 s)"
-# ORCA's backends against each other over B (triton needs `pip install -e .[triton]`)
-ORCA_BENCH_GPU=1 timeout -s INT -k 15 240 python -m pytest benchmarks/test_orca_bench.py -q \
-    -p no:cacheprovider -k gpu_batch_sweep --benchmark-json "$OUT/orca_gpu_sweep.json" \
-    --benchmark-columns=median,rounds || echo "ORCA GPU sweep: stopped or failed (limit 240 s)"
-[ -s "$OUT/orca_gpu_sweep.json" ] && python benchmarks/report.py "$OUT/orca_gpu_sweep.json" \
-    > "$OUT/orca_gpu_sweep.md"
-# torch.compile takes 10-60 s per method and shape: last, with what time is left
-left=$(( 525 - ($(date +%s) - start) ))
-if [ "$left" -gt 30 ]; then
-    ORCA_BENCH_COMPILE=1 suite "$left" "$OUT/speed_cuda_compile.json" -k test_compile
-fi
-inputs=()
-for f in speed_cuda speed_cuda_misc speed_cuda_compile speed_cpu; do
-    [ -s "$OUT/$f.json" ] && inputs+=("$OUT/$f.json")
+dry=0
+suite=0
+OUT=""
+for arg in "$@"; do
+    case "$arg" in
+        --dry-run) dry=1 ;;
+        --suite) suite=1 ;;
+        -h|--help) sed -n '2,21p' "$0"; exit 0 ;;
+        -*) echo "run_gpu.sh: unknown option $arg (see --help)" >&2; exit 2 ;;
+        *) OUT="$arg" ;;
+    esac
 done
-[ "${#inputs[@]}" -gt 0 ] && python benchmarks/plots.py "${inputs[@]}" --out "$OUT/speed_cuda" > /dev/null
-echo "done in $(( $(date +%s) - start )) s; results in $OUT/speed_cuda*.json, $OUT/speed_cuda.md"
+start=$(date +%s)
+if [ "$dry" = 1 ]; then
+    export TRITON_INTERPRET=1  # before triton is imported: its CPU interpreter
+    device=cpu
+    tiny=--tiny
+    OUT="${OUT:-$(mktemp -d "${TMPDIR:-/tmp}/orca-gpu-check.XXXXXX")/cpu-dry-run}"
+    steps=500 more=625 limit=300
+    train_opts=(--agent-opt random_steps=125 --agent-opt hidden=32 --agent-opt batch_size=32
+                --eval-every 250 --checkpoint-every 250 --eval-episodes 1 --threads 1)
+else
+    python -c "import sys, torch; sys.exit(0 if torch.cuda.is_available() else \
+'CUDA is not available (use --dry-run to check the script on a CPU)')"
+    device=cuda
+    tiny=""
+    name=$(python -c "import re, torch; print(re.sub(r'[^A-Za-z0-9._-]+', '_', \
+torch.cuda.get_device_name(0)).strip('_'))")
+    OUT="${OUT:-benchmarks/results/gpu/$name}"
+    steps=5000 more=5500 limit=600
+    train_opts=(--agent-opt random_steps=1000 --eval-every 2500 --checkpoint-every 2500
+                --eval-episodes 2)
+fi
+mkdir -p "$OUT"
+echo "GPU check ($([ "$dry" = 1 ] && echo "dry run, CPU" || echo "$device")) -> $OUT"
+{ python -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda)"
+  if [ "$device" = cuda ]; then nvidia-smi --query-gpu=name,memory.total,driver_version \
+      --format=csv,noheader || true; else echo "cpu: $(nproc) cores (dry run)"; fi
+} > "$OUT/device.txt"
+failed=0
+parts=()
+part() {  # part NAME SECONDS COMMAND...: runs it under a limit, records status and seconds
+    local name=$1 secs=$2 t0 rc=0
+    shift 2
+    t0=$(date +%s)
+    timeout -k 15 "$secs" "$@" || rc=$?
+    [ "$rc" = 0 ] || { echo "part $name FAILED (exit $rc; limit $secs s)"; failed=1; }
+    parts+=("\"$name\": {\"exit\": $rc, \"seconds\": $(( $(date +%s) - t0 ))}")
+}
+part exactness "$limit" python benchmarks/gpu_check.py exact --device "$device" --out "$OUT" $tiny
+part timing "$limit" python benchmarks/gpu_check.py time --device "$device" --out "$OUT" $tiny
+run=$(mktemp -d "${TMPDIR:-/tmp}/orca-gpu-train.XXXXXX")
+train_run() {  # a short state-SAC run on the device, then resumed on the CPU
+    local t0
+    t0=$(date +%s)
+    python -m orca_torch train --task door-close-v3 --reward orca --misaligned fast:2 --fast \
+        --steps "$steps" --device "$device" --no-progress --out "$run/run" $TRAIN_OPTS
+    local t1
+    t1=$(date +%s)
+    python -m orca_torch train --resume --out "$run/run" --steps "$more" --device cpu \
+        --no-progress
+    mkdir -p "$OUT/train"
+    cp "$run/run/result.json" "$run/run/log.csv" "$run/run/config.json" "$OUT/train/"
+    python - "$OUT/train.json" "$device" "$steps" "$((t1 - t0))" "$more" "$(( $(date +%s) - t1 ))" \
+        "$run/run/result.json" <<'EOF'
+import json, sys
+out, device, steps, secs, more, resume_secs, result = sys.argv[1:]
+r = json.load(open(result))
+json.dump({"device": device, "steps": int(steps), "seconds": int(secs),
+           "resumed_on": "cpu", "resumed_to": int(more), "resume_seconds": int(resume_secs),
+           "final": {k: r.get(k) for k in ("step", "success_rate", "norm_return", "q_abs_max")}},
+          open(out, "w"), indent=1)
+EOF
+}
+export -f train_run
+export device steps more run OUT TRAIN_OPTS="${train_opts[*]}"
+part train "$limit" bash -c train_run
+rm -rf "$run"
+summary="{\"device\": \"$device\", \"dry_run\": $([ "$dry" = 1 ] && echo true || echo false), "
+summary+="\"seconds\": $(( $(date +%s) - start )), \"parts\": {$(IFS=,; echo "${parts[*]}")}}"
+echo "$summary" > "$OUT/summary.json"
+if [ "$suite" = 1 ]; then
+    if [ "$dry" = 1 ]; then echo "--suite: not in a dry run"; else
+        bash benchmarks/run_gpu_suite.sh "$OUT/suite" || failed=1
+    fi
+fi
+echo "GPU check done in $(( $(date +%s) - start )) s ($([ "$failed" = 0 ] && echo "all parts passed" \
+    || echo "a part FAILED")); results in $OUT"
+exit "$failed"
