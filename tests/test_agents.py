@@ -217,3 +217,85 @@ def test_drqv2_smoke_on_tiny_rendered_frames(tmp_path):
                       progress=False)
     result = train(cfg)
     assert torch.isfinite(torch.tensor(result["loss_qvalue"]))
+
+
+def _sac_batch(b=32, obs=6, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    term = torch.rand(b, 1, generator=g) < 0.2
+    return TensorDict({
+        "observation": torch.randn(b, obs, generator=g), "action": torch.rand(b, 4, generator=g) * 2 - 1,
+        "next": {"observation": torch.randn(b, obs, generator=g), "reward": torch.randn(b, 1, generator=g),
+                 "done": term.clone(), "terminated": term},
+    }, batch_size=[b])
+
+
+def test_sac_plain_losses_equal_sacloss_on_the_same_noise():
+    torch.manual_seed(0)
+    agent = SACAgent(6, SPEC, FAST_SAC.__class__(hidden=32, batch_size=32))
+    batch = _sac_batch()
+    torch.manual_seed(3)
+    ref = agent.loss(batch.clone())
+    torch.manual_seed(3)
+    got = agent.losses(batch)
+    for k in ("loss_actor", "loss_qvalue", "loss_alpha", "alpha"):
+        torch.testing.assert_close(got[k], ref[k].detach(), rtol=1e-6, atol=1e-6)
+    # the same gradients on every parameter
+    grads = []
+    for out in (ref, got):
+        agent.zero_grad(set_to_none=True)
+        agent.loss.log_alpha.grad = None
+        (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
+        grads.append([p.grad.clone() for p in (
+            *agent.loss.actor_network_params.flatten_keys().values(),
+            *agent.loss.qvalue_network_params.flatten_keys().values(), agent.loss.log_alpha)])
+        if out is ref:
+            torch.manual_seed(3)
+            got = agent.losses(batch)
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_sac_update_follows_the_sacloss_path_over_several_updates():
+    """The plain-tensor update with fused Adams against SACLoss with for-loop Adams (the
+    agent's previous update): the same parameters after 20 updates, to float rounding."""
+    torch.manual_seed(0)
+    cfg = FAST_SAC.__class__(hidden=32, batch_size=32, lr=1e-3)
+    new, old = SACAgent(6, SPEC, cfg), SACAgent(6, SPEC, cfg)
+    old.load_state_dict(new.state_dict())
+    for opt in old.optimizers.values():
+        for group in opt.param_groups:
+            group["fused"] = None
+    for i in range(20):
+        batch = _sac_batch(seed=i)
+        torch.manual_seed(100 + i)
+        s_new = new.update(batch)
+        torch.manual_seed(100 + i)
+        s_old = old.update_sacloss(batch.clone())
+        for k in s_new:
+            assert s_new[k] == pytest.approx(s_old[k], rel=1e-4, abs=1e-5), (i, k)
+    for (name, x), y in zip(new.state_dict().items(), old.state_dict().values(), strict=True):
+        torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-5, msg=name)
+
+
+def test_sac_old_optimiser_state_resumes_on_the_fused_kernel():
+    torch.manual_seed(0)
+    a = SACAgent(6, SPEC, FAST_SAC.__class__(hidden=16, batch_size=32))
+    a.update(_sac_batch())
+    buf = io.BytesIO()  # through a file, as a checkpoint (loading may share the tensors)
+    torch.save(a.optim_state_dict(), buf)
+    buf.seek(0)
+    state = torch.load(buf, weights_only=False)
+    for s in state.values():  # as saved by the for-loop Adams of earlier versions
+        for group in s["param_groups"]:
+            group["fused"] = None
+    b = SACAgent(6, SPEC, FAST_SAC.__class__(hidden=16, batch_size=32))
+    b.load_state_dict(a.state_dict())
+    b.load_optim_state_dict(state)
+    assert all(g["fused"] for opt in b.optimizers.values() for g in opt.param_groups)
+    batch = _sac_batch(seed=1)
+    torch.manual_seed(1)
+    a.update(batch)
+    torch.manual_seed(1)
+    b.update(batch)
+    for (name, x), y in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
+        assert torch.equal(x, y), name

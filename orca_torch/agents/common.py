@@ -9,6 +9,8 @@ from torch import nn
 
 __all__ = ["Agent"]
 
+_IMPLEMENTATION_FLAGS = ("fused", "foreach")
+
 
 class Agent(nn.Module):
     """Base of the agents: ``state_dict`` holds the weights, ``optim_state_dict`` the
@@ -30,3 +32,9 @@ class Agent(nn.Module):
             )
         for name, opt in self.optimizers.items():
             opt.load_state_dict(state[name])
+            # how the step is computed (fused kernel, foreach) is this agent's, not the
+            # checkpoint's: a state saved by a for-loop Adam resumes on this agent's kernel
+            for group in opt.param_groups:
+                for key in _IMPLEMENTATION_FLAGS:
+                    if key in opt.defaults and key in group:
+                        group[key] = opt.defaults[key]

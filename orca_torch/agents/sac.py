@@ -9,13 +9,16 @@ states in ~30k steps on a CPU.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.nn import InteractionType, NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.modules.distributions.utils import safetanh_noeps
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from orca_torch.agents.common import Agent
@@ -68,7 +71,11 @@ class SACAgent(Agent):
     Attributes:
         policy: the stochastic actor (samples under ``ExplorationType.RANDOM``, the mode
             under ``DETERMINISTIC``), a TensorDictModule for TorchRL collectors.
-        loss: the ``SACLoss``; ``update(batch)`` takes one gradient step of all its parts.
+        loss: the ``SACLoss``: it holds the parameters (the critics stacked on a leading
+            dimension of 2), the target critics, ``log_alpha`` and the target entropy.
+            :meth:`update` computes the same losses as ``loss(batch)`` with plain tensor ops
+            on these parameters (twin critics as one batched matmul a layer) and steps fused
+            Adams; :meth:`update_sacloss` is the same step through ``SACLoss`` itself.
     """
 
     uses_pixels = False
@@ -78,6 +85,7 @@ class SACAgent(Agent):
                  obs_key: str = "observation"):
         super().__init__()
         self.config = config = config or SACConfig()
+        self.obs_key = obs_key
         act_dim = int(action_spec.shape[-1])
         cells = [config.hidden] * config.depth
         actor_net = nn.Sequential(
@@ -106,13 +114,96 @@ class SACAgent(Agent):
         self.loss.make_value_estimator(gamma=config.gamma)
         _ = self.loss.target_entropy  # created lazily: make it part of the state dict now
         self.target_updater = SoftUpdate(self.loss, tau=config.target_tau)
+        self._scale_map = actor_net[1]
+        # fused: Adam's arithmetic in one kernel per optimiser (the same update as the default
+        # for-loop Adam to float rounding, ~5x faster on CPU at these sizes)
         self.opt_actor = torch.optim.Adam(
-            list(self.loss.actor_network_params.flatten_keys().values()), lr=config.lr)
+            list(self.loss.actor_network_params.flatten_keys().values()), lr=config.lr,
+            fused=True)
         self.opt_critic = torch.optim.Adam(
-            list(self.loss.qvalue_network_params.flatten_keys().values()), lr=config.lr)
-        self.opt_alpha = torch.optim.Adam([self.loss.log_alpha], lr=config.lr)
+            list(self.loss.qvalue_network_params.flatten_keys().values()), lr=config.lr,
+            fused=True)
+        self.opt_alpha = torch.optim.Adam([self.loss.log_alpha], lr=config.lr, fused=True)
         self.optimizers = {"actor": self.opt_actor, "critic": self.opt_critic,
                            "alpha": self.opt_alpha}
+
+    def _layers(self, params) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """(weight, bias) of each Linear of an MLP's parameters, in order (the Parameters the
+        optimisers hold)."""
+        flat = params.flatten_keys()
+        names = sorted({k.rsplit(".", 1)[0] for k in flat.keys()},
+                       key=lambda n: int(n.rsplit(".", 1)[1]))
+        return [(flat[f"{n}.weight"], flat[f"{n}.bias"]) for n in names]
+
+    def _actor(self, layers, obs):
+        """A reparameterised TanhNormal action and its log-probability, as ``SACLoss`` draws
+        them (``rsample_and_log_prob``: the Normal scored at its own pre-tanh sample)."""
+        h = obs
+        for i, (w, b) in enumerate(layers):
+            h = F.linear(h, w, b)
+            if i < len(layers) - 1:
+                h = torch.relu(h)
+        loc, scale = h.chunk(2, -1)
+        scale = self._scale_map.scale_mapping(scale).clamp_min(self._scale_map.scale_lb)
+        x = loc + torch.empty_like(loc).normal_() * scale
+        action = safetanh_noeps(x)
+        log_prob = (-((x - loc) ** 2) / (2 * scale ** 2) - scale.log()
+                    - math.log(math.sqrt(2 * math.pi))).sum(-1)
+        log_prob = log_prob - (2.0 * (math.log(2.0) - x - F.softplus(-2.0 * x))).sum(-1)
+        return action, log_prob
+
+    @staticmethod
+    def _critics(layers, obs, action, detach: bool = False):
+        """Both critics at once on the same inputs: ``(2, B, 1)``."""
+        x = torch.cat([obs, action], -1)
+        h = x.expand(2, *x.shape)
+        for i, (w, b) in enumerate(layers):
+            if detach:
+                w, b = w.detach(), b.detach()
+            h = torch.baddbmm(b.unsqueeze(1), h, w.transpose(1, 2))
+            if i < len(layers) - 1:
+                h = torch.relu(h)
+        return h
+
+    def losses(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+        """``SACLoss``'s ``loss_actor``, ``loss_qvalue``, ``loss_alpha`` and ``alpha`` on
+        ``batch`` (the same definitions, the same noise draws in the same order: the next
+        actions first, then the current ones) with plain tensor ops."""
+        L = self.loss
+        actor = self._layers(L.actor_network_params)
+        critic = self._layers(L.qvalue_network_params)
+        obs, act = batch.get(self.obs_key), batch.get("action")
+        nxt = batch.get("next")
+        alpha = L.log_alpha.detach().exp()
+        with torch.no_grad():
+            next_action, next_log_prob = self._actor(actor, nxt.get(self.obs_key))
+            q_next = self._critics(self._layers(L.target_qvalue_network_params),
+                                   nxt.get(self.obs_key), next_action)
+            next_value = (q_next - alpha * next_log_prob.unsqueeze(-1)).min(0)[0]
+            terminated = nxt.get("terminated", None)
+            if terminated is None:
+                terminated = nxt.get("done")
+            target = (nxt.get("reward") + L.value_estimator.gamma * (~terminated).int()
+                      * next_value).squeeze(-1)
+        pred = self._critics(critic, obs, act).squeeze(-1)
+        loss_q = F.mse_loss(pred, target.expand_as(pred), reduction="none").sum(0).mean()
+        action, log_prob = self._actor(actor, obs)
+        min_q = self._critics(critic, obs, action, detach=True).min(0)[0].squeeze(-1)
+        loss_actor = (alpha * log_prob - min_q).mean()
+        loss_alpha = (-L.log_alpha * (log_prob.detach() + L.target_entropy)).mean()
+        return {"loss_actor": loss_actor, "loss_qvalue": loss_q, "loss_alpha": loss_alpha,
+                "alpha": alpha}
+
+    def _step(self, out) -> dict[str, float]:
+        total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
+        for opt in self.optimizers.values():
+            opt.zero_grad(set_to_none=True)
+        total.backward()
+        for opt in self.optimizers.values():
+            opt.step()
+        self.target_updater.step()
+        return {k: float(out[k].detach()) for k in ("loss_actor", "loss_qvalue", "loss_alpha",
+                                                     "alpha")}
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         """One gradient step on ``batch`` (transitions with ``("next", "reward")``).
@@ -121,17 +212,12 @@ class SACAgent(Agent):
             Detached scalars: ``loss_actor``, ``loss_qvalue``, ``loss_alpha``, ``alpha``
             (see :meth:`q_abs` for value sanity checks).
         """
-        out = self.loss(batch)
-        total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
-        for opt in self.optimizers.values():
-            opt.zero_grad(set_to_none=True)
-        total.backward()
-        for opt in self.optimizers.values():
-            opt.step()
-        self.target_updater.step()
-        stats = {k: float(out[k].detach()) for k in ("loss_actor", "loss_qvalue", "loss_alpha",
-                                                       "alpha")}
-        return stats
+        return self._step(self.losses(batch))
+
+    def update_sacloss(self, batch: TensorDictBase) -> dict[str, float]:
+        """:meth:`update` through TorchRL's ``SACLoss`` (the same step to float rounding,
+        slower: kept as the reference)."""
+        return self._step(self.loss(batch))
 
     @torch.no_grad()
     def q_abs(self, batch: TensorDictBase) -> float:
