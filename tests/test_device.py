@@ -19,7 +19,8 @@ from orca_torch.training.config import (
 )
 from orca_torch.training.loop import setup, train
 
-from tests.test_train import _cfg, _main
+from tests._tiny import tiny_config as _cfg
+from tests.test_train import _main
 
 
 def _tensors(obj, where="checkpoint"):
