@@ -83,10 +83,13 @@ def to_device(agent, device: torch.device):
         state = {}
         for group, names in zip(opt.param_groups, old[opt_name], strict=True):
             moved = [params[n] for n in names]
+            # a fused or capturable Adam keeps its step count beside the parameter too
+            step_too = bool(group.get("fused") or group.get("capturable"))
             for was, now in zip(group["params"], moved, strict=True):
                 if was in opt.state:
-                    state[now] = {k: (v.to(device) if isinstance(v, torch.Tensor) and k != "step"
-                                      else v) for k, v in opt.state[was].items()}
+                    state[now] = {k: (v.to(device) if isinstance(v, torch.Tensor)
+                                      and (k != "step" or step_too) else v)
+                                  for k, v in opt.state[was].items()}
             group["params"] = moved
         opt.state.clear()
         opt.state.update(state)
