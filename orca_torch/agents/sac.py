@@ -165,20 +165,33 @@ class SACAgent(Agent):
                 h = torch.relu(h)
         return h
 
+    def _param_lists(self):
+        """The actor's, the critics' and the target critics' (weight, bias) lists, cached
+        (``load_state_dict`` copies into these tensors; moving the module drops the cache)."""
+        cached = self.__dict__.get("_plists")
+        if cached is None:
+            L = self.loss
+            cached = self.__dict__["_plists"] = (
+                self._layers(L.actor_network_params), self._layers(L.qvalue_network_params),
+                self._layers(L.target_qvalue_network_params))
+        return cached
+
+    def _apply(self, fn, *args, **kwargs):
+        self.__dict__.pop("_plists", None)
+        return super()._apply(fn, *args, **kwargs)
+
     def losses(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
         """``SACLoss``'s ``loss_actor``, ``loss_qvalue``, ``loss_alpha`` and ``alpha`` on
         ``batch`` (the same definitions, the same noise draws in the same order: the next
         actions first, then the current ones) with plain tensor ops."""
         L = self.loss
-        actor = self._layers(L.actor_network_params)
-        critic = self._layers(L.qvalue_network_params)
+        actor, critic, target_critic = self._param_lists()
         obs, act = batch.get(self.obs_key), batch.get("action")
         nxt = batch.get("next")
         alpha = L.log_alpha.detach().exp()
         with torch.no_grad():
             next_action, next_log_prob = self._actor(actor, nxt.get(self.obs_key))
-            q_next = self._critics(self._layers(L.target_qvalue_network_params),
-                                   nxt.get(self.obs_key), next_action)
+            q_next = self._critics(target_critic, nxt.get(self.obs_key), next_action)
             next_value = (q_next - alpha * next_log_prob.unsqueeze(-1)).min(0)[0]
             terminated = nxt.get("terminated", None)
             if terminated is None:
@@ -194,14 +207,21 @@ class SACAgent(Agent):
         return {"loss_actor": loss_actor, "loss_qvalue": loss_q, "loss_alpha": loss_alpha,
                 "alpha": alpha}
 
-    def _step(self, out) -> dict[str, float]:
+    def _step(self, out, fast: bool = True) -> dict[str, float]:
         total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
         for opt in self.optimizers.values():
             opt.zero_grad(set_to_none=True)
         total.backward()
         for opt in self.optimizers.values():
             opt.step()
-        self.target_updater.step()
+        if fast:  # SoftUpdate's lerp_(source, 1 - eps) on every target tensor, in one call
+            _, critic, target_critic = self._param_lists()
+            with torch.no_grad():
+                torch._foreach_lerp_([t for wb in target_critic for t in wb],
+                                     [p for wb in critic for p in wb],
+                                     1 - self.target_updater.eps)
+        else:
+            self.target_updater.step()
         return {k: float(out[k].detach()) for k in ("loss_actor", "loss_qvalue", "loss_alpha",
                                                      "alpha")}
 
@@ -217,7 +237,7 @@ class SACAgent(Agent):
     def update_sacloss(self, batch: TensorDictBase) -> dict[str, float]:
         """:meth:`update` through TorchRL's ``SACLoss`` (the same step to float rounding,
         slower: kept as the reference)."""
-        return self._step(self.loss(batch))
+        return self._step(self.loss(batch), fast=False)
 
     @torch.no_grad()
     def q_abs(self, batch: TensorDictBase) -> float:
