@@ -5,13 +5,16 @@ The rule (``orca_torch.functional._checks``): a problem whose valid costs hold a
 keep 0, ``-inf`` for log rewards); ``+inf`` is a probability 0 / an infinitely bad match,
 computed as the maths says; padding, NaN or not, changes nothing. Checked for ORCA hard and
 smooth (native C, torch, triton in its CPU interpreter), DTW (native, torch), TemporalOT
-(native, torch), threshold, final frame and even, on batches wide enough for the native
+(native, torch), OT, threshold, final frame and even, on batches wide enough for the native
 lane blocks (70 float32 / 35 float64 problems: full blocks of 32 / 16 and 64 / 32 and the
 problems done one by one), with ragged lengths.
 
 Before: native DTW and threshold turned a NaN cost into finite rewards, native ORCA made
 every problem of the call NaN for one bad problem, native ORCA gave NaN for a +inf cost,
-native TemporalOT swallowed a NaN, and native DTW could walk out of its grid on +inf costs.
+native TemporalOT swallowed a NaN, native DTW could walk out of its grid on +inf costs,
+TemporalOT's and OT's torch paths gave NaN to the row of a NaN off the band only (off-band
+kernel entries are e^-80, not 0) and NaN to the padded rows of a bad problem, and streaming
+ORCA gave NaN for a +inf cost (inf - inf in its cumsum trick).
 """
 
 from __future__ import annotations
@@ -35,6 +38,8 @@ from orca_torch.functional import (
     final_frame_rewards,
     orca_coverage,
     orca_rewards,
+    orca_stream_step,
+    ot_rewards,
     temporal_ot_rewards,
     threshold_rewards,
     value_checks,
@@ -93,6 +98,7 @@ METHODS = {
     "dtw": (lambda c, b, **kw: dtw_rewards(c, **kw), ["native", "torch"], "zero"),
     "temporal_ot": (lambda c, b, **kw: temporal_ot_rewards(c, mask_k=2, **kw),
                     ["native", "torch"], "zero"),
+    "ot": (lambda c, b, **kw: ot_rewards(c, iters=200, **kw), ["torch"], "zero"),
     "threshold": (lambda c, b, **kw: threshold_rewards(c, threshold=0.5, **kw), ["torch"],
                   "zero"),
     "final_frame": (lambda c, b, **kw: final_frame_rewards(c, **kw), ["torch"], "zero"),
@@ -118,24 +124,10 @@ def _needs_native(request):
         pytest.skip(f"native kernels unavailable: {_native.unavailable_reason()}")
 
 
-# TemporalOT's torch path (temporal_ot.py, left as it is here) gives NaN only on the row of
-# a NaN off the band (its off-band kernel entries are e^-80, not 0) and NaN on the padded
-# rows of a bad problem; its C kernel follows the rule. test_temporal_ot_in_band_nan
-# checks the case where both agree.
-TOT_TORCH = pytest.mark.xfail(strict=True, reason="TemporalOT's torch path: a NaN off the "
-                              "band reaches its row only, and padded rows get NaN")
-
-
-def _cases_with_marks():
-    for m, b in CASES:
-        marks = [TOT_TORCH] if (m, b) == ("temporal_ot", "torch") else []
-        yield pytest.param(m, b, marks=marks, id=f"{m}-{b}")
-
-
 @pytest.mark.parametrize("ragged", [False, True], ids=["full", "ragged"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
 @pytest.mark.parametrize("bad", [math.nan, -math.inf], ids=["nan", "minus_inf"])
-@pytest.mark.parametrize("method,backend", list(_cases_with_marks()))
+@pytest.mark.parametrize("method,backend", CASES)
 def test_a_bad_problem_is_nan_and_only_it(method, backend, bad, dtype, ragged, monkeypatch):
     cost, kw = _batch(dtype, ragged)
     clean = _call(method, backend, cost, monkeypatch, **kw)
@@ -205,6 +197,53 @@ def test_orca_plus_inf_is_probability_zero(backend, smooth, dtype, ragged, monke
     torch.testing.assert_close(p.double(), want.exp(), atol=tol, rtol=tol)
 
 
+@pytest.mark.parametrize("ragged", [False, True], ids=["full", "ragged"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
+@pytest.mark.parametrize("smooth", [0.0, 0.3], ids=["hard", "smooth"])
+def test_streaming_plus_inf_equals_offline(smooth, dtype, ragged):
+    # the streaming recursion's cumsum trick gave inf - inf = NaN on a +inf cost
+    cost, kw = _batch(dtype, ragged, seed=8)
+    n = kw.get("demo_lengths")
+    cost[3, 0, 0] = math.inf  # the first subgoal's first chance
+    cost[5, :, 0] = math.inf  # the first subgoal never reached: -inf everywhere
+    cost[6, 2, :] = math.inf  # a whole learner frame
+    cost[7, 0, 0] = cost[7, 1, 0] = math.inf
+    cost[8, 3, 1:4] = math.inf  # a run of columns of one frame (restarts in a row)
+    cost[9, :, 2] = math.inf  # a column
+    cost[10, 1, 1] = cost[10, 1, 3] = cost[10, 4, 2] = math.inf
+    cost[11, :, N - 1 if n is None else int(n[11]) - 1] = math.inf  # the last demo frame
+    if n is not None:
+        cost[12, 2, int(n[12]) :] = math.inf  # padding: changes nothing
+    with value_checks(False):
+        want = orca_rewards(cost, tau=0.5, smooth=smooth, log=True, demo_lengths=n)
+        state, got = None, []
+        for t in range(T):
+            r, state = orca_stream_step(state, cost[:, t], tau=0.5, smooth=smooth, log=True,
+                                        demo_lengths=n)
+            got.append(r)
+        got = torch.stack(got, -1)
+        p = [orca_stream_step(None, cost[:, 0], tau=0.5, smooth=smooth, demo_lengths=n)[0]]
+    assert not torch.isnan(got).any()
+    assert (got[5] == -math.inf).all() and (got[11] == -math.inf).all()
+    ok = torch.isfinite(want)
+    assert torch.equal(torch.isfinite(got), ok)
+    assert (~ok).any() and ok[[3, 6, 7, 8, 9, 10]].any()
+    tol = 1e-5 if dtype == torch.float32 else 1e-11
+    torch.testing.assert_close(got[ok], want[ok], atol=tol, rtol=tol)
+    torch.testing.assert_close(p[0], want[:, 0].exp(), atol=tol, rtol=tol)
+    # with no +inf cost the value checks change nothing
+    clean, _ = _batch(dtype, ragged, seed=8)
+    for checks in (True, False):
+        with value_checks(checks):
+            r, s = orca_stream_step(None, clean[:, 0], tau=0.5, smooth=smooth, demo_lengths=n)
+            r, s = orca_stream_step(s, clean[:, 1], tau=0.5, smooth=smooth, demo_lengths=n)
+        if checks:
+            on = (r, s)
+        else:
+            torch.testing.assert_close(r, on[0], atol=1e-12, rtol=1e-12)
+            torch.testing.assert_close(s, on[1], atol=1e-12, rtol=1e-12)
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
 @pytest.mark.parametrize("method", ["dtw", "temporal_ot"])
 def test_plus_inf_native_equals_torch(method, dtype, monkeypatch):
@@ -224,11 +263,12 @@ def test_plus_inf_native_equals_torch(method, dtype, monkeypatch):
     else:
         # one +inf cell: -inf on its row (the plan's entries are clamped above 0, never 0);
         # a problem whose marginals must put mass on +inf cells is NaN on both (on its
-        # valid rows: the torch path also puts NaN on its padded ones)
+        # valid rows; its padded rows keep 0)
         assert (native[3] == -math.inf).sum() == 1 and torch.isfinite(native[3]).sum() > 0
         rows = _valid_rows(kw, cost.shape[0])
         torch.testing.assert_close(native[rows], torch_[rows], atol=1e-5, rtol=1e-4,
                                    equal_nan=True)
+        assert (native[~rows] == 0).all() and (torch_[~rows] == 0).all()
 
 
 def test_dtw_on_plus_inf_costs_stays_in_its_grid():

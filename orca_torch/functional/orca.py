@@ -745,18 +745,11 @@ def orca_stream_step(
         logr = b[..., 0]
         new_state = state
     else:
-        S = torch.cumsum(b[..., : N - 1], dim=-1)
-        if smooth_f == 0.0:
-            y = torch.cummax(state - S, dim=-1).values.clamp(min=0.0)
-            new_state = y + S
-        else:
-            u = (state - S) * (1.0 / smooth_f)
-            # -inf (a fresh state) would give logcumsumexp a NaN gradient (exp(-inf + inf));
-            # a huge finite value gives the same result (its exp is 0) and a 0 gradient
-            floor = torch.finfo(u.dtype).min / 4
-            u = torch.where(u > floor, u, torch.full_like(u, floor))
-            z = torch.logcumsumexp(u, dim=-1)
-            new_state = torch.logaddexp(z, torch.zeros_like(z)) * smooth_f + S
+        bh = b[..., : N - 1]
+        if _checks.value_checks_enabled():  # b is finite here (the check above)
+            new_state = _stream_row(state, bh, smooth_f)
+        else:  # b may hold -inf (a +inf cost: probability 0)
+            new_state = _stream_row_zeros(state, bh, smooth_f)
         if n is None:
             logr = new_state[..., N - 2] + b[..., N - 1]
         else:
@@ -765,3 +758,67 @@ def orca_stream_step(
             logr = torch.where(n == 1, last, prev + last)
     out = logr if log else _exp(logr)
     return out.to(_out_dtype(cost_t.dtype, log)), new_state
+
+
+def _stream_row(state: Tensor, b: Tensor, smooth: float) -> Tensor:
+    """Row ``t`` of the log coverage (columns 0..N-2) from row ``t-1`` (``state``) and the
+    finite log probabilities ``b`` of frame ``t``: one cumsum and one (soft) cummax (see
+    :func:`orca_stream_step`)."""
+    S = torch.cumsum(b, dim=-1)
+    if smooth == 0.0:
+        y = torch.cummax(state - S, dim=-1).values.clamp(min=0.0)
+        return y + S
+    u = _floored((state - S) * (1.0 / smooth))
+    z = torch.logcumsumexp(u, dim=-1)
+    return torch.logaddexp(z, torch.zeros_like(z)) * smooth + S
+
+
+def _floored(u: Tensor) -> Tensor:
+    # -inf (a fresh state) would give logcumsumexp a NaN gradient (exp(-inf + inf)); a huge
+    # finite value gives the same result (its exp is 0) and a 0 gradient
+    floor = torch.finfo(u.dtype).min / 4
+    return torch.where(u > floor, u, torch.full_like(u, floor))
+
+
+def _stream_row_zeros(state: Tensor, b: Tensor, smooth: float) -> Tensor:
+    """:func:`_stream_row` where ``b`` may hold ``-inf`` (probability 0), as the recursion
+    says: at such a column ``x_j = max(a_j, x_{j-1} - inf) = a_j``, so the recursion restarts
+    there. The cumsum skips those columns (``S`` stays finite: no ``inf - inf``) and the
+    (soft) cummax restarts at them (a segmented scan, ``log2(N)`` doubling steps); the
+    initial ``x_{-1} = 0`` counts only before the first restart. Exact, no device sync."""
+    cpu = b.device.type == "cpu" and not torch.compiler.is_compiling()
+    if cpu and bool(b.detach().amin() > -math.inf):
+        # (reading a CPU flag is no device sync: skip the ~4x dearer scan when no column
+        # has probability 0 (a NaN takes the scan too); on an accelerator or while
+        # tracing it always runs)
+        return _stream_row(state, b, smooth)
+    zero = b == -math.inf
+    S = torch.cumsum(torch.where(zero, torch.zeros_like(b), b), dim=-1)
+    before = torch.cumsum(zero, dim=-1) == 0  # no restart up to this column
+    if smooth == 0.0:
+        y = _segmented_scan(state - S, zero, torch.maximum)
+        y = torch.where(before, y.clamp(min=0.0), y)
+        return y + S
+    u = _floored((state - S) * (1.0 / smooth))
+    z = _segmented_scan(u, zero, torch.logaddexp)
+    floor = torch.finfo(u.dtype).min / 4
+    ninf = torch.full_like(z, -math.inf)
+    # after a restart nothing adds the 0 of x_{-1}: a floored (-inf) run stays -inf
+    z = torch.where(before, torch.logaddexp(z, torch.zeros_like(z)),
+                    torch.where(z > floor / 2, z, ninf))
+    return z * smooth + S
+
+
+def _segmented_scan(x: Tensor, start: Tensor, op) -> Tensor:
+    """Inclusive scan of ``op`` (max, logaddexp) along the last dim that restarts at every
+    position where ``start`` is True (Hillis-Steele: after the step of offset ``d``,
+    ``x_j`` combines ``[max(j - 2d + 1, s_j), j]``, ``s_j`` the restart at or before j)."""
+    L = x.shape[-1]
+    d = 1
+    while d < L:
+        head, tail = x[..., :d], x[..., d:]
+        tail = torch.where(start[..., d:], tail, op(x[..., :-d], tail))
+        start = torch.cat([start[..., :d], start[..., d:] | start[..., :-d]], dim=-1)
+        x = torch.cat([head, tail], dim=-1)
+        d *= 2
+    return x

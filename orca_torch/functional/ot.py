@@ -86,7 +86,7 @@ def ot_rewards(
         rowsum = torch.where(a > 0, plan.sum(-1), 1.0)
         plan = plan / rowsum[:, :, None]
         rewards = -(plan * c).sum(-1)
-        check_problem_finite(p, rewards, ("reg", reg))
+        rewards = check_problem_finite(p, rewards, ("reg", reg))
         return p.finish(rewards) if not return_assignment else (p.finish(rewards),
                                                                  p.finish(plan))
     logk = c * (-1.0 / reg)
@@ -96,7 +96,7 @@ def ot_rewards(
     KCv = torch.bmm(torch.mul(K, c, out=logk), v[:, :, None])[:, :, 0]
     rowsum = torch.where(a > 0, Kv, 1.0)
     rewards = -KCv / rowsum
-    check_problem_finite(p, rewards, ("reg", reg))
+    rewards = check_problem_finite(p, rewards, ("reg", reg))
     if not return_assignment:
         return p.finish(rewards)
     plan = K * (v[:, None, :] / rowsum[:, :, None])

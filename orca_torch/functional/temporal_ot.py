@@ -90,7 +90,7 @@ def temporal_ot_rewards(
     if not return_assignment and not grad:
         rewards = _native_band(c, band, empty_col, p.n, reg, iters)
         if rewards is not None:
-            check_problem_finite(p, rewards, ("reg", reg))
+            rewards = check_problem_finite(p, rewards, ("reg", reg))
             return p.finish(rewards)
     if (
         not return_assignment
@@ -101,7 +101,7 @@ def temporal_ot_rewards(
     ):
         # the band holds under 1/8 of the entries (large N): iterate on it alone
         rewards = _banded_rewards(c, band[0], a, b, reg, iters)
-        check_problem_finite(p, rewards, ("reg", reg))
+        rewards = check_problem_finite(p, rewards, ("reg", reg))
         return p.finish(rewards)
     off_band = torch.where(empty_col, 0.0, float("-inf")).to(c.dtype)
     # On CPU, problems go through the 100 iterations in chunks whose kernels fit in a
@@ -127,7 +127,7 @@ def temporal_ot_rewards(
         if return_assignment:
             plans.append(K * u[:, :, None] * v[:, None, :])
     rewards = torch.cat(rewards) if len(rewards) > 1 else rewards[0]
-    check_problem_finite(p, rewards, ("reg", reg))
+    rewards = check_problem_finite(p, rewards, ("reg", reg))
     if not return_assignment:
         return p.finish(rewards)
     plan = torch.cat(plans) if len(plans) > 1 else plans[0]

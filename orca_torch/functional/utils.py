@@ -10,11 +10,13 @@ writing their own reward function for the registry) need no private names:
   compute dtype, padding replaced by 0 (padded values, even NaN, change nothing);
 * :func:`pad_sequences` is the one padding routine (demos, trajectories);
 * :func:`valid_cells`, :func:`row_valid`, :func:`lengths_or_full` and
-  :func:`check_problem_finite` work on a :class:`Problem`.
+  :func:`check_problem_finite` (with :func:`apply_value_rule`, the rule of the value
+  checks off) work on a :class:`Problem`.
 """
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -32,6 +34,7 @@ from orca_torch.functional._checks import (
 
 __all__ = [
     "Problem",
+    "apply_value_rule",
     "check_problem_finite",
     "describe",
     "lengths_or_full",
@@ -100,19 +103,42 @@ def row_valid(p: Problem) -> Tensor | None:
 
 
 def check_problem_finite(p: Problem, rewards: Tensor,
-                         temperature: tuple[str, Any] | None = None) -> None:
-    """Raises on NaN/inf anywhere in the (valid part of the) cost, or in the result
-    (``temperature``: the method's ``(name, value)`` the costs are divided by, if any).
+                         temperature: tuple[str, Any] | None = None, *,
+                         pad: float = 0.0) -> Tensor:
+    """The value rule of every baseline, applied to its ``(B, T)`` rewards; returns them.
 
-    Every baseline reads the whole cost, but some (final frame, threshold, DTW off the path)
-    would let a NaN off the used cells pass silently; one min/max reduction catches it
-    without a cost-sized temporary.
+    Value checks on: raises on NaN/inf anywhere in the (valid part of the) cost, or in the
+    result (``temperature``: the method's ``(name, value)`` the costs are divided by, if
+    any), and returns ``rewards`` unchanged. Every baseline reads the whole cost, but some
+    (final frame, threshold, DTW off the path) would let a NaN off the used cells pass
+    silently; one min/max reduction catches it without a cost-sized temporary.
+
+    Value checks off (:mod:`orca_torch.functional._checks`): a problem whose valid cost
+    holds a NaN or ``-inf`` gets NaN at all its valid steps, whichever cells the method
+    read, and every padded step gets ``pad`` (0; ``-inf`` for log rewards), whatever the
+    solve left there. One reduction over the cost, no device sync.
     """
-    if not value_checks_enabled() or p.cost.numel() == 0:
-        return
-    lo, hi = torch.aminmax(p.cost)
-    raise_if_nonfinite(torch.cat([rewards.reshape(-1), lo[None], hi[None]]), p.cost,
-                       temperature=temperature)
+    if p.cost.numel() == 0:
+        return rewards
+    if value_checks_enabled():
+        lo, hi = torch.aminmax(p.cost)
+        raise_if_nonfinite(torch.cat([rewards.reshape(-1), lo[None], hi[None]]), p.cost,
+                           temperature=temperature)
+        return rewards
+    return apply_value_rule(p, rewards, pad=pad)
+
+
+def apply_value_rule(p: Problem, rewards: Tensor, *, pad: float = 0.0) -> Tensor:
+    """Value checks off: NaN at the valid steps of the problems with a NaN or ``-inf``
+    valid cost (padding is 0 in ``p.cost``), ``pad`` at every padded step."""
+    if p.cost.numel() == 0:
+        return rewards
+    bad = ~(p.cost.detach().amin((1, 2)) > -math.inf)  # (B,); amin keeps a NaN
+    rv = row_valid(p)
+    if rv is None:
+        return rewards.masked_fill(bad[:, None], math.nan)
+    out = rewards.masked_fill(bad[:, None] & rv, math.nan)
+    return out.masked_fill(~rv, pad)
 
 
 def lengths_or_full(p: Problem) -> tuple[Tensor, Tensor]:
