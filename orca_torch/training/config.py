@@ -17,9 +17,12 @@ import os
 import types
 import typing
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from orca_torch.rewards.spec import RewardSpec
+
+if TYPE_CHECKING:
+    import torch
 
 __all__ = [
     "GAIfOConfig",
@@ -186,7 +189,7 @@ class TrainConfig:
         return cache[name][1]
 
     @property
-    def torch_device(self) -> "torch.device":
+    def torch_device(self) -> torch.device:
         """``device`` resolved (``auto``: CUDA when available, else the CPU): the one
         device every part of the run is built on."""
         return resolve_device(self.device)
@@ -313,7 +316,7 @@ def _flag(name: str) -> str:
 
 
 # ------------------------------------------------------------------------------ parsers
-def resolve_device(text: Any) -> "torch.device":
+def resolve_device(text: Any) -> torch.device:
     """The ``torch.device`` of ``--device``: ``auto`` is CUDA when
     ``torch.cuda.is_available()``, else the CPU; ``cpu``, ``cuda`` and ``cuda:N`` are
     checked to exist here. Raises ``ValueError`` (naming the flag and the way out) for
