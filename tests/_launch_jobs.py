@@ -33,3 +33,12 @@ def sleep_ignoring_sigterm(pid_dir: str) -> None:
 
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     sleep_forever(pid_dir)
+
+
+def alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie does not: it has exited, unreaped)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return "\tZ" not in next(line for line in f if line.startswith("State:"))
+    except (FileNotFoundError, StopIteration):
+        return False

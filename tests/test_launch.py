@@ -10,6 +10,7 @@ import sys
 import pytest
 
 from orca_torch.training.launch import JobResult, launch
+from tests._launch_jobs import alive as _alive
 from tests._launch_jobs import pid, square
 
 HAS_RAY = importlib.util.find_spec("ray") is not None
@@ -53,14 +54,6 @@ def test_launch_on_a_local_ray_instance():
     results = launch(square, jobs, launcher="ray", jobs_at_once=2, on_result=streamed.append)
     _check(results, streamed, jobs)
     assert not ray.is_initialized()  # the instance it started is shut down
-
-
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            return "\tZ" not in next(line for line in f if line.startswith("State:"))
-    except (FileNotFoundError, StopIteration):
-        return False
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")

@@ -37,6 +37,7 @@ from orca_torch.training.checkpoint import (
     load_replay_buffer,
 )
 from orca_torch.training.logs import RunLogger, read_log
+from tests._launch_jobs import alive as _alive
 from tests._tiny import tiny_config
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -471,14 +472,6 @@ def test_a_sweep_says_it_skipped_a_run_another_process_holds(tmp_path, capsys):
     assert (f"[protocol] door-close-v3 orca seed 0: skipped: {run_dir} is being written by "
             f"another process: pid {holder.pid}") in out, out
     assert sorted(p.name for p in run_dir.iterdir()) == ["config.json", "run.lock"]
-
-
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            return "\tZ" not in next(line for line in f if line.startswith("State:"))
-    except (FileNotFoundError, StopIteration):
-        return False
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
