@@ -734,23 +734,13 @@ def test_report_of_a_sweep_in_progress_aggregates_over_the_shared_tasks(tmp_path
 
 
 def test_curve_labels_tell_settings_apart_and_skip_empty_logs(tmp_path):
-    import dataclasses
 
     pytest.importorskip("matplotlib")
     from orca_torch.training.curves import plot_curves
     from orca_torch.training.curves import run_label as _label
-    from orca_torch.training.logs import LOG_FIELDS
 
     def run(name, *, rows=1, **kw):
-        d = tmp_path / name
-        d.mkdir()
-        cfg = TrainConfig(task="door-close-v3", reward="orca", **kw)
-        (d / "config.json").write_text(json.dumps(dataclasses.asdict(cfg)))
-        lines = [",".join(LOG_FIELDS)] + [",".join(
-            {"step": str(5000 * (i + 1)), "norm_return": "0.5", "norm_se": "0.1",
-             "success_rate": "1.0"}.get(k, "") for k in LOG_FIELDS) for i in range(rows)]
-        (d / "log.csv").write_text("\n".join(lines) + "\n")
-        return d
+        return _logged_run(tmp_path / name, rows, **kw)
 
     auto, progress = run("auto"), run("progress", scale="progress")
     first, tau = run("first", scale="first_episode"), run("tau", scale="first_episode", tau=3.0)
