@@ -107,6 +107,19 @@ def test_native_info_reports_the_build():
     assert info.build is not None and "-O3" in info.build
 
 
+def test_orca_torch_march_picks_the_tuned_build_and_refuses_other_flags(fresh_native,
+                                                                       monkeypatch):
+    monkeypatch.setenv("ORCA_TORCH_MARCH", "x86-64-v2")
+    tuned, portable = _native._flag_sets()
+    assert tuned[0] == "-march=x86-64-v2" and "-march" not in " ".join(portable)
+    # every build skips trapping-math (the AVX2 vectorisation of the smooth kernel needs it)
+    assert "-fno-trapping-math" in tuned and "-fno-trapping-math" in portable
+    monkeypatch.setenv("ORCA_TORCH_MARCH", "native -O0")
+    message = _warning_of_load()
+    assert "ORCA_TORCH_MARCH='native -O0' is not a -march value" in message
+    assert "unset it" in message
+
+
 def _run(*code_or_args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, *code_or_args], capture_output=True, text=True,
                           cwd=ROOT)

@@ -42,8 +42,32 @@ _SOURCES = ("orca_kernel.c", "sinkhorn_band.c", "dist_kernel.c")
 # the headers the sources include: they ship in the wheel beside them (pyproject's
 # package-data), and a test checks this list against the #include lines
 _HEADERS = ("common.h", "orca_hard_impl.h", "orca_smooth_impl.h")
-_COMMON = ["-O3", "-fno-math-errno", "-ffp-contract=off", "-fPIC", "-shared", "-pthread"]
-_FLAG_SETS = (["-march=native", *_COMMON], _COMMON)  # tuned, then portable
+# -fno-trapping-math: the kernels never read the floating-point exception flags, and without
+# it GCC keeps the selects around exp/log1p as branches on CPUs without AVX-512 masks, which
+# leaves the smooth loops unvectorised (4-6x slower on AVX2; benchmarks/smooth_isa.py). It
+# changes no result: every operation still rounds as IEEE says (-ffp-contract=off: no fma).
+_COMMON = [
+    "-O3", "-fno-math-errno", "-fno-trapping-math", "-ffp-contract=off", "-fPIC", "-shared",
+    "-pthread",
+]
+
+
+def _flag_sets() -> tuple[list[str], ...]:
+    """The tuned build (``-march=native``, or ``$ORCA_TORCH_MARCH``), then the portable one.
+
+    ``ORCA_TORCH_MARCH=x86-64-v3`` builds for any AVX2 CPU (a cluster of mixed machines, or
+    timing the AVX2 code on an AVX-512 one); the value is checked so that it cannot smuggle
+    other flags in.
+    """
+    march = os.environ.get("ORCA_TORCH_MARCH", "native").strip() or "native"
+    if not all(c.isalnum() or c in "-_." for c in march):
+        raise RuntimeError(
+            f"ORCA_TORCH_MARCH={march!r} is not a -march value (expected e.g. native, "
+            f"x86-64-v3 or znver4); unset it to build for this machine"
+        )
+    return ([f"-march={march}", *_COMMON], _COMMON)
+
+
 _lock = threading.Lock()
 _lib: ctypes.CDLL | None = None
 _lib_path: Path | None = None
@@ -158,7 +182,7 @@ def _build() -> ctypes.CDLL:
         )
     source = _source_bytes()
     errors = []
-    for flags in _FLAG_SETS:
+    for flags in _flag_sets():
         key = hashlib.sha256(
             source + " ".join([cc, *flags, platform.machine(), platform.node()]).encode()
         ).hexdigest()[:16]
@@ -263,8 +287,8 @@ class NativeInfo:
             runs ORCA, DTW, TemporalOT and cost_matrix in C on CPU tensors.
         reason: why they are not (None when available).
         library: the compiled library's path in the cache folder.
-        build: the compiler and flags it was built with (``-march=native`` when the tuned
-            build worked, else the portable flags).
+        build: the compiler and flags it was built with (``-march=native``, or the value of
+            ``$ORCA_TORCH_MARCH``, when the tuned build worked, else the portable flags).
     """
 
     available: bool
