@@ -542,7 +542,10 @@ def test_cli_failures_exit_1_and_debug_shows_the_traceback(tmp_path, capsys):
         (["demos", "misalign", "x.pt", "--level", "9"], "--level must be 1-5"),
         (["demos", "show", "x.pt", "--frames", "0"], "--frames must be >= 1"),
         (["plot", "/no/such/run"], "is not a directory"),
-        (["protocol", "--seeds", "0"], "--seeds must be > 0"),
+        (["protocol", "--seeds", "0"], "--seeds takes S (seeds 0..S-1)"),
+        (["protocol", "--seeds", "4-3"], "which is empty"),
+        (["protocol", "--seeds", "1,1"], "each seed >= 0 and once"),
+        (["protocol", "--seeds", "x"], "got 'x'"),
         (["protocol", "--rewards", "nope"], "unknown reward 'nope'"),
         (["protocol", "--agent-opt", "update_every=0"], "update_every must be >= 1"),
         (["protocol", "--agent-opt", "updat=2"], "has no option 'updat'"),
@@ -555,6 +558,18 @@ def test_other_commands_refuse_bad_arguments_with_exit_2(args, message, capsys):
     code, err = _main(capsys, *args)
     assert code == 2 and message in err, err
     assert "Traceback" not in err and len(err.strip().splitlines()) <= 2
+
+
+def test_protocol_seeds_ranges_and_demo_seed_reach_the_configs():
+    from orca_torch.training.cli import _seeds
+
+    assert _seeds("3") == [0, 1, 2] and _seeds("3-4") == [3, 4] and _seeds("0,2") == [0, 2]
+    from orca_torch.training.protocol import protocol_configs
+
+    cfgs = protocol_configs("/tmp/x", tasks=["door-close-v3"], rewards=["orca"],
+                            seeds=_seeds("3-4"), demo_seed=1003)
+    assert [(c.seed, c.demo_seed) for c in cfgs] == [(3, 1003), (4, 1003)]
+    assert cfgs[0].out.endswith("door-close-v3/orca/seed3")
 
 
 def test_protocol_agent_options_reach_every_run(tmp_path, capsys):

@@ -95,6 +95,31 @@ def _positive(name: str):
     return parse
 
 
+def _seeds(text: str) -> list[int]:
+    """``S`` (seeds 0..S-1), ``A-B`` (A to B inclusive) or ``A,B,...``: how a sweep adds seeds
+    3 and 4 beside finished runs of 0-2 (``--seeds 3-4``) without rerunning them."""
+    how = ("--seeds takes S (seeds 0..S-1), A-B (A to B, inclusive) or a list A,B,..., e.g. "
+           "5, 3-4 or 0,2")
+    try:
+        if "," in text:
+            seeds = [int(part) for part in text.split(",")]
+        elif "-" in text.strip("-"):
+            lo, hi = (int(part) for part in text.split("-"))
+            if hi < lo:
+                raise argparse.ArgumentTypeError(f"{how}; got {text!r}, which is empty")
+            seeds = list(range(lo, hi + 1))
+        else:
+            count = int(text)
+            if count <= 0:
+                raise argparse.ArgumentTypeError(f"{how}; got {text!r}")
+            seeds = list(range(count))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{how}; got {text!r}") from None
+    if any(seed < 0 for seed in seeds) or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"{how}, each seed >= 0 and once; got {text!r}")
+    return seeds
+
+
 def _protocol(args: argparse.Namespace) -> int:
     from orca_torch.training.protocol import (
         export_results,
@@ -115,9 +140,9 @@ def _protocol(args: argparse.Namespace) -> int:
         return 0
     configs = _check(
         protocol_configs, args.out, tasks=args.tasks, rewards=args.rewards,
-        seeds=list(range(args.seeds)), steps=args.steps, misaligned=args.misaligned,
+        seeds=args.seeds, steps=args.steps, misaligned=args.misaligned,
         eval_every=args.eval_every, eval_episodes=args.eval_episodes, scale=args.scale,
-        demos=args.demos,
+        demos=args.demos, demo_seed=args.demo_seed,
         **{k: dict(v) for k, v in (("agent_options", args.agent_options),
                                    ("gaifo_options", args.gaifo_options)) if v},
     )
@@ -159,7 +184,8 @@ def register(subparsers) -> None:
     q.add_argument("--tasks", nargs="+", default=["door-close-v3", "button-press-v3"])
     q.add_argument("--rewards", nargs="+", default=["orca", "temporal_ot"],
                    help="rewards to compare (any --reward of 'train')")
-    q.add_argument("--seeds", type=_positive("--seeds"), default=2, help="seeds 0..S-1")
+    q.add_argument("--seeds", type=_seeds, default=[0, 1],
+                   help="S: seeds 0..S-1; A-B or A,B,...: those seeds (default 2)")
     q.add_argument("--steps", type=_positive("--steps"), default=25_000)
     q.add_argument("--eval-every", type=_positive("--eval-every"), default=5_000)
     q.add_argument("--eval-episodes", type=_positive("--eval-episodes"), default=10)
@@ -167,7 +193,9 @@ def register(subparsers) -> None:
     q.add_argument("--scale", default="auto", help="reward scale (see 'train'; default auto: "
                    "progress for orca, first_episode for the others)")
     q.add_argument("--demos", type=_positive("--demos"), default=1,
-                   help="demos per run (collected from seeds 1000, 1001, ...)")
+                   help="demos per run (collected from seeds DEMO_SEED, DEMO_SEED+1, ...)")
+    q.add_argument("--demo-seed", type=int, default=1000,
+                   help="scene seed of the (first) demo of every run (default 1000)")
     q.add_argument("--agent-opt", dest="agent_options", action="append", default=[],
                    type=key_value_arg, metavar="KEY=VALUE",
                    help="override a SAC hyperparameter of every run, e.g. update_every=2 "
