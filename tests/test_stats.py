@@ -11,11 +11,13 @@ from orca_torch.training.stats import (
     aggregate_intervals,
     check_scores,
     default_taus,
+    improvement_table,
     interval_table,
     iqm,
     performance_profile,
     plot_interval_estimates,
     plot_performance_profile,
+    probability_of_improvement,
     stratified_bootstrap,
     task_intervals,
 )
@@ -213,3 +215,41 @@ def test_trim_mean_is_scipys_bit_for_bit(shape, axis):
     assert np.array_equal(trim_mean(x, 0.25, axis), sps.trim_mean(x, 0.25, axis=axis))
     with pytest.raises(ValueError, match="cuts all 4 values"):
         trim_mean(np.arange(4.0), 0.5)
+
+
+def _slow_improvement(scores, x, y):
+    per_task = []
+    for task in scores[x]:
+        wins = [1.0 if a > b else 0.5 if a == b else 0.0
+                for a in scores[x][task] for b in scores[y][task]]
+        per_task.append(sum(wins) / len(wins))
+    return sum(per_task) / len(per_task)
+
+
+def test_probability_of_improvement_is_the_mean_over_tasks_of_pairwise_wins():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        tasks = [f"t{i}" for i in range(rng.integers(1, 4))]
+        # ragged seeds, rounded so that ties happen
+        scores = {m: {t: list(np.round(rng.random(rng.integers(1, 6)), 1)) for t in tasks}
+                  for m in ("a", "b")}
+        ab = probability_of_improvement(scores, "a", "b", n_resamples=200)
+        ba = probability_of_improvement(scores, "b", "a", n_resamples=200)
+        assert ab.value == pytest.approx(_slow_improvement(scores, "a", "b"), abs=1e-12)
+        assert ab.value + ba.value == pytest.approx(1.0, abs=1e-12)
+        assert ab.low <= ab.value <= ab.high
+
+
+def test_probability_of_improvement_is_mann_whitney_on_one_task_and_its_ci_decides():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(1.0, 0.3, 7), rng.normal(0.0, 0.3, 5)
+    iv = probability_of_improvement({"a": {"t": a}, "b": {"t": b}}, "a", "b")
+    assert iv.value == pytest.approx(sps.mannwhitneyu(a, b).statistic / (7 * 5))
+    assert iv.low > 0.5  # clearly better: the CI excludes 0.5
+    same = {"a": {"t": a, "u": b}, "b": {"t": a, "u": b}}
+    tie = probability_of_improvement(same, "a", "b")
+    assert tie.value == 0.5 and tie.low < 0.5 < tie.high
+    with pytest.raises(ValueError, match="no method 'c'"):
+        probability_of_improvement(same, "a", "c")
+    table = improvement_table({"a": {"t": a}, "b": {"t": b}})
+    assert table.splitlines()[2].startswith(f"| a | - | {iv.value:.2f} [{iv.low:.2f}, ")

@@ -706,7 +706,7 @@ def test_reports_list_every_run_with_its_largest_q_and_stopped_runs(tmp_path):
                     result_cfg=old))
     run(6, [1.0], [1.0], error="x")  # not in the sweep: not exported
     text = protocol_report(cfgs, str(tmp_path / "sweep"), plots=False)
-    assert "(3 seeds, 15000 steps)" not in text and "(3 seeds, 5000 steps)" in text
+    assert "Runs of different lengths (5000, 10000, 15000 steps)" in text
     assert ("| door-close-v3 | orca | 5 | not counted (made with another scale; its final "
             "0.10)") in text
     copied = export_results(cfgs, tmp_path / "docs", label="calibrated")
@@ -714,14 +714,17 @@ def test_reports_list_every_run_with_its_largest_q_and_stopped_runs(tmp_path):
     assert sorted(p.name for p in copied[2].iterdir()) == ["config.json", "error.txt",
                                                            "log.csv"]
     text = tree_report(tmp_path / "docs", plots=False)
-    assert "| door-close-v3 | calibrated | 0 | 0.30 | 55 | 4x |" in text  # max over the run
-    assert "| door-close-v3 | calibrated | 1 | 0.20 | 8 | 2.5x |" in text
+    # max over the run; the logs hold no success rates, so no last-3 means
+    assert "| door-close-v3 | calibrated | 0 | 0.30 | 1.00 | - | 55 | 4x |" in text
+    assert "| door-close-v3 | calibrated | 1 | 0.20 | 1.00 | - | 8 | 2.5x |" in text
     assert ("| door-close-v3 | calibrated | 2 | stopped (RewardSanityError) after step 10000; "
-            "last 0.20 | 1.5e+04 | 100x |") in text
+            "last 0.20 | - | - | 1.5e+04 | 100x |") in text
     assert ("| door-close-v3 | calibrated | 3 | stopped (RewardSanityError) before its first "
-            "evaluation | nan | - |") in text
-    assert "| door-close-v3 | calibrated | 4 | 0.10 | 1 | - |" in text  # bounded: no factor
-    assert "(3 seeds, 5000 steps)" in text  # the statistics: finished runs only
+            "evaluation | - | - | nan | - |") in text
+    # bounded: no factor
+    assert "| door-close-v3 | calibrated | 4 | 0.10 | 1.00 | - | 1 | - |" in text
+    # the statistics: finished runs only
+    assert "| door-close-v3 | 0.20 [0.10, 0.30] · IQM 0.20 [0.10, 0.30] (3) |" in text
     # exported again after the run stopped: its old result is removed, not paired with it
     (Path(cfgs[1].out) / "result.json").unlink()
     (Path(cfgs[1].out) / "error.txt").write_text("RuntimeError: later\n")
@@ -741,11 +744,12 @@ def test_report_of_a_sweep_in_progress_aggregates_over_the_shared_tasks(tmp_path
     results = {"env": {"a": {0: res(1.0)}, "b": {0: res(0.5)}},
                "orca": {"a": {0: res(0.2), 1: res(0.4)}}}
     text = report_results(results, tmp_path, plots=True)
-    assert "| b | 0.50 ± 0.00" in text and text.count(" | - |") == 1  # orca has no b
-    assert "| **tasks every label has (a) × seeds** | IQM 1.00 [1.00, 1.00]" in text
-    assert "mean 0.30" in text  # orca's aggregate over a only
+    one = "0.50 [0.50, 0.50] · IQM 0.50 [0.50, 0.50] (1)"
+    assert f"| b | {one} | - |" in text  # orca has no b
+    assert ("| **tasks every label has (a) × seeds** | 1.00 [1.00, 1.00] · IQM 1.00 "
+            "[1.00, 1.00] (1) | 0.30 [0.20, 0.40]") in text  # orca's aggregate over a only
     full = report_results({"env": results["env"]}, tmp_path / "full", plots=False)
-    assert "| **all tasks × seeds** | IQM 0.75" in full
+    assert "| **all tasks × seeds** | 0.75 [0.75, 0.75] · IQM 0.75" in full
 
 
 def test_curve_labels_tell_settings_apart_and_skip_empty_logs(tmp_path):

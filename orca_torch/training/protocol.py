@@ -153,24 +153,28 @@ def finished_result(cfg: TrainConfig) -> dict | None:
 
 def read_results(configs: list[TrainConfig]) -> dict[str, dict[str, dict[int, dict]]]:
     """``{reward: {task: {seed: result}}}`` of the runs finished with their config (see
-    :func:`finished_result`)."""
+    :func:`finished_result`); each result's ``"_run_dir"`` is its run's directory."""
     out: dict[str, dict[str, dict[int, dict]]] = {}
     for cfg in configs:
         result = finished_result(cfg)
         if result is not None:
+            result["_run_dir"] = Path(cfg.out)
             out.setdefault(cfg.reward, {}).setdefault(cfg.task, {})[cfg.seed] = result
     return out
 
 
 def read_result_tree(root: str | Path) -> dict[str, dict[str, dict[int, dict]]]:
     """``{label: {task: {seed: result}}}`` from ``root/<task>/<label>/seed<k>/result.json``
-    (a sweep directory, or the small files :func:`export_results` copied)."""
+    (a sweep directory, or the small files :func:`export_results` copied); each result's
+    ``"_run_dir"`` is its run's directory."""
     out: dict[str, dict[str, dict[int, dict]]] = {}
     for path in sorted(Path(root).glob("*/*/seed*/result.json")):
         seed_dir = path.parent
         label, task = seed_dir.parent.name, seed_dir.parent.parent.name
         seed = int(seed_dir.name[len("seed"):])
-        out.setdefault(label, {}).setdefault(task, {})[seed] = _load_result(path)
+        result = _load_result(path)
+        result["_run_dir"] = seed_dir
+        out.setdefault(label, {}).setdefault(task, {})[seed] = result
     return out
 
 
@@ -206,6 +210,73 @@ def export_results(configs: list[TrainConfig], dest: str | Path, *, label: str |
     return copied
 
 
+LAST_EVALS = 3
+# (key of a run's scores, the heading of its table)
+METRICS = (
+    ("norm_return", "Final normalised return"),
+    ("success_rate", "Final success rate"),
+    ("last_norm_return", f"Normalised return, mean of the last {LAST_EVALS} evaluations"),
+    ("last_success_rate", f"Success rate, mean of the last {LAST_EVALS} evaluations"),
+)
+# the metrics whose probabilities of improvement are tabled
+IMPROVEMENT_METRICS = ("norm_return", "success_rate")
+
+
+def run_scores(result: dict, run_dir: Path | None) -> dict[str, float]:
+    """A finished run's scores: its final normalised return and success rate (from
+    ``result.json``), and their means over the last :data:`LAST_EVALS` evaluations of its
+    ``log.csv`` (left out when the log is missing or has fewer evaluations)."""
+    from orca_torch.training.logs import read_log
+
+    out = {"norm_return": float(result["norm_return"]),
+           "success_rate": float(result["success_rate"])}
+    log_path = None if run_dir is None else Path(run_dir) / "log.csv"
+    if log_path is not None and log_path.exists():
+        rows = [r for r in read_log(log_path)
+                if all(r.get(k) not in (None, "") for k in ("norm_return", "success_rate"))]
+        if len(rows) >= LAST_EVALS:
+            last = rows[-LAST_EVALS:]
+            for key in ("norm_return", "success_rate"):
+                out[f"last_{key}"] = float(np.mean([float(r[key]) for r in last]))
+    return out
+
+
+def _cell(x: list[float], mean, iqm_) -> str:
+    return (f"{mean.value:.2f} [{mean.low:.2f}, {mean.high:.2f}] · IQM {iqm_.value:.2f} "
+            f"[{iqm_.low:.2f}, {iqm_.high:.2f}] ({len(x)})")
+
+
+def _metric_table(key: str, title: str, scores: dict, tasks: list[str], labels: list[str],
+                  common: list[str]) -> list[str]:
+    """One metric's markdown table: per task and label the mean and the IQM over seeds
+    with CIs, then the aggregate over the tasks every label has."""
+    from orca_torch.training.stats import aggregate_intervals, task_intervals
+
+    have = {r: {t: x for t, x in scores[r].items() if x} for r in labels}
+    have = {r: s for r, s in have.items() if s}
+    if not have:
+        return []
+    lines = [f"**{title}**", "", "| task | " + " | ".join(labels) + " |",
+             "|---|" + "---|" * len(labels)]
+    per_task = {r: task_intervals({r: s}, metrics=("mean", "iqm"))[r] for r, s in have.items()}
+    for t in tasks:
+        row = [t]
+        for r in labels:
+            iv = per_task.get(r, {}).get(t)
+            row.append("-" if iv is None else _cell(have[r][t], iv["mean"], iv["iqm"]))
+        lines.append("| " + " | ".join(row) + " |")
+    shared = [t for t in common if all(t in have.get(r, {}) for r in labels)]
+    if shared and len(have) == len(labels):
+        agg = aggregate_intervals({r: {t: have[r][t] for t in shared} for r in labels},
+                                  metrics=("mean", "iqm"))
+        what = ("all tasks × seeds" if len(shared) == len(tasks)
+                else f"tasks every label has ({', '.join(shared)}) × seeds")
+        lines.append(f"| **{what}** | " + " | ".join(
+            _cell([x for t in shared for x in have[r][t]], agg[r]["mean"], agg[r]["iqm"])
+            for r in labels) + " |")
+    return lines + [""]
+
+
 def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Path, *,
                    tasks: list[str] | None = None, labels: list[str] | None = None,
                    run_dirs: list[Path] | None = None, plots: bool = True,
@@ -215,16 +286,16 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
     ``curves.png`` when ``plots``). With ``configs`` (the sweep's), a run dir whose result
     was made with another config is listed as not counted and left out of the curves.
 
-    Per task and label: mean ± standard error and IQM of the final normalised return over
-    seeds with 95% stratified-bootstrap CIs, the final success rate and the largest |Q|;
-    then the aggregate IQM over tasks x seeds with its CI.
+    For each metric of :data:`METRICS` (final normalised return and success rate, and
+    their means over the last three evaluations), per task and label: the mean and the
+    IQM over seeds, each with its 95% stratified-bootstrap CI, and the number of seeds;
+    then both over tasks x seeds. Then the probability of improvement of every label over
+    every other (Agarwal et al. 2021) on the final normalised return and success rate, with
+    CIs; then one row per run. A result's ``run_dir`` (set by the readers) points at its
+    ``log.csv`` for the last evaluations.
     """
-    from orca_torch.training.stats import (
-        aggregate_intervals,
-        performance_profile,
-        plot_performance_profile,
-        task_intervals,
-    )
+    from orca_torch.training.stats import improvement_table, performance_profile
+    from orca_torch.training.stats import plot_performance_profile
 
     run_dirs = [Path(d) for d in run_dirs or []]
     other = _other_configs(run_dirs, configs)
@@ -237,53 +308,46 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
     labels = labels or list(results)
     tasks = tasks or list(dict.fromkeys(t for r in results.values() for t in r))
     done = {r: {t: results.get(r, {}).get(t, {}) for t in tasks} for r in labels}
-    scores = {r: {t: [v["norm_return"] for v in done[r][t].values()] for t in tasks
-                  if done[r][t]} for r in labels}
-    scores = {r: s for r, s in scores.items() if s}
+    per_run = {r: {t: [run_scores(v, v.get("_run_dir")) for v in done[r][t].values()]
+                   for t in tasks} for r in labels}
+    labels = [r for r in labels if any(per_run[r].values())]
     # per task, each label on its own; aggregates and profiles over the tasks every label
     # has (a sweep in progress may not have them all yet)
-    per_task = {r: task_intervals({r: s}, metrics=("mean", "iqm"))[r]
-                for r, s in scores.items()}
-    common = [t for t in tasks if all(t in s for s in scores.values())]
-    shared = {r: {t: s[t] for t in common} for r, s in scores.items()}
+    common = [t for t in tasks if all(per_run[r][t] for r in labels)]
+    by_metric = {key: {r: {t: [x[key] for x in per_run[r][t] if key in x] for t in tasks}
+                       for r in labels} for key, _ in METRICS}
+    steps = sorted({int(v["step"]) for r in labels for t in tasks for v in done[r][t].values()})
     lines = [
-        "Final normalised return over seeds: mean ± SE, IQM [95% stratified-bootstrap CI]; "
-        "final success rate; largest |Q| of any run.",
+        "Over seeds: mean [95% CI] · IQM [95% CI] (seeds), stratified bootstrap (Agarwal et "
+        "al. 2021). Normalised return: cumulative success over the scripted expert's on the "
+        "same scenes (finishing sooner scores higher; above 1: sooner than the expert). "
+        "Success rate: the fraction of evaluation episodes that succeed. "
+        + (f"Runs of {steps[0]} steps." if len(steps) == 1 else
+           f"Runs of different lengths ({', '.join(map(str, steps))} steps): compare with "
+           "care."),
         "",
-        "| task | " + " | ".join(labels) + " |",
-        "|---|" + "---|" * len(labels),
     ]
-    for t in tasks:
-        row = [t]
-        for r in labels:
-            runs = done[r][t]
-            if not runs:
-                row.append("-")
-                continue
-            x = np.array([v["norm_return"] for v in runs.values()])
-            se = x.std(ddof=1) / math.sqrt(len(x)) if len(x) > 1 else 0.0
-            iv = per_task[r][t]["iqm"]
-            succ = np.mean([v["success_rate"] for v in runs.values()])
-            qmax = max(float(v.get("q_abs_max", math.nan)) for v in runs.values())
-            steps = min(int(v["step"]) for v in runs.values())
-            row.append(f"{x.mean():.2f} ± {se:.2f}, IQM {iv.value:.2f} [{iv.low:.2f}, "
-                       f"{iv.high:.2f}]; succ {succ:.2f}; max \\|Q\\| {qmax:.3g} "
-                       f"({len(x)} seed{'s' * (len(x) != 1)}, {steps} steps)")
-        lines.append("| " + " | ".join(row) + " |")
-    agg = aggregate_intervals(shared, metrics=("iqm", "mean")) if common else {}
-    what = ("all tasks × seeds" if len(common) == len(tasks)
-            else f"tasks every label has ({', '.join(common) or 'none'}) × seeds")
-    lines.append(f"| **{what}** | " + " | ".join(
-        f"IQM {agg[r]['iqm'].value:.2f} [{agg[r]['iqm'].low:.2f}, {agg[r]['iqm'].high:.2f}], "
-        f"mean {agg[r]['mean'].value:.2f}" if r in agg else "-" for r in labels) + " |")
+    for key, title in METRICS:
+        lines += _metric_table(key, title, by_metric[key], tasks, labels, common)
+    if len(labels) > 1 and common:
+        for key in IMPROVEMENT_METRICS:
+            title = dict(METRICS)[key].lower()
+            lines += [f"**Probability of improvement, {title}** over {', '.join(common)}: "
+                      "P(a run of the row's label scores above one of the column's on the "
+                      "same task), ties a half; above 0.5 with a CI clear of it: the row is "
+                      "better.", "",
+                      improvement_table({r: {t: by_metric[key][r][t] for t in common}
+                                         for r in labels}), ""]
     lines += _per_run_table(run_dirs, other)
-    text = "\n".join(lines)
+    text = "\n".join(lines).rstrip("\n")
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out_dir / "table.md", text + "\n")
     if plots:
         try:
             if common:
+                shared = {r: {t: by_metric["norm_return"][r][t] for t in common}
+                          for r in labels}
                 plot_performance_profile(
                     performance_profile(shared), out_dir / "profile.png",
                     title="performance profile (final normalised return)"
@@ -337,13 +401,15 @@ def _per_run_table(run_dirs: list[Path],
     rows = _per_run_rows(run_dirs, other)
     if not rows:
         return []
-    return ["", "Per run: the final normalised return (or why there is none), the largest "
-            "|Q| of the critic on any sampled batch during training, and the largest mean "
-            "training return (10 episodes) over the first episode's, where a first-episode "
-            "factor fixed it (how far rewards grew).", "",
-            "| task | label | seed | final norm | max \\|Q\\| over the run | "
-            "largest \\|training return\\| / first episode's |", "|---|---|---|---|---|---|",
-            *rows]
+    return ["", "Per run: the final normalised return (or why there is none) and success "
+            f"rate, their means over the last {LAST_EVALS} evaluations, the largest |Q| of "
+            "the critic on any sampled batch during training, and the largest mean training "
+            "return (10 episodes) over the first episode's, where a first-episode factor "
+            "fixed it (how far rewards grew).", "",
+            "| task | label | seed | final norm | final success | last "
+            f"{LAST_EVALS}: norm / success | max \\|Q\\| over the run | "
+            "largest \\|training return\\| / first episode's |",
+            "|---|---|---|---|---|---|---|---|", *rows]
 
 
 def _per_run_rows(run_dirs: list[Path], other: dict[Path, tuple[str, list[str]]]
@@ -374,13 +440,18 @@ def _per_run_rows(run_dirs: list[Path], other: dict[Path, tuple[str, list[str]]]
         last = (f"after step {int(float(log[-1]['step']))}; last "
                 f"{float(log[-1]['norm_return']):.2f}" if log else "before its first evaluation")
         how, fields = other.get(d, ("", []))
+        success = last_k = "-"
         if how == "made":
             final = (f"not counted (made with another {', '.join(fields)}; its final "
                      f"{_load_result(d / 'result.json')['norm_return']:.2f})")
         elif how == "started":
             final = f"not counted (started with another {', '.join(fields)}; {last})"
         elif (d / "result.json").exists() and error is None:
-            final = f"{_load_result(d / 'result.json')['norm_return']:.2f}"
+            sc = run_scores(_load_result(d / "result.json"), d)
+            final = f"{sc['norm_return']:.2f}"
+            success = f"{sc['success_rate']:.2f}"
+            if "last_norm_return" in sc:
+                last_k = f"{sc['last_norm_return']:.2f} / {sc['last_success_rate']:.2f}"
         elif (d / "result.json").exists():
             final = f"not counted ({error[:80]})"
         elif error is not None:
@@ -388,7 +459,8 @@ def _per_run_rows(run_dirs: list[Path], other: dict[Path, tuple[str, list[str]]]
         else:
             final = f"unfinished ({last})"
         rows.append(f"| {d.parent.parent.name} | {d.parent.name} | {d.name[len('seed'):]} | "
-                    f"{final} | {max(q) if q else math.nan:.3g} | {growth} |")
+                    f"{final} | {success} | {last_k} | {max(q) if q else math.nan:.3g} | "
+                    f"{growth} |")
     return rows
 
 

@@ -61,6 +61,8 @@ __all__ = [
     "task_intervals",
     "aggregate_intervals",
     "performance_profile",
+    "probability_of_improvement",
+    "improvement_table",
     "default_taus",
     "interval_table",
     "plot_performance_profile",
@@ -379,6 +381,78 @@ def aggregate_intervals(
         }
         for method, tasks in data.items()
     }
+
+
+def _pairwise_improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """P(X > Y) of one task: the fraction of (run of X, run of Y) pairs that X wins, a tie
+    counting a half; ``x`` ``(R, n)``, ``y`` ``(R, k)`` -> ``(R,)``."""
+    a, b = x[..., :, None], y[..., None, :]
+    return ((a > b).mean((-2, -1)) + 0.5 * (a == b).mean((-2, -1)))
+
+
+def probability_of_improvement(
+    scores: Scores,
+    x: str,
+    y: str,
+    *,
+    n_resamples: int = 5000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> Interval:
+    """The probability that method ``x`` beats method ``y`` on a task (Agarwal et al. 2021).
+
+    ``P(X > Y) = mean over tasks of P(X_t > Y_t)``, where ``P(X_t > Y_t)`` is the fraction of
+    pairs (a run of ``x``, a run of ``y``) on task ``t`` in which ``x`` scores higher, a tie
+    counting a half (the Mann-Whitney U statistic over ``n * k``). 0.5: neither is better;
+    a CI that excludes 0.5 says which is. The interval is the stratified bootstrap: the runs
+    of ``x`` and of ``y`` are resampled independently within each task.
+
+    Args:
+        scores: ``scores[method][task] = [score per seed]`` (see :func:`check_scores`); the
+            tasks the two methods share are compared (every method covers the same tasks).
+        x, y: the two methods.
+        n_resamples, confidence, seed: as in :func:`aggregate_intervals`.
+
+    Returns:
+        ``Interval(P(X > Y), low, high)``.
+
+    Example:
+        >>> s = {"a": {"t": [1.0, 2.0]}, "b": {"t": [0.0, 2.0]}}
+        >>> probability_of_improvement(s, "a", "b").value  # pairs: 1>0, 1<2, 2>0, 2=2
+        0.625
+    """
+    data = check_scores(scores)
+    for name in (x, y):
+        if name not in data:
+            raise ValueError(f"no method {name!r} in the scores; they have {list(data)}.")
+    if x == y:
+        raise ValueError(f"compare two different methods, got {x!r} twice.")
+    tasks = sorted(data[x])
+    strata = [arr for t in tasks for arr in (data[x][t], data[y][t])]
+
+    def stat(*samples: np.ndarray) -> np.ndarray:
+        return np.mean([_pairwise_improvement(samples[i], samples[i + 1])
+                        for i in range(0, len(samples), 2)], axis=0)
+
+    return _interval(strata, stat, n_resamples, confidence, seed)
+
+
+def improvement_table(scores: Scores, *, digits: int = 2, **kwargs: Any) -> str:
+    """A markdown table of :func:`probability_of_improvement` for every ordered pair: the
+    row's method against the column's, ``P [low, high]`` (kwargs go to it)."""
+    methods = list(check_scores(scores))
+    lines = ["| P(row > column) | " + " | ".join(methods) + " |",
+             "|---|" + "---|" * len(methods)]
+    for a in methods:
+        cells = []
+        for b in methods:
+            if a == b:
+                cells.append("-")
+                continue
+            iv = probability_of_improvement(scores, a, b, **kwargs)
+            cells.append(f"{iv.value:.{digits}f} [{iv.low:.{digits}f}, {iv.high:.{digits}f}]")
+        lines.append(f"| {a} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def default_taus(scores: Scores, num: int = 101) -> np.ndarray:

@@ -1,0 +1,95 @@
+"""The protocol's report: every metric reviewers ask for, computed from the run files."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from orca_torch.training.logs import LOG_FIELDS
+from orca_torch.training.protocol import tree_report
+from orca_torch.training.stats import iqm, probability_of_improvement
+
+
+def _run(d: Path, norms: list[float], successes: list[float]) -> None:
+    """A finished run: one log row per evaluation, result.json from the last."""
+    d.mkdir(parents=True)
+    rows = [",".join(LOG_FIELDS)]
+    for i, (n, s) in enumerate(zip(norms, successes, strict=True)):
+        row = {"step": str(10_000 * (i + 1)), "norm_return": repr(n), "success_rate": repr(s)}
+        rows.append(",".join(row.get(k, "") for k in LOG_FIELDS))
+    (d / "log.csv").write_text("\n".join(rows) + "\n")
+    (d / "result.json").write_text(json.dumps({
+        "step": 10_000 * len(norms), "norm_return": norms[-1], "success_rate": successes[-1],
+        "config": {}}))
+
+
+def _cell(line: str, column: int) -> str:
+    return [c.strip() for c in line.strip("|").split("|")][column]
+
+
+def _table(text: str, title: str) -> list[str]:
+    block = text.split(f"**{title}**", 1)[1].strip().split("\n\n", 1)[0]
+    return block.splitlines()
+
+
+def test_report_gives_success_beside_return_last_evaluations_and_improvement(tmp_path):
+    rng = np.random.default_rng(5)
+    runs = {}
+    for label in ("orca", "temporal_ot"):
+        for task in ("a", "b"):
+            for seed in range(4):
+                norms = [float(x) for x in np.round(rng.random(5) * 1.3, 3)]
+                succ = [float(x) for x in np.round(rng.random(5), 1)]
+                _run(tmp_path / task / label / f"seed{seed}", norms, succ)
+                runs[(label, task, seed)] = (norms, succ)
+    text = tree_report(tmp_path, plots=False)
+    for title, pick in [
+        ("Final normalised return", lambda n, s: n[-1]),
+        ("Final success rate", lambda n, s: s[-1]),
+        ("Normalised return, mean of the last 3 evaluations", lambda n, s: np.mean(n[-3:])),
+        ("Success rate, mean of the last 3 evaluations", lambda n, s: np.mean(s[-3:])),
+    ]:
+        lines = _table(text, title)
+        assert lines[0] == "| task | orca | temporal_ot |", lines
+        for col, label in ((1, "orca"), (2, "temporal_ot")):
+            for line, task in zip(lines[2:4], ("a", "b"), strict=True):
+                x = [pick(*runs[(label, task, s)]) for s in range(4)]
+                cell = _cell(line, col)
+                assert cell.startswith(f"{np.mean(x):.2f} [") and cell.endswith(" (4)")
+                assert f"· IQM {iqm(x):.2f} [" in cell
+            pooled = [pick(*runs[(label, t, s)]) for t in "ab" for s in range(4)]
+            agg = _cell(lines[4], col)
+            assert lines[4].startswith("| **all tasks × seeds** |")
+            assert agg.startswith(f"{np.mean(pooled):.2f} [") and agg.endswith(" (8)")
+    for title, key in [("final normalised return", 0), ("final success rate", 1)]:
+        table = text.split(f"**Probability of improvement, {title}**", 1)[1]
+        table = table.split("\n\n")[1].splitlines()
+        scores = {lb: {t: [runs[(lb, t, s)][key][-1] for s in range(4)] for t in "ab"}
+                  for lb in ("orca", "temporal_ot")}
+        want = probability_of_improvement(scores, "orca", "temporal_ot")
+        assert table[2] == (f"| orca | - | {want.value:.2f} [{want.low:.2f}, "
+                            f"{want.high:.2f}] |"), table
+    # per run: final success and the last-3 means
+    norms, succ = runs[("orca", "a", 0)]
+    assert (f"| a | orca | 0 | {norms[-1]:.2f} | {succ[-1]:.2f} | {np.mean(norms[-3:]):.2f} / "
+            f"{np.mean(succ[-3:]):.2f} |") in text
+
+
+def test_runs_with_fewer_evaluations_have_no_last_three_mean(tmp_path):
+    _run(tmp_path / "a" / "orca" / "seed0", [0.5, 0.7], [1.0, 1.0])
+    text = tree_report(tmp_path, plots=False)
+    assert "mean of the last 3" not in text.split("Per run")[0]
+    assert "| a | orca | 0 | 0.70 | 1.00 | - |" in text
+
+
+def test_a_log_without_the_metric_is_not_averaged_as_zero(tmp_path):
+    d = tmp_path / "a" / "orca" / "seed0"
+    _run(d, [0.5, 0.7, 0.9], [1.0, 1.0, 1.0])
+    lines = (d / "log.csv").read_text().splitlines()
+    col = LOG_FIELDS.index("success_rate")
+    blank = [lines[0]] + [",".join("" if i == col else v for i, v in enumerate(r.split(",")))
+                          for r in lines[1:]]
+    (d / "log.csv").write_text("\n".join(blank) + "\n")
+    assert "| a | orca | 0 | 0.90 | 1.00 | - |" in tree_report(tmp_path, plots=False)
