@@ -294,8 +294,11 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
     CIs; then one row per run. A result's ``run_dir`` (set by the readers) points at its
     ``log.csv`` for the last evaluations.
     """
-    from orca_torch.training.stats import improvement_table, performance_profile
-    from orca_torch.training.stats import plot_performance_profile
+    from orca_torch.training.stats import (
+        improvement_table,
+        performance_profile,
+        plot_performance_profile,
+    )
 
     run_dirs = [Path(d) for d in run_dirs or []]
     other = _other_configs(run_dirs, configs)
