@@ -35,20 +35,43 @@ def gym_seed(seed: int | None) -> int | None:
     return seed % 2**32
 
 
-def check_env_options(size: int, action_repeat: int) -> None:
-    """Checks the pixel size and action repeat shared by every task suite's env factory."""
-    if not isinstance(size, int) or size < 8:
-        raise ValueError(f"size must be an int >= 8 (pixels per side), got {size!r}")
+def check_env_options(size: int, action_repeat: int, reward_size: int | None = None) -> None:
+    """Checks the pixel sizes and action repeat shared by every task suite's env factory."""
+    for name, value in (("size", size), ("reward_size", reward_size)):
+        if value is None and name == "reward_size":
+            continue
+        if isinstance(value, bool) or not isinstance(value, int) or value < 8:
+            raise ValueError(f"{name} must be an int >= 8 (pixels per side), got {value!r}")
     if not isinstance(action_repeat, int) or action_repeat < 1:
         raise ValueError(f"action_repeat must be an int >= 1, got {action_repeat!r}")
+
+
+def render_size(pixels: bool, size: int, reward_size: int | None) -> int | None:
+    """The size an env renders at: the largest of the frames it gives (None: it renders
+    nothing). One render per step serves both the agent's and the reward's frames."""
+    sizes = ([size] if pixels else []) + ([reward_size] if reward_size else [])
+    return max(sizes) if sizes else None
+
+
+def resize_frame(frame: np.ndarray, size: int) -> np.ndarray:
+    """``(H, W, 3)`` uint8 -> ``(size, size, 3)`` uint8, bilinear with antialiasing (the
+    same filter the frame encoders use), rounded to the nearest integer."""
+    if frame.shape[0] == size and frame.shape[1] == size:
+        return frame
+    x = torch.from_numpy(np.ascontiguousarray(frame)).permute(2, 0, 1)[None].float()
+    y = torch.nn.functional.interpolate(x, size=(size, size), mode="bilinear",
+                                        antialias=True, align_corners=False)
+    return y[0].permute(1, 2, 0).round_().clamp_(0, 255).to(torch.uint8).numpy()
 
 
 class TaskAdapter(gym.Wrapper):
     """Action repeat, horizon, time feature, pixels and ``success`` around a gymnasium env.
 
     Observations are a dict: ``"observation"`` (float32 state, plus the elapsed fraction
-    ``t / horizon`` as its last entry when ``time_feature``) and, when ``pixels``,
-    ``"pixels"`` (``(size, size, 3)`` uint8). ``info["success"]`` is a bool.
+    ``t / horizon`` as its last entry when ``time_feature``), when ``pixels``, ``"pixels"``
+    (``(size, size, 3)`` uint8), and when ``reward_size``, ``"reward_pixels"`` (the same
+    camera at ``reward_size``, for a frame reward): one render per step at the larger size,
+    the other resized from it. ``info["success"]`` is a bool.
 
     Args:
         env: a gymnasium env; with ``pixels`` it must have been made with
@@ -58,6 +81,10 @@ class TaskAdapter(gym.Wrapper):
         action_repeat: env steps per agent step; rewards are summed, the last info is kept.
         time_feature: append ``t / horizon`` to the state.
         pixels: add rendered frames.
+        size: the size of ``"pixels"`` (default: the env's render size).
+        reward_size: also give ``"reward_pixels"`` at this size (None: not).
+        shadows: render shadows and reflections (MuJoCo's defaults); False turns both off,
+            about 4.6x faster with software rendering (0.028 against 0.13 s a frame).
         camera: the camera name, used to detect upside-down cameras.
         success_fn: ``info -> bool`` for envs whose info has no ``"success"``.
         state_fn: ``raw observation -> state`` (default: the observation itself).
@@ -72,6 +99,9 @@ class TaskAdapter(gym.Wrapper):
         action_repeat: int = 1,
         time_feature: bool = True,
         pixels: bool = False,
+        size: int | None = None,
+        reward_size: int | None = None,
+        shadows: bool = True,
         camera: str | None = None,
         success_fn: Callable[[dict[str, Any]], bool] | None = None,
         state_fn: Callable[[np.ndarray], np.ndarray] | None = None,
@@ -82,6 +112,9 @@ class TaskAdapter(gym.Wrapper):
         self.action_repeat = int(action_repeat)
         self.time_feature = bool(time_feature)
         self.pixels = bool(pixels)
+        self.reward_size = reward_size
+        self.shadows = bool(shadows)
+        self._lite_set = False
         self.camera = camera
         self._success_fn = success_fn
         self._state_fn = state_fn
@@ -97,11 +130,21 @@ class TaskAdapter(gym.Wrapper):
                 low.astype(np.float32), high.astype(np.float32), dtype=np.float32
             )
         }
-        if self.pixels:
+        if self.pixels or reward_size:
             ensure_rendering()
             width = int(getattr(env.unwrapped, "width", 0) or 0)
             height = int(getattr(env.unwrapped, "height", 0) or 0)
-            spaces["pixels"] = gym.spaces.Box(0, 255, (height, width, 3), dtype=np.uint8)
+            self.size = int(size) if size else height
+            if self.pixels:
+                spaces["pixels"] = gym.spaces.Box(0, 255, (self.size, self.size, 3),
+                                                  dtype=np.uint8)
+            if reward_size:
+                spaces["reward_pixels"] = gym.spaces.Box(0, 255, (reward_size, reward_size, 3),
+                                                         dtype=np.uint8)
+            if max(self.size if self.pixels else 0, reward_size or 0) > min(height, width):
+                raise ValueError(f"the env renders {height}x{width} frames, smaller than the "
+                                 f"frames asked ({self.size}, reward {reward_size}): make it "
+                                 f"with render_size(...)'s size")
         self.observation_space = gym.spaces.Dict(spaces)
 
     @property
@@ -116,6 +159,8 @@ class TaskAdapter(gym.Wrapper):
 
     def render_frame(self) -> np.ndarray:
         """One ``(H, W, 3)`` uint8 frame of the current scene, the right way up."""
+        if not self.shadows and not self._lite_set:
+            self._render_without_shadows()
         frame = self.env.render()
         if self._flip is None:
             unwrapped = self.env.unwrapped
@@ -126,13 +171,30 @@ class TaskAdapter(gym.Wrapper):
             frame = frame[::-1, ::-1]
         return np.ascontiguousarray(frame, dtype=np.uint8)
 
+    def _render_without_shadows(self) -> None:
+        import mujoco
+
+        renderer = getattr(self.env.unwrapped, "mujoco_renderer", None)
+        if renderer is None or not hasattr(renderer, "_get_viewer"):
+            raise RuntimeError(
+                "shadows=False needs gymnasium's MujocoRenderer (env.unwrapped.mujoco_renderer),"
+                f" which {type(self.env.unwrapped).__name__} lacks; render with shadows.")
+        scene = renderer._get_viewer("rgb_array").scn
+        scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        self._lite_set = True
+
     def _observe(self, raw: np.ndarray) -> dict[str, np.ndarray]:
         state = self.state(raw)
         if self.time_feature:
             state = np.append(state, np.float32(self._t / self.horizon)).astype(np.float32)
         out = {"observation": state}
-        if self.pixels:
-            out["pixels"] = self.render_frame()
+        if self.pixels or self.reward_size:
+            frame = self.render_frame()
+            if self.pixels:
+                out["pixels"] = resize_frame(frame, self.size)
+            if self.reward_size:
+                out["reward_pixels"] = resize_frame(frame, self.reward_size)
         return out
 
     def _success(self, info: dict[str, Any]) -> bool:

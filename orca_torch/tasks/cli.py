@@ -38,13 +38,16 @@ def _collect(args: argparse.Namespace) -> int:
         raise _usage(f"--seeds must be >= 0, got {args.seeds}")
     if args.size < 8:
         raise _usage(f"--size must be >= 8 pixels, got {args.size}")
+    if not args.shadows and not args.pixels:
+        raise _usage("--no-shadows is about rendering frames: add --pixels or drop it")
     tasks = task_names() if args.task == "all" else [args.task]
     out = Path(args.out)
     jobs = [(task, seed) for task in tasks for seed in args.seeds]
     for task, seed in tqdm(jobs, desc="demos", disable=len(jobs) == 1):
         start = time.perf_counter()
         demo = collect_demo(
-            task, seed=seed, pixels=args.pixels, size=args.size, progress=True
+            task, seed=seed, pixels=args.pixels, size=args.size, progress=True,
+            **({} if args.shadows else {"shadows": False})
         )
         path = save_demo(demo, out / f"{task}_seed{seed}{args.format}")
         first = int(demo.get("success").float().argmax())
@@ -221,6 +224,9 @@ def register(subparsers) -> None:
     collect.add_argument("--seeds", type=int, nargs="+", default=[0], help="scene seeds")
     collect.add_argument("--pixels", action="store_true", help="render frames (slow on CPU)")
     collect.add_argument("--size", type=int, default=224, help="frame size in pixels")
+    collect.add_argument("--no-shadows", dest="shadows", action="store_false",
+                         help="with --pixels: render without shadows and reflections (for "
+                              "'train --no-shadows'; about 4.6x faster)")
     collect.add_argument("--out", default="demos", help="output folder")
     collect.add_argument("--format", choices=[".pt", ""], default=".pt",
                          help="'.pt' file, or '' for a memory-mapped TensorDict folder")

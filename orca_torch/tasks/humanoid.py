@@ -228,20 +228,22 @@ def make_gym_env(
     action_repeat: int = DEFAULT_ACTION_REPEAT,
     seed: int | None = None,
     time_feature: bool = True,
+    reward_size: int | None = None,
 ):
     """The gymnasium-level env behind :func:`make_env` (also renders the demos)."""
     import gymnasium as gym
 
-    from orca_torch.tasks._gym import TaskAdapter, check_env_options, gym_seed
+    from orca_torch.tasks._gym import TaskAdapter, check_env_options, gym_seed, render_size
 
     spec = get_pose_task(task)
-    check_env_options(size, action_repeat)
+    check_env_options(size, action_repeat, reward_size)
     kwargs = {}
-    if pixels:
+    rendered = render_size(pixels, size, reward_size)
+    if rendered:
         from orca_torch.tasks._render import ensure_rendering
 
         ensure_rendering()
-        kwargs = dict(render_mode="rgb_array", width=size, height=size)
+        kwargs = dict(render_mode="rgb_array", width=rendered, height=rendered)
     env = gym.make(
         "Humanoid-v5",
         max_episode_steps=spec.horizon * action_repeat,
@@ -255,6 +257,8 @@ def make_gym_env(
         action_repeat=action_repeat,
         time_feature=time_feature,
         pixels=pixels,
+        size=size,
+        reward_size=reward_size,
     )
     if seed is not None:
         seed = gym_seed(seed)
@@ -272,6 +276,7 @@ def make_env(
     seed: int | None = None,
     time_feature: bool = True,
     device: str | torch.device | None = None,
+    reward_size: int | None = None,
 ):
     """A TorchRL env for a Humanoid pose-sequence task.
 
@@ -288,6 +293,7 @@ def make_env(
         seed: seeds the initial-state noise.
         time_feature: append the elapsed-time fraction.
         device: the TorchRL env's device.
+        reward_size: also render ``"reward_pixels"`` for a frame reward at this size.
 
     Returns:
         A ``torchrl.envs.GymWrapper``.
@@ -296,7 +302,7 @@ def make_env(
 
     adapter = make_gym_env(
         task, pixels=pixels, size=size, action_repeat=action_repeat, seed=seed,
-        time_feature=time_feature,
+        time_feature=time_feature, reward_size=reward_size,
     )
     return wrap_torchrl(adapter, device=device)
 

@@ -104,6 +104,8 @@ def make_gym_env(
     seed: int | None = None,
     time_feature: bool = True,
     camera: str | None = None,
+    reward_size: int | None = None,
+    shadows: bool = True,
 ):
     """The gymnasium-level env behind :func:`make_env` (used directly to collect demos).
 
@@ -113,17 +115,19 @@ def make_gym_env(
     import gymnasium as gym
     import metaworld  # noqa: F401  (registers the Meta-World/* ids)
 
-    from orca_torch.tasks._gym import TaskAdapter, check_env_options, gym_seed
+    from orca_torch.tasks._gym import TaskAdapter, check_env_options, gym_seed, render_size
 
     spec = get_task(task)
-    check_env_options(size, action_repeat)
+    check_env_options(size, action_repeat, reward_size)
     camera = camera or spec.camera
     kwargs = {}
-    if pixels:
+    rendered = render_size(pixels, size, reward_size)
+    if rendered:
         from orca_torch.tasks._render import ensure_rendering
 
         ensure_rendering()
-        kwargs = dict(render_mode="rgb_array", camera_name=camera, width=size, height=size)
+        kwargs = dict(render_mode="rgb_array", camera_name=camera, width=rendered,
+                      height=rendered)
     max_env_steps = spec.horizon * action_repeat
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # MT1's goal dims have low == high: replaced below
@@ -147,6 +151,9 @@ def make_gym_env(
         action_repeat=action_repeat,
         time_feature=time_feature,
         pixels=pixels,
+        size=size,
+        reward_size=reward_size,
+        shadows=shadows,
         camera=camera,
         state_space=state_space,
     )
@@ -162,6 +169,8 @@ def make_env(
     time_feature: bool = True,
     camera: str | None = None,
     device: str | torch.device | None = None,
+    reward_size: int | None = None,
+    shadows: bool = True,
 ):
     """A TorchRL env for one of the paper's Metaworld tasks.
 
@@ -169,8 +178,10 @@ def make_env(
     default randomisation), from a generator seeded by ``seed``. Episodes are truncated at
     the task's horizon (in agent steps). Entries: ``"observation"`` (float32, 39 state dims
     plus ``t / horizon`` when ``time_feature``), ``"pixels"`` (``(size, size, 3)`` uint8,
-    when ``pixels``), ``"success"`` (``(1,)`` bool), ``"reward"`` (Metaworld's dense reward,
-    summed over the repeated steps), ``"done"`` / ``"terminated"`` / ``"truncated"``.
+    when ``pixels``), ``"reward_pixels"`` (``(reward_size, reward_size, 3)`` uint8, the same
+    camera and render, when ``reward_size``), ``"success"`` (``(1,)`` bool), ``"reward"``
+    (Metaworld's dense reward, summed over the repeated steps), ``"done"`` /
+    ``"terminated"`` / ``"truncated"``.
 
     Args:
         task: a name from :data:`METAWORLD_TASKS`.
@@ -181,6 +192,10 @@ def make_env(
         time_feature: append the elapsed-time fraction to the state.
         camera: override the task's camera.
         device: the TorchRL env's device.
+        reward_size: also render the frames of a frame reward at this size (one render a
+            step serves both).
+        shadows: False renders without shadows and reflections (faster; see
+            :class:`~orca_torch.tasks._gym.TaskAdapter`).
 
     Returns:
         A ``torchrl.envs.GymWrapper``.
@@ -200,6 +215,8 @@ def make_env(
         seed=seed,
         time_feature=time_feature,
         camera=camera,
+        reward_size=reward_size,
+        shadows=shadows,
     )
     return wrap_torchrl(adapter, device=device)
 
@@ -367,6 +384,7 @@ def collect_metaworld_demo(
     full_episode: bool = False,
     max_attempts: int = 5,
     progress: bool = False,
+    shadows: bool = True,
 ):
     """Runs Metaworld's scripted expert until it succeeds; returns the Demo.
 
@@ -388,6 +406,7 @@ def collect_metaworld_demo(
         full_episode: run to the horizon instead of stopping after the success hold.
         max_attempts: episodes to try before giving up.
         progress: show a tqdm progress bar.
+        shadows: False renders without shadows and reflections (as the learner's env must).
 
     Returns:
         A Demo TensorDict (see :mod:`orca_torch.tasks.demo`).
@@ -406,7 +425,7 @@ def collect_metaworld_demo(
         raise ValueError(f"max_attempts must be an int >= 1, got {max_attempts!r}")
     env = make_gym_env(
         spec, pixels=pixels, size=size, action_repeat=action_repeat, seed=seed,
-        time_feature=False, camera=camera,
+        time_feature=False, camera=camera, shadows=shadows,
     )
     policy = expert_policy(spec)
     hold = success_hold_steps(spec.horizon)
@@ -460,7 +479,7 @@ def collect_metaworld_demo(
             task=spec.name, suite="metaworld", kind="expert", seed=seed, attempt=attempt,
             horizon=spec.horizon, action_repeat=action_repeat, fps=fps,
             camera=(camera or spec.camera) if pixels else None,
-            size=size if pixels else None,
+            size=size if pixels else None, shadows=shadows if pixels else None,
         ),
     )
 

@@ -137,21 +137,28 @@ def make_env(
     seed: int | None = None,
     time_feature: bool = True,
     device: str | torch.device | None = None,
+    reward_size: int | None = None,
+    shadows: bool = True,
 ):
     """A TorchRL env for any task (see :func:`orca_torch.tasks.metaworld.make_env` and
-    :func:`orca_torch.tasks.humanoid.make_env`).
+    :func:`orca_torch.tasks.humanoid.make_env`); ``reward_size`` adds ``"reward_pixels"``,
+    the frames of a frame reward, from the same render as ``"pixels"``; ``shadows=False``
+    renders without shadows and reflections (Metaworld tasks).
 
     Example:
         >>> env = make_env("door-open-v3", seed=0)  # doctest: +SKIP
     """
     kwargs = dict(
         pixels=pixels, size=size, action_repeat=action_repeat, seed=seed,
-        time_feature=time_feature, device=device,
+        time_feature=time_feature, device=device, reward_size=reward_size,
     )
     if _suite(task) == "metaworld":
         from orca_torch.tasks.metaworld import make_env as make
 
-        return make(task, **kwargs)
+        return make(task, shadows=shadows, **kwargs)
+    if not shadows:
+        raise ValueError(f"shadows=False is for the Metaworld tasks; {task!r} is a Humanoid "
+                         f"task, which renders as Gymnasium's Humanoid-v5 does.")
     from orca_torch.tasks.humanoid import make_env as make
 
     return make(task, **kwargs)
