@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -552,6 +553,9 @@ class TrajectoryRewardTransform(Transform):
         reward_key: the reward entry when ``reward_module`` is None.
         check_complete: refuse batches with partial trajectories.
         is_init_key: the ``InitTracker`` key checked at trajectory starts where present.
+        exclude_keys: entries read by the reward only, left out of what is stored once the
+            batch is relabelled (e.g. the 224x224 frames of a frame reward beside an agent's
+            84x84 pixels: 150 KB a step that sampling never needs).
 
     Attributes:
         last_returns: ``(S,)`` the summed one-step rewards of each trajectory of the latest
@@ -580,6 +584,7 @@ class TrajectoryRewardTransform(Transform):
         reward_key: NestedKey = ("next", "reward"),
         check_complete: bool = True,
         is_init_key: NestedKey | None = "is_init",
+        exclude_keys: Sequence[NestedKey] = (),
     ) -> None:
         if reward_module is not None and not isinstance(
             reward_module, (SequenceReward, RewardSchedule)
@@ -606,6 +611,7 @@ class TrajectoryRewardTransform(Transform):
         self.reward_key = out_key
         self.check_complete = bool(check_complete)
         self.is_init_key = is_init_key
+        self.exclude_keys = [unravel_key(k) for k in exclude_keys]
         self.last_returns: Tensor | None = None
         self.last_lengths: Tensor | None = None
 
@@ -688,6 +694,8 @@ class TrajectoryRewardTransform(Transform):
         self.last_lengths = lengths
         if self.n_steps > 1:
             tensordict = self._n_step(tensordict, index, lengths, per_step)
+        if self.exclude_keys:
+            tensordict = tensordict.exclude(*self.exclude_keys)
         return tensordict
 
     def _n_step(
