@@ -40,14 +40,31 @@ __all__ = [
 # ---------------------------------------------------------------------------- demos, rewards
 def build_demos(cfg: TrainConfig) -> list[TensorDictBase]:
     """The run's demos: loaded from ``cfg.demos`` (checked to be of ``cfg.task``) or
-    collected from the scripted expert, then misaligned when ``cfg.misaligned`` is set."""
+    collected from the scripted expert, then misaligned when ``cfg.misaligned`` is set.
+
+    With ``--reward-input pixels`` every demo needs frames (a video-only demo, from
+    ``orca-torch demos import``, is enough) and collected demos render them at
+    ``--reward-size`` from the task's camera; state rewards need the demo's states."""
     from orca_torch.tasks import collect_demo, demo_meta, load_demo, misalign, task_spec
     from orca_torch.tasks.demo import check_demo
 
+    frames = cfg.reward_input == "pixels"
     demos = []
     for path in cfg.demos:
         demo = load_demo(path)
-        check_demo(demo, states=True, what=f"--demo {path}")  # a video-only demo: say so
+        # a state reward refuses a video-only demo, saying so
+        check_demo(demo, states=not frames, what=f"--demo {path}")
+        if frames and "pixels" not in demo.keys():
+            raise ValueError(f"--demo {path} has no frames ('pixels'), which --reward-input "
+                             f"pixels compares: collect it with frames (orca-torch demos "
+                             f"collect --pixels) or import a video (orca-torch demos import).")
+        shadows = demo_meta(demo).get("shadows")
+        if frames and shadows is not None and bool(shadows) != cfg.shadows:
+            raise ValueError(
+                f"--demo {path} was rendered {'with' if shadows else 'without'} shadows and "
+                f"this run renders {'with' if cfg.shadows else 'without'}: the reward would "
+                f"compare differently lit frames. "
+                + ("Drop --no-shadows." if shadows else "Add --no-shadows."))
         task = demo_meta(demo).get("task")
         if task is not None and task != cfg.task:
             raise ValueError(
@@ -55,10 +72,13 @@ def build_demos(cfg: TrainConfig) -> list[TensorDictBase]:
             )
         demos.append(demo)
     if not demos:
-        demos = [collect_demo(cfg.task, seed=cfg.demo_seed + i, pixels=False)
+        kw = ({"pixels": True, "size": cfg.reward_size, "shadows": cfg.shadows} if frames
+              else {"pixels": False})
+        demos = [collect_demo(cfg.task, seed=cfg.demo_seed + i, **kw)
                  for i in range(cfg.num_demos)]
     for path, demo in zip(cfg.demos or ["(collected)"] * len(demos), demos, strict=True):
-        task_spec(cfg.task).check_states(demo.get("state"), f"the states of demo {path}")
+        if "state" in demo.keys():
+            task_spec(cfg.task).check_states(demo.get("state"), f"the states of demo {path}")
     if cfg.misaligned:
         # saved=True: a config saved by an earlier version may read "fast" (level 1); the
         # command line refuses that (TrainConfig.validate)
@@ -86,15 +106,23 @@ def build_reward(cfg: TrainConfig, demos: list[TensorDictBase]
     from orca_torch.tasks import task_spec
 
     task = task_spec(cfg.task)
-    features = task.reward_features(demos)
-    states = [d.get("state") for d in demos]
+    if cfg.reward_input == "pixels":
+        inputs = [d.get("pixels") for d in demos]
+        encoder = frame_encoder(cfg)
+        # the frames the envs render for the reward (:func:`make_envs`), one encoder for
+        # every stage of a schedule (the demos are encoded once per module)
+        features = {"encoder": encoder, "in_key": ("next", REWARD_FRAMES),
+                    "demo_key": "pixels"}
+    else:
+        inputs = [d.get("state") for d in demos]
+        features = task.reward_features(demos)
 
     def make(name: str, scale: str | float | None) -> SequenceReward:
         options = task.options_for(name)
         if cfg.tau is not None and "tau" in reward_fn_defaults(name):
             options["tau"] = cfg.tau
         return SequenceReward(
-            name, states, metric=cfg.metric, context=cfg.context,
+            name, inputs, metric=cfg.cost_metric, context=cfg.context,
             scale=scale,
             reward_limit=cfg.reward_limit, **features, **options,
         )
@@ -108,6 +136,28 @@ def build_reward(cfg: TrainConfig, demos: list[TensorDictBase]
     return RewardSchedule([(m, steps) for m, (_, steps) in zip(modules, spec.stages,
                                                                 strict=True)]
                           ).to(cfg.torch_device)
+
+
+REWARD_FRAMES = "reward_pixels"  # the envs' frames for a frame reward (never stored)
+
+
+def frame_encoder(cfg: TrainConfig):
+    """The frozen frame encoder of ``--reward-input pixels``: ImageNet ResNet-50, layer-4
+    features, at ``--reward-size``, from ``--encoder-weights`` (``random``: random weights,
+    with the encoder's warning)."""
+    import warnings
+
+    from orca_torch.encoders import ResNetEncoder
+
+    weights = None if cfg.encoder_weights == "random" else cfg.encoder_weights
+    if weights is None:
+        warnings.warn("--encoder-weights random: the frame encoder's ResNet-50 has random "
+                      "weights, so the rewards are not the paper's (a test of the pixel "
+                      "path); pass a resnet50 weights file for real runs.", UserWarning,
+                      stacklevel=2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # the encoder's own: said above
+        return ResNetEncoder(weights=weights, size=cfg.reward_size)
 
 
 def build_gaifo(cfg: TrainConfig, demos: list[TensorDictBase]):
@@ -154,8 +204,10 @@ def build_replay_buffer(cfg: TrainConfig, agent, reward, gaifo, run_dir: Path, h
         transform = GAIfORewardTransform(gaifo)
     else:
         n = agent.n_step
+        # the reward's frames are read once, when the episode is relabelled, never stored
+        drop = (REWARD_FRAMES, ("next", REWARD_FRAMES)) if cfg.reward_input == "pixels" else ()
         transform = TrajectoryRewardTransform(
-            reward, n_steps=n, gamma=acfg.gamma if n > 1 else None
+            reward, n_steps=n, gamma=acfg.gamma if n > 1 else None, exclude_keys=drop,
         )
     device = cfg.torch_device
     if agent.uses_pixels:
@@ -210,10 +262,14 @@ def policy_for_env(policy, device: torch.device):
 
 
 # ---------------------------------------------------------------------------- envs, agents
-def _make_one_env(cfg: TrainConfig, seed: int, pixels: bool):
+def _make_one_env(cfg: TrainConfig, seed: int, pixels: bool, reward_frames: bool = False):
+    """One env; with ``reward_frames`` (training envs of ``--reward-input pixels``) it also
+    renders the reward's frames, from the same render as the agent's pixels."""
     from orca_torch.tasks import make_env
 
-    env = make_env(cfg.task, seed=seed, pixels=pixels, size=cfg.pixel_size)
+    reward_size = cfg.reward_size if reward_frames and cfg.reward_input == "pixels" else None
+    env = make_env(cfg.task, seed=seed, pixels=pixels, size=cfg.pixel_size,
+                   reward_size=reward_size, shadows=cfg.shadows)
     if pixels:
         from orca_torch.agents.drqv2 import DrQv2Config, pixel_transforms
 
@@ -223,12 +279,13 @@ def _make_one_env(cfg: TrainConfig, seed: int, pixels: bool):
 
 
 def make_envs(cfg: TrainConfig, seed: int, pixels: bool):
-    """One env, or TorchRL's ``ParallelEnv`` of ``cfg.num_envs`` (one process each)."""
+    """The training envs: one, or TorchRL's ``ParallelEnv`` of ``cfg.num_envs`` (one process
+    each); with ``--reward-input pixels`` they render the reward's frames too."""
     if cfg.num_envs <= 1:
-        return _make_one_env(cfg, seed, pixels)
+        return _make_one_env(cfg, seed, pixels, reward_frames=True)
     from torchrl.envs import ParallelEnv
 
-    fns = [functools.partial(_make_one_env, cfg, seed * 7919 + i, pixels)
+    fns = [functools.partial(_make_one_env, cfg, seed * 7919 + i, pixels, True)
            for i in range(cfg.num_envs)]
     return ParallelEnv(cfg.num_envs, fns)
 

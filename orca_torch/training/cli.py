@@ -142,7 +142,9 @@ def _protocol(args: argparse.Namespace) -> int:
         protocol_configs, args.out, tasks=args.tasks, rewards=args.rewards,
         seeds=args.seeds, steps=args.steps, misaligned=args.misaligned,
         eval_every=args.eval_every, eval_episodes=args.eval_episodes, scale=args.scale,
-        demos=args.demos, demo_seed=args.demo_seed,
+        demos=args.demos, demo_seed=args.demo_seed, device=args.device,
+        reward_input=args.reward_input, reward_size=args.reward_size,
+        encoder_weights=args.encoder_weights,
         **{k: dict(v) for k, v in (("agent_options", args.agent_options),
                                    ("gaifo_options", args.gaifo_options)) if v},
     )
@@ -196,6 +198,14 @@ def register(subparsers) -> None:
                    help="demos per run (collected from seeds DEMO_SEED, DEMO_SEED+1, ...)")
     q.add_argument("--demo-seed", type=int, default=1000,
                    help="scene seed of the (first) demo of every run (default 1000)")
+    q.add_argument("--reward-input", choices=("state", "pixels"), default="state",
+                   help="what the sequence rewards compare (see 'train --reward-input')")
+    q.add_argument("--reward-size", type=_positive("--reward-size"), default=224,
+                   help="frame size of --reward-input pixels")
+    q.add_argument("--encoder-weights", default=None, metavar="FILE|random",
+                   help="--reward-input pixels: the resnet50 weights file (see 'train')")
+    q.add_argument("--device", default="auto", metavar="auto|cpu|cuda|cuda:N",
+                   help="where each run's agent and reward run (see 'train --device')")
     q.add_argument("--agent-opt", dest="agent_options", action="append", default=[],
                    type=key_value_arg, metavar="KEY=VALUE",
                    help="override a SAC hyperparameter of every run, e.g. update_every=2 "

@@ -17,6 +17,7 @@ import os
 import types
 import typing
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from orca_torch.rewards.spec import RewardSpec
@@ -143,9 +144,29 @@ class TrainConfig:
         1e4, "stop with an error when a scaled reward exceeds this (never clipped)"
     )
     context: int = _opt(3, "cost context window K (TemporalOT's; 1 = none)")
-    metric: str = _opt("euclidean", "cost metric", choices=("euclidean", "sqeuclidean",
-                                                            "cosine"))
+    metric: str = _opt("auto", "cost metric: auto (euclidean on state features, cosine on "
+                       "frame features as in the paper), euclidean, sqeuclidean or cosine",
+                       choices=("auto", "euclidean", "sqeuclidean", "cosine"))
     pixel_size: int = _opt(84, "DrQ-v2 frame size")
+    reward_input: str = _opt(
+        "state", "what the sequence reward compares: state (the task's state features, fast "
+        "on a CPU) or pixels (the paper's setting: frames of the demo and of the learner at "
+        "--reward-size from the task's camera, through a frozen ResNet-50, layer 4; the "
+        "learner's frames come from the same render as DrQ-v2's)",
+        choices=("state", "pixels"),
+    )
+    reward_size: int = _opt(224, "frame size of --reward-input pixels (the paper's: 224)")
+    shadows: bool = _opt(
+        True, "render without shadows and reflections (Metaworld; about 4.6x faster software "
+        "rendering, 0.028 against 0.13 s a frame; demos are rendered the same way). Not the "
+        "paper's frames: check the reward's ranking first (benchmarks/render_lite.py)",
+        flag="--no-shadows",
+    )
+    encoder_weights: str | None = _opt(
+        None, "--reward-input pixels: a torchvision resnet50 weights file (e.g. "
+        "resnet50-11ad3fa6.pth, ImageNet); 'random' for random weights (tests: the rewards "
+        "are then not the paper's)", metavar="FILE|random",
+    )
     agent_options: dict[str, Any] = _opt(
         {}, "override an agent hyperparameter, e.g. hidden=256 (repeatable)",
         flag="--agent-opt", metavar="KEY=VALUE",
@@ -187,6 +208,43 @@ class TrainConfig:
         if name not in cache or cache[name][0] != key:
             cache[name] = (key, parse())
         return cache[name][1]
+
+    @property
+    def cost_metric(self) -> str:
+        """``metric`` resolved: ``auto`` is euclidean on state features, cosine on frame
+        features (the paper's)."""
+        return resolve_metric(self.metric, self.reward_input)
+
+    def _check_reward_input(self, spec: RewardSpec) -> None:
+        if self.reward_input not in ("state", "pixels"):
+            raise ValueError(f"--reward-input must be 'state' or 'pixels', got "
+                             f"{self.reward_input!r}.")
+        if isinstance(self.reward_size, bool) or not isinstance(self.reward_size, int) or (
+                self.reward_size < 8):
+            raise ValueError(f"--reward-size must be an integer >= 8, got {self.reward_size!r}.")
+        if not self.shadows and self.reward_input == "state" and self.agent == "sac":
+            raise ValueError("--no-shadows changes how frames are rendered, and this run renders "
+                             "none (a state agent with a state reward); drop it.")
+        if self.reward_input == "state":
+            if self.encoder_weights is not None:
+                raise ValueError("--encoder-weights is the frame encoder's, for --reward-input "
+                                 "pixels; drop it or add --reward-input pixels.")
+            return
+        if spec.kind != "sequence":
+            what = ("learns its own features of the states" if spec.kind == "gaifo"
+                    else "is the task's own reward")
+            raise ValueError(
+                f"--reward-input pixels is for the sequence rewards (orca, temporal_ot, ...): "
+                f"--reward {self.reward} {what}; drop --reward-input pixels.")
+        if self.encoder_weights is None:
+            raise ValueError(
+                "--reward-input pixels needs the frame encoder's weights: --encoder-weights "
+                "FILE, a torchvision resnet50 state_dict (e.g. resnet50-11ad3fa6.pth from "
+                "download.pytorch.org/models, copied to this machine), or --encoder-weights "
+                "random for random weights (a test: the rewards are not the paper's).")
+        if self.encoder_weights != "random" and not Path(self.encoder_weights).is_file():
+            raise ValueError(f"--encoder-weights: no file {self.encoder_weights!r}; give the "
+                             f"path of a resnet50 weights file, or 'random'.")
 
     @property
     def torch_device(self) -> torch.device:
@@ -283,8 +341,10 @@ class TrainConfig:
             _ = self.gaifo  # parses --gaifo-opt
         elif self.gaifo_options:
             raise ValueError("--gaifo-opt is for --reward gaifo only.")
-        if self.metric not in ("euclidean", "sqeuclidean", "cosine"):
-            raise ValueError(f"--metric: unknown metric {self.metric!r}.")
+        if self.metric not in METRICS:
+            raise ValueError(f"--metric: unknown metric {self.metric!r}; expected one of "
+                             f"{list(METRICS)}.")
+        self._check_reward_input(spec)
         if self.logger not in LOGGERS:
             raise ValueError(f"--logger must be one of {list(LOGGERS)}, got {self.logger!r}.")
         if self.demos and self.num_demos != 1:
@@ -316,6 +376,19 @@ def _flag(name: str) -> str:
 
 
 # ------------------------------------------------------------------------------ parsers
+METRICS = ("auto", "euclidean", "sqeuclidean", "cosine")
+
+
+def resolve_metric(metric: Any, reward_input: Any) -> str:
+    """``--metric`` as the cost uses it: ``auto`` (or None, from a config saved before
+    ``auto``) is euclidean on state features and cosine on frame features."""
+    if metric in (None, "auto"):
+        return "cosine" if reward_input == "pixels" else "euclidean"
+    if metric not in METRICS:
+        raise ValueError(f"--metric: unknown metric {metric!r}; expected one of {list(METRICS)}.")
+    return metric
+
+
 def resolve_device(text: Any) -> torch.device:
     """The ``torch.device`` of ``--device``: ``auto`` is CUDA when
     ``torch.cuda.is_available()``, else the CPU; ``cpu``, ``cuda`` and ``cuda:N`` are
@@ -446,9 +519,17 @@ def same_setting(name: str, saved: dict[str, Any], wanted: dict[str, Any]) -> bo
     that no longer parse compare as given; ``misaligned`` compares as the speed and level it
     gives (an earlier version's saved ``"fast"`` is ``"fast:1"``). Every other field
     compares as it is."""
-    old, new = saved.get(name), wanted.get(name)
+    # a field a saved config lacks (an earlier version) ran as its default does
+    default = _FIELD_DEFAULTS.get(name)
+    old, new = saved.get(name, default), wanted.get(name, default)
     if old == new:
         return True
+    if name == "metric":  # as the cost sees it (auto: by each config's reward input)
+        try:
+            return (resolve_metric(old, saved.get("reward_input", "state"))
+                    == resolve_metric(new, wanted.get("reward_input", "state")))
+        except ValueError:
+            return False
     if name == "misaligned" and old is not None and new is not None:
         try:  # a saved level-less "fast" is "fast:1"
             return parse_misaligned(old, saved=True) == parse_misaligned(new, saved=True)
@@ -567,3 +648,9 @@ def config_from_args(args: argparse.Namespace) -> tuple[TrainConfig, set[str]]:
             value = dict(value)
         given[f.name] = value
     return TrainConfig(**given), set(given)
+
+
+# every field's default: what a config saved before the field existed ran with
+_FIELD_DEFAULTS = {f.name: (f.default if f.default is not dataclasses.MISSING
+                            else f.default_factory())
+                   for f in dataclasses.fields(TrainConfig)}

@@ -214,7 +214,8 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
     horizon = task_spec(cfg.task).horizon
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(run_dir / "config.json", cfg.to_json())  # with a resume's new --steps
-    atomic_save({"demo_states": [d.get("state") for d in demos]}, run_dir / "demos.pt")
+    # a video-only demo (frames alone) has no states to save
+    atomic_save({"demo_states": [d.get("state", None) for d in demos]}, run_dir / "demos.pt")
     if reward is not None:
         atomic_save(reward, run_dir / "reward.pt")  # for plots: the module, demos and all
     capacity = None if ck is None else ck["state"].get("capacity")

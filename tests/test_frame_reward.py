@@ -1,0 +1,201 @@
+"""The reward from frames (``--reward-input pixels``): one render a step for the agent's and
+the reward's frames, the frames never stored, the config's rules, and the pixel path of
+training end to end at tiny size (random-weight ResNet-50, DrQ-v2, resume)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from orca_torch.tasks._gym import render_size, resize_frame
+from orca_torch.tasks._render import rendering_available
+from orca_torch.training import TrainConfig
+from orca_torch.training.config import config_differences
+
+pytest.importorskip("metaworld")
+_RENDER_OK, _RENDER_WHY = rendering_available()
+needs_gl = pytest.mark.skipif(not _RENDER_OK, reason=f"no offscreen GL backend: {_RENDER_WHY}")
+
+
+def test_resize_frame_is_the_encoders_filter_and_keeps_a_frame_of_its_size():
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 256, (48, 48, 3), dtype=np.uint8)
+    assert resize_frame(frame, 48) is frame
+    small = resize_frame(frame, 20)
+    assert small.shape == (20, 20, 3) and small.dtype == np.uint8
+    x = torch.from_numpy(frame).permute(2, 0, 1)[None].double()
+    want = torch.nn.functional.interpolate(x, size=(20, 20), mode="bilinear", antialias=True)
+    got = torch.from_numpy(small).permute(2, 0, 1)[None].double()
+    assert (got - want).abs().max() <= 0.5 + 1e-3  # rounded to the nearest integer
+    assert render_size(True, 84, 224) == 224 and render_size(False, 84, 64) == 64
+    assert render_size(True, 84, None) == 84 and render_size(False, 84, None) is None
+
+
+@pytest.mark.render
+@needs_gl
+def test_one_render_a_step_serves_the_agents_and_the_rewards_frames():
+    from orca_torch.tasks.metaworld import make_gym_env
+
+    env = make_gym_env("door-close-v3", pixels=True, size=24, reward_size=40, seed=0)
+    calls = []
+    inner_render = env.render_frame
+
+    def counted():
+        frame = inner_render()
+        calls.append(frame)
+        return frame
+
+    env.render_frame = counted
+    obs, _ = env.reset()
+    for _ in range(2):
+        obs, *_ = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
+    assert len(calls) == 3  # reset + 2 steps, one render each
+    assert calls[-1].shape == (40, 40, 3)  # rendered at the larger size
+    np.testing.assert_array_equal(obs["reward_pixels"], calls[-1])
+    np.testing.assert_array_equal(obs["pixels"], resize_frame(calls[-1], 24))
+    assert env.observation_space["pixels"].shape == (24, 24, 3)
+    assert env.observation_space["reward_pixels"].shape == (40, 40, 3)
+    env.close()
+
+
+def test_the_reward_frames_are_read_by_the_reward_and_never_stored():
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    from orca_torch import SequenceReward
+    from orca_torch.transforms import TrajectoryRewardTransform
+
+    torch.manual_seed(0)
+    T = 6
+    demo = torch.randint(0, 256, (5, 8, 8, 3), dtype=torch.uint8)
+    class Enc(torch.nn.Module):  # frames (M, 8, 8, 3) uint8 -> (M, 4)
+        def __init__(self):
+            super().__init__()
+            self.lin = torch.nn.Linear(8 * 8 * 3, 4)
+
+        def forward(self, x):
+            return self.lin(x.flatten(1).float() / 255)
+
+    enc = Enc()
+    module = SequenceReward("orca", demo, encoder=enc, metric="cosine", scale=None,
+                            in_key=("next", "reward_pixels"), demo_key="pixels")
+    frames = torch.randint(0, 256, (T, 8, 8, 3), dtype=torch.uint8)
+    done = torch.zeros(T, 1, dtype=torch.bool)
+    done[-1] = True
+    td = TensorDict({"observation": torch.randn(T, 3), "reward_pixels": frames,
+                     "next": {"reward_pixels": frames, "observation": torch.randn(T, 3),
+                              "reward": torch.zeros(T, 1), "done": done}}, [T])
+    t = TrajectoryRewardTransform(module, exclude_keys=("reward_pixels",
+                                                        ("next", "reward_pixels")))
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(20), transform=t)
+    rb.extend(td)
+    stored = rb.storage[: len(rb)]
+    assert "reward_pixels" not in stored.keys() and ("next", "reward_pixels") not in stored.keys(
+        True)
+    with torch.no_grad():
+        want = module(td.clone()).get(("next", "reward"))
+    torch.testing.assert_close(stored.get(("next", "reward")), want)
+    assert "reward_pixels" in td.keys()  # the caller's batch is left as it was
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"reward_input": "pixels"}, "needs the frame encoder's weights: --encoder-weights FILE"),
+    ({"reward_input": "pixels", "encoder_weights": "/no/such.pth"}, "no file '/no/such.pth'"),
+    ({"reward_input": "pixels", "encoder_weights": "random", "reward": "gaifo"},
+     "--reward gaifo learns its own features"),
+    ({"reward_input": "pixels", "encoder_weights": "random", "reward": "env"},
+     "--reward env is the task's own reward"),
+    ({"encoder_weights": "random"}, "--encoder-weights is the frame encoder's"),
+    ({"reward_input": "frames"}, "--reward-input must be 'state' or 'pixels'"),
+    ({"reward_input": "pixels", "encoder_weights": "random", "reward_size": 4},
+     "--reward-size must be an integer >= 8"),
+    ({"metric": "l1"}, "--metric: unknown metric 'l1'"),
+])
+def test_frame_reward_config_errors_say_what_to_pass(overrides, message):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        TrainConfig(steps=5000, **overrides).validate()
+
+
+def test_metric_auto_is_euclidean_on_states_and_cosine_on_frames_and_old_configs_agree():
+    assert TrainConfig().cost_metric == "euclidean"
+    assert TrainConfig(reward_input="pixels").cost_metric == "cosine"
+    assert TrainConfig(metric="sqeuclidean", reward_input="pixels").cost_metric == "sqeuclidean"
+    new = dataclasses.asdict(TrainConfig())
+    # a config saved before these fields existed: metric "euclidean", no reward input
+    old = {k: v for k, v in new.items()
+           if k not in ("reward_input", "reward_size", "encoder_weights")}
+    old["metric"] = "euclidean"
+    assert config_differences(old, new) == {}
+    pixels = dataclasses.asdict(TrainConfig(reward_input="pixels", encoder_weights="random"))
+    assert set(config_differences(old, pixels)) == {"metric", "reward_input", "encoder_weights"}
+
+
+@pytest.mark.render
+@needs_gl
+def test_pixel_drqv2_trains_on_the_frame_reward_and_resumes(tmp_path):
+    """DrQ-v2 from 24x24 pixels with ORCA on 24x24 frames through a random-weight ResNet-50:
+    the demo is collected with frames, the buffer holds no reward frames, and a run stopped
+    after its first segment resumes to the end."""
+    from orca_torch.training import train
+    from orca_torch.training.loop import setup
+    from tests._tiny import tiny_config
+
+    cfg = tiny_config(tmp_path / "run", agent="drqv2", fast=False, pixel_size=24,
+                      reward_input="pixels", reward_size=24, encoder_weights="random",
+                      steps=250, eval_every=250, checkpoint_every=125, checkpoint_minutes=0.0,
+                      device="cpu",
+                      agent_options={"random_steps": 125, "hidden": 16, "batch_size": 8,
+                                     "feature_dim": 8, "channels": 4, "buffer_size": 400})
+    with pytest.warns(UserWarning, match="encoder-weights random"):
+        first = train(cfg, overwrite=True, stop_after_segments=1)
+    assert first["step"] == 125 and not (tmp_path / "run" / "result.json").exists()
+    result = train(cfg, resume=True)
+    assert result["step"] == 250 and np.isfinite(result["norm_return"])
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert saved["reward_input"] == "pixels" and saved["encoder_weights"] == "random"
+    run = setup(cfg, resume=True)
+    stored = run.rb.storage[: len(run.rb)]
+    assert "pixels" in stored.keys() and "reward_pixels" not in stored.keys()
+    assert run.reward.in_key == ("next", "reward_pixels") and run.reward.metric == "cosine"
+    assert all(p.device.type == "cpu" for p in run.reward.parameters())
+
+
+@pytest.mark.render
+@needs_gl
+def test_no_shadows_renders_other_frames_and_demos_record_it():
+    from orca_torch.tasks import collect_demo, demo_meta
+    from orca_torch.tasks.metaworld import make_gym_env
+
+    frames = {}
+    for shadows in (True, False):
+        env = make_gym_env("door-close-v3", pixels=True, size=32, seed=0, shadows=shadows)
+        obs, _ = env.reset()
+        frames[shadows] = obs["pixels"].astype(int)
+        env.close()
+    assert np.abs(frames[True] - frames[False]).mean() > 0.5  # the shadows are gone
+    demo = collect_demo("door-close-v3", seed=0, pixels=True, size=16, shadows=False)
+    assert demo_meta(demo)["shadows"] is False
+    with pytest.raises(ValueError, match="shadows=False is for the Metaworld tasks"):
+        from orca_torch.tasks import make_env
+
+        make_env("humanoid-bow", shadows=False)
+
+
+def test_no_shadows_is_refused_where_nothing_renders_and_a_demo_of_other_light_too(tmp_path):
+    from orca_torch.tasks.demo import make_demo, save_demo
+    from orca_torch.training.build import build_demos
+
+    with pytest.raises(ValueError, match="--no-shadows changes how frames are rendered"):
+        TrainConfig(shadows=False, steps=5000).validate()
+    demo = make_demo(None, success=torch.zeros(4, dtype=torch.bool),
+                     pixels=torch.zeros(4, 8, 8, 3, dtype=torch.uint8),
+                     meta={"task": "door-close-v3", "shadows": True})
+    path = save_demo(demo, tmp_path / "d.pt")
+    cfg = TrainConfig(reward_input="pixels", encoder_weights="random", shadows=False,
+                      demos=[str(path)], steps=5000)
+    with pytest.raises(ValueError, match="rendered with shadows and this run renders without"):
+        build_demos(cfg)
