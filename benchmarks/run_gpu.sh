@@ -13,6 +13,10 @@
 # (c) train/          a short state-SAC run with --device cuda (result.json, log.csv,
 #                     config.json), train.json (its wall time), then that run resumed with
 #                     --device cpu (a run resumes on another device)
+# (c2) pixels/         the paper's setting, short: pixel DrQ-v2 with the frame reward (ORCA
+#                     over ResNet-50 layer-4 features of 224x224 frames, cosine; weights from
+#                     $ORCA_RESNET50_WEIGHTS, else random), --no-shadows, --device cuda;
+#                     pixels.json: env steps/s, update ms, reward ms per episode, peak GPU MB
 # (d) device.txt, summary.json  the device and each part's status and seconds
 # The dry run (--dry-run) runs the same parts on the CPU at tiny size: Triton under
 # TRITON_INTERPRET=1, a 500-step training and a 125-step resume, into a temporary folder.
@@ -27,7 +31,7 @@ for arg in "$@"; do
     case "$arg" in
         --dry-run) dry=1 ;;
         --suite) suite=1 ;;
-        -h|--help) sed -n '2,21p' "$0"; exit 0 ;;
+        -h|--help) sed -n '2,25p' "$0"; exit 0 ;;
         -*) echo "run_gpu.sh: unknown option $arg (see --help)" >&2; exit 2 ;;
         *) OUT="$arg" ;;
     esac
@@ -41,6 +45,11 @@ if [ "$dry" = 1 ]; then
     steps=500 more=625 limit=300
     train_opts=(--agent-opt random_steps=125 --agent-opt hidden=32 --agent-opt batch_size=32
                 --eval-every 250 --checkpoint-every 250 --eval-episodes 1 --threads 1)
+    pixel_steps=250
+    pixel_opts=(--pixel-size 24 --reward-size 24 --agent-opt random_steps=125
+                --agent-opt hidden=16 --agent-opt batch_size=8 --agent-opt feature_dim=8
+                --agent-opt channels=4 --agent-opt buffer_size=400 --eval-every 250
+                --checkpoint-every 250 --eval-episodes 1 --threads 1)
 else
     python -c "import sys, torch; sys.exit(0 if torch.cuda.is_available() else \
 'CUDA is not available (use --dry-run to check the script on a CPU)')"
@@ -51,6 +60,9 @@ torch.cuda.get_device_name(0)).strip('_'))")
     OUT="${OUT:-benchmarks/results/gpu/$name}"
     steps=5000 more=5500 limit=600
     train_opts=(--agent-opt random_steps=1000 --eval-every 2500 --checkpoint-every 2500
+                --eval-episodes 2)
+    pixel_steps=2500
+    pixel_opts=(--agent-opt random_steps=1000 --eval-every 2500 --checkpoint-every 2500
                 --eval-episodes 2)
 fi
 mkdir -p "$OUT"
@@ -97,6 +109,31 @@ EOF
 export -f train_run
 export device steps more run OUT TRAIN_OPTS="${train_opts[*]}"
 part train "$limit" bash -c train_run
+pixels_run() {  # the frame reward end to end: DrQ-v2 on pixels, ORCA on ResNet-50 features
+    python -m orca_torch train --task door-close-v3 --reward orca --misaligned fast:2 \
+        --agent drqv2 --reward-input pixels --encoder-weights "${ORCA_RESNET50_WEIGHTS:-random}" \
+        --no-shadows --steps "$pixel_steps" --device "$device" --no-progress \
+        --out "$run/pixels" $PIXEL_OPTS
+    mkdir -p "$OUT/pixels"
+    cp "$run/pixels/result.json" "$run/pixels/log.csv" "$run/pixels/config.json" "$OUT/pixels/"
+    python - "$OUT/pixels.json" "$device" "$run/pixels" <<'EOF'
+import csv, json, sys
+out, device, run = sys.argv[1:]
+r = json.load(open(f"{run}/result.json"))
+last = list(csv.DictReader(open(f"{run}/log.csv")))[-1]
+num = lambda k: float(last[k]) if last.get(k) not in (None, "") else None
+json.dump({"device": device, "steps": r["step"], "wall_s": r["wall_s"],
+           "env_steps_per_s": round(r["step"] / r["wall_s"], 2),
+           "update_ms": num("update_ms"), "reward_ms_per_episode": num("reward_ms_per_episode"),
+           "device_memory_mb": num("device_memory_mb"),
+           "encoder_weights": json.load(open(f"{run}/config.json"))["encoder_weights"],
+           "final": {k: r.get(k) for k in ("success_rate", "norm_return")}},
+          open(out, "w"), indent=1)
+EOF
+}
+export -f pixels_run
+export pixel_steps PIXEL_OPTS="${pixel_opts[*]}"
+part pixels "$limit" bash -c pixels_run
 rm -rf "$run"
 summary="{\"device\": \"$device\", \"dry_run\": $([ "$dry" = 1 ] && echo true || echo false), "
 summary+="\"seconds\": $(( $(date +%s) - start )), \"parts\": {$(IFS=,; echo "${parts[*]}")}}"

@@ -20,7 +20,7 @@ from orca_torch.rewards import RewardSchedule, SequenceReward  # noqa: E402
 from orca_torch.training import TrainConfig, train  # noqa: E402
 from orca_torch.training.checkpoint import load_checkpoint_file  # noqa: E402
 from orca_torch.training.config import add_config_arguments, config_from_args  # noqa: E402
-from orca_torch.training.logs import read_log  # noqa: E402
+from orca_torch.training.logs import MACHINE_FIELDS, read_log  # noqa: E402
 from tests._tiny import tiny_config  # noqa: E402
 
 _cfg = tiny_config
@@ -100,8 +100,8 @@ def test_resume_continues_exactly(straight_run, tmp_path):
         assert torch.equal(value, b["agent"][key]), key
     for key, value in a["reward"].items():
         assert torch.equal(value, b["reward"][key]), key
-    rows_a = [{k: v for k, v in r.items() if k != "wall_s"} for r in read_log(out / "log.csv")]
-    rows_b = [{k: v for k, v in r.items() if k != "wall_s"}
+    rows_a = [{k: v for k, v in r.items() if k not in MACHINE_FIELDS} for r in read_log(out / "log.csv")]
+    rows_b = [{k: v for k, v in r.items() if k not in MACHINE_FIELDS}
               for r in read_log(tmp_path / "log.csv")]
     assert rows_a == rows_b  # every logged value but the wall time
     # resuming with settings that contradict the saved run is refused, naming them
@@ -170,8 +170,8 @@ def test_a_checkpoint_by_wall_time_inside_a_segment_resumes_exactly(straight_run
     sb, _ = _storage(b)
     for key in ("observation", "action", ("next", "reward")):
         assert torch.equal(sa[key][:n], sb[key][:n]), key
-    rows_a = [{k: v for k, v in r.items() if k != "wall_s"} for r in read_log(out / "log.csv")]
-    rows_b = [{k: v for k, v in r.items() if k != "wall_s"}
+    rows_a = [{k: v for k, v in r.items() if k not in MACHINE_FIELDS} for r in read_log(out / "log.csv")]
+    rows_b = [{k: v for k, v in r.items() if k not in MACHINE_FIELDS}
               for r in read_log(tmp_path / "log.csv")]
     assert rows_a == rows_b
 

@@ -24,10 +24,12 @@ LOG_FIELDS = [
     "step", "episodes", "wall_s", "reward_method", "success_rate", "cum_success",
     "norm_return", "norm_iqm", "norm_se", "env_return", "train_reward", "train_success",
     "loss_actor", "loss_qvalue", "alpha", "exploration_std", "q_abs", "q_abs_max",
-    "reward_scale", "disc_accuracy",
+    "reward_scale", "disc_accuracy", "reward_ms_per_episode", "update_ms", "device_memory_mb",
 ]
 
 
+#: the columns that measure the machine, not the run (a resumed run differs only there)
+MACHINE_FIELDS = ("wall_s", "reward_ms_per_episode", "update_ms", "device_memory_mb")
 #: the columns that hold text; every other column is a number or empty
 _TEXT_FIELDS = {"reward_method"}
 _LOG_FIX = ("Restore a good copy of it, or start the run afresh (train --overwrite; in a sweep, "

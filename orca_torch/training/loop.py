@@ -132,6 +132,9 @@ class Run:
     logger: RunLogger
     state: dict[str, Any] = field(default_factory=dict)
     train_stats: dict[str, float] = field(default_factory=dict)
+    # seconds and counts of relabelling and updates since the last evaluation (for the log;
+    # measures the machine, not the run: not checkpointed)
+    times: dict[str, tuple[float, int]] = field(default_factory=dict)
     # cfg.torch_device, resolved once: the agent, its samples, the reward and GAIfO's
     device: torch.device = field(default_factory=lambda: torch.device("cpu"))
 
@@ -243,6 +246,26 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
 
 
 # ---------------------------------------------------------------------------- steps
+def _add_time(run: Run, what: str, seconds: float, count: int) -> None:
+    """Adds to the time spent on ``what`` since the last evaluation (``count`` episodes or
+    updates); read by :func:`_take_times`. Not part of what a run learns."""
+    if count:
+        s, c = run.times.get(what, (0.0, 0))
+        run.times[what] = (s + seconds, c + count)
+
+
+def _take_times(run: Run) -> dict[str, float]:
+    """The mean relabelling time per episode and time per update since the last evaluation
+    (ms), for the log; starts the next interval."""
+    times, run.times = run.times, {}
+    out = {}
+    for what, key in (("reward", "reward_ms_per_episode"), ("update", "update_ms")):
+        s, c = times.get(what, (0.0, 0))
+        if c:
+            out[key] = round(s / c * 1e3, 3)
+    return out
+
+
 def _set_step(run: Run, step: int) -> None:
     if isinstance(run.reward, RewardSchedule):
         run.reward.set_step(step)
@@ -256,7 +279,9 @@ def collect(run: Run, batch: TensorDictBase) -> int:
     cfg, state = run.cfg, run.state
     _set_step(run, state["step"])
     n = batch.numel()
-    run.rb.extend(batch.exclude("loc", "scale"))
+    t0 = time.perf_counter()
+    run.rb.extend(batch.exclude("loc", "scale"))  # relabels: the sequence reward's whole cost
+    _add_time(run, "reward", time.perf_counter() - t0, cfg.num_envs)
     if isinstance(run.transform, TrajectoryRewardTransform) and run.reward is not None:
         ret = float(run.transform.last_returns.mean())
     elif run.gaifo is not None:
@@ -290,6 +315,7 @@ def update(run: Run, n_new: int, on_update: Callable[[int, int], None] | None = 
     gaifo_every = cfg.gaifo.update_every
     stats = run.train_stats
     sample = None
+    t0 = time.perf_counter()
     for i in range(k):
         if run.gaifo is not None and state["updates"] % gaifo_every == 0:
             disc = run.gaifo.update(to_run_device(run.rb.sample(), run.device))
@@ -302,6 +328,7 @@ def update(run: Run, n_new: int, on_update: Callable[[int, int], None] | None = 
             raise RewardSanityError(f"non-finite losses at step {state['step']}: {bad}")
         if on_update is not None:
             on_update(i + 1, k)
+    _add_time(run, "update", time.perf_counter() - t0, k)  # each reads its losses: synced
     if sample is not None:
         q = agent.q_abs(sample)
         stats["q_abs"] = q
@@ -336,12 +363,16 @@ def evaluate_run(run: Run, on_episode: Callable[[int, int], None] | None = None
                  "success": ep.get(("next", "success")).reshape(-1)},
                 run.run_dir / "episodes" / f"eval_{state['step']:08d}.pt")
     factor = run.reward.scale_factor if run.reward is not None else None
+    timing = _take_times(run)
+    if run.device.type == "cuda":
+        timing["device_memory_mb"] = round(torch.cuda.max_memory_allocated(run.device) / 2**20,
+                                           1)
     row = {"step": state["step"], "episodes": state["episodes"],
            "wall_s": round(time.time() - state["t0"], 1), "reward_method": method, **m,
            "train_reward": float(np.mean(state["recent_reward"][-10:])),
            "train_success": float(np.mean(state["recent_success"][-10:])),
            **run.train_stats, "q_abs_max": state["q_abs_max"],
-           "reward_scale": "" if factor is None else factor}
+           "reward_scale": "" if factor is None else factor, **timing}
     run.logger.write(row)
     state["last"] = dict(row)
     return row
