@@ -227,6 +227,9 @@ def _declare(lib: ctypes.CDLL) -> None:
             fn = getattr(lib, f"orca_smooth_bwd_{suf}{small}")
             fn.restype = _INT
             fn.argtypes = [_P, _I64, _I64, _I64, _P, _P, real, real, _P, _I64, _P, _P, _INT]
+        fn = getattr(lib, f"orca_smooth_fwd_wave_{suf}_small")
+        fn.restype = _INT
+        fn.argtypes = [_P, _I64, _I64, _I64, _I64, real, real, _P, _INT]
         fn = getattr(lib, f"dtw_rewards_{suf}")
         fn.restype = _INT
         fn.argtypes = [_P, _I64, _I64, _I64, _P, _P, _P, _INT]
@@ -368,6 +371,20 @@ def orca_hard_fast(cost: Tensor, scale: float, want_exp: bool) -> tuple[Tensor, 
     if rc > 1:
         _check_rc(rc, "ORCA")
     return out, rc == 1
+def orca_smooth_one(cost: Tensor, tau: float, gamma: float, want_exp: bool
+                    ) -> tuple[Tensor, bool]:
+    """Smooth ORCA of ONE contiguous ``(..., T, N)`` problem (leading dims of size 1) by the
+    anti-diagonal kernel, with as little Python as possible; ``(out (1, T), bad)``."""
+    T, N = cost.shape[-2:]
+    f64 = cost.dtype is torch.float64
+    out = torch.empty((1, T), dtype=cost.dtype)
+    fn = _lib.orca_smooth_fwd_wave_f64_small if f64 else _lib.orca_smooth_fwd_wave_f32_small
+    rc = fn(cost.data_ptr(), T, N, T, N, tau, gamma, out.data_ptr(), want_exp)
+    if rc > 1:
+        _check_rc(rc, "smooth ORCA")
+    return out, rc == 1
+
+
 def lanes(dtype: torch.dtype, small: bool = False, smooth: bool = False) -> int:
     """Problems per lane block of the kernels for ``dtype`` (the narrow blocks if small;
     the smooth kernels' wide blocks are twice the hard ones, to hide exp/log1p latency)."""
@@ -474,8 +491,15 @@ def orca_smooth(
     lib = _lib or _load()
     M, T, N = cost.shape
     f64 = cost.dtype == torch.float64
-    small, _, K = _smooth_layout(M, T, N, cost.dtype)
     out = torch.empty((M, T), dtype=cost.dtype)
+    if M == 1 and not keep:  # a lone rollout: its anti-diagonals fill the vectors
+        tl = T if t is None else int(t[0])
+        nl = N if n is None else int(n[0])
+        fn = lib.orca_smooth_fwd_wave_f64_small if f64 else lib.orca_smooth_fwd_wave_f32_small
+        rc = fn(cost.data_ptr(), T, N, tl, nl, tau, gamma, out.data_ptr(), int(want_exp))
+        _check_rc(rc, "smooth ORCA")
+        return out, None, rc == 1
+    small, _, K = _smooth_layout(M, T, N, cost.dtype)
     ck = None
     if keep:  # (at least one element, so that a buffer pointer exists)
         ck = torch.empty(max(1, smooth_checkpoint_numel(M, T, N, cost.dtype)), dtype=cost.dtype)

@@ -406,10 +406,12 @@ def _native_rewards(
     return out
 
 
-def _fast_native(cost: object, tau: object, log: bool) -> Tensor | None:
-    """The common call (a float32/float64 CPU cost, a float tau, no lengths, no gradient)
-    with the same checks as the general path but inline: a single rollout's reward costs
-    about as much in Python as in the kernel. None when the call is not that case."""
+def _fast_native(cost: object, tau: object, log: bool, smooth: object = 0.0
+                 ) -> Tensor | None:
+    """The common call (a float32/float64 CPU cost, a float tau, no lengths, no gradient;
+    hard, or smooth for one rollout) with the same checks as the general path but inline:
+    a single rollout's reward costs about as much in Python as in the kernel. None when the
+    call is not that case."""
     if (
         type(cost) is not Tensor or type(tau) is not float or not cost.is_cpu
         or (cost.dtype is not torch.float32 and cost.dtype is not torch.float64)
@@ -419,6 +421,14 @@ def _fast_native(cost: object, tau: object, log: bool) -> Tensor | None:
     ):
         return None
     shape = cost.shape
+    if smooth != 0.0:
+        if (type(smooth) is not float or not 0.0 < smooth < math.inf or len(shape) < 2
+                or 0 in shape or math.prod(shape[:-2]) != 1):
+            return None  # a batch (lane blocks), or the general path's checks
+        o, bad = _native.orca_smooth_one(cost, tau, smooth, not log)
+        if bad and _checks.value_checks_enabled():
+            return None  # the general path raises the error
+        return o.view(*shape[:-1])
     if len(shape) == 3:
         if 0 in shape:
             return None  # the general path explains
@@ -499,9 +509,9 @@ def orca_rewards(
     """
     if (
         demo_lengths is None and learner_lengths is None and not return_assignment
-        and (backend == "auto" or backend == "native") and smooth == 0.0
+        and (backend == "auto" or backend == "native")
     ):
-        out = _fast_native(cost, tau, log)
+        out = _fast_native(cost, tau, log, smooth)
         if out is not None:
             return out
     cost, tau_f, tau_t, n, t, smooth_f = _prepare(cost, tau, demo_lengths, learner_lengths, smooth)

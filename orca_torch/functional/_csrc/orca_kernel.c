@@ -163,9 +163,11 @@ SMOOTH_WIDE_END
 #define SFILL fill_f32_w8
 #define SUNFILL unfill_f32_w8
 #define SSUF f32_small
+#define SWAVE /* and the one-problem diagonal kernel: orca_smooth_fwd_wave_f32_small */
 SMOOTH_WIDE_BEGIN
 #include "orca_smooth_impl.h"
 SMOOTH_WIDE_END
+#undef SWAVE
 #undef LW
 #undef SFILL
 #undef SUNFILL
@@ -208,9 +210,11 @@ SMOOTH_WIDE_END
 #define SFILL fill_f64_w4
 #define SUNFILL unfill_f64_w4
 #define SSUF f64_small
+#define SWAVE
 SMOOTH_WIDE_BEGIN
 #include "orca_smooth_impl.h"
 SMOOTH_WIDE_END
+#undef SWAVE
 #undef LW
 #undef SFILL
 #undef SUNFILL

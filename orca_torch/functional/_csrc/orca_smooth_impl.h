@@ -300,3 +300,79 @@ int SFN(orca_smooth_bwd_)(const REAL *cost, int64_t M, int64_t T, int64_t N, con
   for (int i = 0; i < nt; ++i) if (jobs[i].bad > bad) bad = jobs[i].bad;
   return bad;
 }
+
+#ifdef SWAVE
+/* Forward of ONE problem by anti-diagonals, for a lone rollout (which would fill one lane
+ * of a lane block and leave the rest of each vector empty). Cell (t, j) of S reads (t-1, j)
+ * and (t, j-1), both on diagonal t+j-1, so the cells of a diagonal are independent: they
+ * are the vector's lanes here. prev[j] / cur[j] hold diagonal d-1 / d by column; prev[-1] is
+ * 0, which makes column 0's lae1(S[t-1][0], q[t][0]) the general cell's (0 + q = q); cells
+ * above row 0 read -inf, as the lane kernels' initial state. Per cell the same float
+ * operations as sm_row_ (the same values). Lengths tl <= T, nl <= N (row stride N); rows
+ * from tl get -inf (0 with want_exp). A non-finite scaled cost goes to the lane kernel
+ * (which marks the problem as it marks any); returns ORCA_NONFINITE for non-finite rewards. */
+int SFN(orca_smooth_fwd_wave_)(const REAL *cost, int64_t T, int64_t N, int64_t tl, int64_t nl,
+                               REAL tau, REAL gamma, REAL *out, int want_exp) {
+  if (!sizes_ok(1, T, N) || tl < 1 || tl > T || nl < 1 || nl > N || !(tau > 0) || !(gamma > 0))
+    return ORCA_BADARG;
+  const REAL sp = (REAL)(-1.0 / (double)tau), sq = (REAL)(-1.0 / ((double)tau * (double)gamma));
+  UINT nonfinite = 0;
+  for (int64_t t = 0; t < tl; ++t) {
+    const REAL *c = cost + t * N;
+    for (int64_t j = 0; j < nl; ++j) {
+      REAL v = c[j] * sq;
+      UINT u;
+      memcpy(&u, &v, sizeof u);
+      nonfinite |= (UINT)((u & EXP_MASK) == EXP_MASK);
+    }
+    REAL v = c[nl - 1] * sp;
+    UINT u;
+    memcpy(&u, &v, sizeof u);
+    nonfinite |= (UINT)((u & EXP_MASK) == EXP_MASK);
+  }
+  if (nonfinite) {
+    int64_t n1 = nl, t1 = tl;
+    return SFN(orca_smooth_fwd_)(cost, 1, T, N, &n1, &t1, tau, gamma, out, NULL, T, want_exp, 1);
+  }
+  const int64_t W = nl - 1; /* columns of S (the last demo frame enters through `last`) */
+  int bad = 0;
+  if (W == 0) {
+    for (int64_t t = 0; t < tl; ++t) out[t] = cost[t * N] * sp;
+  } else {
+    /* the scaled costs skewed by diagonal, qd[d * W + j] = q[d - j][j], so that a
+     * diagonal's cells are read contiguously (a gather per vector otherwise) */
+    const int64_t D = tl + W - 1;
+    REAL *buf = (REAL *)malloc(sizeof(REAL) * (2 * (W + 1) + D * W));
+    if (!buf) return ORCA_NOMEM;
+    REAL *pa = buf + 1, *pb = buf + W + 2, *qd = buf + 2 * (W + 1);
+    pa[-1] = pb[-1] = 0;
+    for (int64_t j = 0; j < W; ++j) pa[j] = pb[j] = -INFINITY;
+    for (int64_t t = 0; t < tl; ++t) {
+      const REAL *c = cost + t * N;
+      REAL *q = qd + t * W; /* q[j * (W + 1)] = qd[(t + j) * W + j] */
+      for (int64_t j = 0; j < W; ++j) q[j * (W + 1)] = c[j] * sq;
+    }
+    for (int64_t d = 0; d < D; ++d) {
+      const int64_t jlo = d - tl + 1 > 0 ? d - tl + 1 : 0, jhi = d < W - 1 ? d : W - 1;
+      const REAL *prev = (d & 1) ? pa : pb;
+      REAL *cur = (d & 1) ? pb : pa;
+      const REAL *q = qd + d * W;
+      for (int64_t j = jlo; j <= jhi; ++j) {
+        const REAL a = prev[j], b = prev[j - 1] + q[j];
+        const REAL hi = a > b ? a : b, lo = a > b ? b : a;
+        cur[j] = hi + LOG1PF(EXPF(lo - hi));
+      }
+      if (jhi == W - 1) {
+        const int64_t t = d - (W - 1);
+        out[t] = gamma * cur[W - 1] + cost[t * N + nl - 1] * sp;
+      }
+    }
+    free(buf);
+  }
+  for (int64_t t = 0; t < tl; ++t) bad |= !(out[t] > -INFINITY && out[t] < INFINITY);
+  for (int64_t t = tl; t < T; ++t) out[t] = -INFINITY;
+  if (want_exp)
+    for (int64_t t = 0; t < T; ++t) out[t] = OUT_EXP(out[t]);
+  return bad ? ORCA_NONFINITE : ORCA_OK;
+}
+#endif

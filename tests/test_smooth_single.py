@@ -1,0 +1,79 @@
+"""The smooth ORCA forward of one rollout (the anti-diagonal kernel): the same values as the
+lane-blocked kernel gives that rollout inside a batch, bit for bit, and the float64 loop's
+to rounding, on random shapes, lengths, dtypes and non-finite costs."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from orca_torch.functional import _native, orca_rewards, value_checks
+from orca_torch.testing.reference import orca_log_reference
+
+pytestmark = pytest.mark.skipif(not _native.available(), reason="native kernels unavailable")
+
+
+def _batched(cost, **kw):
+    """The rollout's rewards computed inside a batch of 3 (the lane kernel)."""
+    other = torch.rand((2, *cost.shape[-2:]), dtype=cost.dtype)
+    batch = torch.cat([cost.reshape(1, *cost.shape[-2:]), other])
+    lens = {k: torch.cat([v.reshape(1), torch.full((2,), int(v.reshape(-1)[0]))])
+            for k, v in kw.items() if k.endswith("lengths")}
+    rest = {k: v for k, v in kw.items() if not k.endswith("lengths")}
+    return orca_rewards(batch, **lens, **rest)[:1]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_one_rollout_equals_the_lane_kernel_and_the_loop(dtype):
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        T, N = int(rng.integers(1, 40)), int(rng.integers(1, 40))
+        gamma, tau = float(rng.choice([0.05, 0.1, 1.0])), float(rng.choice([0.5, 1.0, 3.0]))
+        cost = torch.from_numpy(rng.random((1, T, N)) * 3).to(dtype)
+        for log in (True, False):
+            one = orca_rewards(cost, smooth=gamma, tau=tau, log=log)
+            assert one.shape == (1, T)
+            assert torch.equal(one, _batched(cost, smooth=gamma, tau=tau, log=log))
+        ref = orca_log_reference(cost[0].double().numpy(), tau, smooth=gamma)[:, -1]
+        tol = 1e-9 if dtype is torch.float64 else 2e-4 * max(1.0, float(np.abs(ref).max()))
+        np.testing.assert_allclose(orca_rewards(cost, smooth=gamma, tau=tau, log=True)[0]
+                                   .double().numpy(), ref, rtol=0, atol=tol)
+
+
+def test_one_rollout_with_lengths_and_any_leading_ones():
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        T, N = int(rng.integers(2, 30)), int(rng.integers(2, 30))
+        tl, nl = int(rng.integers(1, T + 1)), int(rng.integers(1, N + 1))
+        cost = torch.rand(1, T, N)
+        kw = dict(smooth=0.1, log=True, learner_lengths=torch.tensor([tl]),
+                  demo_lengths=torch.tensor([nl]))
+        one = orca_rewards(cost, **kw)
+        assert torch.equal(one, _batched(cost, **kw))
+        assert torch.isneginf(one[0, tl:]).all()
+        ref = orca_log_reference(cost[0, :tl, :nl].double().numpy(), 1.0, smooth=0.1)[:, -1]
+        np.testing.assert_allclose(one[0, :tl].double().numpy(), ref, rtol=0, atol=2e-4)
+    cost = torch.rand(1, 1, 7, 5)
+    assert torch.equal(orca_rewards(cost, smooth=0.1)[0, 0], orca_rewards(cost[0, 0], smooth=0.1))
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_costs_of_one_rollout_act_as_in_a_batch(bad):
+    cost = torch.rand(1, 9, 6)
+    cost[0, 4, 2] = bad
+    with value_checks(False):
+        one = orca_rewards(cost, smooth=0.1, log=True)
+        assert torch.equal(one.isnan(), _batched(cost, smooth=0.1, log=True).isnan())
+        np.testing.assert_array_equal(one.numpy(), _batched(cost, smooth=0.1, log=True).numpy())
+    with pytest.raises(ValueError, match="Costs must be finite"):  # the checks: one rule
+        orca_rewards(cost, smooth=0.1, log=True)
+
+
+def test_the_kernel_refuses_lengths_outside_the_cost():
+    cost, out = torch.rand(1, 4, 3), torch.empty(1, 4)
+    fn = _native._load().orca_smooth_fwd_wave_f32_small
+    for T, N, tl, nl in [(4, 3, 5, 3), (4, 3, 4, 0), (4, 3, 0, 3)]:
+        assert fn(cost.data_ptr(), T, N, tl, nl, 1.0, 0.1, out.data_ptr(), 0) == 3
