@@ -61,7 +61,7 @@ def test_report_gives_success_beside_return_last_evaluations_and_improvement(tmp
                 assert f"· IQM {iqm(x):.2f} [" in cell
             pooled = [pick(*runs[(label, t, s)]) for t in "ab" for s in range(4)]
             agg = _cell(lines[4], col)
-            assert lines[4].startswith("| **all tasks × seeds** |")
+            assert lines[4].startswith("| **all tasks** |")
             assert agg.startswith(f"{np.mean(pooled):.2f} [") and agg.endswith(" (8)")
     for title, key in [("final normalised return", 0), ("final success rate", 1)]:
         table = text.split(f"**Probability of improvement, {title}**", 1)[1]

@@ -746,10 +746,10 @@ def test_report_of_a_sweep_in_progress_aggregates_over_the_shared_tasks(tmp_path
     text = report_results(results, tmp_path, plots=True)
     one = "0.50 [0.50, 0.50] · IQM 0.50 [0.50, 0.50] (1)"
     assert f"| b | {one} | - |" in text  # orca has no b
-    assert ("| **tasks every label has (a) × seeds** | 1.00 [1.00, 1.00] · IQM 1.00 "
+    assert ("| **tasks every label has (a)** | 1.00 [1.00, 1.00] · IQM 1.00 "
             "[1.00, 1.00] (1) | 0.30 [0.20, 0.40]") in text  # orca's aggregate over a only
     full = report_results({"env": results["env"]}, tmp_path / "full", plots=False)
-    assert "| **all tasks × seeds** | 0.75 [0.75, 0.75] · IQM 0.75" in full
+    assert "| **all tasks** | 0.75 [0.75, 0.75] · IQM 0.75" in full
 
 
 def test_curve_labels_tell_settings_apart_and_skip_empty_logs(tmp_path):

@@ -269,8 +269,8 @@ def _metric_table(key: str, title: str, scores: dict, tasks: list[str], labels: 
     if shared and len(have) == len(labels):
         agg = aggregate_intervals({r: {t: have[r][t] for t in shared} for r in labels},
                                   metrics=("mean", "iqm"))
-        what = ("all tasks × seeds" if len(shared) == len(tasks)
-                else f"tasks every label has ({', '.join(shared)}) × seeds")
+        what = ("all tasks" if len(shared) == len(tasks)
+                else f"tasks every label has ({', '.join(shared)})")
         lines.append(f"| **{what}** | " + " | ".join(
             _cell([x for t in shared for x in have[r][t]], agg[r]["mean"], agg[r]["iqm"])
             for r in labels) + " |")
@@ -322,7 +322,8 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
     steps = sorted({int(v["step"]) for r in labels for t in tasks for v in done[r][t].values()})
     lines = [
         "Over seeds: mean [95% CI] · IQM [95% CI] (seeds), stratified bootstrap (Agarwal et "
-        "al. 2021). Normalised return: cumulative success over the scripted expert's on the "
+        "al. 2021); over tasks: the mean of the task means (each task weighs the same) and "
+        "the IQM of all runs. Normalised return: cumulative success over the scripted expert's on the "
         "same scenes (finishing sooner scores higher; above 1: sooner than the expert). "
         "Success rate: the fraction of evaluation episodes that succeed. "
         + (f"Runs of {steps[0]} steps." if len(steps) == 1 else
