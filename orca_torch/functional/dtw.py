@@ -10,7 +10,13 @@ from torch import Tensor
 from orca_torch.functional import _native
 from orca_torch.functional._checks import value_checks_enabled
 from orca_torch.functional.registry import register_reward_fn
-from orca_torch.functional.utils import check_problem_finite, lengths_or_full, prepare_problem
+from orca_torch.functional.utils import (
+    check_problem_finite,
+    lengths_or_full,
+    nan_poisoned,
+    poisoned_problems,
+    prepare_problem,
+)
 
 __all__ = ["dtw_rewards"]
 
@@ -148,7 +154,7 @@ def dtw_rewards(
         check_problem_finite(p, rewards)
         return p.finish(rewards)
     # value checks off: a problem with a NaN or -inf cost gets NaN (the native kernel's rule)
-    poisoned = None if value_checks_enabled() or B == 0 else ~(c.detach().amin((1, 2)) > -math.inf)
+    poisoned = None if value_checks_enabled() or B == 0 else poisoned_problems(p)
     n, m = lengths_or_full(p)
     # the path is piecewise constant in the cost: find it without autograd, then gather the
     # costs on it with autograd, so gradients reach the cells of the optimal path
@@ -171,7 +177,7 @@ def dtw_rewards(
     rewards = -sums / counts
     check_problem_finite(p, rewards)
     if poisoned is not None:
-        rewards = _poison(rewards, poisoned, p)
+        rewards = nan_poisoned(p, rewards, poisoned)
     if not return_assignment:
         return p.finish(rewards)
     ind = torch.zeros((B, T * N), dtype=c.dtype, device=c.device).scatter_(1, flat, 1.0)
@@ -179,14 +185,6 @@ def dtw_rewards(
     if poisoned is not None:
         ind = ind.masked_fill(poisoned[:, None, None], math.nan)
     return p.finish(rewards), p.finish(ind)
-
-
-def _poison(rewards: Tensor, poisoned: Tensor, p) -> Tensor:
-    """NaN at the valid steps of the problems marked in ``poisoned`` ``(B,)``."""
-    mask = poisoned[:, None]
-    if p.m is not None:
-        mask = mask & (torch.arange(rewards.shape[1], device=rewards.device) < p.m[:, None])
-    return rewards.masked_fill(mask, math.nan)
 
 
 register_reward_fn("dtw", dtw_rewards, causal=False)

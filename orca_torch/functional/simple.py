@@ -32,6 +32,8 @@ from orca_torch.functional.utils import (
     Problem,
     check_problem_finite,
     lengths_or_full,
+    nan_poisoned,
+    poisoned_problems,
     prepare_problem,
     row_valid,
 )
@@ -51,13 +53,7 @@ def _poison_rewards(p: Problem, rewards: Tensor, tau: float | None = None) -> Te
     of every reward function; unchanged while the checks are on (they raise instead)."""
     if value_checks_enabled() or p.cost.numel() == 0:
         return rewards
-    lo = p.cost.detach().amin((1, 2))  # (B,); padding is 0; amin keeps a NaN
-    poisoned = ~(lo > -math.inf) if tau is None else ~(lo.double() / -tau < math.inf)
-    mask = poisoned[:, None]
-    rv = row_valid(p)
-    if rv is not None:
-        mask = mask & rv
-    return rewards.masked_fill(mask, math.nan)
+    return nan_poisoned(p, rewards, poisoned_problems(p, tau))
 
 
 def stretched_identity_band(

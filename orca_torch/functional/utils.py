@@ -38,7 +38,9 @@ __all__ = [
     "check_problem_finite",
     "describe",
     "lengths_or_full",
+    "nan_poisoned",
     "pad_sequences",
+    "poisoned_problems",
     "prepare_problem",
     "row_valid",
     "valid_cells",
@@ -128,17 +130,29 @@ def check_problem_finite(p: Problem, rewards: Tensor,
     return apply_value_rule(p, rewards, pad=pad)
 
 
+def poisoned_problems(p: Problem, tau: float | None = None) -> Tensor:
+    """``(B,)`` the problems with a NaN or ``-inf`` valid cost (padding is 0 in ``p.cost``;
+    ``amin`` keeps a NaN), or, given ``tau``, a ``-C / tau`` that overflows to ``+inf``."""
+    lo = p.cost.detach().amin((1, 2))
+    return ~(lo > -math.inf) if tau is None else ~(lo.double() / -tau < math.inf)
+
+
+def nan_poisoned(p: Problem, rewards: Tensor, poisoned: Tensor) -> Tensor:
+    """``rewards`` ``(B, T)`` with NaN at the valid steps of the ``poisoned`` problems
+    (padded steps keep their value): the value rule with the checks off."""
+    mask = poisoned[:, None]
+    rv = row_valid(p)
+    return rewards.masked_fill(mask if rv is None else mask & rv, math.nan)
+
+
 def apply_value_rule(p: Problem, rewards: Tensor, *, pad: float = 0.0) -> Tensor:
     """Value checks off: NaN at the valid steps of the problems with a NaN or ``-inf``
-    valid cost (padding is 0 in ``p.cost``), ``pad`` at every padded step."""
+    valid cost (:func:`poisoned_problems`), ``pad`` at every padded step."""
     if p.cost.numel() == 0:
         return rewards
-    bad = ~(p.cost.detach().amin((1, 2)) > -math.inf)  # (B,); amin keeps a NaN
+    out = nan_poisoned(p, rewards, poisoned_problems(p))
     rv = row_valid(p)
-    if rv is None:
-        return rewards.masked_fill(bad[:, None], math.nan)
-    out = rewards.masked_fill(bad[:, None] & rv, math.nan)
-    return out.masked_fill(~rv, pad)
+    return out if rv is None else out.masked_fill(~rv, pad)
 
 
 def lengths_or_full(p: Problem) -> tuple[Tensor, Tensor]:
