@@ -27,7 +27,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 # (path, B, T, N, target speed-up over the hard float64 loop)
@@ -84,21 +83,9 @@ def _time(fn, inputs, min_time: float, rounds: int) -> float:
         fn(inputs[k % len(inputs)])
         k += 1
 
-    call()
-    meds = []
-    for _ in range(rounds):
-        best = float("inf")
-        for _ in range(3):
-            n, t0 = 0, time.perf_counter()
-            while True:
-                call()
-                n += 1
-                el = time.perf_counter() - t0
-                if el >= min_time:
-                    break
-            best = min(best, el / n)
-        meds.append(best)
-    return statistics.median(meds)
+    from benchmarks.smooth_isa import timeit  # best of 3 batches of >= min_time, warmed up
+
+    return statistics.median(timeit(call, min_time) for _ in range(rounds))
 
 
 def child(threads: list[int], min_time: float, rounds: int) -> dict:
