@@ -51,7 +51,7 @@ def measure(task: str, reward: str, episodes: int, batch_sizes: list[int],
 
     with tempfile.TemporaryDirectory() as tmp:
         cfg = TrainConfig(task=task, reward=reward, agent="sac", fast=fast, steps=10**6,
-                          misaligned="fast:2", threads=1, progress=False, logger="csv",
+                          misaligned="fast:2", threads=1, progress_bar=False, logger="csv",
                           out=str(Path(tmp) / "run"))
         cfg.validate()
         run = setup(cfg)

@@ -9,7 +9,7 @@ def tiny_config(out, **overrides):
     from orca_torch.training import TrainConfig
 
     base = dict(task="door-close-v3", misaligned="fast:2", steps=500, eval_every=250,
-                eval_episodes=1, checkpoint_every=250, fast=True, threads=1, progress=False,
+                eval_episodes=1, checkpoint_every=250, fast=True, threads=1, progress_bar=False,
                 agent_options={"random_steps": 125, "hidden": 32, "batch_size": 32},
                 out=str(out))
     base.update(overrides)

@@ -214,7 +214,7 @@ def test_drqv2_smoke_on_tiny_rendered_frames(tmp_path):
                       eval_every=250, eval_episodes=1, checkpoint_every=250, pixel_size=32,
                       agent_options={"random_steps": 125, "hidden": 32, "batch_size": 16,
                                      "channels": 8}, out=str(tmp_path), threads=1,
-                      progress=False)
+                      progress_bar=False)
     result = train(cfg)
     assert torch.isfinite(torch.tensor(result["loss_qvalue"]))
 

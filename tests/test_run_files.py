@@ -36,7 +36,7 @@ from orca_torch.training.checkpoint import (
     load_checkpoint_file,
     load_replay_buffer,
 )
-from orca_torch.training.logs import RunLogger, read_log
+from orca_torch.training.logs import LOG_FIELDS, RunLogger, read_log
 from tests._launch_jobs import alive as _alive
 from tests._tiny import tiny_config
 
@@ -92,7 +92,7 @@ _LOG_DAMAGE = {
     "unknown column": (lambda t: t.replace("episodes", "episodez", 1),
                        r"unknown columns \['episodez'\]"),
     "a value missing": (lambda t: t[:t.rindex(",")] + "\r\n",
-                        r"line 3 has 19 values for 20 columns"),
+                        rf"line 3 has {len(LOG_FIELDS) - 1} values for {len(LOG_FIELDS)} columns"),
     "not a number": (lambda t: t.replace("0.123456789", "0.12x", 1),
                      r"line 2: norm_return is '0.12x'"),
     "a cut step": (lambda t: t.replace("\r\n500,", "\r\n5e,", 1), r"line 3: step is '5e'"),

@@ -271,7 +271,7 @@ def test_eta_counts_the_steps_with_updates_and_the_evaluations_to_come():
 def test_progress_bar_says_what_the_run_is_doing():
     from orca_torch.training.progress import _Progress
 
-    cfg = _cfg("unused", steps=3000, eval_every=1000, progress=True)
+    cfg = _cfg("unused", steps=3000, eval_every=1000, progress_bar=True)
     state = {"step": 0, "next_eval": 1000}
     progress = _Progress(cfg, state, random_steps=2000)
     try:
@@ -368,9 +368,9 @@ def test_train_flags_are_generated_from_the_config():
     assert names == {f.name for f in dataclasses.fields(TrainConfig)}
     cfg, given = config_from_args(p.parse_args(["--steps", "7", "--agent-opt", "hidden=64",
                                                 "--no-progress", "--scale", "bounded"]))
-    assert (cfg.steps, cfg.agent_options, cfg.progress, cfg.scale) == (7, {"hidden": 64},
+    assert (cfg.steps, cfg.agent_options, cfg.progress_bar, cfg.scale) == (7, {"hidden": 64},
                                                                         False, "bounded")
-    assert given == {"steps", "agent_options", "progress", "scale"}
+    assert given == {"steps", "agent_options", "progress_bar", "scale"}
     assert cfg.eval_every == TrainConfig().eval_every  # defaults come from the dataclass
 
 

@@ -44,7 +44,7 @@ MAX_ENVS = 64
 # fields that never change what a run computes: two runs differing only in these are one
 # run (and saved configs of earlier versions lack checkpoint_minutes and device): a run
 # resumes on another device
-RUN_INDEPENDENT = frozenset({"progress", "threads", "logger", "checkpoint_minutes", "out",
+RUN_INDEPENDENT = frozenset({"progress_bar", "threads", "logger", "checkpoint_minutes", "out",
                              "device"})
 # fields a resumed run may change: those, and steps (a resume may run longer)
 RESUMABLE_CHANGES = (RUN_INDEPENDENT - {"out"}) | {"steps"}
@@ -183,7 +183,7 @@ class TrainConfig:
         "envs step on the CPU; it is not part of the run (a run resumes on another device)",
         metavar="auto|cpu|cuda|cuda:N",
     )
-    progress: bool = _opt(True, "hide the progress bar", flag="--no-progress")
+    progress_bar: bool = _opt(True, "hide the progress bar", flag="--no-progress")
     max_abs_q: float = _opt(1e5, "stop with an error when |Q| exceeds this")
     logger: str = _opt("csv", "extra logger beside log.csv (csv: none)", choices=LOGGERS)
     out: str | None = _opt(None, "run directory (default runs/TASK-REWARD-sSEED)")
@@ -266,6 +266,7 @@ class TrainConfig:
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
         """A config from saved fields; unknown fields (from another version) are an error."""
         names = {f.name for f in dataclasses.fields(cls)}
+        data = {_RENAMED.get(k, k): v for k, v in data.items()}
         unknown = sorted(set(data) - names)
         if unknown:
             raise ValueError(
@@ -654,3 +655,6 @@ def config_from_args(args: argparse.Namespace) -> tuple[TrainConfig, set[str]]:
 _FIELD_DEFAULTS = {f.name: (f.default if f.default is not dataclasses.MISSING
                             else f.default_factory())
                    for f in dataclasses.fields(TrainConfig)}
+# fields saved under an earlier name: "progress" (the bar) was renamed so that it does not
+# read as the reward scale "progress"
+_RENAMED = {"progress": "progress_bar"}

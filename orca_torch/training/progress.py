@@ -74,7 +74,7 @@ class _Progress:
         self.cfg, self.state, self.random_steps = cfg, state, random_steps
         self.step = state["step"]  # steps collected and updated on (the bar's count)
         # tqdm's own "<remaining" is left out: it extrapolates the mean rate so far
-        self.bar = tqdm(total=cfg.steps, initial=state["step"], disable=not cfg.progress,
+        self.bar = tqdm(total=cfg.steps, initial=state["step"], disable=not cfg.progress_bar,
                         unit="step", dynamic_ncols=True,
                         desc=f"{cfg.task} {cfg.reward} s{cfg.seed}",
                         bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} "

@@ -66,7 +66,7 @@ def protocol_configs(
                          f"add gaifo to --rewards or drop --gaifo-opt.")
     base = TrainConfig(agent="sac", fast=True, steps=steps, misaligned=misaligned,
                        eval_every=eval_every, eval_episodes=eval_episodes,
-                       checkpoint_every=eval_every, threads=1, progress=False, scale=scale,
+                       checkpoint_every=eval_every, threads=1, progress_bar=False, scale=scale,
                        num_demos=demos, **overrides)
     configs = [replace(base, task=t, reward=r, seed=s,
                        out=str(Path(out) / t / RewardSpec.parse(r).tag / f"seed{s}"))

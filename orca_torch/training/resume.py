@@ -37,7 +37,7 @@ __all__ = ["load_checkpoint", "resolve_config", "save_checkpoint"]
 def resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None = None
                    ) -> TrainConfig:
     """The config a run uses: ``cfg``, or with ``resume`` the saved one of ``cfg.run_dir``
-    with the changes it allows (``steps``, ``progress``, ``threads``, ``logger``).
+    with the changes it allows (``steps``, ``progress_bar``, ``threads``, ``logger``).
 
     Args:
         explicit: the fields the user gave (CLI flags): those that contradict the saved run
