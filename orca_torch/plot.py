@@ -73,6 +73,16 @@ def plot_episode(run: Path, out: Path, episode: Path | None = None) -> Path:
     return out
 
 
+def _frame_reward(run: Path) -> bool:
+    """Whether the run's reward compares frames (its saved config says so)."""
+    import json
+
+    try:
+        return json.loads((run / "config.json").read_text()).get("reward_input") == "pixels"
+    except (OSError, ValueError):
+        return False
+
+
 def _main(args: argparse.Namespace) -> int:
     from orca_torch.errors import UsageError
 
@@ -102,6 +112,10 @@ def _main(args: argparse.Namespace) -> int:
         episodes = run / "episodes"
         if (not args.no_episodes and episodes.exists() and any(episodes.iterdir())
                 and (run / "reward.pt").exists()):
+            if _frame_reward(run):
+                print(f"no episode plot for {run}: its reward compares frames "
+                      f"(--reward-input pixels) and evaluation episodes are saved as states")
+                continue
             name = "_".join(run.resolve().parts[-3:]).replace("/", "_")
             print(f"wrote {plot_episode(run, out / f'episode_{name}.png')}")
     return 0

@@ -199,3 +199,21 @@ def test_no_shadows_is_refused_where_nothing_renders_and_a_demo_of_other_light_t
                       demos=[str(path)], steps=5000)
     with pytest.raises(ValueError, match="rendered with shadows and this run renders without"):
         build_demos(cfg)
+
+
+def test_plot_says_why_a_frame_reward_run_has_no_episode_plot(tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    from orca_torch.cli import main
+    from orca_torch.training.logs import LOG_FIELDS
+
+    run = tmp_path / "runs" / "pix"
+    (run / "episodes").mkdir(parents=True)
+    cfg = TrainConfig(reward_input="pixels", encoder_weights="random")
+    (run / "config.json").write_text(json.dumps(dataclasses.asdict(cfg)))
+    row = {"step": "5000", "norm_return": "0.5", "success_rate": "1.0"}
+    (run / "log.csv").write_text(",".join(LOG_FIELDS) + "\n"
+                                 + ",".join(row.get(k, "") for k in LOG_FIELDS) + "\n")
+    (run / "episodes" / "eval_00005000.pt").write_bytes(b"x")
+    (run / "reward.pt").write_bytes(b"x")  # never read: the plot is skipped, said so
+    assert main(["plot", str(run)]) == 0
+    assert "no episode plot for" in capsys.readouterr().out
