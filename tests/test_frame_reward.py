@@ -210,7 +210,7 @@ def test_plot_says_why_a_frame_reward_run_has_no_episode_plot(tmp_path, capsys):
     (run / "episodes").mkdir(parents=True)
     cfg = TrainConfig(reward_input="pixels", encoder_weights="random")
     (run / "config.json").write_text(json.dumps(dataclasses.asdict(cfg)))
-    row = {"step": "5000", "norm_return": "0.5", "success_rate": "1.0"}
+    row = {"step": "5000", "norm_return": "0.5", "norm_se": "0.1", "success_rate": "1.0"}
     (run / "log.csv").write_text(",".join(LOG_FIELDS) + "\n"
                                  + ",".join(row.get(k, "") for k in LOG_FIELDS) + "\n")
     (run / "episodes" / "eval_00005000.pt").write_bytes(b"x")
