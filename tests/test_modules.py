@@ -418,3 +418,20 @@ def test_nan_in_valid_data_raises_and_padding_is_masked_never_zeroed():
     r = m(padded, lengths=torch.tensor([4, 2]))
     torch.testing.assert_close(r[1, :2], m(padded[1:, :2])[0])
     assert (r[1, 2:] == 0).all()
+
+
+def test_return_info_is_a_tensordict_of_the_rollouts():
+    from tensordict import TensorDict
+
+    from orca_torch import SequenceReward
+
+    demo = torch.rand(7, 3)
+    module = SequenceReward("orca", demo, metric="euclidean", scale=None)
+    x = torch.rand(4, 9, 3)
+    rewards, info = module(x, lengths=torch.tensor([9, 5, 9, 2]), return_info=True)
+    assert isinstance(info, TensorDict) and info.batch_size == torch.Size([4])
+    assert info["cost"].shape == (4, 1, 9, 7) and info["lengths"].tolist() == [9, 5, 9, 2]
+    one = info[1]  # one rollout's everything
+    torch.testing.assert_close(one["cost"], info["cost"][1], equal_nan=True)
+    _, alone = module(x[1:2, :5], return_info=True)
+    torch.testing.assert_close(alone["cost"][0, :, :5], one["cost"][:, :5])

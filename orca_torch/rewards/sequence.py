@@ -11,7 +11,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
-from tensordict import NestedKey, TensorDictBase
+from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.utils import unravel_key
 from torch import Tensor, nn
 
@@ -435,7 +435,8 @@ class SequenceReward(nn.Module):
     ) -> Tensor | tuple[Tensor, dict[str, Tensor]]:
         """Rewards ``(B, T)`` from learner features ``(B, T, F)`` (padding after ``lengths``).
 
-        Padded steps get reward 0. With ``return_info`` also a dict: ``cost``
+        Padded steps get reward 0. With ``return_info`` also a TensorDict of batch size
+        ``(B,)`` (index it by rollout, move it with ``.to``): ``cost``
         ``(B, D, T, N)``, ``assignment`` ``(B, D, T, N)`` (ORCA's coverage, the OT plan,
         the DTW path...), ``demo_index`` (``(B,)`` for trajectory pooling, ``(B, T)`` per
         step), ``demo_rewards`` ``(B, D, T)`` before pooling and scaling (log rewards for
@@ -504,13 +505,13 @@ class SequenceReward(nn.Module):
         rewards = self.apply_scale(pooled, valid, log)
         if not return_info:
             return rewards
-        info = {
+        info = TensorDict({
             "cost": cost,
             "assignment": assignment,
             "demo_index": index,
             "demo_rewards": per_demo,
             "lengths": full if lengths is None else lengths,
-        }
+        }, batch_size=[rewards.shape[0]])
         return rewards, info
 
     def _orca_options(self) -> tuple[float, float]:
