@@ -391,6 +391,66 @@ static int FN(hr_fwd_one_)(const REAL *C, int64_t T, int64_t N, int64_t n, int64
   return bad;
 }
 
+/* The forward of ONE problem by anti-diagonals (no choices kept): cell (t, j) reads
+ * (t-1, j) and (t, j-1), both on diagonal t+j-1, so a diagonal's cells are independent and
+ * are the vector's lanes (the row layout above overlaps 12 scalar chains instead). The same
+ * float operations per cell as the row layout (column 0 takes p itself, ties keep the new
+ * value), so the same values. The costs are first skewed, qd[d * na + j] = p[d - j][j], so
+ * that a diagonal is read contiguously. Returns -1 where the row layout must do it (a
+ * non-finite p, one demo column, or no memory), else the row layout's return value. */
+static int FN(hw_fwd_one_)(const REAL *C, int64_t T, int64_t N, int64_t n, int64_t m,
+                           REAL scale, REAL *out, int want_exp) {
+  const int64_t na = n - 1;
+  if (na < 1) return -1;
+  UINT nonfinite = 0;
+  for (int64_t t = 0; t < m; ++t) {
+    const REAL *c = C + t * N;
+    for (int64_t j = 0; j < n; ++j) {
+      REAL v = c[j] * scale;
+      UINT u;
+      memcpy(&u, &v, sizeof u);
+      nonfinite |= (UINT)((u & EXP_MASK) == EXP_MASK);
+    }
+  }
+  if (nonfinite) return -1;
+  const int64_t D = m + na - 1;
+  REAL *buf = (REAL *)malloc(sizeof(REAL) * (2 * na + D * na));
+  if (!buf) return -1;
+  REAL *pa = buf, *pb = buf + na, *qd = buf + 2 * na;
+  for (int64_t j = 0; j < na; ++j) pa[j] = pb[j] = -INFINITY;
+  for (int64_t t = 0; t < m; ++t) {
+    const REAL *c = C + t * N;
+    REAL *q = qd + t * na; /* q[j * (na + 1)] = qd[(t + j) * na + j] */
+    for (int64_t j = 0; j < na; ++j) q[j * (na + 1)] = c[j] * scale;
+  }
+  for (int64_t d = 0; d < D; ++d) {
+    const int64_t jlo = d - m + 1 > 0 ? d - m + 1 : 0, jhi = d < na - 1 ? d : na - 1;
+    const REAL *prev = (d & 1) ? pa : pb;
+    REAL *cur = (d & 1) ? pb : pa;
+    const REAL *q = qd + d * na;
+    int64_t j = jlo;
+    if (j == 0) { /* column 0: max(L[t-1][0], p[t][0]) */
+      const REAL up = prev[0], v = q[0];
+      cur[0] = up > v ? up : v;
+      j = 1;
+    }
+    for (; j <= jhi; ++j) {
+      const REAL up = prev[j], v = prev[j - 1] + q[j];
+      cur[j] = up > v ? up : v; /* ties keep the new value */
+    }
+    if (jhi == na - 1) {
+      const int64_t t = d - (na - 1);
+      out[t] = cur[na - 1] + C[t * N + n - 1] * scale;
+    }
+  }
+  free(buf);
+  int bad = 0;
+  for (int64_t t = 0; t < m; ++t) bad |= !(out[t] > -INFINITY && out[t] < INFINITY);
+  for (int64_t t = m; t < T; ++t) out[t] = -INFINITY;
+  if (want_exp) FN(exp_row_)(out, T);
+  return bad;
+}
+
 static void *FN(hr_fwd_worker_)(void *arg) {
   FN(hr_job_) *job = (FN(hr_job_) *)arg;
   const int64_t T = job->T, N = job->N;
@@ -479,6 +539,12 @@ int FN(orca_hard_fwd_)(const REAL *cost, int64_t M, int64_t T, int64_t N, const 
     for (int i = 0; i < nt; ++i) if (jobs[i].bad > bad) bad = jobs[i].bad;
   }
   const int64_t rest = M - lane_end;
+  if (rest == 1 && !choices) { /* a lone rollout's forward: by anti-diagonals */
+    const int64_t n = nlen ? nlen[lane_end] : N, m = tlen ? tlen[lane_end] : T;
+    const int rc = FN(hw_fwd_one_)(cost + lane_end * T * N, T, N, n, m, scale,
+                                   out + lane_end * T, want_exp);
+    if (rc >= 0) return rc > bad ? rc : bad;
+  }
   if (rest > 0) {
     uint8_t *ch = choices ? (uint8_t *)choices + blocks * T * N * 4 : NULL;
     const int nt = clamp_threads(n_threads, rest);

@@ -1,6 +1,7 @@
-"""The smooth ORCA forward of one rollout (the anti-diagonal kernel): the same values as the
-lane-blocked kernel gives that rollout inside a batch, bit for bit, and the float64 loop's
-to rounding, on random shapes, lengths, dtypes and non-finite costs."""
+"""ORCA's forward of one rollout (the anti-diagonal kernels, hard and smooth): the same values
+as the kernels give that rollout inside a batch, bit for bit (and, hard, as the torch column
+scan), and the float64 loop's to rounding, on random shapes, lengths, dtypes, exact zeros
+and non-finite costs."""
 
 from __future__ import annotations
 
@@ -77,3 +78,32 @@ def test_the_kernel_refuses_lengths_outside_the_cost():
     fn = _native._load().orca_smooth_fwd_wave_f32_small
     for T, N, tl, nl in [(4, 3, 5, 3), (4, 3, 4, 0), (4, 3, 0, 3)]:
         assert fn(cost.data_ptr(), T, N, tl, nl, 1.0, 0.1, out.data_ptr(), 0) == 3
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_hard_forward_of_one_rollout_equals_the_batch_and_the_torch_scan(dtype):
+    rng = np.random.default_rng(2)
+    for _ in range(40):
+        T, N = int(rng.integers(1, 40)), int(rng.integers(1, 40))
+        cost = torch.from_numpy(rng.random((1, T, N)) * 3).to(dtype)
+        cost[cost < 0.3] = 0.0  # exact zeros: -0.0 log probabilities, ties
+        tl, nl = int(rng.integers(1, T + 1)), int(rng.integers(1, N + 1))
+        for kw in ({}, {"learner_lengths": torch.tensor([tl]),
+                        "demo_lengths": torch.tensor([nl])}):
+            one = orca_rewards(cost, log=True, **kw)
+            assert torch.equal(one, _batched(cost, log=True, **kw))
+            assert torch.equal(one, orca_rewards(cost, log=True, backend="torch", **kw))
+            assert torch.equal(orca_rewards(cost, **kw), _batched(cost, **kw))
+        ref = orca_log_reference(cost[0].double().numpy(), 1.0)[:, -1]
+        np.testing.assert_allclose(orca_rewards(cost, log=True)[0].double().numpy(), ref,
+                                   rtol=0, atol=1e-4 if dtype is torch.float32 else 1e-10)
+
+
+def test_hard_forward_of_one_rollout_with_an_infinite_cost_is_the_batchs():
+    cost = torch.rand(1, 9, 6)
+    cost[0, 3, 1] = math.inf  # probability 0 through the recursion
+    with value_checks(False):
+        one = orca_rewards(cost, log=True)
+        assert torch.equal(one, _batched(cost, log=True))
+        cost[0, 3, 1] = math.nan
+        assert torch.isnan(orca_rewards(cost, log=True)).all()
