@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -102,12 +103,14 @@ class ORCARewardTransform(Transform):
         scale: None (raw ORCA rewards), ``"bounded"`` (``r_t ** (1/N)``, see
             :class:`~orca_torch.SequenceReward`) or a number > 0 (not with
             ``reward_module``). The paper's first-episode scale needs
-            whole episodes: compute it offline and pass the factor as ``reward_scale``.
-        reward_scale: a constant factor applied to the rewards (in log space), after the
-            module's scale and before its ``reward_limit`` check.
-        progress: also write ``progress_key``, the expected number of demo subgoals
+            whole episodes: compute it offline and pass the factor as ``factor``.
+        factor: a constant factor applied to the rewards (in log space), after the
+            module's scale and before its ``reward_limit`` check (formerly
+            ``reward_scale``, still accepted with a ``DeprecationWarning``).
+        write_progress: also write ``progress_key``, the expected number of demo subgoals
             covered in order so far (``sum_j cov[t, j]``; the max over demos), an
-            observation a policy can condition on.
+            observation a policy can condition on (formerly ``progress``: not the
+            ``"progress"`` scale).
         progress_key: its key (default ``("orca", "progress")``).
         state_key: the root of the state entries (default ``"orca"``).
         reward_module: an existing :class:`~orca_torch.ORCAReward` to share (its demos,
@@ -115,7 +118,7 @@ class ORCARewardTransform(Transform):
             with a scale that streams, and with ``pool="step"`` when it has several demos.
 
     Example:
-        >>> t = ORCARewardTransform(demo, metric="euclidean", progress=True)  # doctest: +SKIP
+        >>> t = ORCARewardTransform(demo, metric="euclidean", write_progress=True)  # doctest: +SKIP
         >>> env = TransformedEnv(base_env, t)  # doctest: +SKIP
         >>> rollout = env.rollout(100)  # doctest: +SKIP
     """
@@ -134,13 +137,26 @@ class ORCARewardTransform(Transform):
         tau: float | None = None,
         smooth: float | None = None,
         scale: str | None = None,
-        reward_scale: float = 1.0,
-        progress: bool = False,
+        factor: float = 1.0,
+        write_progress: bool = False,
         progress_key: NestedKey = ("orca", "progress"),
         state_key: str = "orca",
         demo_key: NestedKey | None = None,
         reward_module: SequenceReward | None = None,
+        reward_scale: float | None = None,
+        progress: bool | None = None,
     ) -> None:
+        # the former names: `reward_scale` read as the scale strategy, `progress` as the scale
+        for old, new, value in (("reward_scale", "factor", reward_scale),
+                                ("progress", "write_progress", progress)):
+            if value is not None:
+                warnings.warn(f"ORCARewardTransform({old}=) is now {new}=", DeprecationWarning,
+                              stacklevel=2)
+        if reward_scale is not None:
+            factor = reward_scale
+        if progress is not None:
+            write_progress = progress
+        reward_scale = factor
         self.in_key_obs = unravel_key(in_key)
         self.reward_key = unravel_key(out_key)
         self.env_reward_key = None if env_reward_key is None else unravel_key(env_reward_key)
@@ -156,7 +172,7 @@ class ORCARewardTransform(Transform):
                 f"{' or '.join(repr(n) for n in NAMED_SCALES if streams(n))}, got {scale!r}: the "
                 f"first-episode, calibrated and progress scales need whole episodes. For the "
                 f"paper's, fit it offline (ORCAReward(..., scale='first_episode')) and pass "
-                f"reward_scale=module.scale_factor; or relabel whole episodes with "
+                f"factor=module.scale_factor; or relabel whole episodes with "
                 f"TrajectoryRewardTransform."
             )
         if not (
@@ -164,7 +180,7 @@ class ORCARewardTransform(Transform):
             and reward_scale > 0
             and math.isfinite(reward_scale)
         ):
-            raise ValueError(f"reward_scale must be a finite number > 0, got {reward_scale!r}.")
+            raise ValueError(f"factor must be a finite number > 0, got {reward_scale!r}.")
         if reward_module is not None:
             # the module's settings are the reward's: a second, different value here would
             # be ignored (streaming would then differ from the module offline)
@@ -184,7 +200,7 @@ class ORCARewardTransform(Transform):
                     f"ORCARewardTransform(reward_module=...) takes the reward's settings from "
                     f"the module; {sorted(given)} were given too. Set them on the module "
                     f"(e.g. ORCAReward(demos, scale=..., tau=...)) and pass only "
-                    f"reward_module (and the transform's own keys, progress, reward_scale)."
+                    f"reward_module (and the transform's own keys, write_progress, factor)."
                 )
         else:
             if demos is None:
@@ -245,7 +261,7 @@ class ORCARewardTransform(Transform):
         options = reward_module.method_options
         self.tau, self.smooth = float(options["tau"]), float(options["smooth"])
         self.log_reward_scale = math.log(reward_scale)
-        self.progress = bool(progress)
+        self.progress = bool(write_progress)
         self.progress_key = unravel_key(progress_key)
         self.state_key = state_key
 

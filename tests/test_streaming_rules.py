@@ -99,7 +99,7 @@ def test_check_env_specs_passes():
     for dtype in (torch.float32, torch.float64):
         for context in (1, 3):
             t = ORCARewardTransform(DEMOS, metric="euclidean", context=context,
-                                    causal_context=context > 1, progress=True)
+                                    causal_context=context > 1, write_progress=True)
             check_env_specs(TransformedEnv(PointEnv(batch_size=(3,), dtype=dtype), t))
 
 
@@ -219,7 +219,7 @@ def test_settings_given_beside_a_reward_module_are_refused():
                   {"metric": "sqeuclidean"}, {"demos": DEMOS}):
         with pytest.raises(ValueError, match="takes the reward's settings from the module"):
             ORCARewardTransform(reward_module=module, **extra)
-    ORCARewardTransform(reward_module=module, reward_scale=2.0, progress=True)  # its own
+    ORCARewardTransform(reward_module=module, factor=2.0, write_progress=True)  # its own
 
 
 # ------------------------------------------------------------------ orca_stream_step states

@@ -74,7 +74,7 @@ def test_specs_and_streaming_equals_offline(context, causal, batch):
         [DEMO, DEMO[::2]],
         metric="euclidean",
         tau=0.3,
-        progress=True,
+        write_progress=True,
         context=context,
         causal_context=causal,
     )
@@ -88,7 +88,7 @@ def test_specs_and_streaming_equals_offline(context, causal, batch):
 
 def test_progress_is_the_expected_number_of_covered_subgoals():
     torch.manual_seed(1)
-    t = ORCARewardTransform(DEMO, metric="euclidean", tau=0.3, progress=True)
+    t = ORCARewardTransform(DEMO, metric="euclidean", tau=0.3, write_progress=True)
     env = TransformedEnv(PointEnv(horizon=20), t)
     td = env.rollout(10, policy=lambda td: td.set("action", torch.ones(2)))
     cov = orca_coverage(
@@ -124,7 +124,7 @@ def test_bounded_and_reward_scale():
     td_raw = raw.rollout(6)
     torch.manual_seed(3)
     b = TransformedEnv(
-        PointEnv(), ORCARewardTransform(DEMO, metric="euclidean", scale="bounded", reward_scale=2.0)
+        PointEnv(), ORCARewardTransform(DEMO, metric="euclidean", scale="bounded", factor=2.0)
     )
     torch.manual_seed(3)
     td_b = b.rollout(6)
@@ -390,7 +390,7 @@ def test_parallel_env():
     from torchrl.envs import ParallelEnv
 
     torch.manual_seed(8)
-    t = ORCARewardTransform(DEMO, metric="euclidean", tau=0.5, progress=True)
+    t = ORCARewardTransform(DEMO, metric="euclidean", tau=0.5, write_progress=True)
     env = TransformedEnv(ParallelEnv(2, _point_env, mp_start_method="fork"), t)
     try:
         td = env.rollout(7, break_when_any_done=False)
@@ -417,7 +417,7 @@ def test_metaworld_smoke():
         encoder=StateEncoder(dims=[0, 1, 2, 4, 5, 6]),
         metric="euclidean",
         tau=0.1,
-        progress=True,
+        write_progress=True,
         scale="bounded",
     )
     env = TransformedEnv(make_env("button-press-v3", seed=1, time_feature=False), t)
@@ -426,3 +426,14 @@ def test_metaworld_smoke():
     r = td["next", "reward"]
     assert (r > 0).all() and (r <= 1).all()  # raw ORCA would be 0 in float32 here
     torch.testing.assert_close(r, _offline(t, td), rtol=1e-4, atol=0)
+
+
+def test_the_former_keyword_names_still_work_and_say_the_new_ones():
+    with pytest.warns(DeprecationWarning, match=r"reward_scale=\) is now factor="):
+        old = ORCARewardTransform(DEMO, metric="euclidean", reward_scale=2.0)
+    with pytest.warns(DeprecationWarning, match=r"progress=\) is now write_progress="):
+        old_p = ORCARewardTransform(DEMO, metric="euclidean", progress=True)
+    new = ORCARewardTransform(DEMO, metric="euclidean", factor=2.0)
+    assert old.log_reward_scale == new.log_reward_scale and old_p.progress
+    with pytest.raises(ValueError, match="factor must be a finite number > 0"):
+        ORCARewardTransform(DEMO, metric="euclidean", factor=-1.0)
