@@ -100,7 +100,8 @@ def test_resume_continues_exactly(straight_run, tmp_path):
         assert torch.equal(value, b["agent"][key]), key
     for key, value in a["reward"].items():
         assert torch.equal(value, b["reward"][key]), key
-    rows_a = [{k: v for k, v in r.items() if k not in MACHINE_FIELDS} for r in read_log(out / "log.csv")]
+    rows_a = [{k: v for k, v in r.items() if k not in MACHINE_FIELDS}
+              for r in read_log(out / "log.csv")]
     rows_b = [{k: v for k, v in r.items() if k not in MACHINE_FIELDS}
               for r in read_log(tmp_path / "log.csv")]
     assert rows_a == rows_b  # every logged value but the wall time
@@ -170,7 +171,8 @@ def test_a_checkpoint_by_wall_time_inside_a_segment_resumes_exactly(straight_run
     sb, _ = _storage(b)
     for key in ("observation", "action", ("next", "reward")):
         assert torch.equal(sa[key][:n], sb[key][:n]), key
-    rows_a = [{k: v for k, v in r.items() if k not in MACHINE_FIELDS} for r in read_log(out / "log.csv")]
+    rows_a = [{k: v for k, v in r.items() if k not in MACHINE_FIELDS}
+              for r in read_log(out / "log.csv")]
     rows_b = [{k: v for k, v in r.items() if k not in MACHINE_FIELDS}
               for r in read_log(tmp_path / "log.csv")]
     assert rows_a == rows_b

@@ -192,7 +192,8 @@ def build_replay_buffer(cfg: TrainConfig, agent, reward, gaifo, run_dir: Path, h
     store on disk (``LazyMemmapStorage`` in ``run_dir/buffer``, emptied first: a resumed
     run refills it from its checkpoint) and their samples are moved to the run's device in
     :func:`to_run_device` (pinned first on CUDA); state agents store on the run's device
-    (``LazyTensorStorage(device=...)``), so their samples are there already. ``capacity`` defaults to :func:`buffer_capacity`;
+    (``LazyTensorStorage(device=...)``), so their samples are there already. ``capacity``
+    defaults to :func:`buffer_capacity`;
     a resumed run passes its checkpoint's, so that a longer ``--steps`` changes nothing.
     """
     acfg = agent.config

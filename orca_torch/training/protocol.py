@@ -323,9 +323,9 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
     lines = [
         "Over seeds: mean [95% CI] · IQM [95% CI] (seeds), stratified bootstrap (Agarwal et "
         "al. 2021); over tasks: the mean of the task means (each task weighs the same) and "
-        "the IQM of all runs. Normalised return: cumulative success over the scripted expert's on the "
-        "same scenes (finishing sooner scores higher; above 1: sooner than the expert). "
-        "Success rate: the fraction of evaluation episodes that succeed. "
+        "the IQM of all runs. Normalised return: cumulative success over the scripted "
+        "expert's on the same scenes (finishing sooner scores higher; above 1: sooner than "
+        "the expert). Success rate: the fraction of evaluation episodes that succeed. "
         + (f"Runs of {steps[0]} steps." if len(steps) == 1 else
            f"Runs of different lengths ({', '.join(map(str, steps))} steps): compare with "
            "care."),
