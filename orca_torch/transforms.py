@@ -708,10 +708,10 @@ class TrajectoryRewardTransform(Transform):
         per_step = torch.where(valid, reward[index.clamp(min=0).to(reward.device)], 0.0)
         self.last_returns = per_step.sum(-1).detach()
         self.last_lengths = lengths
+        if self.exclude_keys:  # before the n-step gathers, which would copy them
+            tensordict = tensordict.exclude(*self.exclude_keys)
         if self.n_steps > 1:
             tensordict = self._n_step(tensordict, index, lengths, per_step)
-        if self.exclude_keys:
-            tensordict = tensordict.exclude(*self.exclude_keys)
         return tensordict
 
     def _n_step(

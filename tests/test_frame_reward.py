@@ -217,3 +217,45 @@ def test_plot_says_why_a_frame_reward_run_has_no_episode_plot(tmp_path, capsys):
     (run / "reward.pt").write_bytes(b"x")  # never read: the plot is skipped, said so
     assert main(["plot", str(run)]) == 0
     assert "no episode plot for" in capsys.readouterr().out
+
+
+def test_an_old_run_config_resumes_through_the_renamed_field(tmp_path):
+    from orca_torch.training.loop import resolve_config
+
+    run = tmp_path / "run"
+    run.mkdir()
+    cfg = TrainConfig(steps=5000, out=str(run))
+    old = dataclasses.asdict(cfg)
+    old["progress"] = old.pop("progress_bar")  # saved before the rename, without new fields
+    for name in ("reward_input", "reward_size", "encoder_weights", "shadows"):
+        old.pop(name)
+    old["metric"] = "euclidean"
+    (run / "config.json").write_text(json.dumps(old))
+    resumed = resolve_config(TrainConfig(steps=6000, out=str(run)), resume=True,
+                             explicit={"steps"})
+    assert resumed.steps == 6000 and resumed.progress_bar is True
+
+
+def test_frame_settings_of_a_state_run_are_no_setting():
+    a = dataclasses.asdict(TrainConfig())
+    b = dataclasses.asdict(TrainConfig(reward_size=96))
+    assert config_differences(a, b) == {}
+    p = dataclasses.asdict(TrainConfig(reward_input="pixels", reward_size=96))
+    q = dataclasses.asdict(TrainConfig(reward_input="pixels"))
+    assert set(config_differences(p, q)) == {"reward_size"}
+
+
+@pytest.mark.render
+@needs_gl
+def test_a_pixel_agent_sees_the_same_frames_in_training_and_evaluation():
+    from orca_torch.training.build import _make_one_env
+
+    cfg = TrainConfig(agent="drqv2", pixel_size=16, reward_input="pixels", reward_size=40,
+                      encoder_weights="random")
+    frames = []
+    for reward_frames in (True, False):  # a training env, an evaluation env
+        env = _make_one_env(cfg, 0, True, reward_frames=reward_frames)
+        frames.append(env.reset()["pixels"])
+        env.close()
+    assert frames[0].shape[-3:-1] == (16, 16)
+    assert torch.equal(frames[0], frames[1])

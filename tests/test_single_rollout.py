@@ -107,3 +107,11 @@ def test_hard_forward_of_one_rollout_with_an_infinite_cost_is_the_batchs():
         assert torch.equal(one, _batched(cost, log=True))
         cost[0, 3, 1] = math.nan
         assert torch.isnan(orca_rewards(cost, log=True)).all()
+
+
+def test_a_demo_much_longer_than_the_rollout_goes_to_the_batched_kernels():
+    for T, N in [(2, 400), (1, 3000)]:
+        cost = torch.rand(1, T, N)
+        for smooth in (0.0, 0.1):
+            one = orca_rewards(cost, smooth=smooth, log=True)
+            assert torch.equal(one, _batched(cost, smooth=smooth, log=True))

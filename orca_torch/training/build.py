@@ -72,10 +72,17 @@ def build_demos(cfg: TrainConfig) -> list[TensorDictBase]:
             )
         demos.append(demo)
     if not demos:
-        kw = ({"pixels": True, "size": cfg.reward_size, "shadows": cfg.shadows} if frames
-              else {"pixels": False})
+        kw: dict[str, Any] = {"pixels": False}
+        if frames:
+            # rendered as the learner's reward frames are: at the envs' render size (the
+            # larger of the agent's and the reward's), then resized to --reward-size
+            kw = {"pixels": True, "size": _render_size(cfg, frames=True)}
+            if not cfg.shadows:  # (Humanoid tasks take no shadows option)
+                kw["shadows"] = False
         demos = [collect_demo(cfg.task, seed=cfg.demo_seed + i, **kw)
                  for i in range(cfg.num_demos)]
+        if frames and kw["size"] != cfg.reward_size:
+            demos = [_resize_demo_frames(d, cfg.reward_size) for d in demos]
     for path, demo in zip(cfg.demos or ["(collected)"] * len(demos), demos, strict=True):
         if "state" in demo.keys():
             task_spec(cfg.task).check_states(demo.get("state"), f"the states of demo {path}")
@@ -139,6 +146,24 @@ def build_reward(cfg: TrainConfig, demos: list[TensorDictBase]
 
 
 REWARD_FRAMES = "reward_pixels"  # the envs' frames for a frame reward (never stored)
+
+
+def _render_size(cfg: TrainConfig, *, frames: bool) -> int | None:
+    """What the run's envs render at (see :func:`~orca_torch.tasks._gym.render_size`)."""
+    from orca_torch.tasks._gym import render_size
+
+    reward_size = cfg.reward_size if frames and cfg.reward_input == "pixels" else None
+    return render_size(cfg.agent != "sac", cfg.pixel_size, reward_size)
+
+
+def _resize_demo_frames(demo: TensorDictBase, size: int) -> TensorDictBase:
+    """A demo whose ``"pixels"`` are resized to ``size`` as the envs resize theirs."""
+    from orca_torch.tasks._gym import resize_frame
+
+    frames = demo.get("pixels").numpy()
+    out = demo.clone()
+    out.set("pixels", torch.from_numpy(np.stack([resize_frame(f, size) for f in frames])))
+    return out
 
 
 def frame_encoder(cfg: TrainConfig):
@@ -268,7 +293,11 @@ def _make_one_env(cfg: TrainConfig, seed: int, pixels: bool, reward_frames: bool
     renders the reward's frames, from the same render as the agent's pixels."""
     from orca_torch.tasks import make_env
 
-    reward_size = cfg.reward_size if reward_frames and cfg.reward_input == "pixels" else None
+    frames = cfg.reward_input == "pixels"
+    reward_size = cfg.reward_size if frames and (reward_frames or pixels) else None
+    # a pixel agent's evaluation envs render as its training envs do (one render at the
+    # larger size, the agent's frames resized from it), so that it sees the same frames;
+    # their reward frames are not read
     env = make_env(cfg.task, seed=seed, pixels=pixels, size=cfg.pixel_size,
                    reward_size=reward_size, shadows=cfg.shadows)
     if pixels:

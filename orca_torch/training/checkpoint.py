@@ -252,12 +252,16 @@ def _type_names(types: type | tuple[type, ...]) -> str:
 
 def read_config_json(path: str | Path, cls: type, *, what: str = "run config",
                      fix: str, required: Iterable[str] = ("task", "reward", "agent", "steps",
-                                                          "seed")) -> dict[str, Any]:
+                                                          "seed"),
+                     renamed: dict[str, str] | None = None) -> dict[str, Any]:
     """A saved dataclass config (``config.json``), checked as :func:`read_json` does plus:
-    only fields ``cls`` knows, the ``required`` ones present (fields a later version added
-    may be missing: they take their defaults), and each value of the type of its default
-    (a field whose default is None takes any JSON value)."""
+    only fields ``cls`` knows (after ``renamed``, ``{earlier name: name}``), the
+    ``required`` ones present (fields a later version added may be missing: they take their
+    defaults), and each value of the type of its default (a field whose default is None
+    takes any JSON value)."""
     data = read_json(path, what, fix=fix)
+    if renamed:
+        data = {renamed.get(k, k): v for k, v in data.items()}
     known = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(known))
     if unknown:

@@ -144,7 +144,7 @@ def _protocol(args: argparse.Namespace) -> int:
         eval_every=args.eval_every, eval_episodes=args.eval_episodes, scale=args.scale,
         demos=args.demos, demo_seed=args.demo_seed, device=args.device,
         reward_input=args.reward_input, reward_size=args.reward_size,
-        encoder_weights=args.encoder_weights,
+        encoder_weights=args.encoder_weights, shadows=args.shadows,
         **{k: dict(v) for k, v in (("agent_options", args.agent_options),
                                    ("gaifo_options", args.gaifo_options)) if v},
     )
@@ -204,6 +204,8 @@ def register(subparsers) -> None:
                    help="frame size of --reward-input pixels")
     q.add_argument("--encoder-weights", default=None, metavar="FILE|random",
                    help="--reward-input pixels: the resnet50 weights file (see 'train')")
+    q.add_argument("--no-shadows", dest="shadows", action="store_false",
+                   help="render without shadows and reflections (see 'train --no-shadows')")
     q.add_argument("--device", default="auto", metavar="auto|cpu|cuda|cuda:N",
                    help="where each run's agent and reward run (see 'train --device')")
     q.add_argument("--agent-opt", dest="agent_options", action="append", default=[],

@@ -266,7 +266,7 @@ class TrainConfig:
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
         """A config from saved fields; unknown fields (from another version) are an error."""
         names = {f.name for f in dataclasses.fields(cls)}
-        data = {_RENAMED.get(k, k): v for k, v in data.items()}
+        data = {RENAMED_FIELDS.get(k, k): v for k, v in data.items()}
         unknown = sorted(set(data) - names)
         if unknown:
             raise ValueError(
@@ -525,6 +525,9 @@ def same_setting(name: str, saved: dict[str, Any], wanted: dict[str, Any]) -> bo
     old, new = saved.get(name, default), wanted.get(name, default)
     if old == new:
         return True
+    if name in ("reward_size", "encoder_weights") and "pixels" not in (
+            saved.get("reward_input", "state"), wanted.get("reward_input", "state")):
+        return True  # the frame reward's settings do nothing for a state reward
     if name == "metric":  # as the cost sees it (auto: by each config's reward input)
         try:
             return (resolve_metric(old, saved.get("reward_input", "state"))
@@ -655,6 +658,6 @@ def config_from_args(args: argparse.Namespace) -> tuple[TrainConfig, set[str]]:
 _FIELD_DEFAULTS = {f.name: (f.default if f.default is not dataclasses.MISSING
                             else f.default_factory())
                    for f in dataclasses.fields(TrainConfig)}
-# fields saved under an earlier name: "progress" (the bar) was renamed so that it does not
-# read as the reward scale "progress"
-_RENAMED = {"progress": "progress_bar"}
+# fields saved under an earlier name (read_config_json and from_dict map them): "progress"
+# (the bar) was renamed so that it does not read as the reward scale "progress"
+RENAMED_FIELDS = {"progress": "progress_bar"}

@@ -23,6 +23,7 @@ from orca_torch.training.checkpoint import (
     read_config_json,
 )
 from orca_torch.training.config import (
+    RENAMED_FIELDS,
     RESUMABLE_CHANGES,
     TrainConfig,
     config_differences,
@@ -54,7 +55,7 @@ def resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None = N
         )
     saved = TrainConfig.from_dict(read_config_json(
         saved_path, TrainConfig, fix="Restore a good copy, or start the run afresh there "
-        "with --overwrite (drop --resume)."))
+        "with --overwrite (drop --resume).", renamed=RENAMED_FIELDS))
     names = {f.name for f in dataclasses.fields(TrainConfig)} - {"out"}
     given = names if explicit is None else (set(explicit) & names)
     old = dataclasses.asdict(saved)

@@ -401,7 +401,9 @@ static int FN(hr_fwd_one_)(const REAL *C, int64_t T, int64_t N, int64_t n, int64
 static int FN(hw_fwd_one_)(const REAL *C, int64_t T, int64_t N, int64_t n, int64_t m,
                            REAL scale, REAL *out, int want_exp) {
   const int64_t na = n - 1;
-  if (na < 1) return -1;
+  /* the skewed copy holds (m + na - 1) x na values for m x na cells: beyond 4x (a demo much
+   * longer than the rollout) the row layout does it */
+  if (na < 1 || na > 3 * m + 64) return -1;
   UINT nonfinite = 0;
   for (int64_t t = 0; t < m; ++t) {
     const REAL *c = C + t * N;

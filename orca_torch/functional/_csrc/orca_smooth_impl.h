@@ -330,11 +330,13 @@ int SFN(orca_smooth_fwd_wave_)(const REAL *cost, int64_t T, int64_t N, int64_t t
     memcpy(&u, &v, sizeof u);
     nonfinite |= (UINT)((u & EXP_MASK) == EXP_MASK);
   }
-  if (nonfinite) {
+  const int64_t W = nl - 1; /* columns of S (the last demo frame enters through `last`) */
+  /* the skewed copy holds (tl + W - 1) x W values for tl x W cells: beyond 4x (a demo much
+   * longer than the rollout) the lane kernel does it */
+  if (nonfinite || (W > 0 && W > 3 * tl + 64)) {
     int64_t n1 = nl, t1 = tl;
     return SFN(orca_smooth_fwd_)(cost, 1, T, N, &n1, &t1, tau, gamma, out, NULL, T, want_exp, 1);
   }
-  const int64_t W = nl - 1; /* columns of S (the last demo frame enters through `last`) */
   int bad = 0;
   if (W == 0) {
     for (int64_t t = 0; t < tl; ++t) out[t] = cost[t * N] * sp;
@@ -343,7 +345,11 @@ int SFN(orca_smooth_fwd_wave_)(const REAL *cost, int64_t T, int64_t N, int64_t t
      * diagonal's cells are read contiguously (a gather per vector otherwise) */
     const int64_t D = tl + W - 1;
     REAL *buf = (REAL *)malloc(sizeof(REAL) * (2 * (W + 1) + D * W));
-    if (!buf) return ORCA_NOMEM;
+    if (!buf) { /* the lane kernel needs far less */
+      int64_t n1 = nl, t1 = tl;
+      return SFN(orca_smooth_fwd_)(cost, 1, T, N, &n1, &t1, tau, gamma, out, NULL, T, want_exp,
+                                   1);
+    }
     REAL *pa = buf + 1, *pb = buf + W + 2, *qd = buf + 2 * (W + 1);
     pa[-1] = pb[-1] = 0;
     for (int64_t j = 0; j < W; ++j) pa[j] = pb[j] = -INFINITY;
