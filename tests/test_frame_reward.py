@@ -259,3 +259,22 @@ def test_a_pixel_agent_sees_the_same_frames_in_training_and_evaluation():
         env.close()
     assert frames[0].shape[-3:-1] == (16, 16)
     assert torch.equal(frames[0], frames[1])
+
+
+def test_a_demo_file_of_another_camera_is_refused_and_other_sizes_are_resized(tmp_path):
+    from orca_torch.tasks.demo import make_demo, save_demo
+    from orca_torch.tasks.metaworld import get_task
+    from orca_torch.training.build import build_demos
+
+    def demo_file(name, **meta):
+        demo = make_demo(None, success=torch.zeros(5, dtype=torch.bool),
+                         pixels=torch.randint(0, 256, (5, 12, 12, 3), dtype=torch.uint8),
+                         meta={"task": "door-close-v3", **meta})
+        return str(save_demo(demo, tmp_path / name))
+
+    cfg = dict(reward_input="pixels", encoder_weights="random", reward_size=8, steps=5000)
+    with pytest.raises(ValueError, match="rendered from camera 'topview'"):
+        build_demos(TrainConfig(demos=[demo_file("a.pt", camera="topview")], **cfg))
+    right = get_task("door-close-v3").camera
+    (demo,) = build_demos(TrainConfig(demos=[demo_file("b.pt", camera=right)], **cfg))
+    assert demo.get("pixels").shape == (5, 8, 8, 3)

@@ -58,7 +58,14 @@ def build_demos(cfg: TrainConfig) -> list[TensorDictBase]:
             raise ValueError(f"--demo {path} has no frames ('pixels'), which --reward-input "
                              f"pixels compares: collect it with frames (orca-torch demos "
                              f"collect --pixels) or import a video (orca-torch demos import).")
-        shadows = demo_meta(demo).get("shadows")
+        meta = demo_meta(demo)
+        shadows = meta.get("shadows")
+        camera, expected = meta.get("camera"), _task_camera(cfg.task)
+        if frames and camera is not None and expected is not None and camera != expected:
+            raise ValueError(
+                f"--demo {path} was rendered from camera {camera!r} and the learner's frames "
+                f"come from {cfg.task}'s camera {expected!r}: the reward would compare two "
+                f"views. Collect the demo from the task's camera.")
         if frames and shadows is not None and bool(shadows) != cfg.shadows:
             raise ValueError(
                 f"--demo {path} was rendered {'with' if shadows else 'without'} shadows and "
@@ -70,6 +77,10 @@ def build_demos(cfg: TrainConfig) -> list[TensorDictBase]:
             raise ValueError(
                 f"--demo {path} was recorded on task {task!r}, not --task {cfg.task!r}."
             )
+        if frames and tuple(demo.get("pixels").shape[1:3]) != (cfg.reward_size,) * 2:
+            # frames of another size are resized as the envs resize theirs (the encoder
+            # would resize them too, with a different chain of filters)
+            demo = _resize_demo_frames(demo, cfg.reward_size)
         demos.append(demo)
     if not demos:
         kw: dict[str, Any] = {"pixels": False}
@@ -146,6 +157,17 @@ def build_reward(cfg: TrainConfig, demos: list[TensorDictBase]
 
 
 REWARD_FRAMES = "reward_pixels"  # the envs' frames for a frame reward (never stored)
+
+
+def _task_camera(task: str) -> str | None:
+    """The camera a Metaworld task renders from (None for the other suites)."""
+    from orca_torch.tasks import task_spec
+
+    if task_spec(task).family != "metaworld":
+        return None
+    from orca_torch.tasks.metaworld import get_task
+
+    return get_task(task).camera
 
 
 def _render_size(cfg: TrainConfig, *, frames: bool) -> int | None:
