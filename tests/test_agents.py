@@ -32,6 +32,16 @@ def _pixel_batch(b=8, size=16, c=9):
     }, batch_size=[b])
 
 
+
+def _assert_same_after_an_update(a, b, batch) -> None:
+    """One update of each agent from the same seed leaves them bit for bit equal."""
+    torch.manual_seed(1)
+    a.update(batch)
+    torch.manual_seed(1)
+    b.update(batch)
+    for (name, x), y in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
+        assert torch.equal(x, y), name
+
 def test_random_shift_is_an_integer_shift_of_the_padded_image():
     torch.manual_seed(0)
     x = torch.arange(2 * 1 * 6 * 6, dtype=torch.float32).reshape(2, 1, 6, 6)
@@ -106,13 +116,7 @@ def test_drqv2_state_round_trip():
     with set_interaction_type(InteractionType.DETERMINISTIC):
         torch.testing.assert_close(a.policy(td.clone())["action"], b.policy(td.clone())["action"])
     # the optimisers and the target critic came along: one more update agrees exactly
-    batch = _pixel_batch()
-    torch.manual_seed(1)
-    a.update(batch)
-    torch.manual_seed(1)
-    b.update(batch)
-    for (name, x), y in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
-        assert torch.equal(x, y), name
+    _assert_same_after_an_update(a, b, _pixel_batch())
 
 
 def test_sac_update_changes_actor_and_is_finite():
@@ -292,10 +296,4 @@ def test_sac_old_optimiser_state_resumes_on_the_fused_kernel():
     b.load_state_dict(a.state_dict())
     b.load_optim_state_dict(state)
     assert all(g["fused"] for opt in b.optimizers.values() for g in opt.param_groups)
-    batch = _sac_batch(seed=1)
-    torch.manual_seed(1)
-    a.update(batch)
-    torch.manual_seed(1)
-    b.update(batch)
-    for (name, x), y in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
-        assert torch.equal(x, y), name
+    _assert_same_after_an_update(a, b, _sac_batch(seed=1))
