@@ -454,7 +454,7 @@ class ORCARewardTransform(Transform):
         # the module's own scale and pooling (pool_scaled_log_rewards, as offline), then its
         # factor and checks (reward_limit / on_limit, NaN, inf), on this one step
         pooled, _ = pool_scaled_log_rewards(
-            logr[:, :, None], scale=m.scale, demo_lengths=lengths, pool="step"
+            logr[:, :, None], scale=m.scaling.log_shape, demo_lengths=lengths, pool="step"
         )  # (M, 1)
         if self.log_reward_scale != 0.0:
             pooled = pooled + self.log_reward_scale

@@ -387,3 +387,56 @@ def test_quality_suite_measures_growth_and_spread():
     assert lines[0].endswith("| growth: in order / random | spread: random / random |")
     assert lines[2] == "| m | 100% | 100% | - | - | 100% | +0.63 | - | 100x | 4x |"
     assert lines[3].endswith("| 0.35x | 2x |") and lines[4].endswith("| inf | 1x |")
+
+
+# ------------------------------------------------------------------ the scale objects
+@pytest.mark.parametrize("scale", [None, 2.5, "first_episode", "bounded", "calibrated",
+                                   "progress"])
+def test_each_scale_has_one_object_that_names_it(scale):
+    from orca_torch.rewards.scales import make_scale
+
+    obj = make_scale(scale)
+    assert obj.value == scale
+    m = ORCAReward(_demos(), metric="euclidean", scale=scale)
+    assert type(m.scaling) is type(obj) and m.scale == scale
+    # the module's buffers are the ones the object declares, beside the factor's two
+    assert set(m.state_dict()) == {"demo_features", "demo_lengths", "log_scale",
+                                   "scale_fixed", *obj.buffers}
+
+
+def test_make_scale_refuses_what_check_scale_refuses():
+    from orca_torch.rewards.scales import make_scale
+
+    for bad in ("progres", 0.0, -1.0, math.inf, True):
+        with pytest.raises(ValueError, match="scale"):
+            make_scale(bad)
+
+
+def test_setting_the_scale_swaps_its_rule():
+    x = torch.rand(2, 6, 3)
+    m = ORCAReward(_demos()[:3], metric="euclidean", tau=0.5, scale="progress")
+    m(x)  # fixes the progress factor
+    m.scale = None  # as the plots do: the raw rewards at tau
+    raw = ORCAReward(_demos()[:3], metric="euclidean", tau=0.5, scale=None)
+    torch.testing.assert_close(m(x), raw(x), rtol=0, atol=0)
+    m.scale = "calibrated"  # a demo-unit scale again: its unit from the stored demos
+    cal = ORCAReward(_demos()[:3], metric="euclidean", tau=0.5, scale="calibrated")
+    torch.testing.assert_close(m.demo_cost_scale, cal.demo_cost_scale)
+    with pytest.raises(ValueError, match="shapes ORCA"):
+        SequenceReward("dtw", _demos()[:3], metric="euclidean").scale = "progress"
+
+
+@pytest.mark.parametrize("scale", ["progress", "first_episode", None])
+def test_a_module_pickled_before_the_scale_objects_still_loads(scale):
+    m = ORCAReward(_demos()[:3], metric="euclidean", scale=scale)
+    x = torch.rand(2, 6, 3)
+    want = m(x)
+    old = ORCAReward(_demos()[:3], metric="euclidean", scale=scale)
+    old.load_state_dict(m.state_dict())
+    old.__dict__["scale"] = old.__dict__.pop("scaling").value  # the old layout
+    buf = io.BytesIO()
+    torch.save(old, buf)
+    buf.seek(0)
+    back = torch.load(buf, weights_only=False)
+    assert back.scale == scale and "scale" not in back.__dict__
+    torch.testing.assert_close(back(x), want, rtol=0, atol=0)

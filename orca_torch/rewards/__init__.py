@@ -11,7 +11,8 @@ Input is a tensor ``(B, T, ...)`` of frames or features, or a TensorDict with ba
 (trajectories delimited by ``("collector", "traj_ids")`` or ``("next", "done")``); the
 rewards come back as ``(B, T)`` or are written into the TensorDict. Features that need a
 whole trajectory from its reset frame (Metaworld's object displacement since reset) come
-from ``trajectory_features``; :class:`RewardSchedule` switches modules by env step.
+from ``trajectory_features``; :class:`RewardSchedule` switches modules by env step. Each
+``scale=`` is one :class:`RewardScale` object (``rewards/scales.py``, :func:`make_scale`).
 
 Example:
     >>> import torch
@@ -33,9 +34,9 @@ from orca_torch._lazy import lazy_attributes
 _LAZY = {
     **dict.fromkeys(("demo_tensors", "segment_trajectories"), "inputs"),
     "RewardSchedule": "schedule",
+    **dict.fromkeys(("RewardSanityError", "RewardScale", "make_scale"), "scales"),
     **dict.fromkeys(("DTWReward", "EvenReward", "FinalFrameReward", "ORCAReward", "OTReward",
-                     "RewardSanityError", "SequenceReward", "TemporalOTReward",
-                     "ThresholdReward"), "sequence"),
+                     "SequenceReward", "TemporalOTReward", "ThresholdReward"), "sequence"),
     **dict.fromkeys(("DEFAULT_TARGET_RETURN", "DEMO_UNIT_SCALES", "FIRST_EPISODE_SCALES",
                      "RewardSpec", "parse_reward_schedule"), "spec"),
 }
@@ -50,9 +51,11 @@ __all__ = [
     "FIRST_EPISODE_SCALES",
     "RewardSanityError",
     "RewardSchedule",
+    "RewardScale",
     "RewardSpec",
     "SequenceReward",
     "demo_tensors",
+    "make_scale",
     "parse_reward_schedule",
     "segment_trajectories",
     "ORCAReward",

@@ -17,15 +17,12 @@ from torch import Tensor, nn
 
 from orca_torch.functional import (
     cost_matrix,
-    demo_cost_scale,
     get_reward_fn,
-    orca_coverage,
-    orca_progress_rewards,
     pool_demos,
     reward_fn_defaults,
     reward_fn_names,
 )
-from orca_torch.functional.shaping import LOG_SHAPED_SCALES, pool_scaled_log_rewards
+from orca_torch.functional.shaping import pool_scaled_log_rewards
 from orca_torch.functional.utils import describe, pad_sequences
 from orca_torch.rewards.inputs import (
     _accepts_lengths,
@@ -36,22 +33,10 @@ from orca_torch.rewards.inputs import (
     _strip_next,
     segment_trajectories,
 )
-from orca_torch.rewards.spec import (
-    DEFAULT_TARGET_RETURN,
-    DEMO_UNIT_SCALES,
-    FIRST_EPISODE_SCALES,
-    check_scale,
-    check_scale_for,
-    default_scale,
-)
+from orca_torch.rewards.scales import RewardSanityError, RewardScale, make_scale
+from orca_torch.rewards.spec import DEFAULT_TARGET_RETURN, check_scale_for, default_scale
 
-
-class RewardSanityError(RuntimeError):
-    """Rewards (or the value estimates trained on them) left a sane range.
-
-    Raised instead of clipping: the message names the value, the limit and the knob to turn
-    (``tau``, ``scale``, ``reward_limit``).
-    """
+__all__ = ["RewardSanityError", "SequenceReward", "ORCAReward"]
 
 
 class SequenceReward(nn.Module):
@@ -210,7 +195,7 @@ class SequenceReward(nn.Module):
             raise ValueError(
                 f"unknown reward method {method!r}; expected one of {reward_fn_names()}."
             )
-        scale = check_scale(scale)
+        scaling = make_scale(scale)  # checks it
         if pool not in ("trajectory", "step"):
             raise ValueError(f"pool must be 'trajectory' or 'step', got {pool!r}.")
         if not (isinstance(context, int) and context >= 1):
@@ -232,7 +217,7 @@ class SequenceReward(nn.Module):
         self.method_config = dict(method_config)  # the options given
         probe = get_reward_fn(method, **method_config)  # checks the option names
         self._log_method = "log" in inspect.signature(probe).parameters
-        check_scale_for(method, scale, log_method=self._log_method)
+        check_scale_for(method, scaling.value, log_method=self._log_method)
         self._fn = get_reward_fn(
             method, **method_config, **({"log": True} if self._log_method else {})
         )
@@ -240,7 +225,7 @@ class SequenceReward(nn.Module):
         self.context = context
         self.causal_context = bool(causal_context)
         self.pool = pool
-        self.scale = scale
+        self.scaling: RewardScale = scaling  # the scale's rule (``scale`` names it)
         self.target_return = float(target_return)
         self.reward_limit = None if reward_limit is None else float(reward_limit)
         self.on_limit = on_limit
@@ -278,10 +263,31 @@ class SequenceReward(nn.Module):
         self.register_buffer("demo_lengths", torch.empty(0, dtype=torch.long))
         self.register_buffer("log_scale", torch.zeros((), dtype=torch.float64))
         self.register_buffer("scale_fixed", torch.zeros((), dtype=torch.bool))
-        if scale in DEMO_UNIT_SCALES:
-            # only these scales have it, so that other modules' state_dicts keep their keys
-            self.register_buffer("demo_cost_scale", torch.empty(0))
+        scaling.attach(self)  # its own buffers (demo_cost_scale), so state_dict keys are flat
         self.set_demos(demo_list)
+
+    @property
+    def scale(self) -> str | float | None:
+        """The scale (None, a float or a name); setting it swaps the scale's rule and keeps
+        what the current demos give it (e.g. ``module.scale = None`` for raw rewards)."""
+        return self.scaling.value
+
+    @scale.setter
+    def scale(self, value: str | float | None) -> None:
+        scaling = make_scale(value)
+        check_scale_for(self.method, scaling.value, log_method=self._log_method)
+        scaling.attach(self)
+        if scaling.buffers:
+            n = self.demo_lengths.tolist()
+            scaling.set_demos(self, [self.demo_features[i, :k] for i, k in enumerate(n)])
+        self.scaling = scaling
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        # a module pickled before the scale objects kept its scale as a plain attribute
+        old = state.pop("scale", None)
+        super().__setstate__(state)
+        if "scaling" not in self.__dict__:
+            self.scaling = make_scale(old)
 
     @property
     def method_options(self) -> dict[str, Any]:
@@ -314,22 +320,11 @@ class SequenceReward(nn.Module):
         if any(f.shape[-1] != F for f in feats):
             raise ValueError("the encoder gave demos different feature dims.")
         padded, lengths = pad_sequences(feats)  # (D, N, F), (D,)
-        device = self.log_scale.device
+        device = self.log_scale.device  # where the module lives
         self.demo_features = padded.to(device)
         self.demo_lengths = lengths.to(device)
         self.frame_shape = tuple(demo_list[0].shape[1:])
-        if "demo_cost_scale" in self._buffers:
-            self.demo_cost_scale = self._demo_cost_scale(feats).to(device)
-
-    def _demo_cost_scale(self, feats: list[Tensor]) -> Tensor:
-        """``(D,)`` each demo's median cost between two of its frames, with this module's
-        metric and context: the unit of the calibrated and progress scales (float64)."""
-        out = []
-        for f in feats:
-            c = cost_matrix(f.double(), f.double(), metric=self.metric, context=self.context,
-                            causal=self.causal_context)  # (N, N)
-            out.append(demo_cost_scale(c))
-        return torch.stack(out)
+        self.scaling.set_demos(self, feats)
 
     @property
     def num_demos(self) -> int:
@@ -404,22 +399,14 @@ class SequenceReward(nn.Module):
 
     def reset_scale(self) -> None:
         """Forgets the first-episode scale; the next call fixes it again."""
-        self.log_scale.zero_()
-        self.scale_fixed.fill_(False)
+        self.scaling.reset(self)
 
     @property
     def scale_factor(self) -> float | None:
         """The factor applied to rewards (None while a first-episode factor is not fixed
         yet, and for ``"bounded"``, which is not a factor; for ``"calibrated"`` and
         ``"progress"`` the factor applied to the shaped rewards)."""
-        if self.scale is None:
-            return 1.0
-        if isinstance(self.scale, float):
-            return self.scale
-        if self.scale in FIRST_EPISODE_SCALES and bool(self.scale_fixed):
-            log_factor = float(self.log_scale)
-            return math.exp(log_factor) if log_factor < 709.0 else math.inf
-        return None
+        return self.scaling.factor(self)
 
     # -------------------------------------------------------------------------- core
     def _check_frames(self, frames: Tensor, lead: int, where: str) -> None:
@@ -472,7 +459,7 @@ class SequenceReward(nn.Module):
         )  # (B, D, T, N)
         d_lengths = None if demo_lengths is None else demo_lengths[None]
         l_lengths = None if lengths is None else lengths[:, None]
-        progress = self.scale == "progress"
+        progress = self.scaling.from_coverage
         r = assignment = None
         if return_info or not progress:
             out = self._fn(cost, demo_lengths=d_lengths, learner_lengths=l_lengths,
@@ -482,15 +469,15 @@ class SequenceReward(nn.Module):
         per_demo = r
         mask = None if lengths is None else valid
         if log:  # the one scale-and-pool step, shared with the streaming transform
-            scale = self.scale if self.scale in LOG_SHAPED_SCALES else None  # factors: below
+            shape = self.scaling.log_shape  # the factor comes below
             pooled, index = pool_scaled_log_rewards(
-                r, scale=scale, demo_lengths=self.demo_lengths[None],
-                cost_scale=self.demo_cost_scale[None] if self.scale == "calibrated" else None,
+                r, scale=shape, demo_lengths=self.demo_lengths[None],
+                cost_scale=self.demo_cost_scale[None] if shape == "calibrated" else None,
                 tau=self._orca_options()[0], pool=self.pool, learner_mask=mask,
             )  # (B, T)
         else:
             if progress:
-                r = self._progress_rewards(cost, d_lengths, l_lengths)  # (B, D, T) in [0, 1]
+                r = self.scaling.shaped_rewards(self, cost, d_lengths, l_lengths)  # in [0, 1]
             if lengths is not None:
                 r = r.masked_fill(~valid[:, None], 0.0)
             if r.shape[1] == 1:
@@ -519,50 +506,13 @@ class SequenceReward(nn.Module):
         opts = self.method_options
         return float(opts["tau"]), float(opts["smooth"])
 
-    def _progress_rewards(self, cost: Tensor, demo_lengths: Tensor | None,
-                          learner_lengths: Tensor | None) -> Tensor:
-        """The progress shape ``(B, D, T)`` of ORCA's log coverage (see the class doc)."""
-        tau, smooth = self._orca_options()
-        log_cov = orca_coverage(cost, tau=tau, demo_lengths=demo_lengths,
-                                learner_lengths=learner_lengths, smooth=smooth)
-        return orca_progress_rewards(
-            log_cov.double(), self.demo_cost_scale[None], tau=tau,
-            demo_lengths=self.demo_lengths[None],
-        ).to(log_cov.dtype)
-
-    def _fix_first_episode_scale(self, pooled: Tensor, valid: Tensor, log: bool) -> None:
-        with torch.no_grad():
-            first = pooled[0].double()
-            if log:
-                log_sum = torch.logsumexp(first.masked_fill(~valid[0], -math.inf), 0)
-            else:
-                log_sum = first.masked_fill(~valid[0], 0.0).sum().abs().log()
-            log_sum = float(log_sum)
-        if not math.isfinite(log_sum):
-            raise RewardSanityError(
-                f"scale={self.scale!r}: the first episode's {self.method!r} rewards sum to "
-                f"{'0' if log_sum == -math.inf else log_sum}, so no factor "
-                f"{self.target_return:g}/|sum| exists. The rewards underflow on these "
-                f"features: raise tau (e.g. tau=10 for Metaworld state features), or use "
-                f"scale='bounded' or a fixed number."
-            )
-        self.log_scale.fill_(math.log(self.target_return) - log_sum)
-        self.scale_fixed.fill_(True)
-
     def apply_scale(self, pooled: Tensor, valid: Tensor, log: bool) -> Tensor:
         """Pooled rewards ``(M, T)`` (log rewards when ``log``) times the module's factor
         (fixing a first-episode factor on the first call), 0 where ``valid`` is False,
         checked against ``reward_limit`` / ``on_limit`` and for NaN/inf. The last step of
         :meth:`compute`, which the streaming transform applies to each step too."""
         dtype = pooled.dtype
-        if self.scale in FIRST_EPISODE_SCALES and not bool(self.scale_fixed) and pooled.shape[0]:
-            self._fix_first_episode_scale(pooled, valid, log)
-        if self.scale in FIRST_EPISODE_SCALES:
-            log_factor = self.log_scale.to(pooled.device)
-        elif isinstance(self.scale, float):
-            log_factor = torch.tensor(math.log(self.scale), dtype=torch.float64)
-        else:
-            log_factor = None
+        log_factor = self.scaling.log_factor(self, pooled, valid, log)
         # float64 exp: float32 exp is slow below -87 where ORCA's log rewards often are
         if log:
             logs = pooled.double() if log_factor is None else pooled.double() + log_factor
@@ -592,20 +542,7 @@ class SequenceReward(nn.Module):
             f"{self.reward_limit if self.reward_limit is None else format(limit, 'g')} "
             f"(scale={self.scale!r}{self._factor_text()}). "
         )
-        if self.scale in DEMO_UNIT_SCALES:
-            msg += (
-                "The first episode's rewards, which fixed the factor, were tiny next to these "
-                "(tau cancels under this scale): use scale='bounded' (no factor) or a fixed "
-                "number, or raise reward_limit."
-            )
-        elif self.scale in FIRST_EPISODE_SCALES:
-            msg += (
-                "The first episode's rewards, which fixed the factor, were tiny next to these: "
-                "raise tau so they underflow less, or use scale='progress', 'bounded' or a "
-                "fixed number (or raise reward_limit)."
-            )
-        else:
-            msg += "Lower the scale, or raise reward_limit."
+        msg += self.scaling.limit_advice()
         if self.on_limit == "raise" or math.isinf(top):
             raise RewardSanityError(msg)
         warnings.warn(msg, RuntimeWarning, stacklevel=4)
