@@ -435,3 +435,34 @@ def test_return_info_is_a_tensordict_of_the_rollouts():
     torch.testing.assert_close(one["cost"], info["cost"][1], equal_nan=True)
     _, alone = module(x[1:2, :5], return_info=True)
     torch.testing.assert_close(alone["cost"][0, :, :5], one["cost"][:, :5])
+
+
+# ------------------------------------------------------------------ tensor keys
+def test_set_keys_sets_known_keys_and_refuses_others():
+    demo = torch.rand(4, 3)
+    m = SequenceReward("dtw", demo, metric="euclidean")
+    assert m.set_keys(in_key=("next", "state"), out_key="r") is m
+    assert m.in_key == ("next", "state") and m.tensor_keys.out_key == "r"
+    assert m.initial_key == "state"  # follows in_key until set
+    m.set_keys(initial_key="start")
+    m.set_keys(in_key=("next", "obs"))
+    assert m.initial_key == "start"  # set: no longer follows
+    with pytest.raises(ValueError, match="in_key.*out_key"):
+        m.set_keys(in_keys="x")
+    with pytest.raises(ValueError, match="cannot be None"):
+        m.set_keys(out_key=None)
+    m.set_keys(env_reward_key=None)
+    assert m.env_reward_key is None
+
+
+def test_keys_set_after_construction_are_the_ones_read_and_written():
+    demo = torch.rand(5, 2)
+    x = torch.rand(2, 5, 2)
+    m = SequenceReward("dtw", demo, metric="euclidean")
+    want = m(x)
+    m.set_keys(in_key="feat", out_key="score", mask_key=None, traj_key=None, done_key=None)
+    td = TensorDict({"feat": x}, batch_size=[2, 5])
+    m(td)
+    torch.testing.assert_close(td["score"][..., 0], want)
+    with pytest.raises(KeyError, match="feat"):
+        m(TensorDict({"other": x}, batch_size=[2, 5]))

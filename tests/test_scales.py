@@ -433,10 +433,14 @@ def test_a_module_pickled_before_the_scale_objects_still_loads(scale):
     want = m(x)
     old = ORCAReward(_demos()[:3], metric="euclidean", scale=scale)
     old.load_state_dict(m.state_dict())
-    old.__dict__["scale"] = old.__dict__.pop("scaling").value  # the old layout
+    old.__dict__["scale"] = old.__dict__.pop("scaling").value  # the old layout: plain
+    keys = old.__dict__.pop("tensor_keys")  # attributes for the scale and the keys
+    del old.__dict__["_keys_given"]
+    old.__dict__.update(vars(keys))
     buf = io.BytesIO()
     torch.save(old, buf)
     buf.seek(0)
     back = torch.load(buf, weights_only=False)
     assert back.scale == scale and "scale" not in back.__dict__
+    assert back.tensor_keys == keys and "in_key" not in back.__dict__
     torch.testing.assert_close(back(x), want, rtol=0, atol=0)

@@ -4,6 +4,7 @@ and scale; ORCAReward and one shortcut per baseline.
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import math
 import warnings
@@ -37,6 +38,24 @@ from orca_torch.rewards.scales import RewardSanityError, RewardScale, make_scale
 from orca_torch.rewards.spec import DEFAULT_TARGET_RETURN, check_scale_for, default_scale
 
 __all__ = ["RewardSanityError", "SequenceReward", "ORCAReward"]
+
+_DERIVED = object()  # a key the module derives from in_key until it is set
+
+
+def _key_or_none(key: NestedKey | None) -> NestedKey | None:
+    return None if key is None else unravel_key(key)
+
+
+def _tensor_key(name: str) -> property:
+    """``module.<name>``: the entry of ``module.tensor_keys`` (set with ``set_keys``)."""
+
+    def get(self):
+        return getattr(self.tensor_keys, name)
+
+    def put(self, value):
+        self.set_keys(**{name: value})
+
+    return property(get, put, doc=f"``tensor_keys.{name}`` (see :meth:`SequenceReward.set_keys`).")
 
 
 class SequenceReward(nn.Module):
@@ -165,6 +184,33 @@ class SequenceReward(nn.Module):
         10.0
     """
 
+    @dataclasses.dataclass
+    class _AcceptedKeys:
+        """The TensorDict keys a :class:`SequenceReward` reads and writes; change them with
+        :meth:`SequenceReward.set_keys` (as torchrl's losses do).
+
+        Attributes:
+            in_key: the learner frames reached by each step.
+            initial_key: the frame a step starts from (the reset frame at a trajectory's
+                first step); ``in_key`` without its ``"next"`` unless set.
+            out_key: where the rewards are written.
+            env_reward_key: where the environment's reward found at ``out_key`` is kept
+                (None: not kept).
+            mask_key, traj_key, done_key: what delimits trajectories in a batch.
+            demo_key: the entry of Demo TensorDicts read as the demo frames
+                (``"pixels"`` when ``in_key`` ends with ``"pixels"``, else ``"state"``,
+                unless set).
+        """
+
+        in_key: NestedKey = ("next", "observation")
+        initial_key: Any = _DERIVED
+        out_key: NestedKey = ("next", "reward")
+        env_reward_key: NestedKey | None = ("next", "env_reward")
+        mask_key: NestedKey | None = ("collector", "mask")
+        traj_key: NestedKey | None = ("collector", "traj_ids")
+        done_key: NestedKey | None = ("next", "done")
+        demo_key: Any = _DERIVED
+
     def __init__(
         self,
         method: str,
@@ -229,18 +275,15 @@ class SequenceReward(nn.Module):
         self.target_return = float(target_return)
         self.reward_limit = None if reward_limit is None else float(reward_limit)
         self.on_limit = on_limit
-        self.in_key = unravel_key(in_key)
-        self.initial_key = (
-            _strip_next(self.in_key) if initial_key is None else unravel_key(initial_key)
+        self._keys_given: set[str] = set()
+        self.tensor_keys = self._AcceptedKeys()
+        self.set_keys(
+            in_key=in_key, out_key=out_key, env_reward_key=env_reward_key, mask_key=mask_key,
+            traj_key=traj_key, done_key=done_key,
+            **({} if initial_key is None else {"initial_key": initial_key}),
+            **({} if demo_key is None else {"demo_key": demo_key}),
         )
-        self.out_key = unravel_key(out_key)
-        self.env_reward_key = None if env_reward_key is None else unravel_key(env_reward_key)
-        self.mask_key, self.traj_key, self.done_key = mask_key, traj_key, done_key
-        if demo_key is None:
-            last = self.in_key[-1] if isinstance(self.in_key, tuple) else self.in_key
-            demo_key = "pixels" if last == "pixels" else "state"
-        self.demo_key = demo_key
-        demo_list = _as_demo_list(demos, demo_key)
+        demo_list = _as_demo_list(demos, self.demo_key)
         self.frame_shape = tuple(demo_list[0].shape[1:])
         if encoder is None:
             if len(self.frame_shape) >= 3:
@@ -266,6 +309,46 @@ class SequenceReward(nn.Module):
         scaling.attach(self)  # its own buffers (demo_cost_scale), so state_dict keys are flat
         self.set_demos(demo_list)
 
+    in_key = _tensor_key("in_key")
+    initial_key = _tensor_key("initial_key")
+    out_key = _tensor_key("out_key")
+    env_reward_key = _tensor_key("env_reward_key")
+    mask_key = _tensor_key("mask_key")
+    traj_key = _tensor_key("traj_key")
+    done_key = _tensor_key("done_key")
+    demo_key = _tensor_key("demo_key")
+
+    def set_keys(self, **keys: NestedKey | None) -> SequenceReward:
+        """Sets TensorDict keys by name (those of :class:`SequenceReward._AcceptedKeys`)
+        and returns the module. ``initial_key`` and ``demo_key`` follow ``in_key`` until they
+        are set themselves; ``demo_key`` names the demos' entry, read when demos are set.
+
+        Example:
+            >>> m = SequenceReward("dtw", torch.eye(3), metric="euclidean")
+            >>> m.set_keys(in_key=("next", "state")).initial_key
+            'state'
+        """
+        names = {f.name for f in dataclasses.fields(self._AcceptedKeys)}
+        unknown = sorted(set(keys) - names)
+        if unknown:
+            raise ValueError(
+                f"{type(self).__name__}.set_keys got {unknown}; the keys it reads and writes "
+                f"are {sorted(names)}."
+            )
+        for name, key in keys.items():
+            if name in ("in_key", "out_key") and key is None:
+                raise ValueError(f"{name} cannot be None: it is where the module "
+                                 f"{'reads its frames' if name == 'in_key' else 'writes'}.")
+            setattr(self.tensor_keys, name, _key_or_none(key))
+            self._keys_given.add(name)
+        t = self.tensor_keys
+        if "initial_key" not in self._keys_given:
+            t.initial_key = _strip_next(t.in_key)
+        if "demo_key" not in self._keys_given:
+            last = t.in_key[-1] if isinstance(t.in_key, tuple) else t.in_key
+            t.demo_key = "pixels" if last == "pixels" else "state"
+        return self
+
     @property
     def scale(self) -> str | float | None:
         """The scale (None, a float or a name); setting it swaps the scale's rule and keeps
@@ -283,11 +366,18 @@ class SequenceReward(nn.Module):
         self.scaling = scaling
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        # a module pickled before the scale objects kept its scale as a plain attribute
+        # a module pickled before the scale objects and tensor_keys kept its scale and keys
+        # as plain attributes
         old = state.pop("scale", None)
+        names = [f.name for f in dataclasses.fields(self._AcceptedKeys)]
+        old_keys = {n: state.pop(n) for n in names if n in state}
         super().__setstate__(state)
         if "scaling" not in self.__dict__:
             self.scaling = make_scale(old)
+        if "tensor_keys" not in self.__dict__:
+            self._keys_given = set()
+            self.tensor_keys = self._AcceptedKeys()
+            self.set_keys(**old_keys)
 
     @property
     def method_options(self) -> dict[str, Any]:
