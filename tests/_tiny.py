@@ -1,4 +1,5 @@
-"""The smallest training run the tests use (a few hundred steps of the fast SAC)."""
+"""The smallest training run the tests use (a few hundred steps of the fast SAC), and the
+CLI run in this process."""
 
 from __future__ import annotations
 
@@ -14,3 +15,14 @@ def tiny_config(out, **overrides):
                 out=str(out))
     base.update(overrides)
     return TrainConfig(**base)
+
+
+def run_main(capsys, *args) -> tuple[int, str]:
+    """``orca-torch ARGS`` in this process: (exit code, stderr)."""
+    from orca_torch.cli import main
+
+    try:
+        code = main(list(args))
+    except SystemExit as exit_:  # argparse's own errors
+        code = exit_.code
+    return code, capsys.readouterr().err

@@ -227,8 +227,10 @@ def _sac_batch(b=32, obs=6, seed=0):
     g = torch.Generator().manual_seed(seed)
     term = torch.rand(b, 1, generator=g) < 0.2
     return TensorDict({
-        "observation": torch.randn(b, obs, generator=g), "action": torch.rand(b, 4, generator=g) * 2 - 1,
-        "next": {"observation": torch.randn(b, obs, generator=g), "reward": torch.randn(b, 1, generator=g),
+        "observation": torch.randn(b, obs, generator=g),
+        "action": torch.rand(b, 4, generator=g) * 2 - 1,
+        "next": {"observation": torch.randn(b, obs, generator=g),
+                 "reward": torch.randn(b, 1, generator=g),
                  "done": term.clone(), "terminated": term},
     }, batch_size=[b])
 

@@ -1,0 +1,321 @@
+"""The training loop end to end on door-close-v3 (a few hundred steps of a tiny state SAC):
+the buffer holds the module's rewards, exact resume, schedules, GAIfO and the env oracle,
+pixel buffers, and the reward-ranking benchmark on a finished run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+pytest.importorskip("metaworld")
+
+from orca_torch.rewards import RewardSchedule, SequenceReward  # noqa: E402
+from orca_torch.training import TrainConfig, train  # noqa: E402
+from orca_torch.training.checkpoint import load_checkpoint_file  # noqa: E402
+from orca_torch.training.logs import MACHINE_FIELDS, read_log  # noqa: E402
+from tests._tiny import run_main as _main  # noqa: E402
+from tests._tiny import tiny_config  # noqa: E402
+
+_cfg = tiny_config
+
+
+def test_smoke_losses_finite_and_evaluated(straight_run):
+    out, result = straight_run
+    assert result["step"] == 500
+    for key in ("loss_actor", "loss_qvalue", "loss_alpha", "q_abs", "q_abs_max"):
+        assert torch.isfinite(torch.tensor(result[key])), key
+    rows = read_log(out / "log.csv")
+    assert [int(r["step"]) for r in rows] == [250, 500]
+    assert 0.0 <= result["success_rate"] <= 1.0
+    assert (out / "episodes" / "eval_00000500.pt").exists()
+    saved = json.loads((out / "result.json").read_text())
+    assert saved["step"] == 500 and saved["config"]["task"] == "door-close-v3"
+    assert float(rows[-1]["reward_scale"]) > 0  # the first episode's factor is logged
+
+
+def _storage(ck):
+    """The stored transitions of a checkpointed replay buffer, as a TensorDict, and their
+    number."""
+
+    flat = ck["rb"]["_storage"]["_storage"]
+    n = ck["rb"]["_storage"]["_len"]
+    td = TensorDict({k: v[:n] for k, v in flat.items()}, [n]).unflatten_keys(".")
+    return td, n
+
+
+def _stored_episodes(storage, n):
+    """Split the stored flat transitions at done: (first flat index, length) per episode."""
+    done = storage["next", "done"][:n].reshape(-1)
+    ends = (torch.nonzero(done).reshape(-1) + 1).tolist()
+    starts = [0] + ends[:-1]
+    return list(zip(starts, [e - s for s, e in zip(starts, ends, strict=True)], strict=True))
+
+
+def test_buffer_holds_the_modules_rewards(straight_run):
+    """The rewards a run writes into its replay buffer equal those of the reward module (as
+    saved, with the checkpoint's fixed scale) on the same stored episodes."""
+    out, _ = straight_run
+    ck = load_checkpoint_file(out / "checkpoint.pt")
+    storage, n = _storage(ck)
+    module = load_checkpoint_file(out / "reward.pt")
+    assert isinstance(module, SequenceReward) and module.method == "orca"
+    module.load_state_dict(ck["reward"])
+    assert bool(module.scale_fixed)
+    reward, env_reward = storage["next", "reward"][:n], storage["next", "env_reward"][:n]
+    assert not torch.allclose(reward, env_reward)
+    episodes = _stored_episodes(storage, n)
+    assert len(episodes) == 4 and all(length == 125 for _, length in episodes)
+    for i, (start, length) in enumerate(episodes):
+        obs = storage["observation"][start : start + length]
+        nxt = storage["next", "observation"][start : start + length]
+        expected = module(nxt[None], initial=obs[:1])[0]
+        torch.testing.assert_close(reward[start : start + length, 0], expected)
+        if i == 0:  # the paper's scale: the first episode sums to 10
+            assert float(expected.sum()) == pytest.approx(10.0, rel=1e-5)
+
+
+def test_resume_continues_exactly(straight_run, tmp_path):
+    out, _ = straight_run
+    train(_cfg(tmp_path), stop_after_segments=1)
+    assert not (tmp_path / "result.json").exists()  # not finished yet
+    train(_cfg(tmp_path), resume=True)
+    a = load_checkpoint_file(out / "checkpoint.pt")
+    b = load_checkpoint_file(tmp_path / "checkpoint.pt")
+    for key, value in a["agent"].items():
+        assert torch.equal(value, b["agent"][key]), key
+    for key, value in a["reward"].items():
+        assert torch.equal(value, b["reward"][key]), key
+    rows_a = [{k: v for k, v in r.items() if k not in MACHINE_FIELDS}
+              for r in read_log(out / "log.csv")]
+    rows_b = [{k: v for k, v in r.items() if k not in MACHINE_FIELDS}
+              for r in read_log(tmp_path / "log.csv")]
+    assert rows_a == rows_b  # every logged value but the wall time
+    # resuming with settings that contradict the saved run is refused, naming them
+    with pytest.raises(ValueError, match=r"task: saved 'door-close-v3', given 'button-press-v3'"):
+        train(_cfg(tmp_path, task="button-press-v3"), resume=True)
+    with pytest.raises(ValueError, match=r"reward: saved 'orca', given 'temporal_ot'"):
+        train(_cfg(tmp_path, reward="temporal_ot"), resume=True, explicit={"reward", "out"})
+    # ... but flags that do not change what the run computes may change, and a longer run
+    # keeps its buffer (the checkpoint's capacity, not one sized from the new --steps)
+    longer = train(_cfg(tmp_path, steps=625, task="button-press-v3"), resume=True,
+                   explicit={"steps", "out"})
+    assert longer["step"] == 625
+    assert json.loads((tmp_path / "config.json").read_text())["steps"] == 625  # persisted
+    ck = load_checkpoint_file(tmp_path / "checkpoint.pt")
+    assert ck["state"]["capacity"] == a["state"]["capacity"] == 625
+
+
+def test_a_fresh_run_into_a_used_directory_is_refused(straight_run):
+    out, _ = straight_run
+    with pytest.raises(FileExistsError, match="holds another run.*--resume.*--overwrite"):
+        train(_cfg(out))
+    with pytest.raises(FileExistsError, match="finished at step 500.*--resume and a larger "
+                                              "--steps"):
+        train(_cfg(out))
+
+
+def test_resume_errors_say_what_to_do(tmp_path, capsys):
+    """A run killed before its first checkpoint: a new run there is refused and --resume
+    finds nothing; both say what to do instead of sending the user to the other."""
+    import dataclasses
+
+    run = tmp_path / "killed"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps(dataclasses.asdict(_cfg(run))))
+    with pytest.raises(FileExistsError) as err:
+        train(_cfg(run))
+    assert "left no checkpoint" in str(err.value) and "--overwrite" in str(err.value)
+    assert "resume it with --resume" not in str(err.value)
+    code, err = _main(capsys, "train", "--resume", "--out", str(run))
+    assert code == 1, err
+    assert "left no checkpoint yet" in err and "start it again with --overwrite" in err
+    assert "point --out at the run you meant" in err
+    assert "every 250 steps or 10 minutes" in err and len(err.strip().splitlines()) <= 2
+    code, err = _main(capsys, "train", "--resume", "--out", str(tmp_path / "nothing"))
+    assert code == 1 and "point --out at the run's directory, or drop --resume" in err
+
+
+def test_a_checkpoint_by_wall_time_inside_a_segment_resumes_exactly(straight_run, tmp_path):
+    """--checkpoint-minutes (here: after every episode) writes checkpoints inside a segment;
+    a run stopped at one (step 375, one episode into its second segment) and resumed ends
+    exactly as the uninterrupted run (checkpoints by steps only) does."""
+    out, _ = straight_run
+    train(_cfg(tmp_path, checkpoint_minutes=1e-9), stop_after_checkpoints=3)  # 125, 250, 375
+    ck = load_checkpoint_file(tmp_path / "checkpoint.pt")
+    assert (ck["state"]["step"], ck["state"]["segment"], ck["state"]["segment_batches"]) == (
+        375, 1, 1)
+    assert not (tmp_path / "result.json").exists()
+    train(_cfg(tmp_path), resume=True)  # the default checkpoint_minutes: a resumable change
+    a = load_checkpoint_file(out / "checkpoint.pt")
+    b = load_checkpoint_file(tmp_path / "checkpoint.pt")
+    for key, value in a["agent"].items():
+        assert torch.equal(value, b["agent"][key]), key
+    for key, value in a["reward"].items():
+        assert torch.equal(value, b["reward"][key]), key
+    sa, n = _storage(a)
+    sb, _ = _storage(b)
+    for key in ("observation", "action", ("next", "reward")):
+        assert torch.equal(sa[key][:n], sb[key][:n]), key
+    rows_a = [{k: v for k, v in r.items() if k not in MACHINE_FIELDS}
+              for r in read_log(out / "log.csv")]
+    rows_b = [{k: v for k, v in r.items() if k not in MACHINE_FIELDS}
+              for r in read_log(tmp_path / "log.csv")]
+    assert rows_a == rows_b
+
+
+def test_checkpoint_minutes_does_not_make_another_run(tmp_path):
+    """checkpoint_minutes changes no result: a resume may change it, and a sweep counts a
+    finished run saved without it (an earlier version) or with another value as its own."""
+    import dataclasses
+
+    from orca_torch.training.config import RESUMABLE_CHANGES
+    from orca_torch.training.loop import resolve_config
+    from orca_torch.training.protocol import _differences
+
+    assert "checkpoint_minutes" in RESUMABLE_CHANGES
+    cfg = _cfg(tmp_path)
+    saved = dataclasses.asdict(cfg)
+    del saved["checkpoint_minutes"]
+    assert _differences(saved, dataclasses.replace(cfg, checkpoint_minutes=0.5)) == {}
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    again = resolve_config(dataclasses.replace(cfg, checkpoint_minutes=3.0), True,
+                           {"checkpoint_minutes"})
+    assert again.checkpoint_minutes == 3.0
+
+
+def test_a_level_less_misalignment_is_refused_but_saved_ones_still_resume(tmp_path):
+    import dataclasses
+
+    from orca_torch.training.config import parse_misaligned, same_setting
+    from orca_torch.training.loop import resolve_config
+
+    with pytest.raises(ValueError, match="has no level: write SPEED:LEVEL"):
+        parse_misaligned("slow")
+    assert parse_misaligned("slow", saved=True) == ("slow", 1)  # what earlier versions did
+    assert parse_misaligned("mixed:3") == ("mixed", 3)
+    assert same_setting("misaligned", {"misaligned": "fast"}, {"misaligned": "fast:1"})
+    assert not same_setting("misaligned", {"misaligned": "fast"}, {"misaligned": "fast:2"})
+    saved = dataclasses.asdict(_cfg(tmp_path))
+    saved["misaligned"] = "fast"  # a run saved by an earlier version
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    assert resolve_config(_cfg(tmp_path), True, {"out"}).misaligned == "fast"
+    assert resolve_config(_cfg(tmp_path, misaligned="fast:1"), True,
+                          {"out", "misaligned"}).misaligned == "fast"
+
+
+def test_reward_schedule_in_training(tmp_path):
+    result = train(_cfg(tmp_path, reward="temporal_ot:250,orca"))
+    rows = read_log(tmp_path / "log.csv")
+    assert [r["reward_method"] for r in rows] == ["temporal_ot", "orca"]
+    module = load_checkpoint_file(tmp_path / "reward.pt")
+    assert isinstance(module, RewardSchedule)
+    ck = load_checkpoint_file(tmp_path / "checkpoint.pt")
+    assert int(ck["reward"]["active_index"]) == 1
+    assert bool(ck["reward"]["stages.0.scale_fixed"]) and bool(ck["reward"]["stages.1.scale_fixed"])
+    assert torch.isfinite(torch.tensor(result["loss_qvalue"]))
+
+
+@pytest.mark.parametrize("reward", ["env", "gaifo"])
+def test_env_oracle_and_gaifo_runs(tmp_path, reward):
+    result = train(_cfg(tmp_path, reward=reward, steps=375, eval_every=375,
+                        checkpoint_every=375))
+    assert torch.isfinite(torch.tensor(result["loss_qvalue"]))
+    assert not (tmp_path / "reward.pt").exists()  # no sequence reward
+    ck = load_checkpoint_file(tmp_path / "checkpoint.pt")
+    storage, n = _storage(ck)
+    if reward == "env":  # the stored reward is the task's own
+        assert "env_reward" not in storage["next"].keys()
+    else:  # GAIfO rewards sampled batches: storage keeps the env's reward untouched
+        assert ck["gaifo"] is not None
+        assert 0.0 <= result["disc_accuracy"] <= 1.0
+        assert storage["next", "reward"][:n].abs().sum() > 0
+
+
+
+
+def test_pixel_buffers_resume_into_their_own_scratch_folder(tmp_path):
+    """DrQ-v2's on-disk buffer: a resumed run builds its storage in the same run directory
+    and refills it from the checkpoint's dump."""
+    from types import SimpleNamespace
+
+    from orca_torch.agents.drqv2 import DrQv2Config
+    from orca_torch.training.checkpoint import dump_replay_buffer, load_replay_buffer
+    from orca_torch.training.loop import build_replay_buffer
+
+    agent = SimpleNamespace(config=DrQv2Config(buffer_size=50, batch_size=4), n_step=3,
+                            uses_pixels=True)
+    cfg = TrainConfig(agent="drqv2", steps=40)
+    T = 6
+    done = torch.zeros(T, 1, dtype=torch.bool)
+    done[-1] = True
+    episode = TensorDict({
+        "pixels": torch.randint(0, 255, (T, 8, 8, 9), dtype=torch.uint8),
+        "next": {"pixels": torch.randint(0, 255, (T, 8, 8, 9), dtype=torch.uint8),
+                 "reward": torch.randn(T, 1), "done": done, "terminated": done.clone()},
+    }, [T])
+    rb, _ = build_replay_buffer(cfg, agent, None, None, tmp_path, horizon=T)
+    rb.extend(episode)
+    dump_replay_buffer(rb, tmp_path / "buffer-0000000006.ckpt")
+    again, _ = build_replay_buffer(cfg, agent, None, None, tmp_path, horizon=T, capacity=46)
+    load_replay_buffer(again, tmp_path / "buffer-0000000006.ckpt")  # same scratch folder
+    assert len(again) == T
+    torch.testing.assert_close(again[:]["next", "reward"], rb[:]["next", "reward"])
+
+
+def test_reward_ranking_scores_the_eval_scene_expert_and_eval_episodes(straight_run):
+    from benchmarks.reward_ranking import rank_run
+
+    out, _ = straight_run
+    res = rank_run(Path(out), [7, 8], ["temporal_ot", "orca"])
+    assert res["eval_seed"] == _cfg(out).seed + 1_000_003
+    assert set(res["rewards"]) == {"orca", "temporal_ot (--also)"}  # orca not scored twice
+    for r in res["rewards"].values():
+        assert sorted(r["eval_relative"]) == [250, 500]  # one entry per saved evaluation
+        # a 500-step agent is far from the scripted expert under either reward, while
+        # experts on other scenes stay near the eval scene's
+        assert all(0 < v < 0.9 for v in r["eval_relative"].values())
+        assert all(0.5 < v < 2 for v in r["other_scene_expert_relative"].values())
+    orca = res["rewards"]["orca"]
+    assert orca["eval_relative"][500] == pytest.approx(
+        orca["eval_returns"][500] / orca["expert_return"])
+
+
+def test_reward_ranking_scores_each_stage_of_a_schedule(straight_run, tmp_path):
+    import shutil
+
+    from benchmarks.reward_ranking import rank_run
+    from orca_torch.training.loop import build_demos, build_reward
+
+    out, _ = straight_run
+    run = tmp_path / "sched"
+    shutil.copytree(out, run)
+    cfg = _cfg(run, reward="temporal_ot:250,orca")
+    (run / "config.json").write_text(json.dumps(cfg.__dict__))
+    torch.save(build_reward(cfg, build_demos(cfg)), run / "reward.pt")
+    res = rank_run(run, [], ["orca", "temporal_ot"])  # both are stages already
+    assert list(res["rewards"]) == ["temporal_ot (stage 0)", "orca (stage 1)"]
+    assert all(0 < v < 0.9 for r in res["rewards"].values() for v in r["eval_relative"].values())
+
+
+def test_reward_ranking_bad_input(straight_run, tmp_path):
+    from benchmarks.reward_ranking import rank_run, relative
+
+    (tmp_path / "config.json").write_text(json.dumps(_cfg(tmp_path, reward="env").__dict__))
+    with pytest.raises(SystemExit, match="no reward.pt"):
+        rank_run(tmp_path, [7], [])
+    out, _ = straight_run
+    for bad in ("gaifo", "env", "temporal_ot:10,orca"):
+        with pytest.raises(SystemExit, match="single sequence rewards"):
+            rank_run(Path(out), [], [bad])
+    with pytest.raises(ValueError, match="not_a_reward"):
+        rank_run(Path(out), [], ["not_a_reward"])
+    assert relative(2.0, 4.0) == 0.5 and relative(-8.0, -4.0) == 0.5  # costs: expert / agent
+    assert relative(0.0, -4.0) is None
+    with pytest.raises(ValueError, match="opposite signs"):
+        relative(1.0, -4.0)
+    with pytest.raises(ValueError, match="nothing to compare"):
+        relative(1.0, 0.0)
