@@ -18,8 +18,8 @@ from orca_torch.training.config import (
     resolve_device,
 )
 from orca_torch.training.loop import setup, train
-from tests._tiny import tiny_config as _cfg
 from tests._tiny import run_main as _main
+from tests._tiny import tiny_config as _cfg
 
 
 def _tensors(obj, where="checkpoint"):

@@ -594,7 +594,8 @@ _DIST_MODES = {"squared": 0, "root": 1, "cosine": 2}
 
 
 def euclid_backward(x: Tensor, y: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
-    """``(gx, gy)``: ``gx[r] = sum_c w[r, c] (x_r - y_c)``, ``gy[c] = sum_r w[r, c] (y_c - x_r)``."""
+    """``(gx, gy)``: ``gx[r] = sum_c w[r, c] (x_r - y_c)`` and
+    ``gy[c] = sum_r w[r, c] (y_c - x_r)``."""
     lib = _lib or _load()
     R, F = x.shape
     C = y.shape[0]

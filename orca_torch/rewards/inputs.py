@@ -89,6 +89,37 @@ def _no_valid_step_error() -> ValueError:
     )
 
 
+def padded_lengths(mask: Tensor | None, lengths: Any, B: int, T: int,
+                   device: torch.device | str) -> Tensor:
+    """``(B,)`` long valid steps per row of a padded ``(B, T)`` batch, from a prefix ``mask``
+    or from ``lengths`` (at most one of them; neither: every row is full), checked."""
+    if mask is not None and lengths is not None:
+        raise ValueError("give mask or lengths, not both.")
+    if mask is not None:
+        mask = _check_mask(mask, (B, T)).to(device)
+        lengths = mask.sum(-1)
+        if not bool((mask == (torch.arange(T, device=device) < lengths[:, None])).all()):
+            raise ValueError(
+                "mask must mark a prefix of each row (padding at the end); for other "
+                "layouts pass a TensorDict with trajectory ids."
+            )
+    if lengths is None:
+        return torch.full((B,), T, dtype=torch.long, device=device)
+    lengths = torch.as_tensor(lengths, device=device)
+    if lengths.is_floating_point() or lengths.dtype == torch.bool:
+        raise TypeError(f"lengths must be integers, got {describe(lengths)}.")
+    if lengths.numel() != B:
+        raise ValueError(
+            f"lengths must have one entry per trajectory ({B}), got {describe(lengths)}."
+        )
+    lengths = lengths.long().reshape(B)
+    if bool((lengths < 1).any()):
+        raise _no_valid_step_error()
+    if bool((lengths > T).any()):
+        raise ValueError(f"lengths must be <= T={T}, got {lengths.tolist()}.")
+    return lengths
+
+
 def segment_trajectories(
     td: TensorDictBase,
     *,

@@ -28,10 +28,9 @@ from orca_torch.functional.utils import describe, pad_sequences
 from orca_torch.rewards.inputs import (
     _accepts_lengths,
     _as_demo_list,
-    _check_mask,
     _key_error,
-    _no_valid_step_error,
     _strip_next,
+    padded_lengths,
     segment_trajectories,
 )
 from orca_torch.rewards.scales import RewardSanityError, RewardScale, make_scale
@@ -110,7 +109,14 @@ class SequenceReward(nn.Module):
               ``0.1`` times the mean in-order quality of the subgoals reached so far, times
               a first-episode factor (below);
             * a number: a constant factor;
-            * None: the raw rewards.
+            * None (the default here): the raw rewards. The generic module adds nothing
+              it is not asked for; the method's recommended scale is
+              :func:`~orca_torch.rewards.spec.default_scale` (``"progress"`` for ORCA,
+              ``"first_episode"`` for the others), which :class:`ORCAReward` and the
+              CLI's ``--scale auto`` use.
+
+            Each value is one :class:`~orca_torch.rewards.scales.RewardScale` object
+            (``module.scaling``), which does the shaping and holds the factor's state.
         target_return: the summed reward of the first episode under ``"first_episode"``,
             ``"calibrated"`` and ``"progress"``.
         reward_limit: the largest |scaled reward| accepted; beyond it the module acts as
@@ -690,32 +696,8 @@ class SequenceReward(nn.Module):
                 f"x has T = 0 steps per trajectory ({describe(x)}): every trajectory needs at "
                 f"least one step (an empty batch is B = 0, which gives empty rewards)."
             )
-        if mask is not None and lengths is not None:
-            raise ValueError("give mask or lengths, not both.")
-        if mask is not None:
-            mask = _check_mask(mask, (B, T)).to(x.device)
-            lengths = mask.sum(-1)
-            if not bool((mask == (torch.arange(T, device=x.device) < lengths[:, None])).all()):
-                raise ValueError(
-                    "mask must mark a prefix of each row (padding at the end); for other "
-                    "layouts pass a TensorDict with trajectory ids."
-                )
-        given = lengths is not None
-        if given:
-            lengths = torch.as_tensor(lengths, device=x.device)
-            if lengths.is_floating_point() or lengths.dtype == torch.bool:
-                raise TypeError(f"lengths must be integers, got {describe(lengths)}.")
-            if lengths.numel() != B:
-                raise ValueError(
-                    f"lengths must have one entry per trajectory ({B}), got {describe(lengths)}."
-                )
-            lengths = lengths.long().reshape(B)
-            if bool((lengths < 1).any()):
-                raise _no_valid_step_error()
-            if bool((lengths > T).any()):
-                raise ValueError(f"lengths must be <= T={T}, got {lengths.tolist()}.")
-        else:
-            lengths = torch.full((B,), T, dtype=torch.long, device=x.device)
+        given = mask is not None or lengths is not None
+        lengths = padded_lengths(mask, lengths, B, T, x.device)
         feats = self.features(x, lengths, initial)
         out = self.compute(feats, lengths if given else None, return_info=return_info)
         if return_info:
