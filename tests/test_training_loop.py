@@ -78,17 +78,22 @@ def test_buffer_holds_the_modules_rewards(straight_run):
             assert float(expected.sum()) == pytest.approx(10.0, rel=1e-5)
 
 
+def _same_checkpoints(run_a, run_b):
+    """The two runs' checkpoints, after checking that their agents and rewards are equal."""
+    a = load_checkpoint_file(run_a / "checkpoint.pt")
+    b = load_checkpoint_file(run_b / "checkpoint.pt")
+    for part in ("agent", "reward"):
+        for key, value in a[part].items():
+            assert torch.equal(value, b[part][key]), (part, key)
+    return a, b
+
+
 def test_resume_continues_exactly(straight_run, tmp_path):
     out, _ = straight_run
     train(_cfg(tmp_path), stop_after_segments=1)
     assert not (tmp_path / "result.json").exists()  # not finished yet
     train(_cfg(tmp_path), resume=True)
-    a = load_checkpoint_file(out / "checkpoint.pt")
-    b = load_checkpoint_file(tmp_path / "checkpoint.pt")
-    for key, value in a["agent"].items():
-        assert torch.equal(value, b["agent"][key]), key
-    for key, value in a["reward"].items():
-        assert torch.equal(value, b["reward"][key]), key
+    a, b = _same_checkpoints(out, tmp_path)
     rows_a = [{k: v for k, v in r.items() if k not in MACHINE_FIELDS}
               for r in read_log(out / "log.csv")]
     rows_b = [{k: v for k, v in r.items() if k not in MACHINE_FIELDS}
@@ -150,12 +155,7 @@ def test_a_checkpoint_by_wall_time_inside_a_segment_resumes_exactly(straight_run
         375, 1, 1)
     assert not (tmp_path / "result.json").exists()
     train(_cfg(tmp_path), resume=True)  # the default checkpoint_minutes: a resumable change
-    a = load_checkpoint_file(out / "checkpoint.pt")
-    b = load_checkpoint_file(tmp_path / "checkpoint.pt")
-    for key, value in a["agent"].items():
-        assert torch.equal(value, b["agent"][key]), key
-    for key, value in a["reward"].items():
-        assert torch.equal(value, b["reward"][key]), key
+    a, b = _same_checkpoints(out, tmp_path)
     sa, n = _storage(a)
     sb, _ = _storage(b)
     for key in ("observation", "action", ("next", "reward")):
