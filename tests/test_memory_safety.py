@@ -159,3 +159,41 @@ def test_a_damaged_kernel_in_the_cache_is_rebuilt(tmp_path):
     _child(probe, env)
     assert lib.with_name(lib.name + ".sha256").exists()
     assert not list(tmp_path.glob("*.tmp"))  # no temporary files are left behind
+
+
+# ------------------------------------------------------------------ huge-page advice
+def test_big_buffers_are_advised_on_their_aligned_interior_only(monkeypatch):
+    import torch
+
+    calls = []
+    monkeypatch.setattr(_native, "_madvise", lambda p, n, advice: calls.append((p, n, advice)))
+    small = _native.empty_big((1000,), torch.float32)
+    assert small.shape == (1000,) and small.dtype == torch.float32 and calls == []
+    big = _native.empty_big((3, 1000, 1000), torch.float64)  # 24 MB
+    assert big.shape == (3, 1000, 1000) and big.dtype == torch.float64
+    (p, n, advice), = calls
+    lo, hi = big.data_ptr(), big.data_ptr() + big.numel() * 8
+    assert advice == 14 and p % (2 << 20) == 0 and n % (2 << 20) == 0
+    assert lo <= p and p + n <= hi and n >= hi - lo - 2 * (2 << 20)
+    big.fill_(1.5)  # the memory is the tensor's, whole
+    assert float(big.sum()) == 1.5 * big.numel()
+
+
+def test_huge_page_advice_can_be_turned_off_and_never_changes_results(monkeypatch):
+    import torch
+
+    from orca_torch.functional import orca_rewards
+
+    monkeypatch.setattr(_native, "HUGE_MIN_BYTES", 1)  # advise every buffer of this test
+    cost = (torch.rand(3, 40, 30, dtype=torch.float64) * 2).requires_grad_(True)
+    grads = {}
+    for flag in ("1", "0"):
+        monkeypatch.setenv("ORCA_TORCH_HUGEPAGES", flag)
+        monkeypatch.setattr(_native, "_madvise", None)  # read the variable again
+        for smooth in (0.0, 0.1):
+            cost.grad = None
+            orca_rewards(cost, log=True, smooth=smooth).sum().backward()
+            grads[flag, smooth] = cost.grad.clone()
+        assert bool(_native._madvise_fn()) == (flag == "1" and sys.platform == "linux")
+    for smooth in (0.0, 0.1):
+        assert torch.equal(grads["1", smooth], grads["0", smooth])

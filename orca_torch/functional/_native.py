@@ -326,6 +326,51 @@ def _threads(work: int) -> int:
     return torch.get_num_threads() if work >= THREAD_MIN_WORK else 1
 
 
+# ------------------------------------------------------------------------------ big buffers
+#: buffers at least this large are advised onto transparent huge pages (Linux)
+HUGE_MIN_BYTES = 8 << 20
+_HUGE = 2 << 20
+_MADV_HUGEPAGE = 14
+_madvise = None
+
+
+def _madvise_fn():
+    """libc's ``madvise`` (False where there is none or ``ORCA_TORCH_HUGEPAGES=0``)."""
+    global _madvise
+    if _madvise is None:
+        _madvise = False
+        if platform.system() == "Linux" and os.environ.get("ORCA_TORCH_HUGEPAGES", "1") != "0":
+            try:
+                fn = ctypes.CDLL(None, use_errno=True).madvise
+                fn.argtypes, fn.restype = [_P, ctypes.c_size_t, _INT], _INT
+                _madvise = fn
+            except (OSError, AttributeError):
+                pass
+    return _madvise
+
+
+def empty_big(shape: tuple[int, ...], dtype: torch.dtype) -> Tensor:
+    """``torch.empty(shape, dtype=dtype)`` that the kernel will write whole: a large one
+    (>= :data:`HUGE_MIN_BYTES`) is advised onto transparent huge pages first.
+
+    A fresh large CPU tensor is new memory from the OS, and writing it takes one page fault
+    per 4 KiB page: for the gradient of a 64x500x500 float32 cost (64 MB) that was 24 ms of
+    a 28 ms backward here, against 4.9 ms on 2 MiB pages (``benchmarks/huge_pages.py``).
+    Only the page-aligned interior is advised; where THP is off or ``madvise`` fails, the
+    tensor is simply used as it is.
+    """
+    out = torch.empty(shape, dtype=dtype)
+    nbytes = out.numel() * out.element_size()
+    if nbytes >= HUGE_MIN_BYTES:
+        fn = _madvise_fn()
+        if fn:
+            start = (out.data_ptr() + _HUGE - 1) & ~(_HUGE - 1)
+            end = (out.data_ptr() + nbytes) & ~(_HUGE - 1)
+            if end > start:
+                fn(start, end - start, _MADV_HUGEPAGE)  # advice only: its result is not needed
+    return out
+
+
 def _ptr(x: Tensor | None) -> int | None:
     """The data pointer of a contiguous tensor (the kernels read it densely)."""
     if x is None:
@@ -434,7 +479,7 @@ def orca_hard(
         out = torch.empty((M, T), dtype=cost.dtype)
     ch = None
     if keep_choices:
-        ch = torch.empty(choice_bytes(M, T, N, cost.dtype), dtype=torch.uint8)
+        ch = empty_big((choice_bytes(M, T, N, cost.dtype),), torch.uint8)
     fn = lib.orca_hard_fwd_f64 if f64 else lib.orca_hard_fwd_f32
     work = M * T * N
     rc = fn(
@@ -453,7 +498,7 @@ def orca_hard_backward(
     lib = _lib or _load()
     M, T = grad_out.shape
     f64 = grad_out.dtype == torch.float64
-    grad = torch.empty((M, T, N), dtype=grad_out.dtype)
+    grad = empty_big((M, T, N), grad_out.dtype)
     fn = lib.orca_hard_bwd_f64 if f64 else lib.orca_hard_bwd_f32
     rc = fn(
         grad_out.data_ptr(), M, T, N, _ptr(n), _ptr(t), scale, choices.data_ptr(),
@@ -502,7 +547,7 @@ def orca_smooth(
     small, _, K = _smooth_layout(M, T, N, cost.dtype)
     ck = None
     if keep:  # (at least one element, so that a buffer pointer exists)
-        ck = torch.empty(max(1, smooth_checkpoint_numel(M, T, N, cost.dtype)), dtype=cost.dtype)
+        ck = empty_big((max(1, smooth_checkpoint_numel(M, T, N, cost.dtype)),), cost.dtype)
     name = f"orca_smooth_fwd_{'f64' if f64 else 'f32'}{'_small' if small else ''}"
     rc = getattr(lib, name)(
         cost.data_ptr(), M, T, N, _ptr(n), _ptr(t), tau, gamma, out.data_ptr(), _ptr(ck), K,
@@ -520,7 +565,7 @@ def orca_smooth_backward(
     M, T, N = cost.shape
     f64 = cost.dtype == torch.float64
     small, _, K = _smooth_layout(M, T, N, cost.dtype)
-    grad = torch.empty((M, T, N), dtype=cost.dtype)
+    grad = empty_big((M, T, N), cost.dtype)
     name = f"orca_smooth_bwd_{'f64' if f64 else 'f32'}{'_small' if small else ''}"
     rc = getattr(lib, name)(
         cost.data_ptr(), M, T, N, _ptr(n), _ptr(t), tau, gamma, checkpoints.data_ptr(), K,
