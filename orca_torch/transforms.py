@@ -50,6 +50,17 @@ def _next(key: NestedKey) -> tuple[str, ...]:
 
 
 # ------------------------------------------------------------------------------ streaming
+
+def _check_streams(reward_module: Any) -> None:
+    """Raises unless the module's scale can reward one step at a time."""
+    if not streams(reward_module.scale):
+        raise ValueError(
+            f"reward_module.scale={reward_module.scale!r} cannot stream: it is fixed by a "
+            f"whole first episode. Build the module with scale=None, 'bounded' or a "
+            f"number (e.g. ORCAReward(..., scale=None)), or relabel whole trajectories "
+            f"with TrajectoryRewardTransform."
+        )
+
 class ORCARewardTransform(Transform):
     """Streaming ORCA rewards inside a TorchRL env.
 
@@ -235,13 +246,7 @@ class ORCARewardTransform(Transform):
                 f"context=1 or causal_context=True, or relabel whole trajectories with "
                 f"TrajectoryRewardTransform(SequenceReward(..., context={reward_module.context}))."
             )
-        if not streams(reward_module.scale):
-            raise ValueError(
-                f"reward_module.scale={reward_module.scale!r} cannot stream: it is fixed by a "
-                f"whole first episode. Build the module with scale=None, 'bounded' or a "
-                f"number (e.g. ORCAReward(..., scale=None)), or relabel whole trajectories "
-                f"with TrajectoryRewardTransform."
-            )
+        _check_streams(reward_module)
         if reward_module.uses_trajectory_features:
             raise ValueError(
                 "ORCARewardTransform encodes one frame at a time, but reward_module has "
@@ -453,6 +458,7 @@ class ORCARewardTransform(Transform):
         )  # (M, D)
         # the module's own scale and pooling (pool_scaled_log_rewards, as offline), then its
         # factor and checks (reward_limit / on_limit, NaN, inf), on this one step
+        _check_streams(m)  # (its scale may have been set since the transform was built)
         pooled, _ = pool_scaled_log_rewards(
             logr[:, :, None], scale=m.scaling.log_shape, demo_lengths=lengths, pool="step"
         )  # (M, 1)

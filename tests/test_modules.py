@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import io
 import math
 
@@ -443,10 +444,17 @@ def test_set_keys_sets_known_keys_and_refuses_others():
     m = SequenceReward("dtw", demo, metric="euclidean")
     assert m.set_keys(in_key=("next", "state"), out_key="r") is m
     assert m.in_key == ("next", "state") and m.tensor_keys.out_key == "r"
-    assert m.initial_key == "state"  # follows in_key until set
-    m.set_keys(initial_key="start")
-    m.set_keys(in_key=("next", "obs"))
-    assert m.initial_key == "start"  # set: no longer follows
+    # only the keys named change (the derived ones are derived at construction)
+    assert m.initial_key == "observation" and m.demo_key == "state"
+    m.in_key = ("next", "pixels")
+    assert m.initial_key == "observation" and m.demo_key == "state"
+    px = SequenceReward("dtw", demo, metric="euclidean", in_key=("next", "pixels"))
+    assert px.initial_key == "pixels" and px.demo_key == "pixels"
+    other = copy.copy(m)  # a shallow copy keeps its own keys
+    other.set_keys(in_key="x")
+    assert m.in_key == ("next", "pixels") and other.in_key == "x"
+    keep = SequenceReward("dtw", demo, metric="euclidean", mask_key=("mask",), demo_key=["s"])
+    assert keep.mask_key == ("mask",) and keep.demo_key == ["s"]  # kept as given
     with pytest.raises(ValueError, match="in_key.*out_key"):
         m.set_keys(in_keys="x")
     with pytest.raises(ValueError, match="cannot be None"):

@@ -435,7 +435,6 @@ def test_a_module_pickled_before_the_scale_objects_still_loads(scale):
     old.load_state_dict(m.state_dict())
     old.__dict__["scale"] = old.__dict__.pop("scaling").value  # the old layout: plain
     keys = old.__dict__.pop("tensor_keys")  # attributes for the scale and the keys
-    del old.__dict__["_keys_given"]
     old.__dict__.update(vars(keys))
     buf = io.BytesIO()
     torch.save(old, buf)
@@ -444,3 +443,34 @@ def test_a_module_pickled_before_the_scale_objects_still_loads(scale):
     assert back.scale == scale and "scale" not in back.__dict__
     assert back.tensor_keys == keys and "in_key" not in back.__dict__
     torch.testing.assert_close(back(x), want, rtol=0, atol=0)
+
+
+def test_a_swapped_scale_forgets_the_old_factor_and_keeps_the_demo_unit_current():
+    x = torch.rand(2, 6, 3)
+    m = ORCAReward(_demos()[:3], metric="euclidean", tau=0.5, scale="first_episode")
+    m(x)
+    assert bool(m.scale_fixed)
+    m.scale = "first_episode"  # the same scale: nothing changes
+    assert bool(m.scale_fixed)
+    m.scale = "progress"  # another: its own factor, fixed by its own first call
+    assert not bool(m.scale_fixed)
+    fresh = ORCAReward(_demos()[:3], metric="euclidean", tau=0.5, scale="progress")
+    torch.testing.assert_close(m(x), fresh(x))
+    m.scale = None
+    m.set_demos([d * 2.0 for d in _demos()[:3]])  # the unit stays current while unused
+    twice = ORCAReward([d * 2.0 for d in _demos()[:3]], metric="euclidean", scale="progress")
+    torch.testing.assert_close(m.state_dict()["demo_cost_scale"], twice.demo_cost_scale)
+
+
+def test_streaming_refuses_a_first_episode_scale_set_after_it_was_built():
+    from torchrl.envs import TransformedEnv
+
+    from orca_torch.transforms import ORCARewardTransform
+    from tests.test_streaming_rules import DEMOS, PointEnv
+
+    m = ORCAReward(DEMOS, metric="euclidean", tau=0.3, pool="step", scale=None)
+    env = TransformedEnv(PointEnv(horizon=6), ORCARewardTransform(reward_module=m))
+    assert env.rollout(3)["next", "reward"].shape[0] == 3
+    m.scale = "first_episode"
+    with pytest.raises(ValueError, match="cannot stream"):
+        env.rollout(3)

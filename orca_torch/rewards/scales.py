@@ -87,7 +87,11 @@ class RewardScale:
                 module.register_buffer(name, torch.empty(0))
 
     def set_demos(self, module: SequenceReward, feats: list[Tensor]) -> None:
-        """Called with each demo's features ``(N_d, F)`` whenever the demos change."""
+        """Called with each demo's features ``(N_d, F)`` whenever the demos change: keeps
+        ``demo_cost_scale`` current wherever the module holds it (a demo-unit scale's buffer
+        stays when the module's scale is swapped for another)."""
+        if "demo_cost_scale" in module._buffers:
+            module.demo_cost_scale = demo_units(module, feats)
 
     def reset(self, module: SequenceReward) -> None:
         """Forgets what the first trajectory fixed (nothing for a scale without a factor)."""
@@ -191,14 +195,6 @@ class CalibratedScale(FirstEpisodeScale):
     log_shape = "calibrated"
     buffers = ("demo_cost_scale",)
 
-    def set_demos(self, module: SequenceReward, feats: list[Tensor]) -> None:
-        units = []
-        for f in feats:
-            c = cost_matrix(f.double(), f.double(), metric=module.metric,
-                            context=module.context, causal=module.causal_context)  # (N, N)
-            units.append(demo_cost_scale(c))
-        module.demo_cost_scale = torch.stack(units).to(module.demo_features.device)
-
     def limit_advice(self) -> str:
         return (
             "The first episode's rewards, which fixed the factor, were tiny next to these "
@@ -237,6 +233,17 @@ _NAMED: dict[str, type[RewardScale]] = {
 }
 if set(_NAMED) != set(SCALES):  # pragma: no cover - a registry entry without its class
     raise ImportError(f"scales {sorted(set(SCALES) ^ set(_NAMED))} lack a RewardScale class.")
+
+
+def demo_units(module: SequenceReward, feats: list[Tensor]) -> Tensor:
+    """``(D,)`` float64: each demo's median cost between two of its frames, with the
+    module's metric and context (the unit of the demo-unit scales)."""
+    units = []
+    for f in feats:
+        c = cost_matrix(f.double(), f.double(), metric=module.metric,
+                        context=module.context, causal=module.causal_context)  # (N, N)
+        units.append(demo_cost_scale(c))
+    return torch.stack(units).to(module.demo_features.device)
 
 
 def make_scale(scale: Any) -> RewardScale:

@@ -33,6 +33,7 @@ class RewardSchedule(nn.Module):
             TensorDict keys.
 
     Example:
+        >>> from orca_torch import ORCAReward
         >>> demo = torch.rand(6, 2)
         >>> s = RewardSchedule([(SequenceReward("temporal_ot", demo), 100),
         ...                     (ORCAReward(demo), None)])

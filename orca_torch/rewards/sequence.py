@@ -36,13 +36,13 @@ from orca_torch.rewards.inputs import (
 from orca_torch.rewards.scales import RewardSanityError, RewardScale, make_scale
 from orca_torch.rewards.spec import DEFAULT_TARGET_RETURN, check_scale_for, default_scale
 
-__all__ = ["RewardSanityError", "SequenceReward", "ORCAReward"]
+__all__ = [
+    "RewardSanityError", "SequenceReward", "ORCAReward", "OTReward", "TemporalOTReward",
+    "DTWReward", "ThresholdReward", "FinalFrameReward", "EvenReward",
+]
 
-_DERIVED = object()  # a key the module derives from in_key until it is set
-
-
-def _key_or_none(key: NestedKey | None) -> NestedKey | None:
-    return None if key is None else unravel_key(key)
+# the keys that are unravelled when set (the others are kept as given, as they always were)
+_UNRAVELLED = ("in_key", "initial_key", "out_key", "env_reward_key")
 
 
 def _tensor_key(name: str) -> property:
@@ -209,13 +209,13 @@ class SequenceReward(nn.Module):
         """
 
         in_key: NestedKey = ("next", "observation")
-        initial_key: Any = _DERIVED
+        initial_key: NestedKey | None = "observation"
         out_key: NestedKey = ("next", "reward")
         env_reward_key: NestedKey | None = ("next", "env_reward")
         mask_key: NestedKey | None = ("collector", "mask")
         traj_key: NestedKey | None = ("collector", "traj_ids")
         done_key: NestedKey | None = ("next", "done")
-        demo_key: Any = _DERIVED
+        demo_key: NestedKey = "state"
 
     def __init__(
         self,
@@ -281,13 +281,17 @@ class SequenceReward(nn.Module):
         self.target_return = float(target_return)
         self.reward_limit = None if reward_limit is None else float(reward_limit)
         self.on_limit = on_limit
-        self._keys_given: set[str] = set()
+        in_key = unravel_key(in_key)
+        if initial_key is None:
+            initial_key = _strip_next(in_key)
+        if demo_key is None:
+            last = in_key[-1] if isinstance(in_key, tuple) else in_key
+            demo_key = "pixels" if last == "pixels" else "state"
         self.tensor_keys = self._AcceptedKeys()
         self.set_keys(
-            in_key=in_key, out_key=out_key, env_reward_key=env_reward_key, mask_key=mask_key,
-            traj_key=traj_key, done_key=done_key,
-            **({} if initial_key is None else {"initial_key": initial_key}),
-            **({} if demo_key is None else {"demo_key": demo_key}),
+            in_key=in_key, initial_key=initial_key, out_key=out_key,
+            env_reward_key=env_reward_key, mask_key=mask_key, traj_key=traj_key,
+            done_key=done_key, demo_key=demo_key,
         )
         demo_list = _as_demo_list(demos, self.demo_key)
         self.frame_shape = tuple(demo_list[0].shape[1:])
@@ -326,12 +330,13 @@ class SequenceReward(nn.Module):
 
     def set_keys(self, **keys: NestedKey | None) -> SequenceReward:
         """Sets TensorDict keys by name (those of :class:`SequenceReward._AcceptedKeys`)
-        and returns the module. ``initial_key`` and ``demo_key`` follow ``in_key`` until they
-        are set themselves; ``demo_key`` names the demos' entry, read when demos are set.
+        and returns the module. Only the keys named change (``initial_key`` and ``demo_key``
+        are derived from ``in_key`` at construction only); ``demo_key`` names the demos'
+        entry, read when demos are set.
 
         Example:
             >>> m = SequenceReward("dtw", torch.eye(3), metric="euclidean")
-            >>> m.set_keys(in_key=("next", "state")).initial_key
+            >>> m.set_keys(in_key=("next", "state"), initial_key="state").initial_key
             'state'
         """
         names = {f.name for f in dataclasses.fields(self._AcceptedKeys)}
@@ -341,18 +346,14 @@ class SequenceReward(nn.Module):
                 f"{type(self).__name__}.set_keys got {unknown}; the keys it reads and writes "
                 f"are {sorted(names)}."
             )
+        changed = {}
         for name, key in keys.items():
             if name in ("in_key", "out_key") and key is None:
                 raise ValueError(f"{name} cannot be None: it is where the module "
                                  f"{'reads its frames' if name == 'in_key' else 'writes'}.")
-            setattr(self.tensor_keys, name, _key_or_none(key))
-            self._keys_given.add(name)
-        t = self.tensor_keys
-        if "initial_key" not in self._keys_given:
-            t.initial_key = _strip_next(t.in_key)
-        if "demo_key" not in self._keys_given:
-            last = t.in_key[-1] if isinstance(t.in_key, tuple) else t.in_key
-            t.demo_key = "pixels" if last == "pixels" else "state"
+            changed[name] = unravel_key(key) if name in _UNRAVELLED and key is not None else key
+        # a new object, not an edit: a shallow copy of the module keeps its own keys
+        self.tensor_keys = dataclasses.replace(self.tensor_keys, **changed)
         return self
 
     @property
@@ -365,11 +366,13 @@ class SequenceReward(nn.Module):
     def scale(self, value: str | float | None) -> None:
         scaling = make_scale(value)
         check_scale_for(self.method, scaling.value, log_method=self._log_method)
+        if scaling.value == self.scaling.value:
+            return
         scaling.attach(self)
-        if scaling.buffers:
-            n = self.demo_lengths.tolist()
-            scaling.set_demos(self, [self.demo_features[i, :k] for i, k in enumerate(n)])
+        n = self.demo_lengths.tolist()
+        scaling.set_demos(self, [self.demo_features[i, :k] for i, k in enumerate(n)])
         self.scaling = scaling
+        scaling.reset(self)  # a factor fixed under another scale is not this one's
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         # a module pickled before the scale objects and tensor_keys kept its scale and keys
@@ -381,9 +384,7 @@ class SequenceReward(nn.Module):
         if "scaling" not in self.__dict__:
             self.scaling = make_scale(old)
         if "tensor_keys" not in self.__dict__:
-            self._keys_given = set()
-            self.tensor_keys = self._AcceptedKeys()
-            self.set_keys(**old_keys)
+            self.tensor_keys = self._AcceptedKeys(**old_keys)
 
     @property
     def method_options(self) -> dict[str, Any]:
