@@ -214,3 +214,88 @@ def _strip_next(key: NestedKey) -> NestedKey | None:
     return None
 
 
+
+
+# ------------------------------------------------------------------ TensorDict batches
+def check_frames(frames: Tensor, lead: int, frame_shape: tuple[int, ...], where: str) -> None:
+    """Raises unless ``frames`` has ``lead`` batch dims and then frames shaped like the
+    demos' (``frame_shape``)."""
+    if frames.dim() - lead != len(frame_shape):
+        raise ValueError(
+            f"{where} frames have shape {tuple(frames.shape[lead:])} per step but the demos "
+            f"{frame_shape} ({describe(frames)}): learner and demo frames must be "
+            f"alike (features vs frames) so that one encoder embeds both."
+        )
+
+
+def gather_trajectories(
+    td: TensorDictBase,
+    keys: Any,
+    frame_shape: tuple[int, ...],
+    with_initial: bool,
+    segments: tuple[Tensor, Tensor, Tensor] | None = None,
+) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+    """The trajectories of a TensorDict batch, padded: ``(steps, lengths, index, initial)``.
+
+    Args:
+        td: a batch ``[B, T]`` or ``[M]`` (see :func:`segment_trajectories`).
+        keys: a reward module's ``tensor_keys`` (``in_key``, ``initial_key``, ``mask_key``,
+            ``traj_key``, ``done_key``).
+        frame_shape: the shape of one demo frame (the frames at ``in_key`` must match it).
+        with_initial: also gather each trajectory's reset frame, read at ``initial_key`` at
+            its first step.
+        segments: the output of :func:`segment_trajectories` when already computed.
+
+    Returns:
+        ``steps`` ``(S, T, *frame_shape)`` (padding repeats a frame), ``lengths`` ``(S,)``,
+        ``index`` ``(S, T)`` into the flattened batch (-1 on padding) and ``initial``
+        ``(S, *frame_shape)`` or None.
+    """
+    present = td.keys(include_nested=True)
+    if keys.in_key not in present:
+        raise _key_error(td, [keys.in_key], "learner frames at in_key")
+    frames = td.get(keys.in_key)
+    bd = td.batch_dims
+    check_frames(frames, bd, frame_shape, f"the TensorDict's {keys.in_key!r}")
+    if segments is None:
+        segments = segment_trajectories(
+            td, mask_key=keys.mask_key, traj_key=keys.traj_key, done_key=keys.done_key
+        )
+    index, lengths, _ = segments
+    flat = frames.reshape(-1, *frames.shape[bd:])
+    index = index.to(flat.device)
+    steps = flat[index.clamp(min=0)]  # (S, T, ...), padding repeats frame 0
+    initial = None
+    if with_initial:
+        if keys.initial_key is None or keys.initial_key not in present:
+            raise _key_error(
+                td,
+                [keys.initial_key],
+                "reset frames (the frame each step starts from) that trajectory_features "
+                "needs, at initial_key",
+            )
+        start = td.get(keys.initial_key)
+        start = start.reshape(-1, *start.shape[bd:])
+        initial = start[index[:, 0].to(start.device)]
+    return steps, lengths, index, initial
+
+
+def write_trajectory_rewards(td: TensorDictBase, rewards: Tensor, index: Tensor,
+                             out_key: NestedKey, env_reward_key: NestedKey | None) -> None:
+    """Writes per-trajectory rewards ``(S, T)`` at the flat positions ``index`` of ``td``
+    (0 elsewhere) at ``out_key``, first keeping the environment's reward found there at
+    ``env_reward_key`` (once; None: not kept)."""
+    present = td.keys(include_nested=True)
+    old = td.get(out_key) if out_key in present else None
+    if old is not None and env_reward_key is not None and env_reward_key not in present:
+        td.set(env_reward_key, old)
+    M = td.numel()
+    dtype = old.dtype if old is not None and old.dtype.is_floating_point else torch.float32
+    device = td.device if td.device is not None else rewards.device
+    flat = torch.zeros(M, dtype=dtype, device=device)
+    valid = index >= 0
+    flat[index[valid].to(device)] = rewards[valid].to(device=device, dtype=dtype)
+    tail = tuple(old.shape[td.batch_dims :]) if old is not None else (1,)
+    if math.prod(tail) != 1:
+        tail = (1,)
+    td.set(out_key, flat.reshape(*td.batch_size, *tail))

@@ -28,10 +28,11 @@ from orca_torch.functional.utils import describe, pad_sequences
 from orca_torch.rewards.inputs import (
     _accepts_lengths,
     _as_demo_list,
-    _key_error,
     _strip_next,
+    check_frames,
+    gather_trajectories,
     padded_lengths,
-    segment_trajectories,
+    write_trajectory_rewards,
 )
 from orca_torch.rewards.scales import RewardSanityError, RewardScale, make_scale
 from orca_torch.rewards.spec import DEFAULT_TARGET_RETURN, check_scale_for, default_scale
@@ -506,14 +507,6 @@ class SequenceReward(nn.Module):
         return self.scaling.factor(self)
 
     # -------------------------------------------------------------------------- core
-    def _check_frames(self, frames: Tensor, lead: int, where: str) -> None:
-        if frames.dim() - lead != len(self.frame_shape):
-            raise ValueError(
-                f"{where} frames have shape {tuple(frames.shape[lead:])} per step but the demos "
-                f"{self.frame_shape} ({describe(frames)}): learner and demo frames must be "
-                f"alike (features vs frames) so that one encoder embeds both."
-            )
-
     def compute(
         self, features: Tensor, lengths: Tensor | None = None, *, return_info: bool = False
     ) -> Tensor | tuple[Tensor, dict[str, Tensor]]:
@@ -690,7 +683,7 @@ class SequenceReward(nn.Module):
                 f"x must have shape (B, T, *{self.frame_shape}) like the demo frames, got "
                 f"{describe(x)}."
             )
-        self._check_frames(x, 2, "learner")
+        check_frames(x, 2, self.frame_shape, "learner")
         B, T = x.shape[:2]
         if T == 0:
             raise ValueError(
@@ -730,32 +723,8 @@ class SequenceReward(nn.Module):
         Returns:
             ``td``, or ``(td, info)``.
         """
-        keys = td.keys(include_nested=True)
-        if self.in_key not in keys:
-            raise _key_error(td, [self.in_key], "learner frames at in_key")
-        frames = td.get(self.in_key)
-        bd = td.batch_dims
-        self._check_frames(frames, bd, f"the TensorDict's {self.in_key!r}")
-        if segments is None:
-            segments = segment_trajectories(
-                td, mask_key=self.mask_key, traj_key=self.traj_key, done_key=self.done_key
-            )
-        index, lengths, _ = segments
-        flat = frames.reshape(-1, *frames.shape[bd:])
-        index = index.to(flat.device)
-        steps = flat[index.clamp(min=0)]  # (S, T, ...), padding repeats frame 0
-        initial = None
-        if self.uses_trajectory_features:
-            if self.initial_key is None or self.initial_key not in keys:
-                raise _key_error(
-                    td,
-                    [self.initial_key],
-                    "reset frames (the frame each step starts from) that trajectory_features "
-                    "needs, at initial_key",
-                )
-            start = td.get(self.initial_key)
-            start = start.reshape(-1, *start.shape[bd:])
-            initial = start[index[:, 0].to(start.device)]
+        steps, lengths, index, initial = gather_trajectories(
+            td, self.tensor_keys, self.frame_shape, self.uses_trajectory_features, segments)
         feats = self.features(steps, lengths.to(steps.device), initial)
         out = self.compute(feats, lengths, return_info=return_info)
         rewards, info = out if return_info else (out, None)
@@ -768,20 +737,7 @@ class SequenceReward(nn.Module):
     def write_rewards(self, td: TensorDictBase, rewards: Tensor, index: Tensor) -> None:
         """Writes per-trajectory rewards ``(S, T)`` at the flat positions ``index`` of
         ``td`` (0 elsewhere), keeping the environment's reward at ``env_reward_key``."""
-        keys = td.keys(include_nested=True)
-        old = td.get(self.out_key) if self.out_key in keys else None
-        if old is not None and self.env_reward_key is not None and self.env_reward_key not in keys:
-            td.set(self.env_reward_key, old)
-        M = td.numel()
-        dtype = old.dtype if old is not None and old.dtype.is_floating_point else torch.float32
-        device = td.device if td.device is not None else rewards.device
-        flat = torch.zeros(M, dtype=dtype, device=device)
-        valid = index >= 0
-        flat[index[valid].to(device)] = rewards[valid].to(device=device, dtype=dtype)
-        tail = tuple(old.shape[td.batch_dims :]) if old is not None else (1,)
-        if math.prod(tail) != 1:
-            tail = (1,)
-        td.set(self.out_key, flat.reshape(*td.batch_size, *tail))
+        write_trajectory_rewards(td, rewards, index, self.out_key, self.env_reward_key)
 
     def extra_repr(self) -> str:
         cfg = ", ".join(f"{k}={v!r}" for k, v in self.method_config.items())
