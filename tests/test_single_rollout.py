@@ -17,6 +17,11 @@ from orca_torch.testing.reference import orca_log_reference
 pytestmark = pytest.mark.skipif(not _native.available(), reason="native kernels unavailable")
 
 
+def _bits(x):
+    """The bit patterns of a float tensor (NaN payloads and the sign of zero included)."""
+    return x.contiguous().view(torch.int32 if x.dtype is torch.float32 else torch.int64).tolist()
+
+
 def _batched(cost, **kw):
     """The rollout's rewards computed inside a batch of 3 (the lane kernel)."""
     other = torch.rand((2, *cost.shape[-2:]), dtype=cost.dtype)
@@ -115,3 +120,29 @@ def test_a_demo_much_longer_than_the_rollout_goes_to_the_batched_kernels():
         for smooth in (0.0, 0.1):
             one = orca_rewards(cost, smooth=smooth, log=True)
             assert torch.equal(one, _batched(cost, smooth=smooth, log=True))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_hard_forward_of_long_rollouts_equals_the_batch_and_the_torch_scan(dtype):
+    """Rollouts of 16 rows and more: float32 on AVX2 takes the strip kernel (32 rows a
+    strip), so partial strips, one column, demos longer and shorter than a strip, ties."""
+    rng = np.random.default_rng(3)
+    shapes = [(16, 2), (31, 5), (32, 33), (33, 64), (125, 50), (64, 1), (150, 120), (40, 300)]
+    shapes += [(int(rng.integers(16, 160)), int(rng.integers(1, 130))) for _ in range(20)]
+    for T, N in shapes:
+        cost = torch.from_numpy(rng.random((1, T, N)) * 3).to(dtype)
+        if rng.random() < 0.5:
+            cost = cost.round()  # integer costs: many ties, exact zeros
+        tau = float(rng.choice([0.37, 1.0]))
+        tl, nl = int(rng.integers(16, T + 1)), int(rng.integers(1, N + 1))
+        for kw in ({}, {"learner_lengths": torch.tensor([tl]),
+                        "demo_lengths": torch.tensor([nl])}):
+            one = orca_rewards(cost, tau=tau, log=True, **kw)
+            # bit for bit, the sign of zero too (torch.equal has -0.0 == 0.0)
+            assert _bits(one) == _bits(_batched(cost, tau=tau, log=True, **kw)), (T, N, kw)
+            assert _bits(one) == _bits(orca_rewards(cost, tau=tau, log=True, backend="torch",
+                                                    **kw)), (T, N, kw)
+        ref = orca_log_reference(cost[0].double().numpy(), tau)[:, -1]
+        np.testing.assert_allclose(orca_rewards(cost, tau=tau, log=True)[0].double().numpy(),
+                                   ref, rtol=0, atol=1e-4 * max(1.0, float(np.abs(ref).max()))
+                                   if dtype is torch.float32 else 1e-9)

@@ -41,7 +41,7 @@ _CSRC = Path(__file__).with_name("_csrc")
 _SOURCES = ("orca_kernel.c", "sinkhorn_band.c", "dist_kernel.c")
 # the headers the sources include: they ship in the wheel beside them (pyproject's
 # package-data), and a test checks this list against the #include lines
-_HEADERS = ("common.h", "orca_hard_impl.h", "orca_smooth_impl.h")
+_HEADERS = ("common.h", "orca_hard_impl.h", "orca_smooth_impl.h", "orca_strip_f32.h")
 # -fno-trapping-math: the kernels never read the floating-point exception flags, and without
 # it GCC keeps the selects around exp/log1p as branches on CPUs without AVX-512 masks, which
 # leaves the smooth loops unvectorised (4-6x slower on AVX2; benchmarks/smooth_isa.py). It
@@ -217,6 +217,9 @@ def _declare(lib: ctypes.CDLL) -> None:
         fn = getattr(lib, f"orca_hard_fwd_{suf}")
         fn.restype = _INT
         fn.argtypes = [_P, _I64, _I64, _I64, _P, _P, real, _P, _P, _I64, _INT, _INT]
+        fn = getattr(lib, f"orca_hard_fwd_one_{suf}")
+        fn.restype = _INT
+        fn.argtypes = [_P, _I64, _I64, real, _P, _INT]
         fn = getattr(lib, f"orca_hard_bwd_{suf}")
         fn.restype = _INT
         fn.argtypes = [_P, _I64, _I64, _I64, _P, _P, real, _P, _I64, _P, _INT]
@@ -242,8 +245,9 @@ def _declare(lib: ctypes.CDLL) -> None:
         fn = getattr(lib, f"euclid_bwd_{suf}")
         fn.restype = _INT
         fn.argtypes = [_P, _I64, _P, _I64, _I64, _P, _P, _P, _INT]
-    global _FWD32, _FWD64
+    global _FWD32, _FWD64, _ONE32, _ONE64
     _FWD32, _FWD64 = lib.orca_hard_fwd_f32, lib.orca_hard_fwd_f64
+    _ONE32, _ONE64 = lib.orca_hard_fwd_one_f32, lib.orca_hard_fwd_one_f64
     lib.orca_lanes.restype = _INT
     lib.orca_lanes.argtypes = [_INT, _INT, _INT]
     for f64, dt in ((0, torch.float32), (1, torch.float64)):  # the Python side agrees
@@ -392,7 +396,7 @@ def _check_rc(rc: int, what: str) -> None:
 
 
 # ------------------------------------------------------------------------------ ORCA, hard
-_FWD32 = _FWD64 = None
+_FWD32 = _FWD64 = _ONE32 = _ONE64 = None
 
 
 def orca_hard_fast(cost: Tensor, scale: float, want_exp: bool) -> tuple[Tensor, bool]:
@@ -400,22 +404,29 @@ def orca_hard_fast(cost: Tensor, scale: float, want_exp: bool) -> tuple[Tensor, 
     a contiguous ``(M, T, N)`` float32/float64 CPU tensor, no lengths, no choices (for a
     single rollout the call's overhead is as large as the kernel's work)."""
     M, T, N = cost.shape
+    # torch.empty without a dtype is ~0.7 us faster than with one: used where the default
+    # dtype is the cost's
     if cost.dtype is torch.float32:
-        fn, end = _FWD32, M - M % 32
+        fn, one, end = _FWD32, _ONE32, M - M % 32
         out = torch.empty(M, T) if torch.get_default_dtype() is torch.float32 else None
     else:
-        fn, end = _FWD64, M - M % 16
+        fn, one, end = _FWD64, _ONE64, M - M % 16
         out = torch.empty(M, T) if torch.get_default_dtype() is torch.float64 else None
     if out is None:
         out = torch.empty((M, T), dtype=cost.dtype)
-    work = M * T * N
-    rc = fn(
-        cost.data_ptr(), M, T, N, None, None, scale, out.data_ptr(), None, end, want_exp,
-        torch.get_num_threads() if work >= THREAD_MIN_WORK else 1,
-    )
+    if M == 1:  # one rollout: the six-argument entry (ctypes costs ~80 ns an argument)
+        rc = one(cost.data_ptr(), T, N, scale, out.data_ptr(), want_exp)
+    else:
+        work = M * T * N
+        rc = fn(
+            cost.data_ptr(), M, T, N, None, None, scale, out.data_ptr(), None, end, want_exp,
+            torch.get_num_threads() if work >= THREAD_MIN_WORK else 1,
+        )
     if rc > 1:
         _check_rc(rc, "ORCA")
     return out, rc == 1
+
+
 def orca_smooth_one(cost: Tensor, tau: float, gamma: float, want_exp: bool
                     ) -> tuple[Tensor, bool]:
     """Smooth ORCA of ONE contiguous ``(..., T, N)`` problem (leading dims of size 1) by the

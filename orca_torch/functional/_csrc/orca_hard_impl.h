@@ -401,6 +401,11 @@ static int FN(hr_fwd_one_)(const REAL *C, int64_t T, int64_t N, int64_t n, int64
 static int FN(hw_fwd_one_)(const REAL *C, int64_t T, int64_t N, int64_t n, int64_t m,
                            REAL scale, REAL *out, int want_exp) {
   const int64_t na = n - 1;
+#ifdef HW_STRIP
+  /* float32 on AVX2: the strip layout (orca_strip_f32.h), same values; below 16 rows most
+   * of its 32 lanes would idle */
+  if (na >= 1 && m >= 16 && HW_STRIP(C, N, n, m, scale, out) == 0) goto done;
+#endif
   /* the skewed copy holds (m + na - 1) x na values for m x na cells: beyond 4x (a demo much
    * longer than the rollout) the row layout does it */
   if (na < 1 || na > 3 * m + 64) return -1;
@@ -446,6 +451,9 @@ static int FN(hw_fwd_one_)(const REAL *C, int64_t T, int64_t N, int64_t n, int64
     }
   }
   free(buf);
+#ifdef HW_STRIP
+done:;
+#endif
   int bad = 0;
   for (int64_t t = 0; t < m; ++t) bad |= !(out[t] > -INFINITY && out[t] < INFINITY);
   for (int64_t t = m; t < T; ++t) out[t] = -INFINITY;
@@ -559,6 +567,13 @@ int FN(orca_hard_fwd_)(const REAL *cost, int64_t M, int64_t T, int64_t N, const 
     for (int i = 0; i < nt; ++i) if (jobs[i].bad > bad) bad = jobs[i].bad;
   }
   return bad;
+}
+
+/* orca_hard_fwd_one: orca_hard_fwd of one problem without lengths or choices, the single
+ * rollout's common call, with half the arguments (each costs the Python caller ~80 ns). */
+int FN(orca_hard_fwd_one_)(const REAL *cost, int64_t T, int64_t N, REAL scale, REAL *out,
+                           int want_exp) {
+  return FN(orca_hard_fwd_)(cost, 1, T, N, NULL, NULL, scale, out, NULL, 0, want_exp, 1);
 }
 
 /* orca_hard_bwd: gin (M, T) gradient of the log rewards -> grad (M, T, N) of the cost. */

@@ -118,6 +118,10 @@ TILES_F64(fill_f64, unfill_f64, W64)
 TILES_F64(fill_f64_s, unfill_f64_s, SW64)
 TILES_F64(fill_f64_w4, unfill_f64_w4, 4)
 
+#if defined(__AVX2__)
+#include "orca_strip_f32.h" /* hs_fwd_f32: one float32 problem by strips of 32 rows */
+#endif
+
 #define EXP_OUT_F32(x) ((float)orca_exp((double)(x)))
 #define EXP_OUT_F64(x) orca_exp(x)
 
@@ -141,7 +145,11 @@ TILES_F64(fill_f64_w4, unfill_f64_w4, 4)
 #define UNFILL unfill_f32
 #define OUT_EXP EXP_OUT_F32
 #define SUF f32
+#if defined(__AVX2__)
+#define HW_STRIP hs_fwd_f32
+#endif
 #include "orca_hard_impl.h"
+#undef HW_STRIP
 #undef W
 #undef FILL
 #undef UNFILL
