@@ -146,3 +146,26 @@ def test_hard_forward_of_long_rollouts_equals_the_batch_and_the_torch_scan(dtype
         np.testing.assert_allclose(orca_rewards(cost, tau=tau, log=True)[0].double().numpy(),
                                    ref, rtol=0, atol=1e-4 * max(1.0, float(np.abs(ref).max()))
                                    if dtype is torch.float32 else 1e-9)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_smooth_forward_of_long_rollouts_equals_the_lane_kernel_and_the_loop(dtype):
+    """Long rollouts through the smooth diagonal kernel: a demo of one or two frames, demos
+    longer and shorter than the rollout, exact zeros."""
+    rng = np.random.default_rng(4)
+    shapes = [(32, 2), (33, 5), (64, 1), (125, 50), (40, 200), (97, 31)]
+    shapes += [(int(rng.integers(32, 150)), int(rng.integers(1, 100))) for _ in range(12)]
+    for T, N in shapes:
+        cost = torch.from_numpy(rng.random((1, T, N)) * 3).to(dtype)
+        cost[cost < 0.2] = 0.0
+        gamma, tau = float(rng.choice([0.05, 0.1, 1.0])), float(rng.choice([0.5, 1.0]))
+        tl, nl = int(rng.integers(32, T + 1)), int(rng.integers(1, N + 1))
+        for kw in ({}, {"learner_lengths": torch.tensor([tl]),
+                        "demo_lengths": torch.tensor([nl])}):
+            one = orca_rewards(cost, smooth=gamma, tau=tau, log=True, **kw)
+            assert _bits(one) == _bits(_batched(cost, smooth=gamma, tau=tau, log=True, **kw)), (
+                T, N, kw)
+        ref = orca_log_reference(cost[0].double().numpy(), tau, smooth=gamma)[:, -1]
+        tol = 1e-9 if dtype is torch.float64 else 2e-4 * max(1.0, float(np.abs(ref).max()))
+        np.testing.assert_allclose(orca_rewards(cost, smooth=gamma, tau=tau, log=True)[0]
+                                   .double().numpy(), ref, rtol=0, atol=tol)
