@@ -11,8 +11,11 @@ the given thread counts, through ``orca_rewards`` as a user calls it (value chec
 The reference is the float64 Python double loop of ``orca_torch/testing/reference.py``,
 hard (``orca_reference``, the paper's code style: the issue's table is against it); the
 smooth rows also give the speed-up over the smooth loop (``orca_log_reference``, slower).
-Times are medians over rounds of the best of 3 batches of at least ``--min-time`` seconds;
-every call gets one of 4 fresh cost tensors in turn.
+Each round times the loop reference and then the row's path, one after the other in the same
+process, and the row's speed-up is the median over rounds of the two's ratio: this machine's
+speed drifts by up to 2x within minutes, which a reference timed once, minutes away from the
+row, would turn into a false speed-up or slowdown. A time is the best of 3 batches of at
+least ``--min-time`` seconds; every call gets one of 4 fresh cost tensors in turn.
 
     python -m benchmarks.kernel_targets [--builds native x86-64-v3] [--threads 1 2] \
         [--out benchmarks/results/kernel_targets.json]
@@ -97,18 +100,36 @@ def child(threads: list[int], min_time: float, rounds: int) -> dict:
     if not _native.available():
         raise SystemExit(f"native kernels unavailable: {_native.unavailable_reason()}")
     torch.manual_seed(0)
-    out = {"machine": machine(), "us_per_rollout": {}}
+    out = {"machine": machine(), "us_per_rollout": {}, "x_hard_loop": {}, "x_smooth_loop": {},
+           "reference_us": {}}
     for th in threads:
         torch.set_num_threads(th)
         for path, B, T, N, _ in TARGETS + CONTEXT:
             grad = path.endswith("fwd+bwd") or path == "autograd floor"
             inputs = [(torch.rand(B, T, N) * 2).requires_grad_(grad) for _ in range(4)]
-            s = _time(_fn(path), inputs, min_time, rounds)
-            out["us_per_rollout"][f"{path} {B}x{T}x{N} t{th}"] = s / B * 1e6
+            refs = {"hard": _reference(T, N, False)}
+            if "smooth" in path and T * N <= 125 * 100:
+                refs["smooth"] = _reference(T, N, True)
+            fn = _fn(path)
+            us, ratios = [], {k: [] for k in refs}
+            for _ in range(rounds):  # the reference and the path, side by side in time
+                ref_s = {k: _time(f, c, min_time, 1) for k, (f, c) in refs.items()}
+                s = _time(fn, inputs, min_time, 1) / B
+                us.append(s * 1e6)
+                for k in refs:
+                    ratios[k].append(ref_s[k] / s)
+                    out["reference_us"].setdefault(f"{k} {T}x{N}", []).append(ref_s[k] * 1e6)
+            key = f"{path} {B}x{T}x{N} t{th}"
+            out["us_per_rollout"][key] = statistics.median(us)
+            out["x_hard_loop"][key] = statistics.median(ratios["hard"])
+            if "smooth" in ratios:
+                out["x_smooth_loop"][key] = statistics.median(ratios["smooth"])
+    out["reference_us"] = {k: statistics.median(v) for k, v in out["reference_us"].items()}
     return out
 
 
-def reference_us(T: int, N: int, smooth: bool, min_time: float) -> float:
+def _reference(T: int, N: int, smooth: bool):
+    """The float64 loop reference as (fn, inputs) for _time."""
     import numpy as np
 
     from orca_torch.testing.reference import orca_log_reference, orca_reference
@@ -121,7 +142,7 @@ def reference_us(T: int, N: int, smooth: bool, min_time: float) -> float:
     else:
         def fn(c):
             return orca_reference(c, 1.0)
-    return _time(fn, costs, min_time, rounds=3) * 1e6
+    return fn, costs
 
 
 def main() -> None:
@@ -137,10 +158,6 @@ def main() -> None:
         print(json.dumps(child(args.threads, args.min_time, args.rounds)))
         return
 
-    shapes = sorted({(T, N) for _, _, T, N, _ in TARGETS + CONTEXT})
-    refs = {f"hard {T}x{N}": reference_us(T, N, False, 0.3) for T, N in shapes}
-    refs.update({f"smooth {T}x{N}": reference_us(T, N, True, 0.3)
-                 for T, N in shapes if T * N <= 125 * 100})
     builds = {}
     root = Path(__file__).resolve().parents[1]
     for march in args.builds:
@@ -159,12 +176,12 @@ def main() -> None:
     for march, res in builds.items():
         for th in args.threads:
             for path, B, T, N, target in TARGETS + CONTEXT:
-                us = res["us_per_rollout"][f"{path} {B}x{T}x{N} t{th}"]
-                x = refs[f"hard {T}x{N}"] / us
-                sm = refs.get(f"smooth {T}x{N}")
+                key = f"{path} {B}x{T}x{N} t{th}"
+                us, x = res["us_per_rollout"][key], res["x_hard_loop"][key]
+                sm = res["x_smooth_loop"].get(key)
                 row = {"build": march, "threads": th, "path": path, "size": f"{B}x{T}x{N}",
                        "us_per_rollout": round(us, 3), "x_hard_loop": round(x, 1),
-                       "x_smooth_loop": round(sm / us, 1) if sm and "smooth" in path else None,
+                       "x_smooth_loop": None if sm is None else round(sm, 1),
                        "target": target, "met": None if target is None else x >= target}
                 rows.append(row)
                 if target is not None:
@@ -176,7 +193,8 @@ def main() -> None:
         "command": "python -m benchmarks.kernel_targets " + " ".join(
             f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
             for k, v in vars(args).items() if k not in ("out", "child")),
-        "reference_us": {k: round(v, 1) for k, v in refs.items()},
+        "reference_us": {m: {k: round(v, 1) for k, v in r["reference_us"].items()}
+                         for m, r in builds.items()},
         "builds": {m: r["machine"] for m, r in builds.items()},
         "rows": rows,
         "targets_met": met,
