@@ -399,14 +399,16 @@ def _check_rc(rc: int, what: str) -> None:
 _FWD32 = _FWD64 = _ONE32 = _ONE64 = None
 
 
-def orca_hard_fast(cost: Tensor, scale: float, want_exp: bool) -> tuple[Tensor, bool]:
+def orca_hard_fast(cost: Tensor, scale: float, want_exp: bool, shape=None, dtype=None
+                   ) -> tuple[Tensor, bool]:
     """:func:`orca_hard` for the common call, with as little Python as possible: ``cost``
     a contiguous ``(M, T, N)`` float32/float64 CPU tensor, no lengths, no choices (for a
-    single rollout the call's overhead is as large as the kernel's work)."""
-    M, T, N = cost.shape
+    single rollout the call's overhead is as large as the kernel's work). ``shape`` and
+    ``dtype``: the cost's, where the caller has read them already."""
+    M, T, N = cost.shape if shape is None else shape
     # torch.empty without a dtype is ~0.7 us faster than with one: used where the default
     # dtype is the cost's
-    if cost.dtype is torch.float32:
+    if (cost.dtype if dtype is None else dtype) is torch.float32:
         fn, one, end = _FWD32, _ONE32, M - M % 32
         out = torch.empty(M, T) if torch.get_default_dtype() is torch.float32 else None
     else:

@@ -406,6 +406,11 @@ def _native_rewards(
     return out
 
 
+# module-level names for the fast path (each torch.<name> lookup costs ~30 ns)
+_F32, _F64 = torch.float32, torch.float64
+_grad_enabled, _compiling = torch.is_grad_enabled, torch.compiler.is_compiling
+
+
 def _fast_native(cost: object, tau: object, log: bool, smooth: object = 0.0
                  ) -> Tensor | None:
     """The common call (a float32/float64 CPU cost, a float tau, no lengths, no gradient;
@@ -414,11 +419,12 @@ def _fast_native(cost: object, tau: object, log: bool, smooth: object = 0.0
     call is not that case."""
     if (
         type(cost) is not Tensor or type(tau) is not float or not cost.is_cpu
-        or (cost.dtype is not torch.float32 and cost.dtype is not torch.float64)
-        or (cost.requires_grad and torch.is_grad_enabled()) or not cost.is_contiguous()
-        or not 0.0 < tau < math.inf or torch.compiler.is_compiling()
-        or not _native.available()
+        or (cost.requires_grad and _grad_enabled()) or not cost.is_contiguous()
+        or not 0.0 < tau < math.inf or _compiling() or not _native.available()
     ):
+        return None
+    dtype = cost.dtype
+    if dtype is not _F32 and dtype is not _F64:
         return None
     shape = cost.shape
     if smooth != 0.0:
@@ -432,7 +438,7 @@ def _fast_native(cost: object, tau: object, log: bool, smooth: object = 0.0
     if len(shape) == 3:
         if 0 in shape:
             return None  # the general path explains
-        o, bad = _native.orca_hard_fast(cost, -1.0 / tau, not log)
+        o, bad = _native.orca_hard_fast(cost, -1.0 / tau, not log, shape, dtype)
     else:
         if len(shape) < 2 or 0 in shape:
             return None
