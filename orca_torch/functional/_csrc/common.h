@@ -87,10 +87,12 @@ static inline int lengths_ok(const int64_t *len, int64_t count, int64_t max) {
 
 /* NAN0: a NaN argument gives 0 instead of NaN (the smooth kernels' log-sum-exp of two -inf,
  * whose difference is NaN, is -inf + log1p(0)); with a constant flag the select is the one
- * that underflows to 0 anyway, so both variants cost the same. */
-static inline float orca_expf_(float x, const int NAN0) {
+ * that underflows to 0 anyway, so both variants cost the same. NEG: the caller guarantees
+ * x <= 0 or NaN (a log-sum-exp's lo - hi, x - max): the upper clamp and its select go, the
+ * same values for those arguments in ~3 fewer operations (6-8% of a smooth cell). */
+static inline float orca_expf_(float x, const int NAN0, const int NEG) {
   const float lo = -87.3f, hi = 88.0f;
-  float xc = x < lo ? lo : (x > hi ? hi : x);
+  float xc = x < lo ? lo : ((!NEG && x > hi) ? hi : x);
   const float shifter = 12582912.0f; /* 1.5 * 2^23: adding it rounds to an integer */
   float kf = xc * 1.44269504f + shifter;
   int32_t kbits;
@@ -108,15 +110,16 @@ static inline float orca_expf_(float x, const int NAN0) {
   memcpy(&s, &sbits, sizeof s);
   float out = p * s;
   out = (NAN0 ? !(x >= lo) : x < lo) ? 0.0f : out;
-  out = x > hi ? INFINITY : out;
+  if (!NEG) out = x > hi ? INFINITY : out;
   return out;
 }
-static inline float orca_expf(float x) { return orca_expf_(x, 0); }
-static inline float orca_expf0(float x) { return orca_expf_(x, 1); }
+static inline float orca_expf(float x) { return orca_expf_(x, 0, 0); }
+static inline float orca_expf0(float x) { return orca_expf_(x, 1, 0); }
+static inline float orca_expf0_neg(float x) { return orca_expf_(x, 1, 1); } /* x <= 0 or NaN */
 
-static inline double orca_exp_(double x, const int NAN0) {
+static inline double orca_exp_(double x, const int NAN0, const int NEG) {
   const double lo = -708.0, hi = 709.0;
-  double xc = x < lo ? lo : (x > hi ? hi : x);
+  double xc = x < lo ? lo : ((!NEG && x > hi) ? hi : x);
   const double shifter = 6755399441055744.0; /* 1.5 * 2^52 */
   double kf = xc * 1.4426950408889634 + shifter;
   int64_t kbits;
@@ -139,11 +142,13 @@ static inline double orca_exp_(double x, const int NAN0) {
   memcpy(&s, &sbits, sizeof s);
   double out = p * s;
   out = (NAN0 ? !(x >= lo) : x < lo) ? 0.0 : out;
-  out = x > hi ? INFINITY : out;
+  if (!NEG) out = x > hi ? INFINITY : out;
   return out;
 }
-static inline double orca_exp(double x) { return orca_exp_(x, 0); }
-static inline double orca_exp0(double x) { return orca_exp_(x, 1); }
+static inline double orca_exp(double x) { return orca_exp_(x, 0, 0); }
+static inline double orca_exp0(double x) { return orca_exp_(x, 1, 0); }
+static inline double orca_exp0_neg(double x) { return orca_exp_(x, 1, 1); } /* x <= 0 or NaN */
+static inline double orca_exp_neg(double x) { return orca_exp_(x, 0, 1); }  /* x <= 0 or NaN */
 
 static inline float orca_log1pf(float y) { /* y in [0, 1] (e^d for d <= 0) */
   float w = 1.0f + y;

@@ -157,7 +157,7 @@ TILES_F64(fill_f64_w4, unfill_f64_w4, 4)
 #define LW SW32
 #define SFILL fill_f32_s
 #define SUNFILL unfill_f32_s
-#define EXPF orca_expf0 /* NaN (of -inf - -inf) -> 0 */
+#define EXPF orca_expf0_neg /* of lo - hi <= 0; NaN (of -inf - -inf) -> 0 */
 #define LOG1PF orca_log1pf
 #define SSUF f32
 SMOOTH_WIDE_BEGIN
@@ -204,7 +204,7 @@ SMOOTH_WIDE_END
 #define LW SW64
 #define SFILL fill_f64_s
 #define SUNFILL unfill_f64_s
-#define EXPF orca_exp0
+#define EXPF orca_exp0_neg /* of lo - hi <= 0; NaN -> 0 */
 #define LOG1PF orca_log1p
 #define SSUF f64
 SMOOTH_WIDE_BEGIN
