@@ -250,6 +250,10 @@ def _declare(lib: ctypes.CDLL) -> None:
     _ONE32, _ONE64 = lib.orca_hard_fwd_one_f32, lib.orca_hard_fwd_one_f64
     lib.orca_lanes.restype = _INT
     lib.orca_lanes.argtypes = [_INT, _INT, _INT]
+    global _SMOOTH_LANES32
+    _SMOOTH_LANES32 = lib.orca_lanes(32, 1, 0)
+    if _SMOOTH_LANES32 not in (32, 64):
+        raise RuntimeError(f"unexpected smooth lane count {_SMOOTH_LANES32} of the C kernels")
     for f64, dt in ((0, torch.float32), (1, torch.float64)):  # the Python side agrees
         for smooth in (0, 1):
             for small in (0, 1):
@@ -445,11 +449,21 @@ def orca_smooth_one(cost: Tensor, tau: float, gamma: float, want_exp: bool
 
 def lanes(dtype: torch.dtype, small: bool = False, smooth: bool = False) -> int:
     """Problems per lane block of the kernels for ``dtype`` (the narrow blocks if small;
-    the smooth kernels' wide blocks are twice the hard ones, to hide exp/log1p latency)."""
+    the smooth kernels' wide blocks are twice the hard ones, to hide exp/log1p latency,
+    except float32's on a build without AVX-512, which are as wide as the hard ones)."""
     f64 = dtype == torch.float64
     if small:
         return 4 if f64 else 8
-    return (32 if smooth else 16) if f64 else (64 if smooth else 32)
+    if f64:
+        return 32 if smooth else 16
+    if smooth:  # the loaded library's count (its callers run after it is loaded)
+        return _SMOOTH_LANES32
+    return 32
+
+
+# float32's smooth lane blocks: 64 problems where the library was built with AVX-512, 32
+# otherwise (read from the loaded library; 64 until it is loaded)
+_SMOOTH_LANES32 = 64
 
 
 def _lane_end(M: int, dtype: torch.dtype) -> int:

@@ -109,7 +109,11 @@ static inline void tr4_pd(__m256d a[4]) {
 /* lane counts: the hard kernels use W32 / W64, the smooth ones SW32 / SW64 (wider: each
  * step is a long exp/log1p dependency chain, so more independent lanes hide its latency)
  * and the narrow blocks of small batches 8 / 4 */
+#if defined(__AVX512F__)
 #define SW32 64
+#else /* AVX2 and narrower: 4 ymm a step instead of 8 (fewer live registers), 5-10% faster */
+#define SW32 32
+#endif
 #define SW64 32
 TILES_F32(fill_f32, unfill_f32, W32)
 TILES_F32(fill_f32_s, unfill_f32_s, SW32)
