@@ -631,3 +631,25 @@ def test_torch_path_splits_itself_or_fails_fast_when_memory_is_short(monkeypatch
     monkeypatch.setattr(orca_mod, "_available_memory", lambda device: 1000)
     with pytest.raises(MemoryError, match="the ORCA coverage matrix"):
         orca_coverage(cost)
+
+
+@pytest.mark.skipif(not _native.available(), reason="native kernels unavailable")
+@pytest.mark.parametrize("M", [8, 32, 40, 64, 70])
+def test_padded_steps_get_the_same_zero_gradient_in_any_block(M):
+    """The smooth backward's gradient at padded learner steps is -0.0, as the torch path
+    gives, whichever problems share the lane block (rows past the block's longest problem
+    and rows between a problem's own length and it alike)."""
+    torch.manual_seed(0)
+    T, N = 5, 4
+    c = torch.randn(M, T, N)
+    ll = torch.full((M,), T)
+    ll[: M // 4] = 2
+    grads = {}
+    for backend in ("native", "torch"):
+        x = c.clone().requires_grad_(True)
+        r = orca_rewards(x, smooth=0.5, log=True, learner_lengths=ll, backend=backend)
+        (grads[backend],) = torch.autograd.grad(r.nan_to_num(0, 0, 0).sum(), x)
+    pad = grads["native"][: M // 4, 2:]
+    assert torch.signbit(pad).all() and (pad == 0).all()
+    assert torch.equal(torch.signbit(grads["native"][: M // 4, 2:]),
+                       torch.signbit(grads["torch"][: M // 4, 2:]))

@@ -13,7 +13,9 @@
  * forward values and the backward's choice of which input receives the gradient are those
  * of the torch column scan.
  *
- * Two layouts of the same recursion:
+ * Layouts of the same recursion (two here, with choices for the backward; a lone rollout's
+ * forward also by anti-diagonals, hw_fwd_one_ below, and, float32 on AVX2, by strips of
+ * 32 rows, orca_strip_f32.h):
  * - lanes: W problems in lockstep (a block); row t of the W problems is transposed into an
  *   (N, W) tile and the j loop updates W lanes at once (vectorised). Choices: one bit per
  *   cell, a 32-bit word per (block, t, j).
@@ -21,7 +23,7 @@
  *   column s - r at step s), so that R independent dependency chains overlap instead of one
  *   latency-bound chain. No lanes to fill: small batches and single rollouts pay only for
  *   their own cells. Choices: one byte per cell.
- * Both do the same float operations, so their results are identical.
+ * All do the same float operations, so their results are identical.
  *
  * The backward walks the rows in reverse with one carry per column: the gradient reaching
  * L[t][j] goes to the new input (L[t][j-1] + p[t][j]) if it won at (t, j), else to L[t-1][j].
@@ -398,13 +400,23 @@ static int FN(hr_fwd_one_)(const REAL *C, int64_t T, int64_t N, int64_t n, int64
  * value), so the same values. The costs are first skewed, qd[d * na + j] = p[d - j][j], so
  * that a diagonal is read contiguously. Returns -1 where the row layout must do it (a
  * non-finite p, one demo column, or no memory), else the row layout's return value. */
+/* out[0, m) holds the log rewards: report a non-finite one, pad, and exp if asked */
+static int FN(hw_finish_)(REAL *out, int64_t T, int64_t m, int want_exp) {
+  int bad = 0;
+  for (int64_t t = 0; t < m; ++t) bad |= !(out[t] > -INFINITY && out[t] < INFINITY);
+  for (int64_t t = m; t < T; ++t) out[t] = -INFINITY;
+  if (want_exp) FN(exp_row_)(out, T);
+  return bad;
+}
+
 static int FN(hw_fwd_one_)(const REAL *C, int64_t T, int64_t N, int64_t n, int64_t m,
                            REAL scale, REAL *out, int want_exp) {
   const int64_t na = n - 1;
 #ifdef HW_STRIP
   /* float32 on AVX2: the strip layout (orca_strip_f32.h), same values; below 16 rows most
    * of its 32 lanes would idle */
-  if (na >= 1 && m >= 16 && HW_STRIP(C, N, n, m, scale, out) == 0) goto done;
+  if (na >= 1 && m >= 16 && HW_STRIP(C, N, n, m, scale, out) == 0)
+    return FN(hw_finish_)(out, T, m, want_exp);
 #endif
   /* the skewed copy holds (m + na - 1) x na values for m x na cells: beyond 4x (a demo much
    * longer than the rollout) the row layout does it */
@@ -451,14 +463,7 @@ static int FN(hw_fwd_one_)(const REAL *C, int64_t T, int64_t N, int64_t n, int64
     }
   }
   free(buf);
-#ifdef HW_STRIP
-done:;
-#endif
-  int bad = 0;
-  for (int64_t t = 0; t < m; ++t) bad |= !(out[t] > -INFINITY && out[t] < INFINITY);
-  for (int64_t t = m; t < T; ++t) out[t] = -INFINITY;
-  if (want_exp) FN(exp_row_)(out, T);
-  return bad;
+  return FN(hw_finish_)(out, T, m, want_exp);
 }
 
 static void *FN(hr_fwd_worker_)(void *arg) {
@@ -549,7 +554,7 @@ int FN(orca_hard_fwd_)(const REAL *cost, int64_t M, int64_t T, int64_t N, const 
     for (int i = 0; i < nt; ++i) if (jobs[i].bad > bad) bad = jobs[i].bad;
   }
   const int64_t rest = M - lane_end;
-  if (rest == 1 && !choices) { /* a lone rollout's forward: by anti-diagonals */
+  if (rest == 1 && !choices) { /* a lone rollout's forward: by strips or anti-diagonals */
     const int64_t n = nlen ? nlen[lane_end] : N, m = tlen ? tlen[lane_end] : T;
     const int rc = FN(hw_fwd_one_)(cost + lane_end * T * N, T, N, n, m, scale,
                                    out + lane_end * T, want_exp);

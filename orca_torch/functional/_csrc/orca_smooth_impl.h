@@ -204,8 +204,14 @@ static void SFN(sm_bwd_block_)(SFN(sm_job_) *job, int64_t blk, REAL *state, REAL
   int64_t tmax = 0;
   for (int w = 0; w < LW; ++w) if (L.tl[w] > tmax) tmax = L.tl[w];
   const int64_t nseg = (T + K - 1) / K, nmax = L.nmax;
+  /* rows past every lane's length: -0.0, the sign the recursion gives a lane's rows between
+   * its own length and tmax (0 * sq, sq < 0) and the torch path gives, so that the sign of
+   * a padded step's zero gradient does not depend on the problems sharing its block */
   for (int w = 0; w < L.lanes; ++w)
-    for (int64_t t = tmax; t < T; ++t) memset(job->grad + ((m0 + w) * T + t) * N, 0, sizeof(REAL) * N);
+    for (int64_t t = tmax; t < T; ++t) {
+      REAL *gr = job->grad + ((m0 + w) * T + t) * N;
+      for (int64_t j = 0; j < N; ++j) gr[j] = (REAL)-0.0;
+    }
   for (int64_t k = 0; k < NW; ++k) carry[k] = 0;
   REAL last[LW], g[LW], dv[LW];
   for (int64_t s = (tmax + K - 1) / K - 1; s >= 0; --s) {

@@ -20,8 +20,8 @@ static int hs_fwd_f32(const float *C, int64_t N, int64_t n, int64_t m, float sca
   const int64_t na = n - 1;
   const int64_t nblk = (na + HS_H - 1 + 7) / 8, steps = nblk * 8;
   const int64_t RW = HS_LP + steps; /* staging row: columns [-HS_LP, steps) */
-  const size_t bytes = sizeof(float) * (size_t)(HS_H * RW + steps + 2 * HS_H + 8);
-  float *buf = (float *)aligned_alloc(32, (bytes + 31) & ~(size_t)31);
+  /* (every vector access is unaligned: plain malloc) */
+  float *buf = (float *)malloc(sizeof(float) * (size_t)(HS_H * RW + steps + 2 * HS_H + 8));
   if (!buf) return -1;
   float *stage = buf, *prev = buf + HS_H * RW, *fin = prev + steps, *tmp = fin + HS_H;
   memset(stage, 0, sizeof(float) * (size_t)(HS_H * RW));
