@@ -93,3 +93,37 @@ def test_a_log_without_the_metric_is_not_averaged_as_zero(tmp_path):
                           for r in lines[1:]]
     (d / "log.csv").write_text("\n".join(blank) + "\n")
     assert "| a | orca | 0 | 0.90 | 1.00 | - |" in tree_report(tmp_path, plots=False)
+
+
+def test_pairs_sharing_more_tasks_get_their_own_improvement_table(tmp_path):
+    """A task run for two labels only: the all-labels table leaves it out, the pairwise one
+    compares those two over both tasks (and says how many)."""
+    rng = np.random.default_rng(7)
+    runs = {}
+    for label, tasks in (("orca", "ab"), ("temporal_ot", "ab"), ("gaifo", "a")):
+        for task in tasks:
+            for seed in range(3):
+                norms = [float(x) for x in np.round(rng.random(3), 3)]
+                _run(tmp_path / task / label / f"seed{seed}", norms, [0.5, 0.5, 1.0])
+                runs[(label, task, seed)] = norms[-1]
+    text = tree_report(tmp_path, plots=False)
+    title = "Probability of improvement, final normalised return, over the tasks both labels have"
+    lines = text.split(f"**{title}**", 1)[1].split("\n\n")[1].splitlines()
+    labels = [c.strip() for c in lines[0].strip("|").split("|")][1:]
+    row = next(ln for ln in lines if ln.startswith("| orca |"))
+    scores = {lb: {t: [runs[(lb, t, s)] for s in range(3)] for t in "ab"}
+              for lb in ("orca", "temporal_ot")}
+    want = probability_of_improvement(scores, "orca", "temporal_ot")
+    assert _cell(row, 1 + labels.index("temporal_ot")) == (
+        f"{want.value:.2f} [{want.low:.2f}, {want.high:.2f}] (2)")
+    one = {lb: {"a": [runs[(lb, "a", s)] for s in range(3)]} for lb in ("orca", "gaifo")}
+    want = probability_of_improvement(one, "orca", "gaifo")
+    assert _cell(row, 1 + labels.index("gaifo")) == (
+        f"{want.value:.2f} [{want.low:.2f}, {want.high:.2f}] (1)")
+    # every label on every task: no such table
+    import shutil
+
+    shutil.rmtree(tmp_path / "b")
+    text = tree_report(tmp_path, plots=False)
+    assert "Probability of improvement, final normalised return** over a" in text
+    assert "over the tasks both labels have" not in text

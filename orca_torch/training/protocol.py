@@ -277,6 +277,36 @@ def _metric_table(key: str, title: str, scores: dict, tasks: list[str], labels: 
     return lines + [""]
 
 
+def _pairwise_improvement(scores: dict[str, dict[str, list[float]]], tasks: list[str],
+                          labels: list[str], common: list[str], title: str) -> list[str]:
+    """Where two labels share more tasks than every label does (a sweep in progress, or a
+    task run for some labels only), their probability of improvement over all the tasks
+    both have, with the number of tasks in each cell; nothing when no pair has more."""
+    from orca_torch.training.stats import probability_of_improvement
+
+    def shared(a: str, b: str) -> list[str]:
+        return [t for t in tasks if scores[a][t] and scores[b][t]]
+
+    if not any(len(shared(a, b)) > len(common) for a in labels for b in labels if a != b):
+        return []
+    lines = [f"**Probability of improvement, {title}, over the tasks both labels have** "
+             "(the number of tasks in brackets; the table above uses only the tasks every "
+             "label has).", "", "| P(row > column) | " + " | ".join(labels) + " |",
+             "|---|" + "---|" * len(labels)]
+    for a in labels:
+        cells = []
+        for b in labels:
+            both = shared(a, b) if a != b else []
+            if not both:
+                cells.append("-")
+                continue
+            iv = probability_of_improvement(
+                {a: {t: scores[a][t] for t in both}, b: {t: scores[b][t] for t in both}}, a, b)
+            cells.append(f"{iv.value:.2f} [{iv.low:.2f}, {iv.high:.2f}] ({len(both)})")
+        lines.append(f"| {a} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
 def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Path, *,
                    tasks: list[str] | None = None, labels: list[str] | None = None,
                    run_dirs: list[Path] | None = None, plots: bool = True,
@@ -342,6 +372,7 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
                       "better.", "",
                       improvement_table({r: {t: by_metric[key][r][t] for t in common}
                                          for r in labels}), ""]
+            lines += _pairwise_improvement(by_metric[key], tasks, labels, common, title)
     lines += _per_run_table(run_dirs, other)
     text = "\n".join(lines).rstrip("\n")
     out_dir = Path(out)
