@@ -403,6 +403,14 @@ def _check_rc(rc: int, what: str) -> None:
 _FWD32 = _FWD64 = _ONE32 = _ONE64 = None
 
 
+def _empty_out(M: int, T: int, dtype: torch.dtype) -> Tensor:
+    """An uninitialised ``(M, T)`` result: torch.empty without a dtype argument where the
+    default dtype is ``dtype`` (about 0.7 us faster, as much as a small call's kernel)."""
+    if dtype is torch.get_default_dtype():
+        return torch.empty(M, T)
+    return torch.empty((M, T), dtype=dtype)
+
+
 def orca_hard_fast(cost: Tensor, scale: float, want_exp: bool, shape=None, dtype=None
                    ) -> tuple[Tensor, bool]:
     """:func:`orca_hard` for the common call, with as little Python as possible: ``cost``
@@ -410,16 +418,12 @@ def orca_hard_fast(cost: Tensor, scale: float, want_exp: bool, shape=None, dtype
     single rollout the call's overhead is as large as the kernel's work). ``shape`` and
     ``dtype``: the cost's, where the caller has read them already."""
     M, T, N = cost.shape if shape is None else shape
-    # torch.empty without a dtype is ~0.7 us faster than with one: used where the default
-    # dtype is the cost's
-    if (cost.dtype if dtype is None else dtype) is torch.float32:
+    dtype = cost.dtype if dtype is None else dtype
+    if dtype is torch.float32:
         fn, one, end = _FWD32, _ONE32, M - M % 32
-        out = torch.empty(M, T) if torch.get_default_dtype() is torch.float32 else None
     else:
         fn, one, end = _FWD64, _ONE64, M - M % 16
-        out = torch.empty(M, T) if torch.get_default_dtype() is torch.float64 else None
-    if out is None:
-        out = torch.empty((M, T), dtype=cost.dtype)
+    out = _empty_out(M, T, dtype)
     if M == 1:  # one rollout: the six-argument entry (ctypes costs ~80 ns an argument)
         rc = one(cost.data_ptr(), T, N, scale, out.data_ptr(), want_exp)
     else:
@@ -439,12 +443,17 @@ def orca_smooth_one(cost: Tensor, tau: float, gamma: float, want_exp: bool
     anti-diagonal kernel, with as little Python as possible; ``(out (1, T), bad)``."""
     T, N = cost.shape[-2:]
     f64 = cost.dtype is torch.float64
-    out = torch.empty((1, T), dtype=cost.dtype)
+    out = _empty_out(1, T, cost.dtype)
     fn = _lib.orca_smooth_fwd_wave_f64_small if f64 else _lib.orca_smooth_fwd_wave_f32_small
     rc = fn(cost.data_ptr(), T, N, T, N, tau, gamma, out.data_ptr(), want_exp)
     if rc > 1:
         _check_rc(rc, "smooth ORCA")
     return out, rc == 1
+
+
+# float32's smooth lane blocks: 64 problems where the library was built with AVX-512, 32
+# otherwise (read from the loaded library; 64 until it is loaded)
+_SMOOTH_LANES32 = 64
 
 
 def lanes(dtype: torch.dtype, small: bool = False, smooth: bool = False) -> int:
@@ -460,10 +469,6 @@ def lanes(dtype: torch.dtype, small: bool = False, smooth: bool = False) -> int:
         return _SMOOTH_LANES32
     return 32
 
-
-# float32's smooth lane blocks: 64 problems where the library was built with AVX-512, 32
-# otherwise (read from the loaded library; 64 until it is loaded)
-_SMOOTH_LANES32 = 64
 
 
 def _lane_end(M: int, dtype: torch.dtype) -> int:
@@ -499,11 +504,7 @@ def orca_hard(
     f64 = cost.dtype == torch.float64
     W = 16 if f64 else 32
     end = M - M % W
-    # (torch.empty without a dtype argument is about 1 us faster: half of a small call)
-    if cost.dtype is torch.get_default_dtype():
-        out = torch.empty(M, T)
-    else:
-        out = torch.empty((M, T), dtype=cost.dtype)
+    out = _empty_out(M, T, cost.dtype)
     ch = None
     if keep_choices:
         ch = empty_big((choice_bytes(M, T, N, cost.dtype),), torch.uint8)

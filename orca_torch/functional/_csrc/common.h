@@ -88,7 +88,7 @@ static inline int lengths_ok(const int64_t *len, int64_t count, int64_t max) {
 /* NAN0: a NaN argument gives 0 instead of NaN (the smooth kernels' log-sum-exp of two -inf,
  * whose difference is NaN, is -inf + log1p(0)); with a constant flag the select is the one
  * that underflows to 0 anyway, so both variants cost the same. NEG: the caller guarantees
- * x <= 0 or NaN (a log-sum-exp's lo - hi, x - max): the upper clamp and its select go, the
+ * x <= 0 or NaN (the smooth kernels' lo - hi): the upper clamp and its select go, the
  * same values for those arguments in ~3 fewer operations (6-8% of a smooth cell). */
 static inline float orca_expf_(float x, const int NAN0, const int NEG) {
   const float lo = -87.3f, hi = 88.0f;
@@ -148,7 +148,6 @@ static inline double orca_exp_(double x, const int NAN0, const int NEG) {
 static inline double orca_exp(double x) { return orca_exp_(x, 0, 0); }
 static inline double orca_exp0(double x) { return orca_exp_(x, 1, 0); }
 static inline double orca_exp0_neg(double x) { return orca_exp_(x, 1, 1); } /* x <= 0 or NaN */
-static inline double orca_exp_neg(double x) { return orca_exp_(x, 0, 1); }  /* x <= 0 or NaN */
 
 static inline float orca_log1pf(float y) { /* y in [0, 1] (e^d for d <= 0) */
   float w = 1.0f + y;

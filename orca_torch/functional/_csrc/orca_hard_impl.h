@@ -393,13 +393,6 @@ static int FN(hr_fwd_one_)(const REAL *C, int64_t T, int64_t N, int64_t n, int64
   return bad;
 }
 
-/* The forward of ONE problem by anti-diagonals (no choices kept): cell (t, j) reads
- * (t-1, j) and (t, j-1), both on diagonal t+j-1, so a diagonal's cells are independent and
- * are the vector's lanes (the row layout above overlaps 12 scalar chains instead). The same
- * float operations per cell as the row layout (column 0 takes p itself, ties keep the new
- * value), so the same values. The costs are first skewed, qd[d * na + j] = p[d - j][j], so
- * that a diagonal is read contiguously. Returns -1 where the row layout must do it (a
- * non-finite p, one demo column, or no memory), else the row layout's return value. */
 /* out[0, m) holds the log rewards: report a non-finite one, pad, and exp if asked */
 static int FN(hw_finish_)(REAL *out, int64_t T, int64_t m, int want_exp) {
   int bad = 0;
@@ -409,6 +402,13 @@ static int FN(hw_finish_)(REAL *out, int64_t T, int64_t m, int want_exp) {
   return bad;
 }
 
+/* The forward of ONE problem by anti-diagonals (no choices kept): cell (t, j) reads
+ * (t-1, j) and (t, j-1), both on diagonal t+j-1, so a diagonal's cells are independent and
+ * are the vector's lanes (the row layout above overlaps 12 scalar chains instead). The same
+ * float operations per cell as the row layout (column 0 takes p itself, ties keep the new
+ * value), so the same values. The costs are first skewed, qd[d * na + j] = p[d - j][j], so
+ * that a diagonal is read contiguously. Returns -1 where the row layout must do it (a
+ * non-finite p, one demo column, or no memory), else the row layout's return value. */
 static int FN(hw_fwd_one_)(const REAL *C, int64_t T, int64_t N, int64_t n, int64_t m,
                            REAL scale, REAL *out, int want_exp) {
   const int64_t na = n - 1;
