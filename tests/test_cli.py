@@ -502,3 +502,52 @@ def test_train_says_what_the_paper_defaults_cost_on_a_cpu(monkeypatch):
     assert "50,000 steps, sac hidden 256" in fast and "\n" not in fast
     monkeypatch.setattr(train_cli, "torch_cuda", lambda: True)
     assert "\n" not in train_cli.plan(TrainConfig(reward="gaifo"))
+
+
+def test_a_demo_study_exports_one_folder_per_demo_and_reports_demos_as_replicates(tmp_path):
+    """--export-by demo: runs that differ by demo seed land in demo<k>/ folders, the report
+    says its statistics are over demos, two runs of one demo are refused, and a tree that
+    mixes seed and demo folders is refused rather than pooled."""
+    import dataclasses
+
+    from orca_torch.training.logs import LOG_FIELDS
+    from orca_torch.training.protocol import export_results, read_result_tree, tree_report
+
+    def run(demo, x, *, seed=0, reward="orca"):
+        cfg = TrainConfig(task="door-close-v3", reward=reward, seed=seed, demo_seed=demo,
+                          out=str(tmp_path / "runs" / f"d{demo}s{seed}{reward}"))
+        d = Path(cfg.out)
+        d.mkdir(parents=True)
+        (d / "config.json").write_text(json.dumps(dataclasses.asdict(cfg)))
+        row = {k: "" for k in LOG_FIELDS}
+        row.update(step="100", norm_return=str(x), q_abs_max="1.0")
+        (d / "log.csv").write_text(",".join(LOG_FIELDS) + "\n"
+                                   + ",".join(row[k] for k in LOG_FIELDS) + "\n")
+        (d / "result.json").write_text(json.dumps({
+            "step": 100, "norm_return": x, "success_rate": x / 2, "q_abs_max": 1.0,
+            "config": dataclasses.asdict(cfg)}))
+        return cfg
+
+    cfgs = [run(1000 + i, 0.1 * (i + 1)) for i in range(3)]
+    cfgs += [run(1000 + i, 0.5, reward="temporal_ot") for i in range(3)]
+    docs = tmp_path / "docs"
+    copied = export_results(cfgs, docs, by="demo")
+    assert [p.name for p in copied] == ["demo1000", "demo1001", "demo1002"] * 2
+    tree = read_result_tree(docs)
+    assert sorted(tree["orca"]["door-close-v3"]) == [1000, 1001, 1002]
+    text = tree_report(docs, plots=False)
+    assert text.startswith("Over demos: mean [95% CI] · IQM [95% CI] (demos)")
+    assert "| door-close-v3 | 0.20 [0.10, 0.30] · IQM 0.20 [0.10, 0.30] (3) |" in text
+    assert "| task | label | demo | final norm |" in text
+    assert "| door-close-v3 | orca | 1001 | 0.20 | 0.10 |" in text
+    # P(orca > temporal_ot): every orca run below every temporal_ot run
+    assert "| orca | - | 0.00 [0.00, 0.00] |" in text
+    with pytest.raises(ValueError, match="seeds 0 and 1 with demo seed 1000"):
+        export_results([cfgs[0], run(1000, 0.3, seed=1)], tmp_path / "two", by="demo")
+    with pytest.raises(ValueError, match="by must be one of"):
+        export_results(cfgs, docs, by="task")
+    export_results(cfgs[:1], docs, by="seed")  # now door-close-v3/orca/seed0 beside demo*
+    with pytest.raises(ValueError, match="mixes seed<k> and demo<k> run folders"):
+        tree_report(docs, plots=False)
+    with pytest.raises(ValueError, match="mixes seed<k> and demo<k>"):
+        read_result_tree(docs)

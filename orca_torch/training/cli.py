@@ -136,7 +136,7 @@ def _protocol(args: argparse.Namespace) -> int:
             from orca_torch.errors import UsageError
 
             raise UsageError(f"--report: {args.report} is not a directory")
-        print(tree_report(args.report))
+        print(_check(tree_report, args.report))
         return 0
     configs = _check(
         protocol_configs, args.out, tasks=args.tasks, rewards=args.rewards,
@@ -154,7 +154,8 @@ def _protocol(args: argparse.Namespace) -> int:
         print(run_protocol(configs, args.out, launcher=args.launcher, jobs=args.jobs,
                            address=args.address))
     if args.export:
-        copied = export_results(configs, args.export, label=args.export_label)
+        copied = _check(export_results, configs, args.export, label=args.export_label,
+                        by=args.export_by)
         print(f"copied the small files of {len(copied)} finished runs to {args.export}")
     return 0
 
@@ -228,6 +229,11 @@ def register(subparsers) -> None:
                         "DIR/<task>/<label>/seed<k> (e.g. to commit them), then report")
     q.add_argument("--export-label", default=None,
                    help="the <label> folder of --export (default: the reward)")
+    q.add_argument("--export-by", choices=("seed", "demo"), default="seed",
+                   help="the run folder of --export: seed<k> (default), or demo<demo seed> "
+                        "for a demo study (runs that differ by --demo-seed; its report "
+                        "takes the demos as replicates)")
     q.add_argument("--report", default=None, metavar="DIR",
-                   help="only report the results under DIR/<task>/<label>/seed<k>")
+                   help="only report the results under DIR/<task>/<label>/seed<k> (or "
+                        "demo<k>)")
     q.set_defaults(func=_protocol)

@@ -163,30 +163,69 @@ def read_results(configs: list[TrainConfig]) -> dict[str, dict[str, dict[int, di
     return out
 
 
+# the folder of one run under <task>/<label>/: seed<k> (runs that differ by seed) or
+# demo<k> (runs that differ by demo seed: a demo study, see export_results)
+REPLICATES = ("seed", "demo")
+
+
+def _replicate_dirs(root: Path, name: str) -> list[Path]:
+    """The run dirs under ``root/<task>/<label>/`` that hold a file ``name``; raises when
+    the tree mixes seed and demo folders (their statistics would mix two kinds of
+    replicate)."""
+    dirs = sorted({p.parent for unit in REPLICATES for p in root.glob(f"*/*/{unit}*/{name}")
+                   if p.parent.name[len(unit):].isdigit()})
+    units = {_replicate_unit(d) for d in dirs}
+    if len(units) > 1:
+        raise ValueError(
+            f"{root} mixes seed<k> and demo<k> run folders; a report treats the folders of "
+            f"one task and label as replicates of one kind. Export a demo study "
+            f"(--export-by demo) to its own directory.")
+    return dirs
+
+
+def _replicate_unit(run_dir: Path) -> str:
+    return next(u for u in REPLICATES if run_dir.name.startswith(u))
+
+
 def read_result_tree(root: str | Path) -> dict[str, dict[str, dict[int, dict]]]:
-    """``{label: {task: {seed: result}}}`` from ``root/<task>/<label>/seed<k>/result.json``
-    (a sweep directory, or the small files :func:`export_results` copied); each result's
+    """``{label: {task: {k: result}}}`` from ``root/<task>/<label>/seed<k>/result.json``
+    (a sweep directory, or the small files :func:`export_results` copied), or from
+    ``demo<k>/`` folders (a demo study: ``k`` is the demo seed); each result's
     ``"_run_dir"`` is its run's directory."""
     out: dict[str, dict[str, dict[int, dict]]] = {}
-    for path in sorted(Path(root).glob("*/*/seed*/result.json")):
-        seed_dir = path.parent
+    for seed_dir in _replicate_dirs(Path(root), "result.json"):
         label, task = seed_dir.parent.name, seed_dir.parent.parent.name
-        seed = int(seed_dir.name[len("seed"):])
-        result = _load_result(path)
+        k = int(seed_dir.name[len(_replicate_unit(seed_dir)):])
+        result = _load_result(seed_dir / "result.json")
         result["_run_dir"] = seed_dir
-        out.setdefault(label, {}).setdefault(task, {})[seed] = result
+        out.setdefault(label, {}).setdefault(task, {})[k] = result
     return out
 
 
-def export_results(configs: list[TrainConfig], dest: str | Path, *, label: str | None = None
-                   ) -> list[Path]:
+def export_results(configs: list[TrainConfig], dest: str | Path, *, label: str | None = None,
+                   by: str = "seed") -> list[Path]:
     """Copies the small files of the finished runs (``result.json``, ``log.csv``,
     ``config.json``) to ``dest/<task>/<label>/seed<k>/`` (``label``: the reward's tag by
-    default), e.g. to commit the evidence of a sweep without its checkpoints. Runs that
+    default), e.g. to commit the evidence of a sweep without its checkpoints. With
+    ``by="demo"`` the folder is ``demo<demo seed>/`` instead: a demo study, whose report
+    takes the demos as its replicates (runs of one task and label that differ by demo, not
+    by seed; two runs of one demo seed would land in one folder, so this raises). Runs that
     stopped with an error are copied too (``error.txt`` instead of ``result.json``), so
     that a report lists them rather than dropping them; runs finished with another config
     than ``configs`` say are not (they are not this sweep's). A run exported again replaces
     its earlier files (those the run no longer has are removed)."""
+    if by not in REPLICATES:
+        raise ValueError(f"by must be one of {REPLICATES}, got {by!r}")
+    if by == "demo":
+        seen: dict[tuple, int] = {}
+        for cfg in configs:
+            key = (cfg.task, label or cfg.reward_spec.tag, cfg.demo_seed)
+            if key in seen and seen[key] != cfg.seed:
+                raise ValueError(
+                    f"export by demo: {key[0]} / {key[1]} has runs of seeds {seen[key]} and "
+                    f"{cfg.seed} with demo seed {cfg.demo_seed}; a demo study exports one "
+                    f"run per demo. Export the seeds with by='seed' instead.")
+            seen[key] = cfg.seed
     names = ("result.json", "error.txt", "log.csv", "config.json")
     copied = []
     for cfg in configs:
@@ -199,7 +238,8 @@ def export_results(configs: list[TrainConfig], dest: str | Path, *, label: str |
             keep = [n for n in names if (src / n).exists()]
         else:
             continue
-        target = Path(dest) / cfg.task / (label or cfg.reward_spec.tag) / f"seed{cfg.seed}"
+        k = cfg.seed if by == "seed" else cfg.demo_seed
+        target = Path(dest) / cfg.task / (label or cfg.reward_spec.tag) / f"{by}{k}"
         target.mkdir(parents=True, exist_ok=True)
         for name in names:
             if name in keep:
@@ -310,7 +350,7 @@ def _pairwise_improvement(scores: dict[str, dict[str, list[float]]], tasks: list
 def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Path, *,
                    tasks: list[str] | None = None, labels: list[str] | None = None,
                    run_dirs: list[Path] | None = None, plots: bool = True,
-                   configs: list[TrainConfig] | None = None) -> str:
+                   configs: list[TrainConfig] | None = None, unit: str = "seed") -> str:
     """The markdown report of ``{label: {task: {seed: result}}}``, written to
     ``out/table.md`` (with ``profile.png`` and, from ``run_dirs`` with a ``log.csv``,
     ``curves.png`` when ``plots``). With ``configs`` (the sweep's), a run dir whose result
@@ -322,8 +362,11 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
     then both over tasks x seeds. Then the probability of improvement of every label over
     every other (Agarwal et al. 2021) on the final normalised return and success rate, with
     CIs; then one row per run. A result's ``run_dir`` (set by the readers) points at its
-    ``log.csv`` for the last evaluations.
+    ``log.csv`` for the last evaluations. ``unit``: what the runs of a task and label
+    differ by, ``"seed"`` or ``"demo"`` (a demo study), as the text says.
     """
+    if unit not in REPLICATES:
+        raise ValueError(f"unit must be one of {REPLICATES}, got {unit!r}")
     from orca_torch.training.stats import (
         improvement_table,
         performance_profile,
@@ -337,7 +380,7 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
         head = (f"no finished runs made with this sweep's config ({made} result.json made "
                 f"with another, listed below)" if made else
                 "no finished runs yet (no result.json under " + str(out) + ")")
-        return "\n".join([head, *_per_run_table(run_dirs, other)])
+        return "\n".join([head, *_per_run_table(run_dirs, other, unit)])
     labels = labels or list(results)
     tasks = tasks or list(dict.fromkeys(t for r in results.values() for t in r))
     done = {r: {t: results.get(r, {}).get(t, {}) for t in tasks} for r in labels}
@@ -351,11 +394,11 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
                        for r in labels} for key, _ in METRICS}
     steps = sorted({int(v["step"]) for r in labels for t in tasks for v in done[r][t].values()})
     lines = [
-        "Over seeds: mean [95% CI] · IQM [95% CI] (seeds), stratified bootstrap (Agarwal et "
-        "al. 2021); over tasks: the mean of the task means (each task weighs the same) and "
-        "the IQM of all runs. Normalised return: cumulative success over the scripted "
-        "expert's on the same scenes (finishing sooner scores higher; above 1: sooner than "
-        "the expert). Success rate: the fraction of evaluation episodes that succeed. "
+        f"Over {unit}s: mean [95% CI] · IQM [95% CI] ({unit}s), stratified bootstrap "
+        "(Agarwal et al. 2021); over tasks: the mean of the task means (each task weighs "
+        "the same) and the IQM of all runs. Normalised return: cumulative success over the "
+        "scripted expert's on the same scenes (finishing sooner scores higher; above 1: "
+        "sooner than the expert). Success rate: the fraction of evaluation episodes that succeed. "
         + (f"Runs of {steps[0]} steps." if len(steps) == 1 else
            f"Runs of different lengths ({', '.join(map(str, steps))} steps): compare with "
            "care."),
@@ -373,7 +416,7 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
                       improvement_table({r: {t: by_metric[key][r][t] for t in common}
                                          for r in labels}), ""]
             lines += _pairwise_improvement(by_metric[key], tasks, labels, common, title)
-    lines += _per_run_table(run_dirs, other)
+    lines += _per_run_table(run_dirs, other, unit)
     text = "\n".join(lines).rstrip("\n")
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -432,7 +475,7 @@ def _other_configs(run_dirs: list[Path], configs: list[TrainConfig] | None
 
 
 def _per_run_table(run_dirs: list[Path],
-                   other: dict[Path, tuple[str, list[str]]]) -> list[str]:
+                   other: dict[Path, tuple[str, list[str]]], unit: str = "seed") -> list[str]:
     rows = _per_run_rows(run_dirs, other)
     if not rows:
         return []
@@ -441,7 +484,7 @@ def _per_run_table(run_dirs: list[Path],
             "the critic on any sampled batch during training, and the largest mean training "
             "return (10 episodes) over the first episode's, where a first-episode factor "
             "fixed it (how far rewards grew).", "",
-            "| task | label | seed | final norm | final success | last "
+            f"| task | label | {unit} | final norm | final success | last "
             f"{LAST_EVALS}: norm / success | max \\|Q\\| over the run | "
             "largest \\|training return\\| / first episode's |",
             "|---|---|---|---|---|---|---|---|", *rows]
@@ -493,7 +536,8 @@ def _per_run_rows(run_dirs: list[Path], other: dict[Path, tuple[str, list[str]]]
             final = f"stopped ({error.split(':')[0]}) {last}"
         else:
             final = f"unfinished ({last})"
-        rows.append(f"| {d.parent.parent.name} | {d.parent.name} | {d.name[len('seed'):]} | "
+        k = d.name[len(_replicate_unit(d)):] if d.name.startswith(REPLICATES) else d.name
+        rows.append(f"| {d.parent.parent.name} | {d.parent.name} | {k} | "
                     f"{final} | {success} | {last_k} | {max(q) if q else math.nan:.3g} | "
                     f"{growth} |")
     return rows
@@ -511,9 +555,11 @@ def protocol_report(configs: list[TrainConfig], out: str, *, plots: bool = True)
 
 
 def tree_report(root: str | Path, *, plots: bool = True) -> str:
-    """:func:`report_results` of every result under ``root/<task>/<label>/seed<k>/``."""
+    """:func:`report_results` of every result under ``root/<task>/<label>/seed<k>/`` (or
+    ``demo<k>/``: a demo study)."""
     root = Path(root)
-    return report_results(read_result_tree(root), root,
-                          run_dirs=sorted({p.parent for pattern in ("log.csv", "error.txt")
-                                           for p in root.glob(f"*/*/seed*/{pattern}")}),
-                          plots=plots)
+    units = {_replicate_unit(d) for d in _replicate_dirs(root, "*")}  # raises on both kinds
+    run_dirs = sorted({d for name in ("log.csv", "error.txt")
+                       for d in _replicate_dirs(root, name)})
+    return report_results(read_result_tree(root), root, run_dirs=run_dirs, plots=plots,
+                          unit=units.pop() if units else "seed")
