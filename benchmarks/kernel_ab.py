@@ -2,7 +2,9 @@
 ``orca_torch`` in its own process and its own kernel cache, the two alternating.
 
 Revision ``A`` and ``B`` are git revisions (``HEAD~1``, a hash, a branch) or ``WORKTREE``
-(this checkout as it is, uncommitted edits included). Each committed one is exported with
+(this checkout as it is, uncommitted edits included: the result records HEAD and a hash of
+``git diff HEAD``; the checkout is read live, so do not edit it during a run). The result's
+``command`` names the commits, so it reruns the same code. Each committed one is exported with
 ``git archive`` into a temporary directory; a child process imports ``orca_torch`` from
 there (checked: it refuses to time any other copy) and times the paths of
 ``benchmarks/kernel_targets.py`` with this checkout's harness, so that both sides run the
@@ -50,7 +52,7 @@ def child(tree: str, paths: list[str], threads: int, min_time: float) -> dict:
     from orca_torch.functional import _native
 
     where = Path(orca_torch.__file__).resolve()
-    if not where.is_relative_to(Path(tree).resolve()):
+    if where.parent != Path(tree).resolve() / "orca_torch":
         raise SystemExit(f"imported orca_torch from {where}, not from {tree}: a path entry "
                          "ahead of PYTHONPATH shadows the revision under test")
     if not _native.available():
@@ -67,10 +69,22 @@ def child(tree: str, paths: list[str], threads: int, min_time: float) -> dict:
     return {"us_per_rollout": us, "machine": machine(), "orca_torch": str(where.parent)}
 
 
+def _git(*args: str) -> str:
+    return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True,
+                          check=True).stdout
+
+
 def _export(rev: str, into: Path) -> tuple[str, str]:
-    """(the directory to import ``orca_torch`` from, the commit or "WORKTREE")."""
+    """(the directory to import ``orca_torch`` from, the commit, or for ``WORKTREE``
+    "WORKTREE at <HEAD> + diff <hash>" / "WORKTREE at <HEAD>, clean")."""
     if rev == WORKTREE:
-        return str(ROOT), WORKTREE
+        import hashlib
+
+        head = _git("rev-parse", "HEAD").strip()
+        diff = _git("diff", "HEAD", "--", "orca_torch")
+        state = (f"diff sha1 {hashlib.sha1(diff.encode()).hexdigest()[:12]}" if diff
+                 else "clean")
+        return str(ROOT), f"{WORKTREE} at {head} ({state} orca_torch)"
     commit = subprocess.run(["git", "rev-parse", "--verify", f"{rev}^{{commit}}"], cwd=ROOT,
                             capture_output=True, text=True)
     if commit.returncode:
@@ -86,10 +100,12 @@ def _export(rev: str, into: Path) -> tuple[str, str]:
 
 
 def _run_child(tree: str, cache: str, args, paths: list[str]) -> dict:
+    # -P: the script's own folder (benchmarks/) not first on sys.path, where its modules
+    # (machine, report, plots) could shadow others
     env = dict(os.environ, ORCA_TORCH_CACHE=cache, ORCA_TORCH_MARCH=args.march,
                PYTHONPATH=os.pathsep.join([tree, str(ROOT)]))
     proc = subprocess.run(
-        [sys.executable, str(Path(__file__).resolve()), "--child", tree, "--threads",
+        [sys.executable, "-P", str(Path(__file__).resolve()), "--child", tree, "--threads",
          str(args.threads), "--min-time", str(args.min_time), "--paths", *paths],
         capture_output=True, text=True, env=env, cwd=tempfile.gettempdir())
     if proc.returncode:
@@ -104,7 +120,8 @@ def main(argv: list[str] | None = None) -> dict:
                                                    f"{WORKTREE}: this checkout as it is)")
     ap.add_argument("--paths", nargs="+", default=None,
                     help="cases of benchmarks/kernel_targets.py (default: all)")
-    ap.add_argument("--rounds", type=int, default=8)
+    ap.add_argument("--rounds", type=int, default=8,
+                    help="rounds of A and B (order AB, BA, AB, ...: an even count balances)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--min-time", type=float, default=0.1)
     ap.add_argument("--march", default="native", help="ORCA_TORCH_MARCH of both builds")
@@ -121,16 +138,24 @@ def main(argv: list[str] | None = None) -> dict:
         return {}
     if args.rounds < 1:
         raise SystemExit(f"--rounds must be >= 1, got {args.rounds}")
+    with tempfile.TemporaryDirectory(prefix="kernel_ab_") as tmp:
+        res = _ab(args, paths, Path(tmp))
+    if args.out:
+        Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
+    print(markdown(res))
+    return res
 
-    tmp = Path(tempfile.mkdtemp(prefix="kernel_ab_"))
+
+def _ab(args, paths: list[str], tmp: Path) -> dict:
     sides = {}
     for key, rev in (("A", args.a), ("B", args.b)):
         tree, commit = _export(rev, tmp / f"src_{key}")
         sides[key] = {"rev": rev, "commit": commit, "tree": tree,
                       "cache": str(tmp / f"cache_{key}")}
     for s in sides.values():  # builds the kernels outside the timed rounds
-        s["machine"] = _run_child(s["tree"], s["cache"], argparse.Namespace(
-            threads=args.threads, min_time=0.001, march=args.march), paths[:1])["machine"]
+        first = _run_child(s["tree"], s["cache"], argparse.Namespace(
+            threads=args.threads, min_time=0.001, march=args.march), paths[:1])
+        s["machine"], s["imported"] = first["machine"], first["orca_torch"]
 
     times = {k: {p: [] for p in paths} for k in sides}
     try:
@@ -151,26 +176,27 @@ def main(argv: list[str] | None = None) -> dict:
                      "us_B": round(statistics.median(times["B"][p]), 3),
                      "ratio_B_over_A": round(statistics.median(ratios), 4),
                      "ratio_min": round(min(ratios), 4), "ratio_max": round(max(ratios), 4)})
-    res = {
+    given = {**vars(args), "paths": paths,  # the commits, not the names typed
+             **{k.lower(): (s["commit"] if s["rev"] != WORKTREE else WORKTREE)
+                for k, s in sides.items()}}
+    return {
         "what": "A/B of two revisions' orca_rewards paths: median over rounds of time(B) / "
                 "time(A), each round both sides in fresh processes (order alternating); "
                 "below 1: B faster",
         "command": "python -m benchmarks.kernel_ab " + " ".join(
             f"--{k.replace('_', '-')} " + (" ".join(f'"{x}"' for x in v)
                                            if isinstance(v, list) else str(v))
-            for k, v in vars(args).items() if k not in ("out", "child") and v is not None),
-        "sides": {k: {n: s[n] for n in ("rev", "commit", "machine")} for k, s in sides.items()},
+            for k, v in given.items() if k not in ("out", "child") and v is not None),
+        "sides": {k: {n: s[n] for n in ("rev", "commit", "imported", "machine")}
+                  for k, s in sides.items()},
         "rows": rows,
     }
-    if args.out:
-        Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
-    print(markdown(res))
-    return res
 
 
 def markdown(res: dict) -> str:
     m = res["sides"]["A"]["machine"]
-    a, b = (res["sides"][k]["commit"][:10] for k in "AB")
+    a, b = (c if c.startswith(WORKTREE) else c[:10]
+            for c in (res["sides"][k]["commit"] for k in "AB"))
     lines = [f"CPU: {m['cpu']} ({', '.join(m['isa'])}), {m['threads']} threads, torch "
              f"{m['torch']}; A = {a}, B = {b}; `{res['command']}`", "",
              "| path | A us/rollout | B us/rollout | B / A (median) | B / A range |",

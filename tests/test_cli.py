@@ -291,6 +291,20 @@ def test_damaged_demo_file_fails_with_exit_1_naming_it(tmp_path, capsys):
     assert len(err.strip().splitlines()) <= 2
 
 
+def test_report_of_a_damaged_result_fails_with_exit_1_and_a_bad_folder_with_exit_2(
+        tmp_path, capsys):
+    """--report: a truncated result.json is a failure (1), not a usage error; a folder that
+    is no run folder is a usage error (2) that names it."""
+    run = tmp_path / "door-close-v3" / "orca" / "seed0"
+    run.mkdir(parents=True)
+    (run / "result.json").write_text('{"step": 1')
+    code, err = _main(capsys, "protocol", "--report", str(tmp_path))
+    assert code == 1 and "result.json is damaged" in err
+    run.rename(run.parent / "seed0_old")
+    code, err = _main(capsys, "protocol", "--report", str(tmp_path))
+    assert code == 2 and "seed0_old is not a run folder" in err
+
+
 def test_tiny_protocol_through_a_local_ray_instance(tmp_path):
     """Two runs of a few hundred steps as Ray tasks; result files, then the report from
     them alone; a second call skips the finished runs."""
@@ -509,6 +523,7 @@ def test_a_demo_study_exports_one_folder_per_demo_and_reports_demos_as_replicate
     says its statistics are over demos, two runs of one demo are refused, and a tree that
     mixes seed and demo folders is refused rather than pooled."""
     import dataclasses
+    import shutil
 
     from orca_torch.training.logs import LOG_FIELDS
     from orca_torch.training.protocol import export_results, read_result_tree, tree_report
@@ -542,10 +557,30 @@ def test_a_demo_study_exports_one_folder_per_demo_and_reports_demos_as_replicate
     assert "| door-close-v3 | orca | 1001 | 0.20 | 0.10 |" in text
     # P(orca > temporal_ot): every orca run below every temporal_ot run
     assert "| orca | - | 0.00 [0.00, 0.00] |" in text
-    with pytest.raises(ValueError, match="seeds 0 and 1 with demo seed 1000"):
+    with pytest.raises(ValueError, match="would both go to .*demo1000"):
         export_results([cfgs[0], run(1000, 0.3, seed=1)], tmp_path / "two", by="demo")
+    # another run into a folder an earlier export filled, in a later call: refused
+    with pytest.raises(ValueError, match="holds the run .*d1000s0orca, not .*d1000s2orca"):
+        export_results([run(1000, 0.3, seed=2)], docs, by="demo")
+    export_results(cfgs[:1], docs, by="demo")  # the same run again: replaced, as before
+    # demos exported by seed: all would land in seed0
+    with pytest.raises(ValueError, match="need --export-by demo"):
+        export_results(cfgs[:3], tmp_path / "byseed", by="seed")
+    # --num-demos 2 from demo seeds 1000 and 1001 share the demo of seed 1001
+    two = [dataclasses.replace(c, num_demos=2) for c in cfgs[:2]]
+    with pytest.raises(ValueError, match="demos overlap"):
+        export_results(two, tmp_path / "overlap", by="demo")
     with pytest.raises(ValueError, match="by must be one of"):
         export_results(cfgs, docs, by="task")
+    stray = docs / "door-close-v3" / "orca" / "seed_old"
+    stray.mkdir()
+    (stray / "result.json").write_text("{}")
+    with pytest.raises(ValueError, match="seed_old is not a run folder"):
+        tree_report(docs, plots=False)
+    stray.rename(docs / "door-close-v3" / "orca" / "demo01001")  # not a plain integer
+    with pytest.raises(ValueError, match="demo01001 is not a run folder"):
+        read_result_tree(docs)
+    shutil.rmtree(docs / "door-close-v3" / "orca" / "demo01001")
     export_results(cfgs[:1], docs, by="seed")  # now door-close-v3/orca/seed0 beside demo*
     with pytest.raises(ValueError, match="mixes seed<k> and demo<k> run folders"):
         tree_report(docs, plots=False)

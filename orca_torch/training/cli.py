@@ -11,11 +11,15 @@ import json
 
 
 def _check(fn, *args, **kwargs):
-    """Runs a validation; its ValueError/TypeError become a usage error (exit code 2)."""
+    """Runs a validation; its ValueError/TypeError become a usage error (exit code 2). A
+    damaged file stays a failure (exit code 1), not a bad argument."""
     from orca_torch.errors import UsageError
+    from orca_torch.training.checkpoint import DamagedFileError
 
     try:
         return fn(*args, **kwargs)
+    except DamagedFileError:
+        raise
     except (ValueError, TypeError) as err:
         raise UsageError(str(err)) from None
 
@@ -226,7 +230,8 @@ def register(subparsers) -> None:
     q.add_argument("--table-only", action="store_true", help="print the table of what exists")
     q.add_argument("--export", default=None, metavar="DIR",
                    help="copy the finished runs' result.json, log.csv and config.json to "
-                        "DIR/<task>/<label>/seed<k> (e.g. to commit them), then report")
+                        "DIR/<task>/<label>/seed<k> (demo<k> with --export-by demo; e.g. "
+                        "to commit them), then report")
     q.add_argument("--export-label", default=None,
                    help="the <label> folder of --export (default: the reward)")
     q.add_argument("--export-by", choices=("seed", "demo"), default="seed",

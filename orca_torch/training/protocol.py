@@ -172,8 +172,15 @@ def _replicate_dirs(root: Path, name: str) -> list[Path]:
     """The run dirs under ``root/<task>/<label>/`` that hold a file ``name``; raises when
     the tree mixes seed and demo folders (their statistics would mix two kinds of
     replicate)."""
-    dirs = sorted({p.parent for unit in REPLICATES for p in root.glob(f"*/*/{unit}*/{name}")
-                   if p.parent.name[len(unit):].isdigit()})
+    dirs = sorted({p.parent for p in root.glob(f"*/*/*/{name}") if p.parent.is_dir()})
+    for d in dirs:
+        unit = next((u for u in REPLICATES if d.name.startswith(u)), None)
+        k = d.name[len(unit):] if unit else ""
+        if not (k.isdigit() and str(int(k)) == k):
+            raise ValueError(
+                f"{d} is not a run folder: under <task>/<label>/ a run's folder is seed<k> "
+                f"or demo<k> (k a plain integer, e.g. seed3, demo1001). Move it out of "
+                f"{root}, or rename it.")
     units = {_replicate_unit(d) for d in dirs}
     if len(units) > 1:
         raise ValueError(
@@ -216,16 +223,38 @@ def export_results(configs: list[TrainConfig], dest: str | Path, *, label: str |
     its earlier files (those the run no longer has are removed)."""
     if by not in REPLICATES:
         raise ValueError(f"by must be one of {REPLICATES}, got {by!r}")
-    if by == "demo":
-        seen: dict[tuple, int] = {}
-        for cfg in configs:
-            key = (cfg.task, label or cfg.reward_spec.tag, cfg.demo_seed)
-            if key in seen and seen[key] != cfg.seed:
+    # one run per target folder: two runs of one folder would overwrite each other
+    targets: dict[Path, TrainConfig] = {}
+    demos_of: dict[tuple, list[TrainConfig]] = {}
+    for cfg in configs:
+        lab = label or cfg.reward_spec.tag
+        k = cfg.seed if by == "seed" else cfg.demo_seed
+        target = Path(dest) / cfg.task / lab / f"{by}{k}"
+        if target in targets and Path(targets[target].out) != Path(cfg.out):
+            raise ValueError(
+                f"export: the runs {targets[target].out} and {cfg.out} would both go to "
+                f"{target} (same task, label and {by} {k}); "
+                + ("a demo study exports one run per demo seed: export seeds with "
+                   "--export-by seed" if by == "demo" else
+                   "runs that differ by demo seed need --export-by demo, and two rewards "
+                   "need two labels") + ".")
+        targets[target] = cfg
+        if by == "demo" and cfg.demos:
+            raise ValueError(
+                f"export by demo: {cfg.out} learns from demo files ({cfg.demos[0]}, ...), "
+                f"not from collected demos, so its demo seed does not say which demo it saw. "
+                f"Export it with --export-by seed.")
+        if by == "demo":
+            demos_of.setdefault((cfg.task, lab), []).append(cfg)
+    for (task, lab), cfgs in demos_of.items():  # --num-demos n uses seeds k..k+n-1
+        ranges = sorted((c.demo_seed, c.demo_seed + c.num_demos - 1) for c in cfgs)
+        for (a0, a1), (b0, _) in zip(ranges, ranges[1:], strict=False):
+            if b0 <= a1:
                 raise ValueError(
-                    f"export by demo: {key[0]} / {key[1]} has runs of seeds {seen[key]} and "
-                    f"{cfg.seed} with demo seed {cfg.demo_seed}; a demo study exports one "
-                    f"run per demo. Export the seeds with by='seed' instead.")
-            seen[key] = cfg.seed
+                    f"export by demo: {task} / {lab} has runs whose demos overlap (demo "
+                    f"seeds {a0}-{a1} and {b0}-...; a run of n demos, protocol --demos n, "
+                    f"uses demo seeds k..k+n-1), so they are not independent demos. Space "
+                    f"their --demo-seed by at least n.")
     names = ("result.json", "error.txt", "log.csv", "config.json")
     copied = []
     for cfg in configs:
@@ -240,6 +269,7 @@ def export_results(configs: list[TrainConfig], dest: str | Path, *, label: str |
             continue
         k = cfg.seed if by == "seed" else cfg.demo_seed
         target = Path(dest) / cfg.task / (label or cfg.reward_spec.tag) / f"{by}{k}"
+        _refuse_another_run(target, cfg)
         target.mkdir(parents=True, exist_ok=True)
         for name in names:
             if name in keep:
@@ -248,6 +278,20 @@ def export_results(configs: list[TrainConfig], dest: str | Path, *, label: str |
                 (target / name).unlink(missing_ok=True)
         copied.append(target)
     return copied
+
+
+def _refuse_another_run(target: Path, cfg: TrainConfig) -> None:
+    """Raises when ``target`` already holds another run's files (its config names another
+    run directory): an export never replaces one run's evidence by another's."""
+    saved = target / "config.json"
+    if not saved.exists():
+        return
+    other = read_json(saved, "exported run config", fix=_CONFIG_FIX).get("out")
+    if other is not None and Path(other) != Path(cfg.out):
+        raise ValueError(
+            f"export: {target} holds the run {other}, not {cfg.out}; exporting would "
+            f"replace one run's files by another's. Export to another directory or "
+            f"--export-label, or remove {target} if the old run is to go.")
 
 
 LAST_EVALS = 3
