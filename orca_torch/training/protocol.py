@@ -174,7 +174,7 @@ def _replicate_dirs(root: Path, name: str) -> list[Path]:
     replicate)."""
     dirs = sorted({p.parent for p in root.glob(f"*/*/*/{name}") if p.parent.is_dir()})
     for d in dirs:
-        unit = next((u for u in REPLICATES if d.name.startswith(u)), None)
+        unit = _replicate_unit(d)
         k = d.name[len(unit):] if unit else ""
         if not (k.isdigit() and str(int(k)) == k):
             raise ValueError(
@@ -190,8 +190,14 @@ def _replicate_dirs(root: Path, name: str) -> list[Path]:
     return dirs
 
 
-def _replicate_unit(run_dir: Path) -> str:
-    return next(u for u in REPLICATES if run_dir.name.startswith(u))
+def _replicate_unit(run_dir: Path) -> str | None:
+    """``"seed"`` or ``"demo"``: the kind of run folder ``run_dir`` is (None: neither)."""
+    return next((u for u in REPLICATES if run_dir.name.startswith(u)), None)
+
+
+def _export_target(dest: str | Path, cfg: TrainConfig, label: str | None, by: str) -> Path:
+    k = cfg.seed if by == "seed" else cfg.demo_seed
+    return Path(dest) / cfg.task / (label or cfg.reward_spec.tag) / f"{by}{k}"
 
 
 def read_result_tree(root: str | Path) -> dict[str, dict[str, dict[int, dict]]]:
@@ -228,12 +234,11 @@ def export_results(configs: list[TrainConfig], dest: str | Path, *, label: str |
     demos_of: dict[tuple, list[TrainConfig]] = {}
     for cfg in configs:
         lab = label or cfg.reward_spec.tag
-        k = cfg.seed if by == "seed" else cfg.demo_seed
-        target = Path(dest) / cfg.task / lab / f"{by}{k}"
+        target = _export_target(dest, cfg, label, by)
         if target in targets and Path(targets[target].out) != Path(cfg.out):
             raise ValueError(
                 f"export: the runs {targets[target].out} and {cfg.out} would both go to "
-                f"{target} (same task, label and {by} {k}); "
+                f"{target} (same task, label and {by}); "
                 + ("a demo study exports one run per demo seed: export seeds with "
                    "--export-by seed" if by == "demo" else
                    "runs that differ by demo seed need --export-by demo, and two rewards "
@@ -267,8 +272,7 @@ def export_results(configs: list[TrainConfig], dest: str | Path, *, label: str |
             keep = [n for n in names if (src / n).exists()]
         else:
             continue
-        k = cfg.seed if by == "seed" else cfg.demo_seed
-        target = Path(dest) / cfg.task / (label or cfg.reward_spec.tag) / f"{by}{k}"
+        target = _export_target(dest, cfg, label, by)
         _refuse_another_run(target, cfg)
         target.mkdir(parents=True, exist_ok=True)
         for name in names:
