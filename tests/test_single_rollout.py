@@ -169,3 +169,143 @@ def test_smooth_forward_of_long_rollouts_equals_the_lane_kernel_and_the_loop(dty
         tol = 1e-9 if dtype is torch.float64 else 2e-4 * max(1.0, float(np.abs(ref).max()))
         np.testing.assert_allclose(orca_rewards(cost, smooth=gamma, tau=tau, log=True)[0]
                                    .double().numpy(), ref, rtol=0, atol=tol)
+
+
+# ---------------------------------------------------------------- smooth gradient of one rollout
+def _smooth_grad_loop(cost: np.ndarray, tau: float, gamma: float, g: np.ndarray) -> np.ndarray:
+    """d sum_t g[t] log r_t / d cost, by a float64 Python loop: ORCA_SPEC's recursion in log
+    space with max -> gamma-log-sum-exp, run forward, then its adjoint backwards."""
+    T, N = cost.shape
+    lp = -cost / tau
+    L = np.full((T, N), -math.inf)
+    wa = np.zeros((T, N))  # d L[t, j] / d (the term from row t-1), and wb for the other
+    wb = np.zeros((T, N))
+    for t in range(T):
+        for j in range(N):
+            up = L[t - 1, j] if t > 0 else -math.inf
+            if N == 1:
+                L[t, j], wb[t, j] = lp[t, 0], 1.0
+            elif j == N - 1:
+                L[t, j], wb[t, j] = L[t, j - 1] + lp[t, j], 1.0
+            else:
+                new = lp[t, 0] if j == 0 else L[t, j - 1] + lp[t, j]
+                m = max(up, new)
+                ea, eb = math.exp((up - m) / gamma), math.exp((new - m) / gamma)
+                L[t, j] = m + gamma * math.log(ea + eb)
+                wa[t, j], wb[t, j] = ea / (ea + eb), eb / (ea + eb)
+    G = np.zeros((T, N))  # d loss / d L
+    dlp = np.zeros((T, N))
+    for t in reversed(range(T)):
+        for j in reversed(range(N)):
+            G[t, j] += g[t] if j == N - 1 else 0.0
+            if t > 0 and N > 1 and j < N - 1:
+                G[t - 1, j] += G[t, j] * wa[t, j]
+            dlp[t, j] += G[t, j] * wb[t, j]
+            if j > 0:
+                G[t, j - 1] += G[t, j] * wb[t, j]
+    return -dlp / tau
+
+
+def test_the_smooth_gradient_loop_is_the_finite_differences_of_the_loop():
+    rng = np.random.default_rng(5)
+    for T, N in [(5, 4), (3, 1), (4, 2), (1, 3)]:
+        cost, g = rng.random((T, N)) * 2, rng.standard_normal(T)
+        loss = lambda c: float(g @ orca_log_reference(c, 0.7, smooth=0.3)[:, -1])  # noqa: E731
+        fd = np.zeros_like(cost)
+        for idx in np.ndindex(T, N):
+            e = np.zeros_like(cost)
+            e[idx] = 1e-6
+            fd[idx] = (loss(cost + e) - loss(cost - e)) / 2e-6
+        np.testing.assert_allclose(_smooth_grad_loop(cost, 0.7, 0.3, g), fd, atol=1e-6)
+
+
+def _one_and_batched_grads(cost, g, **kw):
+    one = cost.clone().requires_grad_(True)
+    r1 = orca_rewards(one, log=True, **kw)
+    (r1 * g).sum().backward()
+    other = torch.rand((2, *cost.shape[-2:]), dtype=cost.dtype)
+    batch = torch.cat([cost.reshape(1, *cost.shape[-2:]), other]).requires_grad_(True)
+    lens = {k: torch.cat([v.reshape(1), v.reshape(1).expand(2)])
+            for k, v in kw.items() if k.endswith("lengths")}
+    rest = {k: v for k, v in kw.items() if not k.endswith("lengths")}
+    rb = orca_rewards(batch, log=True, **lens, **rest)
+    (rb[:1] * g.reshape(1, -1)).sum().backward()
+    return (r1, one.grad), (rb[:1], batch.grad[:1])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_smooth_gradient_of_one_rollout_equals_the_lane_kernel_and_the_loop(dtype):
+    """One rollout's smooth forward+backward (the anti-diagonal kernels keeping each cell's
+    weight): the lane kernel's bits, the sign of zero included, on random shapes, lengths and
+    upstream gradients with -0.0 entries; and the float64 loop's gradient to rounding."""
+    rng = np.random.default_rng(6)
+    shapes = [(int(rng.integers(1, 40)), int(rng.integers(2, 40))) for _ in range(40)]
+    shapes += [(125, 50), (64, 2), (33, 97)]
+    for k, (T, N) in enumerate(shapes):
+        cost = torch.from_numpy(rng.random((1, T, N)) * 3).to(dtype)
+        cost[cost < 0.2] = 0.0
+        gamma, tau = float(rng.choice([0.05, 0.1, 1.0])), float(rng.choice([0.5, 1.0, 3.0]))
+        g = torch.from_numpy(rng.standard_normal((1, T))).to(dtype)
+        g[0, ::3] = -0.0
+        kw = dict(smooth=gamma, tau=tau)
+        if k % 2:
+            kw.update(learner_lengths=torch.tensor([int(rng.integers(1, T + 1))]),
+                      demo_lengths=torch.tensor([int(rng.integers(2, N + 1))]))
+        # the case takes the one-rollout kernels (2-D saved weights), not the lane kernels
+        _, saved, _ = _native.orca_smooth(cost.reshape(1, T, N), tau, gamma,
+                                          kw.get("demo_lengths"), kw.get("learner_lengths"),
+                                          want_exp=False, keep=True)
+        assert saved.dim() == 2
+        (r1, g1), (rb, gb) = _one_and_batched_grads(cost, g, **kw)
+        assert _bits(r1) == _bits(rb), (T, N)
+        assert _bits(g1) == _bits(gb), (T, N, kw)
+        tl = int(kw.get("learner_lengths", torch.tensor([T]))[0])
+        nl = int(kw.get("demo_lengths", torch.tensor([N]))[0])
+        ref = _smooth_grad_loop(cost[0, :tl, :nl].double().numpy(), tau, gamma,
+                                g[0, :tl].double().numpy())
+        tol = 1e-9 if dtype is torch.float64 else 1e-4 * max(1.0, float(np.abs(ref).max()))
+        np.testing.assert_allclose(g1[0, :tl, :nl].double().numpy(), ref, rtol=0, atol=tol)
+        assert (g1[0, tl:] == 0).all() and (g1[0, :tl, nl:] == 0).all()
+
+
+def test_smooth_gradient_of_one_rollout_in_the_lane_kernels_cases():
+    """What the one-rollout kernels hand to the lane kernels (a non-finite cost with the
+    value checks off, a demo far longer than the rollout, a demo of one frame) gives the
+    lane kernel's values."""
+    g = torch.randn(1, 9)
+    cost = torch.rand(1, 9, 6)
+    cost[0, 4, 2] = math.inf
+    with value_checks(False):
+        (r1, g1), (rb, gb) = _one_and_batched_grads(cost, g, smooth=0.1)
+        np.testing.assert_array_equal(r1.detach().numpy(), rb.detach().numpy())
+        np.testing.assert_array_equal(g1.numpy(), gb.numpy())
+    for shape in [(2, 400), (9, 1)]:
+        cost = torch.rand(1, *shape)
+        (r1, g1), (rb, gb) = _one_and_batched_grads(cost, torch.randn(1, shape[0]), smooth=0.1)
+        assert _bits(r1) == _bits(rb) and _bits(g1) == _bits(gb)
+        _, saved, _ = _native.orca_smooth(cost, 1.0, 0.1, None, None, want_exp=False, keep=True)
+        assert saved.dim() == 1  # the lane kernels' checkpoints
+
+
+def test_one_rollout_smooth_checkpoints_are_few_and_small():
+    """About sqrt(D) of the D anti-diagonals are kept, at most one byte per cost entry."""
+    for T, N, elem in [(125, 50, 4), (1, 2, 8), (3, 200, 4), (500, 500, 8), (2, 2, 8)]:
+        K, count = _native._wave_layout(T, N, T, N, elem)
+        D = T + N - 2
+        assert 1 <= K <= D and count == -(-D // K) - 1
+        assert count * (N - 1) * elem <= T * N
+        assert count <= math.isqrt(D) + 1
+
+def test_the_one_rollout_smooth_backward_refuses_bad_arguments():
+    lib = _native._load()
+    cost, ck, gin, grad = torch.rand(4, 4), torch.rand(6, 3), torch.rand(4), torch.empty(4, 4)
+    fn = lib.orca_smooth_bwd_wave_f32_small
+    for T, N, tl, nl, K in [(4, 4, 5, 4, 2), (4, 4, 4, 1, 2), (4, 4, 0, 4, 2), (4, 4, 4, 5, 2),
+                            (4, 4, 4, 4, 0)]:
+        assert fn(cost.data_ptr(), T, N, tl, nl, 1.0, 0.1, ck.data_ptr(), K, gin.data_ptr(),
+                  grad.data_ptr()) == 3
+    assert fn(cost.data_ptr(), 4, 4, 4, 4, 1.0, 0.1, None, 2, gin.data_ptr(),
+              grad.data_ptr()) == 3  # several segments and no checkpoints
+    keep = lib.orca_smooth_fwd_wave_keep_f32_small
+    assert keep(cost.data_ptr(), 4, 4, 4, 4, 1.0, 0.1, gin.data_ptr(), None, 2) == 3
+    assert keep(cost.data_ptr(), 4, 4, 4, 4, 1.0, 0.1, gin.data_ptr(), ck.data_ptr(), 0) == 3

@@ -233,6 +233,12 @@ def _declare(lib: ctypes.CDLL) -> None:
         fn = getattr(lib, f"orca_smooth_fwd_wave_{suf}_small")
         fn.restype = _INT
         fn.argtypes = [_P, _I64, _I64, _I64, _I64, real, real, _P, _INT]
+        fn = getattr(lib, f"orca_smooth_fwd_wave_keep_{suf}_small")
+        fn.restype = _INT
+        fn.argtypes = [_P, _I64, _I64, _I64, _I64, real, real, _P, _P, _I64]
+        fn = getattr(lib, f"orca_smooth_bwd_wave_{suf}_small")
+        fn.restype = _INT
+        fn.argtypes = [_P, _I64, _I64, _I64, _I64, real, real, _P, _I64, _P, _P]
         fn = getattr(lib, f"dtw_rewards_{suf}")
         fn.restype = _INT
         fn.argtypes = [_P, _I64, _I64, _I64, _P, _P, _P, _INT]
@@ -551,6 +557,18 @@ def _smooth_layout(M: int, T: int, N: int, dtype: torch.dtype) -> tuple[bool, in
     return small, W, min(K, T)
 
 
+def _wave_layout(T: int, N: int, tl: int, nl: int, elem: int) -> tuple[int, int]:
+    """(K, count) of a lone rollout's smooth forward for a gradient: it keeps the state of
+    every K-th of its D = tl + nl - 2 anti-diagonals (``count`` of them, nl - 1 values each),
+    about sqrt(D) of them and at most one byte per cost entry; the backward recomputes K
+    diagonals at a time from them."""
+    D, W = tl + nl - 2, nl - 1
+    cmax = (T * N) // (W * elem)  # checkpoints that fit in T * N bytes
+    K = max(-(-D // (cmax + 1)), math.isqrt(max(D - 1, 0)) + 1)
+    K = min(K, D)
+    return K, -(-D // K) - 1
+
+
 def smooth_checkpoint_numel(M: int, T: int, N: int, dtype: torch.dtype) -> int:
     small, W, K = _smooth_layout(M, T, N, dtype)
     return -(-M // W) * (-(-T // K) - 1) * N * W
@@ -560,18 +578,35 @@ def orca_smooth(
     cost: Tensor, tau: float, gamma: float, n: Tensor | None, t: Tensor | None, *,
     want_exp: bool, keep: bool,
 ) -> tuple[Tensor, Tensor | None, bool]:
-    """Smooth ORCA (temperature ``gamma``); returns ``(out, checkpoints or None, bad)``."""
+    """Smooth ORCA (temperature ``gamma``); returns ``(out, checkpoints or None, bad)``:
+    with ``keep``, what :func:`orca_smooth_backward` needs, at most one byte per cost entry:
+    the lane kernels' rows (1-D) or, for one rollout, the anti-diagonal kernels' diagonals
+    (2-D, ``(count, N - 1)``)."""
     lib = _lib or _load()
     M, T, N = cost.shape
     f64 = cost.dtype == torch.float64
     out = torch.empty((M, T), dtype=cost.dtype)
-    if M == 1 and not keep:  # a lone rollout: its anti-diagonals fill the vectors
+    if M == 1:  # a lone rollout: its anti-diagonals fill the vectors
         tl = T if t is None else int(t[0])
         nl = N if n is None else int(n[0])
-        fn = lib.orca_smooth_fwd_wave_f64_small if f64 else lib.orca_smooth_fwd_wave_f32_small
-        rc = fn(cost.data_ptr(), T, N, tl, nl, tau, gamma, out.data_ptr(), int(want_exp))
-        _check_rc(rc, "smooth ORCA")
-        return out, None, rc == 1
+        sfx = "f64_small" if f64 else "f32_small"
+        if not keep:
+            fn = getattr(lib, f"orca_smooth_fwd_wave_{sfx}")
+            rc = fn(cost.data_ptr(), T, N, tl, nl, tau, gamma, out.data_ptr(), int(want_exp))
+            _check_rc(rc, "smooth ORCA")
+            return out, None, rc == 1
+        if not (1 <= tl <= T and 1 <= nl <= N):
+            _check_rc(3, "smooth ORCA")  # (before sizing its buffer by them)
+        if nl >= 2:
+            K, count = _wave_layout(T, N, tl, nl, cost.element_size())
+            ck = torch.empty((max(count, 1), nl - 1), dtype=cost.dtype)
+            rc = getattr(lib, f"orca_smooth_fwd_wave_keep_{sfx}")(
+                cost.data_ptr(), T, N, tl, nl, tau, gamma, out.data_ptr(), ck.data_ptr(), K)
+            if rc != 4:  # (4: a case for the lane kernels, below)
+                _check_rc(rc, "smooth ORCA")
+                if want_exp:
+                    out = out.exp()
+                return out, ck, rc == 1
     small, _, K = _smooth_layout(M, T, N, cost.dtype)
     ck = None
     if keep:  # (at least one element, so that a buffer pointer exists)
@@ -592,8 +627,17 @@ def orca_smooth_backward(
     lib = _lib or _load()
     M, T, N = cost.shape
     f64 = cost.dtype == torch.float64
-    small, _, K = _smooth_layout(M, T, N, cost.dtype)
     grad = empty_big((M, T, N), cost.dtype)
+    if checkpoints.dim() == 2:  # one rollout's diagonals (orca_smooth)
+        tl = T if t is None else int(t[0])
+        nl = N if n is None else int(n[0])
+        K, _ = _wave_layout(T, N, tl, nl, cost.element_size())
+        rc = getattr(lib, f"orca_smooth_bwd_wave_{'f64' if f64 else 'f32'}_small")(
+            cost.data_ptr(), T, N, tl, nl, tau, gamma, checkpoints.data_ptr(), K,
+            grad_out.data_ptr(), grad.data_ptr())
+        _check_rc(rc, "smooth ORCA backward")
+        return grad
+    small, _, K = _smooth_layout(M, T, N, cost.dtype)
     name = f"orca_smooth_bwd_{'f64' if f64 else 'f32'}{'_small' if small else ''}"
     rc = getattr(lib, name)(
         cost.data_ptr(), M, T, N, _ptr(n), _ptr(t), tau, gamma, checkpoints.data_ptr(), K,

@@ -4,7 +4,8 @@
  *
  * Return codes of every exported function: 0 ok, 1 a NaN/inf in the valid costs (the
  * result is meaningless), 2 a scratch allocation failed, 3 an argument (a length, a size)
- * is out of range: nothing was read or written.
+ * is out of range: nothing was read or written; 4 (the one-rollout kernels that keep what a
+ * backward needs) this case is the lane kernels': nothing was written, call those.
  *
  * The library is compiled with -ffp-contract=off: a multiply followed by an add must stay
  * two roundings, as in torch, or the hard kernels would not be exact.
@@ -22,6 +23,7 @@
 #define ORCA_NONFINITE 1
 #define ORCA_NOMEM 2
 #define ORCA_BADARG 3
+#define ORCA_FALLBACK 4
 
 /* Runs fn on jobs[0..n) (each job_size bytes): job 0 on the calling thread, the others on
  * threads of their own (or here, should a thread fail to start). */

@@ -308,6 +308,49 @@ int SFN(orca_smooth_bwd_)(const REAL *cost, int64_t M, int64_t T, int64_t N, con
 }
 
 #ifdef SWAVE
+/* The scaled costs of diagonals [d0, d1) skewed, qd[(d - d0) * W + j] = q[d - j][j] (cells of
+ * rows [0, tl) only), so that a diagonal's cells are read contiguously. */
+static void SFN(sm_skew_)(const REAL *cost, int64_t N, int64_t tl, int64_t W, REAL sq,
+                          int64_t d0, int64_t d1, REAL *qd) {
+  for (int64_t d = d0; d < d1; ++d) {
+    const int64_t jlo = d - tl + 1 > 0 ? d - tl + 1 : 0, jhi = d < W - 1 ? d : W - 1;
+    REAL *q = qd + (d - d0) * W;
+    for (int64_t j = jlo; j <= jhi; ++j) q[j] = cost[(d - j) * N + j] * sq;
+  }
+}
+
+/* Diagonals [d0, d1) of S, from the column buffers pa (even diagonals) / pb (odd), each
+ * with [-1] = 0 (column 0's term from "column -1"); q skewed as sm_skew_ from d0. With wt
+ * (not NULL) each cell's soft-argmax weight of the new input, wt[(d - d0) * W + j], as
+ * sm_row_w_ gives it. The last column's value of each diagonal that has one goes to
+ * lastS[t] (row t = d - W + 1). */
+static void SFN(sm_diags_)(int64_t tl, int64_t W, int64_t d0, int64_t d1, REAL *pa, REAL *pb,
+                           const REAL *qd, REAL *wt, REAL *lastS) {
+  for (int64_t d = d0; d < d1; ++d) {
+    const int64_t jlo = d - tl + 1 > 0 ? d - tl + 1 : 0, jhi = d < W - 1 ? d : W - 1;
+    const REAL *prev = (d & 1) ? pa : pb;
+    REAL *cur = (d & 1) ? pb : pa;
+    const REAL *q = qd + (d - d0) * W;
+    if (wt) {
+      REAL *wd = wt + (d - d0) * W;
+      for (int64_t j = jlo; j <= jhi; ++j) {
+        const REAL a = prev[j], b = prev[j - 1] + q[j];
+        const REAL hi = a > b ? a : b, lo = a > b ? b : a, e = EXPF(lo - hi);
+        cur[j] = hi + LOG1PF(e);
+        const REAL r = (REAL)1 / ((REAL)1 + e);
+        wd[j] = a > b ? e * r : r;
+      }
+    } else {
+      for (int64_t j = jlo; j <= jhi; ++j) {
+        const REAL a = prev[j], b = prev[j - 1] + q[j];
+        const REAL hi = a > b ? a : b, lo = a > b ? b : a;
+        cur[j] = hi + LOG1PF(EXPF(lo - hi));
+      }
+    }
+    if (jhi == W - 1 && lastS) lastS[d - (W - 1)] = cur[W - 1];
+  }
+}
+
 /* Forward of ONE problem by anti-diagonals, for a lone rollout (which would fill one lane
  * of a lane block and leave the rest of each vector empty). Cell (t, j) of S reads (t-1, j)
  * and (t, j-1), both on diagonal t+j-1, so the cells of a diagonal are independent: they
@@ -315,10 +358,18 @@ int SFN(orca_smooth_bwd_)(const REAL *cost, int64_t M, int64_t T, int64_t N, con
  * 0, which makes column 0's lae1(S[t-1][0], q[t][0]) the general cell's (0 + q = q); cells
  * above row 0 read -inf, as the lane kernels' initial state. Per cell the same float
  * operations as sm_row_ (the same values). Lengths tl <= T, nl <= N (row stride N); rows
- * from tl get -inf (0 with want_exp). A non-finite scaled cost goes to the lane kernel
- * (which marks the problem as it marks any); returns ORCA_NONFINITE for non-finite rewards. */
-int SFN(orca_smooth_fwd_wave_)(const REAL *cost, int64_t T, int64_t N, int64_t tl, int64_t nl,
-                               REAL tau, REAL gamma, REAL *out, int want_exp) {
+ * from tl get -inf (0 with want_exp).
+ *
+ * With ck (not NULL: the forward of a gradient) it also keeps what orca_smooth_bwd_wave_
+ * needs: the column buffer of diagonal s * K - 1, ck[(s - 1) * W ...], for s = 1 ..
+ * ceil(D / K) - 1 (D = tl + W - 1 diagonals, W = nl - 1). Keeping, it hands no case to the
+ * lane kernels itself (a non-finite scaled cost, a demo of one frame or much longer than
+ * the rollout, no memory): it returns ORCA_FALLBACK, having written nothing, and the caller
+ * runs the lane kernels with their checkpoints. Without, a non-finite scaled cost goes to
+ * the lane kernel (which marks the problem as it marks any). ORCA_NONFINITE: non-finite
+ * rewards. */
+static int SFN(sm_wave_)(const REAL *cost, int64_t T, int64_t N, int64_t tl, int64_t nl,
+                         REAL tau, REAL gamma, REAL *out, int want_exp, REAL *ck, int64_t K) {
   if (!sizes_ok(1, T, N) || tl < 1 || tl > T || nl < 1 || nl > N || !(tau > 0) || !(gamma > 0))
     return ORCA_BADARG;
   const REAL sp = (REAL)(-1.0 / (double)tau), sq = (REAL)(-1.0 / ((double)tau * (double)gamma));
@@ -339,7 +390,10 @@ int SFN(orca_smooth_fwd_wave_)(const REAL *cost, int64_t T, int64_t N, int64_t t
   const int64_t W = nl - 1; /* columns of S (the last demo frame enters through `last`) */
   /* the skewed copy holds (tl + W - 1) x W values for tl x W cells: beyond 4x (a demo much
    * longer than the rollout) the lane kernel does it */
-  if (nonfinite || (W > 0 && W > 3 * tl + 64)) {
+  const int wide = W > 3 * tl + 64;
+  if (ck && (nonfinite || W == 0 || wide)) return ORCA_FALLBACK;
+  if (ck && K < 1) return ORCA_BADARG;
+  if (nonfinite || (W > 0 && wide)) {
     int64_t n1 = nl, t1 = tl;
     return SFN(orca_smooth_fwd_)(cost, 1, T, N, &n1, &t1, tau, gamma, out, NULL, T, want_exp, 1);
   }
@@ -347,10 +401,9 @@ int SFN(orca_smooth_fwd_wave_)(const REAL *cost, int64_t T, int64_t N, int64_t t
   if (W == 0) {
     for (int64_t t = 0; t < tl; ++t) out[t] = cost[t * N] * sp;
   } else {
-    /* the scaled costs skewed by diagonal, qd[d * W + j] = q[d - j][j], so that a
-     * diagonal's cells are read contiguously (a gather per vector otherwise) */
-    const int64_t D = tl + W - 1;
-    REAL *buf = (REAL *)malloc(sizeof(REAL) * (2 * (W + 1) + D * W));
+    const int64_t D = tl + W - 1, seg = ck ? K : D;
+    REAL *buf = (REAL *)malloc(sizeof(REAL) * (2 * (W + 1) + (seg < D ? seg : D) * W));
+    if (!buf && ck) return ORCA_FALLBACK;
     if (!buf) { /* the lane kernel needs far less */
       int64_t n1 = nl, t1 = tl;
       return SFN(orca_smooth_fwd_)(cost, 1, T, N, &n1, &t1, tau, gamma, out, NULL, T, want_exp,
@@ -359,32 +412,102 @@ int SFN(orca_smooth_fwd_wave_)(const REAL *cost, int64_t T, int64_t N, int64_t t
     REAL *pa = buf + 1, *pb = buf + W + 2, *qd = buf + 2 * (W + 1);
     pa[-1] = pb[-1] = 0;
     for (int64_t j = 0; j < W; ++j) pa[j] = pb[j] = -INFINITY;
-    for (int64_t t = 0; t < tl; ++t) {
-      const REAL *c = cost + t * N;
-      REAL *q = qd + t * W; /* q[j * (W + 1)] = qd[(t + j) * W + j] */
-      for (int64_t j = 0; j < W; ++j) q[j * (W + 1)] = c[j] * sq;
-    }
-    for (int64_t d = 0; d < D; ++d) {
-      const int64_t jlo = d - tl + 1 > 0 ? d - tl + 1 : 0, jhi = d < W - 1 ? d : W - 1;
-      const REAL *prev = (d & 1) ? pa : pb;
-      REAL *cur = (d & 1) ? pb : pa;
-      const REAL *q = qd + d * W;
-      for (int64_t j = jlo; j <= jhi; ++j) {
-        const REAL a = prev[j], b = prev[j - 1] + q[j];
-        const REAL hi = a > b ? a : b, lo = a > b ? b : a;
-        cur[j] = hi + LOG1PF(EXPF(lo - hi));
-      }
-      if (jhi == W - 1) {
-        const int64_t t = d - (W - 1);
-        out[t] = gamma * cur[W - 1] + cost[t * N + nl - 1] * sp;
-      }
+    for (int64_t d0 = 0; d0 < D; d0 += seg) { /* segments of K diagonals, or all at once */
+      const int64_t d1 = d0 + seg < D ? d0 + seg : D;
+      if (ck && d0 > 0) /* the buffer diagonal d0 - 1 wrote */
+        memcpy(ck + (d0 / K - 1) * W, ((d0 - 1) & 1) ? pb : pa, sizeof(REAL) * W);
+      SFN(sm_skew_)(cost, N, tl, W, sq, d0, d1, qd);
+      SFN(sm_diags_)(tl, W, d0, d1, pa, pb, qd, NULL, out);
     }
     free(buf);
+    for (int64_t t = 0; t < tl; ++t) out[t] = gamma * out[t] + cost[t * N + nl - 1] * sp;
   }
   for (int64_t t = 0; t < tl; ++t) bad |= !(out[t] > -INFINITY && out[t] < INFINITY);
   for (int64_t t = tl; t < T; ++t) out[t] = -INFINITY;
   if (want_exp)
     for (int64_t t = 0; t < T; ++t) out[t] = OUT_EXP(out[t]);
   return bad ? ORCA_NONFINITE : ORCA_OK;
+}
+
+int SFN(orca_smooth_fwd_wave_)(const REAL *cost, int64_t T, int64_t N, int64_t tl, int64_t nl,
+                               REAL tau, REAL gamma, REAL *out, int want_exp) {
+  return SFN(sm_wave_)(cost, T, N, tl, nl, tau, gamma, out, want_exp, NULL, 0);
+}
+
+/* The forward of ONE problem for a gradient (log rewards), keeping in ck the checkpoints
+ * orca_smooth_bwd_wave_ needs: (ceil(D / K) - 1) * W values, D = tl + W - 1, W = nl - 1.
+ * ORCA_FALLBACK: this case is the lane kernels'. */
+int SFN(orca_smooth_fwd_wave_keep_)(const REAL *cost, int64_t T, int64_t N, int64_t tl,
+                                    int64_t nl, REAL tau, REAL gamma, REAL *out, REAL *ck,
+                                    int64_t K) {
+  if (!ck || K < 1) return ORCA_BADARG;
+  return SFN(sm_wave_)(cost, T, N, tl, nl, tau, gamma, out, 0, ck, K);
+}
+
+/* Backward of ONE problem from its keeping forward's checkpoints: gin (T) the gradient of
+ * the log rewards -> grad (T, N). Segments of K diagonals in reverse: each is recomputed
+ * from its checkpoint keeping the cells' weights, then walked back diagonal by diagonal.
+ * Cell (t, j) gathers G = ga[t+1][j] + (gb[t][j+1], or gin[t] * gamma in the last column
+ * of S), both on diagonal d+1, and passes on gb = G * wb (to column j-1; dL/dq) and
+ * ga = G - gb (to row t-1): sm_bwd_block_'s float operations in its order, so its values
+ * and signs of zero; rows from tl get -0.0, columns from nl +0.0. */
+int SFN(orca_smooth_bwd_wave_)(const REAL *cost, int64_t T, int64_t N, int64_t tl, int64_t nl,
+                               REAL tau, REAL gamma, const REAL *ck, int64_t K, const REAL *gin,
+                               REAL *grad) {
+  if (!sizes_ok(1, T, N) || tl < 1 || tl > T || nl < 2 || nl > N || !(tau > 0) ||
+      !(gamma > 0) || K < 1)
+    return ORCA_BADARG;
+  const REAL sp = (REAL)(-1.0 / (double)tau), sq = (REAL)(-1.0 / ((double)tau * (double)gamma));
+  const int64_t W = nl - 1, D = tl + W - 1, seg = K < D ? K : D;
+  if (!ck && seg < D) return ORCA_BADARG;
+  /* the column buffers (2 x (W + 1)), ga and gb of two diagonals (4 x (W + 1); gb[W]:
+   * nothing right of the last column; what no cell wrote is +0, the lane kernel's first
+   * carry), a segment's weights and skewed costs (2 x seg x W) */
+  REAL *buf = (REAL *)calloc((size_t)(6 * (W + 1) + 2 * seg * W), sizeof(REAL));
+  if (!buf) return ORCA_NOMEM;
+  REAL *pa = buf + 1, *pb = buf + W + 2, *gbuf = buf + 2 * (W + 1);
+  REAL *wt = buf + 6 * (W + 1), *qd = wt + seg * W;
+  for (int64_t t = 0; t < tl; ++t) {
+    REAL *gr = grad + t * N;
+    for (int64_t j = W; j < N; ++j) gr[j] = 0;
+    gr[nl - 1] = gin[t] * sp;
+  }
+  for (int64_t t = tl; t < T; ++t)
+    for (int64_t j = 0; j < N; ++j) grad[t * N + j] = (REAL)-0.0;
+  for (int64_t d0 = ((D - 1) / seg) * seg; d0 >= 0; d0 -= seg) {
+    const int64_t d1 = d0 + seg < D ? d0 + seg : D;
+    /* the state before the segment: the checkpoint (diagonal d0 - 1's buffer) or the start;
+     * the other buffer -inf (each cell it is read at was written first, or never is) */
+    REAL *pv = ((d0 - 1) & 1) ? pb : pa, *pc = ((d0 - 1) & 1) ? pa : pb;
+    pa[-1] = pb[-1] = 0;
+    for (int64_t j = 0; j < W; ++j) pc[j] = -INFINITY;
+    if (d0 == 0) for (int64_t j = 0; j < W; ++j) pv[j] = -INFINITY;
+    else memcpy(pv, ck + (d0 / seg - 1) * W, sizeof(REAL) * W);
+    SFN(sm_skew_)(cost, N, tl, W, sq, d0, d1, qd);
+    SFN(sm_diags_)(tl, W, d0, d1, pa, pb, qd, wt, NULL);
+    for (int64_t d = d1 - 1; d >= d0; --d) {
+      const int64_t jlo = d - tl + 1 > 0 ? d - tl + 1 : 0, jhi = d < W - 1 ? d : W - 1;
+      const REAL *ga_n = gbuf + ((d & 1) ? 0 : 2) * (W + 1), *gb_n = ga_n + (W + 1);
+      REAL *ga = gbuf + ((d & 1) ? 2 : 0) * (W + 1), *gb = ga + (W + 1);
+      const REAL *wd = wt + (d - d0) * W;
+      int64_t j = jhi;
+      if (jhi == W - 1) { /* the last column of S: the reward's own term */
+        const int64_t t = d - j;
+        const REAL G = ga_n[j] + gin[t] * gamma, dd = G * wd[j];
+        ga[j] = G - dd;
+        gb[j] = dd;
+        grad[t * N + j] = dd * sq;
+        --j;
+      }
+      for (; j >= jlo; --j) {
+        const REAL G = ga_n[j] + gb_n[j + 1], dd = G * wd[j];
+        ga[j] = G - dd;
+        gb[j] = dd;
+        grad[(d - j) * N + j] = dd * sq;
+      }
+    }
+  }
+  free(buf);
+  return ORCA_OK;
 }
 #endif
