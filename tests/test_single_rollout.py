@@ -210,7 +210,8 @@ def test_the_smooth_gradient_loop_is_the_finite_differences_of_the_loop():
     rng = np.random.default_rng(5)
     for T, N in [(5, 4), (3, 1), (4, 2), (1, 3)]:
         cost, g = rng.random((T, N)) * 2, rng.standard_normal(T)
-        loss = lambda c: float(g @ orca_log_reference(c, 0.7, smooth=0.3)[:, -1])  # noqa: E731
+        def loss(c, g=g):
+            return float(g @ orca_log_reference(c, 0.7, smooth=0.3)[:, -1])
         fd = np.zeros_like(cost)
         for idx in np.ndindex(T, N):
             e = np.zeros_like(cost)
