@@ -428,13 +428,19 @@ def _fast_native(cost: object, tau: object, log: bool, smooth: object = 0.0
         return None
     shape = cost.shape
     if smooth != 0.0:
-        if (type(smooth) is not float or not 0.0 < smooth < math.inf or len(shape) < 2
-                or 0 in shape or math.prod(shape[:-2]) != 1):
+        if type(smooth) is not float or not 0.0 < smooth < math.inf or 0 in shape:
+            return None  # the general path's checks
+        nd = len(shape)
+        if (nd == 3 and shape[0] == 1) or nd == 2:  # (1, T, N) or (T, N): no view needed
+            o, bad = _native.orca_smooth_one(cost, tau, smooth, not log, shape[:-1])
+        elif nd > 3 and math.prod(shape[:-2]) == 1:
+            o, bad = _native.orca_smooth_one(cost, tau, smooth, not log, (1, shape[-2]))
+            o = o.view(*shape[:-1])
+        else:
             return None  # a batch (lane blocks), or the general path's checks
-        o, bad = _native.orca_smooth_one(cost, tau, smooth, not log)
         if bad and _checks.value_checks_enabled():
             return None  # the general path raises the error
-        return o.view(*shape[:-1])
+        return o
     if len(shape) == 3:
         if 0 in shape:
             return None  # the general path explains
