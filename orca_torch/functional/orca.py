@@ -413,20 +413,32 @@ _grad_enabled, _compiling = torch.is_grad_enabled, torch.compiler.is_compiling
 
 def _fast_native(cost: object, tau: object, log: bool, smooth: object = 0.0
                  ) -> Tensor | None:
-    """The common call (a float32/float64 CPU cost, a float tau, no lengths, no gradient;
-    hard, or smooth for one rollout) with the same checks as the general path but inline:
-    a single rollout's reward costs about as much in Python as in the kernel. None when the
-    call is not that case."""
+    """The common call (a float32/float64 CPU cost, a float tau, no lengths; without a
+    gradient hard, or smooth for one rollout; with one, either) with the same checks as the
+    general path but inline: a single rollout's reward costs about as much in Python as in
+    the kernel. None when the call is not that case."""
     if (
         type(cost) is not Tensor or type(tau) is not float or not cost.is_cpu
-        or (cost.requires_grad and _grad_enabled()) or not cost.is_contiguous()
-        or not 0.0 < tau < math.inf or _compiling() or not _native.available()
+        or not cost.is_contiguous() or not 0.0 < tau < math.inf or _compiling()
+        or not _native.available()
     ):
         return None
     dtype = cost.dtype
     if dtype is not _F32 and dtype is not _F64:
         return None
     shape = cost.shape
+    if cost.requires_grad and _grad_enabled():  # the general path's autograd Functions
+        if len(shape) < 2 or 0 in shape or (smooth != 0.0 and (
+                type(smooth) is not float or not 0.0 < smooth < math.inf)):
+            return None  # the general path explains
+        c = cost if len(shape) == 3 else cost.view(-1, *shape[-2:])
+        if smooth == 0.0:
+            logr = _NativeHard.apply(c, None, None, None, tau, cost)
+        else:
+            logr = _NativeSmooth.apply(c, None, None, None, tau, smooth, cost)
+        if len(shape) != 3:
+            logr = logr.view(*shape[:-1])
+        return logr if log else _exp(logr)
     if smooth != 0.0:
         if type(smooth) is not float or not 0.0 < smooth < math.inf or 0 in shape:
             return None  # the general path's checks
