@@ -233,6 +233,9 @@ def _declare(lib: ctypes.CDLL) -> None:
         fn = getattr(lib, f"orca_smooth_fwd_wave_{suf}_small")
         fn.restype = _INT
         fn.argtypes = [_P, _I64, _I64, _I64, _I64, real, real, _P, _INT]
+        fn = getattr(lib, f"orca_smooth_fwd_one_{suf}_small")
+        fn.restype = _INT
+        fn.argtypes = [_P, _I64, _I64, real, real, _P, _INT]
         fn = getattr(lib, f"orca_smooth_fwd_wave_keep_{suf}_small")
         fn.restype = _INT
         fn.argtypes = [_P, _I64, _I64, _I64, _I64, real, real, _P, _P, _I64]
@@ -251,8 +254,9 @@ def _declare(lib: ctypes.CDLL) -> None:
         fn = getattr(lib, f"euclid_bwd_{suf}")
         fn.restype = _INT
         fn.argtypes = [_P, _I64, _P, _I64, _I64, _P, _P, _P, _INT]
-    global _FWD32, _FWD64, _ONE32, _ONE64, _SMOOTH_ONE32
-    _SMOOTH_ONE32 = lib.orca_smooth_fwd_wave_f32_small
+    global _FWD32, _FWD64, _ONE32, _ONE64, _SMOOTH_ONE32, _SMOOTH_ONE64
+    _SMOOTH_ONE32 = lib.orca_smooth_fwd_one_f32_small
+    _SMOOTH_ONE64 = lib.orca_smooth_fwd_one_f64_small
     _FWD32, _FWD64 = lib.orca_hard_fwd_f32, lib.orca_hard_fwd_f64
     _ONE32, _ONE64 = lib.orca_hard_fwd_one_f32, lib.orca_hard_fwd_one_f64
     lib.orca_lanes.restype = _INT
@@ -407,7 +411,7 @@ def _check_rc(rc: int, what: str) -> None:
 
 
 # ------------------------------------------------------------------------------ ORCA, hard
-_FWD32 = _FWD64 = _ONE32 = _ONE64 = _SMOOTH_ONE32 = None
+_FWD32 = _FWD64 = _ONE32 = _ONE64 = _SMOOTH_ONE32 = _SMOOTH_ONE64 = None
 
 
 def _empty_out(M: int, T: int, dtype: torch.dtype) -> Tensor:
@@ -444,19 +448,19 @@ def orca_hard_fast(cost: Tensor, scale: float, want_exp: bool, shape=None, dtype
     return out, rc == 1
 
 
-def orca_smooth_one(cost: Tensor, tau: float, gamma: float, want_exp: bool, out_shape
-                    ) -> tuple[Tensor, bool]:
+def orca_smooth_one(cost: Tensor, T: int, N: int, tau: float, gamma: float, want_exp: bool,
+                    lead: bool) -> tuple[Tensor, bool]:
     """Smooth ORCA of ONE contiguous ``(..., T, N)`` problem (leading dims of size 1) by the
     anti-diagonal kernel, with as little Python as possible; ``(out, bad)``, ``out`` of
-    ``out_shape`` (``(T,)`` or ``(1, T)``)."""
-    T, N = cost.shape[-2:]
+    shape ``(1, T)`` if ``lead`` else ``(T,)`` (torch.empty of ints: ~2 us faster here
+    than of a torch.Size, and faster without a dtype)."""
     dtype = cost.dtype
-    if dtype is torch.get_default_dtype():  # (torch.empty is faster without a dtype)
-        out = torch.empty(out_shape)
+    if dtype is torch.get_default_dtype():
+        out = torch.empty(1, T) if lead else torch.empty(T)
     else:
-        out = torch.empty(out_shape, dtype=dtype)
-    fn = _lib.orca_smooth_fwd_wave_f64_small if dtype is torch.float64 else _SMOOTH_ONE32
-    rc = fn(cost.data_ptr(), T, N, T, N, tau, gamma, out.data_ptr(), want_exp)
+        out = torch.empty((1, T) if lead else (T,), dtype=dtype)
+    fn = _SMOOTH_ONE64 if dtype is torch.float64 else _SMOOTH_ONE32
+    rc = fn(cost.data_ptr(), T, N, tau, gamma, out.data_ptr(), want_exp)
     if rc > 1:
         _check_rc(rc, "smooth ORCA")
     return out, rc == 1

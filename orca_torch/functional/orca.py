@@ -444,9 +444,11 @@ def _fast_native(cost: object, tau: object, log: bool, smooth: object = 0.0
             return None  # the general path's checks
         nd = len(shape)
         if (nd == 3 and shape[0] == 1) or nd == 2:  # (1, T, N) or (T, N): no view needed
-            o, bad = _native.orca_smooth_one(cost, tau, smooth, not log, shape[:-1])
+            o, bad = _native.orca_smooth_one(cost, shape[-2], shape[-1], tau, smooth, not log,
+                                             nd == 3)
         elif nd > 3 and math.prod(shape[:-2]) == 1:
-            o, bad = _native.orca_smooth_one(cost, tau, smooth, not log, (1, shape[-2]))
+            o, bad = _native.orca_smooth_one(cost, shape[-2], shape[-1], tau, smooth, not log,
+                                             True)
             o = o.view(*shape[:-1])
         else:
             return None  # a batch (lane blocks), or the general path's checks

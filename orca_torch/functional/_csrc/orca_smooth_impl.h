@@ -434,6 +434,13 @@ int SFN(orca_smooth_fwd_wave_)(const REAL *cost, int64_t T, int64_t N, int64_t t
   return SFN(sm_wave_)(cost, T, N, tl, nl, tau, gamma, out, want_exp, NULL, 0);
 }
 
+/* orca_smooth_fwd_wave_ without lengths: the common call's entry (fewer arguments through
+ * ctypes, which costs about 0.1 us an argument) */
+int SFN(orca_smooth_fwd_one_)(const REAL *cost, int64_t T, int64_t N, REAL tau, REAL gamma,
+                              REAL *out, int want_exp) {
+  return SFN(sm_wave_)(cost, T, N, T, N, tau, gamma, out, want_exp, NULL, 0);
+}
+
 /* The forward of ONE problem for a gradient (log rewards), keeping in ck the checkpoints
  * orca_smooth_bwd_wave_ needs: (ceil(D / K) - 1) * W values, D = tl + W - 1, W = nl - 1.
  * ORCA_FALLBACK: this case is the lane kernels'. */
