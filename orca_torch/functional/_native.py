@@ -378,7 +378,7 @@ def empty_big(shape: tuple[int, ...], dtype: torch.dtype) -> Tensor:
     Only the page-aligned interior is advised; where THP is off or ``madvise`` fails, the
     tensor is simply used as it is.
     """
-    out = torch.empty(shape, dtype=dtype)
+    out = torch.empty(shape, dtype=dtype, device=_CPU)
     nbytes = out.numel() * out.element_size()
     if nbytes >= HUGE_MIN_BYTES:
         fn = _madvise_fn()
@@ -412,14 +412,21 @@ def _check_rc(rc: int, what: str) -> None:
 
 # ------------------------------------------------------------------------------ ORCA, hard
 _FWD32 = _FWD64 = _ONE32 = _ONE64 = _SMOOTH_ONE32 = _SMOOTH_ONE64 = None
+# every buffer a kernel writes is made on the CPU explicitly: under
+# torch.set_default_device("cuda") (or "meta") a bare torch.empty is not, and a kernel
+# writing through its pointer would crash
+_CPU = torch.device("cpu")
+_modes = torch._C._len_torch_function_stack  # active torch function modes (0 normally)
 
 
 def _empty_out(M: int, T: int, dtype: torch.dtype) -> Tensor:
-    """An uninitialised ``(M, T)`` result: torch.empty without a dtype argument where the
-    default dtype is ``dtype`` (about 0.7 us faster, as much as a small call's kernel)."""
-    if dtype is torch.get_default_dtype():
+    """An uninitialised ``(M, T)`` CPU result: torch.empty without a dtype or device
+    argument where the default dtype is ``dtype`` and no torch function mode (such as
+    ``torch.set_default_device``'s) is active, so that it is a CPU tensor (about 0.7 us
+    faster, as much as a small call's kernel); else both given explicitly."""
+    if dtype is torch.get_default_dtype() and not _modes():
         return torch.empty(M, T)
-    return torch.empty((M, T), dtype=dtype)
+    return torch.empty((M, T), dtype=dtype, device=_CPU)
 
 
 def orca_hard_fast(cost: Tensor, scale: float, want_exp: bool, shape=None, dtype=None
@@ -455,10 +462,10 @@ def orca_smooth_one(cost: Tensor, T: int, N: int, tau: float, gamma: float, want
     shape ``(1, T)`` if ``lead`` else ``(T,)`` (torch.empty of ints: ~2 us faster here
     than of a torch.Size, and faster without a dtype)."""
     dtype = cost.dtype
-    if dtype is torch.get_default_dtype():
+    if dtype is torch.get_default_dtype() and not _modes():  # (see _empty_out)
         out = torch.empty(1, T) if lead else torch.empty(T)
     else:
-        out = torch.empty((1, T) if lead else (T,), dtype=dtype)
+        out = torch.empty((1, T) if lead else (T,), dtype=dtype, device=_CPU)
     fn = _SMOOTH_ONE64 if dtype is torch.float64 else _SMOOTH_ONE32
     rc = fn(cost.data_ptr(), T, N, tau, gamma, out.data_ptr(), want_exp)
     if rc > 1:
@@ -594,7 +601,7 @@ def orca_smooth(
     lib = _lib or _load()
     M, T, N = cost.shape
     f64 = cost.dtype == torch.float64
-    out = torch.empty((M, T), dtype=cost.dtype)
+    out = torch.empty((M, T), dtype=cost.dtype, device=_CPU)
     if M == 1:  # a lone rollout: its anti-diagonals fill the vectors
         tl = T if t is None else int(t[0])
         nl = N if n is None else int(n[0])
@@ -606,15 +613,13 @@ def orca_smooth(
             return out, None, rc == 1
         if not (1 <= tl <= T and 1 <= nl <= N):
             _check_rc(3, "smooth ORCA")  # (before sizing its buffer by them)
-        if nl >= 2:
+        if nl >= 2 and not want_exp:  # (a gradient's forward: log rewards)
             K, count = _wave_layout(T, N, tl, nl, cost.element_size())
-            ck = torch.empty((max(count, 1), nl - 1), dtype=cost.dtype)
+            ck = torch.empty((max(count, 1), nl - 1), dtype=cost.dtype, device=_CPU)
             rc = getattr(lib, f"orca_smooth_fwd_wave_keep_{sfx}")(
                 cost.data_ptr(), T, N, tl, nl, tau, gamma, out.data_ptr(), ck.data_ptr(), K)
             if rc != 4:  # (4: a case for the lane kernels, below)
                 _check_rc(rc, "smooth ORCA")
-                if want_exp:
-                    out = out.exp()
                 return out, ck, rc == 1
     small, _, K = _smooth_layout(M, T, N, cost.dtype)
     ck = None
@@ -665,7 +670,7 @@ def dtw_rewards(cost: Tensor, n: Tensor | None, m: Tensor | None) -> Tensor:
     assert lib is not None, "call available() first"
     B, T, N = cost.shape
     c = cost.contiguous()
-    out = torch.empty((B, T), dtype=c.dtype)
+    out = torch.empty((B, T), dtype=c.dtype, device=_CPU)
     nl = None if n is None else n.reshape(-1).to(torch.int64).contiguous()
     ml = None if m is None else m.reshape(-1).to(torch.int64).contiguous()
     fn = lib.dtw_rewards_f64 if c.dtype == torch.float64 else lib.dtw_rewards_f32
@@ -685,7 +690,7 @@ def temporal_ot_band(
     """
     lib = _lib or _load()
     B, T, N = cost.shape
-    out = torch.empty((B, T), dtype=cost.dtype)
+    out = torch.empty((B, T), dtype=cost.dtype, device=_CPU)
     fn = lib.temporal_ot_band_f64 if cost.dtype == torch.float64 else lib.temporal_ot_band_f32
     rc = fn(
         cost.data_ptr(), B, T, N, start.data_ptr(), width.data_ptr(), T if per_problem else 0,
@@ -708,7 +713,7 @@ def euclid(x: Tensor, y: Tensor, *, mode: str, recheck: float = 0.0) -> Tensor:
     lib = _lib or _load()
     R, F = x.shape
     C = y.shape[0]
-    out = torch.empty((R, C), dtype=x.dtype)
+    out = torch.empty((R, C), dtype=x.dtype, device=_CPU)
     fn = lib.euclid_fwd_f64 if x.dtype == torch.float64 else lib.euclid_fwd_f32
     rc = fn(_ptr(x), R, _ptr(y), C, F, recheck, _DIST_MODES[mode], out.data_ptr(),
             _threads(R * C * F // 8))
@@ -725,8 +730,8 @@ def euclid_backward(x: Tensor, y: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
     lib = _lib or _load()
     R, F = x.shape
     C = y.shape[0]
-    gx = torch.empty((R, F), dtype=x.dtype)
-    gy = torch.empty((C, F), dtype=x.dtype)
+    gx = torch.empty((R, F), dtype=x.dtype, device=_CPU)
+    gy = torch.empty((C, F), dtype=x.dtype, device=_CPU)
     fn = lib.euclid_bwd_f64 if x.dtype == torch.float64 else lib.euclid_bwd_f32
     rc = fn(_ptr(x), R, _ptr(y), C, F, _ptr(w), gx.data_ptr(), gy.data_ptr(),
             _threads(R * C * F // 8))

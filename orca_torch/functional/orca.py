@@ -223,6 +223,9 @@ def _masked(cost: Tensor, n: Tensor | None, t: Tensor | None) -> Tensor:
     if n is None and t is None:
         return cost
     T, N = cost.shape[-2:]
+    lead = cost.shape[:-2]
+    # (the native Functions pass one length per problem, (M,), with the caller's cost)
+    n, t = (x if x is None or x.shape == lead else x.reshape(lead) for x in (n, t))
     valid = torch.ones(cost.shape, dtype=torch.bool, device=cost.device)
     if n is not None:
         valid &= torch.arange(N, device=cost.device) < n[..., None, None]
@@ -401,7 +404,7 @@ def _native_rewards(
         if chunk == M:
             return o
         if out is None:
-            out = torch.empty((M, T), dtype=cd)
+            out = torch.empty((M, T), dtype=cd, device="cpu")
         out[s : s + chunk] = o
     return out
 
