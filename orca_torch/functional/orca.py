@@ -25,7 +25,8 @@ Backends (``backend=``):
   where torch autograd of the ``cummax`` scan puts it (ties go to the later index, as in
   ``torch.cummax``), keeping one bit or byte per cell instead of N scans. The smooth
   backward recomputes the forward in segments from checkpoints (``ceil(T / K)`` rows per
-  problem, at most one byte per cell).
+  problem, at most one byte per cell; a lone rollout's by anti-diagonals, every K-th
+  diagonal kept).
 * ``"triton"``: Triton kernels on CUDA (:mod:`orca_torch.functional._triton`), hard and
   smooth, forward and backward; on CPU tensors only under ``TRITON_INTERPRET=1``.
 * ``"torch"``: the column scans above in plain torch: any device, ``torch.compile``.
