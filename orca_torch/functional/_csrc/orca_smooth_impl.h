@@ -68,6 +68,16 @@ static inline REAL SFN(lae_)(REAL a, REAL b) {
   return hi + LOG1PF(EXPF(lo - hi));
 }
 
+/* lae_(a, b) (the same float operations, so the same value), also giving the soft-argmax
+ * weight of b, *wb = d lae1(a, b) / db = exp(b - x): e / (1 + e) or 1 / (1 + e),
+ * e = exp(lo - hi); the weight of a is 1 - *wb. */
+static inline REAL SFN(lae_w_)(REAL a, REAL b, REAL *wb) {
+  const REAL hi = a > b ? a : b, lo = a > b ? b : a, e = EXPF(lo - hi); /* NaN: 0 */
+  const REAL r = (REAL)1 / ((REAL)1 + e);
+  *wb = a > b ? e * r : r;
+  return hi + LOG1PF(e);
+}
+
 /* q for row t of the block (scaled, 0 on padding) into tile; the last valid column's
  * cost * sp into last[]; returns nonzero if a valid entry is not finite, and marks in
  * poison[] the lanes with a NaN or +inf (a NaN or -inf cost: NaN rewards for that problem). */
@@ -166,28 +176,19 @@ static void *SFN(sm_fwd_worker_)(void *arg) {
 }
 
 /* One row of S as sm_row_ (the same float operations, so the same values), also keeping
- * each cell's soft-argmax weight of the new input, wb = d lae1(a, b) / db = exp(b - x)
- * (e / (1 + e) or 1 / (1 + e), e = exp(lo - hi)); the weight of a is 1 - wb. */
+ * each cell's soft-argmax weight of the new input (lae_w_). */
 static void SFN(sm_row_w_)(const SFN(sm_lanes_) *L, REAL *state, const REAL *q, REAL *wb) {
   const int64_t nmax = L->nmax;
   REAL x[LW];
   for (int w = 0; w < LW; ++w) {
-    const REAL a = state[w], b = q[w];
-    const REAL hi = a > b ? a : b, lo = a > b ? b : a, e = EXPF(lo - hi); /* NaN: 0 */
-    x[w] = hi + LOG1PF(e);
-    const REAL r = (REAL)1 / ((REAL)1 + e);
-    wb[w] = a > b ? e * r : r;
+    x[w] = SFN(lae_w_)(state[w], q[w], wb + w);
     state[w] = x[w];
   }
   for (int64_t j = 1; j < nmax - 1; ++j) {
     REAL *sj = state + j * LW, *wj = wb + j * LW;
     const REAL *qj = q + j * LW;
     for (int w = 0; w < LW; ++w) {
-      const REAL a = sj[w], b = x[w] + qj[w];
-      const REAL hi = a > b ? a : b, lo = a > b ? b : a, e = EXPF(lo - hi);
-      x[w] = hi + LOG1PF(e);
-      const REAL r = (REAL)1 / ((REAL)1 + e);
-      wj[w] = a > b ? e * r : r;
+      x[w] = SFN(lae_w_)(sj[w], x[w] + qj[w], wj + w);
       sj[w] = x[w];
     }
   }
@@ -333,19 +334,10 @@ static void SFN(sm_diags_)(int64_t tl, int64_t W, int64_t d0, int64_t d1, REAL *
     const REAL *q = qd + (d - d0) * W;
     if (wt) {
       REAL *wd = wt + (d - d0) * W;
-      for (int64_t j = jlo; j <= jhi; ++j) {
-        const REAL a = prev[j], b = prev[j - 1] + q[j];
-        const REAL hi = a > b ? a : b, lo = a > b ? b : a, e = EXPF(lo - hi);
-        cur[j] = hi + LOG1PF(e);
-        const REAL r = (REAL)1 / ((REAL)1 + e);
-        wd[j] = a > b ? e * r : r;
-      }
+      for (int64_t j = jlo; j <= jhi; ++j)
+        cur[j] = SFN(lae_w_)(prev[j], prev[j - 1] + q[j], wd + j);
     } else {
-      for (int64_t j = jlo; j <= jhi; ++j) {
-        const REAL a = prev[j], b = prev[j - 1] + q[j];
-        const REAL hi = a > b ? a : b, lo = a > b ? b : a;
-        cur[j] = hi + LOG1PF(EXPF(lo - hi));
-      }
+      for (int64_t j = jlo; j <= jhi; ++j) cur[j] = SFN(lae_)(prev[j], prev[j - 1] + q[j]);
     }
     if (jhi == W - 1 && lastS) lastS[d - (W - 1)] = cur[W - 1];
   }
@@ -401,8 +393,8 @@ static int SFN(sm_wave_)(const REAL *cost, int64_t T, int64_t N, int64_t tl, int
   if (W == 0) {
     for (int64_t t = 0; t < tl; ++t) out[t] = cost[t * N] * sp;
   } else {
-    const int64_t D = tl + W - 1, seg = ck ? K : D;
-    REAL *buf = (REAL *)malloc(sizeof(REAL) * (2 * (W + 1) + (seg < D ? seg : D) * W));
+    const int64_t D = tl + W - 1, seg = ck && K < D ? K : D;
+    REAL *buf = (REAL *)malloc(sizeof(REAL) * (2 * (W + 1) + seg * W));
     if (!buf && ck) return ORCA_FALLBACK;
     if (!buf) { /* the lane kernel needs far less */
       int64_t n1 = nl, t1 = tl;
@@ -415,7 +407,7 @@ static int SFN(sm_wave_)(const REAL *cost, int64_t T, int64_t N, int64_t tl, int
     for (int64_t d0 = 0; d0 < D; d0 += seg) { /* segments of K diagonals, or all at once */
       const int64_t d1 = d0 + seg < D ? d0 + seg : D;
       if (ck && d0 > 0) /* the buffer diagonal d0 - 1 wrote */
-        memcpy(ck + (d0 / K - 1) * W, ((d0 - 1) & 1) ? pb : pa, sizeof(REAL) * W);
+        memcpy(ck + (d0 / seg - 1) * W, ((d0 - 1) & 1) ? pb : pa, sizeof(REAL) * W);
       SFN(sm_skew_)(cost, N, tl, W, sq, d0, d1, qd);
       SFN(sm_diags_)(tl, W, d0, d1, pa, pb, qd, NULL, out);
     }
