@@ -419,14 +419,15 @@ _CPU = torch.device("cpu")
 _modes = torch._C._len_torch_function_stack  # active torch function modes (0 normally)
 
 
-def _empty_out(M: int, T: int, dtype: torch.dtype) -> Tensor:
-    """An uninitialised ``(M, T)`` CPU result: torch.empty without a dtype or device
-    argument where the default dtype is ``dtype`` and no torch function mode (such as
-    ``torch.set_default_device``'s) is active, so that it is a CPU tensor (about 0.7 us
-    faster, as much as a small call's kernel); else both given explicitly."""
+def _empty_out(dtype: torch.dtype, *size: int) -> Tensor:
+    """An uninitialised CPU result of ``size`` (ints): torch.empty of ints without a dtype
+    or device argument where the default dtype is ``dtype`` and no torch function mode
+    (such as ``torch.set_default_device``'s) is active, so that it is a CPU tensor (about
+    0.7 us faster, as much as a small call's kernel; of a torch.Size it costs ~2 us more);
+    else both given explicitly."""
     if dtype is torch.get_default_dtype() and not _modes():
-        return torch.empty(M, T)
-    return torch.empty((M, T), dtype=dtype, device=_CPU)
+        return torch.empty(*size)
+    return torch.empty(size, dtype=dtype, device=_CPU)
 
 
 def orca_hard_fast(cost: Tensor, scale: float, want_exp: bool, shape=None, dtype=None
@@ -441,7 +442,7 @@ def orca_hard_fast(cost: Tensor, scale: float, want_exp: bool, shape=None, dtype
         fn, one, end = _FWD32, _ONE32, M - M % 32
     else:
         fn, one, end = _FWD64, _ONE64, M - M % 16
-    out = _empty_out(M, T, dtype)
+    out = _empty_out(dtype, M, T)
     if M == 1:  # one rollout: the six-argument entry (ctypes costs ~80 ns an argument)
         rc = one(cost.data_ptr(), T, N, scale, out.data_ptr(), want_exp)
     else:
@@ -459,13 +460,9 @@ def orca_smooth_one(cost: Tensor, T: int, N: int, tau: float, gamma: float, want
                     lead: bool) -> tuple[Tensor, bool]:
     """Smooth ORCA of ONE contiguous ``(..., T, N)`` problem (leading dims of size 1) by the
     anti-diagonal kernel, with as little Python as possible; ``(out, bad)``, ``out`` of
-    shape ``(1, T)`` if ``lead`` else ``(T,)`` (torch.empty of ints: ~2 us faster here
-    than of a torch.Size, and faster without a dtype)."""
+    shape ``(1, T)`` if ``lead`` else ``(T,)``."""
     dtype = cost.dtype
-    if dtype is torch.get_default_dtype() and not _modes():  # (see _empty_out)
-        out = torch.empty(1, T) if lead else torch.empty(T)
-    else:
-        out = torch.empty((1, T) if lead else (T,), dtype=dtype, device=_CPU)
+    out = _empty_out(dtype, 1, T) if lead else _empty_out(dtype, T)
     fn = _SMOOTH_ONE64 if dtype is torch.float64 else _SMOOTH_ONE32
     rc = fn(cost.data_ptr(), T, N, tau, gamma, out.data_ptr(), want_exp)
     if rc > 1:
@@ -526,7 +523,7 @@ def orca_hard(
     f64 = cost.dtype == torch.float64
     W = 16 if f64 else 32
     end = M - M % W
-    out = _empty_out(M, T, cost.dtype)
+    out = _empty_out(cost.dtype, M, T)
     ch = None
     if keep_choices:
         ch = empty_big((choice_bytes(M, T, N, cost.dtype),), torch.uint8)

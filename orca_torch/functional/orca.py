@@ -358,6 +358,17 @@ class _NativeSmooth(torch.autograd.Function):
         return grad, grad_tau, None, None, None, None, None
 
 
+def _native_autograd(c: Tensor, tau_t, n, t, tau_f: float, smooth: float, log: bool,
+                     cost: Tensor) -> Tensor:
+    """Rewards (log rewards) ``(M, T)`` of a contiguous ``(M, T, N)`` compute-dtype cost
+    through the native autograd Functions; ``cost`` is the caller's, for error reports."""
+    if smooth == 0.0:
+        logr = _NativeHard.apply(c, tau_t, n, t, tau_f, cost)
+    else:
+        logr = _NativeSmooth.apply(c, tau_t, n, t, tau_f, smooth, cost)
+    return logr if log else _exp(logr)
+
+
 # copies (dtype changes, non-contiguous input) are made this many bytes at a time
 _NATIVE_COPY_CHUNK = 1 << 26
 
@@ -375,12 +386,7 @@ def _native_rewards(
     nl = None if n is None else n.reshape(M).contiguous()
     tl = None if t is None else t.reshape(M).contiguous()
     if grad:
-        c = c.to(cd).contiguous()
-        if smooth == 0.0:
-            logr = _NativeHard.apply(c, tau_t, nl, tl, tau_f, cost)
-        else:
-            logr = _NativeSmooth.apply(c, tau_t, nl, tl, tau_f, smooth, cost)
-        return logr if log else _exp(logr)
+        return _native_autograd(c.to(cd).contiguous(), tau_t, nl, tl, tau_f, smooth, log, cost)
     if c.dtype is cd and c.is_contiguous():  # the common case: no copy, one kernel call
         chunk = M
     elif M * T * N * 8 > _NATIVE_COPY_CHUNK:  # convert a bounded slice at a time
@@ -435,30 +441,23 @@ def _fast_native(cost: object, tau: object, log: bool, smooth: object = 0.0
         if len(shape) < 2 or 0 in shape or (smooth != 0.0 and (
                 type(smooth) is not float or not 0.0 < smooth < math.inf)):
             return None  # the general path explains
-        c = cost if len(shape) == 3 else cost.view(-1, *shape[-2:])
-        if smooth == 0.0:
-            logr = _NativeHard.apply(c, None, None, None, tau, cost)
-        else:
-            logr = _NativeSmooth.apply(c, None, None, None, tau, smooth, cost)
-        if len(shape) != 3:
-            logr = logr.view(*shape[:-1])
-        return logr if log else _exp(logr)
+        if len(shape) == 3:
+            return _native_autograd(cost, None, None, None, tau, smooth, log, cost)
+        out = _native_autograd(cost.view(-1, *shape[-2:]), None, None, None, tau, smooth, log,
+                               cost)
+        return out.view(*shape[:-1])
     if smooth != 0.0:
         if type(smooth) is not float or not 0.0 < smooth < math.inf or 0 in shape:
             return None  # the general path's checks
-        nd = len(shape)
-        if (nd == 3 and shape[0] == 1) or nd == 2:  # (1, T, N) or (T, N): no view needed
-            o, bad = _native.orca_smooth_one(cost, shape[-2], shape[-1], tau, smooth, not log,
-                                             nd == 3)
-        elif nd > 3 and math.prod(shape[:-2]) == 1:
-            o, bad = _native.orca_smooth_one(cost, shape[-2], shape[-1], tau, smooth, not log,
-                                             True)
-            o = o.view(*shape[:-1])
-        else:
+        nd = len(shape)  # one rollout ((T, N), (1, T, N) or more leading ones), not a batch
+        if not (nd == 2 or (nd == 3 and shape[0] == 1)
+                or (nd > 3 and math.prod(shape[:-2]) == 1)):
             return None  # a batch (lane blocks), or the general path's checks
+        o, bad = _native.orca_smooth_one(cost, shape[-2], shape[-1], tau, smooth, not log,
+                                         nd != 2)
         if bad and _checks.value_checks_enabled():
             return None  # the general path raises the error
-        return o
+        return o.view(*shape[:-1]) if nd > 3 else o
     if len(shape) == 3:
         if 0 in shape:
             return None  # the general path explains
