@@ -50,7 +50,8 @@ static void reset(float *pa, float *pb, int64_t W) {
 }
 int main(int argc, char **argv) {
   const int64_t T = atoll(argv[1]), N = atoll(argv[2]), rounds = atoll(argv[3]);
-  const int64_t W = N - 1, D = T + W - 1, n = 20000000 / (T * N) + 1; /* ~2e7 cells a part a round */
+  /* about 2e7 cells a part a round */
+  const int64_t W = N - 1, D = T + W - 1, n = 20000000 / (T * N) + 1;
   float *c = malloc(sizeof(float) * T * N), *out = malloc(sizeof(float) * T);
   float *qd = malloc(sizeof(float) * D * W), *buf = malloc(sizeof(float) * 2 * (W + 1));
   float *pa = buf + 1, *pb = buf + W + 2;
