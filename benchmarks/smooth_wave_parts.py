@@ -7,7 +7,10 @@ tuned build, or ``$ORCA_TORCH_MARCH``) and times, in one process, interleaved by
 * ``whole``: ``orca_smooth_fwd_one_f32_small`` (what ``orca_rewards(cost, smooth=g)`` runs
   for one rollout), checks and allocation included;
 * ``skew``: the skewed copy of the scaled costs (``sm_skew_``);
-* ``diagonals``: the recursion along the anti-diagonals (``sm_diags_``);
+* ``diagonals``: the recursion along the anti-diagonals as the compiler vectorises it
+  (``sm_diags_``, the kernel's loop before ``sm_diags_v_``; what a build without AVX2 runs);
+* ``diagonals, vectors``: the same recursion in explicit vectors (``sm_diags_v_``, what
+  ``whole`` runs with AVX2 and FMA; null without);
 * ``diagonals, shift 1`` and ``shift 0``: a copy of that loop reading ``prev[j - 1]`` (as
   the kernel does) or ``prev[j]`` (the same operations, every load aligned with the
   previous diagonal's stores; wrong values): how much the one-column shift costs through
@@ -73,14 +76,27 @@ int main(int argc, char **argv) {
     for (int64_t i = 0; i < n; ++i) { reset(pa, pb, W); diags_shift(T, W, D, pa, pb, qd, 1); }
     double t4 = now();
     for (int64_t i = 0; i < n; ++i) { reset(pa, pb, W); diags_shift(T, W, D, pa, pb, qd, 0); }
-    double t5 = now();
-    printf("%g %g %g %g %g\n", (t1 - t0) / n * 1e6, (t2 - t1) / n * 1e6, (t3 - t2) / n * 1e6,
-           (t4 - t3) / n * 1e6, (t5 - t4) / n * 1e6);
+    double t5 = now(), t6 = t5;
+#ifdef ORCA_SWAVE_VEC_F32
+    {
+      float *va, *vb, *rest, *blk = sm_cols_f32_small(W, 0, 0, &va, &vb, &rest);
+      t5 = now();
+      for (int64_t i = 0; i < n; ++i) {
+        for (int64_t j = 0; j < W; ++j) va[j] = vb[j] = -INFINITY;
+        sm_diags_v_f32_small(T, W, 0, D, va, vb, qd, NULL, out);
+      }
+      t6 = now();
+      free(blk);
+    }
+#endif
+    printf("%g %g %g %g %g %g\n", (t1 - t0) / n * 1e6, (t2 - t1) / n * 1e6, (t3 - t2) / n * 1e6,
+           (t4 - t3) / n * 1e6, (t5 - t4) / n * 1e6, (t6 - t5) / n * 1e6);
   }
   return 0;
 }
 """
-PARTS = ["whole", "skew", "diagonals", "diagonals, shift 1", "diagonals, shift 0"]
+PARTS = ["whole", "skew", "diagonals", "diagonals, shift 1", "diagonals, shift 0",
+         "diagonals, vectors"]
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -107,13 +123,16 @@ def main(argv: list[str] | None = None) -> dict:
                               capture_output=True, text=True, check=True)
     rows = [list(map(float, line.split())) for line in proc.stdout.splitlines()]
     us = {p: statistics.median(r[k] for r in rows) for k, p in enumerate(PARTS)}
+    if not us["diagonals, vectors"]:  # a build without AVX2 and FMA has no vector loop
+        us["diagonals, vectors"] = None
+        rows = [r[:-1] + [None] for r in rows]
     res = {"what": "us per call of the one-rollout smooth forward (float32) and its parts, "
                    "median over rounds", "size": f"1x{args.T}x{args.N}",
            "command": "python -m benchmarks.smooth_wave_parts " + " ".join(sys.argv[1:]),
            "flags": [cc, *flags], "machine": machine(), "us": us,
            "us_by_round": {p: [r[k] for r in rows] for k, p in enumerate(PARTS)}}
     for p in PARTS:
-        print(f"{p:>20}: {us[p]:.2f} us")
+        print(f"{p:>20}: " + ("-" if us[p] is None else f"{us[p]:.2f} us"))
     if args.out:
         Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
     return res

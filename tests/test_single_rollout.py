@@ -310,3 +310,39 @@ def test_the_one_rollout_smooth_backward_refuses_bad_arguments():
     keep = lib.orca_smooth_fwd_wave_keep_f32_small
     assert keep(cost.data_ptr(), 4, 4, 4, 4, 1.0, 0.1, gin.data_ptr(), None, 2) == 3
     assert keep(cost.data_ptr(), 4, 4, 4, 4, 1.0, 0.1, gin.data_ptr(), ck.data_ptr(), 0) == 3
+
+
+def _cpu_has(*flags: str) -> bool:
+    try:
+        text = open("/proc/cpuinfo").read()
+    except OSError:
+        return False
+    have = next((line.split(":", 1)[1].split() for line in text.splitlines()
+                 if line.startswith("flags")), [])
+    return all(f in have for f in flags)
+
+
+@pytest.mark.parametrize("march,flags", [("x86-64-v3", ("avx2", "fma")), ("x86-64", ())])
+def test_one_rollout_smooth_in_other_builds_equals_their_lane_kernel(march, flags, tmp_path):
+    """The float32 one-rollout smooth forward and gradient take the explicit-vector diagonals
+    (sm_diags_v_) with AVX2 and FMA, 8 lanes without AVX-512, and the compiler's loop without
+    AVX2: this module's bit-for-bit tests, rerun in a process built for each."""
+    import os
+    import subprocess
+    import sys
+
+    if not _cpu_has(*flags) or not os.path.exists("/proc/cpuinfo"):
+        pytest.skip(f"this CPU cannot run a -march={march} build")
+    tests = [f"{__file__}::{name}[dtype0]" for name in (
+        "test_one_rollout_equals_the_lane_kernel_and_the_loop",
+        "test_smooth_forward_of_long_rollouts_equals_the_lane_kernel_and_the_loop",
+        "test_smooth_gradient_of_one_rollout_equals_the_lane_kernel_and_the_loop")]
+    script = ("import sys, pytest\nfrom orca_torch.functional import _native\n"
+              "print('BUILD', _native.info().build)\n"
+              f"sys.exit(pytest.main(['-q', '-p', 'no:cacheprovider', *{tests!r}]))\n")
+    env = dict(os.environ, ORCA_TORCH_MARCH=march, ORCA_TORCH_CACHE=str(tmp_path))
+    proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert f"-march={march} " in proc.stdout, proc.stdout[:500]  # not the portable fallback
+    assert "3 passed" in proc.stdout

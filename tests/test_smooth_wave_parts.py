@@ -14,7 +14,9 @@ def test_the_harness_builds_from_the_library_source_and_times_every_part(tmp_pat
 
     out = tmp_path / "parts.json"
     res = main(["--T", "6", "--N", "4", "--rounds", "2", "--out", str(out)])
-    assert set(res["us"]) == set(PARTS) and all(v > 0 for v in res["us"].values())
+    assert set(res["us"]) == set(PARTS)
+    vec = res["us"].pop("diagonals, vectors")  # None: a build without AVX2 and FMA
+    assert all(v > 0 for v in res["us"].values()) and (vec is None or vec > 0)
     assert all(len(v) == 2 for v in res["us_by_round"].values())
     assert "-ffp-contract=off" in res["flags"] and "-shared" not in res["flags"]
     assert json.loads(out.read_text())["size"] == "1x6x4"

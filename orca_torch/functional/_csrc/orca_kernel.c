@@ -176,10 +176,16 @@ SMOOTH_WIDE_END
 #define SUNFILL unfill_f32_w8
 #define SSUF f32_small
 #define SWAVE /* and the one-problem diagonal kernel: orca_smooth_fwd_wave_f32_small */
+#if defined(__AVX2__) && defined(__FMA__)
+#define SWAVE_VEC /* its diagonals in explicit vectors (sm_diags_v_) */
+#define ORCA_SWAVE_VEC_F32 1 /* (which benchmarks/smooth_wave_parts.py asks) */
+#endif
 SMOOTH_WIDE_BEGIN
 #include "orca_smooth_impl.h"
 SMOOTH_WIDE_END
 #undef SWAVE
+#undef SWAVE_VEC
+#undef SM_DIAGS
 #undef LW
 #undef SFILL
 #undef SUNFILL
@@ -227,6 +233,7 @@ SMOOTH_WIDE_BEGIN
 #include "orca_smooth_impl.h"
 SMOOTH_WIDE_END
 #undef SWAVE
+#undef SM_DIAGS
 #undef LW
 #undef SFILL
 #undef SUNFILL

@@ -325,6 +325,9 @@ static void SFN(sm_skew_)(const REAL *cost, int64_t N, int64_t tl, int64_t W, RE
  * (not NULL) each cell's soft-argmax weight of the new input, wt[(d - d0) * W + j], as
  * sm_row_w_ gives it. The last column's value of each diagonal that has one goes to
  * lastS[t] (row t = d - W + 1). */
+#ifdef SWAVE_VEC
+__attribute__((unused)) /* the kernels use sm_diags_v_; benchmarks/smooth_wave_parts times both */
+#endif
 static void SFN(sm_diags_)(int64_t tl, int64_t W, int64_t d0, int64_t d1, REAL *pa, REAL *pb,
                            const REAL *qd, REAL *wt, REAL *lastS) {
   for (int64_t d = d0; d < d1; ++d) {
@@ -341,6 +344,186 @@ static void SFN(sm_diags_)(int64_t tl, int64_t W, int64_t d0, int64_t d1, REAL *
     }
     if (jhi == W - 1 && lastS) lastS[d - (W - 1)] = cur[W - 1];
   }
+}
+
+#ifdef SWAVE_VEC
+/* ------------------------------------------------------------------------------------
+ * The diagonals in explicit vectors (float32 with AVX2 and FMA, 512 bits with AVX-512).
+ * The compiler's loop over a diagonal reads prev[j - 1] one element off the vectors the
+ * previous diagonal just stored: the load spans two stores, store-to-load forwarding fails,
+ * and the chain of diagonals waits for it (about 18% of the diagonals' time). Here each
+ * chunk of VL columns is loaded where it was stored and the shifted operand is made in
+ * registers (the chunk and the one below it, one lane across). Per cell the same float
+ * operations as lae_ / lae_w_ (orca_expf0_neg and orca_log1pf step by step, fused where
+ * they fuse), so the same bits as the lane kernels; only lanes outside the diagonal's
+ * cells differ (those of rows >= tl are never read by a cell of the problem, those above
+ * row 0 stay -inf, as q is 0 there).
+ * ------------------------------------------------------------------------------------ */
+#if defined(__AVX512F__)
+#define VL 16
+typedef __m512 vf_;
+typedef __mmask16 vm_;
+#define V1(x) _mm512_set1_ps(x)
+#define VADD _mm512_add_ps
+#define VSUB _mm512_sub_ps
+#define VMUL _mm512_mul_ps
+#define VDIV _mm512_div_ps
+#define VFMA _mm512_fmadd_ps
+#define VMAX _mm512_max_ps
+#define VMIN _mm512_min_ps
+#define VGT(a, b) _mm512_cmp_ps_mask((a), (b), _CMP_GT_OQ)
+#define VGE(a, b) _mm512_cmp_ps_mask((a), (b), _CMP_GE_OQ)
+#define VSEL(m, a, b) _mm512_mask_blend_ps((m), (b), (a)) /* m ? a : b */
+#define VMULZ(m, a, b) _mm512_maskz_mul_ps((m), (a), (b))       /* m ? a * b : 0 */
+#define VMULIF(m, a, b) _mm512_mask_mul_ps((a), (m), (a), (b))  /* m ? a * b : a */
+#define VADDIF(m, a, b) _mm512_mask_add_ps((a), (m), (a), (b))  /* m ? a + b : a */
+#define VLOAD _mm512_load_ps
+#define VSTORE _mm512_store_ps
+/* (k + 127) << 23 with k = bits(kf) - 0x4B400000, as the scalar code (one wrapping add) */
+#define VSCALE(kf)                                                                            \
+  _mm512_castsi512_ps(_mm512_slli_epi32(                                                      \
+      _mm512_add_epi32(_mm512_castps_si512(kf), _mm512_set1_epi32(127 - 0x4B400000)), 23))
+/* r[k] = k ? v[k - 1] : below[VL - 1] */
+#define VSHIFT(v, below) _mm512_castsi512_ps(_mm512_alignr_epi32(                            \
+    _mm512_castps_si512(v), _mm512_castps_si512(below), VL - 1))
+typedef __mmask16 vk_;
+static inline vk_ vkeep_(int64_t lo, int64_t hi) { /* lanes lo..hi (clipped to 0..VL-1) */
+  const uint32_t a = lo > 0 ? (uint32_t)lo : 0, b = hi < VL - 1 ? (uint32_t)hi : VL - 1;
+  return (vk_)(((2u << b) - 1u) & ~((1u << a) - 1u));
+}
+#define VLOADZ(p, k) _mm512_maskz_loadu_ps((k), (p))
+#define VSTOREK(p, k, v) _mm512_mask_storeu_ps((p), (k), (v))
+#else
+#define VL 8
+typedef __m256 vf_;
+typedef __m256 vm_;
+#define V1(x) _mm256_set1_ps(x)
+#define VADD _mm256_add_ps
+#define VSUB _mm256_sub_ps
+#define VMUL _mm256_mul_ps
+#define VDIV _mm256_div_ps
+#define VFMA _mm256_fmadd_ps
+#define VMAX _mm256_max_ps
+#define VMIN _mm256_min_ps
+#define VGT(a, b) _mm256_cmp_ps((a), (b), _CMP_GT_OQ)
+#define VGE(a, b) _mm256_cmp_ps((a), (b), _CMP_GE_OQ)
+#define VSEL(m, a, b) _mm256_blendv_ps((b), (a), (m))
+#define VMULZ(m, a, b) _mm256_and_ps((m), _mm256_mul_ps((a), (b)))
+#define VMULIF(m, a, b) _mm256_blendv_ps((a), _mm256_mul_ps((a), (b)), (m))
+#define VADDIF(m, a, b) _mm256_blendv_ps((a), _mm256_add_ps((a), (b)), (m))
+#define VLOAD _mm256_load_ps
+#define VSTORE _mm256_store_ps
+#define VSCALE(kf)                                                                            \
+  _mm256_castsi256_ps(_mm256_slli_epi32(                                                      \
+      _mm256_add_epi32(_mm256_castps_si256(kf), _mm256_set1_epi32(127 - 0x4B400000)), 23))
+static inline vf_ vshift_(vf_ v, vf_ below) {
+  const __m256i rot = _mm256_setr_epi32(7, 0, 1, 2, 3, 4, 5, 6);
+  return _mm256_blend_ps(_mm256_permutevar8x32_ps(v, rot), _mm256_permutevar8x32_ps(below, rot), 1);
+}
+#define VSHIFT vshift_
+typedef __m256i vk_;
+static inline vk_ vkeep_(int64_t lo, int64_t hi) {
+  const __m256i idx = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+  const __m256i a = _mm256_set1_epi32((int32_t)(lo > -1 ? lo : -1) - 1);
+  const __m256i b = _mm256_set1_epi32((int32_t)(hi < VL ? hi : VL) + 1);
+  return _mm256_and_si256(_mm256_cmpgt_epi32(idx, a), _mm256_cmpgt_epi32(b, idx));
+}
+#define VLOADZ(p, k) _mm256_maskload_ps((p), (k))
+#define VSTOREK(p, k, v) _mm256_maskstore_ps((p), (k), (v))
+#endif
+
+/* orca_expf0_neg, lane by lane. Its clamp of x to >= -87.3 goes: below it (and for NaN)
+ * the result is 0 by the last select whatever the polynomial gave, and the clamp changes
+ * nothing else. */
+static inline vf_ vexpf0_neg_(vf_ x) {
+  const vf_ lo = V1(-87.3f), shifter = V1(12582912.0f);
+  const vf_ xc = x;
+  vf_ kf = VADD(VMUL(xc, V1(1.44269504f)), shifter);
+  const vf_ s = VSCALE(kf);
+  kf = VSUB(kf, shifter);
+  vf_ r = VFMA(kf, V1(-0.693145752f), xc);
+  r = VFMA(kf, V1(-1.42860677e-6f), r);
+  const vf_ r2 = VMUL(r, r), r4 = VMUL(r2, r2);
+  const vf_ p01 = VADD(r, V1(1.0f)), p23 = VFMA(r, V1(1.0f / 6.0f), V1(0.5f));
+  const vf_ p45 = VFMA(r, V1(1.0f / 120.0f), V1(1.0f / 24.0f));
+  const vf_ p67 = VFMA(r, V1(1.0f / 5040.0f), V1(1.0f / 720.0f));
+  const vf_ p = VFMA(r4, VFMA(r2, p67, p45), VFMA(r2, p23, p01));
+  return VMULZ(VGE(x, lo), p, s); /* !(x >= lo) ? 0 : p * s */
+}
+
+/* orca_log1pf, lane by lane */
+static inline vf_ vlog1pf_(vf_ y) {
+  const vf_ one = V1(1.0f), w = VADD(one, y);
+  const vf_ corr = VMUL(VSUB(y, VSUB(w, one)), VFMA(w, V1(-0.5f), V1(1.5f)));
+  const vm_ big = VGT(w, V1(1.41421356f));
+  const vf_ m = VMULIF(big, w, V1(0.5f));
+  const vf_ z = VDIV(VSUB(m, one), VADD(m, one)), z2 = VMUL(z, z), z4 = VMUL(z2, z2);
+  const vf_ s01 = VFMA(z2, V1(1.0f / 3.0f), one), s23 = VFMA(z2, V1(1.0f / 7.0f), V1(1.0f / 5.0f));
+  const vf_ s = VFMA(z4, VFMA(z4, V1(1.0f / 9.0f), s23), s01);
+  vf_ lg = VMUL(VMUL(V1(2.0f), z), s);
+  lg = VADDIF(big, lg, V1(0.693147181f));
+  return VADD(lg, corr);
+}
+
+/* lae_(a, b), and with wb (not NULL) lae_w_'s weight of b. max(a, b) is a > b ? a : b and
+ * min(b, a) is b < a ? b : a, i.e. a > b ? b : a, NaN and the sign of zero included. */
+static inline vf_ vlae_(vf_ a, vf_ b, vf_ *wb) {
+  const vf_ hi = VMAX(a, b), lo = VMIN(b, a), e = vexpf0_neg_(VSUB(lo, hi));
+  if (wb) {
+    const vf_ r = VDIV(V1(1.0f), VADD(V1(1.0f), e));
+    *wb = VSEL(VGT(a, b), VMUL(e, r), r);
+  }
+  return VADD(hi, vlog1pf_(e));
+}
+
+/* sm_diags_ in vectors: pa / pb hold round_up(W, VL) columns each, aligned to a vector
+ * (sm_cols_); q and wt rows W apart as there (read and written on the diagonal's cells
+ * only). Diagonals and cells as sm_diags_, the same values. */
+static void SFN(sm_diags_v_)(int64_t tl, int64_t W, int64_t d0, int64_t d1, REAL *pa, REAL *pb,
+                             const REAL *qd, REAL *wt, REAL *lastS) {
+  for (int64_t d = d0; d < d1; ++d) {
+    const int64_t jlo = d - tl + 1 > 0 ? d - tl + 1 : 0, jhi = d < W - 1 ? d : W - 1;
+    const REAL *prev = (d & 1) ? pa : pb;
+    REAL *cur = (d & 1) ? pb : pa;
+    const REAL *q = qd + (d - d0) * W;
+    const int64_t c0 = jlo / VL * VL;
+    vf_ below = c0 ? VLOAD(prev + c0 - VL) : V1(0.0f); /* column -1: 0 */
+    for (int64_t c = c0; c <= jhi; c += VL) {
+      const vk_ keep = vkeep_(jlo - c, jhi - c);
+      const vf_ pv = VLOAD(prev + c), b = VADD(VSHIFT(pv, below), VLOADZ(q + c, keep));
+      vf_ wb;
+      VSTORE(cur + c, vlae_(pv, b, wt ? &wb : NULL));
+      if (wt) VSTOREK(wt + (d - d0) * W + c, keep, wb);
+      below = pv;
+    }
+    if (jhi == W - 1 && lastS) lastS[d - (W - 1)] = cur[W - 1];
+  }
+}
+#undef VL
+#endif
+
+#ifdef SWAVE_VEC
+#define SM_DIAGS SFN(sm_diags_v_)
+#else
+#define SM_DIAGS SFN(sm_diags_)
+#endif
+
+/* The two column buffers of the diagonal kernels, pa and pb (W columns each, [-1] = 0, -inf
+ * elsewhere; round_up(W, 16) columns aligned to 64 bytes, as sm_diags_v_ reads them), then
+ * `extra` more values at *rest (aligned; zeroed if `zero`). The block to free, or NULL. */
+static REAL *SFN(sm_cols_)(int64_t W, int64_t extra, int zero, REAL **pa, REAL **pb,
+                           REAL **rest) {
+  const int64_t Wp = (W + 15) / 16 * 16;
+  void *p = NULL;
+  if (posix_memalign(&p, 64, sizeof(REAL) * (size_t)(2 * (Wp + 16) + extra))) return NULL;
+  REAL *b = (REAL *)p;
+  *pa = b + 16;
+  *pb = *pa + Wp + 16;
+  *rest = *pb + Wp;
+  (*pa)[-1] = (*pb)[-1] = 0;
+  for (int64_t j = 0; j < Wp; ++j) (*pa)[j] = (*pb)[j] = -INFINITY;
+  if (zero) memset(*rest, 0, sizeof(REAL) * (size_t)extra);
+  return b;
 }
 
 /* Forward of ONE problem by anti-diagonals, for a lone rollout (which would fill one lane
@@ -394,22 +577,19 @@ static int SFN(sm_wave_)(const REAL *cost, int64_t T, int64_t N, int64_t tl, int
     for (int64_t t = 0; t < tl; ++t) out[t] = cost[t * N] * sp;
   } else {
     const int64_t D = tl + W - 1, seg = ck && K < D ? K : D;
-    REAL *buf = (REAL *)malloc(sizeof(REAL) * (2 * (W + 1) + seg * W));
+    REAL *pa, *pb, *qd, *buf = SFN(sm_cols_)(W, seg * W, 0, &pa, &pb, &qd);
     if (!buf && ck) return ORCA_FALLBACK;
     if (!buf) { /* the lane kernel needs far less */
       int64_t n1 = nl, t1 = tl;
       return SFN(orca_smooth_fwd_)(cost, 1, T, N, &n1, &t1, tau, gamma, out, NULL, T, want_exp,
                                    1);
     }
-    REAL *pa = buf + 1, *pb = buf + W + 2, *qd = buf + 2 * (W + 1);
-    pa[-1] = pb[-1] = 0;
-    for (int64_t j = 0; j < W; ++j) pa[j] = pb[j] = -INFINITY;
     for (int64_t d0 = 0; d0 < D; d0 += seg) { /* segments of K diagonals, or all at once */
       const int64_t d1 = d0 + seg < D ? d0 + seg : D;
       if (ck && d0 > 0) /* the buffer diagonal d0 - 1 wrote */
         memcpy(ck + (d0 / seg - 1) * W, ((d0 - 1) & 1) ? pb : pa, sizeof(REAL) * W);
       SFN(sm_skew_)(cost, N, tl, W, sq, d0, d1, qd);
-      SFN(sm_diags_)(tl, W, d0, d1, pa, pb, qd, NULL, out);
+      SM_DIAGS(tl, W, d0, d1, pa, pb, qd, NULL, out);
     }
     free(buf);
     for (int64_t t = 0; t < tl; ++t) out[t] = gamma * out[t] + cost[t * N + nl - 1] * sp;
@@ -459,13 +639,12 @@ int SFN(orca_smooth_bwd_wave_)(const REAL *cost, int64_t T, int64_t N, int64_t t
   const REAL sp = (REAL)(-1.0 / (double)tau), sq = (REAL)(-1.0 / ((double)tau * (double)gamma));
   const int64_t W = nl - 1, D = tl + W - 1, seg = K < D ? K : D;
   if (!ck && seg < D) return ORCA_BADARG;
-  /* the column buffers (2 x (W + 1)), ga and gb of two diagonals (4 x (W + 1); gb[W]:
+  /* the column buffers (sm_cols_), ga and gb of two diagonals (4 x (W + 1), zeros; gb[W]:
    * nothing right of the last column; what no cell wrote is +0, the lane kernel's first
    * carry), a segment's weights and skewed costs (2 x seg x W) */
-  REAL *buf = (REAL *)calloc((size_t)(6 * (W + 1) + 2 * seg * W), sizeof(REAL));
+  REAL *pa, *pb, *gbuf, *buf = SFN(sm_cols_)(W, 4 * (W + 1) + 2 * seg * W, 1, &pa, &pb, &gbuf);
   if (!buf) return ORCA_NOMEM;
-  REAL *pa = buf + 1, *pb = buf + W + 2, *gbuf = buf + 2 * (W + 1);
-  REAL *wt = buf + 6 * (W + 1), *qd = wt + seg * W;
+  REAL *wt = gbuf + 4 * (W + 1), *qd = wt + seg * W;
   for (int64_t t = 0; t < tl; ++t) {
     REAL *gr = grad + t * N;
     for (int64_t j = W; j < N; ++j) gr[j] = 0;
@@ -483,7 +662,7 @@ int SFN(orca_smooth_bwd_wave_)(const REAL *cost, int64_t T, int64_t N, int64_t t
     if (d0 == 0) for (int64_t j = 0; j < W; ++j) pv[j] = -INFINITY;
     else memcpy(pv, ck + (d0 / seg - 1) * W, sizeof(REAL) * W);
     SFN(sm_skew_)(cost, N, tl, W, sq, d0, d1, qd);
-    SFN(sm_diags_)(tl, W, d0, d1, pa, pb, qd, wt, NULL);
+    SM_DIAGS(tl, W, d0, d1, pa, pb, qd, wt, NULL);
     for (int64_t d = d1 - 1; d >= d0; --d) {
       const int64_t jlo = d - tl + 1 > 0 ? d - tl + 1 : 0, jhi = d < W - 1 ? d : W - 1;
       const REAL *ga_n = gbuf + ((d & 1) ? 0 : 2) * (W + 1), *gb_n = ga_n + (W + 1);
