@@ -142,7 +142,7 @@ class SACAgent(Agent):
         for i, (w, b) in enumerate(layers):
             h = F.linear(h, w, b)
             if i < len(layers) - 1:
-                h = torch.relu(h)
+                h = torch.relu_(h)  # in place: linear saves its input, not its output
         loc, scale = h.chunk(2, -1)
         scale = self._scale_map.scale_mapping(scale).clamp_min(self._scale_map.scale_lb)
         x = loc + torch.empty_like(loc).normal_() * scale
@@ -162,7 +162,7 @@ class SACAgent(Agent):
                 w, b = w.detach(), b.detach()
             h = torch.baddbmm(b.unsqueeze(1), h, w.transpose(1, 2))
             if i < len(layers) - 1:
-                h = torch.relu(h)
+                h = torch.relu_(h)  # in place (one buffer less a layer): the same values
         return h
 
     def _param_lists(self):
