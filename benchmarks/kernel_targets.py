@@ -18,7 +18,10 @@ row, would turn into a false speed-up or slowdown. A time is the best of 3 batch
 least ``--min-time`` seconds; every call gets one of 4 fresh cost tensors in turn.
 
     python -m benchmarks.kernel_targets [--builds native x86-64-v3] [--threads 1 2] \
-        [--out benchmarks/results/kernel_targets.json]
+        [--paths "smooth fwd 1x125x50" ...] [--out benchmarks/results/kernel_targets.json]
+
+``--paths`` times only those rows (named as in the table: path and size), e.g. to give two
+rows near their targets more rounds.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import statistics
 import subprocess
 import sys
@@ -91,7 +95,20 @@ def _time(fn, inputs, min_time: float, rounds: int) -> float:
     return statistics.median(timeit(call, min_time) for _ in range(rounds))
 
 
-def child(threads: list[int], min_time: float, rounds: int) -> dict:
+def _rows(paths: list[str] | None) -> list[tuple]:
+    """TARGETS + CONTEXT, or the rows named in ``paths`` ("smooth fwd 1x125x50")."""
+    rows = TARGETS + CONTEXT
+    if not paths:
+        return rows
+    names = {f"{p} {B}x{T}x{N}": (p, B, T, N, t) for p, B, T, N, t in rows}
+    unknown = [p for p in paths if p not in names]
+    if unknown:
+        raise SystemExit(f"unknown --paths {unknown}; expected some of {sorted(names)}")
+    return [names[p] for p in paths]
+
+
+def child(threads: list[int], min_time: float, rounds: int,
+          paths: list[str] | None = None) -> dict:
     import torch
 
     from benchmarks.machine import machine
@@ -104,7 +121,7 @@ def child(threads: list[int], min_time: float, rounds: int) -> dict:
            "reference_us": {}}
     for th in threads:
         torch.set_num_threads(th)
-        for path, B, T, N, _ in TARGETS + CONTEXT:
+        for path, B, T, N, _ in _rows(paths):
             grad = path.endswith("fwd+bwd") or path == "autograd floor"
             inputs = [(torch.rand(B, T, N) * 2).requires_grad_(grad) for _ in range(4)]
             refs = {"hard": _reference(T, N, False)}
@@ -151,11 +168,14 @@ def main() -> None:
     ap.add_argument("--threads", nargs="+", type=int, default=[2])
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--min-time", type=float, default=0.1)
+    ap.add_argument("--paths", nargs="+", default=None,
+                    help="only these rows, e.g. \"smooth fwd 1x125x50\" (default: all)")
     ap.add_argument("--out", default="benchmarks/results/kernel_targets.json")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    _rows(args.paths)  # unknown names: refused before anything runs
     if args.child:
-        print(json.dumps(child(args.threads, args.min_time, args.rounds)))
+        print(json.dumps(child(args.threads, args.min_time, args.rounds, args.paths)))
         return
 
     builds = {}
@@ -166,7 +186,8 @@ def main() -> None:
         proc = subprocess.run(
             [sys.executable, "-m", "benchmarks.kernel_targets", "--child", "--rounds",
              str(args.rounds), "--min-time", str(args.min_time),
-             "--threads", *map(str, args.threads)],
+             "--threads", *map(str, args.threads), *(["--paths", *args.paths] if args.paths
+                                                     else [])],
             capture_output=True, text=True, env=env, cwd=root)
         if proc.returncode:
             raise SystemExit(f"build {march}: {proc.stderr[-2000:]}")
@@ -175,7 +196,7 @@ def main() -> None:
     rows, met = [], {}
     for march, res in builds.items():
         for th in args.threads:
-            for path, B, T, N, target in TARGETS + CONTEXT:
+            for path, B, T, N, target in _rows(args.paths):
                 key = f"{path} {B}x{T}x{N} t{th}"
                 us, x = res["us_per_rollout"][key], res["x_hard_loop"][key]
                 sm = res["x_smooth_loop"].get(key)
@@ -191,8 +212,9 @@ def main() -> None:
                 "speed-up over the float64 loop reference (hard loop; smooth loop too for "
                 "smooth rows); targets from issue 24",
         "command": "python -m benchmarks.kernel_targets " + " ".join(
-            f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
-            for k, v in vars(args).items() if k not in ("out", "child")),
+            f"--{k.replace('_', '-')} "
+            + (" ".join(shlex.quote(str(x)) for x in v) if isinstance(v, list) else str(v))
+            for k, v in vars(args).items() if k not in ("out", "child") and v is not None),
         "reference_us": {m: {k: round(v, 1) for k, v in r["reference_us"].items()}
                          for m, r in builds.items()},
         "builds": {m: r["machine"] for m, r in builds.items()},
