@@ -97,9 +97,10 @@ static inline float orca_expf_(float x, const int NAN0, const int NEG) {
   float xc = x < lo ? lo : ((!NEG && x > hi) ? hi : x);
   const float shifter = 12582912.0f; /* 1.5 * 2^23: adding it rounds to an integer */
   float kf = xc * 1.44269504f + shifter;
-  int32_t kbits;
+  uint32_t kbits; /* unsigned: wrapping arithmetic, defined for every argument (a NaN's
+                   * bits give a k whose shift below would overflow a signed int) */
   memcpy(&kbits, &kf, sizeof kbits);
-  int32_t k = kbits - 0x4B400000;
+  uint32_t k = kbits - 0x4B400000u;
   kf = kf - shifter;
   float r = MADDF(kf, -0.693145752f, xc); /* ln2 split in two: the high part is exact */
   r = MADDF(kf, -1.42860677e-6f, r);
@@ -107,7 +108,7 @@ static inline float orca_expf_(float x, const int NAN0, const int NEG) {
   float p01 = r + 1.0f, p23 = MADDF(r, 1.0f / 6.0f, 0.5f);
   float p45 = MADDF(r, 1.0f / 120.0f, 1.0f / 24.0f), p67 = MADDF(r, 1.0f / 5040.0f, 1.0f / 720.0f);
   float p = MADDF(r4, MADDF(r2, p67, p45), MADDF(r2, p23, p01));
-  int32_t sbits = (k + 127) << 23;
+  uint32_t sbits = (k + 127u) << 23;
   float s;
   memcpy(&s, &sbits, sizeof s);
   float out = p * s;
@@ -124,9 +125,9 @@ static inline double orca_exp_(double x, const int NAN0, const int NEG) {
   double xc = x < lo ? lo : ((!NEG && x > hi) ? hi : x);
   const double shifter = 6755399441055744.0; /* 1.5 * 2^52 */
   double kf = xc * 1.4426950408889634 + shifter;
-  int64_t kbits;
+  uint64_t kbits; /* unsigned, as in orca_expf_ */
   memcpy(&kbits, &kf, sizeof kbits);
-  int64_t k = kbits - 0x4338000000000000LL;
+  uint64_t k = kbits - 0x4338000000000000ULL;
   kf = kf - shifter;
   double r = MADD(kf, -0.693147180369123816490, xc); /* high part of ln2: 32 bits */
   r = MADD(kf, -1.90821492927058770002e-10, r);
@@ -139,7 +140,7 @@ static inline double orca_exp_(double x, const int NAN0, const int NEG) {
   double p03 = MADD(r2, p23, p01), p47 = MADD(r2, p67, p45), p8b = MADD(r2, pab, p89);
   double p07 = MADD(r4, p47, p03), p8d = MADD(r4, pcd, p8b);
   double p = MADD(r8, p8d, p07);
-  int64_t sbits = (k + 1023) << 52;
+  uint64_t sbits = (k + 1023u) << 52;
   double s;
   memcpy(&s, &sbits, sizeof s);
   double out = p * s;
