@@ -433,7 +433,10 @@ def test_a_second_writer_of_a_training_run_fails_at_once_and_changes_nothing(tmp
             assert first.poll() is None, first.communicate()
             assert time.monotonic() < deadline, "the first run never started"
             time.sleep(0.1)
-        files = sorted(p.name for p in run_dir.iterdir())
+        # the first run's files so far; an atomic write's temporary file (".reward.pt.X.tmp")
+        # is renamed into place a moment later, not cleared, so it is not one of them
+        files = sorted(p.name for p in run_dir.iterdir()
+                       if not (p.name.startswith(".") and p.name.endswith(".tmp")))
         t0 = time.monotonic()
         with pytest.raises(RunDirLocked, match=rf"{_re(run_dir)} is being written by another "
                                                rf"process: pid {first.pid}"):
