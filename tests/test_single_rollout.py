@@ -313,6 +313,7 @@ def test_the_one_rollout_smooth_backward_refuses_bad_arguments():
 
 
 def _cpu_has(*flags: str) -> bool:
+    """Whether /proc/cpuinfo lists every flag (False where there is no /proc/cpuinfo)."""
     try:
         text = open("/proc/cpuinfo").read()
     except OSError:
@@ -328,10 +329,12 @@ def test_one_rollout_smooth_in_other_builds_equals_their_lane_kernel(march, flag
     (sm_diags_v_) with AVX2 and FMA, 8 lanes without AVX-512, and the compiler's loop without
     AVX2: this module's bit-for-bit tests, rerun in a process built for each."""
     import os
+    import platform
     import subprocess
     import sys
 
-    if not _cpu_has(*flags) or not os.path.exists("/proc/cpuinfo"):
+    # (an x86-64 -march: on another architecture the build itself would fail)
+    if platform.machine().lower() not in ("x86_64", "amd64") or not _cpu_has(*flags):
         pytest.skip(f"this CPU cannot run a -march={march} build")
     tests = [f"{__file__}::{name}[dtype0]" for name in (
         "test_one_rollout_equals_the_lane_kernel_and_the_loop",
