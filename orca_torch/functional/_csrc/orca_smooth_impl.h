@@ -437,11 +437,10 @@ static inline vk_ vkeep_(int64_t lo, int64_t hi) {
  * nothing else. */
 static inline vf_ vexpf0_neg_(vf_ x) {
   const vf_ lo = V1(-87.3f), shifter = V1(12582912.0f);
-  const vf_ xc = x;
-  vf_ kf = VADD(VMUL(xc, V1(1.44269504f)), shifter);
+  vf_ kf = VADD(VMUL(x, V1(1.44269504f)), shifter);
   const vf_ s = VSCALE(kf);
   kf = VSUB(kf, shifter);
-  vf_ r = VFMA(kf, V1(-0.693145752f), xc);
+  vf_ r = VFMA(kf, V1(-0.693145752f), x);
   r = VFMA(kf, V1(-1.42860677e-6f), r);
   const vf_ r2 = VMUL(r, r), r4 = VMUL(r2, r2);
   const vf_ p01 = VADD(r, V1(1.0f)), p23 = VFMA(r, V1(1.0f / 6.0f), V1(0.5f));
@@ -500,6 +499,26 @@ static void SFN(sm_diags_v_)(int64_t tl, int64_t W, int64_t d0, int64_t d1, REAL
   }
 }
 #undef VL
+#undef V1
+#undef VADD
+#undef VSUB
+#undef VMUL
+#undef VDIV
+#undef VFMA
+#undef VMAX
+#undef VMIN
+#undef VGT
+#undef VGE
+#undef VSEL
+#undef VMULZ
+#undef VMULIF
+#undef VADDIF
+#undef VLOAD
+#undef VSTORE
+#undef VSCALE
+#undef VSHIFT
+#undef VLOADZ
+#undef VSTOREK
 #endif
 
 #ifdef SWAVE_VEC
