@@ -4,7 +4,12 @@ matrix on CPU.
 The kernels (``_csrc/*.c``) are plain C with no Python or torch headers. They are compiled
 on first use with the system C compiler (``$CC``, else ``cc``/``gcc``/``clang``) into a cache
 folder (``$ORCA_TORCH_CACHE``, else ``~/.cache/orca_torch``), keyed by the sources, the
-flags and the machine, and called through :mod:`ctypes` (which releases the GIL).
+flags and the machine, and called through :mod:`ctypes` (which releases the GIL). The
+entry points that single rollouts and small batches reach are called through a small
+CPython extension instead (``_csrc/pycall.c``, built beside the kernels where the Python
+headers are installed; ~0.1 us a call against ctypes' ~1.3 us, as much as a rollout's hard
+forward): it calls the same kernels, releasing the GIL too. Without the headers those calls
+go through ctypes as well (:func:`info`'s ``calls`` says which, and why).
 
 The cache is safe against partial files: a build goes to a temporary name in the cache
 folder and is renamed into place (atomic), next to a ``.sha256`` file with its digest. A
@@ -23,11 +28,15 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import importlib.machinery
+import importlib.util
 import math
 import os
 import platform
 import shutil
 import subprocess
+import sys
+import sysconfig
 import tempfile
 import threading
 import warnings
@@ -42,6 +51,12 @@ _SOURCES = ("orca_kernel.c", "sinkhorn_band.c", "dist_kernel.c")
 # the headers the sources include: they ship in the wheel beside them (pyproject's
 # package-data), and a test checks this list against the #include lines
 _HEADERS = ("common.h", "orca_hard_impl.h", "orca_smooth_impl.h", "orca_strip_f32.h")
+# the C-API entry points (the only source that includes Python.h; built on its own)
+_PYCALL = "pycall.c"
+# the kernels it wraps, in its init()'s order
+_PYCALL_KERNELS = ("orca_hard_fwd_one_f32", "orca_hard_fwd_one_f64", "orca_hard_fwd_f32",
+                   "orca_hard_fwd_f64", "orca_smooth_fwd_one_f32_small",
+                   "orca_smooth_fwd_one_f64_small")
 # -fno-trapping-math: the kernels never read the floating-point exception flags, and without
 # it GCC keeps the selects around exp/log1p as branches on CPUs without AVX-512 masks, which
 # leaves the smooth loops unvectorised (4-6x slower on AVX2; benchmarks/smooth_isa.py). It
@@ -74,6 +89,8 @@ _lib_path: Path | None = None
 _build_command: str | None = None
 _error: str | None = None
 _tried = False
+# how the small calls reach the kernels: "C-API" or "ctypes (<why>)"
+_calls: str | None = None
 
 # What the torch fallback costs (README's benchmark tables, 2-core CPU, per rollout).
 SLOWDOWN = (
@@ -110,14 +127,19 @@ def _digest_path(target: Path) -> Path:
     return target.with_name(target.name + ".sha256")
 
 
-def _load_verified(target: Path) -> ctypes.CDLL | None:
-    """The cached library if it is complete (its digest matches) and loads, else None."""
+def _verified(target: Path) -> bool:
+    """Whether a cached build is complete: its bytes match its digest file."""
     try:
         want = _digest_path(target).read_text().strip()
         data = target.read_bytes()
     except OSError:
-        return None
-    if hashlib.sha256(data).hexdigest() != want:
+        return False
+    return hashlib.sha256(data).hexdigest() == want
+
+
+def _load_verified(target: Path) -> ctypes.CDLL | None:
+    """The cached library if it is complete (its digest matches) and loads, else None."""
+    if not _verified(target):
         return None
     try:
         return ctypes.CDLL(str(target))
@@ -125,8 +147,10 @@ def _load_verified(target: Path) -> ctypes.CDLL | None:
         return None
 
 
-def _compile(cc: str, flags: list[str], target: Path) -> str | None:
-    """Builds into a temporary file and renames it (and its digest) into place.
+def _compile(cc: str, flags: list[str], target: Path, sources: tuple[str, ...] = _SOURCES
+             ) -> str | None:
+    """Builds ``sources`` (of ``_CSRC``) into a temporary file and renames it (and its
+    digest) into place.
 
     Returns None on success, else the compiler's complaint.
     """
@@ -141,7 +165,7 @@ def _compile(cc: str, flags: list[str], target: Path) -> str | None:
     os.close(fd)
     try:
         proc = subprocess.run(
-            [cc, *flags, *(str(_CSRC / s) for s in _SOURCES), "-o", tmp, "-lm"],
+            [cc, *flags, *(str(_CSRC / s) for s in sources), "-o", tmp, "-lm"],
             capture_output=True,
             text=True,
         )
@@ -199,11 +223,72 @@ def _build() -> ctypes.CDLL:
                 errors.append(f"{target}: {e}")
                 continue
         _declare(lib)
+        _use_pycall(lib, cc)
         global _lib_path, _build_command
         _lib_path = target
         _build_command = " ".join([cc, *flags])
         return lib
     raise RuntimeError("compilation failed: " + " | ".join(errors))
+
+
+def _use_pycall(lib: ctypes.CDLL, cc: str) -> None:
+    """Points the small calls' entry points (``_ONE32``, ...) at the C-API module's
+    wrappers of ``lib``'s kernels, building the module (cached like the library) if needed;
+    where it cannot be built or loaded they stay ctypes functions, and ``_calls`` says why.
+    An optimisation only: nothing is raised or warned."""
+    global _calls
+    try:
+        mod = _pycall_module(cc)
+    except _NoPycall as why:
+        _calls = f"ctypes ({why})"
+        return
+    mod.init(tuple(ctypes.cast(getattr(lib, name), ctypes.c_void_p).value
+                   for name in _PYCALL_KERNELS))
+    global _FWD32, _FWD64, _ONE32, _ONE64, _SMOOTH_ONE32, _SMOOTH_ONE64
+    _ONE32, _ONE64 = mod.orca_hard_fwd_one_f32, mod.orca_hard_fwd_one_f64
+    _FWD32, _FWD64 = mod.orca_hard_fwd_f32, mod.orca_hard_fwd_f64
+    _SMOOTH_ONE32 = mod.orca_smooth_fwd_one_f32_small
+    _SMOOTH_ONE64 = mod.orca_smooth_fwd_one_f64_small
+    _calls = "C-API"
+
+
+class _NoPycall(Exception):
+    """Why the C-API module is not used (its message goes into ``_calls``)."""
+
+
+def _pycall_module(cc: str):
+    """The compiled ``_csrc/pycall.c`` module, loaded; raises :class:`_NoPycall`."""
+    if os.environ.get("ORCA_TORCH_PYCALL", "1") == "0":
+        raise _NoPycall("disabled by ORCA_TORCH_PYCALL=0")
+    src = _CSRC / _PYCALL
+    include = sysconfig.get_paths().get("include") or ""
+    if not src.is_file():
+        raise _NoPycall(f"{src} is missing")
+    if not (Path(include) / "Python.h").is_file():
+        raise _NoPycall(
+            f"no Python.h in {include or 'the interpreter include folder'}: install the Python "
+            f"headers (Debian/Ubuntu: python3-dev) for ~1 us less per small call")
+    suffix = importlib.machinery.EXTENSION_SUFFIXES[0]
+    flags = ["-O2", "-fPIC", "-shared", f"-I{include}"]
+    key = hashlib.sha256(b"\0".join([
+        src.read_bytes(), " ".join([cc, *flags, suffix, sys.version, platform.machine(),
+                                    platform.node()]).encode()])).hexdigest()[:16]
+    target = _cache_dir() / f"orca_pycall_{key}{suffix}"
+    if not _verified(target):
+        try:
+            err = _compile(cc, flags, target, sources=(_PYCALL,))
+        except RuntimeError as e:  # an unwritable cache folder
+            raise _NoPycall(str(e)) from e
+        if err is not None:
+            raise _NoPycall(err)
+    try:
+        loader = importlib.machinery.ExtensionFileLoader("_orca_pycall", str(target))
+        spec = importlib.util.spec_from_file_location("_orca_pycall", target, loader=loader)
+        mod = importlib.util.module_from_spec(spec)
+        loader.exec_module(mod)
+    except (ImportError, OSError) as err:
+        raise _NoPycall(f"{target} does not load: {err}") from err
+    return mod
 
 
 def library_path() -> Path | None:
@@ -311,12 +396,16 @@ class NativeInfo:
         library: the compiled library's path in the cache folder.
         build: the compiler and flags it was built with (``-march=native``, or the value of
             ``$ORCA_TORCH_MARCH``, when the tuned build worked, else the portable flags).
+        calls: how single rollouts' and small batches' calls reach the kernels: ``"C-API"``
+            (the small extension of ``_csrc/pycall.c``), or ``"ctypes (<why not>)"``, e.g.
+            without the Python headers (about 1 us more a call); None when unavailable.
     """
 
     available: bool
     reason: str | None
     library: Path | None
     build: str | None
+    calls: str | None = None
 
     @property
     def backend(self) -> str:
@@ -327,7 +416,8 @@ class NativeInfo:
 def info() -> NativeInfo:
     """:class:`NativeInfo` of this process (compiles the kernels on the first call)."""
     lib = _load()
-    return NativeInfo(lib is not None, _error, _lib_path, _build_command)
+    return NativeInfo(lib is not None, _error, _lib_path, _build_command,
+                      _calls if lib is not None else None)
 
 
 def available() -> bool:
@@ -417,6 +507,7 @@ _FWD32 = _FWD64 = _ONE32 = _ONE64 = _SMOOTH_ONE32 = _SMOOTH_ONE64 = None
 # writing through its pointer would crash
 _CPU = torch.device("cpu")
 _modes = torch._C._len_torch_function_stack  # active torch function modes (0 normally)
+_empty, _default_dtype, _T32 = torch.empty, torch.get_default_dtype, torch.float32
 
 
 def _empty_out(dtype: torch.dtype, *size: int) -> Tensor:
@@ -438,18 +529,20 @@ def orca_hard_fast(cost: Tensor, scale: float, want_exp: bool, shape=None, dtype
     ``dtype``: the cost's, where the caller has read them already."""
     M, T, N = cost.shape if shape is None else shape
     dtype = cost.dtype if dtype is None else dtype
-    if dtype is torch.float32:
-        fn, one, end = _FWD32, _ONE32, M - M % 32
+    f32 = dtype is _T32
+    # (_empty_out, inline: at one rollout each Python call is ~5% of the whole)
+    if dtype is _default_dtype() and not _modes():
+        out = _empty(M, T)
     else:
-        fn, one, end = _FWD64, _ONE64, M - M % 16
-    out = _empty_out(dtype, M, T)
-    if M == 1:  # one rollout: the six-argument entry (ctypes costs ~80 ns an argument)
-        rc = one(cost.data_ptr(), T, N, scale, out.data_ptr(), want_exp)
+        out = _empty((M, T), dtype=dtype, device=_CPU)
+    if M == 1:  # one rollout: the six-argument entry
+        rc = (_ONE32 if f32 else _ONE64)(cost.data_ptr(), T, N, scale, out.data_ptr(),
+                                         want_exp)
     else:
-        work = M * T * N
-        rc = fn(
-            cost.data_ptr(), M, T, N, None, None, scale, out.data_ptr(), None, end, want_exp,
-            torch.get_num_threads() if work >= THREAD_MIN_WORK else 1,
+        rc = (_FWD32 if f32 else _FWD64)(
+            cost.data_ptr(), M, T, N, None, None, scale, out.data_ptr(), None,
+            M - M % (32 if f32 else 16), want_exp,
+            torch.get_num_threads() if M * T * N >= THREAD_MIN_WORK else 1,
         )
     if rc > 1:
         _check_rc(rc, "ORCA")

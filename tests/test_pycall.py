@@ -1,0 +1,223 @@
+"""The C-API entry points (``_csrc/pycall.c``) that single rollouts and small batches call
+instead of ctypes: the same kernels, the same bits, the same argument rules, the GIL
+released, and ctypes again where the Python headers are missing."""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import subprocess
+import sys
+import sysconfig
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from orca_torch.functional import _native
+
+pytestmark = pytest.mark.skipif(not _native.available(), reason="native kernels unavailable")
+HEADERS = (Path(sysconfig.get_paths().get("include") or "/nonexistent") / "Python.h").is_file()
+needs_headers = pytest.mark.skipif(not HEADERS, reason="no Python headers here")
+
+
+def _module():
+    mod = sys.modules.get("_orca_pycall") or getattr(_native._ONE32, "__self__", None)
+    assert mod is not None and mod.__name__ == "_orca_pycall", _native._ONE32
+    return mod
+
+
+def _ctypes_fn(name: str):
+    """The same kernel through ctypes (the loaded library, with _native's argtypes)."""
+    return getattr(_native._load(), name)
+
+
+@needs_headers
+def test_small_calls_go_through_the_c_api_where_the_headers_exist():
+    assert _native.info().calls == "C-API"
+    for fn in (_native._ONE32, _native._ONE64, _native._FWD32, _native._FWD64,
+               _native._SMOOTH_ONE32, _native._SMOOTH_ONE64):
+        assert type(fn).__name__ == "builtin_function_or_method", fn
+        assert not isinstance(fn, ctypes._CFuncPtr)
+
+
+def _cases(seed: int):
+    g = torch.Generator().manual_seed(seed)
+    for _ in range(6):
+        T = int(torch.randint(1, 70, (1,), generator=g))
+        N = int(torch.randint(1, 40, (1,), generator=g))
+        for dtype in (torch.float32, torch.float64):
+            cost = torch.rand(T, N, generator=g, dtype=dtype) * 3
+            yield T, N, dtype, cost
+    cost = torch.rand(20, 9, dtype=torch.float64)
+    cost[7, 3] = float("nan")  # the kernels' "bad" return code 1
+    yield 20, 9, torch.float64, cost
+    yield 20, 9, torch.float32, cost.float()
+
+
+@needs_headers
+@pytest.mark.parametrize("seed", [0, 1])
+def test_every_wrapped_kernel_gives_ctypes_bits_and_return_codes(seed):
+    mod = _module()
+    for T, N, dtype, cost in _cases(seed):
+        suf = "f32" if dtype == torch.float32 else "f64"
+        scale = -1.0 / 3.0  # rounded to float for float32 by both
+        for want_exp in (True, False, 1, 0):
+            outs = []
+            for fn in (getattr(mod, f"orca_hard_fwd_one_{suf}"),
+                       _ctypes_fn(f"orca_hard_fwd_one_{suf}")):
+                out = torch.full((T,), 7.0, dtype=dtype)
+                rc = fn(cost.data_ptr(), T, N, scale, out.data_ptr(), want_exp)
+                outs.append((rc, out))
+            assert outs[0][0] == outs[1][0] and outs[0][1].view(-1).numpy().tobytes() == \
+                outs[1][1].view(-1).numpy().tobytes()
+            outs = []
+            for fn in (getattr(mod, f"orca_smooth_fwd_one_{suf}_small"),
+                       _ctypes_fn(f"orca_smooth_fwd_one_{suf}_small")):
+                out = torch.full((T,), 7.0, dtype=dtype)
+                rc = fn(cost.data_ptr(), T, N, 0.7, 0.1, out.data_ptr(), want_exp)
+                outs.append((rc, out))
+            assert outs[0][0] == outs[1][0]
+            assert outs[0][1].numpy().tobytes() == outs[1][1].numpy().tobytes()
+        # the batch entry, with lengths and without, 1 and 2 threads
+        M = 5
+        batch = cost.expand(M, T, N).contiguous() * torch.linspace(0.5, 1.5, M,
+                                                                    dtype=dtype)[:, None, None]
+        nlen = torch.randint(1, N + 1, (M,), dtype=torch.int64)
+        tlen = torch.randint(1, T + 1, (M,), dtype=torch.int64)
+        for lens in ((None, None), (nlen, tlen)):
+            ptrs = [None if x is None else x.data_ptr() for x in lens]
+            for threads in (1, 2):
+                outs = []
+                for fn in (getattr(mod, f"orca_hard_fwd_{suf}"),
+                           _ctypes_fn(f"orca_hard_fwd_{suf}")):
+                    out = torch.full((M, T), 7.0, dtype=dtype)
+                    rc = fn(batch.data_ptr(), M, T, N, *ptrs, -1.0, out.data_ptr(), None, 0,
+                            True, threads)
+                    outs.append((rc, out))
+                assert outs[0][0] == outs[1][0]
+                assert outs[0][1].numpy().tobytes() == outs[1][1].numpy().tobytes()
+
+
+@needs_headers
+def test_bad_sizes_get_the_kernels_refusal_and_nothing_is_written():
+    mod = _module()
+    out = torch.full((3,), 7.0)
+    cost = torch.rand(3, 4)
+    for fn in (mod.orca_hard_fwd_one_f32, _ctypes_fn("orca_hard_fwd_one_f32")):
+        assert fn(cost.data_ptr(), 0, 4, -1.0, out.data_ptr(), True) == 3
+    assert torch.equal(out, torch.full((3,), 7.0))
+    bad_len = torch.tensor([9], dtype=torch.int64)  # > N
+    assert mod.orca_hard_fwd_f32(cost.data_ptr(), 1, 3, 4, bad_len.data_ptr(), None, -1.0,
+                                 out.data_ptr(), None, 0, True, 1) == 3
+    assert torch.equal(out, torch.full((3,), 7.0))
+
+
+@needs_headers
+def test_wrong_arguments_are_type_errors_that_name_the_argument_before_any_call():
+    mod = _module()
+    out = torch.full((3,), 7.0)
+    cost = torch.rand(3, 4)
+    p, q = cost.data_ptr(), out.data_ptr()
+    with pytest.raises(TypeError, match="takes 6 arguments .5 given"):
+        mod.orca_hard_fwd_one_f32(p, 3, 4, -1.0, q)
+    with pytest.raises(TypeError, match="argument 2: expected an int, got float"):
+        mod.orca_hard_fwd_one_f32(p, 3.0, 4, -1.0, q, True)
+    with pytest.raises(TypeError, match="argument 1: expected an int address or None, got str"):
+        mod.orca_hard_fwd_one_f32("p", 3, 4, -1.0, q, True)
+    with pytest.raises(TypeError, match="argument 4: expected a number, got str"):
+        mod.orca_hard_fwd_one_f32(p, 3, 4, "x", q, True)
+    with pytest.raises(OverflowError, match="argument 6"):
+        mod.orca_hard_fwd_one_f32(p, 3, 4, -1.0, q, 1 << 40)
+    with pytest.raises(OverflowError):
+        mod.orca_smooth_fwd_one_f32_small(p, 1 << 70, 4, 1.0, 0.1, q, True)
+    with pytest.raises(TypeError, match="init expects a tuple of 6"):
+        mod.init((1, 2))
+    assert torch.equal(out, torch.full((3,), 7.0))
+
+
+@needs_headers
+def test_a_long_call_releases_the_gil():
+    """The main thread keeps running while another thread is inside a ~0.1 s kernel."""
+    T = N = 3000
+    cost = torch.rand(T, N)
+    out = torch.empty(T)
+    fn = _native._ONE32
+    t0 = time.perf_counter()
+    fn(cost.data_ptr(), T, N, -1.0, out.data_ptr(), True)
+    alone = time.perf_counter() - t0
+    worker = threading.Thread(target=fn, args=(cost.data_ptr(), T, N, -1.0, out.data_ptr(), True))
+    ticks = 0
+    worker.start()
+    while worker.is_alive():
+        ticks += 1
+        time.sleep(0)  # (a held GIL would keep this loop from running until the call ends)
+    worker.join()
+    assert ticks > 20, (ticks, alone)
+
+
+def _child(code: str, env: dict) -> str:
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc.stdout
+
+
+PROBE = (
+    "import torch, hashlib\n"
+    "from orca_torch.functional import orca_rewards, native_info\n"
+    "g = torch.Generator().manual_seed(3)\n"
+    "c = [torch.rand(1, 40, 17, generator=g), torch.rand(6, 40, 17, generator=g,\n"
+    "      dtype=torch.float64), torch.rand(40, 17, generator=g)]\n"
+    "r = [orca_rewards(c[0]), orca_rewards(c[1], log=True), orca_rewards(c[2], smooth=0.1),\n"
+    "     orca_rewards(c[0].double(), smooth=0.2, log=True)]\n"
+    "print('CALLS', native_info().calls)\n"
+    "print('BITS', hashlib.sha256(b''.join(x.numpy().tobytes() for x in r)).hexdigest())\n"
+)
+
+
+def _parse(out: str) -> tuple[str, str]:
+    lines = dict(line.split(" ", 1) for line in out.splitlines() if " " in line)
+    return lines["CALLS"], lines["BITS"]
+
+
+@needs_headers
+def test_without_headers_or_when_disabled_the_same_rewards_come_through_ctypes(tmp_path):
+    env = dict(os.environ, ORCA_TORCH_CACHE=str(tmp_path / "cache"))
+    env.pop("ORCA_TORCH_PYCALL", None)
+    calls, bits = _parse(_child(PROBE, env))
+    assert calls == "C-API"
+    calls_off, bits_off = _parse(_child(PROBE, dict(env, ORCA_TORCH_PYCALL="0")))
+    assert calls_off == "ctypes (disabled by ORCA_TORCH_PYCALL=0)" and bits_off == bits
+    no_headers = (
+        "import sysconfig\n"
+        "_real = sysconfig.get_paths\n"
+        f"sysconfig.get_paths = lambda *a, **k: dict(_real(*a, **k), include={str(tmp_path)!r})\n"
+    )
+    calls_nh, bits_nh = _parse(_child(no_headers + PROBE, env))
+    assert calls_nh.startswith("ctypes (no Python.h in ") and "python3-dev" in calls_nh
+    assert bits_nh == bits
+
+
+@needs_headers
+def test_a_damaged_cached_module_is_rebuilt(tmp_path):
+    env = dict(os.environ, ORCA_TORCH_CACHE=str(tmp_path))
+    env.pop("ORCA_TORCH_PYCALL", None)
+    assert _parse(_child(PROBE, env))[0] == "C-API"
+    built, = tmp_path.glob("orca_pycall_*.so")
+    digest = built.with_name(built.name + ".sha256")
+    good = built.read_bytes()
+    assert digest.read_text().strip() == hashlib.sha256(good).hexdigest()
+    built.write_bytes(good[: len(good) // 2])  # truncated: loaded, it could crash
+    assert _parse(_child(PROBE, env))[0] == "C-API"
+    assert hashlib.sha256(built.read_bytes()).hexdigest() == digest.read_text().strip()
+    assert len(built.read_bytes()) > len(good) // 2
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_info_says_how_small_calls_are_made():
+    calls = _native.info().calls
+    assert calls == "C-API" or calls.startswith("ctypes ("), calls
