@@ -39,7 +39,7 @@ def _ctypes_fn(name: str):
 def test_small_calls_go_through_the_c_api_where_the_headers_exist():
     assert _native.info().calls == "C-API"
     for fn in (_native._ONE32, _native._ONE64, _native._FWD32, _native._FWD64,
-               _native._SMOOTH_ONE32, _native._SMOOTH_ONE64):
+               _native._SMOOTH_ONE32, _native._SMOOTH_ONE64, _native._BWD32, _native._BWD64):
         assert type(fn).__name__ == "builtin_function_or_method", fn
         assert not isinstance(fn, ctypes._CFuncPtr)
 
@@ -100,6 +100,22 @@ def test_every_wrapped_kernel_gives_ctypes_bits_and_return_codes(seed):
                     outs.append((rc, out))
                 assert outs[0][0] == outs[1][0]
                 assert outs[0][1].numpy().tobytes() == outs[1][1].numpy().tobytes()
+            # the backward from the kept choices (of a ctypes forward), both ways
+            choices = torch.zeros(_native.choice_bytes(M, T, N, dtype), dtype=torch.uint8)
+            out = torch.empty(M, T, dtype=dtype)
+            end = _native._lane_end(M, dtype)
+            assert _ctypes_fn(f"orca_hard_fwd_{suf}")(
+                batch.data_ptr(), M, T, N, *ptrs, -1.0, out.data_ptr(), choices.data_ptr(), end,
+                False, 1) in (0, 1)
+            gin = torch.randn(M, T, dtype=dtype)
+            grads = []
+            for fn in (getattr(mod, f"orca_hard_bwd_{suf}"), _ctypes_fn(f"orca_hard_bwd_{suf}")):
+                grad = torch.full((M, T, N), 7.0, dtype=dtype)
+                rc = fn(gin.data_ptr(), M, T, N, *ptrs, -1.0, choices.data_ptr(), end,
+                        grad.data_ptr(), 2)
+                grads.append((rc, grad))
+            assert grads[0][0] == grads[1][0] == 0
+            assert grads[0][1].numpy().tobytes() == grads[1][1].numpy().tobytes()
 
 
 @needs_headers
@@ -134,7 +150,7 @@ def test_wrong_arguments_are_type_errors_that_name_the_argument_before_any_call(
         mod.orca_hard_fwd_one_f32(p, 3, 4, -1.0, q, 1 << 40)
     with pytest.raises(OverflowError):
         mod.orca_smooth_fwd_one_f32_small(p, 1 << 70, 4, 1.0, 0.1, q, True)
-    with pytest.raises(TypeError, match="init expects a tuple of 6"):
+    with pytest.raises(TypeError, match="init expects a tuple of 8"):
         mod.init((1, 2))
     assert torch.equal(out, torch.full((3,), 7.0))
 

@@ -56,7 +56,7 @@ _PYCALL = "pycall.c"
 # the kernels it wraps, in its init()'s order
 _PYCALL_KERNELS = ("orca_hard_fwd_one_f32", "orca_hard_fwd_one_f64", "orca_hard_fwd_f32",
                    "orca_hard_fwd_f64", "orca_smooth_fwd_one_f32_small",
-                   "orca_smooth_fwd_one_f64_small")
+                   "orca_smooth_fwd_one_f64_small", "orca_hard_bwd_f32", "orca_hard_bwd_f64")
 # -fno-trapping-math: the kernels never read the floating-point exception flags, and without
 # it GCC keeps the selects around exp/log1p as branches on CPUs without AVX-512 masks, which
 # leaves the smooth loops unvectorised (4-6x slower on AVX2; benchmarks/smooth_isa.py). It
@@ -244,8 +244,9 @@ def _use_pycall(lib: ctypes.CDLL, cc: str) -> None:
         return
     mod.init(tuple(ctypes.cast(getattr(lib, name), ctypes.c_void_p).value
                    for name in _PYCALL_KERNELS))
-    global _FWD32, _FWD64, _ONE32, _ONE64, _SMOOTH_ONE32, _SMOOTH_ONE64
+    global _FWD32, _FWD64, _ONE32, _ONE64, _SMOOTH_ONE32, _SMOOTH_ONE64, _BWD32, _BWD64
     _ONE32, _ONE64 = mod.orca_hard_fwd_one_f32, mod.orca_hard_fwd_one_f64
+    _BWD32, _BWD64 = mod.orca_hard_bwd_f32, mod.orca_hard_bwd_f64
     _FWD32, _FWD64 = mod.orca_hard_fwd_f32, mod.orca_hard_fwd_f64
     _SMOOTH_ONE32 = mod.orca_smooth_fwd_one_f32_small
     _SMOOTH_ONE64 = mod.orca_smooth_fwd_one_f64_small
@@ -339,7 +340,8 @@ def _declare(lib: ctypes.CDLL) -> None:
         fn = getattr(lib, f"euclid_bwd_{suf}")
         fn.restype = _INT
         fn.argtypes = [_P, _I64, _P, _I64, _I64, _P, _P, _P, _INT]
-    global _FWD32, _FWD64, _ONE32, _ONE64, _SMOOTH_ONE32, _SMOOTH_ONE64
+    global _FWD32, _FWD64, _ONE32, _ONE64, _SMOOTH_ONE32, _SMOOTH_ONE64, _BWD32, _BWD64
+    _BWD32, _BWD64 = lib.orca_hard_bwd_f32, lib.orca_hard_bwd_f64
     _SMOOTH_ONE32 = lib.orca_smooth_fwd_one_f32_small
     _SMOOTH_ONE64 = lib.orca_smooth_fwd_one_f64_small
     _FWD32, _FWD64 = lib.orca_hard_fwd_f32, lib.orca_hard_fwd_f64
@@ -501,7 +503,7 @@ def _check_rc(rc: int, what: str) -> None:
 
 
 # ------------------------------------------------------------------------------ ORCA, hard
-_FWD32 = _FWD64 = _ONE32 = _ONE64 = _SMOOTH_ONE32 = _SMOOTH_ONE64 = None
+_FWD32 = _FWD64 = _ONE32 = _ONE64 = _SMOOTH_ONE32 = _SMOOTH_ONE64 = _BWD32 = _BWD64 = None
 # every buffer a kernel writes is made on the CPU explicitly: under
 # torch.set_default_device("cuda") (or "meta") a bare torch.empty is not, and a kernel
 # writing through its pointer would crash
@@ -611,7 +613,8 @@ def orca_hard(
     ``want_exp``, padded steps ``-inf`` (0); ``choices`` the backward's uint8 buffer (or
     None); ``bad`` True when a valid entry of ``cost * scale`` or a result was not finite.
     """
-    lib = _lib or _load()
+    if _lib is None:
+        _load()
     M, T, N = cost.shape
     f64 = cost.dtype == torch.float64
     W = 16 if f64 else 32
@@ -620,7 +623,7 @@ def orca_hard(
     ch = None
     if keep_choices:
         ch = empty_big((choice_bytes(M, T, N, cost.dtype),), torch.uint8)
-    fn = lib.orca_hard_fwd_f64 if f64 else lib.orca_hard_fwd_f32
+    fn = _FWD64 if f64 else _FWD32
     work = M * T * N
     rc = fn(
         cost.data_ptr(), M, T, N, _ptr(n), _ptr(t), scale, out.data_ptr(),
@@ -635,11 +638,12 @@ def orca_hard_backward(
     grad_out: Tensor, n: Tensor | None, t: Tensor | None, scale: float, choices: Tensor, N: int
 ) -> Tensor:
     """Gradient ``(M, T, N)`` of the cost from the log rewards' gradient ``(M, T)``."""
-    lib = _lib or _load()
+    if _lib is None:
+        _load()
     M, T = grad_out.shape
     f64 = grad_out.dtype == torch.float64
     grad = empty_big((M, T, N), grad_out.dtype)
-    fn = lib.orca_hard_bwd_f64 if f64 else lib.orca_hard_bwd_f32
+    fn = _BWD64 if f64 else _BWD32
     rc = fn(
         grad_out.data_ptr(), M, T, N, _ptr(n), _ptr(t), scale, choices.data_ptr(),
         _lane_end(M, grad_out.dtype), grad.data_ptr(), _threads(M * T * N),

@@ -22,6 +22,10 @@ typedef int (*hard_fwd_f32_t)(const float *, int64_t, int64_t, int64_t, const in
                               const int64_t *, float, float *, void *, int64_t, int, int);
 typedef int (*hard_fwd_f64_t)(const double *, int64_t, int64_t, int64_t, const int64_t *,
                               const int64_t *, double, double *, void *, int64_t, int, int);
+typedef int (*hard_bwd_f32_t)(const float *, int64_t, int64_t, int64_t, const int64_t *,
+                              const int64_t *, float, const void *, int64_t, float *, int);
+typedef int (*hard_bwd_f64_t)(const double *, int64_t, int64_t, int64_t, const int64_t *,
+                              const int64_t *, double, const void *, int64_t, double *, int);
 typedef int (*smooth_one_f32_t)(const float *, int64_t, int64_t, float, float, float *, int);
 typedef int (*smooth_one_f64_t)(const double *, int64_t, int64_t, double, double, double *,
                                 int);
@@ -33,7 +37,9 @@ static hard_fwd_f32_t k_hard_fwd_f32;
 static hard_fwd_f64_t k_hard_fwd_f64;
 static smooth_one_f32_t k_smooth_one_f32;
 static smooth_one_f64_t k_smooth_one_f64;
-#define N_KERNELS 6
+static hard_bwd_f32_t k_hard_bwd_f32;
+static hard_bwd_f64_t k_hard_bwd_f64;
+#define N_KERNELS 8
 
 static int arg_ptr(PyObject *o, void **p, int i) {
   if (o == Py_None) {
@@ -138,6 +144,29 @@ static int check_call(Py_ssize_t n, Py_ssize_t want, const void *kernel, const c
     return PyLong_FromLong(rc);                                                              \
   }
 
+/* (gin, M, T, N, nlen, tlen, scale, choices, lane_end, grad, n_threads) */
+#define HARD_BWD(SUF, REAL)                                                                  \
+  static PyObject *py_hard_bwd_##SUF(PyObject *self, PyObject *const *a, Py_ssize_t n) {    \
+    (void)self;                                                                              \
+    void *gin, *nlen, *tlen, *choices, *grad;                                                \
+    int64_t M, T, N, lane_end;                                                               \
+    double scale;                                                                            \
+    int n_threads, rc;                                                                       \
+    if (check_call(n, 11, (const void *)k_hard_bwd_##SUF, "orca_hard_bwd_" #SUF) ||         \
+        arg_ptr(a[0], &gin, 0) || arg_i64(a[1], &M, 1) || arg_i64(a[2], &T, 2) ||            \
+        arg_i64(a[3], &N, 3) || arg_ptr(a[4], &nlen, 4) || arg_ptr(a[5], &tlen, 5) ||        \
+        arg_real(a[6], &scale, 6) || arg_ptr(a[7], &choices, 7) ||                           \
+        arg_i64(a[8], &lane_end, 8) || arg_ptr(a[9], &grad, 9) ||                            \
+        arg_int(a[10], &n_threads, 10))                                                      \
+      return NULL;                                                                           \
+    Py_BEGIN_ALLOW_THREADS                                                                   \
+    rc = k_hard_bwd_##SUF((const REAL *)gin, M, T, N, (const int64_t *)nlen,                 \
+                          (const int64_t *)tlen, (REAL)scale, choices, lane_end, (REAL *)grad, \
+                          n_threads);                                                        \
+    Py_END_ALLOW_THREADS                                                                     \
+    return PyLong_FromLong(rc);                                                              \
+  }
+
 /* (cost, T, N, tau, gamma, out, want_exp) */
 #define SMOOTH_ONE(SUF, REAL)                                                                \
   static PyObject *py_smooth_one_##SUF(PyObject *self, PyObject *const *a, Py_ssize_t n) {  \
@@ -165,9 +194,11 @@ HARD_FWD(f32, float)
 HARD_FWD(f64, double)
 SMOOTH_ONE(f32, float)
 SMOOTH_ONE(f64, double)
+HARD_BWD(f32, float)
+HARD_BWD(f64, double)
 
 /* init((addresses of orca_hard_fwd_one_f32, _f64, orca_hard_fwd_f32, _f64,
- *       orca_smooth_fwd_one_f32_small, _f64_small)) */
+ *       orca_smooth_fwd_one_f32_small, _f64_small, orca_hard_bwd_f32, _f64)) */
 static PyObject *py_init(PyObject *self, PyObject *arg) {
   (void)self;
   if (!PyTuple_Check(arg) || PyTuple_GET_SIZE(arg) != N_KERNELS) {
@@ -188,6 +219,8 @@ static PyObject *py_init(PyObject *self, PyObject *arg) {
   k_hard_fwd_f64 = (hard_fwd_f64_t)p[3];
   k_smooth_one_f32 = (smooth_one_f32_t)p[4];
   k_smooth_one_f64 = (smooth_one_f64_t)p[5];
+  k_hard_bwd_f32 = (hard_bwd_f32_t)p[6];
+  k_hard_bwd_f64 = (hard_bwd_f64_t)p[7];
   Py_RETURN_NONE;
 }
 
@@ -200,6 +233,8 @@ static PyMethodDef methods[] = {
     FAST("orca_hard_fwd_f64", py_hard_fwd_f64),
     FAST("orca_smooth_fwd_one_f32_small", py_smooth_one_f32),
     FAST("orca_smooth_fwd_one_f64_small", py_smooth_one_f64),
+    FAST("orca_hard_bwd_f32", py_hard_bwd_f32),
+    FAST("orca_hard_bwd_f64", py_hard_bwd_f64),
     {NULL, NULL, 0, NULL},
 };
 #undef FAST
