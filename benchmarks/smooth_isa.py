@@ -73,7 +73,7 @@ def build(cc: str, extra: list[str], tmp: Path, name: str) -> ctypes.CDLL:
 def use(lib: ctypes.CDLL) -> None:
     _native._lib = lib
     _native._tried = True
-    _native._FWD32, _native._FWD64 = lib.orca_hard_fwd_f32, lib.orca_hard_fwd_f64
+    _native._declare(lib)  # every entry point of _native on this build (through ctypes)
 
 
 def smooth_fwd(cost):

@@ -82,40 +82,44 @@ def test_every_wrapped_kernel_gives_ctypes_bits_and_return_codes(seed):
                 outs.append((rc, out))
             assert outs[0][0] == outs[1][0]
             assert outs[0][1].numpy().tobytes() == outs[1][1].numpy().tobytes()
-        # the batch entry, with lengths and without, 1 and 2 threads
-        M = 5
-        batch = cost.expand(M, T, N).contiguous() * torch.linspace(0.5, 1.5, M,
-                                                                    dtype=dtype)[:, None, None]
-        nlen = torch.randint(1, N + 1, (M,), dtype=torch.int64)
-        tlen = torch.randint(1, T + 1, (M,), dtype=torch.int64)
-        for lens in ((None, None), (nlen, tlen)):
-            ptrs = [None if x is None else x.data_ptr() for x in lens]
-            for threads in (1, 2):
-                outs = []
-                for fn in (getattr(mod, f"orca_hard_fwd_{suf}"),
-                           _ctypes_fn(f"orca_hard_fwd_{suf}")):
-                    out = torch.full((M, T), 7.0, dtype=dtype)
-                    rc = fn(batch.data_ptr(), M, T, N, *ptrs, -1.0, out.data_ptr(), None, 0,
-                            True, threads)
-                    outs.append((rc, out))
-                assert outs[0][0] == outs[1][0]
-                assert outs[0][1].numpy().tobytes() == outs[1][1].numpy().tobytes()
-            # the backward from the kept choices (of a ctypes forward), both ways
-            choices = torch.zeros(_native.choice_bytes(M, T, N, dtype), dtype=torch.uint8)
-            out = torch.empty(M, T, dtype=dtype)
-            end = _native._lane_end(M, dtype)
-            assert _ctypes_fn(f"orca_hard_fwd_{suf}")(
-                batch.data_ptr(), M, T, N, *ptrs, -1.0, out.data_ptr(), choices.data_ptr(), end,
-                False, 1) in (0, 1)
-            gin = torch.randn(M, T, dtype=dtype)
-            grads = []
-            for fn in (getattr(mod, f"orca_hard_bwd_{suf}"), _ctypes_fn(f"orca_hard_bwd_{suf}")):
-                grad = torch.full((M, T, N), 7.0, dtype=dtype)
-                rc = fn(gin.data_ptr(), M, T, N, *ptrs, -1.0, choices.data_ptr(), end,
-                        grad.data_ptr(), 2)
-                grads.append((rc, grad))
-            assert grads[0][0] == grads[1][0] == 0
-            assert grads[0][1].numpy().tobytes() == grads[1][1].numpy().tobytes()
+        # the batch entry: a tail only (M = 5) and lane blocks with a tail (M = 37), with
+        # lengths and without, both result kinds, 1 and 2 threads, and the backward
+        for M in (5, 37):
+            _check_batch(mod, suf, cost, M, scale)
+
+
+def _check_batch(mod, suf: str, cost: torch.Tensor, M: int, scale: float) -> None:
+    T, N = cost.shape
+    dtype = cost.dtype
+    end = _native._lane_end(M, dtype)
+    batch = cost.expand(M, T, N).contiguous() * torch.linspace(0.5, 1.5, M,
+                                                                dtype=dtype)[:, None, None]
+    nlen = torch.randint(1, N + 1, (M,), dtype=torch.int64)
+    tlen = torch.randint(1, T + 1, (M,), dtype=torch.int64)
+    for lens in ((None, None), (nlen, tlen)):
+        ptrs = [None if x is None else x.data_ptr() for x in lens]
+        for want_exp, threads in ((True, 1), (False, 2), (False, 1), (True, 2)):
+            outs = []
+            for fn in (getattr(mod, f"orca_hard_fwd_{suf}"), _ctypes_fn(f"orca_hard_fwd_{suf}")):
+                out = torch.full((M, T), 7.0, dtype=dtype)
+                choices = torch.zeros(_native.choice_bytes(M, T, N, dtype), dtype=torch.uint8)
+                rc = fn(batch.data_ptr(), M, T, N, *ptrs, scale, out.data_ptr(),
+                        choices.data_ptr(), end, want_exp, threads)
+                outs.append((rc, out, choices))
+            assert outs[0][0] == outs[1][0]
+            assert outs[0][1].numpy().tobytes() == outs[1][1].numpy().tobytes()
+            assert torch.equal(outs[0][2], outs[1][2])
+        # the backward from the kept choices, both ways
+        choices = outs[1][2]
+        gin = torch.randn(M, T, dtype=dtype)
+        grads = []
+        for fn in (getattr(mod, f"orca_hard_bwd_{suf}"), _ctypes_fn(f"orca_hard_bwd_{suf}")):
+            grad = torch.full((M, T, N), 7.0, dtype=dtype)
+            rc = fn(gin.data_ptr(), M, T, N, *ptrs, scale, choices.data_ptr(), end,
+                    grad.data_ptr(), 2)
+            grads.append((rc, grad))
+        assert grads[0][0] == grads[1][0] == 0
+        assert grads[0][1].numpy().tobytes() == grads[1][1].numpy().tobytes()
 
 
 @needs_headers
@@ -150,9 +154,26 @@ def test_wrong_arguments_are_type_errors_that_name_the_argument_before_any_call(
         mod.orca_hard_fwd_one_f32(p, 3, 4, -1.0, q, 1 << 40)
     with pytest.raises(OverflowError):
         mod.orca_smooth_fwd_one_f32_small(p, 1 << 70, 4, 1.0, 0.1, q, True)
+    with pytest.raises(OverflowError):  # (not "expected a number")
+        mod.orca_smooth_fwd_one_f32_small(p, 3, 4, 10 ** 400, 0.1, q, True)
     with pytest.raises(TypeError, match="init expects a tuple of 8"):
         mod.init((1, 2))
     assert torch.equal(out, torch.full((3,), 7.0))
+
+
+@needs_headers
+def test_integers_with_an_index_are_ints_as_for_ctypes():
+    import numpy as np
+
+    mod = _module()
+    cost = torch.rand(9, 4)
+    outs = []
+    for T, N in ((9, 4), (np.int64(9), torch.tensor(4))):
+        out = torch.full((9,), 7.0)
+        assert mod.orca_hard_fwd_one_f32(cost.data_ptr(), T, N, -0.5, out.data_ptr(),
+                                         True) == 0
+        outs.append(out)
+    assert torch.equal(outs[0], outs[1]) and not torch.equal(outs[0], torch.full((9,), 7.0))
 
 
 @needs_headers
@@ -237,3 +258,17 @@ def test_a_damaged_cached_module_is_rebuilt(tmp_path):
 def test_info_says_how_small_calls_are_made():
     calls = _native.info().calls
     assert calls == "C-API" or calls.startswith("ctypes ("), calls
+
+
+def test_any_failure_of_the_extension_leaves_the_kernels_on_ctypes(monkeypatch):
+    """An unexpected error while building, loading or initialising the extension (here an
+    OSError of the build) is no error of the kernels: they stay available through ctypes."""
+    def broken(cc):
+        raise OSError("[Errno 21] Is a directory: 'orca_pycall_x.so'")
+
+    monkeypatch.setattr(_native, "_pycall_module", broken)
+    monkeypatch.setattr(_native, "_calls", _native._calls)  # restored afterwards
+    before = _native._ONE32
+    _native._use_pycall(_native._load(), "cc")  # (returns: nothing raised)
+    assert _native._calls == "ctypes ([Errno 21] Is a directory: 'orca_pycall_x.so')"
+    assert _native._ONE32 is before and _native.available()

@@ -239,11 +239,11 @@ def _use_pycall(lib: ctypes.CDLL, cc: str) -> None:
     global _calls
     try:
         mod = _pycall_module(cc)
-    except _NoPycall as why:
+        mod.init(tuple(ctypes.cast(getattr(lib, name), ctypes.c_void_p).value
+                       for name in _PYCALL_KERNELS))
+    except Exception as why:  # noqa: BLE001 - any failure here leaves the ctypes calls
         _calls = f"ctypes ({why})"
         return
-    mod.init(tuple(ctypes.cast(getattr(lib, name), ctypes.c_void_p).value
-                   for name in _PYCALL_KERNELS))
     global _FWD32, _FWD64, _ONE32, _ONE64, _SMOOTH_ONE32, _SMOOTH_ONE64, _BWD32, _BWD64
     _ONE32, _ONE64 = mod.orca_hard_fwd_one_f32, mod.orca_hard_fwd_one_f64
     _BWD32, _BWD64 = mod.orca_hard_bwd_f32, mod.orca_hard_bwd_f64

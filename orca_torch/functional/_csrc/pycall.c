@@ -7,10 +7,11 @@
  *
  * The module holds no kernel code: init() receives the addresses of the kernel library's
  * functions (as ctypes loaded them), so both ways call the same machine code. Each wrapper
- * takes the positional arguments of its kernel in the kernel's order, converts them as
- * ctypes does with the same argtypes (a pointer: an int address or None; an integer: an
- * int or bool; a real: any number, rounded to float for the float32 kernels), releases the
- * GIL around the kernel, as ctypes does, and returns the kernel's int return code.
+ * takes the positional arguments of its kernel in the kernel's order (a pointer: an int
+ * address or None; an integer: an int, bool or anything with __index__; a real: any
+ * number, rounded to float for the float32 kernels, as ctypes rounds), releases the GIL
+ * around the kernel, as ctypes does, and returns the kernel's int return code. Unlike
+ * ctypes, an integer out of its C type's range is an OverflowError, not truncated.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -56,12 +57,20 @@ static int arg_ptr(PyObject *o, void **p, int i) {
 }
 
 static int arg_i64(PyObject *o, int64_t *v, int i) {
-  if (!PyLong_Check(o)) { /* (bool is an int) */
-    PyErr_Format(PyExc_TypeError, "argument %d: expected an int, got %.80s", i + 1,
-                 Py_TYPE(o)->tp_name);
-    return -1;
+  long long x;
+  if (PyLong_Check(o)) { /* (bool is an int) */
+    x = PyLong_AsLongLong(o);
+  } else { /* numpy integers, 0-dim integer tensors, ... */
+    PyObject *idx = PyNumber_Index(o);
+    if (!idx) {
+      PyErr_Clear();
+      PyErr_Format(PyExc_TypeError, "argument %d: expected an int, got %.80s", i + 1,
+                   Py_TYPE(o)->tp_name);
+      return -1;
+    }
+    x = PyLong_AsLongLong(idx);
+    Py_DECREF(idx);
   }
-  long long x = PyLong_AsLongLong(o);
   if (x == -1 && PyErr_Occurred()) return -1;
   *v = (int64_t)x;
   return 0;
@@ -82,6 +91,7 @@ static int arg_int(PyObject *o, int *v, int i) {
 static int arg_real(PyObject *o, double *v, int i) {
   double x = PyFloat_AsDouble(o);
   if (x == -1.0 && PyErr_Occurred()) {
+    if (!PyErr_ExceptionMatches(PyExc_TypeError)) return -1; /* e.g. an int beyond double */
     PyErr_Clear();
     PyErr_Format(PyExc_TypeError, "argument %d: expected a number, got %.80s", i + 1,
                  Py_TYPE(o)->tp_name);
