@@ -299,3 +299,58 @@ def test_sac_old_optimiser_state_resumes_on_the_fused_kernel():
     b.load_optim_state_dict(state)
     assert all(g["fused"] for opt in b.optimizers.values() for g in opt.param_groups)
     _assert_same_after_an_update(a, b, _sac_batch(seed=1))
+
+
+def _three_adams(agent):
+    """The optimisers of SACAgent before they became one Adam's groups."""
+    L, lr = agent.loss, agent.config.lr
+    return {"actor": torch.optim.Adam(list(L.actor_network_params.flatten_keys().values()),
+                                      lr=lr, fused=True),
+            "critic": torch.optim.Adam(list(L.qvalue_network_params.flatten_keys().values()),
+                                       lr=lr, fused=True),
+            "alpha": torch.optim.Adam([L.log_alpha], lr=lr, fused=True)}
+
+
+def test_sac_one_adam_is_the_three_adams_of_earlier_versions_bit_for_bit():
+    torch.manual_seed(0)
+    cfg = FAST_SAC.__class__(hidden=16, batch_size=32, lr=1e-3)
+    new, old = SACAgent(6, SPEC, cfg), SACAgent(6, SPEC, cfg)
+    old.load_state_dict(new.state_dict())
+    old.optimizers = _three_adams(old)
+    assert len(new.optimizers) == 1 and len(new.optimizer.param_groups) == 3
+    for i in range(4):
+        for agent in (new, old):
+            torch.manual_seed(100 + i)
+            agent.update(_sac_batch(seed=i))
+    for (name, x), y in zip(new.state_dict().items(), old.state_dict().values(), strict=True):
+        assert torch.equal(x, y), name
+
+
+def test_sac_checkpoint_of_three_adams_resumes_exactly_on_one():
+    """A checkpoint saved by the three-Adam agent (keys actor, critic, alpha) resumes on the
+    one-Adam agent as the three-Adam agent would have gone on, bit for bit."""
+    torch.manual_seed(0)
+    cfg = FAST_SAC.__class__(hidden=16, batch_size=32, lr=1e-3)
+    old = SACAgent(6, SPEC, cfg)
+    old.optimizers = _three_adams(old)
+    for i in range(3):
+        old.update(_sac_batch(seed=i))
+    buf = io.BytesIO()
+    torch.save({"weights": old.state_dict(), "optim": old.optim_state_dict()}, buf)
+    assert set(old.optim_state_dict()) == {"actor", "critic", "alpha"}
+    buf.seek(0)
+    saved = torch.load(buf, weights_only=False)
+    new = SACAgent(6, SPEC, cfg)
+    new.load_state_dict(saved["weights"])
+    new.load_optim_state_dict(saved["optim"])
+    steps = {int(s["step"]) for s in new.optimizer.state.values()}
+    assert steps == {3} and len(new.optimizer.state) == sum(
+        len(g["params"]) for g in new.optimizer.param_groups)
+    for i in range(3, 6):
+        for agent in (new, old):
+            torch.manual_seed(100 + i)
+            agent.update(_sac_batch(seed=i))
+    for (name, x), y in zip(new.state_dict().items(), old.state_dict().values(), strict=True):
+        assert torch.equal(x, y), name
+    with pytest.raises(KeyError, match="another agent"):
+        new.load_optim_state_dict({"actor": saved["optim"]["actor"]})

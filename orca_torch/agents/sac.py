@@ -55,6 +55,25 @@ class SACConfig:
     buffer_size: int = 1_000_000
 
 
+# the optimisers of a SACAgent's checkpoints before they became one Adam's groups, in order
+_OLD_OPTIMIZERS = ("actor", "critic", "alpha")
+
+
+def _merge_optimizer_states(states: list[dict]) -> dict:
+    """One optimiser ``state_dict`` whose param groups are those of ``states`` in turn (the
+    parameters renumbered after the groups before them)."""
+    groups, merged, offset = [], {}, 0
+    for sd in states:
+        index = {}
+        for group in sd["param_groups"]:
+            for p in group["params"]:
+                index[p] = offset + len(index)
+            groups.append({**group, "params": [index[p] for p in group["params"]]})
+        merged.update({index[p]: s for p, s in sd["state"].items()})
+        offset += len(index)
+    return {"state": merged, "param_groups": groups}
+
+
 FAST_SAC = SACConfig(hidden=256, lr=3e-4, batch_size=256, target_tau=0.005, update_every=1,
                      alpha_init=0.1)
 
@@ -74,8 +93,10 @@ class SACAgent(Agent):
         loss: the ``SACLoss``: it holds the parameters (the critics stacked on a leading
             dimension of 2), the target critics, ``log_alpha`` and the target entropy.
             :meth:`update` computes the same losses as ``loss(batch)`` with plain tensor ops
-            on these parameters (twin critics as one batched matmul a layer) and steps fused
-            Adams; :meth:`update_sacloss` is the same step through ``SACLoss`` itself.
+            on these parameters (twin critics as one batched matmul a layer) and steps the
+            fused Adam; :meth:`update_sacloss` is the same step through ``SACLoss`` itself.
+        optimizer: one Adam, a parameter group each for the actor, the critics and
+            ``log_alpha`` (``optimizers["sac"]``, what checkpoints hold).
     """
 
     uses_pixels = False
@@ -115,17 +136,23 @@ class SACAgent(Agent):
         _ = self.loss.target_entropy  # created lazily: make it part of the state dict now
         self.target_updater = SoftUpdate(self.loss, tau=config.target_tau)
         self._scale_map = actor_net[1]
-        # fused: Adam's arithmetic in one kernel per optimiser (the same update as the default
-        # for-loop Adam to float rounding, ~5x faster on CPU at these sizes)
-        self.opt_actor = torch.optim.Adam(
-            list(self.loss.actor_network_params.flatten_keys().values()), lr=config.lr,
-            fused=True)
-        self.opt_critic = torch.optim.Adam(
-            list(self.loss.qvalue_network_params.flatten_keys().values()), lr=config.lr,
-            fused=True)
-        self.opt_alpha = torch.optim.Adam([self.loss.log_alpha], lr=config.lr, fused=True)
-        self.optimizers = {"actor": self.opt_actor, "critic": self.opt_critic,
-                           "alpha": self.opt_alpha}
+        # One Adam with a parameter group each for the actor, the critics and the
+        # temperature: Adam is per parameter, so this is the three Adams of earlier versions
+        # bit for bit, in one step() (~4% of an update at 2x256 on one CPU thread, mostly
+        # Optimizer.step's Python). fused: Adam's arithmetic in one kernel (the same update
+        # as the default for-loop Adam to float rounding, ~5x faster on CPU at these sizes).
+        self.optimizer = torch.optim.Adam(
+            [{"params": list(self.loss.actor_network_params.flatten_keys().values())},
+             {"params": list(self.loss.qvalue_network_params.flatten_keys().values())},
+             {"params": [self.loss.log_alpha]}], lr=config.lr, fused=True)
+        self.optimizers = {"sac": self.optimizer}
+
+    def load_optim_state_dict(self, state) -> None:
+        """Restores :meth:`optim_state_dict`, also as saved by earlier versions (three Adams,
+        ``"actor"``, ``"critic"`` and ``"alpha"``: they become this Adam's three groups)."""
+        if set(state) == set(_OLD_OPTIMIZERS):
+            state = {"sac": _merge_optimizer_states([state[k] for k in _OLD_OPTIMIZERS])}
+        super().load_optim_state_dict(state)
 
     def _layers(self, params) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """(weight, bias) of each Linear of an MLP's parameters, in order (the Parameters the
