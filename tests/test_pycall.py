@@ -272,3 +272,14 @@ def test_any_failure_of_the_extension_leaves_the_kernels_on_ctypes(monkeypatch):
     _native._use_pycall(_native._load(), "cc")  # (returns: nothing raised)
     assert _native._calls == "ctypes ([Errno 21] Is a directory: 'orca_pycall_x.so')"
     assert _native._ONE32 is before and _native.available()
+
+
+@needs_headers
+def test_the_call_overhead_benchmark_times_both_ways():
+    from benchmarks.call_overhead import SIZES, measure
+
+    res = measure(2, 0.001)
+    assert set(res["us"]) == {f"1x{T}x{N}" for T, N in SIZES}
+    for us in res["us"].values():
+        assert set(us) == {"ctypes", "C-API"} and all(v > 0 for v in us.values())
+    assert res["machine"]["cpu"]

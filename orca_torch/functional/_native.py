@@ -7,9 +7,10 @@ folder (``$ORCA_TORCH_CACHE``, else ``~/.cache/orca_torch``), keyed by the sourc
 flags and the machine, and called through :mod:`ctypes` (which releases the GIL). The
 entry points that single rollouts and small batches reach are called through a small
 CPython extension instead (``_csrc/pycall.c``, built beside the kernels where the Python
-headers are installed; ~0.1 us a call against ctypes' ~1.3 us, as much as a rollout's hard
-forward): it calls the same kernels, releasing the GIL too. Without the headers those calls
-go through ctypes as well (:func:`info`'s ``calls`` says which, and why).
+headers are installed; about 1.3 us less a call than ctypes here,
+``benchmarks/call_overhead.py``): it calls the same kernels, releasing the GIL too.
+Without the headers those calls go through ctypes as well (:func:`info`'s ``calls`` says
+which, and why).
 
 The cache is safe against partial files: a build goes to a temporary name in the cache
 folder and is renamed into place (atomic), next to a ``.sha256`` file with its digest. A

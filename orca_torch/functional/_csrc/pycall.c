@@ -1,9 +1,10 @@
 /*
  * Python's C-API entry points to the kernels of orca_kernel.c that small calls reach, for
- * _native.py: a ctypes call costs ~1.3 us (its argument conversions), as much as a single
- * rollout's hard forward itself; a METH_FASTCALL function ~0.1 us. This file is the only
- * one that includes Python.h; it is built after the kernel library, and where it cannot be
- * built (no Python headers), the same kernels are called through ctypes.
+ * _native.py: about 1.3 us less a call than ctypes (its argument conversions) on the machine
+ * of benchmarks/results/call_overhead.json, where a single rollout's whole hard forward
+ * took ~9 us. This file is the only one that includes Python.h; it is built after the kernel
+ * library, and where it cannot be built (no Python headers), the same kernels are called
+ * through ctypes.
  *
  * The module holds no kernel code: init() receives the addresses of the kernel library's
  * functions (as ctypes loaded them), so both ways call the same machine code. Each wrapper
