@@ -25,8 +25,9 @@ needs_headers = pytest.mark.skipif(not HEADERS, reason="no Python headers here")
 
 
 def _module():
-    mod = sys.modules.get("_orca_pycall") or getattr(_native._ONE32, "__self__", None)
-    assert mod is not None and mod.__name__ == "_orca_pycall", _native._ONE32
+    """The extension module the loaded kernels' entry points belong to."""
+    mod = getattr(_native._ONE32, "__self__", None)
+    assert getattr(mod, "__name__", None) == "_orca_pycall", _native._ONE32
     return mod
 
 

@@ -259,7 +259,8 @@ class _NoPycall(Exception):
 
 
 def _pycall_module(cc: str):
-    """The compiled ``_csrc/pycall.c`` module, loaded; raises :class:`_NoPycall`."""
+    """The compiled ``_csrc/pycall.c`` module, loaded; raises :class:`_NoPycall` (or
+    whatever the build raised, e.g. for an unwritable cache folder)."""
     if os.environ.get("ORCA_TORCH_PYCALL", "1") == "0":
         raise _NoPycall("disabled by ORCA_TORCH_PYCALL=0")
     src = _CSRC / _PYCALL
@@ -277,10 +278,7 @@ def _pycall_module(cc: str):
                                     platform.node()]).encode()])).hexdigest()[:16]
     target = _cache_dir() / f"orca_pycall_{key}{suffix}"
     if not _verified(target):
-        try:
-            err = _compile(cc, flags, target, sources=(_PYCALL,))
-        except RuntimeError as e:  # an unwritable cache folder
-            raise _NoPycall(str(e)) from e
+        err = _compile(cc, flags, target, sources=(_PYCALL,))
         if err is not None:
             raise _NoPycall(err)
     try:
@@ -510,7 +508,6 @@ _FWD32 = _FWD64 = _ONE32 = _ONE64 = _SMOOTH_ONE32 = _SMOOTH_ONE64 = _BWD32 = _BW
 # writing through its pointer would crash
 _CPU = torch.device("cpu")
 _modes = torch._C._len_torch_function_stack  # active torch function modes (0 normally)
-_empty, _default_dtype, _T32 = torch.empty, torch.get_default_dtype, torch.float32
 
 
 def _empty_out(dtype: torch.dtype, *size: int) -> Tensor:
@@ -532,20 +529,18 @@ def orca_hard_fast(cost: Tensor, scale: float, want_exp: bool, shape=None, dtype
     ``dtype``: the cost's, where the caller has read them already."""
     M, T, N = cost.shape if shape is None else shape
     dtype = cost.dtype if dtype is None else dtype
-    f32 = dtype is _T32
-    # (_empty_out, inline: at one rollout each Python call is ~5% of the whole)
-    if dtype is _default_dtype() and not _modes():
-        out = _empty(M, T)
+    if dtype is torch.float32:
+        fn, one, end = _FWD32, _ONE32, M - M % 32
     else:
-        out = _empty((M, T), dtype=dtype, device=_CPU)
+        fn, one, end = _FWD64, _ONE64, M - M % 16
+    out = _empty_out(dtype, M, T)
     if M == 1:  # one rollout: the six-argument entry
-        rc = (_ONE32 if f32 else _ONE64)(cost.data_ptr(), T, N, scale, out.data_ptr(),
-                                         want_exp)
+        rc = one(cost.data_ptr(), T, N, scale, out.data_ptr(), want_exp)
     else:
-        rc = (_FWD32 if f32 else _FWD64)(
-            cost.data_ptr(), M, T, N, None, None, scale, out.data_ptr(), None,
-            M - M % (32 if f32 else 16), want_exp,
-            torch.get_num_threads() if M * T * N >= THREAD_MIN_WORK else 1,
+        work = M * T * N
+        rc = fn(
+            cost.data_ptr(), M, T, N, None, None, scale, out.data_ptr(), None, end, want_exp,
+            torch.get_num_threads() if work >= THREAD_MIN_WORK else 1,
         )
     if rc > 1:
         _check_rc(rc, "ORCA")

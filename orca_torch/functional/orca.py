@@ -418,7 +418,6 @@ def _native_rewards(
 
 # module-level names for the fast path (each torch.<name> lookup costs ~30 ns)
 _F32, _F64 = torch.float32, torch.float64
-_INF = math.inf
 _grad_enabled, _compiling = torch.is_grad_enabled, torch.compiler.is_compiling
 
 
@@ -430,8 +429,8 @@ def _fast_native(cost: object, tau: object, log: bool, smooth: object = 0.0
     the kernel. None when the call is not that case."""
     if (
         type(cost) is not Tensor or type(tau) is not float or not cost.is_cpu
-        or not cost.is_contiguous() or not 0.0 < tau < _INF or _compiling()
-        or (_native._lib is None and not _native.available())
+        or not cost.is_contiguous() or not 0.0 < tau < math.inf or _compiling()
+        or not _native.available()
     ):
         return None
     dtype = cost.dtype
