@@ -90,3 +90,21 @@ def test_gradients_are_exactly_minus_the_weighted_path(dtype):
             torch.testing.assert_close(c.grad, -w[..., None] * path, rtol=4 * eps, atol=0)
             assert ((c.grad != 0) == (path != 0)).all()  # exactly the path's cells
             assert path.sum(-1)[:, :1].eq(1).all()  # a real path, row-normalised
+
+
+def test_forward_mode_tangent_equals_reverse_mode_projection():
+    import torch.autograd.forward_ad as fwad
+
+    from orca_torch.functional import dtw_rewards
+
+    g = torch.Generator().manual_seed(5)
+    cost = torch.rand(3, 8, 6, generator=g, dtype=torch.float64)
+    direction = torch.randn(cost.shape, generator=g, dtype=torch.float64)
+    weights = torch.randn(3, 8, generator=g, dtype=torch.float64)
+    with fwad.dual_level():
+        tangent = fwad.unpack_dual(dtw_rewards(fwad.make_dual(cost, direction))).tangent
+    assert tangent is not None  # (the native kernel carries none: the torch path runs)
+    x = cost.clone().requires_grad_()
+    (grad,) = torch.autograd.grad((dtw_rewards(x) * weights).sum(), x)
+    torch.testing.assert_close((tangent * weights).sum(), (grad * direction).sum(),
+                               rtol=1e-12, atol=1e-12)

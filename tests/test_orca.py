@@ -653,3 +653,85 @@ def test_padded_steps_get_the_same_zero_gradient_in_any_block(M):
     assert torch.signbit(pad).all() and (pad == 0).all()
     assert torch.equal(torch.signbit(grads["native"][: M // 4, 2:]),
                        torch.signbit(grads["torch"][: M // 4, 2:]))
+
+
+# ----------------------------------------------------- every layout reaches the kernel dense
+# one problem above the copy chunk (2**23 entries): the path that converted slices of a batch
+@pytest.mark.parametrize("smooth", [0.0, 0.5])
+@pytest.mark.parametrize("make", [
+    lambda g: torch.rand(4000, 2100, generator=g).mul_(3).T,                      # transposed
+    lambda g: torch.rand(4000, 2100, generator=g, dtype=torch.float64).mul_(3).T,  # float64
+    lambda g: torch.rand(2100, 4000, generator=g).mul_(3).half(),                  # float16
+    lambda g: torch.rand(2100, 8000, generator=g).mul_(3)[:, ::2],                 # strided
+], ids=["transposed", "float64", "float16", "strided"])
+def test_one_large_problem_of_any_layout_gets_the_rewards_of_its_dense_copy(make, smooth):
+    g = torch.Generator().manual_seed(7)
+    c = make(g)
+    assert c.shape == (2100, 4000)
+    assert not c.is_contiguous() or c.dtype == torch.float16
+    dense = c.contiguous().to(torch.float64 if c.dtype == torch.float64 else torch.float32)
+    kw = {"tau": 0.1, "log": True, "smooth": smooth}
+    want = orca_rewards(dense, **kw)
+    torch.testing.assert_close(orca_rewards(c, **kw), want, rtol=0, atol=0)
+    n = torch.tensor(1500)  # and with lengths (the general path)
+    torch.testing.assert_close(orca_rewards(c, demo_lengths=n, **kw),
+                               orca_rewards(dense, demo_lengths=n, **kw), rtol=0, atol=0)
+
+
+def test_an_expanded_view_too_large_to_copy_is_a_memory_error_not_a_crash():
+    view = torch.zeros(1, 1, 1).expand(1, 2**20, 2**20)  # 4 TiB of entries in 4 bytes
+    with pytest.raises(MemoryError, match=r"needs a contiguous torch.float32 copy of the cost "
+                                          r"\(1 x 1048576 x 1048576 entries, 4096.00 GiB"):
+        orca_rewards(view)
+    small = torch.rand(1, 1, 7).expand(3, 50, 7)  # a small expanded view is copied
+    torch.testing.assert_close(orca_rewards(small), orca_rewards(small.contiguous()))
+
+
+@pytest.mark.parametrize("smooth", [1e-46, 1e-40, 5e-39])
+def test_a_smooth_below_the_dtype_s_normal_range_is_a_clear_error(smooth):
+    for cost in (torch.rand(2, 5, 4), torch.rand(1, 5, 4), torch.rand(5, 4)):
+        with pytest.raises(ValueError, match=r"below torch.float32's smallest normal number"):
+            orca_rewards(cost, smooth=smooth)
+    # float64 holds it, and a smooth this small is the hard max
+    c64 = torch.rand(3, 5, 4, dtype=torch.float64)
+    torch.testing.assert_close(orca_rewards(c64, smooth=smooth, log=True),
+                               orca_rewards(c64, log=True))
+    with pytest.raises(ValueError, match="smallest normal"):
+        orca_stream_step(None, c64[:, 0], smooth=1e-320)
+
+
+# ----------------------------------------------------- forward-mode AD: a tangent or an error
+def _tangent(fn, cost, direction):
+    import torch.autograd.forward_ad as fwad
+
+    with fwad.dual_level():
+        return fwad.unpack_dual(fn(fwad.make_dual(cost, direction))).tangent
+
+
+@pytest.mark.parametrize("log", [False, True])
+def test_forward_mode_tangent_equals_reverse_mode_projection(log):
+    g = torch.Generator().manual_seed(3)
+    cost = torch.rand(3, 7, 5, generator=g, dtype=torch.float64)
+    direction = torch.randn(cost.shape, generator=g, dtype=torch.float64)
+    weights = torch.randn(3, 7, generator=g, dtype=torch.float64)
+    tangent = _tangent(lambda c: orca_rewards(c, tau=0.5, log=log), cost, direction)
+    assert tangent is not None
+    x = cost.clone().requires_grad_()
+    (grad,) = torch.autograd.grad((orca_rewards(x, tau=0.5, log=log) * weights).sum(), x)
+    torch.testing.assert_close((tangent * weights).sum(), (grad * direction).sum(),
+                               rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="backend='native' carries no forward-mode tangent"):
+        _tangent(lambda c: orca_rewards(c, backend="native"), cost, direction)
+
+
+def test_forward_mode_ad_is_refused_where_its_tangent_would_be_wrong():
+    from orca_torch.functional import ot_rewards, temporal_ot_rewards
+
+    cost = torch.rand(6, 5, dtype=torch.float64)
+    direction = torch.randn_like(cost)
+    for fn, what in ((lambda c: orca_rewards(c, smooth=0.1), "smooth ORCA"),
+                     (ot_rewards, "ot_rewards"), (temporal_ot_rewards, "temporal_ot_rewards"),
+                     (lambda c: orca_stream_step(None, c[0], smooth=0.1)[0],
+                      "smooth orca_stream_step")):
+        with pytest.raises(NotImplementedError, match=f"{what} does not support forward-mode"):
+            _tangent(fn, cost, direction)

@@ -7,6 +7,7 @@ The built wheel and sdist themselves are installed and run by ``.ci/check_instal
 from __future__ import annotations
 
 import fnmatch
+import os
 import re
 import shutil
 import subprocess
@@ -120,6 +121,56 @@ def test_orca_torch_march_picks_the_tuned_build_and_refuses_other_flags(fresh_na
     message = _warning_of_load()
     assert "ORCA_TORCH_MARCH='native -O0' is not a -march value" in message
     assert "unset it" in message
+
+
+@pytest.mark.skipif(_native._cpu_flags() is None or _native._compiler() is None,
+                    reason="needs /proc/cpuinfo (x86-64 Linux) and a C compiler")
+@pytest.mark.parametrize("march, lacking, says", [
+    ("skylake-avx512", ("avx512f", "avx512bw"), "uses instructions this CPU lacks (avx512bw, "
+                                                "avx512f are not in /proc/cpuinfo)"),
+    ("x86-64-v33", (), "ORCA_TORCH_MARCH='x86-64-v33' is not a -march value cc knows"),
+])
+def test_an_orca_torch_march_this_cpu_cannot_run_builds_the_generic_kernels_and_says_why(
+        fresh_native, monkeypatch, march, lacking, says):
+    import platform
+
+    if platform.machine() != "x86_64":
+        pytest.skip("the -march values are x86-64 ones")
+    flags = _native._cpu_flags() - set(lacking)
+    monkeypatch.setattr(_native, "_cpu_flags", lambda: flags)
+    monkeypatch.setattr(_native, "_compiler", lambda: "cc")
+    monkeypatch.setenv("ORCA_TORCH_MARCH", march)
+    built = []
+    monkeypatch.setattr(_native, "_compile", lambda cc, fl, target, *a: built.append(fl) or "x")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        _native._load()
+    messages = [str(w.message) for w in caught]
+    assert any(says in m and "building the generic kernels instead" in m for m in messages)
+    assert built and all(not any(f.startswith("-march") for f in fl) for fl in built), built
+
+
+def test_a_kernel_cache_keeps_no_temporaries_of_a_killed_compile(fresh_native, monkeypatch):
+    cache = fresh_native / "cache"
+    cache.mkdir()
+    stale, fresh = cache / "orca_kernel_x.so.abc.tmp", cache / "orca_kernel_y.so.def.tmp"
+    stale.write_bytes(b"half"), fresh.write_bytes(b"at work")
+    os.utime(stale, (0, 0))
+    monkeypatch.setattr(_native, "_compile", lambda *a: "stop here")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        _native._load()
+    assert not stale.exists() and fresh.exists()
+
+
+def test_a_full_disk_while_compiling_says_so(fresh_native, monkeypatch):
+    def full(*a, **k):
+        return subprocess.CompletedProcess(a, 1, "", "cc1: fatal error: cannot write "
+                                           "x.o: No space left on device")
+
+    monkeypatch.setattr(_native.subprocess, "run", full)
+    message = _warning_of_load()
+    assert "is full" in message and "ORCA_TORCH_CACHE" in message and "MiB free" in message
 
 
 def _run(*code_or_args: str) -> subprocess.CompletedProcess:

@@ -377,3 +377,27 @@ def split_grad_scalar(value: object, name: str) -> tuple[object, Tensor | None]:
             )
         return value.detach(), value
     return (value.detach() if isinstance(value, Tensor) else value), None
+
+
+def has_tangent(*values: object) -> bool:
+    """Whether forward-mode AD (``torch.autograd.forward_ad``) is active and one of the
+    tensors among ``values`` is a dual tensor with a tangent. One global read when it is
+    not active (the common case)."""
+    from torch.autograd import forward_ad
+
+    if forward_ad._current_level < 0:
+        return False
+    return any(isinstance(v, Tensor) and forward_ad.unpack_dual(v).tangent is not None
+               for v in values)
+
+
+def refuse_forward_ad(what: str, why: str, *values: object) -> None:
+    """Raises ``NotImplementedError`` when :func:`has_tangent`: ``what`` would give no (or a
+    wrong) tangent, for the reason ``why``; reverse mode works."""
+    if has_tangent(*values):
+        raise NotImplementedError(
+            f"{what} does not support forward-mode AD (torch.autograd.forward_ad / "
+            f"torch.func.jvp): {why}, so the tangent would be missing or wrong. Use reverse "
+            f"mode (loss.backward(), torch.autograd.grad or torch.func.vjp)."
+        )
+

@@ -28,6 +28,7 @@ themselves before touching memory (error code 3), whatever the Python-side value
 from __future__ import annotations
 
 import ctypes
+import errno
 import hashlib
 import importlib.machinery
 import importlib.util
@@ -171,13 +172,21 @@ def _compile(cc: str, flags: list[str], target: Path, sources: tuple[str, ...] =
             text=True,
         )
         if proc.returncode != 0:
+            if "No space left" in proc.stderr or "Disk quota" in proc.stderr:
+                raise RuntimeError(_no_space(target.parent))
             return f"{cc} {' '.join(flags)} failed: {_compiler_complaint(proc.stderr)}"
         digest = hashlib.sha256(Path(tmp).read_bytes()).hexdigest()
         fd2, tmp_digest = tempfile.mkstemp(
             prefix=target.name + ".", suffix=".sha.tmp", dir=target.parent
         )
-        with os.fdopen(fd2, "w") as f:
-            f.write(digest + "\n")
+        try:
+            with os.fdopen(fd2, "w") as f:
+                f.write(digest + "\n")
+        except OSError as err:
+            Path(tmp_digest).unlink(missing_ok=True)
+            if err.errno in (errno.ENOSPC, errno.EDQUOT):
+                raise RuntimeError(_no_space(target.parent)) from err
+            raise
         os.replace(tmp_digest, _digest_path(target))
         os.replace(tmp, target)  # atomic: readers see the old file or the whole new one
         return None
@@ -186,10 +195,88 @@ def _compile(cc: str, flags: list[str], target: Path, sources: tuple[str, ...] =
             os.unlink(tmp)
 
 
+def _no_space(folder: Path) -> str:
+    try:
+        free = f"{shutil.disk_usage(folder).free / 2**20:.0f} MiB free"
+    except OSError:
+        free = "free space unknown"
+    return (f"the kernel cache folder {folder} is full ({free}): the kernels (a few MB) could "
+            f"not be written; free some space there, or set ORCA_TORCH_CACHE to a folder with "
+            f"room")
+
+
+def _remove_stale(folder: Path, max_age_s: float = 3600.0) -> None:
+    """Removes temporaries (``*.tmp``) that a compile killed midway left in the cache."""
+    import time
+
+    try:
+        entries = list(folder.glob("*.tmp"))
+    except OSError:
+        return
+    now = time.time()
+    for p in entries:
+        try:
+            if now - p.stat().st_mtime > max_age_s:
+                p.unlink()
+        except OSError:
+            pass
+
+
 def _compiler_complaint(stderr: str) -> str:
     """The compiler's error lines (the first few), else the tail of what it printed."""
     errors = [line.strip() for line in stderr.splitlines() if "error" in line.lower()]
     return " / ".join(errors[:3]) if errors else stderr.strip()[-500:]
+
+
+# the compiler's ISA macros and the /proc/cpuinfo flag each needs (x86-64)
+_ISA_FLAGS = {
+    "__SSE4_1__": "sse4_1", "__SSE4_2__": "sse4_2", "__SSSE3__": "ssse3",
+    "__POPCNT__": "popcnt", "__AVX__": "avx", "__AVX2__": "avx2", "__FMA__": "fma",
+    "__F16C__": "f16c", "__BMI__": "bmi1", "__BMI2__": "bmi2", "__MOVBE__": "movbe",
+    "__AVX512F__": "avx512f", "__AVX512BW__": "avx512bw", "__AVX512CD__": "avx512cd",
+    "__AVX512DQ__": "avx512dq", "__AVX512VL__": "avx512vl", "__AVX512VNNI__": "avx512_vnni",
+    "__AVX512BF16__": "avx512_bf16", "__AVX512VBMI__": "avx512vbmi",
+    "__AVX512FP16__": "avx512fp16",
+}
+
+
+def _cpu_flags() -> set[str] | None:
+    """This CPU's feature flags (Linux /proc/cpuinfo), or None where they cannot be read."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return None
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return set(line.split(":", 1)[1].split())
+    return None
+
+
+def _march_problem(cc: str, march: str) -> str | None:
+    """Why kernels built with ``-march=march`` cannot run on this CPU (an instruction set it
+    enables that the CPU lacks: the process would die of SIGILL), or None. Read from the
+    compiler's predefined macros; only checked on x86-64 Linux (elsewhere None)."""
+    if platform.machine() not in ("x86_64", "AMD64"):
+        return None
+    have = _cpu_flags()
+    if have is None:
+        return None
+    try:
+        proc = subprocess.run([cc, f"-march={march}", "-dM", "-E", "-x", "c", os.devnull],
+                              capture_output=True, text=True, timeout=60)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if proc.returncode != 0:
+        return (f"ORCA_TORCH_MARCH={march!r} is not a -march value {cc} knows "
+                f"({_compiler_complaint(proc.stderr)})")
+    macros = {line.split()[1] for line in proc.stdout.splitlines() if line.startswith("#define")}
+    lacking = sorted({flag for macro, flag in _ISA_FLAGS.items()
+                      if macro in macros and flag not in have})
+    if lacking:
+        return (f"ORCA_TORCH_MARCH={march!r} uses instructions this CPU lacks "
+                f"({', '.join(lacking)} are not in /proc/cpuinfo): the kernels would stop the "
+                f"process with an illegal instruction")
+    return None
 
 
 def _build() -> ctypes.CDLL:
@@ -207,7 +294,17 @@ def _build() -> ctypes.CDLL:
         )
     source = _source_bytes()
     errors = []
-    for flags in _flag_sets():
+    _remove_stale(_cache_dir())
+    flag_sets = _flag_sets()
+    march = os.environ.get("ORCA_TORCH_MARCH", "").strip()
+    if march and march != "native":
+        problem = _march_problem(cc, march)
+        if problem is not None:
+            warnings.warn(f"{problem}; building the generic kernels instead (slower). "
+                          f"Unset ORCA_TORCH_MARCH to build for this CPU.", RuntimeWarning,
+                          stacklevel=3)
+            flag_sets = flag_sets[1:]
+    for i, flags in enumerate(flag_sets):
         key = hashlib.sha256(
             source + " ".join([cc, *flags, platform.machine(), platform.node()]).encode()
         ).hexdigest()[:16]
@@ -217,6 +314,10 @@ def _build() -> ctypes.CDLL:
             err = _compile(cc, flags, target)
             if err is not None:
                 errors.append(err)
+                if march and i == 0 and len(flag_sets) > 1:
+                    warnings.warn(f"ORCA_TORCH_MARCH={march!r} did not build ({err}); "
+                                  f"building the generic kernels instead (slower).",
+                                  RuntimeWarning, stacklevel=3)
                 continue
             try:
                 lib = ctypes.CDLL(str(target))
@@ -490,6 +591,31 @@ def _ptr(x: Tensor | None) -> int | None:
     return x.data_ptr()
 
 
+def _check_inputs(what: str, *tensors: Tensor | None) -> torch.dtype:
+    """The float dtype shared by ``tensors`` (None skipped): the kernels read each one
+    densely through its data pointer, as CPU floats of one dtype (float32 or float64) or
+    int64 lengths/indices, so a view, another dtype or device would read the wrong bytes or
+    out of bounds. A ``ValueError`` (a bug of the caller) otherwise; no copy is made here."""
+    dtype = None
+    for x in tensors:
+        if x is None:
+            continue
+        ok = x.is_contiguous() and x.device.type == "cpu"
+        if x.dtype.is_floating_point:
+            ok = ok and x.dtype in (torch.float32, torch.float64) and dtype in (None, x.dtype)
+            dtype = x.dtype
+        else:
+            ok = ok and x.dtype in (torch.int64, torch.uint8)
+        if not ok:
+            raise ValueError(
+                f"internal error: the native {what} kernel was given a {x.dtype} tensor of "
+                f"shape {tuple(x.shape)}, strides {x.stride()} on {x.device}: it reads "
+                f"contiguous CPU tensors (float32 or float64, one dtype; int64 lengths). "
+                f"Please report this with the call that led here."
+            )
+    return dtype
+
+
 def _check_rc(rc: int, what: str) -> None:
     """Raises for the kernels' error codes 2 (no memory) and 3 (bad arguments)."""
     if rc == 2:
@@ -611,6 +737,7 @@ def orca_hard(
     """
     if _lib is None:
         _load()
+    _check_inputs("ORCA", cost, n, t)
     M, T, N = cost.shape
     f64 = cost.dtype == torch.float64
     W = 16 if f64 else 32
@@ -636,6 +763,7 @@ def orca_hard_backward(
     """Gradient ``(M, T, N)`` of the cost from the log rewards' gradient ``(M, T)``."""
     if _lib is None:
         _load()
+    _check_inputs("ORCA backward", grad_out, n, t, choices)
     M, T = grad_out.shape
     f64 = grad_out.dtype == torch.float64
     grad = empty_big((M, T, N), grad_out.dtype)
@@ -689,6 +817,7 @@ def orca_smooth(
     the lane kernels' rows (1-D) or, for one rollout, the anti-diagonal kernels' diagonals
     (2-D, ``(count, N - 1)``)."""
     lib = _lib or _load()
+    _check_inputs("smooth ORCA", cost, n, t)
     M, T, N = cost.shape
     f64 = cost.dtype == torch.float64
     out = torch.empty((M, T), dtype=cost.dtype, device=_CPU)
@@ -729,6 +858,7 @@ def orca_smooth_backward(
     checkpoints: Tensor, grad_out: Tensor,
 ) -> Tensor:
     lib = _lib or _load()
+    _check_inputs("smooth ORCA backward", cost, n, t, checkpoints, grad_out)
     M, T, N = cost.shape
     f64 = cost.dtype == torch.float64
     grad = empty_big((M, T, N), cost.dtype)
@@ -763,6 +893,7 @@ def dtw_rewards(cost: Tensor, n: Tensor | None, m: Tensor | None) -> Tensor:
     out = torch.empty((B, T), dtype=c.dtype, device=_CPU)
     nl = None if n is None else n.reshape(-1).to(torch.int64).contiguous()
     ml = None if m is None else m.reshape(-1).to(torch.int64).contiguous()
+    _check_inputs("DTW", c, nl, ml)
     fn = lib.dtw_rewards_f64 if c.dtype == torch.float64 else lib.dtw_rewards_f32
     rc = fn(c.data_ptr(), B, T, N, _ptr(nl), _ptr(ml), out.data_ptr(), _threads(B * T * N))
     _check_rc(rc, "DTW")
@@ -779,6 +910,7 @@ def temporal_ot_band(
     shared by all problems or ``(B, T)`` when ``per_problem``.
     """
     lib = _lib or _load()
+    _check_inputs("TemporalOT", cost, start, width)
     B, T, N = cost.shape
     out = torch.empty((B, T), dtype=cost.dtype, device=_CPU)
     fn = lib.temporal_ot_band_f64 if cost.dtype == torch.float64 else lib.temporal_ot_band_f32
@@ -801,6 +933,7 @@ def euclid(x: Tensor, y: Tensor, *, mode: str, recheck: float = 0.0) -> Tensor:
     zero). ``recheck``: pairs whose fast sum is below it are recomputed in double.
     """
     lib = _lib or _load()
+    _check_inputs("distance", x, y)
     R, F = x.shape
     C = y.shape[0]
     out = torch.empty((R, C), dtype=x.dtype, device=_CPU)
@@ -818,6 +951,7 @@ def euclid_backward(x: Tensor, y: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
     """``(gx, gy)``: ``gx[r] = sum_c w[r, c] (x_r - y_c)`` and
     ``gy[c] = sum_r w[r, c] (y_c - x_r)``."""
     lib = _lib or _load()
+    _check_inputs("distance backward", x, y, w)
     R, F = x.shape
     C = y.shape[0]
     gx = torch.empty((R, F), dtype=x.dtype, device=_CPU)

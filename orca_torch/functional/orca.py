@@ -41,6 +41,7 @@ import os
 
 import torch
 from torch import Tensor
+from torch.autograd import forward_ad as _fwad
 
 from orca_torch.functional import _checks, _native
 from orca_torch.functional._checks import split_grad_scalar
@@ -63,8 +64,22 @@ def _prepare(
     cost, n, t = _checks.check_cost_and_lengths(cost, demo_lengths, learner_lengths)
     tau_value, tau_t = split_grad_scalar(tau, "tau")
     tau_f = _checks.check_positive_scalar(tau_value, "tau")
-    smooth_f = _checks.check_nonnegative_scalar(smooth, "smooth")
+    smooth_f = _check_smooth(smooth, _checks.compute_dtype(cost))
     return cost, tau_f, tau_t, n, t, smooth_f
+
+
+def _check_smooth(smooth: object, dtype: torch.dtype) -> float:
+    """``smooth`` >= 0, and 0 or at least ``dtype``'s smallest normal number: the recursion
+    divides by it, and ``1 / smooth`` of a smaller one overflows to inf."""
+    smooth_f = _checks.check_nonnegative_scalar(smooth, "smooth")
+    tiny = torch.finfo(dtype).tiny
+    if 0.0 < smooth_f < tiny:
+        raise ValueError(
+            f"smooth={smooth_f!r} is below {dtype}'s smallest normal number ({tiny:.3g}): the "
+            f"smooth recursion divides by it and 1 / smooth overflows. Use smooth=0 (the hard "
+            f"max, which a smooth this small equals), a larger smooth, or float64 costs."
+        )
+    return smooth_f
 
 
 def _out_dtype(dtype: torch.dtype, log: bool) -> torch.dtype:
@@ -386,20 +401,20 @@ def _native_rewards(
     nl = None if n is None else n.reshape(M).contiguous()
     tl = None if t is None else t.reshape(M).contiguous()
     if grad:
-        return _native_autograd(c.to(cd).contiguous(), tau_t, nl, tl, tau_f, smooth, log, cost)
+        c = _kernel_copy(c, cd, M, T, N) if c.dtype is not cd or not c.is_contiguous() else c
+        return _native_autograd(c, tau_t, nl, tl, tau_f, smooth, log, cost)
     if c.dtype is cd and c.is_contiguous():  # the common case: no copy, one kernel call
-        chunk = M
-    elif M * T * N * 8 > _NATIVE_COPY_CHUNK:  # convert a bounded slice at a time
-        chunk = max(1, _NATIVE_COPY_CHUNK // (T * N * 8))
-    else:
-        c, chunk = c.to(cd).contiguous(), M
+        chunk, convert = M, False
+    else:  # a copy of the kernel's dtype and layout, a bounded slice at a time
+        chunk, convert = max(1, min(M, _NATIVE_COPY_CHUNK // (T * N * 8))), True
     out = None
     for s in range(0, M, chunk):
-        cs = c if chunk == M else c[s : s + chunk].to(cd).contiguous()
-        ns = None if nl is None or chunk == M else nl[s : s + chunk]
-        ts = None if tl is None or chunk == M else tl[s : s + chunk]
-        if chunk == M:
-            ns, ts = nl, tl
+        whole = chunk == M
+        cs = c if whole else c[s : s + chunk]
+        if convert:
+            cs = _kernel_copy(cs, cd, cs.shape[0], T, N)
+        ns = nl if whole or nl is None else nl[s : s + chunk]
+        ts = tl if whole or tl is None else tl[s : s + chunk]
         if smooth == 0.0:
             o, _, bad = _native.orca_hard(cs, -1.0 / tau_f, ns, ts, want_exp=not log,
                                           keep_choices=False)
@@ -408,7 +423,7 @@ def _native_rewards(
                                             keep=False)
         if bad:
             o = _report_nonfinite(o, cost, n, t)
-        if chunk == M:
+        if whole:
             return o
         if out is None:
             out = torch.empty((M, T), dtype=cd, device="cpu")
@@ -416,8 +431,28 @@ def _native_rewards(
     return out
 
 
+def _kernel_copy(c: Tensor, cd: torch.dtype, m: int, T: int, N: int) -> Tensor:
+    """``c`` ``(m, T, N)`` as a contiguous ``cd`` tensor, the kernels' layout; a
+    ``MemoryError`` saying so when that copy cannot fit (an expanded view of a huge shape
+    holds few bytes but its copy holds every entry)."""
+    need = m * T * N * cd.itemsize
+    if need >= _GUARD_FROM:
+        avail = _available_memory(c.device)
+        if avail is not None and need > 0.7 * avail:
+            gib = 2.0**30
+            raise MemoryError(
+                f"orca_rewards (native path) needs a contiguous {cd} copy of the cost "
+                f"({m} x {T} x {N} entries, {need / gib:.2f} GiB; the cost given is "
+                f"{_checks.describe(c)}, a view or another dtype) but only "
+                f"{avail / gib:.2f} GiB are available: pass a smaller cost, or split its "
+                f"learner or demo frames."
+            )
+    return c.to(cd).contiguous()
+
+
 # module-level names for the fast path (each torch.<name> lookup costs ~30 ns)
 _F32, _F64 = torch.float32, torch.float64
+_TINY = {_F32: torch.finfo(_F32).tiny, _F64: torch.finfo(_F64).tiny}
 _grad_enabled, _compiling = torch.is_grad_enabled, torch.compiler.is_compiling
 
 
@@ -439,7 +474,7 @@ def _fast_native(cost: object, tau: object, log: bool, smooth: object = 0.0
     shape = cost.shape
     if cost.requires_grad and _grad_enabled():  # the general path's autograd Functions
         if len(shape) < 2 or 0 in shape or (smooth != 0.0 and (
-                type(smooth) is not float or not 0.0 < smooth < math.inf)):
+                type(smooth) is not float or not _TINY[dtype] <= smooth < math.inf)):
             return None  # the general path explains
         if len(shape) == 3:
             return _native_autograd(cost, None, None, None, tau, smooth, log, cost)
@@ -447,7 +482,7 @@ def _fast_native(cost: object, tau: object, log: bool, smooth: object = 0.0
                                cost)
         return out.view(*shape[:-1])
     if smooth != 0.0:
-        if type(smooth) is not float or not 0.0 < smooth < math.inf or 0 in shape:
+        if type(smooth) is not float or not _TINY[dtype] <= smooth < math.inf or 0 in shape:
             return None  # the general path's checks
         nd = len(shape)  # one rollout ((T, N), (1, T, N) or more leading ones), not a batch
         if not (nd == 2 or (nd == 3 and shape[0] == 1)
@@ -536,7 +571,9 @@ def orca_rewards(
         >>> orca_rewards(cost, tau=0.1).argmax().item()
         3
     """
-    if (
+    if _fwad._current_level >= 0 and _checks.has_tangent(cost, tau):
+        backend = _forward_ad_backend(backend, smooth)
+    elif (
         demo_lengths is None and learner_lengths is None and not return_assignment
         and (backend == "auto" or backend == "native")
     ):
@@ -582,6 +619,26 @@ def orca_rewards(
     if not return_assignment:
         return out
     return out, _coverage(cost, tau_f, tau_t, n, t, smooth_f, log=False)
+
+
+def _forward_ad_backend(backend: str, smooth: object) -> str:
+    """The backend of a call with a forward-mode tangent: the torch scan, whose ``cummax``
+    carries tangents exactly; the native and triton kernels carry none, and torch's
+    ``logcumsumexp`` tangent is wrong for inputs of a wide range (so smooth is refused)."""
+    if smooth != 0.0:
+        raise NotImplementedError(
+            "smooth ORCA does not support forward-mode AD (torch.autograd.forward_ad / "
+            "torch.func.jvp): torch's logcumsumexp gives wrong tangents for inputs of a wide "
+            "range. Use reverse mode (loss.backward(), torch.autograd.grad, torch.func.vjp), "
+            "or smooth=0."
+        )
+    if backend in ("native", "triton"):
+        raise ValueError(
+            f"backend={backend!r} carries no forward-mode tangent (its kernels are "
+            f"reverse-mode autograd Functions); use backend='auto' or 'torch' with "
+            f"torch.autograd.forward_ad."
+        )
+    return "torch"
 
 
 def _coverage(cost, tau_f, tau_t, n, t, smooth_f, *, log: bool) -> Tensor:
@@ -748,7 +805,11 @@ def orca_stream_step(
         )
     tau_value, tau_t = split_grad_scalar(tau, "tau")
     tau_f = _checks.check_positive_scalar(tau_value, "tau")
-    smooth_f = _checks.check_nonnegative_scalar(smooth, "smooth")
+    smooth_f = _check_smooth(smooth, _state_dtype(cost_t.device))
+    if smooth_f != 0.0:
+        _checks.refuse_forward_ad("smooth orca_stream_step", "torch's logcumsumexp gives "
+                                  "wrong tangents for inputs of a wide range", cost_t, tau,
+                                  state)
     batch_shape, N = cost_t.shape[:-1], cost_t.shape[-1]
     n = _checks.check_lengths(
         demo_lengths, "demo_lengths", batch_shape=batch_shape, max_len=N, device=cost_t.device

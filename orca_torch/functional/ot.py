@@ -5,7 +5,12 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from orca_torch.functional._checks import check_int, check_positive_scalar, split_grad_scalar
+from orca_torch.functional._checks import (
+    check_int,
+    check_positive_scalar,
+    refuse_forward_ad,
+    split_grad_scalar,
+)
 from orca_torch.functional._sinkhorn import (
     neg_inverse,
     sinkhorn,
@@ -71,6 +76,8 @@ def ot_rewards(
     iters = check_int(iters, "iters", minimum=1)
     if tol is not None:
         tol = check_positive_scalar(tol, "tol")
+    refuse_forward_ad("ot_rewards", "its Sinkhorn iterations update their potentials in "
+                      "place", cost, reg)
     p = prepare_problem(cost, demo_lengths, learner_lengths)
     c = p.cost
     B, T, N = p.shape

@@ -6,7 +6,12 @@ import torch
 from torch import Tensor
 
 from orca_torch.functional import _native
-from orca_torch.functional._checks import check_int, check_positive_scalar, split_grad_scalar
+from orca_torch.functional._checks import (
+    check_int,
+    check_positive_scalar,
+    refuse_forward_ad,
+    split_grad_scalar,
+)
 from orca_torch.functional._sinkhorn import (
     neg_inverse,
     sinkhorn,
@@ -77,6 +82,8 @@ def temporal_ot_rewards(
     reg_value, reg_t = split_grad_scalar(reg, "reg")
     reg = check_positive_scalar(reg_value, "reg")
     iters = check_int(iters, "iters", minimum=1)
+    refuse_forward_ad("temporal_ot_rewards", "its Sinkhorn iterations update their potentials in "
+                      "place", cost, reg)
     p = prepare_problem(cost, demo_lengths, learner_lengths)
     c = p.cost
     B, T, N = p.shape
