@@ -40,7 +40,7 @@ def test_save_load_round_trip(tmp_path, name):
         assert torch.equal(loaded[key], demo[key]), key
     assert demo_meta(loaded) == demo_meta(demo)
     assert demo_meta(loaded)["kind"] == "misaligned"
-    assert (tmp_path / (name.split(".")[0] + ".gif")).exists()
+    assert (tmp_path / (name.split(".")[0] + ".preview.gif")).exists()
 
 
 def test_pt_files_load_without_pickle(tmp_path):
@@ -108,7 +108,7 @@ def test_cli_collect_misalign_show(tmp_path, capsys):
     assert _cli(["demos", "show", str(pixel_path), "--out", str(tmp_path / "strip.png")]) == 0
     assert imageio.imread(tmp_path / "strip.png").shape[0] == 16
     assert _cli(["demos", "show", str(pixel_path)]) == 0
-    assert (tmp_path / "pix.gif").exists()
+    assert (tmp_path / "pix.preview.gif").exists()
 
 
 def test_show_of_a_demo_without_frames_plots_its_states(tmp_path, capsys):
@@ -137,3 +137,109 @@ def test_show_of_a_demo_without_frames_plots_its_states(tmp_path, capsys):
 def test_cli_rejects_bad_choices():
     with pytest.raises(SystemExit):
         _cli(["demos", "misalign", "x.pt", "--speed", "faster"])
+
+
+# ----------------------------------------------------------------- outputs never clobber inputs
+def test_the_preview_gif_never_takes_the_name_of_a_source_gif(tmp_path):
+    src = tmp_path / "clip.gif"
+    imageio.mimsave(src, [f.numpy() for f in _pixel_demo()["pixels"]], duration=100, loop=0)
+    before = src.read_bytes()
+    save_demo(_pixel_demo(), tmp_path / "clip.pt", inputs=[src])
+    assert src.read_bytes() == before  # the preview went to clip.preview.gif
+    assert (tmp_path / "clip.preview.gif").exists()
+    with pytest.raises(FileExistsError, match="is the input"):
+        save_demo(_pixel_demo(), src.with_name("clip.gif.pt").with_suffix(""), inputs=[src],
+                  video=False, overwrite=True)
+    assert src.read_bytes() == before
+
+
+@pytest.mark.parametrize("name", ["d.pt", "d_dir"])
+def test_an_existing_demo_is_refused_unless_overwrite_is_given(tmp_path, name):
+    first, second = _pixel_demo(12), _pixel_demo(7)
+    path = save_demo(first, tmp_path / name, video=False)
+    with pytest.raises(FileExistsError, match="exists: pass --overwrite"):
+        save_demo(second, path, video=False)
+    assert load_demo(path).batch_size[0] == 12  # untouched
+    save_demo(second, path, video=False, overwrite=True)
+    assert load_demo(path).batch_size[0] == 7
+    assert [p.name for p in tmp_path.iterdir()] == [name]  # no temporary left beside it
+
+
+def test_a_failed_save_leaves_the_old_demo_whole(tmp_path, monkeypatch):
+    path = save_demo(_pixel_demo(12), tmp_path / "d.pt", video=False)
+    before = path.read_bytes()
+
+    def broken_save(obj, f, *a, **k):
+        f.write(b"half a file")
+        raise OSError(5, "Input/output error")
+
+    monkeypatch.setattr(torch, "save", broken_save)
+    with pytest.raises(OSError, match="could not write"):
+        save_demo(_pixel_demo(7), path, video=False, overwrite=True)
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["d.pt"]
+
+
+def test_misalign_refuses_to_write_over_its_input_or_an_existing_output(tmp_path, capsys):
+    from orca_torch.cli import main
+
+    src = save_demo(_pixel_demo(), tmp_path / "d.pt", video=False)
+    before = src.read_bytes()
+    assert main(["demos", "misalign", str(src), "--out", str(src), "--overwrite"]) == 2
+    assert "is the input" in capsys.readouterr().err and src.read_bytes() == before
+    assert main(["demos", "misalign", str(src), "--level", "2"]) == 0
+    out = tmp_path / "d_fast2_s0.pt"
+    stamp = out.read_bytes()
+    assert main(["demos", "misalign", str(src), "--level", "2"]) == 2
+    assert "exists: pass --overwrite" in capsys.readouterr().err
+    assert out.read_bytes() == stamp
+    assert main(["demos", "misalign", str(src), "--level", "2", "--overwrite"]) == 0
+
+
+def test_show_writes_its_preview_under_a_name_of_its_own(tmp_path, capsys):
+    from orca_torch.cli import main
+
+    src = save_demo(_pixel_demo(), tmp_path / "d.pt", video=False)
+    (tmp_path / "d.gif").write_bytes(b"the user's own file")
+    assert main(["demos", "show", str(src)]) == 0
+    assert (tmp_path / "d.gif").read_bytes() == b"the user's own file"
+    assert (tmp_path / "d.preview.gif").exists()
+    assert main(["demos", "show", str(src)]) == 2  # it exists now
+    assert "exists: pass --overwrite" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------- demo folders run no code
+def test_a_demo_folder_with_a_pickle_is_refused_without_unpickling_it(tmp_path):
+    import pickle
+
+    from orca_torch.fileio import UnsafeFileError
+
+    path = save_demo(_pixel_demo(), tmp_path / "d_dir", video=False)
+    marker = tmp_path / "ran"
+
+    class Payload:
+        def __reduce__(self):
+            return (marker.touch, ())
+
+    (path / "other.pickle").write_bytes(pickle.dumps(Payload()))
+    with pytest.raises(UnsafeFileError, match=r"holds pickled data \(\['other.pickle'\]\)"):
+        load_demo(path)
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("edit, match", [
+    (lambda m: m.update(_type="<class 'os._wrap_close'>"), "not a TensorDict"),
+    (lambda m: m.update(evil={"device": "cpu", "shape": [12], "dtype": "torch.int64"}),
+     "'evil', which is not one of a demo's tensors"),
+    (lambda m: m["state"].update(dtype="torch.int32"), "'state' is recorded as"),
+    (lambda m: m["state"].update(shape=[12, 6]), "state.memmap is 240 bytes"),
+])
+def test_a_demo_folder_of_another_shape_is_refused_by_name(tmp_path, edit, match):
+    import json
+
+    path = save_demo(_pixel_demo(), tmp_path / "d_dir", video=False)
+    meta = json.loads((path / "meta.json").read_text())
+    edit(meta)
+    (path / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=match):
+        load_demo(path)

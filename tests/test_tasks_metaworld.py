@@ -271,7 +271,7 @@ def test_pixel_demo_is_rendered_the_right_way_up(tmp_path):
     np.testing.assert_array_equal(obs["pixels"], raw[::-1, ::-1])
     assert not np.array_equal(raw, raw[::-1, ::-1])
     save_demo(demo, tmp_path / "d.pt")
-    assert (tmp_path / "d.gif").stat().st_size > 0
+    assert (tmp_path / "d.preview.gif").stat().st_size > 0
 
 
 def test_missing_gl_backend_names_the_system_packages(monkeypatch):

@@ -128,7 +128,7 @@ def test_round_trip_and_no_states(gif, tmp_path, name):
     for key in ("pixels", "success", "index"):
         assert torch.equal(loaded[key], demo[key]), key
     assert demo_meta(loaded) == demo_meta(demo) and "state" not in loaded.keys()
-    assert (tmp_path / (name.split(".")[0] + ".gif")).exists()
+    assert (tmp_path / (name.split(".")[0] + ".preview.gif")).exists()
     with pytest.raises(VideoOnlyDemoError, match=r"--demo x is a video-only demo \(imported "
                        r"from '.*square\.gif'\).*no states"):
         check_demo(loaded, states=True, what="--demo x")
@@ -162,13 +162,38 @@ def test_cli_import_misalign_show(gif, tmp_path, capsys):
     assert misaligned.exists() and load_demo(misaligned).batch_size[0] < N
     assert main(["demos", "show", str(misaligned)]) == 0
     assert "no states (a video-only demo)" in capsys.readouterr().out
-    frames = imageio.mimread(misaligned.with_suffix(".gif"))
+    frames = imageio.mimread(misaligned.with_name("video_fast2_s0.preview.gif"))
     assert len(frames) == load_demo(misaligned).batch_size[0]
     strip = tmp_path / "strip.png"
     assert main(["demos", "show", str(out), "--out", str(strip), "--frames", "4"]) == 0
     assert imageio.imread(strip).shape == (16, 64, 3)
     assert main(["demos", "import", str(gif), "--task", "toy", "--fps", "0"]) == 2
     assert "--fps must be > 0" in capsys.readouterr().err
+
+
+def test_import_never_writes_over_the_source_video(gif, tmp_path, capsys, monkeypatch):
+    from orca_torch.cli import main
+
+    before = gif.read_bytes()
+    out = gif.with_suffix(".pt")  # beside the video, of the same stem
+    assert main(["demos", "import", str(gif), "--task", "toy", "--out", str(out),
+                 "--size", "16", "--preview"]) == 0
+    assert gif.read_bytes() == before
+    assert f"preview: {gif.with_suffix('.preview.gif')}" in capsys.readouterr().out
+    assert main(["demos", "import", str(gif), "--task", "toy", "--out", str(gif),
+                 "--size", "16", "--overwrite"]) == 2
+    assert "is the input" in capsys.readouterr().err and gif.read_bytes() == before
+    stamp = out.read_bytes()
+    assert main(["demos", "import", str(gif), "--task", "toy", "--out", str(out),
+                 "--size", "8"]) == 2
+    assert "exists: pass --overwrite" in capsys.readouterr().err and out.read_bytes() == stamp
+    # a task name is a file name: a path there is refused before anything is written
+    monkeypatch.chdir(tmp_path)
+    assert main(["demos", "import", str(gif), "--task", "../../escaped", "--size", "8"]) == 2
+    assert "--task must be a plain name" in capsys.readouterr().err
+    assert not (tmp_path / "demos").exists() and not (tmp_path.parent / "escaped").exists()
+    assert main(["demos", "import", str(gif), "--task", "toy", "--size", "8"]) == 0
+    assert [p.name for p in (tmp_path / "demos").iterdir()] == ["toy_square.pt"]  # no preview
 
 
 def test_import_errors(tmp_path, gif):
@@ -228,3 +253,17 @@ def test_orca_from_the_package_resnet_prefers_the_video_in_order(gif):
     assert torch.isfinite(in_order).all() and torch.isfinite(reversed_).all()
     assert float(in_order.sum()) > float(reversed_.sum())
     assert int(in_order.argmax()) == N - 1  # the reward grows to the last frame
+
+
+def test_frames_named_with_other_digits_sort_by_their_ascii_numbers(tmp_path):
+    from orca_torch.tasks.video import read_frames
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    frames = square_frames(n=4)
+    for name, frame in zip(["f10.png", "f2.png", "f²x.png", "f٣.png"], frames, strict=True):
+        imageio.imwrite(folder / name, frame)  # a superscript and an Arabic-Indic digit
+    got = read_frames(folder, size=H)[0].numpy()
+    # f2 before f10 by number; the other names by their text, after the ASCII digits
+    want = crop(frames[[1, 0, 2, 3]])
+    assert got.shape == want.shape and np.abs(got.astype(int) - want).max() <= 2

@@ -43,19 +43,52 @@ def _collect(args: argparse.Namespace) -> int:
     tasks = task_names() if args.task == "all" else [args.task]
     out = Path(args.out)
     jobs = [(task, seed) for task in tasks for seed in args.seeds]
+    targets = {job: out / f"{job[0]}_seed{job[1]}{args.format}" for job in jobs}
+    for target in targets.values():  # all refused before any is collected
+        _check_new(target, args.overwrite, video=args.pixels)
     for task, seed in tqdm(jobs, desc="demos", disable=len(jobs) == 1):
         start = time.perf_counter()
         demo = collect_demo(
             task, seed=seed, pixels=args.pixels, size=args.size, progress=True,
             **({} if args.shadows else {"shadows": False})
         )
-        path = save_demo(demo, out / f"{task}_seed{seed}{args.format}")
-        first = int(demo.get("success").float().argmax())
+        path = save_demo(demo, targets[task, seed], overwrite=args.overwrite)
+        success = demo.get("success")
+        first = int(success.float().argmax())
         tqdm.write(
             f"{path}: {demo.batch_size[0]} frames, first success at frame {first}, "
-            f"{time.perf_counter() - start:.1f} s"
+            f"{time.perf_counter() - start:.1f} s{_preview_note(path, demo)}"
         )
     return 0
+
+
+def _check_new(target: Path, overwrite: bool, *, video: bool, inputs=()) -> None:
+    """Refuses an output (and its preview GIF) that exists without --overwrite, or that is
+    an input, before anything slow or any write."""
+    from orca_torch.fileio import check_output
+    from orca_torch.tasks.demo import preview_path
+
+    for path in [target] + ([preview_path(target)] if video else []):
+        try:
+            check_output(path, overwrite=overwrite, inputs=inputs, what="demo output")
+        except FileExistsError as err:
+            raise _usage(str(err)) from None
+
+
+def _preview_note(path: Path, demo) -> str:
+    from orca_torch.tasks.demo import preview_path
+
+    return f" (preview: {preview_path(path)})" if "pixels" in demo.keys() else ""
+
+
+def _check_name(value: str, flag: str) -> str:
+    """A task (or label) used in a file name: a plain name, never a path."""
+    from orca_torch.fileio import check_name
+
+    try:
+        return check_name(value, flag)
+    except ValueError as err:
+        raise _usage(str(err)) from None
 
 
 def _import(args: argparse.Namespace) -> int:
@@ -65,20 +98,23 @@ def _import(args: argparse.Namespace) -> int:
 
     if not args.task.strip():
         raise _usage("--task must name the task the video shows")
+    _check_name(args.task, "--task")
     if args.size < 8:
         raise _usage(f"--size must be >= 8 pixels, got {args.size}")
     if args.fps is not None and not args.fps > 0:
         raise _usage(f"--fps must be > 0, got {args.fps}")
-    demo = import_video(args.video, task=args.task, size=args.size, fps=args.fps)
     src = Path(args.video)
     target = Path(args.out) if args.out else Path("demos") / f"{args.task}_{src.stem}.pt"
-    save_demo(demo, target)
+    _check_new(target, args.overwrite, video=args.preview, inputs=[src])
+    demo = import_video(args.video, task=args.task, size=args.size, fps=args.fps)
+    save_demo(demo, target, video=args.preview, overwrite=args.overwrite, inputs=[src])
     meta = demo_meta(demo)
     rate = f"{meta['source_fps']:g} fps" if meta.get("source_fps") else "no frame rate"
     fps = f", {meta['fps']:g} fps" if meta.get("fps") else ""
     print(f"{target}: {demo.batch_size[0]} frames of {args.size}x{args.size}{fps} from {src} "
           f"({meta['source_frames']} frames of {meta['source_width']}x"
-          f"{meta['source_height']}, {rate}); a video-only demo (no states)")
+          f"{meta['source_height']}, {rate}); a video-only demo (no states)"
+          f"{_preview_note(target, demo) if args.preview else ''}")
     if args.task not in task_names():
         print(f"note: {args.task!r} is not one of this package's tasks ({len(task_names())}: "
               f"orca-torch train --task needs one of them)")
@@ -98,26 +134,36 @@ def _misalign(args: argparse.Namespace) -> int:
                      f"{args.num_changed}")
     if args.pause_length < 1:
         raise _usage(f"--pause-length must be >= 1, got {args.pause_length}")
+    src = Path(args.path)
+    if args.pause_at is not None:
+        suffix = f"pause{args.pause_at}x{args.pause_length}"
+    else:
+        suffix = f"{args.speed}{args.level}_s{args.seed}"
+    target = Path(args.out) if args.out else src.with_name(f"{src.stem}_{suffix}.pt")
+    _check_new(target, args.overwrite, video=False, inputs=[src])
     demo = load_demo(args.path)
     if args.pause_at is not None:
         out = pause(demo, at=args.pause_at, length=args.pause_length)
-        suffix = f"pause{args.pause_at}x{args.pause_length}"
     else:
         out = misalign(
             demo, speed=args.speed, level=args.level, sections=args.sections,
             num_changed=args.num_changed, seed=args.seed,
         )
-        suffix = f"{args.speed}{args.level}_s{args.seed}"
-    src = Path(args.path)
-    target = Path(args.out) if args.out else src.with_name(f"{src.stem}_{suffix}.pt")
-    save_demo(out, target)
+    save_demo(out, target, video=False, overwrite=args.overwrite, inputs=[src])
     print(f"{target}: {demo.batch_size[0]} -> {out.batch_size[0]} frames, "
           f"index map {_short(out.get('index').tolist())}")
     return 0
 
 
 def _show(args: argparse.Namespace) -> int:
-    from orca_torch.tasks.demo import demo_meta, load_demo, write_strip, write_video
+    from orca_torch.fileio import check_output
+    from orca_torch.tasks.demo import (
+        demo_meta,
+        load_demo,
+        preview_path,
+        write_strip,
+        write_video,
+    )
 
     if args.frames < 1:
         raise _usage(f"--frames must be >= 1, got {args.frames}")
@@ -131,6 +177,10 @@ def _show(args: argparse.Namespace) -> int:
     src = Path(args.path)
     if "pixels" not in demo.keys():
         target = Path(args.out) if args.out else src.with_name(f"{src.stem}_states.png")
+        try:
+            check_output(target, overwrite=args.overwrite, inputs=[src], what="output")
+        except FileExistsError as err:
+            raise _usage(str(err)) from None
         if target.suffix in (".gif", ".mp4"):
             raise _usage(
                 f"--out {target}: the demo has no frames (collected without --pixels), so "
@@ -149,7 +199,11 @@ def _show(args: argparse.Namespace) -> int:
         print(f"no frames stored (collected without --pixels): wrote a plot of the states "
               f"over time to {target}")
         return 0
-    target = Path(args.out) if args.out else src.with_name(f"{src.stem}.gif")
+    target = Path(args.out) if args.out else preview_path(src)
+    try:
+        check_output(target, overwrite=args.overwrite, inputs=[src], what="output")
+    except FileExistsError as err:
+        raise _usage(str(err)) from None
     if target.suffix in (".gif", ".mp4"):
         write_video(demo, target)
     else:
@@ -230,6 +284,8 @@ def register(subparsers) -> None:
     collect.add_argument("--out", default="demos", help="output folder")
     collect.add_argument("--format", choices=[".pt", ""], default=".pt",
                          help="'.pt' file, or '' for a memory-mapped TensorDict folder")
+    collect.add_argument("--overwrite", action="store_true",
+                         help="replace demo files that exist (refused otherwise)")
     collect.set_defaults(func=_collect)
 
     imp = sub.add_parser(
@@ -248,6 +304,12 @@ def register(subparsers) -> None:
                           "frame kept); for a folder, the frames' rate (default: every frame)")
     imp.add_argument("--size", type=int, default=224,
                      help="frame size in pixels (224: the ResNet-50 encoder's)")
+    imp.add_argument("--preview", action="store_true",
+                     help="also write a preview GIF of the frames beside the demo "
+                          "(NAME.preview.gif; tens of seconds for a long video)")
+    imp.add_argument("--overwrite", action="store_true",
+                     help="replace a demo file that exists (the source video is never "
+                          "written over)")
     imp.set_defaults(func=_import)
 
     mis = sub.add_parser("misalign", help="make a temporally misaligned copy of a demo")
@@ -263,6 +325,8 @@ def register(subparsers) -> None:
                      help="instead of misaligning, hold this frame (see --pause-length)")
     mis.add_argument("--pause-length", type=int, default=10)
     mis.add_argument("--out", default=None, help="output path (default: beside the input)")
+    mis.add_argument("--overwrite", action="store_true",
+                     help="replace a demo file that exists (never the input)")
     mis.set_defaults(func=_misalign)
 
     show = sub.add_parser("show", help="write a GIF (or a strip image) of a demo; a plot of "
@@ -270,8 +334,10 @@ def register(subparsers) -> None:
     show.add_argument("path")
     show.add_argument("--out", default=None,
                       help="a .gif/.mp4 for a video, .png/.jpg for a strip of frames (default "
-                           "NAME.gif beside the demo); a demo without frames (collected "
+                           "NAME.preview.gif beside the demo); a demo without frames (collected "
                            "without --pixels): a .png plot of its states over time (default "
                            "NAME_states.png)")
     show.add_argument("--frames", type=int, default=8, help="frames in a strip image")
+    show.add_argument("--overwrite", action="store_true",
+                      help="replace an output file that exists")
     show.set_defaults(func=_show)

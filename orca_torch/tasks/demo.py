@@ -22,6 +22,7 @@ import``) has ``"pixels"`` and no ``"state"``: it is rewarded from frames (e.g. 
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -178,30 +179,138 @@ def demo_states(demo: TensorDictBase, *, what: str = "the demo") -> torch.Tensor
 # Saving and loading
 
 
-def save_demo(demo: TensorDictBase, path: str | os.PathLike, *, video: bool = True) -> Path:
+def save_demo(demo: TensorDictBase, path: str | os.PathLike, *, video: bool = True,
+              overwrite: bool = False, inputs: tuple[str | os.PathLike, ...] = ()) -> Path:
     """Saves a demo as ``.pt`` (a plain dict, loadable with ``weights_only=True``) or, for a
-    path without the ``.pt`` suffix, as a memory-mapped TensorDict directory.
+    path without the ``.pt`` suffix, as a memory-mapped TensorDict directory; atomically (a
+    temporary beside it, then renamed into place: a killed save leaves the old file or
+    none, never half of one).
 
     Args:
         demo: the Demo.
         path: ``something.pt`` or a directory.
-        video: when the demo has frames, also write ``<path stem>.gif`` beside it.
+        video: when the demo has frames, also write a preview ``<path stem>.gif`` beside it
+            (:func:`preview_path`).
+        overwrite: replace an existing demo (and preview); without it an existing one is a
+            ``FileExistsError``, checked before anything is written.
+        inputs: the files the demo was made from (a source video, the demo it misaligns):
+            never written over, even with ``overwrite``.
 
     Returns:
         The path written.
     """
+    from orca_torch.fileio import atomic_dir, atomic_save, check_output
+
     check_demo(demo)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    outputs = [path] + ([preview_path(path)] if video and "pixels" in demo.keys() else [])
+    for out in outputs:
+        check_output(out, overwrite=overwrite, inputs=inputs, what="demo output")
     meta = demo_meta(demo)
     if path.suffix == ".pt":
         tensors = {k: demo.get(k).contiguous() for k in _TENSOR_KEYS if k in demo.keys()}
-        torch.save({"format": DEMO_FORMAT, "tensors": tensors, "meta": meta}, path)
+        atomic_save({"format": DEMO_FORMAT, "tensors": tensors, "meta": meta}, path,
+                    then="save the demo again")
     else:
-        demo.memmap(path, num_threads=0, existsok=True)
-    if video and "pixels" in demo.keys():
-        write_video(demo, path.with_suffix(".gif"))
+        atomic_dir(path, lambda tmp: demo.memmap(tmp, num_threads=0, existsok=True),
+                   then="save the demo again")
+    if len(outputs) > 1:
+        write_video(demo, outputs[1])
     return path
+
+
+def preview_path(path: str | os.PathLike) -> Path:
+    """Where :func:`save_demo` writes a demo's preview GIF: ``<stem>.preview.gif`` beside
+    it (a name of its own, so that it is never a source video ``<stem>.gif``)."""
+    path = Path(path)
+    return path.with_name(f"{path.stem if path.suffix == '.pt' else path.name}.preview.gif")
+
+
+# what a memory-mapped demo folder may hold: these tensors, of these dtypes
+_DIR_DTYPES = {"state": (torch.float32, torch.float64), "pixels": (torch.uint8,),
+               "success": (torch.bool,), "action": (torch.float32, torch.float64),
+               "index": (torch.int64,)}
+_TD_TYPE = "<class 'tensordict._td.TensorDict'>"
+
+
+def _load_demo_dir(path: Path, hint: str) -> TensorDict:
+    """A demo folder written by :func:`save_demo` (``TensorDict.memmap``), read without
+    ``TensorDict.load_memmap``, which unpickles non-tensor entries (``*.pickle``) and
+    imports the classes its JSON names: here only the demo's tensors (memory-mapped, of the
+    dtypes above) and its JSON metadata values are read. Anything else in the folder, a
+    pickle above all, is refused."""
+    import json
+
+    from tensordict import MemoryMappedTensor
+
+    from orca_torch.fileio import UnsafeFileError
+
+    def bad(why: str) -> ValueError:
+        return ValueError(f"{str(path)!r} is not a readable memory-mapped orca_torch demo "
+                          f"({why}); {hint}.")
+
+    pickles = sorted(str(p.relative_to(path)) for p in path.rglob("*.pickle"))
+    if pickles:
+        raise UnsafeFileError(
+            f"the demo folder {str(path)!r} holds pickled data ({pickles}), which would run "
+            f"code when loaded: orca_torch demos hold tensors and JSON metadata only. "
+            f"Collect or import the demo again (orca-torch demos collect / import)."
+        )
+
+    def read_meta(folder: Path) -> dict:
+        try:
+            meta = json.loads((folder / "meta.json").read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise bad(f"{folder / 'meta.json'}: {type(err).__name__}: {err}") from None
+        if not isinstance(meta, dict):
+            raise bad(f"{folder / 'meta.json'} is not a JSON object")
+        return meta
+
+    top = read_meta(path)
+    if top.get("_type") != _TD_TYPE:
+        raise bad(f"meta.json's _type is {top.get('_type')!r}, not a TensorDict")
+    shape = top.get("shape")
+    if not (isinstance(shape, list) and len(shape) == 1 and isinstance(shape[0], int)):
+        raise bad(f"its batch size {shape!r} is not (N,)")
+    entries: dict[str, torch.Tensor] = {}
+    meta_values: dict[str, Any] = {}
+    for key, entry in top.items():
+        if key.startswith("_") or key in ("shape", "device"):
+            continue
+        if key == "meta":
+            sub = read_meta(path / "meta")
+            for name in sub:
+                if name.startswith("_") or name in ("shape", "device"):
+                    continue
+                if not name.isidentifier() or not (path / "meta" / name).is_dir():
+                    raise bad(f"its metadata entry {name!r} is not one of a saved demo")
+                value = read_meta(path / "meta" / name).get("data")
+                if not isinstance(value, _META_TYPES):
+                    raise bad(f"its metadata {name!r} is {value!r}, not a str, number or "
+                              f"bool")
+                meta_values[name] = value
+            continue
+        if key not in _DIR_DTYPES or not isinstance(entry, dict):
+            raise bad(f"it holds {key!r}, which is not one of a demo's tensors "
+                      f"{list(_DIR_DTYPES)}")
+        dtype = getattr(torch, str(entry.get("dtype", "")).removeprefix("torch."), None)
+        dims = entry.get("shape")
+        if dtype not in _DIR_DTYPES[key] or not (
+                isinstance(dims, list) and all(isinstance(d, int) and d >= 0 for d in dims)):
+            raise bad(f"{key!r} is recorded as {entry.get('dtype')!r} of shape {dims!r}, "
+                      f"expected one of {[str(d) for d in _DIR_DTYPES[key]]}")
+        file = path / f"{key}.memmap"
+        want = math.prod(dims) * dtype.itemsize
+        if not file.is_file() or file.stat().st_size != want:
+            got = file.stat().st_size if file.is_file() else "missing"
+            raise bad(f"{file.name} is {got} bytes, where {dims} of {dtype} take {want}")
+        entries[key] = MemoryMappedTensor.from_filename(filename=file, dtype=dtype,
+                                                        shape=torch.Size(dims))
+    try:
+        demo = TensorDict(entries, batch_size=shape)
+    except (RuntimeError, ValueError) as err:
+        raise bad(f"its tensors do not share the batch size {shape}: {err}") from None
+    return set_demo_meta(demo, **meta_values)
 
 
 def load_demo(path: str | os.PathLike) -> TensorDict:
@@ -213,13 +322,7 @@ def load_demo(path: str | os.PathLike) -> TensorDict:
         "collect it again (orca-torch demos collect --task TASK) or restore a good copy"
     )
     if path.is_dir():
-        try:
-            demo = TensorDict.load_memmap(path)
-        except Exception as err:
-            raise ValueError(
-                f"{str(path)!r} is not a readable memory-mapped orca_torch demo "
-                f"({type(err).__name__}: {err}); {hint}."
-            ) from None
+        demo = _load_demo_dir(path, hint)
         check_demo(demo)
         return demo
     try:
@@ -273,10 +376,16 @@ def write_video(
     frames = _frames(demo)
     path = Path(path)
     fps = float(fps or demo_meta(demo).get("fps") or 20.0)
-    if path.suffix == ".gif":
-        imageio.mimsave(path, list(frames), duration=1000.0 / fps, loop=0)
-    else:
-        imageio.mimsave(path, list(frames), fps=fps)
+    # to a temporary of the same suffix (imageio picks the format by it), then renamed
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    try:
+        if path.suffix == ".gif":
+            imageio.mimsave(tmp, list(frames), duration=1000.0 / fps, loop=0)
+        else:
+            imageio.mimsave(tmp, list(frames), fps=fps)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
     return path
 
 

@@ -35,8 +35,10 @@ MIN_FRAMES = 2
 
 def _natural_key(path: Path) -> list:
     """Sorts ``frame2.png`` before ``frame10.png`` (numbers compared as numbers)."""
-    return [int(part) if part.isdigit() else part.lower()
-            for part in re.split(r"(\d+)", path.name)]
+    # ASCII digits only: \d and str.isdigit() take other scripts' digits, and int() of
+    # a superscript fails
+    return [int(part) if part.isascii() and part.isdigit() else part.lower()
+            for part in re.split(r"([0-9]+)", path.name)]
 
 
 def _as_rgb(frame: np.ndarray, where: str) -> np.ndarray:

@@ -17,13 +17,11 @@ file against the sizes and SHA-256 digests written beside it at save time
 from __future__ import annotations
 
 import dataclasses
-import errno
 import hashlib
 import json
 import math
 import os
 import shutil
-import tempfile
 import zipfile
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -31,10 +29,21 @@ from typing import Any
 
 import torch
 
+from orca_torch.fileio import (
+    UnsafeFileError,
+    atomic_save,
+    atomic_write,
+    atomic_write_text,
+    check_data_folder,
+    fsync_dir,
+    load_torch_file,
+)
+
 __all__ = [
     "BUFFER_MANIFEST",
     "CHECKPOINT_KEYS",
     "DamagedFileError",
+    "UnsafeFileError",
     "atomic_save",
     "atomic_write_text",
     "dump_replay_buffer",
@@ -55,82 +64,8 @@ class DamagedFileError(ValueError):
     shape); the message names the file and says what to do."""
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-# mkstemp makes files readable by their owner only; written files get the usual mode
-_FILE_MODE = 0o666 & ~_umask()
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _atomic_write(path: str | Path, write: Any, mode: str) -> None:
-    """``write(f)`` into a temporary file beside ``path``, flushed and fsynced, then moved
-    into place; on any failure the temporary is removed and ``path`` is untouched."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, mode, **({"newline": ""} if "b" not in mode else {})) as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, _FILE_MODE)
-        os.replace(tmp, path)
-    except BaseException as err:
-        Path(tmp).unlink(missing_ok=True)
-        if _is_write_failure(err):
-            raise _write_failure(path, err) from err
-        raise
-    _fsync_dir(path.parent)
-
-
-def _is_write_failure(err: BaseException) -> bool:
-    """Whether ``err`` says the disk refused the bytes (full, quota, I/O): an OSError of
-    writing, or torch.save's RuntimeError from its zip writer ("enforce fail at
-    inline_container.cc ... file write failed")."""
-    if isinstance(err, OSError):
-        return err.errno in (errno.ENOSPC, errno.EDQUOT, errno.EIO, errno.EFBIG)
-    text = str(err)
-    return isinstance(err, RuntimeError) and (
-        "inline_container" in text or "file write failed" in text)
-
-
-def _write_failure(path: Path, err: BaseException) -> OSError:
-    try:
-        free = f"{shutil.disk_usage(path.parent).free / 2**20:.0f} MiB free"
-    except OSError:
-        free = "free space unknown"
-    cause = " ".join(str(err).split())[:200]
-    return OSError(
-        errno.ENOSPC if not isinstance(err, OSError) else err.errno,
-        f"could not write {path} ({free} on its filesystem; {cause}). The file there before "
-        f"is untouched: free some space (or choose another --out), then resume with --resume.",
-    )
-
-
-def atomic_save(obj: Any, path: str | Path) -> None:
-    """``torch.save(obj, path)``, atomically."""
-    _atomic_write(path, lambda f: torch.save(obj, f), "wb")
-
-
-def atomic_write_text(path: str | Path, text: str) -> None:
-    """Writes ``text`` to ``path``, atomically."""
-    _atomic_write(path, lambda f: f.write(text), "w")
+# (atomic writes live in orca_torch.fileio, shared with the demo files)
+_atomic_write = atomic_write
 
 
 def _check_zip(path: Path, what: str, fix: str) -> None:
@@ -168,12 +103,11 @@ def load_checkpoint_file(path: str | Path, what: str = "checkpoint",
         raise FileNotFoundError(f"no {what} at {path}.")
     _check_zip(path, what, fix)
     try:
-        obj = torch.load(path, weights_only=False, map_location="cpu")
-    except Exception as err:  # pickle, zip and EOF errors all mean the same to a user
-        raise DamagedFileError(
-            f"the {what} {path} is damaged or not a torch file ({type(err).__name__}: "
-            f"{err}). {fix}"
-        ) from None
+        obj = load_torch_file(path, what, fix)
+    except UnsafeFileError:
+        raise
+    except ValueError as err:  # pickle, zip and EOF errors all mean the same to a user
+        raise DamagedFileError(str(err)) from None
     if keys is not None:
         keys = list(keys)
         missing = keys if not isinstance(obj, dict) else [k for k in keys if k not in obj]
@@ -330,7 +264,7 @@ def dump_replay_buffer(rb, path: str | Path) -> None:
         os.replace(path, old)
     os.replace(tmp, path)
     shutil.rmtree(old, ignore_errors=True)
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
 
 
 def _check_memmap_sizes(folder: Path) -> str | None:
@@ -406,6 +340,7 @@ def load_replay_buffer(rb, path: str | Path) -> None:
     problem = _check_dump(source)
     if problem is not None:
         raise DamagedFileError(f"the saved replay buffer {source} is damaged: {problem}. {fix}")
+    check_data_folder(source, "saved replay buffer", fix)  # (rb.loads unpickles)
     try:
         rb.loads(source)
     except Exception as err:
