@@ -76,7 +76,9 @@ def rank_run(run_dir: Path, expert_seeds: list[int], also: list[str]) -> dict:
     if not (run_dir / "reward.pt").exists():
         raise SystemExit(f"{run_dir} has no reward.pt: only sequence-reward runs can be "
                          f"ranked (gaifo and env runs have no reward module to load).")
-    modules = _stages(torch.load(run_dir / "reward.pt", weights_only=False))
+    from orca_torch.training.build import rebuild_reward
+
+    modules = _stages(rebuild_reward(run_dir))  # from the run's config, demos and reward.pt
     own = {m.method for _, m in modules}
     demos = None
     for name in also:

@@ -30,6 +30,7 @@ def plot_episode(run: Path, out: Path, episode: Path | None = None) -> Path:
     import matplotlib.pyplot as plt
 
     from orca_torch.rewards import RewardSchedule
+    from orca_torch.training.build import rebuild_reward
     from orca_torch.training.checkpoint import load_checkpoint_file
 
     episodes = sorted((run / "episodes").glob("eval_*.pt"))
@@ -43,7 +44,7 @@ def plot_episode(run: Path, out: Path, episode: Path | None = None) -> Path:
             f"{run} has no reward.pt (runs with --reward env or gaifo have no sequence "
             f"reward to draw)"
         )
-    module = load_checkpoint_file(run / "reward.pt", "reward module")
+    module = rebuild_reward(run)  # from the run's config and demos: no pickled code runs
     method = ep["method"]
     if isinstance(module, RewardSchedule):
         module = next(m for m in module.stages if m.method == method)

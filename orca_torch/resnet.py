@@ -28,6 +28,8 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
+from orca_torch.fileio import load_error_cause
+
 __all__ = [
     "Bottleneck",
     "IMAGENET_WEIGHTS",
@@ -184,8 +186,9 @@ def read_weights_file(path: str | os.PathLike) -> dict[str, Tensor]:
     except Exception as err:  # truncated, garbage, empty, or pickled code
         raise WeightsFileError(
             f"cannot read the weights file {str(path)!r} ({type(err).__name__}: "
-            f"{' '.join(str(err).split())[:300]}): it is truncated, damaged or not a torch "
-            f"file; download it again."
+            f"{load_error_cause(err)}): it is truncated, damaged or not a torch file of weights "
+            f"(a state_dict), or it holds pickled code, which is never loaded; download it "
+            f"again."
         ) from None
     for wrapper in ("state_dict", "model"):
         if isinstance(state, Mapping) and isinstance(state.get(wrapper), Mapping):
@@ -257,6 +260,13 @@ def load_resnet_weights(
             raise WeightsFileError(
                 f"{where}: key {key!r} has shape {tuple(value.shape)}, the model expects "
                 f"{tuple(ref.shape)}. Is it a ResNet-50 (not ResNet-18/101) state_dict?"
+            )
+        if ref.is_floating_point() and not value.is_floating_point():
+            # (load_state_dict would cast integers silently: weights of whole numbers)
+            raise WeightsFileError(
+                f"{where}: key {key!r} holds {value.dtype} values where the model's weights "
+                f"are {ref.dtype}: not a weights file of trained floats (damaged, or "
+                f"written by another program)."
             )
     floats = [k for k in expected if state[k].is_floating_point() and state[k].numel()]
     if floats:  # one sum a tensor, looked at once: non-finite when a value is (or overflows)

@@ -187,6 +187,7 @@ def test_rebuttal_table_columns_and_aggregate(tmp_path):
         d.mkdir(parents=True)
         (d / "result.json").write_text(json.dumps(  # the fields every result.json has
             {"norm_return": x, "config": {}, "step": 50_000, "success_rate": 1.0}))
+        (d / "config.json").write_text("{}")
 
     for s, x in enumerate((0.2, 0.4, 0.6)):
         for label, shift in (("gaifo", 0.0), ("temporal_ot", 0.1), ("orca", 0.3)):

@@ -586,3 +586,30 @@ def test_a_demo_study_exports_one_folder_per_demo_and_reports_demos_as_replicate
         tree_report(docs, plots=False)
     with pytest.raises(ValueError, match="mixes seed<k> and demo<k>"):
         read_result_tree(docs)
+
+
+@pytest.mark.parametrize("label", ["../../x", "/abs/x", "x/y", "..", " orca", ".hidden"])
+def test_an_export_label_is_one_folder_name_and_is_refused_before_any_write(tmp_path, label):
+    import dataclasses
+
+    from orca_torch.training.protocol import export_results
+
+    cfg = TrainConfig(task="door-close-v3", reward="orca", seed=0, out=str(tmp_path / "r"))
+    run = Path(cfg.out)
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps(dataclasses.asdict(cfg)))
+    (run / "result.json").write_text(json.dumps({"step": 1, "norm_return": 0.5,
+                                                 "success_rate": 0.5,
+                                                 "config": dataclasses.asdict(cfg)}))
+    dest = tmp_path / "deep" / "docs"
+    with pytest.raises(ValueError, match="the export label .* must be a plain name"):
+        export_results([cfg], dest, label=label)
+    assert not (tmp_path / "deep").exists() and not (tmp_path / "x").exists()
+    assert export_results([cfg], dest, label="ok") == [dest / "door-close-v3" / "ok" / "seed0"]
+
+
+def test_an_empty_out_or_a_reward_with_spaces_is_a_usage_error(tmp_path, capsys):
+    code, err = _main(capsys, "train", "--task", "door-close-v3", "--out", "")
+    assert code == 2 and "--out must name the run's directory, got ''" in err
+    code, err = _main(capsys, "train", "--task", "door-close-v3", "--reward", " orca ")
+    assert code == 2 and "has no spaces" in err

@@ -23,6 +23,7 @@ def _run(d: Path, norms: list[float], successes: list[float]) -> None:
     (d / "result.json").write_text(json.dumps({
         "step": 10_000 * len(norms), "norm_return": norms[-1], "success_rate": successes[-1],
         "config": {}}))
+    (d / "config.json").write_text("{}")
 
 
 def _cell(line: str, column: int) -> str:

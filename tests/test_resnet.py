@@ -181,10 +181,22 @@ def test_bad_weights_files_name_the_file_and_key(model, weights_file, tmp_path):
                         **{"layer3.0.bn1.weight": torch.full((256,), float("nan"))})
     with pytest.raises(WeightsFileError, match=r"nan\.pth.*'layer3\.0\.bn1\.weight'.*non-finite"):
         ResNetEncoder(weights=nan)
+    ints = _save_changed(state, tmp_path / "ints.pth",
+                         **{"layer1.0.conv2.weight": torch.ones(64, 64, 3, 3, dtype=torch.int64)})
+    with pytest.raises(WeightsFileError, match=r"ints\.pth.*'layer1\.0\.conv2\.weight' holds "
+                       r"torch\.int64 values where the model's weights are torch\.float32"):
+        ResNetEncoder(weights=ints)
     truncated = tmp_path / "truncated.pth"
     truncated.write_bytes(weights_file.read_bytes()[:100_000])
-    with pytest.raises(WeightsFileError, match=r"truncated\.pth.*truncated, damaged or not a"):
+    with pytest.raises(WeightsFileError, match=r"truncated\.pth.*truncated, damaged or not a"
+                       ) as caught:
         ResNetEncoder(weights=truncated)
+    assert "weights_only" not in str(caught.value)  # torch's advice to run the file's code
+    garbage = tmp_path / "garbage.pth"
+    garbage.write_bytes(b"not a torch file, a few bytes of text")
+    with pytest.raises(WeightsFileError, match=r"garbage\.pth.*holds more than data") as caught:
+        ResNetEncoder(weights=garbage)
+    assert "weights_only" not in str(caught.value) and "trusted" not in str(caught.value)
     other = tmp_path / "other.pth"
     torch.save([1, 2], other)
     with pytest.raises(WeightsFileError, match=r"other\.pth.*holds no state_dict"):

@@ -524,3 +524,102 @@ def test_a_worker_whose_sweep_died_before_it_started_exits(tmp_path):
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                           timeout=60)
     assert (proc.returncode, proc.stdout, proc.stderr) == (1, "", ""), proc  # no traceback
+
+
+# ---------------------------------------------------------------------------- no code runs
+class _Payload:
+    """Pickles to a call that creates ``marker``: what a hostile run file would hold."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (self.marker.touch, ())
+
+
+def test_a_checkpoint_that_would_run_code_is_refused_without_running_it(finished_run,
+                                                                          tmp_path):
+    from orca_torch.fileio import UnsafeFileError
+    from orca_torch.training import train
+
+    run = _copy(finished_run, tmp_path)
+    marker = tmp_path / "ran"
+    ck = torch.load(run / "checkpoint.pt", weights_only=False)
+    atomic_save({**ck, "state": {**ck["state"], "x": _Payload(marker)}}, run / "checkpoint.pt")
+    with pytest.raises(UnsafeFileError, match=r"holds more than tensors and numbers: it names "
+                                              r"\S+, which would run when the file is loaded"):
+        train(_cfg(run, steps=750), resume=True)
+    assert not marker.exists()
+    # the checkpoint a run writes loads as data (its numpy RNG state included)
+    assert sorted(load_checkpoint_file(finished_run / "checkpoint.pt")) == sorted(ck)
+
+
+def test_plot_runs_no_code_from_a_run_folder(finished_run, tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    from orca_torch.cli import main
+
+    run = _copy(finished_run, tmp_path)
+    marker = tmp_path / "ran"
+    # an earlier version's reward.pt (a pickled module): not unpickled, the plot rebuilds it
+    torch.save({"module": _Payload(marker)}, run / "reward.pt")
+    assert main(["plot", str(run), "--out", str(tmp_path / "plots")]) == 0
+    assert not marker.exists() and list((tmp_path / "plots").glob("episode_*.png"))
+    episode = sorted((run / "episodes").glob("eval_*.pt"))[-1]
+    torch.save({"method": "orca", "observation": _Payload(marker)}, episode)
+    assert main(["plot", str(run), "--out", str(tmp_path / "plots2")]) == 1
+    assert "would run when the file is loaded" in capsys.readouterr().err
+    assert not marker.exists()
+
+
+def test_a_buffer_dump_with_a_pickled_call_is_refused_without_running_it(tmp_path):
+    import pickle
+
+    from orca_torch.fileio import UnsafeFileError
+
+    path = _dump(tmp_path)
+    marker = tmp_path / "ran"
+    (path / "prefetch.pkl").write_bytes(pickle.dumps(_Payload(marker)))
+    (path / BUFFER_MANIFEST).unlink()  # (else its digests refuse the file first)
+    with pytest.raises(UnsafeFileError, match=r"prefetch.pkl, a pickle that names"):
+        load_replay_buffer(_memmap_rb(tmp_path / "s2"), path)
+    assert not marker.exists()
+
+
+def test_a_run_s_reward_file_is_its_state_dict_and_rebuilds_the_same_rewards(finished_run):
+    from orca_torch.training.build import REWARD_FILE_FORMAT, rebuild_reward
+
+    payload = torch.load(finished_run / "reward.pt", weights_only=True)
+    assert payload["format"] == REWARD_FILE_FORMAT and payload["method"] == "orca"
+    module = rebuild_reward(finished_run)
+    torch.testing.assert_close(module.state_dict()["demo_features"],
+                               payload["state_dict"]["demo_features"], rtol=0, atol=0)
+    for key in ("log_scale", "scale_fixed", "demo_cost_scale"):
+        assert torch.equal(module.state_dict()[key], payload["state_dict"][key]), key
+
+
+# ---------------------------------------------------------------------------- --overwrite
+def test_overwrite_deletes_the_old_run_only_once_every_input_was_read(finished_run, tmp_path,
+                                                                        capsys):
+    from orca_torch.cli import main
+
+    run = _copy(finished_run, tmp_path)
+    before = sorted(p.relative_to(run) for p in run.rglob("*"))
+    code = main(["train", *TINY_FLAGS, "--out", str(run), "--overwrite",
+                 "--demo", str(tmp_path / "typo.pt")])
+    assert code == 1 and "no demo at" in capsys.readouterr().err
+    assert sorted(p.relative_to(run) for p in run.rglob("*")) == before
+
+
+def test_a_killed_writer_s_temporaries_are_removed_when_the_run_starts_again(finished_run,
+                                                                            tmp_path):
+    from orca_torch.training import train
+
+    run = _copy(finished_run, tmp_path)
+    stale = run / ".checkpoint.pt.abc123.tmp"
+    stale.write_bytes(b"half a checkpoint")
+    fresh = run / ".log.csv.def456.tmp"  # a writer at work now: kept
+    fresh.write_bytes(b"")
+    old = time.time() - 3600
+    os.utime(stale, (old, old))
+    train(_cfg(run, steps=750), resume=True)
+    assert not stale.exists() and fresh.exists()

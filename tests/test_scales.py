@@ -293,17 +293,44 @@ def test_state_dict_round_trip(scale):
     fresh.load_state_dict(torch.load(buf, weights_only=True))
     assert torch.equal(fresh.demo_cost_scale, m.demo_cost_scale)
     assert set(m.state_dict()) == {"demo_features", "demo_lengths", "log_scale",
-                                   "scale_fixed", "demo_cost_scale"}
+                                   "scale_fixed", "demo_cost_scale", "_extra_state"}
     assert bool(fresh.scale_fixed) and fresh.scale_factor == m.scale_factor
     torch.testing.assert_close(fresh(x), r, rtol=0, atol=0)
-    with pytest.raises(RuntimeError, match="demo_cost_scale"):  # a plain ORCA state_dict
-        fresh.load_state_dict(ORCAReward(demos, metric="euclidean", scale=None).state_dict())
+    plain = ORCAReward(demos, metric="euclidean", scale=None).state_dict()
+    with pytest.raises(ValueError, match=r"saved by a ORCAReward of scale None"):
+        fresh.load_state_dict(plain)
+    del plain["_extra_state"]  # as saved before the scale was recorded: the keys decide
+    with pytest.raises(RuntimeError, match="demo_cost_scale"):
+        fresh.load_state_dict(plain)
+
+
+def test_a_state_dict_of_another_scale_or_method_is_refused():
+    demos = _demos(2)
+    x = torch.rand(1, 6, 3)
+    progress = ORCAReward(demos, metric="euclidean", scale="progress")
+    calibrated = ORCAReward(demos, metric="euclidean", scale="calibrated")
+    progress(x)  # fixes its factor
+    for src, dst, name in ((progress, calibrated, "'progress'"),
+                           (calibrated, progress, "'calibrated'")):
+        with pytest.raises(ValueError, match=f"of scale {name}, and this module's scale"):
+            dst.load_state_dict(src.state_dict())
+    assert not bool(calibrated.scale_fixed)  # nothing of the other's was kept
+    other = SequenceReward("dtw", demos, metric="euclidean", scale="first_episode")
+    first = SequenceReward("ot", demos, metric="euclidean", scale="first_episode")
+    with pytest.raises(ValueError, match="of method 'ot', and this module's method is 'dtw'"):
+        other.load_state_dict(first.state_dict())
+    # a state_dict saved before the scale was recorded loads as before
+    old = {k: v for k, v in progress.state_dict().items() if k != "_extra_state"}
+    again = ORCAReward(demos, metric="euclidean", scale="progress")
+    again.load_state_dict(old)
+    assert again.scale_factor == progress.scale_factor
 
 
 def test_other_scales_keep_their_state_dict_keys():
     for scale in (None, "first_episode", "bounded", 2.0):
         keys = set(ORCAReward(_demos(), scale=scale).state_dict())
-        assert keys == {"demo_features", "demo_lengths", "log_scale", "scale_fixed"}
+        assert keys == {"demo_features", "demo_lengths", "log_scale", "scale_fixed",
+                        "_extra_state"}
 
 
 def test_set_demos_recomputes_the_cost_unit():
@@ -399,9 +426,10 @@ def test_each_scale_has_one_object_that_names_it(scale):
     assert obj.value == scale
     m = ORCAReward(_demos(), metric="euclidean", scale=scale)
     assert type(m.scaling) is type(obj) and m.scale == scale
-    # the module's buffers are the ones the object declares, beside the factor's two
+    # the module's buffers are the ones the object declares, beside the factor's two (and
+    # the record of the method and scale they belong to)
     assert set(m.state_dict()) == {"demo_features", "demo_lengths", "log_scale",
-                                   "scale_fixed", *obj.buffers}
+                                   "scale_fixed", "_extra_state", *obj.buffers}
 
 
 def test_make_scale_refuses_what_check_scale_refuses():

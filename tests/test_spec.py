@@ -113,3 +113,24 @@ def test_task_specs_hold_each_tasks_facts():
     bad = torch.zeros(5, 41)
     with pytest.raises(ValueError):
         task_spec("door-close-v3").check_states(bad, "the states of a test demo")
+
+
+@pytest.mark.parametrize("text", ["1e-320", "1e-40"])
+def test_a_numeric_scale_float32_cannot_hold_is_refused(text):
+    with pytest.raises(ValueError, match=r"at least float32's smallest normal number.*would "
+                                         r"round to 0"):
+        RewardSpec.parse("orca", text)
+    with pytest.raises(ValueError, match="float32's smallest normal"):
+        SequenceReward("orca", torch.rand(5, 2), scale=float(text))
+    assert RewardSpec.parse("orca", "1e-30").scale == 1e-30  # small, but a float32 number
+
+
+@pytest.mark.parametrize("text, message", [
+    (" orca ", "has no spaces"),
+    ("temporal_ot:25000, orca", "has no spaces"),
+    ("temporal_ot:²,orca", "must be a positive integer, got '²'"),
+    ("temporal_ot:２５,orca", "must be a positive integer, got '２５'"),
+])
+def test_a_reward_schedule_is_a_plain_name_of_ascii_digits(text, message):
+    with pytest.raises(ValueError, match=message):
+        RewardSpec.parse(text, "auto")

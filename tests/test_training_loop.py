@@ -15,6 +15,7 @@ pytest.importorskip("metaworld")
 
 from orca_torch.rewards import RewardSchedule, SequenceReward  # noqa: E402
 from orca_torch.training import TrainConfig, train  # noqa: E402
+from orca_torch.training.build import rebuild_reward  # noqa: E402
 from orca_torch.training.checkpoint import load_checkpoint_file  # noqa: E402
 from orca_torch.training.logs import MACHINE_FIELDS, read_log  # noqa: E402
 from tests._tiny import run_main as _main  # noqa: E402
@@ -61,7 +62,7 @@ def test_buffer_holds_the_modules_rewards(straight_run):
     out, _ = straight_run
     ck = load_checkpoint_file(out / "checkpoint.pt")
     storage, n = _storage(ck)
-    module = load_checkpoint_file(out / "reward.pt")
+    module = rebuild_reward(out)  # from its config, demos and reward.pt
     assert isinstance(module, SequenceReward) and module.method == "orca"
     module.load_state_dict(ck["reward"])
     assert bool(module.scale_fixed)
@@ -211,8 +212,9 @@ def test_reward_schedule_in_training(tmp_path):
     result = train(_cfg(tmp_path, reward="temporal_ot:250,orca"))
     rows = read_log(tmp_path / "log.csv")
     assert [r["reward_method"] for r in rows] == ["temporal_ot", "orca"]
-    module = load_checkpoint_file(tmp_path / "reward.pt")
+    module = rebuild_reward(tmp_path)
     assert isinstance(module, RewardSchedule)
+    module.load_state_dict(load_checkpoint_file(tmp_path / "checkpoint.pt")["reward"])
     ck = load_checkpoint_file(tmp_path / "checkpoint.pt")
     assert int(ck["reward"]["active_index"]) == 1
     assert bool(ck["reward"]["stages.0.scale_fixed"]) and bool(ck["reward"]["stages.1.scale_fixed"])
@@ -288,6 +290,7 @@ def test_reward_ranking_scores_each_stage_of_a_schedule(straight_run, tmp_path):
     import shutil
 
     from benchmarks.reward_ranking import rank_run
+    from orca_torch.training.build import save_reward_file
     from orca_torch.training.loop import build_demos, build_reward
 
     out, _ = straight_run
@@ -295,7 +298,7 @@ def test_reward_ranking_scores_each_stage_of_a_schedule(straight_run, tmp_path):
     shutil.copytree(out, run)
     cfg = _cfg(run, reward="temporal_ot:250,orca")
     (run / "config.json").write_text(json.dumps(cfg.__dict__))
-    torch.save(build_reward(cfg, build_demos(cfg)), run / "reward.pt")
+    save_reward_file(build_reward(cfg, build_demos(cfg)), run / "reward.pt")
     res = rank_run(run, [], ["orca", "temporal_ot"])  # both are stages already
     assert list(res["rewards"]) == ["temporal_ot (stage 0)", "orca (stage 1)"]
     assert all(0 < v < 0.9 for r in res["rewards"].values() for v in r["eval_relative"].values())

@@ -259,7 +259,7 @@ def available_memory(device: torch.device) -> int | None:
                 usage = int(f.read().strip())
         except (OSError, ValueError):
             continue
-        if limit.isdigit() and int(limit) < 1 << 60:
+        if limit.isascii() and limit.isdigit() and int(limit) < 1 << 60:
             known.append(max(int(limit) - usage, 0))
         break
     if not known:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import json
 import math
 import warnings
 from collections.abc import Callable, Sequence
@@ -44,6 +45,25 @@ __all__ = [
 
 # the keys that are unravelled when set (the others are kept as given, as they always were)
 _UNRAVELLED = ("in_key", "initial_key", "out_key", "env_reward_key")
+
+
+def _json_tensor(value: Any) -> Tensor:
+    """``value`` as JSON in a uint8 tensor (a ``state_dict`` entry that stays a tensor)."""
+    return torch.tensor(list(json.dumps(value, sort_keys=True).encode()), dtype=torch.uint8)
+
+
+def _from_json_tensor(value: object) -> dict[str, Any]:
+    if not isinstance(value, Tensor) or value.dtype != torch.uint8 or value.dim() != 1:
+        raise ValueError(f"a SequenceReward state_dict's '_extra_state' is a uint8 tensor of "
+                         f"JSON, got {type(value).__name__}: not one of this module's.")
+    try:
+        out = json.loads(bytes(value.tolist()).decode())
+    except (UnicodeDecodeError, ValueError):
+        raise ValueError("a SequenceReward state_dict's '_extra_state' is damaged (not "
+                         "JSON).") from None
+    if not isinstance(out, dict):
+        raise ValueError("a SequenceReward state_dict's '_extra_state' is not a JSON object.")
+    return out
 
 
 def _tensor_key(name: str) -> property:
@@ -374,6 +394,32 @@ class SequenceReward(nn.Module):
         scaling.set_demos(self, [self.demo_features[i, :k] for i, k in enumerate(n)])
         self.scaling = scaling
         scaling.reset(self)  # a factor fixed under another scale is not this one's
+
+    def get_extra_state(self) -> Tensor:
+        """What a ``state_dict`` records beside the buffers (as ``_extra_state``, a uint8
+        tensor of JSON, so that every entry stays a tensor): the method and the scale its
+        factor and buffers belong to, checked when it is loaded."""
+        return _json_tensor({"method": self.method, "scale": self.scale})
+
+    def set_extra_state(self, state: Tensor | None) -> None:
+        """(Checked in :meth:`_load_from_state_dict`, before any buffer is loaded.)"""
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # refuse a state_dict of another method or scale before anything is loaded: its
+        # factor (and a demo-unit scale's buffers) mean something else here. One saved
+        # before this was recorded has no "_extra_state": taken as it is.
+        saved = state_dict.setdefault(prefix + "_extra_state", None)
+        if saved is not None:
+            state = _from_json_tensor(saved)
+            for name in ("method", "scale"):
+                if name in state and state[name] != getattr(self, name):
+                    raise ValueError(
+                        f"this state_dict was saved by a {type(self).__name__} of {name} "
+                        f"{state[name]!r}, and this module's {name} is "
+                        f"{getattr(self, name)!r}: its scale factor would mean something "
+                        f"else here. Build the module with {name}={state[name]!r} to load it."
+                    )
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         # a module pickled before the scale objects and tensor_keys kept its scale and keys

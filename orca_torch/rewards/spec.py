@@ -108,7 +108,16 @@ def check_scale(scale: Any) -> str | float | None:
         )
     if not (math.isfinite(scale) and scale > 0):
         raise ValueError(f"a numeric scale must be finite and > 0, got {scale!r}.")
+    if scale < FLOAT32_TINY:  # (a reward beyond the float range is inf: that raises)
+        raise ValueError(
+            f"a numeric scale must be at least float32's smallest normal number "
+            f"{FLOAT32_TINY:.3g} (rewards are float32 in training), got {scale!r}: rewards "
+            f"times it would round to 0 and the run would learn from nothing."
+        )
     return float(scale)
+
+
+FLOAT32_TINY = 2.0**-126  # float32's smallest normal number
 
 
 def check_scale_for(method: str, scale: str | float | None, *, log_method: bool) -> None:
@@ -162,7 +171,10 @@ def parse_scale(text: str | float | None) -> str | float | None:
             ) from None
     if not (math.isfinite(value) and value > 0):
         raise ValueError(f"--scale must be a finite number > 0 when numeric, got {text!r}.")
-    return value
+    try:
+        return check_scale(value)
+    except ValueError as err:
+        raise ValueError(f"--scale: {err}") from None
 
 
 def resolve_scale(text: str | float | None, method: str) -> str | float | None:
@@ -187,14 +199,19 @@ def parse_reward_schedule(spec: str) -> list[tuple[str, int | None]]:
             f"a reward schedule is a method name or a list like 'temporal_ot:500000,orca', "
             f"got {spec!r}."
         )
+    if any(ch.isspace() for ch in spec):
+        raise ValueError(
+            f"a reward schedule has no spaces (it names the run's folder): write it like "
+            f"'temporal_ot:500000,orca', got {spec!r}."
+        )
     out: list[tuple[str, int | None]] = []
-    parts = [p.strip() for p in spec.split(",")]
+    parts = spec.split(",")
     for i, part in enumerate(parts):
         name, sep, steps = part.partition(":")
         if not name:
             raise ValueError(f"empty method name in the reward schedule {spec!r}.")
         if sep:
-            if not steps.isdigit() or int(steps) <= 0:
+            if not (steps.isascii() and steps.isdigit()) or int(steps) <= 0:
                 raise ValueError(
                     f"steps of {name!r} in {spec!r} must be a positive integer, got {steps!r}."
                 )

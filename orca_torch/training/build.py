@@ -29,6 +29,8 @@ __all__ = [
     "build_gaifo",
     "build_replay_buffer",
     "build_reward",
+    "rebuild_reward",
+    "save_reward_file",
     "buffer_capacity",
     "collector_devices",
     "make_envs",
@@ -154,6 +156,62 @@ def build_reward(cfg: TrainConfig, demos: list[TensorDictBase]
     return RewardSchedule([(m, steps) for m, (_, steps) in zip(modules, spec.stages,
                                                                 strict=True)]
                           ).to(cfg.torch_device)
+
+
+#: the format of a run's ``reward.pt``: the module's state_dict, tensors only
+REWARD_FILE_FORMAT = "orca_torch.reward_state/1"
+
+
+def save_reward_file(reward, path: Path) -> None:
+    """Writes a run's ``reward.pt``: the reward module's ``state_dict`` (demos, features,
+    scale factors), tensors only, so loading it runs no code (:func:`rebuild_reward`)."""
+    from orca_torch.fileio import atomic_save
+
+    atomic_save({"format": REWARD_FILE_FORMAT, "method": reward.method,
+                 "state_dict": reward.state_dict()}, path)
+
+
+def rebuild_reward(run_dir: str | Path):
+    """The reward module of a finished or running state-reward run, rebuilt from its
+    ``config.json`` and ``demos.pt`` as :func:`build_reward` built it, then given the saved
+    ``reward.pt`` state (loaded with ``weights_only=True``: no code runs). A ``reward.pt`` of
+    an earlier version (a pickled module) is not loaded: the rebuilt module's demos and
+    features are the same, and only a scale factor (which the raw rewards do not use) is
+    not restored. Raises ``ValueError`` for a frame-reward run (its demos' frames are not
+    kept in the run folder)."""
+    import dataclasses
+
+    from tensordict import TensorDict
+
+    from orca_torch.fileio import UnsafeFileError, load_torch_file
+    from orca_torch.training.checkpoint import read_config_json
+    from orca_torch.training.config import RENAMED_FIELDS
+
+    run_dir = Path(run_dir)
+    fix = "Rerun the run, or restore a good copy of the run folder."
+    cfg = TrainConfig.from_dict(read_config_json(run_dir / "config.json", TrainConfig,
+                                                 fix=fix, renamed=RENAMED_FIELDS))
+    cfg = dataclasses.replace(cfg, device="cpu")
+    if cfg.reward_input == "pixels":
+        raise ValueError(f"{run_dir}: its reward compares frames, which the run folder does "
+                         f"not keep; only state rewards are rebuilt.")
+    saved = load_torch_file(run_dir / "demos.pt", "run's demo states", fix)
+    states = saved.get("demo_states") if isinstance(saved, dict) else None
+    if not states or any(not isinstance(s, torch.Tensor) for s in states):
+        raise ValueError(f"{run_dir / 'demos.pt'} holds no demo states. {fix}")
+    demos = [TensorDict({"state": s}, batch_size=[s.shape[0]]) for s in states]
+    reward = build_reward(cfg, demos)
+    if reward is None:
+        raise ValueError(f"{run_dir}: reward {cfg.reward!r} has no sequence reward module.")
+    path = run_dir / "reward.pt"
+    if path.exists():
+        try:
+            payload = load_torch_file(path, "reward state", fix)
+        except UnsafeFileError:
+            payload = None  # an earlier version's pickled module: not loaded (see above)
+        if isinstance(payload, dict) and payload.get("format") == REWARD_FILE_FORMAT:
+            reward.load_state_dict(payload["state_dict"])
+    return reward
 
 
 REWARD_FRAMES = "reward_pixels"  # the envs' frames for a frame reward (never stored)

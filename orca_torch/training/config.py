@@ -288,6 +288,9 @@ class TrainConfig:
             raise ValueError(f"--task: unknown task {self.task!r}; expected one of "
                              f"{task_names()}.")
         spec = self.reward_spec  # parses --reward and --scale (ValueError naming the flag)
+        if self.out is not None and not (isinstance(self.out, str) and self.out.strip()):
+            raise ValueError(f"--out must name the run's directory, got {self.out!r} (leave "
+                             f"it out for runs/TASK-REWARD-sSEED).")
         for name in ("steps", "num_envs", "eval_every", "eval_episodes", "checkpoint_every",
                      "pixel_size", "num_demos"):
             value = getattr(self, name)
@@ -405,7 +408,7 @@ def resolve_device(text: Any) -> torch.device:
     if name == "cpu":
         return torch.device("cpu")
     kind, sep, index = name.partition(":")
-    if kind != "cuda" or (sep and not index.isdigit()):
+    if kind != "cuda" or (sep and not (index.isascii() and index.isdigit())):
         raise ValueError(f"--device: unknown device {text!r}; expected auto, cpu, cuda or "
                          f"cuda:N (N: a GPU index).")
     if not torch.cuda.is_available():
@@ -438,7 +441,7 @@ def parse_misaligned(text: str, *, saved: bool = False) -> tuple[str, int]:
             f"--misaligned {text} has no level: write SPEED:LEVEL with LEVEL 1-5 (1 the "
             f"mildest), e.g. --misaligned {speed}:2."
         )
-    if not level.isdigit() or not 1 <= int(level) <= 5:
+    if not (level.isascii() and level.isdigit()) or not 1 <= int(level) <= 5:
         raise ValueError(f"--misaligned: LEVEL must be an integer 1-5, got {text!r}.")
     return speed, int(level)
 

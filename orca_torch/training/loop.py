@@ -45,6 +45,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data import TensorDictReplayBuffer
 
+from orca_torch.fileio import remove_stale_temporaries
 from orca_torch.rewards import RewardSanityError, RewardSchedule, SequenceReward
 from orca_torch.training.build import (
     _ExplorePolicy,
@@ -61,6 +62,7 @@ from orca_torch.training.build import (
     make_envs,
     policy_for_env,
     reward_features,
+    save_reward_file,
     to_run_device,
 )
 from orca_torch.training.checkpoint import (
@@ -193,10 +195,8 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
             raise FileNotFoundError(_no_checkpoint_message(run_dir, cfg))
         # first: its buffer capacity sizes the buffer
         ck = load_checkpoint_file(ckpt_path, keys=CHECKPOINT_KEYS)
-    elif (run_dir / "config.json").exists():
-        if not overwrite:
-            raise FileExistsError(_used_directory_message(run_dir))
-        _clear_run_dir(run_dir)
+    elif (run_dir / "config.json").exists() and not overwrite:
+        raise FileExistsError(_used_directory_message(run_dir))
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     _seed_all(cfg.seed)
@@ -215,12 +215,16 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
     device = cfg.torch_device
     agent = make_agent(cfg.agent, probe_env, fast=cfg.fast, device=device, **options)
     horizon = task_spec(cfg.task).horizon
+    # every input is read and checked: only now is an old run (--overwrite) deleted
+    if not resume and (run_dir / "config.json").exists():
+        _clear_run_dir(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(run_dir)  # a killed writer's (older than a minute)
     atomic_write_text(run_dir / "config.json", cfg.to_json())  # with a resume's new --steps
     # a video-only demo (frames alone) has no states to save
     atomic_save({"demo_states": [d.get("state", None) for d in demos]}, run_dir / "demos.pt")
     if reward is not None:
-        atomic_save(reward, run_dir / "reward.pt")  # for plots: the module, demos and all
+        save_reward_file(reward, run_dir / "reward.pt")  # for plots (rebuild_reward)
     capacity = None if ck is None else ck["state"].get("capacity")
     rb, transform = build_replay_buffer(cfg, agent, reward, gaifo, run_dir, horizon,
                                         capacity=capacity)

@@ -16,12 +16,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import shutil
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from orca_torch.fileio import atomic_dir, check_name
 from orca_torch.rewards.spec import DEFAULT_TARGET_RETURN, FIRST_EPISODE_SCALES, RewardSpec
 from orca_torch.training.checkpoint import atomic_write_text, read_json
 from orca_torch.training.config import (
@@ -172,11 +174,12 @@ def _replicate_dirs(root: Path, name: str) -> list[Path]:
     """The run dirs under ``root/<task>/<label>/`` that hold a file ``name``; raises when
     the tree mixes seed and demo folders (their statistics would mix two kinds of
     replicate)."""
-    dirs = sorted({p.parent for p in root.glob(f"*/*/*/{name}") if p.parent.is_dir()})
+    dirs = sorted({p.parent for p in root.glob(f"*/*/*/{name}") if p.parent.is_dir()
+                   and not any(part.startswith(".") for part in p.relative_to(root).parts)})
     for d in dirs:
         unit = _replicate_unit(d)
         k = d.name[len(unit):] if unit else ""
-        if not (k.isdigit() and str(int(k)) == k):
+        if not (k.isascii() and k.isdigit() and str(int(k)) == k):
             raise ValueError(
                 f"{d} is not a run folder: under <task>/<label>/ a run's folder is seed<k> "
                 f"or demo<k> (k a plain integer, e.g. seed3, demo1001). Move it out of "
@@ -210,6 +213,11 @@ def read_result_tree(root: str | Path) -> dict[str, dict[str, dict[int, dict]]]:
         label, task = seed_dir.parent.name, seed_dir.parent.parent.name
         k = int(seed_dir.name[len(_replicate_unit(seed_dir)):])
         result = _load_result(seed_dir / "result.json")
+        if not (seed_dir / "config.json").exists():  # every run and export writes it
+            raise ValueError(
+                f"{seed_dir} holds a result.json without its config.json: an incomplete "
+                f"copy (an export killed midway by an earlier version?). Export the run "
+                f"again (protocol --export), or remove the folder.")
         result["_run_dir"] = seed_dir
         out.setdefault(label, {}).setdefault(task, {})[k] = result
     return out
@@ -229,6 +237,8 @@ def export_results(configs: list[TrainConfig], dest: str | Path, *, label: str |
     its earlier files (those the run no longer has are removed)."""
     if by not in REPLICATES:
         raise ValueError(f"by must be one of {REPLICATES}, got {by!r}")
+    if label is not None:  # one folder name under <task>/, checked before any write
+        check_name(label, "the export label (--export-label)")
     # one run per target folder: two runs of one folder would overwrite each other
     targets: dict[Path, TrainConfig] = {}
     demos_of: dict[tuple, list[TrainConfig]] = {}
@@ -274,12 +284,14 @@ def export_results(configs: list[TrainConfig], dest: str | Path, *, label: str |
             continue
         target = _export_target(dest, cfg, label, by)
         _refuse_another_run(target, cfg)
-        target.mkdir(parents=True, exist_ok=True)
-        for name in names:
-            if name in keep:
-                atomic_write_text(target / name, (src / name).read_text())
-            else:
-                (target / name).unlink(missing_ok=True)
+
+        def fill(tmp: Path, src=src, keep=keep) -> None:
+            for name in keep:
+                shutil.copyfile(src / name, tmp / name)
+
+        # the replicate's files land together or not at all (a killed export leaves the
+        # folder as it was, never a result.json without its log)
+        atomic_dir(target, fill, then="export again")
         copied.append(target)
     return copied
 
