@@ -177,6 +177,12 @@ def check_output(path: str | Path, *, overwrite: bool, inputs: Iterable[str | Pa
                 f"the {what} {str(path)!r} is the input {str(src)!r}: it would be written "
                 f"over. Choose another output path (--out)."
             )
+        if path.is_dir() and src.resolve().is_relative_to(path.resolve()):
+            raise FileExistsError(
+                f"the {what} {str(path)!r} is a folder that holds the input {str(src)!r}: "
+                f"writing it would replace the folder and the input with it. Choose another "
+                f"output path (--out)."
+            )
     if path.exists() and not overwrite:
         raise FileExistsError(
             f"the {what} {str(path)!r} exists: pass {flag} to replace it, or choose another "

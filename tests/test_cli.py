@@ -613,3 +613,30 @@ def test_an_empty_out_or_a_reward_with_spaces_is_a_usage_error(tmp_path, capsys)
     assert code == 2 and "--out must name the run's directory, got ''" in err
     code, err = _main(capsys, "train", "--task", "door-close-v3", "--reward", " orca ")
     assert code == 2 and "has no spaces" in err
+
+
+def test_an_export_into_the_sweep_itself_or_over_other_files_loses_nothing(tmp_path):
+    import dataclasses
+
+    from orca_torch.training.protocol import export_results, protocol_configs
+
+    cfgs = protocol_configs(str(tmp_path / "runs"), tasks=["door-close-v3"], rewards=["orca"],
+                            seeds=[0])
+    run = Path(cfgs[0].out)
+    run.mkdir(parents=True)
+    for name in ("config.json", "log.csv", "checkpoint.pt"):
+        (run / name).write_text(json.dumps(dataclasses.asdict(cfgs[0])) if name ==
+                                "config.json" else "x")
+    (run / "error.txt").write_text("RewardSanityError: x\n")
+    before = sorted(p.name for p in run.iterdir())
+    export_results(cfgs, tmp_path / "runs")  # --export = --out: nothing to copy
+    assert sorted(p.name for p in run.iterdir()) == before
+    with pytest.raises(ValueError, match="lies inside the run"):
+        export_results(cfgs, run / "docs")
+    docs = tmp_path / "docs"
+    (target,) = export_results(cfgs, docs)
+    (target / "notes.md").write_text("mine")
+    export_results(cfgs, docs)  # again: the user's file beside the run's stays
+    assert (target / "notes.md").read_text() == "mine"
+    assert sorted(p.name for p in target.iterdir()) == ["config.json", "error.txt", "log.csv",
+                                                        "notes.md"]

@@ -720,7 +720,8 @@ def test_forward_mode_tangent_equals_reverse_mode_projection(log):
     (grad,) = torch.autograd.grad((orca_rewards(x, tau=0.5, log=log) * weights).sum(), x)
     torch.testing.assert_close((tangent * weights).sum(), (grad * direction).sum(),
                                rtol=1e-10, atol=1e-12)
-    with pytest.raises(ValueError, match="backend='native' carries no forward-mode tangent"):
+    with pytest.raises(ValueError, match="backend='native' cannot run under a forward-mode "
+                                         "tangent"):
         _tangent(lambda c: orca_rewards(c, backend="native"), cost, direction)
 
 
@@ -735,3 +736,44 @@ def test_forward_mode_ad_is_refused_where_its_tangent_would_be_wrong():
                       "smooth orca_stream_step")):
         with pytest.raises(NotImplementedError, match=f"{what} does not support forward-mode"):
             _tangent(fn, cost, direction)
+
+
+def test_a_tangent_on_tau_reaches_the_rewards_under_both_forward_mode_apis():
+    import torch.autograd.forward_ad as fwad
+
+    cost = torch.rand(12, 10, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    eps = 1e-6
+    fd = (orca_rewards(cost, tau=0.1 + eps, log=True)
+          - orca_rewards(cost, tau=0.1 - eps, log=True)) / (2 * eps)
+    one = torch.tensor(1.0, dtype=torch.float64)
+    with fwad.dual_level():
+        tau = fwad.make_dual(torch.tensor(0.1, dtype=torch.float64), one)
+        tangent = fwad.unpack_dual(orca_rewards(cost, tau=tau, log=True)).tangent
+    torch.testing.assert_close(tangent, fd, rtol=1e-6, atol=1e-6)
+    _, jvp = torch.func.jvp(lambda t: orca_rewards(cost, tau=t, log=True),
+                            (torch.tensor(0.1, dtype=torch.float64),), (one,))
+    torch.testing.assert_close(jvp, fd, rtol=1e-6, atol=1e-6)
+    _, jvp_cost = torch.func.jvp(lambda c: orca_rewards(c, log=True), (cost,),
+                                 (torch.ones_like(cost),))
+    fd_cost = (orca_rewards(cost + eps, log=True) - orca_rewards(cost - eps, log=True)) / (2 * eps)
+    torch.testing.assert_close(jvp_cost, fd_cost, rtol=1e-6, atol=1e-6)
+
+
+def test_torch_func_vmap_and_grad_take_the_torch_path():
+    batch = torch.rand(4, 9, 6, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    with value_checks(False):  # (data-dependent checks cannot run under vmap)
+        mapped = torch.func.vmap(lambda c: orca_rewards(c, log=True))(batch)
+    torch.testing.assert_close(mapped, orca_rewards(batch, log=True), rtol=0, atol=1e-12)
+    grad = torch.func.grad(lambda c: orca_rewards(c, log=True).sum())(batch)
+    x = batch.clone().requires_grad_()
+    orca_rewards(x, log=True).sum().backward()
+    torch.testing.assert_close(grad, x.grad, rtol=0, atol=1e-12)
+
+
+def test_a_negative_view_is_read_with_its_sign():
+    x = torch.rand(3, 20, 10, generator=torch.Generator().manual_seed(4))
+    for view in (torch._neg_view(x), torch._neg_view(x[0])):
+        assert view.is_neg() and view.is_contiguous()
+        torch.testing.assert_close(orca_rewards(view, tau=0.5, log=True),
+                                   orca_rewards(view.resolve_neg(), tau=0.5, log=True),
+                                   rtol=0, atol=0)

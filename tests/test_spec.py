@@ -126,11 +126,19 @@ def test_a_numeric_scale_float32_cannot_hold_is_refused(text):
 
 
 @pytest.mark.parametrize("text, message", [
-    (" orca ", "has no spaces"),
-    ("temporal_ot:25000, orca", "has no spaces"),
     ("temporal_ot:²,orca", "must be a positive integer, got '²'"),
     ("temporal_ot:２５,orca", "must be a positive integer, got '２５'"),
 ])
-def test_a_reward_schedule_is_a_plain_name_of_ascii_digits(text, message):
+def test_a_reward_schedule_counts_steps_in_ascii_digits(text, message):
     with pytest.raises(ValueError, match=message):
         RewardSpec.parse(text, "auto")
+
+
+@pytest.mark.parametrize("reward", [" orca ", "temporal_ot:25000, orca"])
+def test_a_run_s_reward_has_no_spaces_but_a_saved_one_still_parses(reward):
+    from orca_torch.training import TrainConfig
+
+    with pytest.raises(ValueError, match="--reward has no spaces"):
+        TrainConfig(task="door-close-v3", reward=reward).validate()
+    # a run saved by an earlier version with such a reward is still read
+    assert RewardSpec.parse(reward, "auto").methods[-1] == "orca"

@@ -210,6 +210,7 @@ def test_show_writes_its_preview_under_a_name_of_its_own(tmp_path, capsys):
 
 # ----------------------------------------------------------------- demo folders run no code
 def test_a_demo_folder_with_a_pickle_is_refused_without_unpickling_it(tmp_path):
+    import json
     import pickle
 
     from orca_torch.fileio import UnsafeFileError
@@ -221,8 +222,14 @@ def test_a_demo_folder_with_a_pickle_is_refused_without_unpickling_it(tmp_path):
         def __reduce__(self):
             return (marker.touch, ())
 
-    (path / "other.pickle").write_bytes(pickle.dumps(Payload()))
-    with pytest.raises(UnsafeFileError, match=r"holds pickled data \(\['other.pickle'\]\)"):
+    # a non-tensor entry whose value is pickled: tensordict's loader would unpickle it
+    entry = path / "meta" / "fps"
+    meta = json.loads((entry / "meta.json").read_text())
+    del meta["data"]
+    (entry / "meta.json").write_text(json.dumps(meta))
+    (entry / "other.pickle").write_bytes(pickle.dumps(Payload()))
+    with pytest.raises(UnsafeFileError,
+                       match=r"holds pickled data \(\['meta/fps/other.pickle'\]\)"):
         load_demo(path)
     assert not marker.exists()
 
@@ -243,3 +250,38 @@ def test_a_demo_folder_of_another_shape_is_refused_by_name(tmp_path, edit, match
     (path / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError, match=match):
         load_demo(path)
+
+
+def test_an_output_folder_that_holds_the_input_or_other_files_is_refused(tmp_path, capsys):
+    from orca_torch.cli import main
+
+    folder = tmp_path / "demos"
+    src = save_demo(_pixel_demo(), folder / "a.pt", video=False)
+    (folder / "keep.txt").write_text("x")
+    assert main(["demos", "misalign", str(src), "--out", str(folder), "--overwrite"]) == 2
+    assert "holds the input" in capsys.readouterr().err
+    assert sorted(p.name for p in folder.iterdir()) == ["a.pt", "keep.txt"]
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("y")
+    with pytest.raises(FileExistsError, match="is not a saved demo folder"):
+        save_demo(_pixel_demo(), other, video=False, overwrite=True)
+    assert (other / "notes.txt").read_text() == "y"
+
+
+def test_a_pt_demo_that_would_run_code_is_refused_as_such(tmp_path):
+    import pickle
+
+    from orca_torch.fileio import UnsafeFileError
+
+    marker = tmp_path / "ran"
+
+    class Payload:
+        def __reduce__(self):
+            return (marker.touch, ())
+
+    path = tmp_path / "d.pt"
+    torch.save({"format": "orca_torch.demo/1", "x": Payload()}, path, pickle_module=pickle)
+    with pytest.raises(UnsafeFileError, match="would run when the file is loaded") as caught:
+        load_demo(path)
+    assert "weights_only" not in str(caught.value) and not marker.exists()

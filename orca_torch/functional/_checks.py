@@ -367,9 +367,11 @@ def _scalar_text(value: Any) -> str:
 
 def split_grad_scalar(value: object, name: str) -> tuple[object, Tensor | None]:
     """``(value to validate, tensor to differentiate or None)`` for a scalar hyperparameter
-    (ORCA's ``tau``, OT's ``reg``): a one-element floating tensor that requires grad is kept
-    for autograd, so that its gradient is computed; anything else is detached to be checked."""
-    if isinstance(value, Tensor) and value.requires_grad and torch.is_grad_enabled():
+    (ORCA's ``tau``, OT's ``reg``): a one-element floating tensor that requires grad (or
+    carries a forward-mode tangent) is kept for autograd, so that its gradient (tangent) is
+    computed; anything else is detached to be checked."""
+    if isinstance(value, Tensor) and (
+            (value.requires_grad and torch.is_grad_enabled()) or has_tangent(value)):
         if value.numel() != 1 or not value.dtype.is_floating_point:
             raise ValueError(
                 f"{name} must be a floating one-element tensor to be differentiated, got "
@@ -379,12 +381,25 @@ def split_grad_scalar(value: object, name: str) -> tuple[object, Tensor | None]:
     return (value.detach() if isinstance(value, Tensor) else value), None
 
 
-def has_tangent(*values: object) -> bool:
-    """Whether forward-mode AD (``torch.autograd.forward_ad``) is active and one of the
-    tensors among ``values`` is a dual tensor with a tangent. One global read when it is
-    not active (the common case)."""
+def transformed() -> bool:
+    """Whether forward-mode AD (``torch.autograd.forward_ad``) or a ``torch.func``
+    transform (``jvp``, ``vmap``, ``grad``, ...) is active: the C kernels carry no tangents
+    and read raw memory, so such calls take the torch paths. Two cheap global reads."""
+    from torch._C import _functorch
     from torch.autograd import forward_ad
 
+    return forward_ad._current_level >= 0 or _functorch.peek_interpreter_stack() is not None
+
+
+def has_tangent(*values: object) -> bool:
+    """Whether a forward-mode tangent reaches one of ``values``: a dual tensor of
+    ``torch.autograd.forward_ad``, or any tensor under ``torch.func.jvp``."""
+    from torch._C import _functorch
+    from torch.autograd import forward_ad
+
+    top = _functorch.peek_interpreter_stack()
+    if top is not None and top.key() == _functorch.TransformType.Jvp:
+        return any(isinstance(v, Tensor) for v in values)
     if forward_ad._current_level < 0:
         return False
     return any(isinstance(v, Tensor) and forward_ad.unpack_dual(v).tangent is not None

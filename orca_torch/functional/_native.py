@@ -236,7 +236,7 @@ _ISA_FLAGS = {
     "__AVX512F__": "avx512f", "__AVX512BW__": "avx512bw", "__AVX512CD__": "avx512cd",
     "__AVX512DQ__": "avx512dq", "__AVX512VL__": "avx512vl", "__AVX512VNNI__": "avx512_vnni",
     "__AVX512BF16__": "avx512_bf16", "__AVX512VBMI__": "avx512vbmi",
-    "__AVX512FP16__": "avx512fp16",
+    "__AVX512FP16__": "avx512_fp16",
 }
 
 
@@ -600,11 +600,12 @@ def _check_inputs(what: str, *tensors: Tensor | None) -> torch.dtype:
     for x in tensors:
         if x is None:
             continue
-        ok = x.is_contiguous() and x.device.type == "cpu"
+        # (a negative or conjugate view is contiguous, but its memory holds the other sign)
+        ok = x.is_contiguous() and x.device.type == "cpu" and not x.is_neg() and not x.is_conj()
         if x.dtype.is_floating_point:
             ok = ok and x.dtype in (torch.float32, torch.float64) and dtype in (None, x.dtype)
             dtype = x.dtype
-        else:
+        else:  # lengths (int64); the hard backward's choices (uint8)
             ok = ok and x.dtype in (torch.int64, torch.uint8)
         if not ok:
             raise ValueError(
@@ -889,7 +890,7 @@ def dtw_rewards(cost: Tensor, n: Tensor | None, m: Tensor | None) -> Tensor:
     lib = _load()
     assert lib is not None, "call available() first"
     B, T, N = cost.shape
-    c = cost.contiguous()
+    c = cost.resolve_neg().contiguous()
     out = torch.empty((B, T), dtype=c.dtype, device=_CPU)
     nl = None if n is None else n.reshape(-1).to(torch.int64).contiguous()
     ml = None if m is None else m.reshape(-1).to(torch.int64).contiguous()

@@ -270,7 +270,7 @@ def _pair_distance(xc: Tensor, y: object, metric: str, e: Tensor | None) -> Tens
     if metric == "cosine":
         flat_y, rows_y = y
         if rows_y is not None:
-            return _NativeCosine.apply(xc.contiguous(), flat_y, rows_y)
+            return _NativeCosine.apply(xc.resolve_neg().contiguous(), flat_y, rows_y)
         # fallback: unit rows in float64 (the demo's were prepared so), then differences
         ux, uy = _unit_rows(xc.double()), flat_y
         sq = torch.cdist(ux, uy, compute_mode="donot_use_mm_for_euclid_dist").square()
@@ -281,7 +281,7 @@ def _pair_distance(xc: Tensor, y: object, metric: str, e: Tensor | None) -> Tens
         return d.to(xc.dtype)
     root = metric == "euclidean"
     if _native_ok(xc):
-        return _NativeEuclid.apply(xc.contiguous(), y, root)
+        return _NativeEuclid.apply(xc.resolve_neg().contiguous(), y, root)
     if xc.dtype != torch.float64:
         # float32 values square within float64's range: no scaling, no cancellation
         d = torch.cdist(xc.double(), y.double(), compute_mode="donot_use_mm_for_euclid_dist")
@@ -304,10 +304,10 @@ def _prepare_demo(
     native = _native_ok(flat)
     if metric == "cosine":
         if native:
-            return (flat.contiguous(), _CosineRows(flat)), None
+            return (flat.resolve_neg().contiguous(), _CosineRows(flat.resolve_neg())), None
         return (_unit_rows(flat.double()), None), None
     if native or dtype != torch.float64:
-        return flat.contiguous(), None
+        return flat.resolve_neg().contiguous(), None
     e = _euclid_exponent(xb, valid_x, yb, dtype, metric == "sqeuclidean")
     return (flat if e is None else flat * _pow2(-e, dtype)), e
 

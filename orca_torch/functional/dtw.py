@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 from orca_torch.functional import _native
-from orca_torch.functional._checks import has_tangent, value_checks_enabled
+from orca_torch.functional._checks import transformed, value_checks_enabled
 from orca_torch.functional.registry import register_reward_fn
 from orca_torch.functional.utils import (
     check_problem_finite,
@@ -147,7 +147,7 @@ def dtw_rewards(
         and not (torch.is_grad_enabled() and c.requires_grad)
         and not torch.compiler.is_compiling()
         and _native.available()
-        and not has_tangent(c)  # (forward-mode AD: the torch path's gather carries it)
+        and not transformed()  # (forward-mode AD, torch.func: the torch path's gather)
     ):
         # the same accumulation and tie-breaking in C, one problem per loop iteration
         # (it gives NaN to a problem with a NaN or -inf cost itself)

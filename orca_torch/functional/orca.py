@@ -41,6 +41,7 @@ import os
 
 import torch
 from torch import Tensor
+from torch._C._functorch import peek_interpreter_stack as _ft_stack
 from torch.autograd import forward_ad as _fwad
 
 from orca_torch.functional import _checks, _native
@@ -401,9 +402,10 @@ def _native_rewards(
     nl = None if n is None else n.reshape(M).contiguous()
     tl = None if t is None else t.reshape(M).contiguous()
     if grad:
-        c = _kernel_copy(c, cd, M, T, N) if c.dtype is not cd or not c.is_contiguous() else c
+        if c.dtype is not cd or not c.is_contiguous() or c.is_neg():
+            c = _kernel_copy(c, cd, M, T, N)
         return _native_autograd(c, tau_t, nl, tl, tau_f, smooth, log, cost)
-    if c.dtype is cd and c.is_contiguous():  # the common case: no copy, one kernel call
+    if c.dtype is cd and c.is_contiguous() and not c.is_neg():  # no copy, one kernel call
         chunk, convert = M, False
     else:  # a copy of the kernel's dtype and layout, a bounded slice at a time
         chunk, convert = max(1, min(M, _NATIVE_COPY_CHUNK // (T * N * 8))), True
@@ -447,7 +449,7 @@ def _kernel_copy(c: Tensor, cd: torch.dtype, m: int, T: int, N: int) -> Tensor:
                 f"{avail / gib:.2f} GiB are available: pass a smaller cost, or split its "
                 f"learner or demo frames."
             )
-    return c.to(cd).contiguous()
+    return c.resolve_neg().to(cd).contiguous()
 
 
 # module-level names for the fast path (each torch.<name> lookup costs ~30 ns)
@@ -463,8 +465,8 @@ def _fast_native(cost: object, tau: object, log: bool, smooth: object = 0.0
     general path but inline: a single rollout's reward costs about as much in Python as in
     the kernel. None when the call is not that case."""
     if (
-        type(cost) is not Tensor or type(tau) is not float or not cost.is_cpu
-        or not cost.is_contiguous() or not 0.0 < tau < math.inf or _compiling()
+        type(cost) is not Tensor or type(tau) is not float or _compiling() or not cost.is_cpu
+        or not cost.is_contiguous() or cost.is_neg() or not 0.0 < tau < math.inf
         or not _native.available()
     ):
         return None
@@ -571,8 +573,9 @@ def orca_rewards(
         >>> orca_rewards(cost, tau=0.1).argmax().item()
         3
     """
-    if _fwad._current_level >= 0 and _checks.has_tangent(cost, tau):
-        backend = _forward_ad_backend(backend, smooth)
+    if not _compiling() and (_fwad._current_level >= 0 or _ft_stack() is not None) and (
+            isinstance(cost, Tensor)):
+        backend = _transform_backend(backend, smooth, cost, tau)
     elif (
         demo_lengths is None and learner_lengths is None and not return_assignment
         and (backend == "auto" or backend == "native")
@@ -621,11 +624,14 @@ def orca_rewards(
     return out, _coverage(cost, tau_f, tau_t, n, t, smooth_f, log=False)
 
 
-def _forward_ad_backend(backend: str, smooth: object) -> str:
-    """The backend of a call with a forward-mode tangent: the torch scan, whose ``cummax``
-    carries tangents exactly; the native and triton kernels carry none, and torch's
-    ``logcumsumexp`` tangent is wrong for inputs of a wide range (so smooth is refused)."""
-    if smooth != 0.0:
+def _transform_backend(backend: str, smooth: object, cost: Tensor, tau: object) -> str:
+    """The backend of a call under forward-mode AD or a ``torch.func`` transform: the torch
+    scan, whose ``cummax`` carries tangents exactly and works under ``vmap`` and ``grad``;
+    the native and triton kernels carry none and read raw memory. Smooth ORCA with a
+    tangent is refused: torch's ``logcumsumexp`` tangent is wrong for inputs of a wide
+    range."""
+    tangent = _checks.has_tangent(cost, tau)
+    if tangent and smooth != 0.0:
         raise NotImplementedError(
             "smooth ORCA does not support forward-mode AD (torch.autograd.forward_ad / "
             "torch.func.jvp): torch's logcumsumexp gives wrong tangents for inputs of a wide "
@@ -633,11 +639,13 @@ def _forward_ad_backend(backend: str, smooth: object) -> str:
             "or smooth=0."
         )
     if backend in ("native", "triton"):
+        what = "a forward-mode tangent" if tangent else "a torch.func transform"
         raise ValueError(
-            f"backend={backend!r} carries no forward-mode tangent (its kernels are "
-            f"reverse-mode autograd Functions); use backend='auto' or 'torch' with "
-            f"torch.autograd.forward_ad."
+            f"backend={backend!r} cannot run under {what} (its kernels are reverse-mode "
+            f"autograd Functions reading raw memory); use backend='auto' or 'torch'."
         )
+    if not tangent and not _checks.transformed():
+        return backend
     return "torch"
 
 

@@ -71,13 +71,13 @@ def ot_rewards(
         >>> ot_rewards(c.flip(0)).round(decimals=4).tolist()  # order does not matter to OT
         [-0.3333, -0.3333]
     """
+    refuse_forward_ad("ot_rewards", "its Sinkhorn iterations update their potentials in "
+                      "place", cost, reg)
     reg_value, reg_t = split_grad_scalar(reg, "reg")
     reg = check_positive_scalar(reg_value, "reg")
     iters = check_int(iters, "iters", minimum=1)
     if tol is not None:
         tol = check_positive_scalar(tol, "tol")
-    refuse_forward_ad("ot_rewards", "its Sinkhorn iterations update their potentials in "
-                      "place", cost, reg)
     p = prepare_problem(cost, demo_lengths, learner_lengths)
     c = p.cost
     B, T, N = p.shape

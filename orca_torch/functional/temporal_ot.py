@@ -79,11 +79,11 @@ def temporal_ot_rewards(
         [-0.0, -0.0]
     """
     mask_k = check_int(mask_k, "mask_k", minimum=0)
+    refuse_forward_ad("temporal_ot_rewards", "its Sinkhorn iterations update their potentials in "
+                      "place", cost, reg)
     reg_value, reg_t = split_grad_scalar(reg, "reg")
     reg = check_positive_scalar(reg_value, "reg")
     iters = check_int(iters, "iters", minimum=1)
-    refuse_forward_ad("temporal_ot_rewards", "its Sinkhorn iterations update their potentials in "
-                      "place", cost, reg)
     p = prepare_problem(cost, demo_lengths, learner_lengths)
     c = p.cost
     B, T, N = p.shape
@@ -165,7 +165,8 @@ def _native_band(
     width = band.sum(-1)  # (B or 1, T)
     start = band.to(torch.int8).argmax(-1)  # first band column of each row (0 if none)
     return _native.temporal_ot_band(
-        c.contiguous(), start.contiguous(), width.contiguous(), band.shape[0] != 1, reg, iters
+        c.resolve_neg().contiguous(), start.contiguous(), width.contiguous(),
+        band.shape[0] != 1, reg, iters
     )
 
 

@@ -199,13 +199,8 @@ def parse_reward_schedule(spec: str) -> list[tuple[str, int | None]]:
             f"a reward schedule is a method name or a list like 'temporal_ot:500000,orca', "
             f"got {spec!r}."
         )
-    if any(ch.isspace() for ch in spec):
-        raise ValueError(
-            f"a reward schedule has no spaces (it names the run's folder): write it like "
-            f"'temporal_ot:500000,orca', got {spec!r}."
-        )
     out: list[tuple[str, int | None]] = []
-    parts = spec.split(",")
+    parts = [p.strip() for p in spec.split(",")]
     for i, part in enumerate(parts):
         name, sep, steps = part.partition(":")
         if not name:

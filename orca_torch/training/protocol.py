@@ -57,11 +57,14 @@ def protocol_configs(
     out: str, *, tasks=DEFAULT_TASKS, rewards=DEFAULT_REWARDS, seeds=(0, 1),
     steps: int = 25_000, misaligned: str | None = "fast:2", eval_every: int = 5_000,
     eval_episodes: int = 10, scale: str = "auto", demos: int = 1,
+    demo_files: tuple[str, ...] | list[str] = (),
     **overrides: Any,
 ) -> list[TrainConfig]:
     """One validated :class:`TrainConfig` per (task, reward, seed), in
     ``out/<task>/<reward>/seed<k>``; ``overrides`` set any other config field
-    (``gaifo_options`` only that of the gaifo runs)."""
+    (``gaifo_options`` only that of the gaifo runs). ``demo_files`` (the runs' ``--demo``)
+    and ``overrides["encoder"]`` may hold ``{task}``, replaced by each run's task (a demo
+    video and an encoder per task)."""
     gaifo_options = overrides.pop("gaifo_options", None)
     if gaifo_options and not any(RewardSpec.parse(r).kind == "gaifo" for r in rewards):
         raise ValueError(f"--gaifo-opt is for gaifo runs, and the rewards are {list(rewards)}: "
@@ -70,8 +73,15 @@ def protocol_configs(
                        eval_every=eval_every, eval_episodes=eval_episodes,
                        checkpoint_every=eval_every, threads=1, progress_bar=False, scale=scale,
                        num_demos=demos, **overrides)
+    encoder = overrides.get("encoder")
+
+    def per_task(text: str | None, task: str) -> str | None:
+        return None if text is None else text.replace("{task}", task)
+
     configs = [replace(base, task=t, reward=r, seed=s,
-                       out=str(Path(out) / t / RewardSpec.parse(r).tag / f"seed{s}"))
+                       out=str(Path(out) / t / RewardSpec.parse(r).tag / f"seed{s}"),
+                       demos=[per_task(d, t) for d in demo_files],
+                       encoder=per_task(encoder, t))
                for t in tasks for r in rewards for s in seeds]
     if gaifo_options:
         configs = [replace(c, gaifo_options=dict(gaifo_options))
@@ -274,6 +284,11 @@ def export_results(configs: list[TrainConfig], dest: str | Path, *, label: str |
     copied = []
     for cfg in configs:
         src = Path(cfg.out)
+        inside = next((p for p in (Path(dest).resolve(), *Path(dest).resolve().parents)
+                       if p == src.resolve()), None)
+        if inside is not None and Path(dest).resolve() != src.resolve():
+            raise ValueError(f"export: {dest} lies inside the run {src}; export to a folder "
+                             f"outside the sweep's runs.")
         if (src / "result.json").exists():
             if finished_result(cfg) is None:
                 continue
@@ -283,9 +298,15 @@ def export_results(configs: list[TrainConfig], dest: str | Path, *, label: str |
         else:
             continue
         target = _export_target(dest, cfg, label, by)
+        if target.resolve() == src.resolve():
+            continue  # exported into the sweep itself: the files are there already
         _refuse_another_run(target, cfg)
 
-        def fill(tmp: Path, src=src, keep=keep) -> None:
+        def fill(tmp: Path, src=src, keep=keep, target=target) -> None:
+            if target.is_dir():  # what else is there stays (a user's notes, plots)
+                for old in target.iterdir():
+                    if old.name not in names:
+                        (shutil.copytree if old.is_dir() else shutil.copy2)(old, tmp / old.name)
             for name in keep:
                 shutil.copyfile(src / name, tmp / name)
 
