@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 
 import numpy as np
 import pytest
@@ -103,13 +104,18 @@ def test_the_reward_frames_are_read_by_the_reward_and_never_stored():
 
 
 @pytest.mark.parametrize("overrides, message", [
-    ({"reward_input": "pixels"}, "needs the frame encoder's weights: --encoder-weights FILE"),
-    ({"reward_input": "pixels", "encoder_weights": "/no/such.pth"}, "no file '/no/such.pth'"),
+    ({"reward_input": "pixels"}, "needs a frame encoder: --encoder FILE"),
+    ({"reward_input": "pixels", "encoder_weights": "/no/such.pth"},
+     "--encoder '/no/such.pth': no such file"),
+    ({"reward_input": "pixels", "encoder": "/no/such.pt"}, "--encoder '/no/such.pt': no such"),
+    ({"reward_input": "pixels", "encoder": "resnet50:random", "encoder_weights": "random"},
+     "--encoder and --encoder-weights both name"),
     ({"reward_input": "pixels", "encoder_weights": "random", "reward": "gaifo"},
      "--reward gaifo learns its own features"),
     ({"reward_input": "pixels", "encoder_weights": "random", "reward": "env"},
      "--reward env is the task's own reward"),
-    ({"encoder_weights": "random"}, "--encoder-weights is the frame encoder's"),
+    ({"encoder_weights": "random"}, "--encoder is the frame encoder's"),
+    ({"encoder": "resnet50"}, "--encoder is the frame encoder's"),
     ({"reward_input": "frames"}, "--reward-input must be 'state' or 'pixels'"),
     ({"reward_input": "pixels", "encoder_weights": "random", "reward_size": 4},
      "--reward-size must be an integer >= 8"),
@@ -150,7 +156,7 @@ def test_pixel_drqv2_trains_on_the_frame_reward_and_resumes(tmp_path):
                       device="cpu",
                       agent_options={"random_steps": 125, "hidden": 16, "batch_size": 8,
                                      "feature_dim": 8, "channels": 4, "buffer_size": 400})
-    with pytest.warns(UserWarning, match="encoder-weights random"):
+    with pytest.warns(UserWarning, match="encoder resnet50:random"):
         first = train(cfg, overwrite=True, stop_after_segments=1)
     assert first["step"] == 125 and not (tmp_path / "run" / "result.json").exists()
     result = train(cfg, resume=True)
@@ -278,3 +284,96 @@ def test_a_demo_file_of_another_camera_is_refused_and_other_sizes_are_resized(tm
     right = get_task("door-close-v3").camera
     (demo,) = build_demos(TrainConfig(demos=[demo_file("b.pt", camera=right)], **cfg))
     assert demo.get("pixels").shape == (5, 8, 8, 3)
+
+
+@needs_gl
+def test_simple_meshes_draw_the_same_scene_cheaper_and_leave_the_simulation_as_it_was():
+    from orca_torch.tasks import collect_demo, demo_meta
+    from orca_torch.tasks._render import simplify_meshes
+    from orca_torch.tasks.metaworld import make_gym_env
+
+    frames, states = {}, {}
+    for simple in (False, True):
+        env = make_gym_env("door-close-v3", pixels=True, size=64, seed=3, shadows=False,
+                           simple_meshes=simple)
+        obs, _ = env.reset()
+        seen = [obs["pixels"].astype(int)]
+        traj = [obs["observation"]]
+        for step in range(3):
+            obs, *_ = env.step(np.full(4, 0.5 * (-1) ** step, dtype=np.float32))
+            seen.append(obs["pixels"].astype(int))
+            traj.append(obs["observation"])
+        faces = int(env.unwrapped.model.mesh_facenum.sum())
+        frames[simple], states[simple] = (np.stack(seen), faces), np.stack(traj)
+        env.close()
+    assert np.array_equal(states[True], states[False])  # the same physics, bit for bit
+    (full, full_faces), (lite, lite_faces) = frames[False], frames[True]
+    assert lite_faces < 0.4 * full_faces
+    diff = np.abs(full - lite)
+    assert 0 < diff.mean() < 6.0 and (diff > 60).mean() < 0.02  # a pixel at some edges
+    # the render is done on a model whose meshes keep their vertices (only faces change)
+    env = make_gym_env("door-close-v3", seed=0)
+    model = env.unwrapped.model
+    verts, counts = model.mesh_vert.copy(), model.mesh_facenum.copy()
+    before, after = simplify_meshes(model, max_faces=800)
+    assert after < before and np.array_equal(model.mesh_vert, verts)
+    changed = model.mesh_facenum != counts
+    assert changed.any() and (model.mesh_facenum[changed] <= 800).all()
+    assert int(counts[changed].sum()) == before and int(model.mesh_facenum[changed].sum()) == after
+    env.close()
+    demo = collect_demo("door-close-v3", seed=0, pixels=True, size=16, shadows=False,
+                        simple_meshes=True)
+    assert demo_meta(demo)["simple_meshes"] is True
+    with pytest.raises(ValueError, match="simple_meshes=True is for the Metaworld tasks"):
+        from orca_torch.tasks import make_env
+
+        make_env("humanoid-bow", simple_meshes=True)
+
+
+def test_a_demo_of_other_meshes_is_refused_and_simple_meshes_needs_frames(tmp_path):
+    from orca_torch.tasks.demo import make_demo, save_demo
+    from orca_torch.training.build import build_demos
+
+    with pytest.raises(ValueError, match="--simple-meshes changes how frames are rendered"):
+        TrainConfig(simple_meshes=True, steps=5000).validate()
+    demo = make_demo(None, success=torch.zeros(4, dtype=torch.bool),
+                     pixels=torch.zeros(4, 8, 8, 3, dtype=torch.uint8),
+                     meta={"task": "door-close-v3", "shadows": False})
+    path = save_demo(demo, tmp_path / "d.pt")
+    cfg = TrainConfig(reward_input="pixels", encoder="resnet50:random", shadows=False,
+                      simple_meshes=True, demos=[str(path)], steps=5000)
+    with pytest.raises(ValueError, match="rendered with full meshes and this run renders "
+                                         "simplified ones.*Drop --simple-meshes"):
+        build_demos(cfg)
+
+
+@needs_gl
+def test_encoder_train_then_a_run_on_its_frames(tmp_path, capsys):
+    """``orca-torch encoder train`` (a tiny one), ``encoder show``, a run's checks against
+    what the file records, then a short state-SAC run with the frame reward through it."""
+    from orca_torch.cli import main
+    from orca_torch.training import train
+    from tests._tiny import tiny_config
+
+    enc = tmp_path / "enc.pt"
+    args = ["encoder", "train", "--task", "door-close-v3", "--out", str(enc), "--episodes",
+            "2", "--steps", "3", "--size", "32", "--no-shadows", "--simple-meshes",
+            "--no-progress"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "rendering 2 episodes of a mixed random policy" in out and f"wrote {enc}" in out
+    assert main(args) == 2 and "exists: pass --overwrite" in capsys.readouterr().err
+    assert main(["encoder", "show", str(enc)]) == 0
+    meta = json.loads(capsys.readouterr().out)
+    assert meta["render"] == {"size": 32, "shadows": False, "simple_meshes": True}
+    assert meta["data"]["episodes"] == 3 and len(meta["data"]["sha256"]) == 64
+    cfg = tiny_config(tmp_path / "run", reward_input="pixels", encoder=str(enc), reward_size=32,
+                      shadows=False, simple_meshes=True)
+    cfg.validate()
+    for change, flag in ((dict(reward_size=64), "--reward-size 32"),
+                         (dict(shadows=True), "add --no-shadows"),
+                         (dict(task="button-press-v3"), "trained on 'door-close-v3'")):
+        with pytest.raises(ValueError, match=re.escape(flag)):
+            dataclasses.replace(cfg, **change).validate()
+    result = train(cfg)
+    assert result["step"] == 500 and np.isfinite(result["norm_return"])

@@ -18,7 +18,7 @@ import torch
 from torchrl.data import Binary, Composite
 from torchrl.envs.gym_like import BaseInfoDictReader
 
-from orca_torch.tasks._render import camera_is_upside_down, ensure_rendering
+from orca_torch.tasks._render import camera_is_upside_down, ensure_rendering, simplify_meshes
 
 
 def gym_seed(seed: int | None) -> int | None:
@@ -85,6 +85,9 @@ class TaskAdapter(gym.Wrapper):
         reward_size: also give ``"reward_pixels"`` at this size (None: not).
         shadows: render shadows and reflections (MuJoCo's defaults); False turns both off,
             about 4.6x faster with software rendering (0.028 against 0.13 s a frame).
+        simple_meshes: render the heavy visual meshes simplified
+            (:func:`~orca_torch.tasks._render.simplify_meshes`; another 2-2.5x faster at
+            64 px, frames a pixel apart at some edges). The simulation is unchanged.
         camera: the camera name, used to detect upside-down cameras.
         success_fn: ``info -> bool`` for envs whose info has no ``"success"``.
         state_fn: ``raw observation -> state`` (default: the observation itself).
@@ -102,6 +105,7 @@ class TaskAdapter(gym.Wrapper):
         size: int | None = None,
         reward_size: int | None = None,
         shadows: bool = True,
+        simple_meshes: bool = False,
         camera: str | None = None,
         success_fn: Callable[[dict[str, Any]], bool] | None = None,
         state_fn: Callable[[np.ndarray], np.ndarray] | None = None,
@@ -114,6 +118,7 @@ class TaskAdapter(gym.Wrapper):
         self.pixels = bool(pixels)
         self.reward_size = reward_size
         self.shadows = bool(shadows)
+        self.simple_meshes = bool(simple_meshes)
         self._lite_set = False
         self.camera = camera
         self._success_fn = success_fn
@@ -132,6 +137,8 @@ class TaskAdapter(gym.Wrapper):
         }
         if self.pixels or reward_size:
             ensure_rendering()
+            if self.simple_meshes:  # before the renderer uploads the meshes
+                simplify_meshes(env.unwrapped.model)
             width = int(getattr(env.unwrapped, "width", 0) or 0)
             height = int(getattr(env.unwrapped, "height", 0) or 0)
             self.size = int(size) if size else height

@@ -128,6 +128,15 @@ def _suite(task: str) -> str:
     raise ValueError(f"unknown task {task!r}{hint}; expected one of {task_names()}")
 
 
+def task_camera(task: str) -> str | None:
+    """The camera a task's frames are rendered from (Metaworld's; None for the others)."""
+    if task_spec(task).family != "metaworld":
+        return None
+    from orca_torch.tasks.metaworld import get_task
+
+    return get_task(task).camera
+
+
 def make_env(
     task: str,
     *,
@@ -139,11 +148,13 @@ def make_env(
     device: str | torch.device | None = None,
     reward_size: int | None = None,
     shadows: bool = True,
+    simple_meshes: bool = False,
 ):
     """A TorchRL env for any task (see :func:`orca_torch.tasks.metaworld.make_env` and
     :func:`orca_torch.tasks.humanoid.make_env`); ``reward_size`` adds ``"reward_pixels"``,
     the frames of a frame reward, from the same render as ``"pixels"``; ``shadows=False``
-    renders without shadows and reflections (Metaworld tasks).
+    renders without shadows and reflections and ``simple_meshes=True`` the robot's meshes
+    simplified (Metaworld tasks).
 
     Example:
         >>> env = make_env("door-open-v3", seed=0)  # doctest: +SKIP
@@ -155,10 +166,11 @@ def make_env(
     if _suite(task) == "metaworld":
         from orca_torch.tasks.metaworld import make_env as make
 
-        return make(task, shadows=shadows, **kwargs)
-    if not shadows:
-        raise ValueError(f"shadows=False is for the Metaworld tasks; {task!r} is a Humanoid "
-                         f"task, which renders as Gymnasium's Humanoid-v5 does.")
+        return make(task, shadows=shadows, simple_meshes=simple_meshes, **kwargs)
+    if not shadows or simple_meshes:
+        what = "shadows=False" if not shadows else "simple_meshes=True"
+        raise ValueError(f"{what} is for the Metaworld tasks; {task!r} is a Humanoid task, "
+                         f"which renders as Gymnasium's Humanoid-v5 does.")
     from orca_torch.tasks.humanoid import make_env as make
 
     return make(task, **kwargs)

@@ -49,6 +49,7 @@ def build_demos(cfg: TrainConfig) -> list[TensorDictBase]:
     ``--reward-size`` from the task's camera; state rewards need the demo's states."""
     from orca_torch.tasks import collect_demo, demo_meta, load_demo, misalign, task_spec
     from orca_torch.tasks.demo import check_demo
+    from orca_torch.tasks.registry import task_camera
 
     frames = cfg.reward_input == "pixels"
     demos = []
@@ -62,7 +63,7 @@ def build_demos(cfg: TrainConfig) -> list[TensorDictBase]:
                              f"collect --pixels) or import a video (orca-torch demos import).")
         meta = demo_meta(demo)
         shadows = meta.get("shadows")
-        camera, expected = meta.get("camera"), _task_camera(cfg.task)
+        camera, expected = meta.get("camera"), task_camera(cfg.task)
         if frames and camera is not None and expected is not None and camera != expected:
             raise ValueError(
                 f"--demo {path} was rendered from camera {camera!r} and the learner's frames "
@@ -74,6 +75,14 @@ def build_demos(cfg: TrainConfig) -> list[TensorDictBase]:
                 f"this run renders {'with' if cfg.shadows else 'without'}: the reward would "
                 f"compare differently lit frames. "
                 + ("Drop --no-shadows." if shadows else "Add --no-shadows."))
+        simple = bool(meta.get("simple_meshes", False))
+        if frames and "pixels" in demo.keys() and shadows is not None and (
+                simple != cfg.simple_meshes):
+            raise ValueError(
+                f"--demo {path} was rendered with {'simplified' if simple else 'full'} "
+                f"meshes and this run renders {'simplified' if cfg.simple_meshes else 'full'} "
+                f"ones: the reward would compare differently drawn frames. "
+                + ("Add --simple-meshes." if simple else "Drop --simple-meshes."))
         task = demo_meta(demo).get("task")
         if task is not None and task != cfg.task:
             raise ValueError(
@@ -92,6 +101,8 @@ def build_demos(cfg: TrainConfig) -> list[TensorDictBase]:
             kw = {"pixels": True, "size": _render_size(cfg, frames=True)}
             if not cfg.shadows:  # (Humanoid tasks take no shadows option)
                 kw["shadows"] = False
+            if cfg.simple_meshes:
+                kw["simple_meshes"] = True
         demos = [collect_demo(cfg.task, seed=cfg.demo_seed + i, **kw)
                  for i in range(cfg.num_demos)]
         if frames and kw["size"] != cfg.reward_size:
@@ -138,7 +149,9 @@ def build_reward(cfg: TrainConfig, demos: list[TensorDictBase]
         features = task.reward_features(demos)
 
     def make(name: str, scale: str | float | None) -> SequenceReward:
-        options = task.options_for(name)
+        # the task's options are those of its state-feature reward (tau in the unit of its
+        # features); frame features get the method's own defaults (the paper's tau = 1)
+        options = task.options_for(name) if cfg.reward_input == "state" else {}
         if cfg.tau is not None and "tau" in reward_fn_defaults(name):
             options["tau"] = cfg.tau
         return SequenceReward(
@@ -217,17 +230,6 @@ def rebuild_reward(run_dir: str | Path):
 REWARD_FRAMES = "reward_pixels"  # the envs' frames for a frame reward (never stored)
 
 
-def _task_camera(task: str) -> str | None:
-    """The camera a Metaworld task renders from (None for the other suites)."""
-    from orca_torch.tasks import task_spec
-
-    if task_spec(task).family != "metaworld":
-        return None
-    from orca_torch.tasks.metaworld import get_task
-
-    return get_task(task).camera
-
-
 def _render_size(cfg: TrainConfig, *, frames: bool) -> int | None:
     """What the run's envs render at (see :func:`~orca_torch.tasks._gym.render_size`)."""
     from orca_torch.tasks._gym import render_size
@@ -247,22 +249,24 @@ def _resize_demo_frames(demo: TensorDictBase, size: int) -> TensorDictBase:
 
 
 def frame_encoder(cfg: TrainConfig):
-    """The frozen frame encoder of ``--reward-input pixels``: ImageNet ResNet-50, layer-4
-    features, at ``--reward-size``, from ``--encoder-weights`` (``random``: random weights,
-    with the encoder's warning)."""
+    """The frozen frame encoder of ``--reward-input pixels``: ``--encoder``, loaded by
+    :func:`~orca_torch.encoders.load_encoder` (a trained encoder, checked against the run
+    by :meth:`TrainConfig.check_encoder`; ImageNet ResNet-50 layer-4 features at
+    ``--reward-size``; a TorchScript module), ``resnet50:random`` with a warning."""
     import warnings
 
-    from orca_torch.encoders import ResNetEncoder
+    from orca_torch.encoders import load_encoder
 
-    weights = None if cfg.encoder_weights == "random" else cfg.encoder_weights
-    if weights is None:
-        warnings.warn("--encoder-weights random: the frame encoder's ResNet-50 has random "
+    spec = cfg.encoder_spec
+    if spec == "resnet50:random":
+        warnings.warn("--encoder resnet50:random: the frame encoder's ResNet-50 has random "
                       "weights, so the rewards are not the paper's (a test of the pixel "
-                      "path); pass a resnet50 weights file for real runs.", UserWarning,
-                      stacklevel=2)
+                      "path); pass --encoder resnet50, a weights file or a trained encoder for "
+                      "real runs.", UserWarning, stacklevel=2)
+    cfg.check_encoder()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # the encoder's own: said above
-        return ResNetEncoder(weights=weights, size=cfg.reward_size)
+        return load_encoder(spec, size=cfg.reward_size)
 
 
 def build_gaifo(cfg: TrainConfig, demos: list[TensorDictBase]):
@@ -379,7 +383,8 @@ def _make_one_env(cfg: TrainConfig, seed: int, pixels: bool, reward_frames: bool
     # larger size, the agent's frames resized from it), so that it sees the same frames;
     # their reward frames are not read
     env = make_env(cfg.task, seed=seed, pixels=pixels, size=cfg.pixel_size,
-                   reward_size=reward_size, shadows=cfg.shadows)
+                   reward_size=reward_size, shadows=cfg.shadows,
+                   simple_meshes=cfg.simple_meshes and (pixels or reward_size is not None))
     if pixels:
         from orca_torch.agents.drqv2 import DrQv2Config, pixel_transforms
 

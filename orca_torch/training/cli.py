@@ -148,7 +148,8 @@ def _protocol(args: argparse.Namespace) -> int:
         eval_every=args.eval_every, eval_episodes=args.eval_episodes, scale=args.scale,
         demos=args.demos, demo_seed=args.demo_seed, device=args.device,
         reward_input=args.reward_input, reward_size=args.reward_size,
-        encoder_weights=args.encoder_weights, shadows=args.shadows,
+        encoder_weights=args.encoder_weights, shadows=args.shadows, encoder=args.encoder,
+        simple_meshes=args.simple_meshes, demo_files=args.demo_files,
         **{k: dict(v) for k, v in (("agent_options", args.agent_options),
                                    ("gaifo_options", args.gaifo_options)) if v},
     )
@@ -207,10 +208,19 @@ def register(subparsers) -> None:
                    help="what the sequence rewards compare (see 'train --reward-input')")
     q.add_argument("--reward-size", type=_positive("--reward-size"), default=224,
                    help="frame size of --reward-input pixels")
+    q.add_argument("--encoder", default=None, metavar="FILE|NAME|URL",
+                   help="--reward-input pixels: the frame encoder (see 'train --encoder'); "
+                        "{task} is replaced by each run's task, e.g. encoders/{task}.pt")
     q.add_argument("--encoder-weights", default=None, metavar="FILE|random",
-                   help="--reward-input pixels: the resnet50 weights file (see 'train')")
+                   help="the former --encoder for resnet50 weights (see 'train')")
+    q.add_argument("--demo", dest="demo_files", action="append", default=[],
+                   metavar="PATH", help="demo file of every run instead of the collected "
+                   "expert demo ({task} is replaced by each run's task, e.g. "
+                   "demos/{task}.pt; repeatable)")
     q.add_argument("--no-shadows", dest="shadows", action="store_false",
                    help="render without shadows and reflections (see 'train --no-shadows')")
+    q.add_argument("--simple-meshes", action="store_true",
+                   help="render the robot's meshes simplified (see 'train --simple-meshes')")
     q.add_argument("--device", default="auto", metavar="auto|cpu|cuda|cuda:N",
                    help="where each run's agent and reward run (see 'train --device')")
     q.add_argument("--agent-opt", dest="agent_options", action="append", default=[],

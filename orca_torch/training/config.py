@@ -162,10 +162,22 @@ class TrainConfig:
         "paper's frames: check the reward's ranking first (benchmarks/render_lite.py)",
         flag="--no-shadows",
     )
+    simple_meshes: bool = _opt(
+        False, "render the robot's heavy meshes simplified (Metaworld; about 2x faster "
+        "software rendering again at 64 px, frames a pixel apart at some edges; demos are "
+        "rendered the same way). The simulation is unchanged",
+    )
+    encoder: str | None = _opt(
+        None, "--reward-input pixels: the frame encoder: a file from 'orca-torch encoder "
+        "train' (trained on the task's frames; its render settings must be the run's), "
+        "resnet50 (ImageNet weights, fetched once into torch's hub cache), resnet50:random "
+        "(tests: not the paper's rewards), an http(s):// or file:// URL or a file of "
+        "torchvision resnet50 weights, or a TorchScript file (float (M, 3, H, W) frames in "
+        "[0, 1] in, (M, F) out)", metavar="FILE|NAME|URL",
+    )
     encoder_weights: str | None = _opt(
-        None, "--reward-input pixels: a torchvision resnet50 weights file (e.g. "
-        "resnet50-11ad3fa6.pth, ImageNet); 'random' for random weights (tests: the rewards "
-        "are then not the paper's)", metavar="FILE|random",
+        None, "the former --encoder for ResNet-50 weights: a torchvision resnet50 weights "
+        "file, or 'random' (same as --encoder resnet50:random)", metavar="FILE|random",
     )
     agent_options: dict[str, Any] = _opt(
         {}, "override an agent hyperparameter, e.g. hidden=256 (repeatable)",
@@ -222,12 +234,18 @@ class TrainConfig:
         if isinstance(self.reward_size, bool) or not isinstance(self.reward_size, int) or (
                 self.reward_size < 8):
             raise ValueError(f"--reward-size must be an integer >= 8, got {self.reward_size!r}.")
-        if not self.shadows and self.reward_input == "state" and self.agent == "sac":
-            raise ValueError("--no-shadows changes how frames are rendered, and this run renders "
-                             "none (a state agent with a state reward); drop it.")
+        renders = self.reward_input != "state" or self.agent != "sac"
+        for flag, given in (("--no-shadows", not self.shadows),
+                            ("--simple-meshes", self.simple_meshes)):
+            if given and not renders:
+                raise ValueError(f"{flag} changes how frames are rendered, and this run "
+                                 f"renders none (a state agent with a state reward); drop it.")
+        if self.encoder is not None and self.encoder_weights is not None:
+            raise ValueError("--encoder and --encoder-weights both name the frame encoder; "
+                             "give --encoder only.")
         if self.reward_input == "state":
-            if self.encoder_weights is not None:
-                raise ValueError("--encoder-weights is the frame encoder's, for --reward-input "
+            if self.encoder_spec is not None:
+                raise ValueError("--encoder is the frame encoder's, for --reward-input "
                                  "pixels; drop it or add --reward-input pixels.")
             return
         if spec.kind != "sequence":
@@ -236,15 +254,57 @@ class TrainConfig:
             raise ValueError(
                 f"--reward-input pixels is for the sequence rewards (orca, temporal_ot, ...): "
                 f"--reward {self.reward} {what}; drop --reward-input pixels.")
-        if self.encoder_weights is None:
+        spec = self.encoder_spec
+        if spec is None:
             raise ValueError(
-                "--reward-input pixels needs the frame encoder's weights: --encoder-weights "
-                "FILE, a torchvision resnet50 state_dict (e.g. resnet50-11ad3fa6.pth from "
-                "download.pytorch.org/models, copied to this machine), or --encoder-weights "
-                "random for random weights (a test: the rewards are not the paper's).")
-        if self.encoder_weights != "random" and not Path(self.encoder_weights).is_file():
-            raise ValueError(f"--encoder-weights: no file {self.encoder_weights!r}; give the "
-                             f"path of a resnet50 weights file, or 'random'.")
+                "--reward-input pixels needs a frame encoder: --encoder FILE (trained on the "
+                "task's frames by 'orca-torch encoder train', a torchvision resnet50 weights "
+                "file or a TorchScript file), --encoder resnet50 (ImageNet weights, fetched "
+                "once), or --encoder resnet50:random (a test: not the paper's rewards).")
+        self.check_encoder()
+
+    @property
+    def encoder_spec(self) -> str | None:
+        """The frame encoder as :func:`~orca_torch.encoders.load_encoder` takes it
+        (``--encoder``, or the former ``--encoder-weights``)."""
+        if self.encoder is not None:
+            return self.encoder
+        if self.encoder_weights is None:
+            return None
+        return "resnet50:random" if self.encoder_weights == "random" else self.encoder_weights
+
+    def check_encoder(self) -> dict[str, Any] | None:
+        """Checks ``--encoder`` before the run starts, with the reason in words: a file that
+        exists; for an encoder trained by ``orca-torch encoder train``, that what it
+        records (task, camera, frame size, render settings) is this run's. Returns that
+        record (None for the other encoders)."""
+        from orca_torch.encoders import ENCODER_NAMES
+
+        spec = self.encoder_spec
+        if spec is None or spec in ENCODER_NAMES or spec.startswith(
+                ("http://", "https://", "file://")):
+            return None
+        path = Path(spec)
+        if not path.is_file():
+            raise ValueError(
+                f"--encoder {spec!r}: no such file, and not one of {list(ENCODER_NAMES)} or "
+                f"a URL.")
+        from orca_torch.encoders import is_torchscript_file
+        from orca_torch.fileio import load_torch_file
+        from orca_torch.frame_cnn import is_trained_encoder_file
+
+        if is_torchscript_file(path):
+            return None
+        payload = load_torch_file(path, "encoder file", "Give a trained encoder, resnet50 "
+                                  "weights or a TorchScript file.")
+        if not is_trained_encoder_file(payload):
+            return None
+        from orca_torch.training.encoder import check_encoder_fits
+
+        meta = payload.get("meta") or {}
+        check_encoder_fits(meta, task=self.task, size=self.reward_size, shadows=self.shadows,
+                           simple_meshes=self.simple_meshes, where=f"--encoder {spec}")
+        return meta
 
     @property
     def torch_device(self) -> torch.device:
@@ -287,6 +347,10 @@ class TrainConfig:
         if self.task not in task_names():
             raise ValueError(f"--task: unknown task {self.task!r}; expected one of "
                              f"{task_names()}.")
+        if isinstance(self.reward, str) and any(ch.isspace() for ch in self.reward):
+            raise ValueError(
+                f"--reward has no spaces (it names the run's folder): write it like "
+                f"'temporal_ot:500000,orca', got {self.reward!r}.")
         spec = self.reward_spec  # parses --reward and --scale (ValueError naming the flag)
         if self.out is not None and not (isinstance(self.out, str) and self.out.strip()):
             raise ValueError(f"--out must name the run's directory, got {self.out!r} (leave "
@@ -528,7 +592,8 @@ def same_setting(name: str, saved: dict[str, Any], wanted: dict[str, Any]) -> bo
     old, new = saved.get(name, default), wanted.get(name, default)
     if old == new:
         return True
-    if name in ("reward_size", "encoder_weights") and "pixels" not in (
+    if name in ("reward_size", "encoder_weights", "encoder", "simple_meshes") and (
+            name != "simple_meshes" or saved.get("agent", "sac") == "sac") and "pixels" not in (
             saved.get("reward_input", "state"), wanted.get("reward_input", "state")):
         return True  # the frame reward's settings do nothing for a state reward
     if name == "metric":  # as the cost sees it (auto: by each config's reward input)
