@@ -28,6 +28,8 @@ _SUBCOMMANDS = {
     "quickstart": ("orca_torch.quickstart",
                    "ORCA vs the baselines on synthetic trajectories (no simulator, a second)"),
     "demos": ("orca_torch.tasks.cli", "collect, misalign and show demonstrations"),
+    "encoder": ("orca_torch.training.encoder",
+                "train a frame encoder on a task's own frames"),
     "train": ("orca_torch.training.cli", "train an agent to imitate one demo"),
     "protocol": ("orca_torch.training.cli",
                  "sweep tasks x rewards x seeds and report the statistics"),

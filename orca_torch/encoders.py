@@ -31,7 +31,8 @@ from torch import Tensor, nn
 
 from orca_torch.functional.utils import describe
 
-__all__ = ["StateEncoder", "ResNetEncoder", "frames_to_chw"]
+__all__ = ["ENCODER_NAMES", "ResNetEncoder", "ScriptedEncoder", "StateEncoder", "frames_to_chw",
+           "load_encoder"]
 
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -351,7 +352,8 @@ class ResNetEncoder(nn.Module):
         )
         self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         if not self.trainable:
-            self.backbone.requires_grad_(False)
+            for param in self.backbone.parameters():  # (a ScriptModule has no requires_grad_)
+                param.requires_grad_(False)
             self.backbone.eval()
 
     @property
@@ -394,3 +396,176 @@ class ResNetEncoder(nn.Module):
                 parts.append(self._encode(x if dtype is None else x.to(dtype)))
         out = torch.cat(parts, 0) if len(parts) > 1 else parts[0]
         return out.reshape(*lead, out.shape[-1])
+
+
+# ------------------------------------------------------------------------------- TorchScript
+class ScriptedEncoder(nn.Module):
+    """A user's TorchScript (or any) module as a frame encoder: frames in any layout the
+    package reads are converted to float ``(M, 3, H, W)`` in ``[0, 1]`` (the last of stacked
+    frames), resized to ``size x size`` when given (bilinear, antialiased), and passed to
+    ``module``, which must return ``(M, F)`` (a feature map ``(M, C, h, w)`` is flattened).
+    Frozen: it runs without gradients, in eval mode.
+
+    Args:
+        module: e.g. ``torch.jit.load("enc.ts")``.
+        size: the frame size ``module`` takes (None: as they come).
+        batch_size: frames per call.
+    """
+
+    def __init__(self, module: nn.Module, *, size: int | None = None, batch_size: int = 64,
+                 source: str | None = None) -> None:
+        super().__init__()
+        self.module = module
+        self.size = size
+        self.batch_size = int(batch_size)
+        self.source = source
+        self.module.eval()
+
+    def train(self, mode: bool = True) -> ScriptedEncoder:
+        super().train(mode)
+        self.module.eval()
+        return self
+
+    def forward(self, frames: Tensor) -> Tensor:
+        if not isinstance(frames, Tensor) or frames.dim() < 3:
+            frames_to_chw(frames)  # raises the error that says what is wrong
+        lead = frames.shape[:-3]
+        flat = frames.reshape(-1, *frames.shape[-3:])
+        if flat.shape[0] == 0:
+            raise ValueError(f"no frames to encode ({describe(frames)}).")
+        param = next(iter(self.module.parameters()), None)
+        device = param.device if param is not None else torch.device("cpu")
+        parts = []
+        with torch.no_grad():
+            for i in range(0, flat.shape[0], self.batch_size):
+                x = frames_to_chw(flat[i : i + self.batch_size].to(device))
+                if self.size is not None and tuple(x.shape[-2:]) != (self.size, self.size):
+                    x = F.interpolate(x, size=(self.size, self.size), mode="bilinear",
+                                      align_corners=False, antialias=True)
+                y = self.module(x)
+                if not isinstance(y, Tensor) or y.dim() < 2 or y.shape[0] != x.shape[0]:
+                    got = describe(y) if isinstance(y, Tensor) else type(y).__name__
+                    raise ValueError(
+                        f"the encoder module {self.source or ''} returned {got} for "
+                        f"{x.shape[0]} frames; a frame encoder returns (M, F) features (or "
+                        f"(M, C, h, w) maps) for (M, 3, H, W) float frames in [0, 1].")
+                parts.append(y.flatten(1).float())
+        out = torch.cat(parts) if len(parts) > 1 else parts[0]
+        return out.reshape(*lead, out.shape[-1])
+
+
+# ------------------------------------------------------------------------------- one loader
+#: the encoders by name: torchvision's ImageNet ResNet-50 weights (downloaded once into
+#: torch's hub cache, their hash checked), or random weights (tests: not the paper's)
+ENCODER_NAMES = ("resnet50", "resnet50:IMAGENET1K_V1", "resnet50:IMAGENET1K_V2",
+                 "resnet50:random")
+
+
+def is_torchscript_file(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a TorchScript archive (``torch.jit.save``)."""
+    import zipfile
+
+    if not zipfile.is_zipfile(path):
+        return False
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = z.namelist()
+    except (zipfile.BadZipFile, OSError):
+        return False
+    return any(n.endswith("/constants.pkl") or "/code/" in n for n in names)
+
+
+def _weights_from_url(url: str) -> Path:
+    """A weights file fetched by ``torch.hub`` into its cache (``check_hash``: a file name
+    ``NAME-<sha256 prefix>.EXT`` is checked against its bytes), its cached path."""
+    from urllib.parse import urlparse
+
+    name = Path(urlparse(url).path).name
+    if not name:
+        raise ValueError(f"--encoder {url}: the URL names no file.")
+    try:
+        torch.hub.load_state_dict_from_url(url, map_location="cpu", check_hash=True,
+                                           weights_only=True, progress=False)
+    except Exception as err:  # offline, refused, a bad hash, not a weights file
+        raise OSError(f"--encoder {url}: could not fetch it into torch's hub cache "
+                      f"({type(err).__name__}: {' '.join(str(err).split())[:200]}). Download "
+                      f"the file where you can and pass its path.") from None
+    return Path(torch.hub.get_dir()) / "checkpoints" / name
+
+
+def load_encoder(spec: str | os.PathLike, *, size: int | None = None) -> nn.Module:
+    """The frame encoder ``spec`` names, through one loader: what ``--encoder`` takes.
+
+    Args:
+        spec: one of :data:`ENCODER_NAMES` (``"resnet50"``: ImageNet IMAGENET1K_V2 weights
+            from torch's hub cache, downloaded there once with their hash checked;
+            ``"resnet50:random"``: random weights, with a warning), an ``http(s)://`` or
+            ``file://`` URL of torchvision-format ResNet-50 weights (fetched by
+            ``torch.hub.load_state_dict_from_url`` with ``check_hash``), or a file: an
+            encoder trained by ``orca-torch encoder train``
+            (:class:`~orca_torch.frame_cnn.TrainedFrameEncoder`), a torchvision ResNet-50
+            ``state_dict`` (:class:`ResNetEncoder`), or a TorchScript module
+            (:class:`ScriptedEncoder`: ``(M, 3, H, W)`` float frames in [0, 1] in,
+            ``(M, F)`` out).
+        size: the frame size of the ResNet-50 and TorchScript encoders (None: 224 for the
+            ResNet, as they come for TorchScript); a trained encoder has its own.
+
+    Returns:
+        An ``nn.Module`` mapping frames ``(..., H, W, 3)`` to ``(..., F)``, frozen. Its
+        ``encoder_source`` attribute records what it is (``kind``, and for files the
+        ``path`` and ``sha256``).
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: a name that is none of these, or a file of another kind (named, with
+            what it holds).
+    """
+    import hashlib
+
+    text = os.fspath(spec)
+    kind, path, module = None, None, None
+    if text in ENCODER_NAMES:
+        weights = {"resnet50": "DEFAULT", "resnet50:random": None}.get(
+            text, text.split(":", 1)[-1])
+        module = ResNetEncoder(weights=weights, size=size or 224)
+        kind = "resnet50-random" if weights is None else "resnet50-imagenet"
+        path = None if module.weights is None else Path(module.weights)
+    elif text.startswith(("http://", "https://", "file://")):
+        path = _weights_from_url(text)
+        module, kind = ResNetEncoder(weights=path, size=size or 224), "resnet50-file"
+    else:
+        path = Path(text)
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"--encoder {text!r}: no such file, and not one of {list(ENCODER_NAMES)} or a "
+                f"URL. Give a trained encoder (orca-torch encoder train), a torchvision "
+                f"resnet50 weights file, or a TorchScript module.")
+        if is_torchscript_file(path):
+            try:
+                scripted = torch.jit.load(str(path), map_location="cpu")
+            except Exception as err:
+                raise ValueError(f"--encoder {path}: a TorchScript archive that does not load "
+                                 f"({type(err).__name__}: {err}).") from None
+            module, kind = ScriptedEncoder(scripted, size=size, source=str(path)), "torchscript"
+        else:
+            from orca_torch.fileio import load_torch_file
+            from orca_torch.frame_cnn import is_trained_encoder_file, load_trained_encoder
+
+            fix = ("Give a trained encoder (orca-torch encoder train), a torchvision resnet50 "
+                   "weights file, or a TorchScript module (torch.jit.save).")
+            payload = load_torch_file(path, "encoder file", fix)
+            if is_trained_encoder_file(payload):
+                module, kind = load_trained_encoder(path, payload=payload), "trained"
+            elif isinstance(payload, dict) and payload and all(
+                    isinstance(v, Tensor) for v in payload.values()):
+                module, kind = ResNetEncoder(weights=path, size=size or 224), "resnet50-file"
+            else:
+                raise ValueError(f"--encoder {path} holds a {type(payload).__name__}, not an "
+                                 f"encoder. {fix}")
+    source = {"kind": kind, "spec": text}
+    if path is not None:
+        source["path"] = str(Path(path).resolve())
+        with open(path, "rb") as f:
+            source["sha256"] = hashlib.file_digest(f, "sha256").hexdigest()
+    module.encoder_source = source
+    return module

@@ -237,3 +237,79 @@ def test_moves_with_the_module():
     if torch.cuda.is_available():  # pragma: no cover - no GPU here
         out = _quiet(weights=None, size=32).cuda()(frames)
         assert out.device.type == "cuda"
+
+
+# ------------------------------------------------------------------ one loader: load_encoder
+def test_load_encoder_takes_every_kind_of_encoder_through_one_call(weights_file, tmp_path):
+    import hashlib
+
+    from orca_torch.encoders import ScriptedEncoder, load_encoder
+    from orca_torch.frame_cnn import TrainedFrameEncoder, train_frame_encoder
+
+    frames = torch.randint(0, 256, (3, 40, 40, 3), dtype=torch.uint8)
+    # torchvision-format weights: the package's ResNet-50
+    enc = load_encoder(weights_file, size=32)
+    assert isinstance(enc, ResNetEncoder) and enc.encoder_source["kind"] == "resnet50-file"
+    digest = hashlib.sha256(weights_file.read_bytes()).hexdigest()
+    assert enc.encoder_source["sha256"] == digest
+    torch.testing.assert_close(enc(frames), ResNetEncoder(weights_file, size=32)(frames))
+    # a trained encoder
+    eps = [torch.randint(0, 256, (8, 32, 32, 3), dtype=torch.uint8) for _ in range(2)]
+    trained = train_frame_encoder(eps, size=32, steps=2, episodes_per_batch=2,
+                                  frames_per_episode=2, progress=False)
+    got = load_encoder(trained.save(tmp_path / "enc.pt"))
+    assert isinstance(got, TrainedFrameEncoder) and got.encoder_source["kind"] == "trained"
+    torch.testing.assert_close(got(frames), trained(frames), rtol=0, atol=0)
+    # TorchScript: float (M, 3, H, W) frames in [0, 1] at the size asked
+    net = torch.nn.Sequential(torch.nn.Conv2d(3, 2, 8, stride=8), torch.nn.Flatten())
+    torch.jit.save(torch.jit.script(net), tmp_path / "enc.ts")
+    scripted = load_encoder(tmp_path / "enc.ts", size=16)
+    assert isinstance(scripted, ScriptedEncoder)
+    want = net(F.interpolate(frames.permute(0, 3, 1, 2).float() / 255, size=(16, 16),
+                             mode="bilinear", align_corners=False, antialias=True))
+    torch.testing.assert_close(scripted(frames), want.detach())
+    # errors say what came and what is taken
+    torch.save([1, 2], tmp_path / "list.pt")
+    with pytest.raises(ValueError, match="holds a list, not an encoder"):
+        load_encoder(tmp_path / "list.pt")
+    with pytest.raises(FileNotFoundError, match="no such file, and not one of"):
+        load_encoder(tmp_path / "nope.pt")
+    with pytest.warns(UserWarning, match="random weights"):
+        assert load_encoder("resnet50:random", size=32).encoder_source["kind"] == (
+            "resnet50-random")
+
+
+def test_weights_by_url_come_through_torch_hub_with_their_hash_checked(weights_file, tmp_path,
+                                                                       monkeypatch):
+    import hashlib
+
+    from orca_torch.encoders import load_encoder
+
+    monkeypatch.setattr(torch.hub, "_hub_dir", str(tmp_path / "hub"))
+    digest = hashlib.sha256(weights_file.read_bytes()).hexdigest()
+    good = tmp_path / "srv" / f"resnet50-{digest[:8]}.pth"
+    good.parent.mkdir()
+    good.write_bytes(weights_file.read_bytes())
+    enc = load_encoder(good.as_uri(), size=32)
+    cached = tmp_path / "hub" / "checkpoints" / good.name
+    assert cached.is_file() and enc.weights == str(cached)
+    assert enc.encoder_source["sha256"] == digest
+    bad = good.with_name("resnet50-deadbeef.pth")
+    bad.write_bytes(weights_file.read_bytes())
+    with pytest.raises(OSError, match="could not fetch it into torch's hub cache"):
+        load_encoder(bad.as_uri())
+    assert not (tmp_path / "hub" / "checkpoints" / bad.name).exists()
+
+
+def test_a_scriptmodule_works_as_an_encoder_and_as_a_backbone(tmp_path):
+    from orca_torch import ORCAReward
+
+    net = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 8, stride=8), torch.nn.Flatten())
+    torch.jit.save(torch.jit.script(net), tmp_path / "enc.ts")
+    demo = torch.randint(0, 256, (6, 32, 32, 3), dtype=torch.uint8)
+    reward = ORCAReward(demo, encoder=torch.jit.load(str(tmp_path / "enc.ts")), metric="cosine")
+    assert reward(demo[None]).shape == (1, 6)  # uint8 HWC frames reach it as float CHW
+    backbone = torch.jit.load(str(tmp_path / "enc.ts"))
+    enc = ResNetEncoder(backbone=backbone, size=32, normalize=False)
+    assert not any(p.requires_grad for p in backbone.parameters())
+    assert enc(demo).shape == (6, 64)

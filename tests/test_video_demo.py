@@ -77,6 +77,7 @@ def test_import_gif(gif):
     assert demo_meta(demo) == {
         "task": "door-open-v3", "kind": "video", "source": str(gif.resolve()), "fps": 10.0,
         "source_fps": 10.0, "source_frames": N, "source_width": W, "source_height": H,
+        "orientation": "upright", "orientation_detected": False,
     }
     small = import_video(gif, task="door-open-v3", size=16)
     assert small["pixels"].shape == (N, 16, 16, 3) and small["pixels"].dtype == torch.uint8
@@ -153,7 +154,7 @@ def test_cli_import_misalign_show(gif, tmp_path, capsys):
 
     out = tmp_path / "demos" / "video.pt"
     assert main(["demos", "import", str(gif), "--task", "door-open-v3", "--out", str(out),
-                 "--size", "16"]) == 0
+                 "--size", "16", "--orientation", "upright"]) == 0
     text = capsys.readouterr().out
     assert f"{out}: 8 frames of 16x16, 10 fps" in text and "video-only demo" in text
     assert load_demo(out)["pixels"].shape == (N, 16, 16, 3)
@@ -267,3 +268,51 @@ def test_frames_named_with_other_digits_sort_by_their_ascii_numbers(tmp_path):
     # f2 before f10 by number; the other names by their text, after the ASCII digits
     want = crop(frames[[1, 0, 2, 3]])
     assert got.shape == want.shape and np.abs(got.astype(int) - want).max() <= 2
+
+
+def _rendered_demo_frames(task="door-close-v3", size=64):
+    from orca_torch.tasks import collect_demo
+
+    return collect_demo(task, seed=1000, pixels=True, size=size, shadows=False)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("metaworld") is None, reason="needs metaworld")
+@pytest.mark.parametrize("turn", ["rotate180", "upright", "flip-vertical"])
+def test_a_recording_of_any_orientation_is_turned_upright(tmp_path, turn, capsys):
+    """A recording made as Metaworld renders its upside-down camera (rotated 180 degrees),
+    or turned otherwise, is detected and imported the right way up: the frames equal the
+    package's own demo's."""
+    from orca_torch.cli import main
+    from orca_torch.tasks.video import reorient
+
+    try:
+        demo = _rendered_demo_frames()
+    except RuntimeError as err:
+        pytest.skip(f"no offscreen rendering here: {err}")
+    frames = demo["pixels"]
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, frame in enumerate(reorient(frames, turn).numpy()):
+        imageio.imwrite(folder / f"f{i:03d}.png", frame)  # lossless: exact frames back
+    out = tmp_path / "rec.pt"
+    assert main(["demos", "import", str(folder), "--task", "door-close-v3", "--size", "64",
+                 "--out", str(out)]) == 0
+    assert f"{turn} (detected)" in capsys.readouterr().out
+    got = load_demo(out)
+    assert torch.equal(got["pixels"], frames)
+    assert demo_meta(got)["orientation"] == turn
+    assert main(["demos", "import", str(folder), "--task", "door-close-v3", "--size", "64",
+                 "--out", str(tmp_path / "as_is.pt"), "--orientation", "upright"]) == 0
+    assert torch.equal(load_demo(tmp_path / "as_is.pt")["pixels"], reorient(frames, turn))
+
+
+@pytest.mark.skipif(importlib.util.find_spec("metaworld") is None, reason="needs metaworld")
+def test_a_recording_that_matches_no_orientation_is_refused_with_the_way_out(gif):
+    from orca_torch.tasks.video import import_video
+
+    try:
+        with pytest.raises(ValueError, match="cannot tell how the video is turned.*"
+                                             "--orientation"):
+            import_video(gif, task="door-close-v3", size=16, orientation="auto")
+    except RuntimeError as err:
+        pytest.skip(f"no offscreen rendering here: {err}")

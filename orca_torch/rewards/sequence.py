@@ -101,9 +101,12 @@ class SequenceReward(nn.Module):
             states ``(N, F)``, or frames ``(N, H, W, 3)`` uint8 / ``(N, 3, H, W)``. Demo
             TensorDicts (:mod:`orca_torch.tasks.demo`) are read at ``demo_key``.
         encoder: an ``nn.Module`` mapping frames ``(M, ...)`` to features ``(M, F)``,
-            applied to demos once (without gradients) and to learner frames on every call.
-            None: identity for features, :class:`~orca_torch.encoders.ResNetEncoder` (the
-            paper's, needs torchvision) for frames.
+            applied to demos once (without gradients) and to learner frames on every call
+            (:func:`~orca_torch.encoders.load_encoder` loads one from a file or a name; a
+            TorchScript module is wrapped in :class:`~orca_torch.encoders.ScriptedEncoder`,
+            which gives it float ``(M, 3, H, W)`` frames in [0, 1]). None: identity for
+            features, :class:`~orca_torch.encoders.ResNetEncoder` (the paper's, the
+            package's own ResNet-50: no torchvision needed) for frames.
         trajectory_features: a callable or ``nn.Module`` mapping a batch of whole
             trajectories ``(S, T+1, F0)`` (reset frame first, after the encoder) to
             ``(S, T+1, F)``; it may take ``lengths=`` (``(S,)`` valid frames, reset frame
@@ -325,6 +328,10 @@ class SequenceReward(nn.Module):
                 encoder = nn.Identity()
         if not isinstance(encoder, nn.Module):
             raise TypeError(f"encoder must be an nn.Module, got {type(encoder).__name__}.")
+        if isinstance(encoder, torch.jit.ScriptModule):  # frames as float (M, 3, H, W) [0, 1]
+            from orca_torch.encoders import ScriptedEncoder
+
+            encoder = ScriptedEncoder(encoder)
         self.encoder = encoder
         if isinstance(trajectory_features, nn.Module):
             self.trajectory_features = trajectory_features

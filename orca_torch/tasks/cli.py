@@ -106,14 +106,24 @@ def _import(args: argparse.Namespace) -> int:
     src = Path(args.video)
     target = Path(args.out) if args.out else Path("demos") / f"{args.task}_{src.stem}.pt"
     _check_new(target, args.overwrite, video=args.preview, inputs=[src])
-    demo = import_video(args.video, task=args.task, size=args.size, fps=args.fps)
+    orientation = args.orientation
+    if orientation == "auto" and args.task not in task_names():
+        print(f"note: {args.task!r} is not one of this package's tasks, so the video's "
+              f"orientation is not checked against a render of it: taken as upright "
+              f"(--orientation to say otherwise)")
+        orientation = "upright"
+    print(f"reading {src}" + (" and rendering the task once to check which way up it is"
+                              if orientation == "auto" else ""), flush=True)
+    demo = import_video(args.video, task=args.task, size=args.size, fps=args.fps,
+                        orientation=orientation)
     save_demo(demo, target, video=args.preview, overwrite=args.overwrite, inputs=[src])
     meta = demo_meta(demo)
     rate = f"{meta['source_fps']:g} fps" if meta.get("source_fps") else "no frame rate"
     fps = f", {meta['fps']:g} fps" if meta.get("fps") else ""
     print(f"{target}: {demo.batch_size[0]} frames of {args.size}x{args.size}{fps} from {src} "
           f"({meta['source_frames']} frames of {meta['source_width']}x"
-          f"{meta['source_height']}, {rate}); a video-only demo (no states)"
+          f"{meta['source_height']}, {rate}); a video-only demo (no states), "
+          f"{meta['orientation']}{' (detected)' if meta['orientation_detected'] else ''}"
           f"{_preview_note(target, demo) if args.preview else ''}")
     if args.task not in task_names():
         print(f"note: {args.task!r} is not one of this package's tasks ({len(task_names())}: "
@@ -304,6 +314,12 @@ def register(subparsers) -> None:
                           "frame kept); for a folder, the frames' rate (default: every frame)")
     imp.add_argument("--size", type=int, default=224,
                      help="frame size in pixels (224: the ResNet-50 encoder's)")
+    from orca_torch.tasks.video import ORIENTATIONS
+
+    imp.add_argument("--orientation", choices=("auto", *ORIENTATIONS), default="auto",
+                     help="how the recording is turned (it is turned upright): auto "
+                          "(default) compares its first frame with a render of the task; a "
+                          "raw render of Metaworld's corner camera is rotate180")
     imp.add_argument("--preview", action="store_true",
                      help="also write a preview GIF of the frames beside the demo "
                           "(NAME.preview.gif; tens of seconds for a long video)")

@@ -206,6 +206,11 @@ def save_demo(demo: TensorDictBase, path: str | os.PathLike, *, video: bool = Tr
     outputs = [path] + ([preview_path(path)] if video and "pixels" in demo.keys() else [])
     for out in outputs:
         check_output(out, overwrite=overwrite, inputs=inputs, what="demo output")
+    if path.suffix != ".pt" and path.exists() and not _is_demo_dir(path):
+        raise FileExistsError(
+            f"{str(path)!r} exists and is not a saved demo folder: a demo folder would "
+            f"replace it and all it holds. Choose another output path (or NAME.pt for a "
+            f"file).")
     meta = demo_meta(demo)
     if path.suffix == ".pt":
         tensors = {k: demo.get(k).contiguous() for k in _TENSOR_KEYS if k in demo.keys()}
@@ -217,6 +222,19 @@ def save_demo(demo: TensorDictBase, path: str | os.PathLike, *, video: bool = Tr
     if len(outputs) > 1:
         write_video(demo, outputs[1])
     return path
+
+
+def _is_demo_dir(path: Path) -> bool:
+    """Whether ``path`` is a folder :func:`save_demo` wrote (a TensorDict memmap of a
+    demo's tensors)."""
+    import json
+
+    try:
+        meta = json.loads((path / "meta.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return (isinstance(meta, dict) and meta.get("_type") == _TD_TYPE
+            and "success" in meta and "index" in meta)
 
 
 def preview_path(path: str | os.PathLike) -> Path:
@@ -325,13 +343,9 @@ def load_demo(path: str | os.PathLike) -> TensorDict:
         demo = _load_demo_dir(path, hint)
         check_demo(demo)
         return demo
-    try:
-        payload = torch.load(path, weights_only=True, map_location="cpu")
-    except Exception as err:  # truncated, garbage or empty files
-        raise ValueError(
-            f"the demo file {str(path)!r} is damaged or not a torch file "
-            f"({type(err).__name__}: {err}); {hint}."
-        ) from None
+    from orca_torch.fileio import load_torch_file
+
+    payload = load_torch_file(path, "demo file", f"{hint[0].upper()}{hint[1:]}.")
     if not isinstance(payload, dict) or payload.get("format") != DEMO_FORMAT:
         raise ValueError(
             f"{str(path)!r} is not an orca_torch demo (expected a dict with format "

@@ -27,7 +27,8 @@ from tensordict import TensorDict
 
 from orca_torch.tasks.demo import make_demo
 
-__all__ = ["FRAME_SUFFIXES", "import_video", "read_frames"]
+__all__ = ["FRAME_SUFFIXES", "ORIENTATIONS", "detect_orientation", "import_video", "read_frames",
+           "reorient"]
 
 FRAME_SUFFIXES = (".png", ".jpg", ".jpeg")
 MIN_FRAMES = 2
@@ -197,8 +198,71 @@ def resample_index(durations: list[float], fps: float) -> torch.Tensor:
     return torch.as_tensor(index, dtype=torch.int64)
 
 
+#: how a recording's frames may be turned relative to the package's (upright) frames:
+#: ``rotate180`` is what a raw render of Metaworld's upside-down cameras gives
+ORIENTATIONS = ("upright", "rotate180", "flip-vertical", "flip-horizontal")
+
+
+def reorient(frames: torch.Tensor, orientation: str) -> torch.Tensor:
+    """``(N, H, W, 3)`` frames turned by ``orientation`` (its own inverse: applying it to
+    frames recorded that way makes them upright)."""
+    if orientation not in ORIENTATIONS:
+        raise ValueError(f"orientation must be one of {ORIENTATIONS} or 'auto', got "
+                         f"{orientation!r}.")
+    dims = {"upright": (), "rotate180": (1, 2), "flip-vertical": (1,),
+            "flip-horizontal": (2,)}[orientation]
+    return frames.flip(dims).contiguous() if dims else frames
+
+
+def _reference_frame(task: str, size: int) -> torch.Tensor:
+    """One upright frame of ``task``'s scene at reset from its camera, as the package
+    renders learner frames (the scene's layout: the table, the robot, the object)."""
+    from orca_torch.tasks.registry import make_env
+
+    env = make_env(task, seed=0, reward_size=size, time_feature=False)
+    try:
+        return env.reset().get("reward_pixels")
+    finally:
+        env.close()
+
+
+def detect_orientation(frames: torch.Tensor, task: str, *, margin: float = 0.1) -> dict:
+    """Which of :data:`ORIENTATIONS` makes a recording of ``task`` upright: its first frame
+    (the scene at the start) is compared with a reference render of the task's scene
+    (:func:`_reference_frame`), each way turned, by the correlation of their 32x32 gray
+    images.
+
+    Returns:
+        ``{"orientation": best, "scores": {orientation: correlation}}``.
+
+    Raises:
+        ValueError: no orientation is ahead of the next by ``margin`` (a recording from
+            another camera, or of another scene): pass the orientation explicitly.
+    """
+    ref = _reference_frame(task, 64)
+
+    def gray(x: torch.Tensor) -> torch.Tensor:
+        x = x.permute(2, 0, 1)[None].float()
+        x = F.interpolate(x, size=(32, 32), mode="bilinear", antialias=True,
+                          align_corners=False)[0].mean(0).flatten()
+        return (x - x.mean()) / x.std().clamp(min=1e-6)
+
+    target = gray(ref)
+    scores = {o: float((gray(reorient(frames[:1], o)[0]) * target).mean())
+              for o in ORIENTATIONS}
+    ranked = sorted(scores, key=scores.get, reverse=True)
+    if scores[ranked[0]] - scores[ranked[1]] < margin:
+        raise ValueError(
+            f"cannot tell how the video is turned: its first frame matches {task}'s scene "
+            f"about as well {ranked[0]} ({scores[ranked[0]]:.2f}) as {ranked[1]} "
+            f"({scores[ranked[1]]:.2f}); is it from the task's camera? Pass --orientation "
+            f"(one of {list(ORIENTATIONS)}) to say it.")
+    return {"orientation": ranked[0], "scores": {k: round(v, 3) for k, v in scores.items()}}
+
+
 def import_video(
-    path: str | os.PathLike, *, task: str, size: int = 224, fps: float | None = None
+    path: str | os.PathLike, *, task: str, size: int = 224, fps: float | None = None,
+    orientation: str = "upright",
 ) -> TensorDict:
     """A video-only Demo from a video file (mp4, GIF, ...) or a folder of frames.
 
@@ -214,6 +278,10 @@ def import_video(
             repeated), and the last frame always ends the demo. None keeps every frame.
             A folder of frames (or a GIF without frame durations) has no timing: its
             frames are kept one for one and ``fps`` is recorded as their rate.
+        orientation: how the recording is turned (:data:`ORIENTATIONS`; it is turned
+            upright), or ``"auto"``: detected by :func:`detect_orientation` against a
+            render of the task (a raw render of Metaworld's ``corner`` camera is upside
+            down: ``rotate180``). Recorded in ``meta.orientation``.
 
     Returns:
         The Demo (see the module docstring): ``"pixels"``, ``"success"`` (all False),
@@ -242,6 +310,11 @@ def import_video(
             f"{str(path)!r} has {source_frames} frame; a demo needs at least {MIN_FRAMES} "
             f"(a start and a goal)"
         )
+    detected = None
+    if orientation == "auto":
+        detected = detect_orientation(frames, task)
+        orientation = detected["orientation"]
+    frames = reorient(frames, orientation)
     durations = info["durations"]
     source_fps = None if durations is None else source_frames / float(sum(durations))
     if fps is not None and durations is not None:
@@ -257,6 +330,8 @@ def import_video(
         "source_frames": int(source_frames),
         "source_width": info["width"],
         "source_height": info["height"],
+        "orientation": orientation,
+        "orientation_detected": detected is not None,
     }
     return make_demo(None, success=torch.zeros(n, dtype=torch.bool), pixels=frames,
                      meta=meta)
