@@ -118,6 +118,15 @@ def rewards_for(task: str, encoder: str, eps: list[dict], args) -> dict:
         inputs, common, options = demo.get("pixels"), dict(encoder=enc, metric="cosine",
                                                            context=3), {}
         key = f"frames{RESNET_SIZE}"
+    t0 = time.perf_counter()
+    encoder_module = common.pop("encoder", None)
+    if encoder_module is not None:  # frames encoded once, for both scales (the same maths
+        with torch.no_grad():       # as the module encoding them itself)
+            inputs = encoder_module(inputs)
+            feats = {id(ep): encoder_module(ep[key]) for ep in eps}
+    else:
+        feats = {id(ep): ep[key] for ep in eps}
+    encode_s = time.perf_counter() - t0
     out = {}
     for label, scale, opts in (("orca (paper's)", None, options), ("orca progress (tuned)",
                                                                    "progress", {})):
@@ -127,7 +136,7 @@ def rewards_for(task: str, encoder: str, eps: list[dict], args) -> dict:
         sums, reversed_sums = [], []
         with torch.no_grad():
             for ep in eps:
-                x = ep[key]
+                x = feats[id(ep)]
                 r = module(x[1:][None], initial=x[:1])  # (1, T): the reset frame first
                 sums.append(float(r.sum()))
                 if ep["kind"] == "expert":
@@ -143,7 +152,7 @@ def rewards_for(task: str, encoder: str, eps: list[dict], args) -> dict:
             "p_in_order_over_reversed": round(float(np.mean(order)), 3),
             "expert": [round(v, 4) for v in expert], "random": [round(v, 4) for v in random],
             "reversed": [round(v, 4) for v in reversed_sums],
-            "seconds": round(time.perf_counter() - t0, 1),
+            "seconds": round(time.perf_counter() - t0 + encode_s, 1),
         }
     return out
 

@@ -89,13 +89,17 @@ def _main(args: argparse.Namespace) -> int:
 
     runs = [Path(r) for r in args.runs]
     expanded = []
+    names: dict[Path, str] = {}  # each run's episode plot is named by its path in the input
     for r in runs:  # a protocol directory: every run below it
         if not r.is_dir():
             raise UsageError(f"{r} is not a directory (expected a run or sweep directory)")
         if (r / "config.json").exists():
             expanded.append(r)
+            names[r] = r.resolve().name
         else:
-            expanded += [p.parent for p in sorted(r.rglob("config.json"))]
+            for p in sorted(r.rglob("config.json")):
+                expanded.append(p.parent)
+                names[p.parent] = "_".join(p.parent.relative_to(r).parts)
     if not expanded:
         raise UsageError(f"no run directories (with config.json) under {args.runs}")
     expanded = [r for r in expanded if (r / "log.csv").exists()] or expanded
@@ -117,8 +121,7 @@ def _main(args: argparse.Namespace) -> int:
                 print(f"no episode plot for {run}: its reward compares frames "
                       f"(--reward-input pixels) and evaluation episodes are saved as states")
                 continue
-            name = "_".join(run.resolve().parts[-3:]).replace("/", "_")
-            print(f"wrote {plot_episode(run, out / f'episode_{name}.png')}")
+            print(f"wrote {plot_episode(run, out / f'episode_{names[run]}.png')}")
     return 0
 
 

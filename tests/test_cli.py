@@ -505,7 +505,8 @@ def test_plot_names_its_file_after_the_runs_and_shows_a_single_evaluation(tmp_pa
 
 def test_train_says_what_the_paper_defaults_cost_on_a_cpu(monkeypatch):
     """The default run is the paper's 1M-step, 2x1024 SAC: on a CPU the plan line says how
-    long that takes and which setting README's CPU runs use; --fast runs say nothing more."""
+    long that takes and which setting README's CPU runs use; --fast runs get an estimate
+    from the measured per-step costs (on CUDA: none)."""
     from orca_torch.training import cli as train_cli
 
     monkeypatch.setattr(train_cli, "torch_cuda", lambda: False)
@@ -513,9 +514,16 @@ def test_train_says_what_the_paper_defaults_cost_on_a_cpu(monkeypatch):
     assert "1,000,000 steps, sac hidden 1024, batch 512, an update every 2 steps" in text
     assert "about 44 h" in text and "--fast --steps 50000" in text
     fast = train_cli.plan(TrainConfig(fast=True, steps=50_000))
-    assert "50,000 steps, sac hidden 256" in fast and "\n" not in fast
+    assert "50,000 steps, sac hidden 256" in fast
+    # 50k env steps at 2.65 ms, 48k updates at 15 ms, 6 evaluations of 10 x 125 steps
+    assert "about 15 min on a quiet 2-core CPU" in fast and "12 min of updates" in fast
+    frames = train_cli.plan(TrainConfig(fast=True, steps=50_000, reward_input="pixels",
+                                        encoder="resnet50:random", reward_size=64,
+                                        shadows=False, simple_meshes=True))
+    assert "of env steps and renders" in frames
     monkeypatch.setattr(train_cli, "torch_cuda", lambda: True)
     assert "\n" not in train_cli.plan(TrainConfig(reward="gaifo"))
+    assert "\n" not in train_cli.plan(TrainConfig(fast=True, steps=50_000))
 
 
 def test_a_demo_study_exports_one_folder_per_demo_and_reports_demos_as_replicates(tmp_path):

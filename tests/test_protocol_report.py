@@ -128,3 +128,59 @@ def test_pairs_sharing_more_tasks_get_their_own_improvement_table(tmp_path):
     text = tree_report(tmp_path, plots=False)
     assert "Probability of improvement, final normalised return** over a" in text
     assert "over the tasks both labels have" not in text
+
+
+def test_a_run_a_sanity_check_stopped_counts_with_its_last_evaluation(tmp_path):
+    """The method made it fail: that is an outcome of the method, so it counts (flagged);
+    a run stopped by anything else is listed and not counted."""
+    for seed, final in enumerate((0.8, 0.6)):
+        _run(tmp_path / "a" / "orca" / f"seed{seed}", [0.1, final], [0.0, 1.0])
+    stopped = tmp_path / "a" / "orca" / "seed2"
+    _run(stopped, [0.3, 0.06], [0.5, 0.2])
+    (stopped / "result.json").unlink()
+    (stopped / "error.txt").write_text("RewardSanityError: reward 1.2e4 beyond reward_limit\n")
+    crashed = tmp_path / "a" / "orca" / "seed3"
+    _run(crashed, [0.9], [1.0])
+    (crashed / "result.json").unlink()
+    (crashed / "error.txt").write_text("OSError: could not write checkpoint.pt\n")
+    early = tmp_path / "a" / "orca" / "seed4"  # stopped before its first evaluation
+    early.mkdir()
+    (early / "config.json").write_text("{}")
+    (early / "error.txt").write_text("RewardSanityError: at once\n")
+    text = tree_report(tmp_path, plots=False)
+    cell = _cell(_table(text, "Final normalised return")[2], 1)
+    assert cell.startswith(f"{np.mean([0.8, 0.6, 0.06, 0.0]):.2f} [") and cell.endswith("(4)")
+    assert "2 runs stopped by a sanity check (orca on a, orca on a) count with their last " \
+           "evaluations" in text
+    assert "| a | orca | 2 | 0.06, counted: stopped (RewardSanityError) after step 20000, its " \
+           "last evaluation | 0.20 |" in text
+    assert "0.00, counted: stopped (RewardSanityError) before its first evaluation, as 0" in text
+    assert "stopped (OSError) after step 10000; last 0.90; not counted" in text
+
+
+def test_the_report_splits_held_out_and_tuning_tasks(tmp_path):
+    rng = np.random.default_rng(7)
+    scores = {}
+    for task in ("tune1", "held1", "held2"):
+        for label in ("x", "y"):
+            for seed in range(3):
+                v = float(np.round(rng.random(), 3))
+                _run(tmp_path / task / label / f"seed{seed}", [v], [v])
+                scores.setdefault(label, {}).setdefault(task, []).append(v)
+    (tmp_path / "roles.json").write_text(json.dumps({"tuned_on": ["tune1"]}))
+    text = tree_report(tmp_path, plots=False)
+    assert "held out (nothing was chosen on them): held1, held2; tuning" in text
+    held = text.split("### Held-out tasks: held1, held2", 1)[1].split("### Tuning tasks", 1)[0]
+    tuning = text.split("### Tuning tasks: tune1", 1)[1]
+    agg = [line for line in _table(held, "Final normalised return") if "all tasks" in line][0]
+    want = np.mean([np.mean(scores["x"][t]) for t in ("held1", "held2")])
+    assert _cell(agg, 1).startswith(f"{want:.2f} [")
+    iv = probability_of_improvement({"x": {t: scores["x"][t] for t in ("held1", "held2")},
+                                     "y": {t: scores["y"][t] for t in ("held1", "held2")}},
+                                    "x", "y")
+    block = held.split("**Probability of improvement, final normalised return**", 1)[1]
+    row = [line for line in block.splitlines() if line.startswith("| x |")][0]
+    assert f"{iv.value:.2f} [{iv.low:.2f}, {iv.high:.2f}]" in row
+    assert "| tune1 |" in tuning and "held1" not in tuning.split("Per run")[0]
+    # --tuned-on overrides the file; none: no split
+    assert "### Held-out tasks" not in tree_report(tmp_path, plots=False, tuned_on=[])

@@ -46,6 +46,8 @@ def test_progress_bar_says_what_the_run_is_doing():
     progress = _Progress(cfg, state, random_steps=2000)
     try:
         state["step"] = 1000
+        progress.collected(1000)
+        assert progress.bar.n == 1000  # counted when collected, before any update
         progress.timed_steps(1000, 32.0, updated=False)
         assert "warm-up (random actions)" in progress.bar.postfix
         assert "ETA unknown (no update timed yet)" in progress.bar.postfix
@@ -53,9 +55,38 @@ def test_progress_bar_says_what_the_run_is_doing():
         assert "evaluating 3/10 episodes" in progress.bar.postfix
         progress.evaluated({"success_rate": 0.5, "norm_return": 0.25}, 30.0)
         state.update(step=2000, next_eval=3000)
+        progress.collected(1000)
         progress.timed_steps(1000, 1500.0, updated=True)  # 1.5 s a step with updates
         # 1000 steps at 1.5 s and the final evaluation at 30 s
         assert "training, ETA 25:30, succ 0.50 norm 0.25" in progress.bar.postfix
+    finally:
+        progress.bar.close()
+
+
+def test_the_eta_is_estimated_during_the_first_updates_and_before_an_evaluation():
+    from orca_torch.training import progress as module
+
+    cfg = _cfg("unused", steps=3000, eval_every=3000, eval_episodes=2, progress_bar=True,
+               agent_options={"update_every": 2, "random_steps": 125, "hidden": 32,
+                              "batch_size": 32})
+    state = {"step": 0, "next_eval": 3000}
+    progress = module._Progress(cfg, state, random_steps=1000)
+    clock = iter([0.0, 10.0, 20.0])
+    progress.clock = lambda: next(clock)
+    try:
+        state["step"] = 1000
+        progress.collected(1000)
+        progress.timed_steps(1000, 20.0, updated=False)  # 0.02 s a warm-up step
+        assert "ETA unknown (no update timed yet)" in progress.bar.postfix
+        progress.collected(125)
+        for i in (1, 2, 3):  # the first burst of updates: 10 s an update
+            progress.updating(i, 62)
+        progress.show()  # (updating redraws at most twice a second)
+        text = progress.bar.postfix
+        assert "ETA unknown" not in text and "updates and evaluations estimated" in text
+        # steps at 0.02 + 10 / 2 s each, and an evaluation of 250 steps at 0.02 s
+        # (the 125 steps collected are timed once their updates end: 2000 steps to go)
+        assert "ETA ~2:47:25" in text, text
     finally:
         progress.bar.close()
 
@@ -66,6 +97,7 @@ def test_torchrl_log_lines_go_above_the_bar():
     import io
     import logging
 
+    import torchrl  # noqa: F401  (its logger at INFO, as in a run; alone the test saw none)
     from tqdm import tqdm
 
     from orca_torch.training.progress import _torchrl_logs_above

@@ -311,6 +311,12 @@ def _build() -> ctypes.CDLL:
         target = _cache_dir() / f"orca_kernel_{key}.so"
         lib = _load_verified(target)
         if lib is None:  # missing, partial, damaged or unloadable: build it again
+            if i == 0:
+                sys.stderr.write(
+                    f"orca_torch: compiling the C kernels for this CPU (first use; cached in "
+                    f"{_cache_dir()}): about 15 s on a quiet 2-core machine, minutes under "
+                    f"load\n")
+                sys.stderr.flush()
             err = _compile(cc, flags, target)
             if err is not None:
                 errors.append(err)

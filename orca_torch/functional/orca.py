@@ -735,7 +735,7 @@ def _check_stream_state(state: Tensor, smooth: float) -> None:
     recursion a log coverage above 0 (a coverage probability above 1). ``-inf`` (nothing
     covered yet) is valid. The smooth recursion's soft max may exceed 0, so only NaN and
     ``+inf`` are refused there."""
-    top = float(state.max())  # one reduction: NaN propagates through max
+    top = float(state.detach().max())  # one reduction: NaN propagates through max
     if top <= (0.0 if smooth == 0.0 else math.inf) and top != math.inf:
         return
     bad = torch.isnan(state) | (state == math.inf)

@@ -28,7 +28,7 @@ def _short(values: list, edge: int = 12) -> str:
 def _collect(args: argparse.Namespace) -> int:
     from tqdm.auto import tqdm
 
-    from orca_torch.tasks.demo import save_demo
+    from orca_torch.tasks.demo import demo_meta, save_demo
     from orca_torch.tasks.registry import collect_demo, task_names
 
     if args.task != "all" and args.task not in task_names():
@@ -55,8 +55,12 @@ def _collect(args: argparse.Namespace) -> int:
         path = save_demo(demo, targets[task, seed], overwrite=args.overwrite)
         success = demo.get("success")
         first = int(success.float().argmax())
+        horizon = demo_meta(demo).get("horizon")
+        ended = (f", ended once success had held {demo.batch_size[0] - 1 - first} steps (the "
+                 f"protocol's trim; horizon {horizon})"
+                 if horizon and demo.batch_size[0] - 1 < horizon and bool(success[-1]) else "")
         tqdm.write(
-            f"{path}: {demo.batch_size[0]} frames, first success at frame {first}, "
+            f"{path}: {demo.batch_size[0]} frames, first success at frame {first}{ended}, "
             f"{time.perf_counter() - start:.1f} s{_preview_note(path, demo)}"
         )
     return 0

@@ -169,9 +169,11 @@ def demo_states(demo: TensorDictBase, *, what: str = "the demo") -> torch.Tensor
     source = f" (imported from {meta['source']!r})" if meta.get("source") else ""
     raise VideoOnlyDemoError(
         f"{what} is a video-only demo{source}: it has frames and no states, so it can be "
-        f"used only by rewards computed from pixels, e.g. SequenceReward('orca', "
-        f"demo['pixels'], encoder=ResNetEncoder(weights=PATH)); state-based rewards, GAIfO "
-        f"and state plots need a demo with states (orca-torch demos collect --task TASK)."
+        f"used only by rewards computed from frames: on the command line add "
+        f"--reward-input pixels --encoder FILE (a file from 'orca-torch encoder train', or "
+        f"resnet50), in Python SequenceReward('orca', demo['pixels'], encoder=...). "
+        f"State-based rewards, GAIfO and state plots need a demo with states (orca-torch "
+        f"demos collect --task TASK)."
     )
 
 

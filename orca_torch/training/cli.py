@@ -74,10 +74,53 @@ def plan(cfg) -> str:
     if not cfg.fast and acfg.hidden >= 1024 and not torch_cuda():
         hours = max(cfg.steps - acfg.random_steps, 0) / every * slow / 3600
         line += (f"\n  these are the paper's settings, for a GPU: at about {slow} s an update on "
-                 f"this kind of CPU the run needs about {hours:,.0f} h. README's CPU runs use "
-                 f"--agent sac --fast --steps 50000 (18-23 min a run; 9-19 with --agent-opt "
-                 f"update_every=2).")
+                 f"this kind of CPU the run needs about {_duration(hours * 3600)}. README's CPU "
+                 f"runs use --agent sac --fast --steps 50000 (18-23 min a run; 9-19 with "
+                 f"--agent-opt update_every=2).")
+    elif not torch_cuda():
+        line += f"\n  {estimate(cfg, acfg)}"
+    evals = cfg.steps // cfg.eval_every
+    if evals < 3:
+        line += (f"\n  note: --eval-every {cfg.eval_every} gives {evals + 1 if evals else 1} "
+                 f"evaluation{'s' if evals else ''} in {cfg.steps:,} steps (a curve of "
+                 f"{max(evals, 1)} point{'s' if evals > 1 else ''}); pass e.g. --eval-every "
+                 f"{max(cfg.steps // 5, 1)} for five.")
     return line
+
+
+# per-step costs measured on this project's 2-core CPU, one thread (README "Training"): a
+# Metaworld env step with no render, a --fast SAC update, and a frame's render at 64 px
+_ENV_STEP_S, _FAST_UPDATE_S = 0.00265, 0.015
+_RENDER_S = {(True, False): 0.11, (False, False): 0.024, (False, True): 0.011}
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    minutes, hours = seconds / 60, seconds / 3600
+    if minutes < 120:
+        return f"{minutes:.0f} min"
+    return f"{hours:.1f} h" if hours < 10 else f"{hours:,.0f} h"
+
+
+def estimate(cfg, acfg) -> str:
+    """The run's time on a quiet machine of this project's kind, from measured per-step
+    costs: env steps, their renders (a frame reward's), the updates and the evaluations."""
+    from orca_torch.tasks import task_spec
+
+    per_step = _ENV_STEP_S
+    if cfg.reward_input == "pixels" or cfg.agent != "sac":
+        render = _RENDER_S.get((cfg.shadows, cfg.simple_meshes), _RENDER_S[(False, False)])
+        per_step += render * max(1.0, (cfg.reward_size / 64) ** 2 * 0.5)
+    updates = max(cfg.steps - acfg.random_steps, 0) / acfg.update_every
+    update_s = _FAST_UPDATE_S if cfg.fast else _PAPER_SAC_UPDATE_S
+    evals = (cfg.steps // cfg.eval_every + 1) * cfg.eval_episodes * task_spec(cfg.task).horizon
+    seconds = cfg.steps * per_step + updates * update_s + evals * _ENV_STEP_S
+    return (f"about {_duration(seconds)} on a quiet 2-core CPU like this project's "
+            f"({_duration(cfg.steps * per_step)} of env steps"
+            + (" and renders" if per_step > _ENV_STEP_S else "")
+            + f", {_duration(updates * update_s)} of updates, {_duration(evals * _ENV_STEP_S)} "
+            f"of evaluations; several times that on a loaded machine)")
 
 
 def torch_cuda() -> bool:
@@ -140,7 +183,7 @@ def _protocol(args: argparse.Namespace) -> int:
             from orca_torch.errors import UsageError
 
             raise UsageError(f"--report: {args.report} is not a directory")
-        print(_check(tree_report, args.report))
+        print(_check(tree_report, args.report, tuned_on=args.tuned_on))
         return 0
     configs = _check(
         protocol_configs, args.out, tasks=args.tasks, rewards=args.rewards,
@@ -251,4 +294,8 @@ def register(subparsers) -> None:
     q.add_argument("--report", default=None, metavar="DIR",
                    help="only report the results under DIR/<task>/<label>/seed<k> (or "
                         "demo<k>)")
+    q.add_argument("--tuned-on", nargs="+", default=None, metavar="TASK",
+                   help="with --report: the tasks a method, scale or setting was chosen on; "
+                        "every table is given over the held-out tasks and over these apart, "
+                        "beside the pooled one (default: DIR/roles.json, when it exists)")
     q.set_defaults(func=_protocol)

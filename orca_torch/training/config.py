@@ -188,7 +188,10 @@ class TrainConfig:
         flag="--gaifo-opt", metavar="KEY=VALUE",
     )
     fast: bool = _opt(False, "smaller CPU agent (SAC 2x256, batch 256, lr 3e-4, 1 update/step)")
-    threads: int | None = _opt(None, "torch threads")
+    threads: int | None = _opt(
+        None, "torch threads (default: 1 on a CPU, as the protocol's runs: on a 2-core machine "
+        "a second thread gained little when quiet and made updates many times slower under "
+        "load, README 'Training'; the torch default on CUDA)")
     device: str = _opt(
         "auto", "where the agent, its updates, the replay buffer's samples (state agents) and "
         "the reward run: auto (CUDA when available, else the CPU), cpu, cuda or cuda:N. The "
@@ -305,6 +308,13 @@ class TrainConfig:
         check_encoder_fits(meta, task=self.task, size=self.reward_size, shadows=self.shadows,
                            simple_meshes=self.simple_meshes, where=f"--encoder {spec}")
         return meta
+
+    @property
+    def torch_threads(self) -> int | None:
+        """``threads`` resolved: 1 on a CPU unless given (None: torch's default, on CUDA)."""
+        if self.threads is not None:
+            return self.threads
+        return 1 if self.torch_device.type == "cpu" else None
 
     @property
     def torch_device(self) -> torch.device:

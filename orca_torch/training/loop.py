@@ -34,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -185,6 +186,9 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
     """
     cfg.validate(check_steps=not resume)
     cfg = resolve_config(cfg, resume, explicit)
+    # what "auto" resolved to is what config.json and result.json record (the device is
+    # not part of a run: a resume may move it)
+    cfg = dataclasses.replace(cfg, device=str(cfg.torch_device))
     if resume:
         cfg.check_steps()  # the resolved steps against the saved run's warm-up
     run_dir = Path(cfg.run_dir)
@@ -197,16 +201,25 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
         ck = load_checkpoint_file(ckpt_path, keys=CHECKPOINT_KEYS)
     elif (run_dir / "config.json").exists() and not overwrite:
         raise FileExistsError(_used_directory_message(run_dir))
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+    if cfg.torch_threads:
+        torch.set_num_threads(cfg.torch_threads)
     _seed_all(cfg.seed)
 
     from orca_torch.agents import make_agent
     from orca_torch.tasks import task_spec
 
+    def say(text: str) -> None:  # what setup is doing (it can take minutes with frames)
+        if cfg.progress_bar:
+            print(f"{run_dir}: {text}", file=sys.stderr, flush=True)
+
     # everything that can fail on the run's inputs (demo files, the reward, an env) comes
     # first: a run that fails there leaves no file behind, so the corrected retry starts
+    frames = cfg.reward_input == "pixels"
+    say("loading the demos" if cfg.demos else "collecting the scripted expert's demo"
+        + (" (rendering its frames)" if frames else ""))
     demos = build_demos(cfg)
+    if frames:
+        say(f"loading the frame encoder {cfg.encoder_spec} and encoding the demo's frames")
     reward = build_reward(cfg, demos)
     gaifo = build_gaifo(cfg, demos) if cfg.reward_spec.kind == "gaifo" else None
     pixels = cfg.agent != "sac"
@@ -231,6 +244,9 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
     explore = _ExplorePolicy(agent.policy, probe_env.action_spec)
     probe_env.close()
     eval_seed = evaluation_seed(cfg)
+    if not (run_dir / "expert.json").exists():
+        say(f"measuring the scripted expert's score on the {cfg.eval_episodes} evaluation "
+            f"scenes (the normalised return's denominator)")
     expert_cum = _expert_cumulative_success(run_dir, cfg, demos, eval_seed)
     logger = RunLogger(run_dir, cfg.logger, name=run_dir.name)
     run = Run(cfg=cfg, run_dir=run_dir, demos=demos, reward=reward, gaifo=gaifo, agent=agent,
@@ -460,7 +476,10 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
                 try:
                     t_batch = time.monotonic()
                     for batch in collector:
+                        progress.show("relabelling the episode (the sequence reward)"
+                                      if run.reward is not None else None)
                         n = collect(run, batch)
+                        progress.collected(n)
                         state["segment_batches"] = state.get("segment_batches", 0) + 1
                         updates = state["updates"]
                         update(run, n, on_update=progress.updating)

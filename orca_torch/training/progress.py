@@ -50,16 +50,18 @@ def _eta(*, warmup_left: int, update_left: int, evals_left: int, warmup_s: float
     return seconds, unknown
 
 
-def _eta_text(seconds: float, unknown: list[str]) -> str:
+def _eta_text(seconds: float, unknown: list[str], guessed: list[str] = ()) -> str:
     """:func:`_eta` for a progress bar: ``"ETA 12:30"``; ``"ETA unknown (...)"`` before any
     update was timed (warm-up steps say nothing of the steps after); ``"ETA > 12:30 (...)"``
-    while the evaluations are not timed yet."""
+    while a part is not timed yet; ``guessed`` parts are estimated, not yet measured."""
     from tqdm import tqdm
 
     if "updates" in unknown:
         return "ETA unknown (no update timed yet)"
     if unknown:
         return f"ETA > {tqdm.format_interval(seconds)} ({' and '.join(unknown)} not timed yet)"
+    if guessed:
+        return f"ETA ~{tqdm.format_interval(seconds)} ({' and '.join(guessed)} estimated)"
     return f"ETA {tqdm.format_interval(seconds)}"
 
 
@@ -83,21 +85,39 @@ class _Progress:
         self.last_eval = ""
         self.final_done = False
         self._drawn = 0.0
+        self.timed_count = state["step"]  # steps whose time is in self.timed
+        self._burst: tuple[float, int] | None = None  # (time of the first update, its i)
+        self._per_update: float | None = None  # measured in the first burst of updates
+        self.clock = time.monotonic
+        from orca_torch.tasks import task_spec
+
+        self._eval_steps = cfg.eval_episodes * task_spec(cfg.task).horizon
 
     def _each(self, name: str) -> float | None:
         seconds, count = self.timed[name]
         return seconds / count if count else None
 
     def eta(self) -> str:
-        cfg, step = self.cfg, self.step
+        cfg, step = self.cfg, self.timed_count
         left = max(cfg.steps - step, 0)
         warmup_left = min(max(self.random_steps - step, 0), left)
+        warmup_s, update_s, eval_s = (self._each(n) for n in ("warm-up", "updates",
+                                                              "evaluations"))
+        guessed = []
+        if update_s is None and self._per_update is not None:
+            # the first burst of updates, timed as it goes: a step's collection (as in the
+            # warm-up) and its share of updates
+            every = max(1, _update_every(cfg))
+            update_s = (warmup_s or 0.0) + self._per_update / every
+            guessed.append("updates")
+        if eval_s is None and warmup_s is not None:  # an evaluation step costs about a
+            eval_s = self._eval_steps * warmup_s      # warm-up step (no update)
+            guessed.append("evaluations")
         return _eta_text(*_eta(
             warmup_left=warmup_left, update_left=left - warmup_left,
             evals_left=_evals_left(step, self.state["next_eval"], cfg.eval_every, cfg.steps,
                                    final_done=self.final_done),
-            warmup_s=self._each("warm-up"), update_s=self._each("updates"),
-            eval_s=self._each("evaluations")))
+            warmup_s=warmup_s, update_s=update_s, eval_s=eval_s), guessed)
 
     def show(self, doing: str | None = None, *, every: float = 0.0) -> None:
         """Redraws the postfix (at most once in ``every`` seconds)."""
@@ -109,14 +129,20 @@ class _Progress:
                      else "training")
         self.bar.set_postfix_str(", ".join(p for p in (doing, self.eta(), self.last_eval) if p))
 
+    def collected(self, n: int) -> None:
+        """``n`` more steps are collected (the bar counts them now, before their updates)."""
+        self.step += n
+        self.bar.update(n)
+        self.show()
+
     def timed_steps(self, n: int, seconds: float, updated: bool) -> None:
-        """``n`` more steps are done; they took ``seconds`` (collecting and, when
-        ``updated``, the agent's updates)."""
+        """The ``n`` steps last collected are done; they took ``seconds`` (collecting and,
+        when ``updated``, the agent's updates)."""
         entry = self.timed["updates" if updated else "warm-up"]
         entry[0] += seconds
         entry[1] += n
-        self.step += n
-        self.bar.update(n)
+        self.timed_count += n
+        self._burst = None
         self.show()
 
     def evaluated(self, row: dict[str, Any], seconds: float) -> None:
@@ -128,10 +154,24 @@ class _Progress:
         self.show()
 
     def updating(self, i: int, k: int) -> None:
+        now = self.clock()
+        if self._burst is None:
+            self._burst = (now, i)
+        elif self.timed["updates"][1] == 0:  # no batch with updates timed yet
+            t0, i0 = self._burst
+            self._per_update = (now - t0) / (i - i0)
         self.show(f"update {i}/{k}", every=0.5)
 
     def evaluating(self, i: int, episodes: int) -> None:
         self.show(f"evaluating {i}/{episodes} episodes")
+
+
+def _update_every(cfg: TrainConfig) -> int:
+    from orca_torch.agents import agent_config
+    from orca_torch.training.config import parse_agent_options
+
+    options = parse_agent_options(cfg.agent, cfg.agent_options, fast=cfg.fast)
+    return agent_config(cfg.agent, fast=cfg.fast, **options).update_every
 
 
 class _TqdmHandler(logging.Handler):

@@ -163,12 +163,48 @@ def finished_result(cfg: TrainConfig) -> dict | None:
     return None if _differences(result.get("config", {}), cfg) else result
 
 
+#: the errors a run's own reward (or the values learnt from it) caused: a sanity check
+#: stopped it, which is an outcome of the method, so the run counts with its last evaluation
+METHOD_FAILURES = ("RewardSanityError",)
+
+
+def stopped_result(run_dir: Path) -> dict | None:
+    """The result a run stopped by a sanity check (:data:`METHOD_FAILURES`, its
+    ``error.txt``) counts with: its last evaluation in ``log.csv`` (none yet: normalised
+    return and success 0, at step 0), marked ``"stopped"`` with the error. None for a run
+    without such an error, or one that finished."""
+    from orca_torch.training.logs import read_log
+
+    run_dir = Path(run_dir)
+    error_path = run_dir / "error.txt"
+    if (run_dir / "result.json").exists() or not error_path.exists():
+        return None
+    error = error_path.read_text().strip()
+    if not error.startswith(METHOD_FAILURES):
+        return None
+    rows = ([r for r in read_log(run_dir / "log.csv")
+             if all(r.get(k) not in (None, "") for k in ("norm_return", "success_rate"))]
+            if (run_dir / "log.csv").exists() else [])
+    last = rows[-1] if rows else {"step": 0, "norm_return": 0.0, "success_rate": 0.0}
+    config = (read_json(run_dir / "config.json", "run config", fix=_CONFIG_FIX)
+              if (run_dir / "config.json").exists() else {})
+    return {"step": int(float(last["step"])), "norm_return": float(last["norm_return"]),
+            "success_rate": float(last["success_rate"]), "stopped": error,
+            "config": config}
+
+
 def read_results(configs: list[TrainConfig]) -> dict[str, dict[str, dict[int, dict]]]:
     """``{reward: {task: {seed: result}}}`` of the runs finished with their config (see
-    :func:`finished_result`); each result's ``"_run_dir"`` is its run's directory."""
+    :func:`finished_result`), and of those a sanity check stopped (:func:`stopped_result`:
+    they count with their last evaluation); each result's ``"_run_dir"`` is its run's
+    directory."""
     out: dict[str, dict[str, dict[int, dict]]] = {}
     for cfg in configs:
         result = finished_result(cfg)
+        if result is None:
+            result = stopped_result(Path(cfg.out))
+            if result is not None and _differences(result.get("config", {}), cfg):
+                result = None
         if result is not None:
             result["_run_dir"] = Path(cfg.out)
             out.setdefault(cfg.reward, {}).setdefault(cfg.task, {})[cfg.seed] = result
@@ -230,6 +266,13 @@ def read_result_tree(root: str | Path) -> dict[str, dict[str, dict[int, dict]]]:
                 f"again (protocol --export), or remove the folder.")
         result["_run_dir"] = seed_dir
         out.setdefault(label, {}).setdefault(task, {})[k] = result
+    for seed_dir in _replicate_dirs(Path(root), "error.txt"):  # a sanity check stopped it
+        result = stopped_result(seed_dir)
+        if result is not None:
+            label, task = seed_dir.parent.name, seed_dir.parent.parent.name
+            k = int(seed_dir.name[len(_replicate_unit(seed_dir)):])
+            result["_run_dir"] = seed_dir
+            out.setdefault(label, {}).setdefault(task, {})[k] = result
     return out
 
 
@@ -428,10 +471,48 @@ def _pairwise_improvement(scores: dict[str, dict[str, list[float]]], tasks: list
     return lines + [""]
 
 
+def _tables(by_metric: dict, tasks: list[str], labels: list[str], common: list[str]
+            ) -> list[str]:
+    """Every metric's table over ``tasks`` and the probabilities of improvement over the
+    ``common`` ones (those every label has)."""
+    from orca_torch.training.stats import improvement_table
+
+    lines = []
+    for key, title in METRICS:
+        lines += _metric_table(key, title, by_metric[key], tasks, labels, common)
+    if len(labels) > 1 and common:
+        for key in IMPROVEMENT_METRICS:
+            title = dict(METRICS)[key].lower()
+            lines += [f"**Probability of improvement, {title}** over {', '.join(common)}: "
+                      "P(a run of the row's label scores above one of the column's on the "
+                      "same task), ties a half; above 0.5 with a CI clear of it: the row is "
+                      "better.", "",
+                      improvement_table({r: {t: by_metric[key][r][t] for t in common}
+                                         for r in labels}), ""]
+            lines += _pairwise_improvement(by_metric[key], tasks, labels, common, title)
+    return lines
+
+
+#: a report tree's record of the tasks a method, scale or setting was chosen on
+ROLES_FILE = "roles.json"
+
+
+def read_roles(root: str | Path) -> list[str] | None:
+    """The tuning tasks recorded in ``root/roles.json`` (``{"tuned_on": [...], "why":
+    "..."}``), or None when the tree has none."""
+    path = Path(root) / ROLES_FILE
+    if not path.exists():
+        return None
+    data = read_json(path, "task roles", fields={"tuned_on": list},
+                     fix='Write it as {"tuned_on": ["TASK", ...], "why": "..."}.')
+    return [str(t) for t in data["tuned_on"]]
+
+
 def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Path, *,
                    tasks: list[str] | None = None, labels: list[str] | None = None,
                    run_dirs: list[Path] | None = None, plots: bool = True,
-                   configs: list[TrainConfig] | None = None, unit: str = "seed") -> str:
+                   configs: list[TrainConfig] | None = None, unit: str = "seed",
+                   tuned_on: list[str] | None = None) -> str:
     """The markdown report of ``{label: {task: {seed: result}}}``, written to
     ``out/table.md`` (with ``profile.png`` and, from ``run_dirs`` with a ``log.csv``,
     ``curves.png`` when ``plots``). With ``configs`` (the sweep's), a run dir whose result
@@ -444,15 +525,15 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
     every other (Agarwal et al. 2021) on the final normalised return and success rate, with
     CIs; then one row per run. A result's ``run_dir`` (set by the readers) points at its
     ``log.csv`` for the last evaluations. ``unit``: what the runs of a task and label
-    differ by, ``"seed"`` or ``"demo"`` (a demo study), as the text says.
+    differ by, ``"seed"`` or ``"demo"`` (a demo study), as the text says. ``tuned_on``: the
+    tasks a method, scale or setting was chosen on; every table is then given again over
+    the held-out tasks (first) and over the tuning tasks, beside the pooled one. A run a
+    sanity check stopped (``"stopped"`` in its result) counts with its last evaluation,
+    as the text says.
     """
     if unit not in REPLICATES:
         raise ValueError(f"unit must be one of {REPLICATES}, got {unit!r}")
-    from orca_torch.training.stats import (
-        improvement_table,
-        performance_profile,
-        plot_performance_profile,
-    )
+    from orca_torch.training.stats import performance_profile, plot_performance_profile
 
     run_dirs = [Path(d) for d in run_dirs or []]
     other = _other_configs(run_dirs, configs)
@@ -473,7 +554,10 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
     common = [t for t in tasks if all(per_run[r][t] for r in labels)]
     by_metric = {key: {r: {t: [x[key] for x in per_run[r][t] if key in x] for t in tasks}
                        for r in labels} for key, _ in METRICS}
-    steps = sorted({int(v["step"]) for r in labels for t in tasks for v in done[r][t].values()})
+    steps = sorted({int(v["step"]) for r in labels for t in tasks for v in done[r][t].values()
+                    if "stopped" not in v})
+    stopped = [(r, t) for r in labels for t in tasks for v in done[r][t].values()
+               if "stopped" in v]
     lines = [
         f"Over {unit}s: mean [95% CI] · IQM [95% CI] ({unit}s), stratified bootstrap "
         "(Agarwal et al. 2021); over tasks: the mean of the task means (each task weighs "
@@ -482,21 +566,26 @@ def report_results(results: dict[str, dict[str, dict[int, dict]]], out: str | Pa
         "sooner than the expert). Success rate: the fraction of evaluation episodes that succeed. "
         + (f"Runs of {steps[0]} steps." if len(steps) == 1 else
            f"Runs of different lengths ({', '.join(map(str, steps))} steps): compare with "
-           "care."),
+           "care." if steps else "")
+        + (f" {len(stopped)} run{'s' if len(stopped) > 1 else ''} stopped by a sanity check "
+           f"({', '.join(f'{r} on {t}' for r, t in stopped)}) "
+           + ("count with their last evaluations" if len(stopped) > 1 else
+              "counts with its last evaluation")
+           + " (0 before the first): a run its reward made fail is an outcome of the method."
+           if stopped else ""),
         "",
     ]
-    for key, title in METRICS:
-        lines += _metric_table(key, title, by_metric[key], tasks, labels, common)
-    if len(labels) > 1 and common:
-        for key in IMPROVEMENT_METRICS:
-            title = dict(METRICS)[key].lower()
-            lines += [f"**Probability of improvement, {title}** over {', '.join(common)}: "
-                      "P(a run of the row's label scores above one of the column's on the "
-                      "same task), ties a half; above 0.5 with a CI clear of it: the row is "
-                      "better.", "",
-                      improvement_table({r: {t: by_metric[key][r][t] for t in common}
-                                         for r in labels}), ""]
-            lines += _pairwise_improvement(by_metric[key], tasks, labels, common, title)
+    held = [t for t in tasks if t not in (tuned_on or ())]
+    tuning = [t for t in tasks if t in (tuned_on or ())]
+    if tuned_on and held and tuning:
+        lines += [f"Tasks by role: held out (nothing was chosen on them): {', '.join(held)}; "
+                  f"tuning (a method, scale or setting was chosen on them): "
+                  f"{', '.join(tuning)}. The pooled tables come first, then each group.", ""]
+    lines += _tables(by_metric, tasks, labels, common)
+    if tuned_on and held and tuning:
+        for name, subset in (("Held-out tasks", held), ("Tuning tasks", tuning)):
+            lines += [f"### {name}: {', '.join(subset)}", ""]
+            lines += _tables(by_metric, subset, labels, [t for t in common if t in subset])
     lines += _per_run_table(run_dirs, other, unit)
     text = "\n".join(lines).rstrip("\n")
     out_dir = Path(out)
@@ -613,8 +702,14 @@ def _per_run_rows(run_dirs: list[Path], other: dict[Path, tuple[str, list[str]]]
                 last_k = f"{sc['last_norm_return']:.2f} / {sc['last_success_rate']:.2f}"
         elif (d / "result.json").exists():
             final = f"not counted ({error[:80]})"
+        elif error is not None and stopped_result(d) is not None:
+            sc = stopped_result(d)
+            final = (f"{sc['norm_return']:.2f}, counted: stopped ({error.split(':')[0]}) "
+                     + (f"after step {int(float(log[-1]['step']))}, its last evaluation"
+                        if log else "before its first evaluation, as 0"))
+            success = f"{sc['success_rate']:.2f}"
         elif error is not None:
-            final = f"stopped ({error.split(':')[0]}) {last}"
+            final = f"stopped ({error.split(':')[0]}) {last}; not counted (not a sanity check)"
         else:
             final = f"unfinished ({last})"
         k = d.name[len(_replicate_unit(d)):] if d.name.startswith(REPLICATES) else d.name
@@ -635,12 +730,15 @@ def protocol_report(configs: list[TrainConfig], out: str, *, plots: bool = True)
     )
 
 
-def tree_report(root: str | Path, *, plots: bool = True) -> str:
+def tree_report(root: str | Path, *, plots: bool = True, tuned_on: list[str] | None = None
+                ) -> str:
     """:func:`report_results` of every result under ``root/<task>/<label>/seed<k>/`` (or
-    ``demo<k>/``: a demo study)."""
+    ``demo<k>/``: a demo study), the tasks split by role by ``tuned_on`` (default: the
+    tree's ``roles.json``, :func:`read_roles`)."""
     root = Path(root)
     units = {_replicate_unit(d) for d in _replicate_dirs(root, "*")}  # raises on both kinds
     run_dirs = sorted({d for name in ("log.csv", "error.txt")
                        for d in _replicate_dirs(root, name)})
     return report_results(read_result_tree(root), root, run_dirs=run_dirs, plots=plots,
-                          unit=units.pop() if units else "seed")
+                          unit=units.pop() if units else "seed",
+                          tuned_on=read_roles(root) if tuned_on is None else tuned_on)
