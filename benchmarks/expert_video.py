@@ -5,7 +5,7 @@ the default) or the right way up (``--upright``). ``orca-torch demos import`` th
 the demo of it (its orientation detected).
 
     python benchmarks/expert_video.py --task door-close-v3 --out demos/door-close-v3.mp4 \
-        --size 224 --no-shadows --simple-meshes [--seed 1000] [--fps 20]
+        --size 224 --no-shadows --lite-render [--seed 1000] [--fps 20]
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def write_expert_video(task: str, out: Path, *, size: int = 224, seed: int = 1000,
-                       shadows: bool = True, simple_meshes: bool = False,
+                       shadows: bool = True, lite_render: bool = False,
                        as_rendered: bool = True, fps: float | None = None) -> dict:
     import imageio.v2 as imageio
 
@@ -30,8 +30,8 @@ def write_expert_video(task: str, out: Path, *, size: int = 224, seed: int = 100
 
     check_output(out, overwrite=False, what="video")
     kw = {"shadows": False} if not shadows else {}
-    if simple_meshes:
-        kw["simple_meshes"] = True
+    if lite_render:
+        kw["lite_render"] = True
     demo = collect_demo(task, seed=seed, pixels=True, size=size, **kw)
     frames = demo.get("pixels")
     env = make_gym_env(task, seed=seed)
@@ -57,12 +57,12 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1000, help="the demo's scene seed")
     ap.add_argument("--fps", type=float, default=None, help="default: the env's frame rate")
     ap.add_argument("--no-shadows", dest="shadows", action="store_false")
-    ap.add_argument("--simple-meshes", action="store_true")
+    ap.add_argument("--lite-render", action="store_true")
     ap.add_argument("--upright", dest="as_rendered", action="store_false",
                     help="write the frames the right way up (default: as Metaworld renders)")
     args = ap.parse_args()
     print(write_expert_video(args.task, args.out, size=args.size, seed=args.seed,
-                             shadows=args.shadows, simple_meshes=args.simple_meshes,
+                             shadows=args.shadows, lite_render=args.lite_render,
                              as_rendered=args.as_rendered, fps=args.fps))
 
 

@@ -10,7 +10,7 @@ the demo video (``--demo``, imported by ``demos import``; imported again at 224 
 ResNet from the same video, ``--video``), the state reward the scripted expert's demo of
 the same scene; every demo is misaligned as the runs' (``--misaligned``, seed 1000). The
 learner's episodes are rendered as the runs render them (``--no-shadows``,
-``--simple-meshes``): ``--experts`` scripted-expert episodes on scenes 2000, 2001, ... to the
+``--lite-render``): ``--experts`` scripted-expert episodes on scenes 2000, 2001, ... to the
 horizon, ``--randoms`` episodes of a random policy (sticky and uniform in turn) on scenes
 3000, 3001, ...
 
@@ -20,7 +20,7 @@ P(in order > reversed) over the experts, and the summed rewards themselves.
 
     python benchmarks/frame_ranking.py --tasks door-close-v3 button-press-v3 window-open-v3 \
         --trained 'encoders/{task}.pt' --demo 'demos/{task}.pt' --video 'demos/{task}.mp4' \
-        --no-shadows --simple-meshes --out benchmarks/results/frame_ranking.json
+        --no-shadows --lite-render --out benchmarks/results/frame_ranking.json
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ RESNET_SIZE = 224
 
 
 def episodes(task: str, *, experts: int, randoms: int, sizes: tuple[int, ...], shadows: bool,
-             simple_meshes: bool) -> list[dict]:
+             lite_render: bool) -> list[dict]:
     """The learner episodes: states and frames at each of ``sizes`` (one env per size,
     stepped with the same actions: the same states, each size rendered natively)."""
     from orca_torch.tasks.metaworld import expert_policy, get_task, make_gym_env
@@ -55,7 +55,7 @@ def episodes(task: str, *, experts: int, randoms: int, sizes: tuple[int, ...], s
     plan += [("random", RANDOM_SEED + i) for i in range(randoms)]
     for k, (kind, seed) in enumerate(plan):
         envs = [make_gym_env(task, pixels=True, size=s, seed=seed, time_feature=False,
-                             shadows=shadows, simple_meshes=simple_meshes) for s in sizes]
+                             shadows=shadows, lite_render=lite_render) for s in sizes]
         obs = [e.reset()[0] for e in envs]
         rng = np.random.default_rng(seed)
         policy = expert_policy(spec) if kind == "expert" else None
@@ -92,7 +92,8 @@ def _misaligned(demo, misaligned: str):
 
 def rewards_for(task: str, encoder: str, eps: list[dict], args) -> dict:
     from orca_torch import SequenceReward
-    from orca_torch.encoders import ResNetEncoder, load_encoder
+    from orca_torch.encoder_files import load_encoder
+    from orca_torch.encoders import ResNetEncoder
     from orca_torch.tasks import collect_demo, load_demo, task_spec
     from orca_torch.tasks.video import import_video
 
@@ -170,7 +171,7 @@ def main() -> None:
     ap.add_argument("--randoms", type=int, default=3)
     ap.add_argument("--size", type=int, default=64, help="the trained encoders' frames")
     ap.add_argument("--no-shadows", dest="shadows", action="store_false")
-    ap.add_argument("--simple-meshes", action="store_true")
+    ap.add_argument("--lite-render", action="store_true")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path, default=None,
                     help="JSON result (default: print only)")
@@ -182,7 +183,7 @@ def main() -> None:
     for task in args.tasks:
         t0 = time.perf_counter()
         eps = episodes(task, experts=args.experts, randoms=args.randoms, sizes=sizes,
-                       shadows=args.shadows, simple_meshes=args.simple_meshes)
+                       shadows=args.shadows, lite_render=args.lite_render)
         row = {"render_seconds": round(time.perf_counter() - t0, 1)}
         for enc in args.encoders:
             row[enc] = rewards_for(task, enc, eps, args)

@@ -11,8 +11,13 @@ rendering without shadows (``--no-shadows``) keeps the reward's ranking.
    without shadows. Random encoder weights unless ``--encoder-weights FILE`` is given (say
    which in any claim: random weights are not the paper's features).
 
-    python benchmarks/frame_reward.py [--encoder-weights FILE] [--experts 2] [--randoms 2] \
-        [--out benchmarks/results/frame_reward.json]
+    python benchmarks/frame_reward.py [--task door-close-v3] [--video FILE] \
+        [--encoder-weights FILE] [--experts 2] [--randoms 2] [--out FILE.json]
+
+(``--video``: the demo is that recording, imported at 224 px with its orientation
+detected, instead of the scripted expert's rendered demo; the ranking then compares it with
+learner frames rendered both with and without shadows. The result is printed, and written
+to ``--out`` when given.)
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.machine import machine  # noqa: E402
 
-TASK = "door-close-v3"
+TASK = "door-close-v3"  # the default task; --task sets another
 
 
 def render_ms(frames: int = 10) -> dict:
@@ -86,15 +91,19 @@ def episode_frames(policy: str, seed: int, shadows: bool) -> torch.Tensor:
     return torch.from_numpy(np.stack(frames))
 
 
-def ranking(weights, experts: int, randoms: int) -> dict:
+def ranking(weights, experts: int, randoms: int, video: str | None = None) -> dict:
     from orca_torch import SequenceReward
     from orca_torch.tasks import collect_demo
+    from orca_torch.tasks.video import import_video
 
     enc = encoder(weights)
     out = {}
+    recorded = (None if video is None else
+                import_video(video, task=TASK, size=224, orientation="auto"))
     for shadows in (True, False):
         t0 = time.perf_counter()
-        demo = collect_demo(TASK, seed=1000, pixels=True, size=224, shadows=shadows)
+        demo = recorded if recorded is not None else collect_demo(
+            TASK, seed=1000, pixels=True, size=224, shadows=shadows)
         module = SequenceReward("orca", demo.get("pixels"), encoder=enc, metric="cosine",
                                 scale=None, tau=1.0)
         returns = {}
@@ -140,21 +149,28 @@ def reward_cost(weights) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    global TASK
+    ap = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()))
+    ap.add_argument("--task", default=TASK)
+    ap.add_argument("--video", default=None, help="a recording of the task as the demo")
     ap.add_argument("--encoder-weights", default=None)
     ap.add_argument("--experts", type=int, default=2)
     ap.add_argument("--randoms", type=int, default=2)
-    ap.add_argument("--out", default="benchmarks/results/frame_reward.json")
+    ap.add_argument("--out", default=None,
+                    help="write the result there (e.g. benchmarks/results/frame_reward.json)")
     args = ap.parse_args()
+    TASK = args.task
     res = {
         "command": " ".join(["python benchmarks/frame_reward.py", *sys.argv[1:]]),
         "encoder_weights": args.encoder_weights or "random (not the paper's features)",
         "render_ms_per_step": render_ms(),
         "reward_per_125_step_episode": reward_cost(args.encoder_weights),
-        "ranking": ranking(args.encoder_weights, args.experts, args.randoms),
+        "ranking": ranking(args.encoder_weights, args.experts, args.randoms, args.video),
+        "task": TASK, "video": args.video,
     }
     res["machine"] = machine()
-    Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
+    if args.out is not None:
+        Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
     print(json.dumps(res, indent=1))
 
 

@@ -20,8 +20,9 @@
 # (d) device.txt, summary.json  the device and each part's status and seconds
 # The dry run (--dry-run) runs the same parts on the CPU at tiny size: Triton under
 # TRITON_INTERPRET=1, a 500-step training and a 125-step resume, into a temporary folder.
-# Each part has its own time limit; a failed part is reported and the others still run; the
-# exit status is 1 when any part failed.
+# Each part has its own time limit (ORCA_GPU_CHECK_LIMIT seconds: 900 for a dry run, which took
+# 82 s quiet and hit 300 s a part on a loaded 2-core machine; 600 on a GPU); a failed part is
+# reported and the others still run; the exit status is 1 when any part failed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 dry=0
@@ -42,7 +43,7 @@ if [ "$dry" = 1 ]; then
     device=cpu
     tiny=--tiny
     OUT="${OUT:-$(mktemp -d "${TMPDIR:-/tmp}/orca-gpu-check.XXXXXX")/cpu-dry-run}"
-    steps=500 more=625 limit=300
+    steps=500 more=625 limit="${ORCA_GPU_CHECK_LIMIT:-900}"  # each part; 82 s in all, quiet
     train_opts=(--agent-opt random_steps=125 --agent-opt hidden=32 --agent-opt batch_size=32
                 --eval-every 250 --checkpoint-every 250 --eval-episodes 1 --threads 1)
     pixel_steps=250
@@ -58,7 +59,7 @@ else
     name=$(python -c "import re, torch; print(re.sub(r'[^A-Za-z0-9._-]+', '_', \
 torch.cuda.get_device_name(0)).strip('_'))")
     OUT="${OUT:-benchmarks/results/gpu/$name}"
-    steps=5000 more=5500 limit=600
+    steps=5000 more=5500 limit="${ORCA_GPU_CHECK_LIMIT:-600}"
     train_opts=(--agent-opt random_steps=1000 --eval-every 2500 --checkpoint-every 2500
                 --eval-episodes 2)
     pixel_steps=2500
@@ -111,7 +112,7 @@ export device steps more run OUT TRAIN_OPTS="${train_opts[*]}"
 part train "$limit" bash -c train_run
 pixels_run() {  # the frame reward end to end: DrQ-v2 on pixels, ORCA on ResNet-50 features
     python -m orca_torch train --task door-close-v3 --reward orca --misaligned fast:2 \
-        --agent drqv2 --reward-input pixels --encoder-weights "${ORCA_RESNET50_WEIGHTS:-random}" \
+        --agent drqv2 --reward-input pixels --encoder "${ORCA_RESNET50_WEIGHTS:-resnet50:random}" \
         --no-shadows --steps "$pixel_steps" --device "$device" --no-progress \
         --out "$run/pixels" $PIXEL_OPTS
     mkdir -p "$OUT/pixels"

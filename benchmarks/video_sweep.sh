@@ -12,7 +12,7 @@ IN=docs/protocol-video/inputs
 TASKS=(door-close-v3 button-press-v3 window-open-v3 door-unlock-v3)
 COMMON=(--tasks "${TASKS[@]}" --steps 50000 --eval-every 10000 --eval-episodes 10
         --agent-opt update_every=2 --reward-input pixels --reward-size 64 --no-shadows
-        --simple-meshes --encoder "$IN/encoders/{task}.pt" --demo "$IN/{task}.pt" --jobs 2)
+        --lite-render --encoder "$IN/encoders/{task}.pt" --demo "$IN/{task}.pt" --jobs 2)
 sweep_a() { python -m orca_torch protocol --out "$1/video" \
     --rewards orca temporal_ot temporal_ot:25000,orca "${COMMON[@]}" "${@:2}"; }
 sweep_b() { python -m orca_torch protocol --out "$1/video-paper" \

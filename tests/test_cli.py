@@ -362,7 +362,8 @@ def test_reports_list_every_run_with_its_largest_q_and_stopped_runs(tmp_path):
     from orca_torch.training.logs import LOG_FIELDS
     from orca_torch.training.protocol import export_results, protocol_report, tree_report
 
-    def run(seed, qs, trains, *, error=None, scale="calibrated", result_cfg=None):
+    def run(seed, qs, trains, *, error=None, scale="calibrated", result_cfg=None,
+            successes=None):
         cfg = TrainConfig(task="door-close-v3", reward="orca", seed=seed, scale=scale,
                           out=str(tmp_path / "sweep" / "door-close-v3" / "orca" / f"seed{seed}"))
         d = Path(cfg.out)
@@ -372,6 +373,8 @@ def test_reports_list_every_run_with_its_largest_q_and_stopped_runs(tmp_path):
             row = {k: "" for k in LOG_FIELDS}
             row.update(step=str(5000 * (i + 1)), norm_return=str(0.1 * (i + 1)),
                        q_abs_max=str(q), train_reward=str(tr))
+            if successes is not None:
+                row["success_rate"] = str(successes[i])
             rows.append(",".join(row[k] for k in LOG_FIELDS))
         if qs:
             (d / "log.csv").write_text("\n".join(rows) + "\n")
@@ -386,7 +389,8 @@ def test_reports_list_every_run_with_its_largest_q_and_stopped_runs(tmp_path):
 
     cfgs = [run(0, [2.0, 55.0, 9.0], [10.0, 30.0, -40.0]),
             run(1, [3.0, 8.0], [10.0, 25.0]),
-            run(2, [4.0, 1.5e4], [10.0, 1e3], error="RewardSanityError: reward 1.04e4"),
+            run(2, [4.0, 1.5e4], [10.0, 1e3], error="RewardSanityError: reward 1.04e4",
+                successes=[0.0, 0.5]),
             run(3, [], [], error="RewardSanityError: at once"),
             run(4, [1.0], [0.5], scale="bounded")]
     old = TrainConfig(task="door-close-v3", reward="orca", seed=5, scale="first_episode",
@@ -406,14 +410,15 @@ def test_reports_list_every_run_with_its_largest_q_and_stopped_runs(tmp_path):
     # max over the run; the logs hold no success rates, so no last-3 means
     assert "| door-close-v3 | calibrated | 0 | 0.30 | 1.00 | - | 55 | 4x |" in text
     assert "| door-close-v3 | calibrated | 1 | 0.20 | 1.00 | - | 8 | 2.5x |" in text
-    assert ("| door-close-v3 | calibrated | 2 | stopped (RewardSanityError) after step 10000; "
-            "last 0.20 | - | - | 1.5e+04 | 100x |") in text
-    assert ("| door-close-v3 | calibrated | 3 | stopped (RewardSanityError) before its first "
-            "evaluation | - | - | nan | - |") in text
+    # a stopped run counts with its last evaluation (none: 0)
+    assert ("| door-close-v3 | calibrated | 2 | 0.20, counted: stopped (RewardSanityError) "
+            "after step 10000, its last evaluation | 0.50 | - | 1.5e+04 | 100x |") in text
+    assert ("| door-close-v3 | calibrated | 3 | 0.00, counted: stopped (RewardSanityError) "
+            "before its first evaluation, as 0 | 0.00 | - | nan | - |") in text
     # bounded: no factor
     assert "| door-close-v3 | calibrated | 4 | 0.10 | 1.00 | - | 1 | - |" in text
-    # the statistics: finished runs only
-    assert "| door-close-v3 | 0.20 [0.10, 0.30] · IQM 0.20 [0.10, 0.30] (3) |" in text
+    # the statistics: finished runs and the two a sanity check stopped (0.3, 0.2, 0.2, 0, 0.1)
+    assert "| door-close-v3 | 0.16 [0.06, 0.24] · IQM 0.17 [0.03, 0.27] (5) |" in text
     # exported again after the run stopped: its old result is removed, not paired with it
     (Path(cfgs[1].out) / "result.json").unlink()
     (Path(cfgs[1].out) / "error.txt").write_text("RuntimeError: later\n")
@@ -519,7 +524,7 @@ def test_train_says_what_the_paper_defaults_cost_on_a_cpu(monkeypatch):
     assert "about 15 min on a quiet 2-core CPU" in fast and "12 min of updates" in fast
     frames = train_cli.plan(TrainConfig(fast=True, steps=50_000, reward_input="pixels",
                                         encoder="resnet50:random", reward_size=64,
-                                        shadows=False, simple_meshes=True))
+                                        shadows=False, lite_render=True))
     assert "of env steps and renders" in frames
     monkeypatch.setattr(train_cli, "torch_cuda", lambda: True)
     assert "\n" not in train_cli.plan(TrainConfig(reward="gaifo"))

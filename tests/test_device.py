@@ -51,7 +51,8 @@ def test_explicit_cpu_keeps_every_part_on_the_cpu_and_resumes_with_another_devic
     # another --device value is no other run ("auto" is the CPU here too, without CUDA)
     run = setup(_cfg(tmp_path, device="auto"), resume=True, explicit={"device", "out"})
     try:
-        assert run.cfg.device == "auto"
+        # the run records what "auto" resolved to
+        assert run.cfg.device == str(resolve_device("auto"))
         assert run.device == resolve_device("auto")
         if run.device.type == "cpu":
             for name, t in [*run.agent.named_parameters(), *run.agent.named_buffers(),

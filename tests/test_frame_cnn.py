@@ -127,14 +127,14 @@ def test_a_run_that_differs_from_what_the_encoder_records_is_refused_with_the_fl
     from orca_torch.training.encoder import check_encoder_fits
 
     meta = {"task": "door-close-v3", "camera": "corner",
-            "render": {"size": 64, "shadows": False, "simple_meshes": True}}
-    check_encoder_fits(meta, task="door-close-v3", size=64, shadows=False, simple_meshes=True,
+            "render": {"size": 64, "shadows": False, "lite_render": True}}
+    check_encoder_fits(meta, task="door-close-v3", size=64, shadows=False, lite_render=True,
                        where="enc.pt")
     with pytest.raises(ValueError) as caught:
         check_encoder_fits(meta, task="button-press-v3", size=96, shadows=True,
-                           simple_meshes=False, where="--encoder enc.pt")
+                           lite_render=False, where="--encoder enc.pt")
     text = str(caught.value)
     for part in ("--encoder enc.pt does not fit this run", "trained on 'door-close-v3'",
-                 "pass --reward-size 64", "add --no-shadows", "add --simple-meshes",
+                 "pass --reward-size 64", "add --no-shadows", "add --lite-render",
                  "orca-torch encoder train --task button-press-v3"):
         assert part in text, part

@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+import warnings
 
 import numpy as np
 import pytest
@@ -287,7 +288,7 @@ def test_a_demo_file_of_another_camera_is_refused_and_other_sizes_are_resized(tm
 
 
 @needs_gl
-def test_simple_meshes_draw_the_same_scene_cheaper_and_leave_the_simulation_as_it_was():
+def test_the_lite_render_draws_the_same_scene_cheaper_and_leaves_the_simulation_as_it_was():
     from orca_torch.tasks import collect_demo, demo_meta
     from orca_torch.tasks._render import simplify_meshes
     from orca_torch.tasks.metaworld import make_gym_env
@@ -295,7 +296,7 @@ def test_simple_meshes_draw_the_same_scene_cheaper_and_leave_the_simulation_as_i
     frames, states = {}, {}
     for simple in (False, True):
         env = make_gym_env("door-close-v3", pixels=True, size=64, seed=3, shadows=False,
-                           simple_meshes=simple)
+                           lite_render=simple)
         obs, _ = env.reset()
         seen = [obs["pixels"].astype(int)]
         traj = [obs["observation"]]
@@ -303,47 +304,69 @@ def test_simple_meshes_draw_the_same_scene_cheaper_and_leave_the_simulation_as_i
             obs, *_ = env.step(np.full(4, 0.5 * (-1) ** step, dtype=np.float32))
             seen.append(obs["pixels"].astype(int))
             traj.append(obs["observation"])
-        faces = int(env.unwrapped.model.mesh_facenum.sum())
+        model = env.unwrapped.model
+        faces = int(model.mesh_facenum.sum())
+        assert model.vis.quality.offsamples == (0 if simple else 4)  # no antialiasing
         frames[simple], states[simple] = (np.stack(seen), faces), np.stack(traj)
         env.close()
     assert np.array_equal(states[True], states[False])  # the same physics, bit for bit
     (full, full_faces), (lite, lite_faces) = frames[False], frames[True]
-    assert lite_faces < 0.4 * full_faces
+    assert lite_faces < 0.2 * full_faces
     diff = np.abs(full - lite)
-    assert 0 < diff.mean() < 6.0 and (diff > 60).mean() < 0.02  # a pixel at some edges
-    # the render is done on a model whose meshes keep their vertices (only faces change)
-    env = make_gym_env("door-close-v3", seed=0)
-    model = env.unwrapped.model
-    verts, counts = model.mesh_vert.copy(), model.mesh_facenum.copy()
-    before, after = simplify_meshes(model, max_faces=800)
-    assert after < before and np.array_equal(model.mesh_vert, verts)
-    changed = model.mesh_facenum != counts
-    assert changed.any() and (model.mesh_facenum[changed] <= 800).all()
-    assert int(counts[changed].sum()) == before and int(model.mesh_facenum[changed].sum()) == after
-    env.close()
+    # the same scene: pixels apart at objects' edges (no antialiasing), nowhere else
+    assert 0 < diff.mean() < 8.0 and (diff > 60).mean() < 0.05
+    # only the triangle lists change: the vertices stay, and a scripted expert's whole
+    # episode (its gripper meets the door) is the same bit for bit
+    from orca_torch.tasks.metaworld import expert_policy, get_task
+
+    def expert_states(simple: bool) -> np.ndarray:
+        env = make_gym_env("door-close-v3", seed=3, time_feature=False)
+        model = env.unwrapped.model
+        if simple:
+            verts, counts = model.mesh_vert.copy(), model.mesh_facenum.copy()
+            before, after = simplify_meshes(model, max_faces=800)
+            assert after < before and np.array_equal(model.mesh_vert, verts)
+            changed = model.mesh_facenum != counts
+            assert changed.any() and (model.mesh_facenum[changed] <= 800).all()
+            assert int(counts[changed].sum()) == before
+            assert int(model.mesh_facenum[changed].sum()) == after
+        policy = expert_policy(get_task("door-close-v3"))
+        obs, _ = env.reset()
+        out = [obs["observation"]]
+        for _ in range(get_task("door-close-v3").horizon):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                action = policy.get_action(obs["observation"].astype(np.float64))
+            obs, _, _, _, info = env.step(np.clip(action, -1, 1).astype(np.float32))
+            out.append(obs["observation"])
+        env.close()
+        assert info["success"]
+        return np.stack(out)
+
+    assert np.array_equal(expert_states(True), expert_states(False))
     demo = collect_demo("door-close-v3", seed=0, pixels=True, size=16, shadows=False,
-                        simple_meshes=True)
-    assert demo_meta(demo)["simple_meshes"] is True
-    with pytest.raises(ValueError, match="simple_meshes=True is for the Metaworld tasks"):
+                        lite_render=True)
+    assert demo_meta(demo)["lite_render"] is True
+    with pytest.raises(ValueError, match="lite_render=True is for the Metaworld tasks"):
         from orca_torch.tasks import make_env
 
-        make_env("humanoid-bow", simple_meshes=True)
+        make_env("humanoid-bow", lite_render=True)
 
 
-def test_a_demo_of_other_meshes_is_refused_and_simple_meshes_needs_frames(tmp_path):
+def test_a_demo_of_other_meshes_is_refused_and_lite_render_needs_frames(tmp_path):
     from orca_torch.tasks.demo import make_demo, save_demo
     from orca_torch.training.build import build_demos
 
-    with pytest.raises(ValueError, match="--simple-meshes changes how frames are rendered"):
-        TrainConfig(simple_meshes=True, steps=5000).validate()
+    with pytest.raises(ValueError, match="--lite-render changes how frames are rendered"):
+        TrainConfig(lite_render=True, steps=5000).validate()
     demo = make_demo(None, success=torch.zeros(4, dtype=torch.bool),
                      pixels=torch.zeros(4, 8, 8, 3, dtype=torch.uint8),
                      meta={"task": "door-close-v3", "shadows": False})
     path = save_demo(demo, tmp_path / "d.pt")
     cfg = TrainConfig(reward_input="pixels", encoder="resnet50:random", shadows=False,
-                      simple_meshes=True, demos=[str(path)], steps=5000)
-    with pytest.raises(ValueError, match="rendered with full meshes and this run renders "
-                                         "simplified ones.*Drop --simple-meshes"):
+                      lite_render=True, demos=[str(path)], steps=5000)
+    with pytest.raises(ValueError, match="rendered without --lite-render and this run renders "
+                                         "with.*Drop --lite-render"):
         build_demos(cfg)
 
 
@@ -357,7 +380,7 @@ def test_encoder_train_then_a_run_on_its_frames(tmp_path, capsys):
 
     enc = tmp_path / "enc.pt"
     args = ["encoder", "train", "--task", "door-close-v3", "--out", str(enc), "--episodes",
-            "2", "--steps", "3", "--size", "32", "--no-shadows", "--simple-meshes",
+            "2", "--steps", "3", "--size", "32", "--no-shadows", "--lite-render",
             "--no-progress"]
     assert main(args) == 0
     out = capsys.readouterr().out
@@ -365,10 +388,10 @@ def test_encoder_train_then_a_run_on_its_frames(tmp_path, capsys):
     assert main(args) == 2 and "exists: pass --overwrite" in capsys.readouterr().err
     assert main(["encoder", "show", str(enc)]) == 0
     meta = json.loads(capsys.readouterr().out)
-    assert meta["render"] == {"size": 32, "shadows": False, "simple_meshes": True}
+    assert meta["render"] == {"size": 32, "shadows": False, "lite_render": True}
     assert meta["data"]["episodes"] == 3 and len(meta["data"]["sha256"]) == 64
     cfg = tiny_config(tmp_path / "run", reward_input="pixels", encoder=str(enc), reward_size=32,
-                      shadows=False, simple_meshes=True)
+                      shadows=False, lite_render=True)
     cfg.validate()
     for change, flag in ((dict(reward_size=64), "--reward-size 32"),
                          (dict(shadows=True), "add --no-shadows"),
@@ -377,3 +400,30 @@ def test_encoder_train_then_a_run_on_its_frames(tmp_path, capsys):
             dataclasses.replace(cfg, **change).validate()
     result = train(cfg)
     assert result["step"] == 500 and np.isfinite(result["norm_return"])
+
+
+@needs_gl
+def test_the_frame_reward_example_ranks_the_expert_above_its_reversal_and_random_play():
+    """examples/frame_reward.py on the committed demo video and trained encoder: it runs as
+    a user runs it and prints every episode's summed reward, the expert's the largest."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(root), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    inputs = root / "docs" / "protocol-video" / "inputs"
+    done = subprocess.run(
+        [sys.executable, str(root / "examples" / "frame_reward.py"),
+         "--video", str(inputs / "door-close-v3.mp4"),
+         "--encoder", str(inputs / "encoders" / "door-close-v3.pt")],
+        capture_output=True, text=True, timeout=600, cwd=root, env=env)
+    assert done.returncode == 0, done.stderr[-3000:]
+    sums = dict(re.findall(r"^(.+?)\s+summed ORCA reward\s+(\S+),", done.stdout, re.M))
+    assert set(sums) == {"expert, another scene", "expert, reversed", "random policy 0",
+                         "random policy 1"}, done.stdout
+    sums = {k: float(v) for k, v in sums.items()}
+    assert all(np.isfinite(list(sums.values())))
+    assert sums["expert, another scene"] == max(sums.values()), sums

@@ -243,7 +243,8 @@ def test_moves_with_the_module():
 def test_load_encoder_takes_every_kind_of_encoder_through_one_call(weights_file, tmp_path):
     import hashlib
 
-    from orca_torch.encoders import ScriptedEncoder, load_encoder
+    from orca_torch.encoder_files import load_encoder
+    from orca_torch.encoders import ScriptedEncoder
     from orca_torch.frame_cnn import TrainedFrameEncoder, train_frame_encoder
 
     frames = torch.randint(0, 256, (3, 40, 40, 3), dtype=torch.uint8)
@@ -283,7 +284,7 @@ def test_weights_by_url_come_through_torch_hub_with_their_hash_checked(weights_f
                                                                        monkeypatch):
     import hashlib
 
-    from orca_torch.encoders import load_encoder
+    from orca_torch.encoder_files import load_encoder
 
     monkeypatch.setattr(torch.hub, "_hub_dir", str(tmp_path / "hub"))
     digest = hashlib.sha256(weights_file.read_bytes()).hexdigest()

@@ -316,3 +316,30 @@ def test_a_recording_that_matches_no_orientation_is_refused_with_the_way_out(gif
             import_video(gif, task="door-close-v3", size=16, orientation="auto")
     except RuntimeError as err:
         pytest.skip(f"no offscreen rendering here: {err}")
+
+
+def test_a_still_tail_is_counted_shown_and_trimmed_and_frames_can_be_cut(tmp_path, capsys):
+    from orca_torch.cli import main
+    from orca_torch.tasks.video import still_tail
+
+    moving = square_frames(n=6)
+    frames = np.concatenate([moving, np.repeat(moving[-1:], 4, axis=0)])  # 4 still copies
+    frames[-2, 0, 0, 0] ^= 1  # a one-level flicker is still still
+    assert still_tail(torch.from_numpy(frames)) == 5  # the last moving frame and the copies
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, frame in enumerate(frames):
+        imageio.imwrite(folder / f"f{i:02d}.png", frame)
+    out = tmp_path / "d.pt"
+    assert main(["demos", "import", str(folder), "--task", "toy", "--size", "16", "--out",
+                 str(out), "--trim-static"]) == 0
+    assert "4 still frames dropped from the end" in capsys.readouterr().out
+    demo = load_demo(out)
+    assert demo.batch_size == (6,) and demo_meta(demo)["trimmed_still_frames"] == 4
+    assert main(["demos", "show", str(out), "--out", str(tmp_path / "s.png")]) == 0
+    assert "1 frame still at the end" in capsys.readouterr().out
+    full = import_video(folder, task="toy", size=16)
+    cut = import_video(folder, task="toy", size=16, start=2, end=-3)
+    assert torch.equal(cut["pixels"], full["pixels"][2:-3])
+    with pytest.raises(ValueError, match="keep 1 of the video's 10 frames"):
+        import_video(folder, task="toy", size=16, start=9)

@@ -102,7 +102,7 @@ class SequenceReward(nn.Module):
             TensorDicts (:mod:`orca_torch.tasks.demo`) are read at ``demo_key``.
         encoder: an ``nn.Module`` mapping frames ``(M, ...)`` to features ``(M, F)``,
             applied to demos once (without gradients) and to learner frames on every call
-            (:func:`~orca_torch.encoders.load_encoder` loads one from a file or a name; a
+            (:func:`~orca_torch.encoder_files.load_encoder` loads one from a file or a name; a
             TorchScript module is wrapped in :class:`~orca_torch.encoders.ScriptedEncoder`,
             which gives it float ``(M, 3, H, W)`` frames in [0, 1]). None: identity for
             features, :class:`~orca_torch.encoders.ResNetEncoder` (the paper's, the

@@ -85,9 +85,10 @@ class TaskAdapter(gym.Wrapper):
         reward_size: also give ``"reward_pixels"`` at this size (None: not).
         shadows: render shadows and reflections (MuJoCo's defaults); False turns both off,
             about 4.6x faster with software rendering (0.028 against 0.13 s a frame).
-        simple_meshes: render the heavy visual meshes simplified
-            (:func:`~orca_torch.tasks._render.simplify_meshes`; another 2-2.5x faster at
-            64 px, frames a pixel apart at some edges). The simulation is unchanged.
+        lite_render: render for speed on a software rasterizer: the heavy meshes simplified
+            (:func:`~orca_torch.tasks._render.simplify_meshes`) and no multisample
+            antialiasing (2-3x faster again at 64 px; objects' edges drawn by whole
+            pixels). The simulation is unchanged.
         camera: the camera name, used to detect upside-down cameras.
         success_fn: ``info -> bool`` for envs whose info has no ``"success"``.
         state_fn: ``raw observation -> state`` (default: the observation itself).
@@ -105,7 +106,7 @@ class TaskAdapter(gym.Wrapper):
         size: int | None = None,
         reward_size: int | None = None,
         shadows: bool = True,
-        simple_meshes: bool = False,
+        lite_render: bool = False,
         camera: str | None = None,
         success_fn: Callable[[dict[str, Any]], bool] | None = None,
         state_fn: Callable[[np.ndarray], np.ndarray] | None = None,
@@ -118,7 +119,7 @@ class TaskAdapter(gym.Wrapper):
         self.pixels = bool(pixels)
         self.reward_size = reward_size
         self.shadows = bool(shadows)
-        self.simple_meshes = bool(simple_meshes)
+        self.lite_render = bool(lite_render)
         self._lite_set = False
         self.camera = camera
         self._success_fn = success_fn
@@ -137,8 +138,9 @@ class TaskAdapter(gym.Wrapper):
         }
         if self.pixels or reward_size:
             ensure_rendering()
-            if self.simple_meshes:  # before the renderer uploads the meshes
+            if self.lite_render:  # before the renderer makes its context
                 simplify_meshes(env.unwrapped.model)
+                env.unwrapped.model.vis.quality.offsamples = 0
             width = int(getattr(env.unwrapped, "width", 0) or 0)
             height = int(getattr(env.unwrapped, "height", 0) or 0)
             self.size = int(size) if size else height

@@ -124,31 +124,25 @@ SIMPLE_MESH_FACES = 800
 
 
 def simplify_meshes(model, max_faces: int = SIMPLE_MESH_FACES) -> tuple[int, int]:
-    """Simplifies, in place, the visual meshes of ``model`` (a ``mujoco.MjModel``) that
-    have more than ``max_faces`` triangles, for cheaper software rendering: vertex
-    clustering on the coarsest-needed of a few grids (each vertex snaps to the first vertex
-    of its cell, degenerate and repeated triangles dropped) until at most ``max_faces``
-    remain. Only the faces change (their vertex, normal and texture indices): vertices,
-    physics and collision meshes (``contype``/``conaffinity`` set) are untouched, so a
-    simulation is the same bit for bit. At 64 px the frames differ from the full meshes'
-    by a pixel at some edges (Metaworld's Sawyer: 66.5k triangles become about 7.3k and a
-    frame renders about 2.4x faster on Mesa's llvmpipe). Call it before the first render
-    (a renderer uploads meshes when it makes its context).
+    """Simplifies, in place, the meshes of ``model`` (a ``mujoco.MjModel``) that have more
+    than ``max_faces`` triangles, for cheaper software rendering: vertex clustering on the
+    coarsest-needed of a few grids (each vertex snaps to the first vertex of its cell,
+    degenerate and repeated triangles dropped) until at most ``max_faces`` remain. Only the
+    triangle lists change (their vertex, normal and texture indices); the vertices stay,
+    and so do the convex hulls MuJoCo collides meshes by (``mesh_graph``, made when the
+    model was compiled), so a simulation is the same bit for bit (tested over scripted
+    expert episodes with contacts). Ray casting (``mj_ray``), which reads the triangles, is
+    not used by the tasks. At 64 px the frames differ from the full meshes' by a pixel at
+    some edges (Metaworld's Sawyer: 68.5k triangles become about 8.8k). Call it before the
+    first render (a renderer uploads meshes when it makes its context).
 
     Returns:
         ``(faces before, faces after)`` over the simplified meshes.
     """
-    import mujoco
-
-    collides = np.zeros(model.nmesh, dtype=bool)
-    for g in range(model.ngeom):
-        if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and (
-                model.geom_contype[g] or model.geom_conaffinity[g]):
-            collides[model.geom_dataid[g]] = True
     before = after = 0
     for i in range(model.nmesh):
         nf = int(model.mesh_facenum[i])
-        if nf <= max_faces or collides[i]:
+        if nf <= max_faces:
             continue
         va, vn, fa = int(model.mesh_vertadr[i]), int(model.mesh_vertnum[i]), int(
             model.mesh_faceadr[i])

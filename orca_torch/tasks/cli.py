@@ -119,7 +119,8 @@ def _import(args: argparse.Namespace) -> int:
     print(f"reading {src}" + (" and rendering the task once to check which way up it is"
                               if orientation == "auto" else ""), flush=True)
     demo = import_video(args.video, task=args.task, size=args.size, fps=args.fps,
-                        orientation=orientation)
+                        orientation=orientation, start=args.start, end=args.end,
+                        trim_static=args.trim_static)
     save_demo(demo, target, video=args.preview, overwrite=args.overwrite, inputs=[src])
     meta = demo_meta(demo)
     rate = f"{meta['source_fps']:g} fps" if meta.get("source_fps") else "no frame rate"
@@ -128,7 +129,9 @@ def _import(args: argparse.Namespace) -> int:
           f"({meta['source_frames']} frames of {meta['source_width']}x"
           f"{meta['source_height']}, {rate}); a video-only demo (no states), "
           f"{meta['orientation']}{' (detected)' if meta['orientation_detected'] else ''}"
-          f"{_preview_note(target, demo) if args.preview else ''}")
+          + (f"; {meta['trimmed_still_frames']} still frames dropped from the end"
+             if meta.get("trimmed_still_frames") else "")
+          + (_preview_note(target, demo) if args.preview else ""))
     if args.task not in task_names():
         print(f"note: {args.task!r} is not one of this package's tasks ({len(task_names())}: "
               f"orca-torch train --task needs one of them)")
@@ -188,6 +191,13 @@ def _show(args: argparse.Namespace) -> int:
               else "no states (a video-only demo)")
     print(f"{demo.batch_size[0]} frames, {states}, "
           f"success at {demo.get('success').nonzero().flatten().tolist()[:3]}...")
+    if "pixels" in demo.keys():
+        from orca_torch.tasks.video import still_tail
+
+        still = still_tail(demo.get("pixels"))
+        print(f"{still} frame{'s' if still != 1 else ''} still at the end (no longer differing "
+              f"from the last" + (": 'demos import --trim-static' drops such a tail)"
+                                  if still > 1 else ")"))
     src = Path(args.path)
     if "pixels" not in demo.keys():
         target = Path(args.out) if args.out else src.with_name(f"{src.stem}_states.png")
@@ -324,6 +334,13 @@ def register(subparsers) -> None:
                      help="how the recording is turned (it is turned upright): auto "
                           "(default) compares its first frame with a render of the task; a "
                           "raw render of Metaworld's corner camera is rotate180")
+    imp.add_argument("--start", type=int, default=None,
+                     help="first frame to keep (after --fps; negative: from the end)")
+    imp.add_argument("--end", type=int, default=None,
+                     help="keep the frames before this one (after --fps)")
+    imp.add_argument("--trim-static", action="store_true",
+                     help="drop the still tail (frames that no longer differ from the last) "
+                          "but its first frame: the demo ends where the scene stopped")
     imp.add_argument("--preview", action="store_true",
                      help="also write a preview GIF of the frames beside the demo "
                           "(NAME.preview.gif; tens of seconds for a long video)")

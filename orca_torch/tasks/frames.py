@@ -29,7 +29,7 @@ def explore_frames(
     policy: str = "mixed",
     hold: float = 10.0,
     shadows: bool = True,
-    simple_meshes: bool = False,
+    lite_render: bool = False,
     progress: bool = False,
 ) -> list[torch.Tensor]:
     """One episode of ``(T, size, size, 3)`` uint8 frames per seed (the reset frame, then
@@ -41,7 +41,7 @@ def explore_frames(
         size: the frames' size.
         policy: ``"uniform"``, ``"sticky"`` or ``"mixed"`` (see the module docstring).
         hold: the sticky policy's mean hold, in steps.
-        shadows, simple_meshes: the render settings (as the run's, see
+        shadows, lite_render: the render settings (as the run's, see
             :func:`~orca_torch.tasks.make_env`).
         progress: a progress bar over the episodes.
     """
@@ -56,8 +56,8 @@ def explore_frames(
     seeds = list(seeds)
     if not seeds or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in seeds):
         raise ValueError(f"seeds must be a non-empty list of ints >= 0, got {seeds!r}.")
-    options = {} if shadows and not simple_meshes else {"shadows": shadows,
-                                                         "simple_meshes": simple_meshes}
+    options = {} if shadows and not lite_render else {"shadows": shadows,
+                                                         "lite_render": lite_render}
     out = []
     for i, seed in enumerate(tqdm(seeds, desc=f"{task}: exploring", disable=not progress,
                                   leave=False)):

@@ -106,7 +106,7 @@ def make_gym_env(
     camera: str | None = None,
     reward_size: int | None = None,
     shadows: bool = True,
-    simple_meshes: bool = False,
+    lite_render: bool = False,
 ):
     """The gymnasium-level env behind :func:`make_env` (used directly to collect demos).
 
@@ -155,7 +155,7 @@ def make_gym_env(
         size=size,
         reward_size=reward_size,
         shadows=shadows,
-        simple_meshes=simple_meshes,
+        lite_render=lite_render,
         camera=camera,
         state_space=state_space,
     )
@@ -173,7 +173,7 @@ def make_env(
     device: str | torch.device | None = None,
     reward_size: int | None = None,
     shadows: bool = True,
-    simple_meshes: bool = False,
+    lite_render: bool = False,
 ):
     """A TorchRL env for one of the paper's Metaworld tasks.
 
@@ -199,7 +199,7 @@ def make_env(
             step serves both).
         shadows: False renders without shadows and reflections (faster; see
             :class:`~orca_torch.tasks._gym.TaskAdapter`).
-        simple_meshes: render the robot's heavy meshes simplified (faster again; see
+        lite_render: simplified meshes and no antialiasing (faster again; see
             :class:`~orca_torch.tasks._gym.TaskAdapter`).
 
     Returns:
@@ -222,7 +222,7 @@ def make_env(
         camera=camera,
         reward_size=reward_size,
         shadows=shadows,
-        simple_meshes=simple_meshes,
+        lite_render=lite_render,
     )
     return wrap_torchrl(adapter, device=device)
 
@@ -391,7 +391,7 @@ def collect_metaworld_demo(
     max_attempts: int = 5,
     progress: bool = False,
     shadows: bool = True,
-    simple_meshes: bool = False,
+    lite_render: bool = False,
 ):
     """Runs Metaworld's scripted expert until it succeeds; returns the Demo.
 
@@ -414,7 +414,7 @@ def collect_metaworld_demo(
         max_attempts: episodes to try before giving up.
         progress: show a tqdm progress bar.
         shadows: False renders without shadows and reflections (as the learner's env must).
-        simple_meshes: render the robot's meshes simplified (as the learner's env must).
+        lite_render: render as ``lite_render`` envs do (as the learner's env must).
 
     Returns:
         A Demo TensorDict (see :mod:`orca_torch.tasks.demo`).
@@ -433,7 +433,7 @@ def collect_metaworld_demo(
         raise ValueError(f"max_attempts must be an int >= 1, got {max_attempts!r}")
     env = make_gym_env(
         spec, pixels=pixels, size=size, action_repeat=action_repeat, seed=seed,
-        time_feature=False, camera=camera, shadows=shadows, simple_meshes=simple_meshes,
+        time_feature=False, camera=camera, shadows=shadows, lite_render=lite_render,
     )
     policy = expert_policy(spec)
     hold = success_hold_steps(spec.horizon)
@@ -488,7 +488,7 @@ def collect_metaworld_demo(
             horizon=spec.horizon, action_repeat=action_repeat, fps=fps,
             camera=(camera or spec.camera) if pixels else None,
             size=size if pixels else None, shadows=shadows if pixels else None,
-            simple_meshes=simple_meshes if pixels and simple_meshes else None,
+            lite_render=lite_render if pixels and lite_render else None,
         ),
     )
 

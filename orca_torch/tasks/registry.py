@@ -148,13 +148,13 @@ def make_env(
     device: str | torch.device | None = None,
     reward_size: int | None = None,
     shadows: bool = True,
-    simple_meshes: bool = False,
+    lite_render: bool = False,
 ):
     """A TorchRL env for any task (see :func:`orca_torch.tasks.metaworld.make_env` and
     :func:`orca_torch.tasks.humanoid.make_env`); ``reward_size`` adds ``"reward_pixels"``,
     the frames of a frame reward, from the same render as ``"pixels"``; ``shadows=False``
-    renders without shadows and reflections and ``simple_meshes=True`` the robot's meshes
-    simplified (Metaworld tasks).
+    renders without shadows and reflections and ``lite_render=True`` with simplified meshes
+    and no antialiasing (Metaworld tasks).
 
     Example:
         >>> env = make_env("door-open-v3", seed=0)  # doctest: +SKIP
@@ -166,9 +166,9 @@ def make_env(
     if _suite(task) == "metaworld":
         from orca_torch.tasks.metaworld import make_env as make
 
-        return make(task, shadows=shadows, simple_meshes=simple_meshes, **kwargs)
-    if not shadows or simple_meshes:
-        what = "shadows=False" if not shadows else "simple_meshes=True"
+        return make(task, shadows=shadows, lite_render=lite_render, **kwargs)
+    if not shadows or lite_render:
+        what = "shadows=False" if not shadows else "lite_render=True"
         raise ValueError(f"{what} is for the Metaworld tasks; {task!r} is a Humanoid task, "
                          f"which renders as Gymnasium's Humanoid-v5 does.")
     from orca_torch.tasks.humanoid import make_env as make

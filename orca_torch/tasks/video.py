@@ -28,7 +28,7 @@ from tensordict import TensorDict
 from orca_torch.tasks.demo import make_demo
 
 __all__ = ["FRAME_SUFFIXES", "ORIENTATIONS", "detect_orientation", "import_video", "read_frames",
-           "reorient"]
+           "reorient", "still_tail"]
 
 FRAME_SUFFIXES = (".png", ".jpg", ".jpeg")
 MIN_FRAMES = 2
@@ -260,9 +260,27 @@ def detect_orientation(frames: torch.Tensor, task: str, *, margin: float = 0.1) 
     return {"orientation": ranked[0], "scores": {k: round(v, 3) for k, v in scores.items()}}
 
 
+#: frames whose mean absolute difference from the last frame is at most this (of 255) are
+#: "still": the scene no longer moves
+STILL_LEVEL = 1.5
+
+
+def still_tail(frames: torch.Tensor, level: float = STILL_LEVEL) -> int:
+    """How many frames at the end of ``(N, H, W, 3)`` uint8 ``frames`` differ from the last
+    frame by at most ``level`` (mean absolute difference, of 255), the last one included:
+    the part of a recording after the scene stopped moving."""
+    if frames.shape[0] == 0:
+        return 0
+    last = frames[-1].float()
+    diff = (frames.float() - last).abs().mean(dim=(1, 2, 3))  # (N,)
+    moving = torch.nonzero(diff > level).flatten()
+    return int(frames.shape[0] - (int(moving[-1]) + 1 if moving.numel() else 0))
+
+
 def import_video(
     path: str | os.PathLike, *, task: str, size: int = 224, fps: float | None = None,
-    orientation: str = "upright",
+    orientation: str = "upright", start: int | None = None, end: int | None = None,
+    trim_static: bool = False,
 ) -> TensorDict:
     """A video-only Demo from a video file (mp4, GIF, ...) or a folder of frames.
 
@@ -282,6 +300,10 @@ def import_video(
             upright), or ``"auto"``: detected by :func:`detect_orientation` against a
             render of the task (a raw render of Metaworld's ``corner`` camera is upside
             down: ``rotate180``). Recorded in ``meta.orientation``.
+        start, end: keep the source frames ``[start, end)`` only (after resampling to
+            ``fps``; Python slice bounds, negative from the end).
+        trim_static: drop the still tail (:func:`still_tail`) but its first frame: the demo
+            ends where the scene stopped moving (ORCA's last subgoal is its last frame).
 
     Returns:
         The Demo (see the module docstring): ``"pixels"``, ``"success"`` (all False),
@@ -319,6 +341,22 @@ def import_video(
     source_fps = None if durations is None else source_frames / float(sum(durations))
     if fps is not None and durations is not None:
         frames = frames[resample_index(durations, fps)]
+    if start is not None or end is not None:
+        for name, value in (("start", start), ("end", end)):
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
+                raise ValueError(f"{name} must be an int or None, got {value!r}")
+        kept = frames[start:end]
+        if kept.shape[0] < MIN_FRAMES:
+            raise ValueError(
+                f"start={start}, end={end} keep {kept.shape[0]} of the video's "
+                f"{frames.shape[0]} frames; a demo needs at least {MIN_FRAMES}")
+        frames = kept
+    trimmed = 0
+    if trim_static:
+        trimmed = max(still_tail(frames) - 1, 0)
+        if frames.shape[0] - trimmed < MIN_FRAMES:
+            trimmed = frames.shape[0] - MIN_FRAMES
+        frames = frames[: frames.shape[0] - trimmed]
     n = frames.shape[0]
     meta = {
         "task": task,
@@ -332,6 +370,7 @@ def import_video(
         "source_height": info["height"],
         "orientation": orientation,
         "orientation_detected": detected is not None,
+        "start": start, "end": end, "trimmed_still_frames": trimmed if trim_static else None,
     }
     return make_demo(None, success=torch.zeros(n, dtype=torch.bool), pixels=frames,
                      meta=meta)

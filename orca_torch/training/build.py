@@ -75,14 +75,14 @@ def build_demos(cfg: TrainConfig) -> list[TensorDictBase]:
                 f"this run renders {'with' if cfg.shadows else 'without'}: the reward would "
                 f"compare differently lit frames. "
                 + ("Drop --no-shadows." if shadows else "Add --no-shadows."))
-        simple = bool(meta.get("simple_meshes", False))
+        lite = bool(meta.get("lite_render", False))
         if frames and "pixels" in demo.keys() and shadows is not None and (
-                simple != cfg.simple_meshes):
+                lite != cfg.lite_render):
             raise ValueError(
-                f"--demo {path} was rendered with {'simplified' if simple else 'full'} "
-                f"meshes and this run renders {'simplified' if cfg.simple_meshes else 'full'} "
-                f"ones: the reward would compare differently drawn frames. "
-                + ("Add --simple-meshes." if simple else "Drop --simple-meshes."))
+                f"--demo {path} was rendered {'with' if lite else 'without'} --lite-render "
+                f"and this run renders {'with' if cfg.lite_render else 'without'}: the reward "
+                f"would compare differently drawn frames. "
+                + ("Add --lite-render." if lite else "Drop --lite-render."))
         task = demo_meta(demo).get("task")
         if task is not None and task != cfg.task:
             raise ValueError(
@@ -101,8 +101,8 @@ def build_demos(cfg: TrainConfig) -> list[TensorDictBase]:
             kw = {"pixels": True, "size": _render_size(cfg, frames=True)}
             if not cfg.shadows:  # (Humanoid tasks take no shadows option)
                 kw["shadows"] = False
-            if cfg.simple_meshes:
-                kw["simple_meshes"] = True
+            if cfg.lite_render:
+                kw["lite_render"] = True
         demos = [collect_demo(cfg.task, seed=cfg.demo_seed + i, **kw)
                  for i in range(cfg.num_demos)]
         if frames and kw["size"] != cfg.reward_size:
@@ -255,7 +255,7 @@ def frame_encoder(cfg: TrainConfig):
     ``--reward-size``; a TorchScript module), ``resnet50:random`` with a warning."""
     import warnings
 
-    from orca_torch.encoders import load_encoder
+    from orca_torch.encoder_files import load_encoder
 
     spec = cfg.encoder_spec
     if spec == "resnet50:random":
@@ -384,7 +384,7 @@ def _make_one_env(cfg: TrainConfig, seed: int, pixels: bool, reward_frames: bool
     # their reward frames are not read
     env = make_env(cfg.task, seed=seed, pixels=pixels, size=cfg.pixel_size,
                    reward_size=reward_size, shadows=cfg.shadows,
-                   simple_meshes=cfg.simple_meshes and (pixels or reward_size is not None))
+                   lite_render=cfg.lite_render and (pixels or reward_size is not None))
     if pixels:
         from orca_torch.agents.drqv2 import DrQv2Config, pixel_transforms
 

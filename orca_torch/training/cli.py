@@ -110,7 +110,7 @@ def estimate(cfg, acfg) -> str:
 
     per_step = _ENV_STEP_S
     if cfg.reward_input == "pixels" or cfg.agent != "sac":
-        render = _RENDER_S.get((cfg.shadows, cfg.simple_meshes), _RENDER_S[(False, False)])
+        render = _RENDER_S.get((cfg.shadows, cfg.lite_render), _RENDER_S[(False, False)])
         per_step += render * max(1.0, (cfg.reward_size / 64) ** 2 * 0.5)
     updates = max(cfg.steps - acfg.random_steps, 0) / acfg.update_every
     update_s = _FAST_UPDATE_S if cfg.fast else _PAPER_SAC_UPDATE_S
@@ -192,7 +192,7 @@ def _protocol(args: argparse.Namespace) -> int:
         demos=args.demos, demo_seed=args.demo_seed, device=args.device,
         reward_input=args.reward_input, reward_size=args.reward_size,
         encoder_weights=args.encoder_weights, shadows=args.shadows, encoder=args.encoder,
-        simple_meshes=args.simple_meshes, demo_files=args.demo_files,
+        lite_render=args.lite_render, demo_files=args.demo_files,
         **{k: dict(v) for k, v in (("agent_options", args.agent_options),
                                    ("gaifo_options", args.gaifo_options)) if v},
     )
@@ -262,8 +262,9 @@ def register(subparsers) -> None:
                    "demos/{task}.pt; repeatable)")
     q.add_argument("--no-shadows", dest="shadows", action="store_false",
                    help="render without shadows and reflections (see 'train --no-shadows')")
-    q.add_argument("--simple-meshes", action="store_true",
-                   help="render the robot's meshes simplified (see 'train --simple-meshes')")
+    q.add_argument("--lite-render", action="store_true",
+                   help="render simplified meshes without antialiasing (see 'train "
+                        "--lite-render')")
     q.add_argument("--device", default="auto", metavar="auto|cpu|cuda|cuda:N",
                    help="where each run's agent and reward run (see 'train --device')")
     q.add_argument("--agent-opt", dest="agent_options", action="append", default=[],

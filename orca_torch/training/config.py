@@ -162,10 +162,11 @@ class TrainConfig:
         "paper's frames: check the reward's ranking first (benchmarks/render_lite.py)",
         flag="--no-shadows",
     )
-    simple_meshes: bool = _opt(
-        False, "render the robot's heavy meshes simplified (Metaworld; about 2x faster "
-        "software rendering again at 64 px, frames a pixel apart at some edges; demos are "
-        "rendered the same way). The simulation is unchanged",
+    lite_render: bool = _opt(
+        False, "render for speed on a software rasterizer (Metaworld): the heavy meshes "
+        "simplified and no multisample antialiasing (about 2-3x faster again at 64 px; the "
+        "edges of objects drawn by whole pixels; demos are rendered the same way). The "
+        "simulation is unchanged",
     )
     encoder: str | None = _opt(
         None, "--reward-input pixels: the frame encoder: a file from 'orca-torch encoder "
@@ -239,7 +240,7 @@ class TrainConfig:
             raise ValueError(f"--reward-size must be an integer >= 8, got {self.reward_size!r}.")
         renders = self.reward_input != "state" or self.agent != "sac"
         for flag, given in (("--no-shadows", not self.shadows),
-                            ("--simple-meshes", self.simple_meshes)):
+                            ("--lite-render", self.lite_render)):
             if given and not renders:
                 raise ValueError(f"{flag} changes how frames are rendered, and this run "
                                  f"renders none (a state agent with a state reward); drop it.")
@@ -281,7 +282,7 @@ class TrainConfig:
         exists; for an encoder trained by ``orca-torch encoder train``, that what it
         records (task, camera, frame size, render settings) is this run's. Returns that
         record (None for the other encoders)."""
-        from orca_torch.encoders import ENCODER_NAMES
+        from orca_torch.encoder_files import ENCODER_NAMES
 
         spec = self.encoder_spec
         if spec is None or spec in ENCODER_NAMES or spec.startswith(
@@ -292,7 +293,7 @@ class TrainConfig:
             raise ValueError(
                 f"--encoder {spec!r}: no such file, and not one of {list(ENCODER_NAMES)} or "
                 f"a URL.")
-        from orca_torch.encoders import is_torchscript_file
+        from orca_torch.encoder_files import is_torchscript_file
         from orca_torch.fileio import load_torch_file
         from orca_torch.frame_cnn import is_trained_encoder_file
 
@@ -306,7 +307,7 @@ class TrainConfig:
 
         meta = payload.get("meta") or {}
         check_encoder_fits(meta, task=self.task, size=self.reward_size, shadows=self.shadows,
-                           simple_meshes=self.simple_meshes, where=f"--encoder {spec}")
+                           lite_render=self.lite_render, where=f"--encoder {spec}")
         return meta
 
     @property
@@ -602,8 +603,8 @@ def same_setting(name: str, saved: dict[str, Any], wanted: dict[str, Any]) -> bo
     old, new = saved.get(name, default), wanted.get(name, default)
     if old == new:
         return True
-    if name in ("reward_size", "encoder_weights", "encoder", "simple_meshes") and (
-            name != "simple_meshes" or saved.get("agent", "sac") == "sac") and "pixels" not in (
+    if name in ("reward_size", "encoder_weights", "encoder", "lite_render") and (
+            name != "lite_render" or saved.get("agent", "sac") == "sac") and "pixels" not in (
             saved.get("reward_input", "state"), wanted.get("reward_input", "state")):
         return True  # the frame reward's settings do nothing for a state reward
     if name == "metric":  # as the cost sees it (auto: by each config's reward input)

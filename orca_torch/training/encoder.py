@@ -5,7 +5,7 @@
 
 Training frames are the demo video's and those of non-expert episodes rendered from the
 task's camera (:func:`~orca_torch.tasks.frames.explore_frames`), with the render settings
-of the runs that will use the encoder (``--size``, ``--no-shadows``, ``--simple-meshes``);
+of the runs that will use the encoder (``--size``, ``--no-shadows``, ``--lite-render``);
 the objective uses no simulator state, action, reward or success
 (:func:`~orca_torch.frame_cnn.train_frame_encoder`). The file records the architecture,
 the frame size, camera and render settings, and the SHA-256 of the training frames; a run
@@ -30,15 +30,15 @@ EXPLORE_SEED = 5000
 
 
 def _demo_frames(task: str, demo_path: str | None, size: int, *, shadows: bool,
-                 simple_meshes: bool, demo_seed: int) -> tuple[torch.Tensor, dict[str, Any]]:
+                 lite_render: bool, demo_seed: int) -> tuple[torch.Tensor, dict[str, Any]]:
     """The demo's frames at ``size`` and a record of where they came from."""
     from orca_torch.tasks import collect_demo, demo_meta, load_demo
     from orca_torch.tasks._gym import resize_frame
 
     if demo_path is None:  # the scripted expert's demo itself (its only frames used)
         kw: dict[str, Any] = {"shadows": False} if not shadows else {}
-        if simple_meshes:
-            kw["simple_meshes"] = True
+        if lite_render:
+            kw["lite_render"] = True
         demo = collect_demo(task, seed=demo_seed, pixels=True, size=size, **kw)
         source = {"demo": f"collected (scripted expert, seed {demo_seed})"}
     else:
@@ -66,7 +66,7 @@ def train_task_encoder(
     policy: str = "mixed",
     size: int = 64,
     shadows: bool = True,
-    simple_meshes: bool = False,
+    lite_render: bool = False,
     objective: str = "episode",
     steps: int = 1500,
     seed: int = 0,
@@ -83,8 +83,8 @@ def train_task_encoder(
             scripted expert's demo of scene ``demo_seed`` is rendered.
         episodes: exploration episodes (scene seeds ``EXPLORE_SEED + seed * 1000 + i``).
         policy: their policy (:data:`~orca_torch.tasks.frames.POLICIES`).
-        size, shadows, simple_meshes: the frames' size and render settings (the runs'
-            ``--reward-size``, ``--no-shadows``, ``--simple-meshes``).
+        size, shadows, lite_render: the frames' size and render settings (the runs'
+            ``--reward-size``, ``--no-shadows``, ``--lite-render``).
         objective, steps, seed: see :func:`~orca_torch.frame_cnn.train_frame_encoder`.
         overwrite: replace an existing ``out``.
         progress: progress bars.
@@ -107,19 +107,19 @@ def train_task_encoder(
     log(f"{task}: the demo's frames at {size}x{size}"
         + (" (rendering the scripted expert's demo)" if demo is None else f" from {demo}"))
     demo_frames, source = _demo_frames(task, demo, size, shadows=shadows,
-                                       simple_meshes=simple_meshes, demo_seed=demo_seed)
+                                       lite_render=lite_render, demo_seed=demo_seed)
     seeds = [EXPLORE_SEED + seed * 1000 + i for i in range(episodes)]
     log(f"{task}: rendering {episodes} episodes of a {policy} random policy "
         f"(scene seeds {seeds[0]}-{seeds[-1]}; software rendering, about 5 s each)")
     explored = explore_frames(task, seeds=seeds, size=size, policy=policy, shadows=shadows,
-                              simple_meshes=simple_meshes, progress=progress)
+                              lite_render=lite_render, progress=progress)
     render_s = time.perf_counter() - t0
     log(f"{task}: training on {1 + episodes} episodes ({demo_frames.shape[0]} demo frames, "
         f"{sum(e.shape[0] for e in explored)} explored), objective {objective!r}, "
         f"{steps} steps")
     meta = {
         "task": task, "camera": task_camera(task),
-        "render": {"size": size, "shadows": bool(shadows), "simple_meshes": bool(simple_meshes)},
+        "render": {"size": size, "shadows": bool(shadows), "lite_render": bool(lite_render)},
         "data": {**source, "policy": policy, "explore_seeds": [seeds[0], seeds[-1]],
                  "render_seconds": round(render_s, 1)},
     }
@@ -133,7 +133,7 @@ def train_task_encoder(
 
 
 def check_encoder_fits(meta: dict[str, Any], *, task: str, size: int, shadows: bool,
-                       simple_meshes: bool, where: str) -> None:
+                       lite_render: bool, where: str) -> None:
     """Raises ``ValueError`` naming every way a trained encoder's record (``meta``) differs
     from the run that would use it, and the flags that make them agree."""
     from orca_torch.tasks.registry import task_camera
@@ -154,10 +154,10 @@ def check_encoder_fits(meta: dict[str, Any], *, task: str, size: int, shadows: b
         wrong.append("it was trained on frames " + ("with" if render.get("shadows") else
                      "without") + " shadows (" + ("drop" if render.get("shadows") else "add")
                      + " --no-shadows)")
-    if bool(render.get("simple_meshes")) != simple_meshes:
-        wrong.append("it was trained on frames of " + ("simplified" if render.get(
-            "simple_meshes") else "full") + " meshes (" + ("add" if render.get(
-                "simple_meshes") else "drop") + " --simple-meshes)")
+    if bool(render.get("lite_render")) != lite_render:
+        lite = bool(render.get("lite_render"))
+        wrong.append(f"it was trained on frames rendered {'with' if lite else 'without'} "
+                     f"--lite-render ({'add' if lite else 'drop'} --lite-render)")
     if wrong:
         raise ValueError(f"{where} does not fit this run: " + "; ".join(wrong) + ".")
 
@@ -176,7 +176,7 @@ def _train(args: argparse.Namespace) -> int:
         train_task_encoder(
             args.task, args.out, demo=args.demo, demo_seed=args.demo_seed,
             episodes=args.episodes, policy=args.policy, size=args.size, shadows=args.shadows,
-            simple_meshes=args.simple_meshes, objective=args.objective, steps=args.steps,
+            lite_render=args.lite_render, objective=args.objective, steps=args.steps,
             seed=args.seed, overwrite=args.overwrite, progress=not args.no_progress,
         )
     except (FileExistsError, ValueError) as err:
@@ -225,8 +225,9 @@ def register(subparsers) -> None:
                    help="frame size (the runs' --reward-size; a multiple of 16)")
     t.add_argument("--no-shadows", dest="shadows", action="store_false",
                    help="render without shadows (the runs' --no-shadows)")
-    t.add_argument("--simple-meshes", action="store_true",
-                   help="render simplified meshes (the runs' --simple-meshes)")
+    t.add_argument("--lite-render", action="store_true",
+                   help="render simplified meshes without antialiasing (the runs' "
+                        "--lite-render)")
     t.add_argument("--objective", choices=OBJECTIVES, default="episode",
                    help="negatives of the time-contrastive loss: the anchor's own episode "
                         "(default) or the whole batch")
