@@ -158,6 +158,22 @@ def test_a_run_a_sanity_check_stopped_counts_with_its_last_evaluation(tmp_path):
     assert "stopped (OSError) after step 10000; last 0.90; not counted" in text
 
 
+def test_a_stopped_run_sits_in_seed_order_so_the_cis_do_not_depend_on_it(tmp_path):
+    """The bootstrap resamples by position: a run counted from its log must take its seed's
+    place, or the CIs of a task would change with which of its runs stopped."""
+    values = (0.07, 0.13, 0.06, 0.0, 1.02, 0.4, 0.9, 0.2, 0.5, 0.3, 0.8)  # seeds 0..10
+    for root, stop in (("all", None), ("one", 2)):
+        for seed, v in enumerate(values):
+            run = tmp_path / root / "a" / "orca" / f"seed{seed}"
+            _run(run, [0.0, v], [0.0, v])
+            if seed == stop:
+                (run / "result.json").unlink()
+                (run / "error.txt").write_text("RewardSanityError: reward beyond the limit\n")
+    cells = [_cell(_table(tree_report(tmp_path / root, plots=False),
+                          "Final normalised return")[2], 1) for root in ("all", "one")]
+    assert cells[0] == cells[1] and cells[0].endswith(f"({len(values)})")
+
+
 def test_the_report_splits_held_out_and_tuning_tasks(tmp_path):
     rng = np.random.default_rng(7)
     scores = {}

@@ -273,7 +273,10 @@ def read_result_tree(root: str | Path) -> dict[str, dict[str, dict[int, dict]]]:
             k = int(seed_dir.name[len(_replicate_unit(seed_dir)):])
             result["_run_dir"] = seed_dir
             out.setdefault(label, {}).setdefault(task, {})[k] = result
-    return out
+    # each task's runs in seed (or demo) order, a stopped run among the others: the bootstrap
+    # resamples by position, so a CI must not depend on which runs stopped
+    return {label: {task: dict(sorted(runs.items())) for task, runs in tasks.items()}
+            for label, tasks in out.items()}
 
 
 def export_results(configs: list[TrainConfig], dest: str | Path, *, label: str | None = None,
