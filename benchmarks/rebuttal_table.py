@@ -3,8 +3,8 @@
     python benchmarks/rebuttal_table.py docs/protocol
 
 Per task: mean (SE), IQM [95% stratified-bootstrap CI] and seeds for gaifo, temporal_ot and
-orca, and for the paper's schedule (TemporalOT for the first half of the steps, then ORCA)
-when the directory has it; then the rebuttal's mean (SE) (misaligned, pixels, 1M steps); then
+orca, and for the schedule with the tuned ORCA stage (TemporalOT for the first half of the
+steps, then ORCA with the `progress` scale) when the directory has it; then the rebuttal's mean (SE) (misaligned, pixels, 1M steps); then
 the aggregate over the tasks where every reward has 3 seeds.
 """
 
@@ -27,7 +27,7 @@ REBUTTAL = {
 REBUTTAL_TOTAL = ((0.21, 0.03), (0.14, 0.01), (0.70, 0.05))
 LABELS = ("gaifo", "temporal_ot", "orca")
 TITLES = {"gaifo": "GAIfO", "temporal_ot": "TemporalOT", "orca": "ORCA"}
-SCHEDULE = "temporal_ot_25000+orca"  # the paper's schedule at half of our 50k steps
+SCHEDULE = "temporal_ot_25000+orca"  # TemporalOT for half of our 50k steps, then tuned ORCA
 TASKS = ("door-close-v3", "button-press-v3", "window-open-v3")
 
 

@@ -26,7 +26,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Compose, Transform
 
 from orca_torch.functional import cost_matrix, is_causal, orca_stream_step, value_checks_enabled
-from orca_torch.functional.cost import _context_average
+from orca_torch.functional.cost import context_average
 from orca_torch.functional.shaping import pool_scaled_log_rewards
 from orca_torch.functional.utils import describe
 from orca_torch.rewards import (
@@ -446,7 +446,7 @@ class ORCARewardTransform(Transform):
             hist = torch.where((step == 0)[:, None, None, None], d[:, None].expand_as(hist), hist)
             window = torch.cat([hist, d[:, None]], 1)  # (M, K, D, N): frames t-K+1 .. t
             # the offline cost's own causal window average (cost_matrix's), its last row
-            cost = _context_average(window, K, True, None, lengths)[:, -1]
+            cost = context_average(window, K, True, None, lengths)[:, -1]
             new[(self.state_key, "dist")] = (
                 window[:, 1:].reshape(*batch, K - 1, D, N).to(torch.float64)
             )

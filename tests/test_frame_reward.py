@@ -255,13 +255,13 @@ def test_frame_settings_of_a_state_run_are_no_setting():
 @pytest.mark.render
 @needs_gl
 def test_a_pixel_agent_sees_the_same_frames_in_training_and_evaluation():
-    from orca_torch.training.build import _make_one_env
+    from orca_torch.training.build import make_one_env
 
     cfg = TrainConfig(agent="drqv2", pixel_size=16, reward_input="pixels", reward_size=40,
                       encoder_weights="random")
     frames = []
     for reward_frames in (True, False):  # a training env, an evaluation env
-        env = _make_one_env(cfg, 0, True, reward_frames=reward_frames)
+        env = make_one_env(cfg, 0, True, reward_frames=reward_frames)
         frames.append(env.reset()["pixels"])
         env.close()
     assert frames[0].shape[-3:-1] == (16, 16)
@@ -427,3 +427,61 @@ def test_the_frame_reward_example_ranks_the_expert_above_its_reversal_and_random
     sums = {k: float(v) for k, v in sums.items()}
     assert all(np.isfinite(list(sums.values())))
     assert sums["expert, another scene"] == max(sums.values()), sums
+
+
+def _tiny_encoder_file(path, seed: int, size: int = 32):
+    """A trained-encoder file for door-close-v3 frames at ``size`` px (no shadows, lite
+    render), fitted for two steps on random frames: its weights, not its quality, matter."""
+    from orca_torch.frame_cnn import train_frame_encoder
+    from orca_torch.tasks.registry import task_camera
+
+    g = torch.Generator().manual_seed(seed)
+    episodes = [torch.randint(0, 256, (8, size, size, 3), generator=g, dtype=torch.uint8)
+                for _ in range(3)]
+    meta = {"task": "door-close-v3", "camera": task_camera("door-close-v3"),
+            "render": {"size": size, "shadows": False, "lite_render": True}}
+    enc = train_frame_encoder(episodes, size=size, steps=2, episodes_per_batch=2,
+                              frames_per_episode=4, shift=0, seed=seed, meta=meta,
+                              progress=False, channels=(4, 4, 8, 8), features=8)
+    return enc.save(path)
+
+
+@needs_gl
+def test_a_frame_reward_run_keeps_its_encoder_file_by_reference_and_its_demo_once(tmp_path):
+    """The run folder of a frame reward with an encoder file: ``reward.pt`` names the file
+    and its SHA-256 instead of copying its weights, and holds the encoded demo; the
+    checkpoint holds neither, only what the run changes. A resume from it ends as the run
+    without a stop does, and an encoder file changed since the start is refused."""
+    import hashlib
+
+    from orca_torch.training import train
+    from orca_torch.training.checkpoint import DamagedFileError, load_checkpoint_file
+    from tests._tiny import tiny_config
+
+    enc_path = _tiny_encoder_file(tmp_path / "enc.pt", seed=0)
+    common = dict(reward_input="pixels", reward_size=32, shadows=False, lite_render=True,
+                  encoder=str(enc_path), steps=250, eval_every=250, checkpoint_every=125,
+                  checkpoint_minutes=0.0, device="cpu")
+    straight = train(tiny_config(tmp_path / "straight", **common))
+    run = tmp_path / "run"
+    cfg = tiny_config(run, **common)
+    assert train(cfg, stop_after_segments=1)["step"] == 125
+    payload = torch.load(run / "reward.pt", weights_only=True)
+    digest = hashlib.sha256(enc_path.read_bytes()).hexdigest()
+    assert payload["encoder"]["sha256"] == digest and payload["encoder"]["kind"] == "trained"
+    assert not [k for k in payload["state_dict"] if ".cnn." in k or k.startswith("encoder.")]
+    assert payload["state_dict"]["demo_features"].numel() > 0
+    ck = load_checkpoint_file(run / "checkpoint.pt")
+    assert "demo_features" in ck["reward_fixed"] and any(
+        k.startswith("encoder.") for k in ck["reward_fixed"])
+    assert not set(ck["reward"]) & set(ck["reward_fixed"]) and "log_scale" in ck["reward"]
+    resumed = train(cfg, resume=True)
+    for key in ("step", "norm_return", "train_reward", "loss_actor", "loss_qvalue",
+                "reward_scale"):
+        assert resumed[key] == straight[key], key
+    # an encoder file replaced by another since the run started
+    cfg2 = tiny_config(tmp_path / "run2", **common)
+    train(cfg2, stop_after_segments=1)
+    _tiny_encoder_file(enc_path, seed=1)
+    with pytest.raises(DamagedFileError, match="the encoder file changed"):
+        train(cfg2, resume=True)

@@ -39,11 +39,11 @@ def test_eta_counts_the_steps_with_updates_and_the_evaluations_to_come():
 
 
 def test_progress_bar_says_what_the_run_is_doing():
-    from orca_torch.training.progress import _Progress
+    from orca_torch.training.progress import Progress
 
     cfg = _cfg("unused", steps=3000, eval_every=1000, progress_bar=True)
     state = {"step": 0, "next_eval": 1000}
-    progress = _Progress(cfg, state, random_steps=2000)
+    progress = Progress(cfg, state, random_steps=2000)
     try:
         state["step"] = 1000
         progress.collected(1000)
@@ -70,7 +70,7 @@ def test_the_eta_is_estimated_during_the_first_updates_and_before_an_evaluation(
                agent_options={"update_every": 2, "random_steps": 125, "hidden": 32,
                               "batch_size": 32})
     state = {"step": 0, "next_eval": 3000}
-    progress = module._Progress(cfg, state, random_steps=1000)
+    progress = module.Progress(cfg, state, random_steps=1000)
     clock = iter([0.0, 10.0, 20.0])
     progress.clock = lambda: next(clock)
     try:
@@ -100,7 +100,7 @@ def test_torchrl_log_lines_go_above_the_bar():
     import torchrl  # noqa: F401  (its logger at INFO, as in a run; alone the test saw none)
     from tqdm import tqdm
 
-    from orca_torch.training.progress import _torchrl_logs_above
+    from orca_torch.training.progress import torchrl_logs_above
 
     logger = logging.getLogger("torchrl")
     saved = list(logger.handlers)
@@ -112,14 +112,14 @@ def test_torchrl_log_lines_go_above_the_bar():
     logger.addHandler(own)
     try:
         bar = tqdm(total=10, file=stream)
-        with _torchrl_logs_above(bar):
+        with torchrl_logs_above(bar):
             assert own not in logger.handlers
             logger.info("a line from torchrl")
         bar.close()
         assert logger.handlers == [own]  # its own handler is back
         text = stream.getvalue()
         assert "torchrl [INFO] a line from torchrl\n" in text and "\033[" not in text
-        with _torchrl_logs_above(tqdm(total=1, disable=True)):  # no bar: left as it is
+        with torchrl_logs_above(tqdm(total=1, disable=True)):  # no bar: left as it is
             assert logger.handlers == [own]
     finally:
         logger.removeHandler(own)

@@ -8,10 +8,27 @@ import torch
 
 from orca_torch.agents.sac import FAST_SAC, SACAgent, SACConfig
 
-__all__ = ["FAST_SAC", "SACAgent", "SACConfig", "agent_config", "make_agent", "to_device",
-           "AGENTS"]
+__all__ = ["FAST_SAC", "SACAgent", "SACConfig", "agent_class", "agent_config",
+           "agent_config_class", "make_agent", "to_device", "AGENTS"]
 
 AGENTS = ("sac", "drqv2")
+
+
+def agent_class(name: str) -> type:
+    """The agent class of ``name`` (``SACAgent``, ``DrQv2Agent``): what a run asks of an
+    agent (``uses_pixels``, its config class) is read from it."""
+    if name == "sac":
+        return SACAgent
+    if name == "drqv2":
+        from orca_torch.agents.drqv2 import DrQv2Agent
+
+        return DrQv2Agent
+    raise ValueError(f"unknown agent {name!r}; expected one of {AGENTS}")
+
+
+def agent_config_class(name: str) -> type:
+    """The config dataclass of agent ``name`` (its fields are the ``--agent-opt`` keys)."""
+    return agent_class(name).config_class
 
 
 def agent_config(name: str, *, fast: bool = False, **options: Any):
@@ -19,16 +36,12 @@ def agent_config(name: str, *, fast: bool = False, **options: Any):
     with ``fast``, :data:`FAST_SAC`) with ``options`` over them."""
     from dataclasses import replace
 
-    if name == "sac":
-        return replace(FAST_SAC if fast else SACConfig(), **options)
-    if name == "drqv2":
-        from orca_torch.agents.drqv2 import DrQv2Config
-
-        return replace(DrQv2Config(), **options)
-    raise ValueError(f"unknown agent {name!r}; expected one of {AGENTS}")
+    base = FAST_SAC if fast and name == "sac" else agent_config_class(name)()
+    return replace(base, **options)
 
 
-def make_agent(name: str, env, *, fast: bool = False, device: Any = None, **options: Any):
+def make_agent(name: str, env, *, fast: bool = False, device: Any = None, config: Any = None,
+               **options: Any):
     """An agent for ``env`` by name, with the paper's defaults unless overridden.
 
     Args:
@@ -38,16 +51,22 @@ def make_agent(name: str, env, *, fast: bool = False, device: Any = None, **opti
         device: where the agent's weights (and so its optimisers' state) live (default: where
             they are built, the CPU). The agent is built on the CPU and moved: ``Module.to``
             moves parameters in place, so the optimisers keep their parameters.
+        config: the agent's whole config (e.g. from :func:`agent_config`), in place of
+            ``fast`` and ``options``.
         **options: config fields to override (``hidden=256``, ``batch_size=128``, ...).
     """
-    cfg = agent_config(name, fast=fast, **options)
-    if name == "sac":
-        obs_dim = env.observation_spec["observation"].shape[-1]
-        agent = SACAgent(obs_dim, env.action_spec, cfg)
+    if config is None:
+        config = agent_config(name, fast=fast, **options)
+    elif options or fast:
+        raise ValueError("make_agent: give either config or fast/options, not both.")
+    cls = agent_class(name)
+    if not isinstance(config, cls.config_class):
+        raise TypeError(f"make_agent: agent {name!r} takes a {cls.config_class.__name__}, got "
+                        f"{type(config).__name__}.")
+    if cls.uses_pixels:
+        agent = cls(env.observation_spec["pixels"].shape, env.action_spec, config)
     else:
-        from orca_torch.agents.drqv2 import DrQv2Agent
-
-        agent = DrQv2Agent(env.observation_spec["pixels"].shape, env.action_spec, cfg)
+        agent = cls(env.observation_spec["observation"].shape[-1], env.action_spec, config)
     if device is not None:
         to_device(agent, torch.device(device))
     return agent

@@ -315,6 +315,7 @@ class DrQv2Agent(Agent):
     """
 
     uses_pixels = True
+    config_class = DrQv2Config
 
     def __init__(self, pixel_shape, action_spec, config: DrQv2Config | None = None):
         super().__init__()

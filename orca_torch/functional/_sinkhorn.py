@@ -33,14 +33,14 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-_CLAMP = {torch.float32: -80.0, torch.float64: -700.0}
-_TINY = {torch.float32: 1e-30, torch.float64: 1e-300}
+CLAMP = {torch.float32: -80.0, torch.float64: -700.0}
+TINY = {torch.float32: 1e-30, torch.float64: 1e-300}
 
 
 def _exp_into(out: Tensor, logk: Tensor, f: Tensor, g: Tensor) -> Tensor:
     torch.add(logk, f[:, :, None], out=out)
     out.add_(g[:, None, :])
-    out.clamp_(min=_CLAMP[out.dtype])
+    out.clamp_(min=CLAMP[out.dtype])
     return out.exp_()
 
 
@@ -78,7 +78,7 @@ def _run(
     record: bool,
 ) -> tuple[Tensor, Tensor, Tensor, list[_Epoch], Tensor, Tensor]:
     """The iterations; returns ``(K, u, v, epochs, f, g)`` (epochs only if ``record``)."""
-    tiny = _TINY[logk.dtype]
+    tiny = TINY[logk.dtype]
     f, g = _iteration0(logk, a, b)
     K = _exp_into(torch.empty_like(logk), logk, f, g)
     u = torch.ones_like(a)
@@ -168,7 +168,7 @@ def _potentials_backward(
     and ``f_i = log a - LSE_j(logk + g_i)``; the softmax weights of the two LSEs are
     ``K u_{i-1} v_i / b`` and ``K u_i v_i / a`` in an epoch's exp-space terms.
     """
-    tiny = _TINY[logk.dtype]
+    tiny = TINY[logk.dtype]
     F = torch.zeros_like(a) if df is None else torch.nan_to_num(df, nan=0.0)
     G = torch.zeros_like(b) if dg is None else torch.nan_to_num(dg, nan=0.0)
     # padded rows/columns have -inf potentials: nothing flows through them

@@ -356,7 +356,7 @@ def _check_memory(
     )
 
 
-def _context_average(
+def context_average(
     d: Tensor, K: int, causal: bool, x_len: Tensor | None, y_len: Tensor | None
 ) -> Tensor:
     """``(B, T, D, N)``: ``C[t, j] = mean_k d[clip(t +- k), clip(j +- k)]``."""
@@ -500,7 +500,7 @@ def cost_matrix(
         ]
         d = torch.cat(parts, dim=0) if len(parts) > 1 else parts[0]  # (b*T, D*N)
         xl = None if x_len is None else x_len[b0:b1]
-        d = _context_average(d.reshape(b1 - b0, T, D, N), K, causal, xl, y_len)
+        d = context_average(d.reshape(b1 - b0, T, D, N), K, causal, xl, y_len)
         d = d.permute(0, 2, 1, 3)  # (b, D, T, N)
         if valid_x is None and valid_y is None:
             return d.contiguous()

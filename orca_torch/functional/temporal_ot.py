@@ -200,9 +200,9 @@ def _banded_rewards(c: Tensor, band: Tensor, a: Tensor, b: Tensor, reg: float, i
     ``O(T * N)`` work per iteration. Entries off the band are exactly 0 here (clamped to
     ``e^-80`` in the dense path: a relative difference below 1e-30).
     """
-    from orca_torch.functional._sinkhorn import _CLAMP, _TINY
+    from orca_torch.functional._sinkhorn import CLAMP, TINY
 
-    tiny, floor = _TINY[c.dtype], _CLAMP[c.dtype]
+    tiny, floor = TINY[c.dtype], CLAMP[c.dtype]
     r_start, r_ok, W = _band_windows(band)  # rows: columns r_start[t] - (W-1) + w
     c_start, c_ok, H = _band_windows(band.T)  # columns: rows c_start[j] - (H-1) + h
     c_row = _windows_2d(c, r_start, W)  # (B, T, W)

@@ -47,7 +47,7 @@ def demo_tensors(demos: Any, demo_key: NestedKey, what: str = "(N, ...)") -> lis
     return out
 
 
-def _as_demo_list(demos: Any, demo_key: NestedKey) -> list[Tensor]:
+def as_demo_list(demos: Any, demo_key: NestedKey) -> list[Tensor]:
     out = demo_tensors(demos, demo_key)
     for i, d in enumerate(out):
         if d.dim() < 2:
@@ -196,7 +196,7 @@ def segment_trajectories(
 
 
 # ------------------------------------------------------------------------------ module
-def _accepts_lengths(fn: Any) -> bool:
+def accepts_lengths(fn: Any) -> bool:
     target = fn.forward if isinstance(fn, nn.Module) else fn
     try:
         params = inspect.signature(target).parameters
@@ -207,7 +207,7 @@ def _accepts_lengths(fn: Any) -> bool:
     )
 
 
-def _strip_next(key: NestedKey) -> NestedKey | None:
+def strip_next(key: NestedKey) -> NestedKey | None:
     key = unravel_key(key)
     if isinstance(key, tuple) and len(key) > 1 and key[0] == "next":
         return key[1] if len(key) == 2 else key[1:]

@@ -27,12 +27,12 @@ from orca_torch.functional import (
 from orca_torch.functional.shaping import pool_scaled_log_rewards
 from orca_torch.functional.utils import describe, pad_sequences
 from orca_torch.rewards.inputs import (
-    _accepts_lengths,
-    _as_demo_list,
-    _strip_next,
+    accepts_lengths,
+    as_demo_list,
     check_frames,
     gather_trajectories,
     padded_lengths,
+    strip_next,
     write_trajectory_rewards,
 )
 from orca_torch.rewards.scales import RewardSanityError, RewardScale, make_scale
@@ -307,7 +307,7 @@ class SequenceReward(nn.Module):
         self.on_limit = on_limit
         in_key = unravel_key(in_key)
         if initial_key is None:
-            initial_key = _strip_next(in_key)
+            initial_key = strip_next(in_key)
         if demo_key is None:
             last = in_key[-1] if isinstance(in_key, tuple) else in_key
             demo_key = "pixels" if last == "pixels" else "state"
@@ -317,7 +317,7 @@ class SequenceReward(nn.Module):
             env_reward_key=env_reward_key, mask_key=mask_key, traj_key=traj_key,
             done_key=done_key, demo_key=demo_key,
         )
-        demo_list = _as_demo_list(demos, self.demo_key)
+        demo_list = as_demo_list(demos, self.demo_key)
         self.frame_shape = tuple(demo_list[0].shape[1:])
         if encoder is None:
             if len(self.frame_shape) >= 3:
@@ -337,7 +337,7 @@ class SequenceReward(nn.Module):
             self.trajectory_features = trajectory_features
         else:
             self._trajectory_fn = trajectory_features
-        self._features_take_lengths = trajectory_features is not None and _accepts_lengths(
+        self._features_take_lengths = trajectory_features is not None and accepts_lengths(
             trajectory_features
         )
         self.register_buffer("demo_features", torch.empty(0))
@@ -460,7 +460,7 @@ class SequenceReward(nn.Module):
     def set_demos(self, demos: Tensor | Sequence[Tensor]) -> None:
         """Embeds ``demos`` and stores them (padded) with their lengths; e.g. after
         fine-tuning the encoder, call it again with the raw demos."""
-        demo_list = _as_demo_list(demos, self.demo_key)
+        demo_list = as_demo_list(demos, self.demo_key)
         feats = []
         for d in demo_list:
             f = self.encode(d)  # (N, F0)

@@ -29,7 +29,10 @@ __all__ = [
     "build_gaifo",
     "build_replay_buffer",
     "build_reward",
+    "fixed_reward_entries",
+    "load_reward_file",
     "rebuild_reward",
+    "reward_file_entries",
     "save_reward_file",
     "buffer_capacity",
     "collector_devices",
@@ -175,13 +178,98 @@ def build_reward(cfg: TrainConfig, demos: list[TensorDictBase]
 REWARD_FILE_FORMAT = "orca_torch.reward_state/1"
 
 
+_DEMO_ENTRIES = ("demo_features", "demo_lengths")  # a SequenceReward's encoded demos
+
+
+def _frozen_encoders(reward) -> list[tuple[str, object]]:
+    """``(name, module)`` of the reward's encoders that nothing trains (no parameter
+    requires a gradient): their weights stay as built for the whole run."""
+    return [(name, m) for name, m in reward.named_modules()
+            if name.rpartition(".")[2] == "encoder"
+            and not any(p.requires_grad for p in m.parameters())]
+
+
+def _entries_of(reward, modules) -> set[str]:
+    """The ``state_dict`` keys of ``reward`` whose tensors belong to ``modules``."""
+    ids = {id(t) for m in modules for t in (*m.parameters(), *m.buffers())}
+    return {k for k, t in reward.state_dict(keep_vars=True).items() if id(t) in ids}
+
+
+def reward_file_entries(reward) -> tuple[set[str], dict | None]:
+    """What ``reward.pt`` leaves out of the module's ``state_dict``: the keys of a frozen
+    encoder loaded from a file (a trained encoder, ImageNet or torchvision weights, a
+    TorchScript module: it is stored by reference, its ``encoder_source`` with the file's
+    SHA-256, never copied into the run folder) and that reference (None: nothing left
+    out; ``resnet50:random``'s weights come from no file, so they are kept)."""
+    for _, module in _frozen_encoders(reward):
+        source = getattr(module, "encoder_source", None)
+        if isinstance(source, dict) and source.get("sha256"):
+            keys = _entries_of(reward, [m for _, m in _frozen_encoders(reward)
+                                        if getattr(m, "encoder_source", None) == source])
+            return keys, dict(source)
+    return set(), None
+
+
+def fixed_reward_entries(reward) -> set[str]:
+    """The ``state_dict`` keys of ``reward`` that stay as setup built them for the whole
+    run: frozen encoders' weights and the demos' encoded features. ``reward.pt`` holds them
+    (or, for an encoder from a file, its reference) and a checkpoint does not: it holds only
+    the entries a run changes (scale factors)."""
+    demo = {k for k in reward.state_dict() if k.rpartition(".")[2] in _DEMO_ENTRIES}
+    return demo | _entries_of(reward, [m for _, m in _frozen_encoders(reward)])
+
+
 def save_reward_file(reward, path: Path) -> None:
     """Writes a run's ``reward.pt``: the reward module's ``state_dict`` (demos, features,
-    scale factors), tensors only, so loading it runs no code (:func:`rebuild_reward`)."""
+    scale factors), tensors only, so loading it runs no code (:func:`rebuild_reward`). An
+    encoder loaded from a file is stored by reference (see :func:`reward_file_entries`)."""
     from orca_torch.fileio import atomic_save
 
-    atomic_save({"format": REWARD_FILE_FORMAT, "method": reward.method,
-                 "state_dict": reward.state_dict()}, path)
+    left_out, encoder = reward_file_entries(reward)
+    state = {k: v for k, v in reward.state_dict().items() if k not in left_out}
+    atomic_save({"format": REWARD_FILE_FORMAT, "method": reward.method, "state_dict": state,
+                 "encoder": encoder}, path)
+
+
+def load_reward_file(reward, path: Path) -> None:
+    """Gives ``reward`` (built by :func:`build_reward`) the state saved in ``path`` by
+    :func:`save_reward_file` at the run's start: the demos' features as they were encoded
+    then, and the scale factors. An encoder stored by reference must be the same file.
+
+    Raises:
+        DamagedFileError: the file is missing, damaged, of another format or another
+            reward, or its encoder's file changed since (the SHA-256 differs).
+    """
+    from orca_torch.fileio import load_torch_file
+    from orca_torch.training.checkpoint import DamagedFileError
+
+    fix = "Restore the run folder's reward.pt, or start the run afresh with --overwrite."
+    if not Path(path).exists():
+        raise DamagedFileError(f"{path} is missing: it holds the run's encoded demos. {fix}")
+    payload = load_torch_file(path, "reward state", fix)
+    if not isinstance(payload, dict) or payload.get("format") != REWARD_FILE_FORMAT:
+        raise DamagedFileError(f"{path} is not a reward file of this version "
+                               f"({REWARD_FILE_FORMAT}). {fix}")
+    left_out, encoder = reward_file_entries(reward)
+    saved = payload.get("encoder")
+    if saved is not None and (encoder is None or saved.get("sha256") != encoder.get("sha256")):
+        raise DamagedFileError(
+            f"{path}: the run started with the encoder {saved.get('spec')!r} of SHA-256 "
+            f"{saved.get('sha256')}, but the one loaded now is "
+            + ("not from a file" if encoder is None else
+               f"{encoder.get('path')} of SHA-256 {encoder.get('sha256')}")
+            + ": the encoder file changed. Restore the file the run started with, or start "
+            "the run afresh with --overwrite.")
+    state = payload["state_dict"]
+    if saved is None:
+        left_out = set()  # the encoder's weights are in the file
+    missing = set(reward.state_dict()) - set(state) - left_out
+    unexpected = set(state) - set(reward.state_dict())
+    if missing or unexpected:
+        raise DamagedFileError(
+            f"{path} does not fit this run's reward (missing {sorted(missing)[:4]}, "
+            f"unexpected {sorted(unexpected)[:4]}). {fix}")
+    reward.load_state_dict(state, strict=False)
 
 
 def rebuild_reward(run_dir: str | Path):
@@ -235,7 +323,7 @@ def _render_size(cfg: TrainConfig, *, frames: bool) -> int | None:
     from orca_torch.tasks._gym import render_size
 
     reward_size = cfg.reward_size if frames and cfg.reward_input == "pixels" else None
-    return render_size(cfg.agent != "sac", cfg.pixel_size, reward_size)
+    return render_size(cfg.pixel_agent, cfg.pixel_size, reward_size)
 
 
 def _resize_demo_frames(demo: TensorDictBase, size: int) -> TensorDictBase:
@@ -372,7 +460,7 @@ def policy_for_env(policy, device: torch.device):
 
 
 # ---------------------------------------------------------------------------- envs, agents
-def _make_one_env(cfg: TrainConfig, seed: int, pixels: bool, reward_frames: bool = False):
+def make_one_env(cfg: TrainConfig, seed: int, pixels: bool, reward_frames: bool = False):
     """One env; with ``reward_frames`` (training envs of ``--reward-input pixels``) it also
     renders the reward's frames, from the same render as the agent's pixels."""
     from orca_torch.tasks import make_env
@@ -397,15 +485,15 @@ def make_envs(cfg: TrainConfig, seed: int, pixels: bool):
     """The training envs: one, or TorchRL's ``ParallelEnv`` of ``cfg.num_envs`` (one process
     each); with ``--reward-input pixels`` they render the reward's frames too."""
     if cfg.num_envs <= 1:
-        return _make_one_env(cfg, seed, pixels, reward_frames=True)
+        return make_one_env(cfg, seed, pixels, reward_frames=True)
     from torchrl.envs import ParallelEnv
 
-    fns = [functools.partial(_make_one_env, cfg, seed * 7919 + i, pixels, True)
+    fns = [functools.partial(make_one_env, cfg, seed * 7919 + i, pixels, True)
            for i in range(cfg.num_envs)]
     return ParallelEnv(cfg.num_envs, fns)
 
 
-class _ExplorePolicy(TensorDictModuleBase):
+class ExplorePolicy(TensorDictModuleBase):
     """The agent's exploration policy, or uniform random actions while ``random`` is set."""
 
     def __init__(self, policy, action_spec):
@@ -422,7 +510,7 @@ class _ExplorePolicy(TensorDictModuleBase):
         return self.policy(td)
 
 
-def _rng_state() -> dict[str, Any]:
+def rng_state() -> dict[str, Any]:
     state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
              "python": random.getstate()}
     if torch.cuda.is_available() and torch.cuda.is_initialized():  # CUDA's own generators
@@ -430,7 +518,7 @@ def _rng_state() -> dict[str, Any]:
     return state
 
 
-def _set_rng_state(state: dict[str, Any]) -> None:
+def set_rng_state(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
     np.random.set_state(state["numpy"])
     random.setstate(state["python"])
@@ -439,7 +527,7 @@ def _set_rng_state(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all([s.cpu() for s in cuda])
 
 
-def _seed_all(seed: int) -> None:
+def seed_all(seed: int) -> None:
     torch.manual_seed(seed)
     np.random.seed(seed % 2**32)
     random.seed(seed)

@@ -26,24 +26,14 @@ def _check(fn, *args, **kwargs):
 
 def _train(args: argparse.Namespace) -> int:
     from orca_torch.training.config import config_from_args
-    from orca_torch.training.loop import resolve_config, train
+    from orca_torch.training.loop import prepare_config, train
 
     cfg, explicit = config_from_args(args)
-    _check(cfg.validate, check_steps=not args.resume)
-    if args.resume:  # flags contradicting the saved run are bad arguments too
-        from orca_torch.training.checkpoint import DamagedFileError
-
-        try:
-            cfg = resolve_config(cfg, True, explicit)
-        except DamagedFileError:
-            raise  # a damaged run file is a failure (exit 1), not a bad argument
-        except ValueError as err:
-            from orca_torch.errors import UsageError
-
-            raise UsageError(str(err)) from None
-        _check(cfg.check_steps)  # with the saved run's warm-up
+    # bad flags, and flags contradicting a saved run, are usage errors (exit 2); a damaged
+    # run file stays a failure (exit 1)
+    cfg = _check(prepare_config, cfg, resume=args.resume, explicit=explicit)
     print(plan(cfg), flush=True)
-    result = train(cfg, resume=args.resume, overwrite=args.overwrite)
+    result = train(cfg, resume=args.resume, overwrite=args.overwrite, prepared=True)
     print(json.dumps({k: v for k, v in result.items() if k != "config"}, indent=1))
     return 0
 
@@ -60,11 +50,7 @@ def plan(cfg) -> str:
     The defaults are the paper's (1M steps, SAC 2x1024 with batch 512), which suit a GPU;
     on a CPU they take days, so the line says so and names the setting README's CPU runs use.
     """
-    from orca_torch.agents import agent_config
-    from orca_torch.training.config import parse_agent_options
-
-    options = parse_agent_options(cfg.agent, cfg.agent_options, fast=cfg.fast)
-    acfg = agent_config(cfg.agent, fast=cfg.fast, **options)
+    acfg = cfg.agent_settings()
     every = acfg.update_every
     agent = (f"{cfg.agent} hidden {acfg.hidden}, batch {acfg.batch_size}, an update every "
              f"{every} step{'s' if every > 1 else ''}")
@@ -109,7 +95,7 @@ def estimate(cfg, acfg) -> str:
     from orca_torch.tasks import task_spec
 
     per_step = _ENV_STEP_S
-    if cfg.reward_input == "pixels" or cfg.agent != "sac":
+    if cfg.reward_input == "pixels" or cfg.pixel_agent:
         render = _RENDER_S.get((cfg.shadows, cfg.lite_render), _RENDER_S[(False, False)])
         per_step += render * max(1.0, (cfg.reward_size / 64) ** 2 * 0.5)
     updates = max(cfg.steps - acfg.random_steps, 0) / acfg.update_every

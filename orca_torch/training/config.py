@@ -238,7 +238,7 @@ class TrainConfig:
         if isinstance(self.reward_size, bool) or not isinstance(self.reward_size, int) or (
                 self.reward_size < 8):
             raise ValueError(f"--reward-size must be an integer >= 8, got {self.reward_size!r}.")
-        renders = self.reward_input != "state" or self.agent != "sac"
+        renders = self.reward_input != "state" or self.pixel_agent
         for flag, given in (("--no-shadows", not self.shadows),
                             ("--lite-render", self.lite_render)):
             if given and not renders:
@@ -324,6 +324,21 @@ class TrainConfig:
         return resolve_device(self.device)
 
     @property
+    def pixel_agent(self) -> bool:
+        """Whether the agent acts on frames (its class's ``uses_pixels``): its env renders."""
+        from orca_torch.agents import agent_class
+
+        return agent_class(self.agent).uses_pixels
+
+    def agent_settings(self):
+        """The agent's config as the run builds it: its defaults (``--fast``: the small SAC)
+        with ``--agent-opt`` parsed and checked over them; the one place both are read."""
+        from orca_torch.agents import agent_config
+
+        options = parse_agent_options(self.agent, self.agent_options, fast=self.fast)
+        return agent_config(self.agent, fast=self.fast, **options)
+
+    @property
     def run_dir(self) -> str:
         """``out``, or ``runs/TASK-REWARD-sSEED``."""
         if self.out:
@@ -404,11 +419,14 @@ class TrainConfig:
         spec.check(tau=self.tau)
         if self.misaligned is not None:
             parse_misaligned(self.misaligned)
-        if self.agent not in ("sac", "drqv2"):
-            raise ValueError(f"--agent must be 'sac' or 'drqv2', got {self.agent!r}.")
+        from orca_torch.agents import AGENTS
+
+        if self.agent not in AGENTS:
+            raise ValueError(f"--agent must be one of {', '.join(map(repr, AGENTS))}, got "
+                             f"{self.agent!r}.")
         if self.agent == "drqv2" and self.fast:
             raise ValueError("--fast is the small state-SAC setting; drop it with --agent drqv2.")
-        parse_agent_options(self.agent, self.agent_options, fast=self.fast)
+        self.agent_settings()  # parses --agent-opt
         if check_steps:
             self.check_steps()
         if spec.kind == "gaifo":
@@ -436,10 +454,7 @@ class TrainConfig:
     def check_steps(self) -> None:
         """``--steps`` against the agent's random warm-up: a run that ends inside it would
         never update the agent (it trains nothing)."""
-        from orca_torch.agents import agent_config
-
-        options = parse_agent_options(self.agent, self.agent_options, fast=self.fast)
-        warmup = agent_config(self.agent, fast=self.fast, **options).random_steps
+        warmup = self.agent_settings().random_steps
         if self.steps < warmup:
             raise ValueError(
                 f"--steps {self.steps} ends inside the agent's random warm-up of {warmup} steps "
@@ -566,11 +581,10 @@ def _typed_options(cls: type, items: dict[str, Any], what: str, flag: str) -> di
 def parse_agent_options(agent: str, items: dict[str, Any], *, fast: bool = False
                         ) -> dict[str, Any]:
     """Checks ``--agent-opt`` keys against the agent's config fields and types."""
-    if agent == "sac":
-        from orca_torch.agents.sac import SACConfig as cls
-    else:
-        from orca_torch.agents.drqv2 import DrQv2Config as cls
-    out = _typed_options(cls, items, f"the {agent} agent", "--agent-opt")
+    from orca_torch.agents import agent_config_class
+
+    out = _typed_options(agent_config_class(agent), items, f"the {agent} agent",
+                         "--agent-opt")
     for key in ("hidden", "depth", "batch_size", "update_every", "buffer_size", "n_step",
                 "frame_stack", "channels", "feature_dim"):
         if key in out and out[key] < 1:

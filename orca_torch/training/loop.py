@@ -49,21 +49,22 @@ from torchrl.data import TensorDictReplayBuffer
 from orca_torch.fileio import remove_stale_temporaries
 from orca_torch.rewards import RewardSanityError, RewardSchedule, SequenceReward
 from orca_torch.training.build import (
-    _ExplorePolicy,
-    _make_one_env,
-    _rng_state,
-    _seed_all,
-    _set_rng_state,
+    ExplorePolicy,
     buffer_capacity,
     build_demos,
     build_gaifo,
     build_replay_buffer,
     build_reward,
     collector_devices,
+    load_reward_file,
     make_envs,
+    make_one_env,
     policy_for_env,
     reward_features,
+    rng_state,
     save_reward_file,
+    seed_all,
+    set_rng_state,
     to_run_device,
 )
 from orca_torch.training.checkpoint import (
@@ -73,21 +74,19 @@ from orca_torch.training.checkpoint import (
     load_checkpoint_file,
     read_json,
 )
-from orca_torch.training.config import (
-    TrainConfig,
-    parse_agent_options,
-)
+from orca_torch.training.config import TrainConfig
 from orca_torch.training.evaluate import evaluate
 from orca_torch.training.logs import RunLogger
-from orca_torch.training.progress import _Progress, _torchrl_logs_above
+from orca_torch.training.progress import Progress, torchrl_logs_above
 from orca_torch.training.resume import (
-    _clear_run_dir,
-    _no_checkpoint_message,
-    _timed_checkpoints,
-    _used_directory_message,
+    clear_run_dir,
     load_checkpoint,
+    no_checkpoint_message,
+    prepare_config,
     resolve_config,
     save_checkpoint,
+    timed_checkpoints,
+    used_directory_message,
 )
 from orca_torch.training.runlock import holds_run_dir
 from orca_torch.transforms import TrajectoryRewardTransform
@@ -128,7 +127,7 @@ class Run:
     agent: Any
     rb: TensorDictReplayBuffer
     transform: Any
-    explore: _ExplorePolicy
+    explore: ExplorePolicy
     horizon: int
     expert_cum: float
     eval_seed: int
@@ -174,36 +173,34 @@ def _expert_cumulative_success(run_dir: Path, cfg: TrainConfig, demos, eval_seed
 
 
 def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None = None,
-          overwrite: bool = False) -> Run:
+          overwrite: bool = False, prepared: bool = False) -> Run:
     """Builds (or, with ``resume``, restores) everything a run needs.
 
     Args:
-        cfg: the run's configuration (validated first, before anything slow).
+        cfg: the run's configuration (checked and resolved by :func:`prepare_config` first,
+            before anything slow).
         resume: continue the run in ``cfg.run_dir`` from its checkpoint.
         explicit: see :func:`resolve_config`.
         overwrite: start afresh in a run directory that holds another run (its files are
             deleted); without it such a directory is refused.
+        prepared: ``cfg`` is :func:`prepare_config`'s result already (the CLI prepares it
+            to print the plan and to report bad flags as usage errors).
     """
-    cfg.validate(check_steps=not resume)
-    cfg = resolve_config(cfg, resume, explicit)
-    # what "auto" resolved to is what config.json and result.json record (the device is
-    # not part of a run: a resume may move it)
-    cfg = dataclasses.replace(cfg, device=str(cfg.torch_device))
-    if resume:
-        cfg.check_steps()  # the resolved steps against the saved run's warm-up
+    if not prepared:
+        cfg = prepare_config(cfg, resume=resume, explicit=explicit)
     run_dir = Path(cfg.run_dir)
     ckpt_path = run_dir / "checkpoint.pt"
     ck = None
     if resume:
         if not ckpt_path.exists():
-            raise FileNotFoundError(_no_checkpoint_message(run_dir, cfg))
+            raise FileNotFoundError(no_checkpoint_message(run_dir, cfg))
         # first: its buffer capacity sizes the buffer
         ck = load_checkpoint_file(ckpt_path, keys=CHECKPOINT_KEYS)
     elif (run_dir / "config.json").exists() and not overwrite:
-        raise FileExistsError(_used_directory_message(run_dir))
+        raise FileExistsError(used_directory_message(run_dir))
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
-    _seed_all(cfg.seed)
+    seed_all(cfg.seed)
 
     from orca_torch.agents import make_agent
     from orca_torch.tasks import task_spec
@@ -222,26 +219,28 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
         say(f"loading the frame encoder {cfg.encoder_spec} and encoding the demo's frames")
     reward = build_reward(cfg, demos)
     gaifo = build_gaifo(cfg, demos) if cfg.reward_spec.kind == "gaifo" else None
-    pixels = cfg.agent != "sac"
-    probe_env = _make_one_env(cfg, cfg.seed, pixels)
-    options = parse_agent_options(cfg.agent, cfg.agent_options, fast=cfg.fast)
+    probe_env = make_one_env(cfg, cfg.seed, cfg.pixel_agent)
     device = cfg.torch_device
-    agent = make_agent(cfg.agent, probe_env, fast=cfg.fast, device=device, **options)
+    agent = make_agent(cfg.agent, probe_env, config=cfg.agent_settings(), device=device)
     horizon = task_spec(cfg.task).horizon
     # every input is read and checked: only now is an old run (--overwrite) deleted
     if not resume and (run_dir / "config.json").exists():
-        _clear_run_dir(run_dir)
+        clear_run_dir(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(run_dir)  # a killed writer's (older than a minute)
     atomic_write_text(run_dir / "config.json", cfg.to_json())  # with a resume's new --steps
     # a video-only demo (frames alone) has no states to save
     atomic_save({"demo_states": [d.get("state", None) for d in demos]}, run_dir / "demos.pt")
     if reward is not None:
-        save_reward_file(reward, run_dir / "reward.pt")  # for plots (rebuild_reward)
+        if ck is not None and ck.get("reward_fixed") is not None:
+            # the demos as encoded at the start (the checkpoint holds only what changed)
+            load_reward_file(reward, run_dir / "reward.pt")
+        else:  # written once (and again when resuming a checkpoint of an earlier version)
+            save_reward_file(reward, run_dir / "reward.pt")  # for plots (rebuild_reward)
     capacity = None if ck is None else ck["state"].get("capacity")
     rb, transform = build_replay_buffer(cfg, agent, reward, gaifo, run_dir, horizon,
                                         capacity=capacity)
-    explore = _ExplorePolicy(agent.policy, probe_env.action_spec)
+    explore = ExplorePolicy(agent.policy, probe_env.action_spec)
     probe_env.close()
     eval_seed = evaluation_seed(cfg)
     if not (run_dir / "expert.json").exists():
@@ -370,7 +369,7 @@ def evaluate_run(run: Run, on_episode: Callable[[int, int], None] | None = None
     episode's states (for ``orca-torch plot``). ``on_episode``: see
     :func:`~orca_torch.training.evaluate.evaluate`."""
     cfg, state = run.cfg, run.state
-    env = _make_one_env(cfg, run.eval_seed, run.agent.uses_pixels)
+    env = make_one_env(cfg, run.eval_seed, run.agent.uses_pixels)
     m = evaluate(env, policy_for_env(run.agent.policy, run.device),
                  episodes=cfg.eval_episodes, horizon=run.horizon,
                  expert_cum_success=run.expert_cum, on_episode=on_episode)
@@ -407,7 +406,7 @@ def _result(run: Run) -> dict[str, Any]:
 @holds_run_dir  # one writer per run directory: a second one fails at once (RunDirLocked)
 def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | None = None,
           stop_after_checkpoints: int | None = None, explicit: set[str] | None = None,
-          overwrite: bool = False) -> dict:
+          overwrite: bool = False, prepared: bool = False) -> dict:
     """Trains an agent from the demos with the configured reward; returns the final metrics.
 
     A checkpoint is written at the end of each segment (``checkpoint_every`` steps) and,
@@ -421,7 +420,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
         resume: continue from ``cfg.run_dir/checkpoint.pt`` (exactly where it stopped).
         stop_after_segments: stop after this many segments in this call (tests, time limits).
         stop_after_checkpoints: stop after this many checkpoints of any kind in this call.
-        explicit, overwrite: see :func:`setup`.
+        explicit, overwrite, prepared: see :func:`setup`.
 
     Returns:
         The last evaluation's metrics plus ``step``, ``run_dir``, ``q_abs_max`` (the largest
@@ -432,12 +431,12 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
     """
     from torchrl.collectors import Collector
 
-    run = setup(cfg, resume=resume, explicit=explicit, overwrite=overwrite)
+    run = setup(cfg, resume=resume, explicit=explicit, overwrite=overwrite, prepared=prepared)
     cfg, state = run.cfg, run.state
     acfg = run.agent.config
     state["t0"] = time.time() - state["wall"]
-    progress = _Progress(cfg, state, acfg.random_steps)
-    every_s = cfg.checkpoint_minutes * 60 if _timed_checkpoints(cfg) else math.inf
+    progress = Progress(cfg, state, acfg.random_steps)
+    every_s = cfg.checkpoint_minutes * 60 if timed_checkpoints(cfg) else math.inf
     last_checkpoint = time.monotonic()
     segments_done = checkpoints = 0
     stop = False
@@ -452,7 +451,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
         return stop_after_checkpoints is not None and checkpoints >= stop_after_checkpoints
 
     try:
-        with _torchrl_logs_above(progress.bar):
+        with torchrl_logs_above(progress.bar):
             while state["step"] < cfg.steps and not stop:
                 taken = state.get("segment_batches", 0)  # >0: resumed inside the segment
                 if not taken:
@@ -461,7 +460,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
                 seg_end = start + min(cfg.checkpoint_every, cfg.steps - start)
                 # set before the collector exists: it may call the policy to read its outputs
                 run.explore.random = state["step"] < acfg.random_steps
-                rng = _rng_state()
+                rng = rng_state()
                 env = make_envs(cfg, cfg.seed * 100_003 + state["segment"],
                                 run.agent.uses_pixels)
                 for _ in range(taken):  # the scenes of the batches already taken
@@ -472,7 +471,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
                     auto_register_policy_transforms=False, **collector_devices(run.device),
                 )
                 if taken:  # the random numbers as they were when the checkpoint was saved
-                    _set_rng_state(rng)
+                    set_rng_state(rng)
                 try:
                     t_batch = time.monotonic()
                     for batch in collector:

@@ -65,7 +65,7 @@ def _eta_text(seconds: float, unknown: list[str], guessed: list[str] = ()) -> st
     return f"ETA {tqdm.format_interval(seconds)}"
 
 
-class _Progress:
+class Progress:
     """A run's tqdm bar: env steps, what the run is doing (warm-up, updates, evaluation
     episodes, a checkpoint), the last evaluation, and an ETA (:func:`_eta`) from the times
     this call measured: warm-up steps, steps with updates and evaluations, each apart."""
@@ -167,11 +167,7 @@ class _Progress:
 
 
 def _update_every(cfg: TrainConfig) -> int:
-    from orca_torch.agents import agent_config
-    from orca_torch.training.config import parse_agent_options
-
-    options = parse_agent_options(cfg.agent, cfg.agent_options, fast=cfg.fast)
-    return agent_config(cfg.agent, fast=cfg.fast, **options).update_every
+    return cfg.agent_settings().update_every
 
 
 class _TqdmHandler(logging.Handler):
@@ -190,7 +186,7 @@ class _TqdmHandler(logging.Handler):
 
 
 @contextlib.contextmanager
-def _torchrl_logs_above(bar) -> Iterator[None]:
+def torchrl_logs_above(bar) -> Iterator[None]:
     """While ``bar`` is shown, torchrl's log lines (its handler writes coloured lines on
     stdout, which land inside the bar) go above the bar as plain text through
     ``tqdm.write``, on the stream torchrl's own handler uses; its handlers come back after.

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 import torch
 from torchrl.data import LazyMemmapStorage
 
-from orca_torch.training.build import _rng_state, _set_rng_state
+from orca_torch.training.build import fixed_reward_entries, rng_state, set_rng_state
 from orca_torch.training.checkpoint import (
     atomic_save,
     dump_replay_buffer,
@@ -32,7 +32,26 @@ from orca_torch.training.config import (
 if TYPE_CHECKING:
     from orca_torch.training.loop import Run
 
-__all__ = ["load_checkpoint", "resolve_config", "save_checkpoint"]
+__all__ = ["load_checkpoint", "prepare_config", "resolve_config", "save_checkpoint"]
+
+
+def prepare_config(cfg: TrainConfig, *, resume: bool = False,
+                   explicit: set[str] | None = None) -> TrainConfig:
+    """The one place a run's config is checked and resolved, once per run: ``cfg``
+    validated, with ``resume`` the saved run's config with the changes asked for
+    (:func:`resolve_config`), its steps checked against the agent's warm-up, and ``device``
+    resolved (``auto`` becomes what it means here: config.json and result.json record it;
+    the device is not part of a run, so a resume may move it).
+
+    Raises:
+        ValueError: a bad setting, or one that contradicts the saved run (named).
+        FileNotFoundError: ``resume`` without a saved run.
+    """
+    cfg.validate(check_steps=not resume)
+    cfg = resolve_config(cfg, resume, explicit)
+    if resume:
+        cfg.check_steps()  # the resolved steps against the saved run's warm-up
+    return dataclasses.replace(cfg, device=str(cfg.torch_device))
 
 
 def resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None = None
@@ -80,10 +99,10 @@ _RUN_FILES = ("config.json", "checkpoint.pt", "log.csv", "result.json", "error.t
               "expert.json", "demos.pt", "reward.pt")
 
 
-def _no_checkpoint_message(run_dir: Path, cfg: TrainConfig) -> str:
+def no_checkpoint_message(run_dir: Path, cfg: TrainConfig) -> str:
     """What ``--resume`` says of a run directory without a checkpoint, and what to do."""
     when = f"every {cfg.checkpoint_every} steps"
-    if _timed_checkpoints(cfg):
+    if timed_checkpoints(cfg):
         when += f" or {cfg.checkpoint_minutes:g} minutes"
     return (
         f"--resume: the run in {run_dir} left no checkpoint yet (no checkpoint.pt; one is "
@@ -92,7 +111,7 @@ def _no_checkpoint_message(run_dir: Path, cfg: TrainConfig) -> str:
     )
 
 
-def _used_directory_message(run_dir: Path) -> str:
+def used_directory_message(run_dir: Path) -> str:
     """Why a new run is refused in ``run_dir`` (it holds one), and the way out that fits."""
     if (run_dir / "result.json").exists():
         try:
@@ -117,7 +136,7 @@ def _used_directory_message(run_dir: Path) -> str:
     )
 
 
-def _clear_run_dir(run_dir: Path) -> None:
+def clear_run_dir(run_dir: Path) -> None:
     for name in _RUN_FILES:
         (run_dir / name).unlink(missing_ok=True)
     for sub in ("episodes", "buffer", "tensorboard", "wandb", "mlflow"):
@@ -137,18 +156,38 @@ def save_checkpoint(run: Run) -> None:
     rb_dir = f"buffer-{state['step']:010d}.ckpt" if uses_disk else None
     if uses_disk:
         dump_replay_buffer(run.rb, run.run_dir / rb_dir)
+    fixed = set() if run.reward is None else fixed_reward_entries(run.reward)
     payload = {
         "agent": run.agent.state_dict(), "optim": run.agent.optim_state_dict(),
         "rb": None if uses_disk else run.rb.state_dict(), "rb_dir": rb_dir,
-        "reward": None if run.reward is None else run.reward.state_dict(),
+        # the entries a run changes; the fixed ones (encoded demos, a frozen encoder) are
+        # in reward.pt, written once at the start
+        "reward": None if run.reward is None else {
+            k: v for k, v in run.reward.state_dict().items() if k not in fixed},
+        "reward_fixed": sorted(fixed),
         "gaifo": None if run.gaifo is None else run.gaifo.state_dict(),
         "state": {k: v for k, v in state.items() if k != "t0"},
-        "train_stats": dict(run.train_stats), "rng": _rng_state(),
+        "train_stats": dict(run.train_stats), "rng": rng_state(),
     }
     atomic_save(payload, run.run_dir / "checkpoint.pt")
     for old in run.run_dir.glob("buffer-*.ckpt"):
         if old.name != rb_dir:
             shutil.rmtree(old, ignore_errors=True)
+
+
+def _load_reward_state(reward, state: dict, fixed: list[str] | None, path: Path) -> None:
+    """The reward's entries from a checkpoint: all of them (a checkpoint of an earlier
+    version), or those a run changes (``fixed`` names the others, which ``reward.pt`` gave
+    the module at setup)."""
+    if fixed is None:
+        reward.load_state_dict(state)
+        return
+    want = set(reward.state_dict())
+    if set(state) | set(fixed) != want or set(state) & set(fixed):
+        raise RuntimeError(
+            f"its reward entries ({len(state)} saved, {len(fixed)} fixed) are not this "
+            f"reward's {len(want)}")
+    reward.load_state_dict(state, strict=False)
 
 
 def load_checkpoint(run: Run, ck: dict | None = None) -> None:
@@ -172,12 +211,12 @@ def load_checkpoint(run: Run, ck: dict | None = None) -> None:
                 rb_state = {**rb_state, "_storage": _tensors_to(rb_state["_storage"], device)}
             run.rb.load_state_dict(rb_state)
         if run.reward is not None:
-            run.reward.load_state_dict(ck["reward"])
+            _load_reward_state(run.reward, ck["reward"], ck.get("reward_fixed"), path)
         if run.gaifo is not None:
             run.gaifo.load_state_dict(ck["gaifo"])
         run.state = ck["state"]
         run.train_stats = dict(ck.get("train_stats", {}))
-        _set_rng_state(ck["rng"])
+        set_rng_state(ck["rng"])
     except (KeyError, RuntimeError, TypeError) as err:
         raise ValueError(
             f"the checkpoint {path} does not fit this run ({type(err).__name__}: {err}); was "
@@ -200,7 +239,7 @@ def _tensors_to(obj, device):
     return obj
 
 
-def _timed_checkpoints(cfg: TrainConfig) -> bool:
+def timed_checkpoints(cfg: TrainConfig) -> bool:
     """Whether the run checkpoints by wall time too (``checkpoint_minutes``): only where a
     resume can replay the rest of a segment exactly, Metaworld's fixed-length episodes
     (each batch one episode per env, the env reset after it, nothing in flight)."""
