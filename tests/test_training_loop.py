@@ -18,6 +18,7 @@ from orca_torch.training import TrainConfig, train  # noqa: E402
 from orca_torch.training.build import rebuild_reward  # noqa: E402
 from orca_torch.training.checkpoint import load_checkpoint_file  # noqa: E402
 from orca_torch.training.logs import MACHINE_FIELDS, read_log  # noqa: E402
+from orca_torch.training.resume import restore_reward_state  # noqa: E402
 from tests._tiny import run_main as _main  # noqa: E402
 from tests._tiny import tiny_config  # noqa: E402
 
@@ -64,7 +65,7 @@ def test_buffer_holds_the_modules_rewards(straight_run):
     storage, n = _storage(ck)
     module = rebuild_reward(out)  # from its config, demos and reward.pt
     assert isinstance(module, SequenceReward) and module.method == "orca"
-    module.load_state_dict(ck["reward"])
+    restore_reward_state(module, ck)  # the entries the run changed (its scale)
     assert bool(module.scale_fixed)
     reward, env_reward = storage["next", "reward"][:n], storage["next", "env_reward"][:n]
     assert not torch.allclose(reward, env_reward)
@@ -214,7 +215,7 @@ def test_reward_schedule_in_training(tmp_path):
     assert [r["reward_method"] for r in rows] == ["temporal_ot", "orca"]
     module = rebuild_reward(tmp_path)
     assert isinstance(module, RewardSchedule)
-    module.load_state_dict(load_checkpoint_file(tmp_path / "checkpoint.pt")["reward"])
+    restore_reward_state(module, load_checkpoint_file(tmp_path / "checkpoint.pt"))
     ck = load_checkpoint_file(tmp_path / "checkpoint.pt")
     assert int(ck["reward"]["active_index"]) == 1
     assert bool(ck["reward"]["stages.0.scale_fixed"]) and bool(ck["reward"]["stages.1.scale_fixed"])

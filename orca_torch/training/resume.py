@@ -32,7 +32,8 @@ from orca_torch.training.config import (
 if TYPE_CHECKING:
     from orca_torch.training.loop import Run
 
-__all__ = ["load_checkpoint", "prepare_config", "resolve_config", "save_checkpoint"]
+__all__ = ["load_checkpoint", "prepare_config", "resolve_config", "restore_reward_state",
+           "save_checkpoint"]
 
 
 def prepare_config(cfg: TrainConfig, *, resume: bool = False,
@@ -175,10 +176,16 @@ def save_checkpoint(run: Run) -> None:
             shutil.rmtree(old, ignore_errors=True)
 
 
-def _load_reward_state(reward, state: dict, fixed: list[str] | None, path: Path) -> None:
-    """The reward's entries from a checkpoint: all of them (a checkpoint of an earlier
-    version), or those a run changes (``fixed`` names the others, which ``reward.pt`` gave
-    the module at setup)."""
+def restore_reward_state(reward, ck: dict) -> None:
+    """Gives ``reward`` its entries from a loaded checkpoint ``ck``: all of them (a
+    checkpoint of an earlier version), or those a run changes (``ck["reward_fixed"]`` names
+    the others: the module has them from ``reward.pt``, e.g. through
+    :func:`~orca_torch.training.build.rebuild_reward` or a resume's setup).
+
+    Raises:
+        RuntimeError: the checkpoint's entries are not this reward's.
+    """
+    state, fixed = ck["reward"], ck.get("reward_fixed")
     if fixed is None:
         reward.load_state_dict(state)
         return
@@ -211,7 +218,7 @@ def load_checkpoint(run: Run, ck: dict | None = None) -> None:
                 rb_state = {**rb_state, "_storage": _tensors_to(rb_state["_storage"], device)}
             run.rb.load_state_dict(rb_state)
         if run.reward is not None:
-            _load_reward_state(run.reward, ck["reward"], ck.get("reward_fixed"), path)
+            restore_reward_state(run.reward, ck)
         if run.gaifo is not None:
             run.gaifo.load_state_dict(ck["gaifo"])
         run.state = ck["state"]
