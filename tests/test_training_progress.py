@@ -91,6 +91,41 @@ def test_the_eta_is_estimated_during_the_first_updates_and_before_an_evaluation(
         progress.bar.close()
 
 
+def test_the_final_evaluation_says_so_and_counts_down():
+    """A run whose every batch had updates (no warm-up timed) and whose only evaluation is
+    the final one: the bar says it is the final evaluation and estimates it from the steps'
+    collection time, then from its own episodes, counting down; never "ETA > 00:00"."""
+    from orca_torch.training import progress as module
+
+    assert module._eta_text(0.0, ["evaluations"]) == "ETA unknown (evaluations not timed yet)"
+    cfg = _cfg("unused", steps=500, eval_every=10_000, eval_episodes=10, progress_bar=True)
+    state = {"step": 0, "next_eval": 10_000}
+    progress = module._Progress(cfg, state, random_steps=0)
+    now = [0.0]
+    progress.clock = lambda: now[0]
+    try:
+        for _ in range(4):
+            state["step"] += 125
+            progress.collected(125, 1.25)  # 0.01 s a step to collect
+            progress.timed_steps(125, 5.0, updated=True)
+        progress.evaluating(1, 10)
+        text = progress.bar.postfix
+        assert "evaluating 1/10 episodes (the final evaluation)" in text, text
+        # 10 episodes of 125 steps at 0.01 s
+        assert "ETA ~00:12 (evaluations estimated)" in text and "ETA >" not in text, text
+        now[0] = 7.0
+        progress.evaluating(2, 10)  # the first episode took 7 s: 9 to go
+        assert "ETA ~01:03" in progress.bar.postfix, progress.bar.postfix
+        now[0] = 35.0
+        progress.evaluating(6, 10)
+        assert "evaluating 6/10 episodes (the final evaluation), ETA ~00:35" in (
+            progress.bar.postfix), progress.bar.postfix
+        progress.evaluated({"success_rate": 1.0, "norm_return": 0.5}, 70.0)
+        assert "ETA 00:00, succ 1.00 norm 0.50" in progress.bar.postfix
+    finally:
+        progress.bar.close()
+
+
 def test_torchrl_log_lines_go_above_the_bar():
     """torchrl's logger (coloured lines on its own stream, which land inside the bar) writes
     through tqdm.write, plain, on the same stream while the bar is shown; then it is back."""

@@ -479,7 +479,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
                         progress.show("relabelling the episode (the sequence reward)"
                                       if run.reward is not None else None)
                         n = collect(run, batch)
-                        progress.collected(n)
+                        progress.collected(n, time.monotonic() - t_batch)
                         state["segment_batches"] = state.get("segment_batches", 0) + 1
                         updates = state["updates"]
                         update(run, n, on_update=progress.updating)

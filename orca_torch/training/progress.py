@@ -52,12 +52,15 @@ def _eta(*, warmup_left: int, update_left: int, evals_left: int, warmup_s: float
 
 def _eta_text(seconds: float, unknown: list[str], guessed: list[str] = ()) -> str:
     """:func:`_eta` for a progress bar: ``"ETA 12:30"``; ``"ETA unknown (...)"`` before any
-    update was timed (warm-up steps say nothing of the steps after); ``"ETA > 12:30 (...)"``
-    while a part is not timed yet; ``guessed`` parts are estimated, not yet measured."""
+    update was timed (warm-up steps say nothing of the steps after) and while nothing left
+    is timed (never ``"ETA > 00:00"``); ``"ETA > 12:30 (...)"`` while a part is not timed
+    yet; ``guessed`` parts are estimated, not yet measured."""
     from tqdm import tqdm
 
     if "updates" in unknown:
         return "ETA unknown (no update timed yet)"
+    if unknown and seconds < 1:
+        return f"ETA unknown ({' and '.join(unknown)} not timed yet)"
     if unknown:
         return f"ETA > {tqdm.format_interval(seconds)} ({' and '.join(unknown)} not timed yet)"
     if guessed:
@@ -68,7 +71,10 @@ def _eta_text(seconds: float, unknown: list[str], guessed: list[str] = ()) -> st
 class _Progress:
     """A run's tqdm bar: env steps, what the run is doing (warm-up, updates, evaluation
     episodes, a checkpoint), the last evaluation, and an ETA (:func:`_eta`) from the times
-    this call measured: warm-up steps, steps with updates and evaluations, each apart."""
+    this call measured: warm-up steps, steps with updates and evaluations, each apart.
+    Before an evaluation is timed, one is estimated from the steps' collection time (an
+    evaluation step is an env step without an update); during one, from its episodes so
+    far, so the ETA counts down while it runs."""
 
     def __init__(self, cfg: TrainConfig, state: dict[str, Any], random_steps: int):
         from tqdm.auto import tqdm
@@ -88,6 +94,9 @@ class _Progress:
         self.timed_count = state["step"]  # steps whose time is in self.timed
         self._burst: tuple[float, int] | None = None  # (time of the first update, its i)
         self._per_update: float | None = None  # measured in the first burst of updates
+        self._collect = [0.0, 0]  # seconds and steps of collection (env steps, relabelling)
+        # the evaluation running now: (clock at episode i0's start, i0, episode now, episodes)
+        self._eval: tuple[float, int, int, int] | None = None
         self.clock = time.monotonic
         from orca_torch.tasks import task_spec
 
@@ -103,21 +112,39 @@ class _Progress:
         warmup_left = min(max(self.random_steps - step, 0), left)
         warmup_s, update_s, eval_s = (self._each(n) for n in ("warm-up", "updates",
                                                               "evaluations"))
+        seconds, count = self._collect
+        step_s = seconds / count if count else warmup_s  # a step's collection
         guessed = []
         if update_s is None and self._per_update is not None:
-            # the first burst of updates, timed as it goes: a step's collection (as in the
-            # warm-up) and its share of updates
+            # the first burst of updates, timed as it goes: a step's collection and its share
+            # of updates
             every = max(1, _update_every(cfg))
-            update_s = (warmup_s or 0.0) + self._per_update / every
+            update_s = (step_s or 0.0) + self._per_update / every
             guessed.append("updates")
-        if eval_s is None and warmup_s is not None:  # an evaluation step costs about a
-            eval_s = self._eval_steps * warmup_s      # warm-up step (no update)
+        evals_left = _evals_left(step, self.state["next_eval"], cfg.eval_every, cfg.steps,
+                                 final_done=self.final_done)
+        if self._eval is not None:  # the evaluation running now is counted apart
+            t0, i0, i, episodes = self._eval
+            elapsed, done = self.clock() - t0, i - i0  # episodes done since t0
+            evals_left = max(evals_left - 1, 0)
+            if done and eval_s is None:  # its episodes so far: what an evaluation costs
+                eval_s = elapsed / done * episodes
+                guessed.append("evaluations")
+        if eval_s is None and step_s is not None:  # an evaluation step costs about a
+            eval_s = self._eval_steps * step_s      # collected step (no update)
             guessed.append("evaluations")
-        return _eta_text(*_eta(
-            warmup_left=warmup_left, update_left=left - warmup_left,
-            evals_left=_evals_left(step, self.state["next_eval"], cfg.eval_every, cfg.steps,
-                                   final_done=self.final_done),
-            warmup_s=warmup_s, update_s=update_s, eval_s=eval_s), guessed)
+        seconds, unknown = _eta(warmup_left=warmup_left, update_left=left - warmup_left,
+                                evals_left=evals_left, warmup_s=warmup_s, update_s=update_s,
+                                eval_s=eval_s)
+        now_left = 0.0
+        if self._eval is not None:
+            if done:  # the rest of it at the rate of its own episodes
+                now_left = (episodes - i + 1) * elapsed / done
+            elif eval_s is not None:
+                now_left = max(eval_s - elapsed, 0.0)
+            else:
+                unknown = sorted(set(unknown) | {"evaluations"})
+        return _eta_text(seconds + now_left, unknown, guessed)
 
     def show(self, doing: str | None = None, *, every: float = 0.0) -> None:
         """Redraws the postfix (at most once in ``every`` seconds)."""
@@ -129,8 +156,12 @@ class _Progress:
                      else "training")
         self.bar.set_postfix_str(", ".join(p for p in (doing, self.eta(), self.last_eval) if p))
 
-    def collected(self, n: int) -> None:
-        """``n`` more steps are collected (the bar counts them now, before their updates)."""
+    def collected(self, n: int, seconds: float | None = None) -> None:
+        """``n`` more steps are collected (the bar counts them now, before their updates),
+        in ``seconds`` (env steps and relabelling; None: not timed)."""
+        if seconds is not None:
+            self._collect[0] += seconds
+            self._collect[1] += n
         self.step += n
         self.bar.update(n)
         self.show()
@@ -149,6 +180,7 @@ class _Progress:
         entry = self.timed["evaluations"]
         entry[0] += seconds
         entry[1] += 1
+        self._eval = None
         self.final_done = self.step >= self.cfg.steps
         self.last_eval = f"succ {row['success_rate']:.2f} norm {row['norm_return']:.2f}"
         self.show()
@@ -163,7 +195,14 @@ class _Progress:
         self.show(f"update {i}/{k}", every=0.5)
 
     def evaluating(self, i: int, episodes: int) -> None:
-        self.show(f"evaluating {i}/{episodes} episodes")
+        """Episode ``i`` (from 1) of an evaluation of ``episodes`` starts."""
+        now = self.clock()
+        if self._eval is None or i == 1 or i < self._eval[2]:
+            self._eval = (now, i, i, episodes)
+        else:
+            self._eval = (*self._eval[:2], i, episodes)
+        final = " (the final evaluation)" if self.step >= self.cfg.steps else ""
+        self.show(f"evaluating {i}/{episodes} episodes{final}")
 
 
 def _update_every(cfg: TrainConfig) -> int:
