@@ -90,6 +90,26 @@ def _cli(argv):
     return args.func(args)
 
 
+def test_cli_collect_says_it_stopped_at_success(tmp_path, capsys):
+    """A Metaworld demo stops once success has held (the protocol's trim): the bar ends at
+    the steps taken, saying why, and the line says how many frames were kept of how many."""
+    pytest.importorskip("metaworld")
+    out = tmp_path / "demos"
+    assert _cli(["demos", "collect", "--task", "door-close-v3", "--out", str(out)]) == 0
+    from orca_torch.tasks.metaworld import success_hold_steps
+
+    demo = load_demo(out / "door-close-v3_seed0.pt")
+    frames, hold = demo.batch_size[0], success_hold_steps(125)
+    first = int(demo.get("success").float().argmax())
+    assert frames < 126 and frames - first == hold
+    captured = capsys.readouterr()
+    assert f"{frames - 1}/{frames - 1}" in captured.err  # not "45/125"
+    assert f"stopped at success (held {hold} steps)" in captured.err
+    assert (f"stopped at success: {frames} frames kept of a full episode's 126 (first "
+            f"success at frame {first}, held {hold} steps: the protocol's trim)"
+            ) in captured.out + captured.err
+
+
 def test_cli_collect_misalign_show(tmp_path, capsys):
     out = tmp_path / "demos"
     assert _cli(["demos", "collect", "--task", "humanoid-bow", "--out", str(out)]) == 0

@@ -54,15 +54,16 @@ def _collect(args: argparse.Namespace) -> int:
         )
         path = save_demo(demo, targets[task, seed], overwrite=args.overwrite)
         success = demo.get("success")
-        first = int(success.float().argmax())
+        frames, first = demo.batch_size[0], int(success.float().argmax())
         horizon = demo_meta(demo).get("horizon")
-        ended = (f", ended once success had held {demo.batch_size[0] - 1 - first} steps (the "
-                 f"protocol's trim; horizon {horizon})"
-                 if horizon and demo.batch_size[0] - 1 < horizon and bool(success[-1]) else "")
-        tqdm.write(
-            f"{path}: {demo.batch_size[0]} frames, first success at frame {first}{ended}, "
-            f"{time.perf_counter() - start:.1f} s{_preview_note(path, demo)}"
-        )
+        if horizon and frames - 1 < horizon and bool(success[-1]):
+            what = (f"stopped at success: {frames} frames kept of a full episode's "
+                    f"{horizon + 1} (first success at frame {first}, held {frames - first} "
+                    f"steps: the protocol's trim)")
+        else:
+            what = f"{frames} frames, first success at frame {first}"
+        tqdm.write(f"{path}: {what}, {time.perf_counter() - start:.1f} s"
+                   f"{_preview_note(path, demo)}")
     return 0
 
 

@@ -464,7 +464,11 @@ def collect_metaworld_demo(
                     frames.append(obs["pixels"])
                 succeeded_once |= successes[-1]
                 run = run + 1 if successes[-1] else 0
-                if (run >= hold and not full_episode) or terminated or truncated:
+                if run >= hold and not full_episode:  # the bar ends here, and says why
+                    bar.total = bar.n
+                    bar.set_postfix_str(f"stopped at success (held {hold} steps)")
+                    break
+                if terminated or truncated:
                     break
             bar.close()
             if run >= hold or (full_episode and succeeded_once and successes[-1]):
