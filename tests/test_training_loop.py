@@ -145,6 +145,106 @@ def test_resume_errors_say_what_to_do(tmp_path, capsys):
     assert code == 1 and "point --out at the run's directory, or drop --resume" in err
 
 
+def test_a_run_stopped_before_its_first_segment_ends_resumes_exactly(straight_run, tmp_path,
+                                                                     monkeypatch):
+    """A run writes a checkpoint before its first step: one stopped at its first batch (here
+    Ctrl-C) resumes with --resume and ends exactly as the uninterrupted run."""
+    from orca_torch.training import loop
+
+    def interrupted(run, batch):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(loop, "collect", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train(_cfg(tmp_path))
+    ck = load_checkpoint_file(tmp_path / "checkpoint.pt")
+    assert (ck["state"]["step"], ck["state"]["segment"], ck["rb"]["_storage"]["_len"]) == (
+        0, 0, 0)
+    monkeypatch.undo()
+    train(_cfg(tmp_path), resume=True)
+    out, _ = straight_run
+    _same_checkpoints(out, tmp_path)
+    rows = [[{k: v for k, v in r.items() if k not in MACHINE_FIELDS}
+             for r in read_log(run / "log.csv")] for run in (out, tmp_path)]
+    assert rows[0] == rows[1]
+
+
+def test_kill_pid_of_a_run_closes_it_and_says_how_to_resume(tmp_path):
+    """``kill PID`` (SIGTERM) of ``orca-torch train`` after its first checkpoint (written
+    before the first step) exits 143 through Python: its lock is released, no "leaked
+    semaphore" warning (multiprocessing's resource tracker gives one for a process killed
+    outright) and the last line says how to go on."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(root) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    run = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "orca_torch", "train", "--task", "door-close-v3", "--fast",
+         "--steps", "5000", "--eval-episodes", "1", "--threads", "1", "--agent-opt",
+         "random_steps=125", "--agent-opt", "hidden=32", "--agent-opt", "batch_size=32",
+         "--out", str(run)], cwd=tmp_path, env=env, stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while not (run / "checkpoint.pt").exists():
+            assert proc.poll() is None, proc.stderr.read()
+            assert time.monotonic() < deadline, "no checkpoint in 240 s"
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert "leaked semaphore" not in err, err
+    assert not (run / "run.lock").exists()
+    assert err.rstrip().endswith(f"go on from there with 'orca-torch train --resume --out "
+                                 f"{run}'."), err[-2000:]
+
+
+def test_an_empty_on_disk_buffer_is_checkpointed_without_a_dump(tmp_path):
+    """The first checkpoint of a pixel run (DrQ-v2's on-disk buffer, still empty: torchrl
+    cannot dump one) names no buffer folder, and loads back into an empty buffer."""
+    import time
+    from types import SimpleNamespace
+
+    from orca_torch.agents.drqv2 import DrQv2Config
+    from orca_torch.training.loop import build_replay_buffer
+    from orca_torch.training.resume import load_checkpoint, save_checkpoint
+
+    agent = SimpleNamespace(config=DrQv2Config(buffer_size=50, batch_size=4), n_step=3,
+                            uses_pixels=True, state_dict=dict, optim_state_dict=dict,
+                            load_state_dict=lambda sd: None,
+                            load_optim_state_dict=lambda sd: None)
+    cfg = TrainConfig(agent="drqv2", steps=40)
+    rb, _ = build_replay_buffer(cfg, agent, None, None, tmp_path, horizon=6)
+    run = SimpleNamespace(run_dir=tmp_path, rb=rb, agent=agent, reward=None, gaifo=None,
+                          state={"step": 0, "t0": time.time()}, train_stats={})
+    save_checkpoint(run)
+    ck = load_checkpoint_file(tmp_path / "checkpoint.pt")
+    assert ck["rb_dir"] is None and not list(tmp_path.glob("buffer-*.ckpt"))
+    again, _ = build_replay_buffer(cfg, agent, None, None, tmp_path, horizon=6)
+    resumed = SimpleNamespace(**{**vars(run), "rb": again, "state": {}})
+    load_checkpoint(resumed, ck)
+    assert len(again) == 0 and resumed.state["step"] == 0
+    T = 6
+    done = torch.zeros(T, 1, dtype=torch.bool)
+    done[-1] = True
+    again.extend(TensorDict({
+        "pixels": torch.zeros(T, 8, 8, 9, dtype=torch.uint8),
+        "next": {"pixels": torch.zeros(T, 8, 8, 9, dtype=torch.uint8),
+                 "reward": torch.randn(T, 1), "done": done, "terminated": done.clone()},
+    }, [T]))
+    assert len(again) == T  # the resumed buffer fills on disk
+    assert any((tmp_path / "buffer").iterdir())
+
+
 def test_a_checkpoint_by_wall_time_inside_a_segment_resumes_exactly(straight_run, tmp_path):
     """--checkpoint-minutes (here: after every episode) writes checkpoints inside a segment;
     a run stopped at one (step 375, one episode into its second segment) and resumed ends

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 
 def _check(fn, *args, **kwargs):
@@ -43,9 +44,32 @@ def _train(args: argparse.Namespace) -> int:
             raise UsageError(str(err)) from None
         _check(cfg.check_steps)  # with the saved run's warm-up
     print(plan(cfg), flush=True)
-    result = train(cfg, resume=args.resume, overwrite=args.overwrite)
+    from orca_torch.training.launch import _sigterm_as_exit
+
+    try:
+        # SIGTERM (kill PID) exits through Python like Ctrl-C: the run's finally blocks
+        # close its collector, envs, logger and lock, and multiprocessing unregisters the
+        # replay buffer's and tqdm's semaphores (killed outright, the process leaves its
+        # resource tracker to warn of "leaked semaphore objects")
+        with _sigterm_as_exit():
+            result = train(cfg, resume=args.resume, overwrite=args.overwrite)
+    except (KeyboardInterrupt, SystemExit):
+        print(_stopped_message(cfg), file=sys.stderr, flush=True)
+        raise
     print(json.dumps({k: v for k, v in result.items() if k != "config"}, indent=1))
     return 0
+
+
+def _stopped_message(cfg) -> str:
+    """What a stopped ``train`` says of its run directory: how to go on from there."""
+    from pathlib import Path
+
+    run_dir = Path(cfg.run_dir)
+    if (run_dir / "checkpoint.pt").exists():
+        return (f"orca-torch train: stopped; {run_dir} holds its last checkpoint: go on from "
+                f"there with 'orca-torch train --resume --out {run_dir}'.")
+    return (f"orca-torch train: stopped before its first checkpoint (during setup): nothing "
+            f"to resume in {run_dir}; start it again with --overwrite.")
 
 
 # measured on a 2-core CPU (README, "Training"): the paper's SAC update on one thread

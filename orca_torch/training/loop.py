@@ -410,9 +410,10 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
           overwrite: bool = False) -> dict:
     """Trains an agent from the demos with the configured reward; returns the final metrics.
 
-    A checkpoint is written at the end of each segment (``checkpoint_every`` steps) and,
-    within one, after an episode batch once ``checkpoint_minutes`` have passed since the
-    last. Such a checkpoint records the batches already taken in the segment; a resume
+    A checkpoint is written before the first step of a new run (so a run stopped early
+    resumes), at the end of each segment (``checkpoint_every`` steps) and, within one,
+    after an episode batch once ``checkpoint_minutes`` have passed since the last (only
+    those two count for ``stop_after_checkpoints``). Such a checkpoint records the batches already taken in the segment; a resume
     builds the segment's envs again and resets them that many times (the scenes those
     batches drew), so the run goes on as if never stopped.
 
@@ -452,6 +453,9 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
         return stop_after_checkpoints is not None and checkpoints >= stop_after_checkpoints
 
     try:
+        if not resume:  # a run stopped before its first segment ends can still --resume
+            progress.show("saving the first checkpoint (step 0)")
+            save_checkpoint(run)
         with _torchrl_logs_above(progress.bar):
             while state["step"] < cfg.steps and not stop:
                 taken = state.get("segment_batches", 0)  # >0: resumed inside the segment

@@ -86,9 +86,10 @@ def _no_checkpoint_message(run_dir: Path, cfg: TrainConfig) -> str:
     if _timed_checkpoints(cfg):
         when += f" or {cfg.checkpoint_minutes:g} minutes"
     return (
-        f"--resume: the run in {run_dir} left no checkpoint yet (no checkpoint.pt; one is "
-        f"written {when}), so there is nothing to resume: start it again with --overwrite "
-        f"(drop --resume), or point --out at the run you meant."
+        f"--resume: the run in {run_dir} left no checkpoint yet (no checkpoint.pt; the first "
+        f"is written when setup ends, then {when}: it stopped during setup), so there is "
+        f"nothing to resume: start it again with --overwrite (drop --resume), or point --out "
+        f"at the run you meant."
     )
 
 
@@ -130,10 +131,12 @@ def save_checkpoint(run: Run) -> None:
     """Writes ``checkpoint.pt`` atomically. An on-disk buffer is dumped first into a folder
     named after the step (``buffer-<step>.ckpt``) that the checkpoint names, so a kill
     between the two leaves the previous checkpoint with its own buffer; older folders are
-    removed once the checkpoint is in place."""
+    removed once the checkpoint is in place. An empty on-disk buffer (the checkpoint a run
+    writes before its first step) is not dumped (torchrl cannot dump one): the checkpoint
+    holds its (empty) state like a buffer in memory, and names no folder."""
     state = run.state
     state["wall"] = time.time() - state["t0"]
-    uses_disk = isinstance(run.rb.storage, LazyMemmapStorage)
+    uses_disk = isinstance(run.rb.storage, LazyMemmapStorage) and len(run.rb) > 0
     rb_dir = f"buffer-{state['step']:010d}.ckpt" if uses_disk else None
     if uses_disk:
         dump_replay_buffer(run.rb, run.run_dir / rb_dir)
