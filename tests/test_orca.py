@@ -4,6 +4,7 @@ streaming, log space, smooth variant and gradients."""
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -516,11 +517,14 @@ def test_tau_that_requires_grad_gets_its_gradient(backend, smooth):
     r = orca_rewards(cost, tau=tau, smooth=smooth, backend=backend).sum()
     (g,) = torch.autograd.grad(r, tau)
     assert g.abs() > 0
-    # streaming too
+    # streaming too, without torch's "Converting a tensor with requires_grad=True to a
+    # scalar" warning (the state's check reads a detached maximum; issue 42)
     state, total = None, 0.0
-    for t in range(5):
-        r_t, state = orca_stream_step(state, cost[:, t], tau=tau, smooth=smooth, log=True)
-        total = total + r_t.sum()
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message="Converting a tensor with requires_grad")
+        for t in range(5):
+            r_t, state = orca_stream_step(state, cost[:, t], tau=tau, smooth=smooth, log=True)
+            total = total + r_t.sum()
     (gs,) = torch.autograd.grad(total, tau)
     (go,) = torch.autograd.grad(
         orca_rewards(cost, tau=tau, smooth=smooth, log=True, backend="torch").sum(), tau
