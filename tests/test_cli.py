@@ -508,6 +508,26 @@ def test_plot_names_its_file_after_the_runs_and_shows_a_single_evaluation(tmp_pa
 
 
 
+def test_an_episode_plot_is_named_after_the_run_below_the_folder_given(straight_run, tmp_path,
+                                                                        capsys):
+    """A run's episode plot is named after its folders below the one given to plot (a
+    sweep's task_reward_seed), never after the folders above it (issue 42)."""
+    pytest.importorskip("matplotlib")
+    import shutil
+
+    from orca_torch.cli import main
+
+    out, _ = straight_run
+    sweep = tmp_path / "user" / "runs" / "sweep"
+    shutil.copytree(out, sweep / "door-close-v3" / "orca" / "seed0")
+    assert main(["plot", str(sweep), "--out", str(tmp_path / "plots")]) == 0
+    text = capsys.readouterr().out
+    assert f"wrote {tmp_path / 'plots' / 'episode_door-close-v3_orca_seed0.png'}" in text, text
+    assert main(["plot", str(sweep / "door-close-v3" / "orca" / "seed0"), "--out",
+                 str(tmp_path / "one")]) == 0
+    assert f"wrote {tmp_path / 'one' / 'episode_seed0.png'}" in capsys.readouterr().out
+
+
 def test_train_says_what_the_paper_defaults_cost_on_a_cpu(monkeypatch):
     """The default run is the paper's 1M-step, 2x1024 SAC: on a CPU the plan line says how
     long that takes and which setting README's CPU runs use; --fast runs get an estimate
