@@ -528,6 +528,18 @@ def test_an_episode_plot_is_named_after_the_run_below_the_folder_given(straight_
     assert f"wrote {tmp_path / 'one' / 'episode_seed0.png'}" in capsys.readouterr().out
 
 
+def test_train_runs_one_torch_thread_on_a_cpu_unless_told():
+    """On a loaded machine two threads made updates ten times slower (issue 42): a CPU run
+    uses one unless --threads says otherwise; on CUDA torch keeps its default."""
+    import argparse
+
+    assert TrainConfig(device="cpu").torch_threads == 1
+    assert TrainConfig(device="cpu", threads=2).torch_threads == 2
+    p = argparse.ArgumentParser()
+    add_config_arguments(p)
+    assert config_from_args(p.parse_args(["--device", "cpu"]))[0].torch_threads == 1
+
+
 def test_train_says_what_the_paper_defaults_cost_on_a_cpu(monkeypatch):
     """The default run is the paper's 1M-step, 2x1024 SAC: on a CPU the plan line says how
     long that takes and which setting README's CPU runs use; --fast runs get an estimate
