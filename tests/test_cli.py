@@ -563,6 +563,17 @@ def test_train_says_what_the_paper_defaults_cost_on_a_cpu(monkeypatch):
     assert "\n" not in train_cli.plan(TrainConfig(fast=True, steps=50_000))
 
 
+def test_the_plan_warns_of_a_one_point_curve():
+    """--eval-every stays at 10000 for a 2500-step run: the plan line says the curve has one
+    point and which --eval-every gives five (issue 42)."""
+    from orca_torch.training import cli as train_cli
+
+    short = train_cli.plan(TrainConfig(fast=True, steps=2500))
+    assert ("note: --eval-every 10000 gives 1 evaluation in 2,500 steps (a curve of 1 point); "
+            "pass e.g. --eval-every 500 for five.") in short
+    assert "note:" not in train_cli.plan(TrainConfig(fast=True, steps=2500, eval_every=500))
+
+
 def test_a_demo_study_exports_one_folder_per_demo_and_reports_demos_as_replicates(tmp_path):
     """--export-by demo: runs that differ by demo seed land in demo<k>/ folders, the report
     says its statistics are over demos, two runs of one demo are refused, and a tree that

@@ -91,6 +91,21 @@ def test_missing_compiler_warning_says_how_to_get_one(fresh_native, monkeypatch)
     assert "slower" in message
 
 
+def test_the_first_compile_says_so_on_stderr(fresh_native, monkeypatch, capsys):
+    """The first use compiles the kernels, which took minutes on a loaded machine in
+    silence (issue 42): it says so, once, where the cache is (the compiler stubbed here)."""
+    calls = []
+    monkeypatch.setattr(_native, "_compile",
+                        lambda cc, flags, target: calls.append(flags) or "stubbed")
+    monkeypatch.setattr(_native, "_compiler", lambda: "cc")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert _native._load() is None
+    err = capsys.readouterr().err
+    assert calls and err.count("orca_torch: compiling the C kernels for this CPU (first use; "
+                               f"cached in {fresh_native / 'cache'})") == 1, err
+
+
 def test_a_compile_error_is_quoted_by_its_error_line(fresh_native, monkeypatch):
     broken = fresh_native / "csrc"
     shutil.copytree(CSRC, broken)
