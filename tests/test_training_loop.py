@@ -208,6 +208,19 @@ def test_kill_pid_of_a_run_closes_it_and_says_how_to_resume(tmp_path):
                                  f"{run}'."), err[-2000:]
 
 
+def test_a_stopped_train_says_what_its_directory_allows(tmp_path):
+    from orca_torch.training.cli import _stopped_message
+
+    cfg = _cfg(tmp_path / "run")
+    assert "start it again with the same command" in _stopped_message(cfg)
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "config.json").write_text("{}")
+    assert "nothing to resume" in _stopped_message(cfg) and "--overwrite" in (
+        _stopped_message(cfg))
+    (tmp_path / "run" / "checkpoint.pt").write_bytes(b"")
+    assert f"'orca-torch train --resume --out {tmp_path / 'run'}'" in _stopped_message(cfg)
+
+
 def test_an_empty_on_disk_buffer_is_checkpointed_without_a_dump(tmp_path):
     """The first checkpoint of a pixel run (DrQ-v2's on-disk buffer, still empty: torchrl
     cannot dump one) names no buffer folder, and loads back into an empty buffer."""

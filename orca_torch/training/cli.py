@@ -68,8 +68,11 @@ def _stopped_message(cfg) -> str:
     if (run_dir / "checkpoint.pt").exists():
         return (f"orca-torch train: stopped; {run_dir} holds its last checkpoint: go on from "
                 f"there with 'orca-torch train --resume --out {run_dir}'.")
-    return (f"orca-torch train: stopped before its first checkpoint (during setup): nothing "
-            f"to resume in {run_dir}; start it again with --overwrite.")
+    if (run_dir / "config.json").exists():
+        return (f"orca-torch train: stopped before its first checkpoint (during setup): "
+                f"nothing to resume in {run_dir}; start it again with --overwrite.")
+    return (f"orca-torch train: stopped during setup, before {run_dir} held a run: start "
+            f"it again with the same command.")
 
 
 # measured on a 2-core CPU (README, "Training"): the paper's SAC update on one thread
