@@ -413,9 +413,9 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
     A checkpoint is written before the first step of a new run (so a run stopped early
     resumes), at the end of each segment (``checkpoint_every`` steps) and, within one,
     after an episode batch once ``checkpoint_minutes`` have passed since the last (only
-    those two count for ``stop_after_checkpoints``). Such a checkpoint records the batches already taken in the segment; a resume
-    builds the segment's envs again and resets them that many times (the scenes those
-    batches drew), so the run goes on as if never stopped.
+    those two count for ``stop_after_checkpoints``). Such a checkpoint records the batches
+    already taken in the segment; a resume builds the segment's envs again and resets them
+    that many times (the scenes those batches drew), so the run goes on as if never stopped.
 
     Args:
         cfg: the run's configuration.
