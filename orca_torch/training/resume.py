@@ -87,9 +87,8 @@ def _no_checkpoint_message(run_dir: Path, cfg: TrainConfig) -> str:
         when += f" or {cfg.checkpoint_minutes:g} minutes"
     return (
         f"--resume: the run in {run_dir} left no checkpoint yet (no checkpoint.pt; the first "
-        f"is written when setup ends, then {when}: it stopped during setup), so there is "
-        f"nothing to resume: start it again with --overwrite (drop --resume), or point --out "
-        f"at the run you meant."
+        f"is written when setup ends, then {when}), so there is nothing to resume: start it "
+        f"again with --overwrite (drop --resume), or point --out at the run you meant."
     )
 
 
