@@ -508,6 +508,38 @@ def test_plot_names_its_file_after_the_runs_and_shows_a_single_evaluation(tmp_pa
 
 
 
+def test_an_episode_plot_is_named_after_the_run_below_the_folder_given(straight_run, tmp_path,
+                                                                        capsys):
+    """A run's episode plot is named after its folders below the one given to plot (a
+    sweep's task_reward_seed), never after the folders above it (issue 42)."""
+    pytest.importorskip("matplotlib")
+    import shutil
+
+    from orca_torch.cli import main
+
+    out, _ = straight_run
+    sweep = tmp_path / "user" / "runs" / "sweep"
+    shutil.copytree(out, sweep / "door-close-v3" / "orca" / "seed0")
+    assert main(["plot", str(sweep), "--out", str(tmp_path / "plots")]) == 0
+    text = capsys.readouterr().out
+    assert f"wrote {tmp_path / 'plots' / 'episode_door-close-v3_orca_seed0.png'}" in text, text
+    assert main(["plot", str(sweep / "door-close-v3" / "orca" / "seed0"), "--out",
+                 str(tmp_path / "one")]) == 0
+    assert f"wrote {tmp_path / 'one' / 'episode_seed0.png'}" in capsys.readouterr().out
+
+
+def test_train_runs_one_torch_thread_on_a_cpu_unless_told():
+    """On a loaded machine two threads made updates ten times slower (issue 42): a CPU run
+    uses one unless --threads says otherwise; on CUDA torch keeps its default."""
+    import argparse
+
+    assert TrainConfig(device="cpu").torch_threads == 1
+    assert TrainConfig(device="cpu", threads=2).torch_threads == 2
+    p = argparse.ArgumentParser()
+    add_config_arguments(p)
+    assert config_from_args(p.parse_args(["--device", "cpu"]))[0].torch_threads == 1
+
+
 def test_train_says_what_the_paper_defaults_cost_on_a_cpu(monkeypatch):
     """The default run is the paper's 1M-step, 2x1024 SAC: on a CPU the plan line says how
     long that takes and which setting README's CPU runs use; --fast runs get an estimate
@@ -529,6 +561,17 @@ def test_train_says_what_the_paper_defaults_cost_on_a_cpu(monkeypatch):
     monkeypatch.setattr(train_cli, "torch_cuda", lambda: True)
     assert "\n" not in train_cli.plan(TrainConfig(reward="gaifo"))
     assert "\n" not in train_cli.plan(TrainConfig(fast=True, steps=50_000))
+
+
+def test_the_plan_warns_of_a_one_point_curve():
+    """--eval-every stays at 10000 for a 2500-step run: the plan line says the curve has one
+    point and which --eval-every gives five (issue 42)."""
+    from orca_torch.training import cli as train_cli
+
+    short = train_cli.plan(TrainConfig(fast=True, steps=2500))
+    assert ("note: --eval-every 10000 gives 1 evaluation in 2,500 steps (a curve of 1 point); "
+            "pass e.g. --eval-every 500 for five.") in short
+    assert "note:" not in train_cli.plan(TrainConfig(fast=True, steps=2500, eval_every=500))
 
 
 def test_a_demo_study_exports_one_folder_per_demo_and_reports_demos_as_replicates(tmp_path):

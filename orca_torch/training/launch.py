@@ -150,7 +150,7 @@ def _run_local(fn, jobs, emit, jobs_at_once: int, fresh_worker: bool) -> None:
         if sys.version_info < (3, 11):
             raise ValueError("fresh_worker=True with launcher='local' needs Python 3.11+.")
         kwargs["max_tasks_per_child"] = 1
-    with _sigterm_as_exit(), ProcessPoolExecutor(**kwargs) as pool:
+    with sigterm_as_exit(), ProcessPoolExecutor(**kwargs) as pool:
         futures: dict[Future, int] = {}
         try:
             for i, job in enumerate(jobs):
@@ -176,7 +176,7 @@ def _run_local(fn, jobs, emit, jobs_at_once: int, fresh_worker: bool) -> None:
 
 
 @contextlib.contextmanager
-def _sigterm_as_exit():
+def sigterm_as_exit():
     """SIGTERM (``kill PID``) raises SystemExit in the main thread, so the pool's workers
     are stopped with it instead of running on, orphaned. Signals reach only the main
     thread: a launch from another thread keeps the process's own SIGTERM handling."""
