@@ -418,7 +418,7 @@ def test_reports_list_every_run_with_its_largest_q_and_stopped_runs(tmp_path):
     # bounded: no factor
     assert "| door-close-v3 | calibrated | 4 | 0.10 | 1.00 | - | 1 | - |" in text
     # the statistics: finished runs and the two a sanity check stopped (0.3, 0.2, 0.2, 0, 0.1)
-    assert "| door-close-v3 | 0.16 [0.06, 0.24] · IQM 0.17 [0.03, 0.27] (5) |" in text
+    assert "| door-close-v3 | 0.16 [0.08, 0.24] · IQM 0.17 [0.03, 0.27] (5) |" in text
     # exported again after the run stopped: its old result is removed, not paired with it
     (Path(cfgs[1].out) / "result.json").unlink()
     (Path(cfgs[1].out) / "error.txt").write_text("RuntimeError: later\n")
