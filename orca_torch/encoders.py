@@ -31,8 +31,8 @@ from torch import Tensor, nn
 
 from orca_torch.functional.utils import describe
 
-__all__ = ["ENCODER_NAMES", "ResNetEncoder", "ScriptedEncoder", "StateEncoder", "frames_to_chw",
-           "load_encoder"]
+__all__ = ["ENCODER_NAMES", "ResNetEncoder", "ScriptedEncoder", "StateEncoder", "frame_layout",
+           "frames_to_chw", "load_encoder"]
 
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -42,6 +42,37 @@ _MAX_STACK = 16  # at most this many stacked RGB frames are recognised along a c
 # ------------------------------------------------------------------------------- pixels
 def _is_channel_dim(size: int) -> bool:
     return size % 3 == 0 and 3 <= size <= 3 * _MAX_STACK
+
+
+def frame_layout(frames: Tensor) -> str:
+    """How :func:`frames_to_chw` reads ``frames``: ``"hwc"`` (channels last) or ``"chw"``;
+    frames it cannot read raise the ``TypeError`` / ``ValueError`` it raises, naming their
+    shape. The encoders call it on the frames they are given before encoding them in
+    batches, so that an error names the frames a user passed."""
+    if not isinstance(frames, Tensor):
+        raise TypeError(f"frames must be a torch.Tensor, got {type(frames).__name__}.")
+    if frames.dtype != torch.uint8 and not frames.dtype.is_floating_point:
+        raise TypeError(
+            f"pixel dtype not understood: frames must be uint8 (0..255) or floating point "
+            f"(0..1), got {describe(frames)}. Convert them, e.g. frames.to(torch.uint8)."
+        )
+    if frames.dim() < 3:
+        raise ValueError(
+            f"pixel layout not understood: frames need at least 3 dims, (H, W, C) or "
+            f"(C, H, W), got {describe(frames)}."
+        )
+    last_ok, first_ok = _is_channel_dim(frames.shape[-1]), _is_channel_dim(frames.shape[-3])
+    if frames.dtype == torch.uint8:
+        channels_last = last_ok or not first_ok
+    else:
+        channels_last = last_ok and not first_ok
+    if not (last_ok if channels_last else first_ok):
+        raise ValueError(
+            f"pixel layout not understood: expected (..., H, W, C) uint8 or (..., C, H, W) "
+            f"with C = 3 (RGB) or a multiple of 3 (stacked RGB frames), got "
+            f"{describe(frames)}."
+        )
+    return "hwc" if channels_last else "chw"
 
 
 def frames_to_chw(frames: Tensor, *, last_frame: bool = True) -> Tensor:
@@ -66,29 +97,7 @@ def frames_to_chw(frames: Tensor, *, last_frame: bool = True) -> Tensor:
         >>> frames_to_chw(torch.zeros(2, 5, 8, 8, 3, dtype=torch.uint8)).shape
         torch.Size([10, 3, 8, 8])
     """
-    if not isinstance(frames, Tensor):
-        raise TypeError(f"frames must be a torch.Tensor, got {type(frames).__name__}.")
-    if frames.dtype != torch.uint8 and not frames.dtype.is_floating_point:
-        raise TypeError(
-            f"pixel dtype not understood: frames must be uint8 (0..255) or floating point "
-            f"(0..1), got {describe(frames)}. Convert them, e.g. frames.to(torch.uint8)."
-        )
-    if frames.dim() < 3:
-        raise ValueError(
-            f"pixel layout not understood: frames need at least 3 dims, (H, W, C) or "
-            f"(C, H, W), got {describe(frames)}."
-        )
-    last_ok, first_ok = _is_channel_dim(frames.shape[-1]), _is_channel_dim(frames.shape[-3])
-    if frames.dtype == torch.uint8:
-        channels_last = last_ok or not first_ok
-    else:
-        channels_last = last_ok and not first_ok
-    if not (last_ok if channels_last else first_ok):
-        raise ValueError(
-            f"pixel layout not understood: expected (..., H, W, C) uint8 or (..., C, H, W) "
-            f"with C = 3 (RGB) or a multiple of 3 (stacked RGB frames), got "
-            f"{describe(frames)}."
-        )
+    channels_last = frame_layout(frames) == "hwc"
     x = frames.movedim(-1, -3) if channels_last else frames
     C = x.shape[-3]
     if C > 3:
@@ -379,12 +388,10 @@ class ResNetEncoder(nn.Module):
 
     def forward(self, frames: Tensor) -> Tensor:
         """Encodes frames ``(..., H, W, C)`` or ``(..., C, H, W)`` into ``(..., F)``."""
-        if not isinstance(frames, Tensor) or frames.dim() < 3:
-            frames_to_chw(frames)  # raises the error that says what is wrong
+        frame_layout(frames)  # (an error names the frames given, not a batch of them)
         lead = frames.shape[:-3]
         flat = frames.reshape(-1, *frames.shape[-3:])
         if flat.shape[0] == 0:
-            frames_to_chw(frames)
             raise ValueError(f"no frames to encode ({describe(frames)}).")
         param = next(self.backbone.parameters(), None)
         device = param.device if param is not None else self.mean.device
@@ -427,8 +434,7 @@ class ScriptedEncoder(nn.Module):
         return self
 
     def forward(self, frames: Tensor) -> Tensor:
-        if not isinstance(frames, Tensor) or frames.dim() < 3:
-            frames_to_chw(frames)  # raises the error that says what is wrong
+        frame_layout(frames)  # (an error names the frames given, not a batch of them)
         lead = frames.shape[:-3]
         flat = frames.reshape(-1, *frames.shape[-3:])
         if flat.shape[0] == 0:

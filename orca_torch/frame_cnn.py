@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from orca_torch.encoders import frames_to_chw
+from orca_torch.encoders import frame_layout, frames_to_chw
 from orca_torch.functional.utils import describe
 
 __all__ = [
@@ -142,8 +142,7 @@ class TrainedFrameEncoder(nn.Module):
 
     def forward(self, frames: Tensor) -> Tensor:
         """Encodes frames ``(..., H, W, 3)`` or ``(..., 3, H, W)`` into ``(..., F)``."""
-        if not isinstance(frames, Tensor) or frames.dim() < 3:
-            frames_to_chw(frames)  # raises the error that says what is wrong
+        frame_layout(frames)  # (an error names the frames given, not a batch of them)
         lead = frames.shape[:-3]
         flat = frames.reshape(-1, *frames.shape[-3:])
         if flat.shape[0] == 0:

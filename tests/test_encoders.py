@@ -3,15 +3,18 @@
 
 from __future__ import annotations
 
+import re
 import sys
 
 import pytest
 import torch
 import torch.nn.functional as F
+from hypothesis import given, settings
 from torch import nn
 
 from orca_torch import ORCAReward
-from orca_torch.encoders import ResNetEncoder, StateEncoder, frames_to_chw
+from orca_torch.encoders import ResNetEncoder, ScriptedEncoder, StateEncoder, frames_to_chw
+from tests import _frames
 
 MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
 STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
@@ -45,6 +48,78 @@ def test_pixel_layout_not_understood():
         frames_to_chw(torch.zeros(2, 8, 8, 5, dtype=torch.uint8))
     with pytest.raises(ValueError, match="at least 3 dims"):
         frames_to_chw(torch.zeros(8, 3))
+
+
+def test_a_float_frame_that_fits_both_layouts_is_read_channels_first():
+    x = torch.rand(3, 5, 3)  # (C, H, W) = (3, 5, 3); (H, W, C) = (3, 5, 3) would fit too
+    torch.testing.assert_close(frames_to_chw(x), x[None])
+    torch.testing.assert_close(frames_to_chw(x[None, None]), x[None])  # batched alike
+    u = (x * 255).to(torch.uint8)  # uint8 that fits both: channels last
+    torch.testing.assert_close(frames_to_chw(u), u.permute(2, 0, 1)[None].float() / 255)
+
+
+@settings(max_examples=200, deadline=None)
+@given(case=_frames.frames())
+def test_any_frame_layout_is_read_as_documented_or_refused_naming_its_shape(case):
+    frames = case.frames
+    layout = _frames.check_reading(case)
+    if layout is None:
+        with pytest.raises(ValueError, match=re.escape(str(tuple(frames.shape)))):
+            frames_to_chw(frames)
+        return
+    got = frames_to_chw(frames)
+    assert got.dtype == torch.float32 and got.shape[0] == _frames.count(frames)
+    torch.testing.assert_close(got, _frames.reference_chw(frames, layout), rtol=0, atol=0)
+
+
+def _identity_encoders(size):
+    """The encoders of this module around an identity network: their output is the frames
+    as the network gets them (ResNetEncoder's ImageNet-normalised)."""
+    return {"resnet": ResNetEncoder(backbone=nn.Identity(), size=size, batch_size=2),
+            "scripted": ScriptedEncoder(nn.Identity(), size=size, batch_size=2)}
+
+
+def _reference_features(name, x, size):
+    x = _frames.reference_resize(x, size)
+    return ((x - MEAN) / STD if name == "resnet" else x).flatten(1)
+
+
+@pytest.mark.parametrize("name", ["resnet", "scripted"])
+def test_non_square_frames_are_resized_to_the_encoder_size(name):
+    torch.manual_seed(0)
+    for shape in ((2, 3, 12, 8), (2, 3, 8, 12)):  # the right width, or the right height
+        frames = torch.rand(shape)
+        out = _identity_encoders(8)[name](frames)
+        assert out.shape == (2, 3 * 8 * 8), shape
+        torch.testing.assert_close(out, _reference_features(name, frames, 8))
+
+
+@pytest.mark.parametrize("name", ["resnet", "scripted"])
+def test_the_encoders_resize_with_antialiasing(name):
+    torch.manual_seed(0)
+    frames = torch.randint(0, 256, (3, 24, 20, 3), dtype=torch.uint8)
+    x = frames.permute(0, 3, 1, 2).float() / 255
+    out = _identity_encoders(8)[name](frames)
+    torch.testing.assert_close(out, _reference_features(name, x, 8))
+    plain = F.interpolate(x, size=(8, 8), mode="bilinear", align_corners=False)
+    assert (_frames.reference_resize(x, 8) - plain).abs().max() > 0.01  # the filter matters
+
+
+@settings(max_examples=120, deadline=None)
+@given(case=_frames.frames(max_side=16))
+def test_the_encoders_read_and_resize_any_frame_layout_as_the_reference(case):
+    frames = case.frames
+    layout = _frames.check_reading(case)
+    lead = tuple(frames.shape[:-3])
+    for name, enc in _identity_encoders(8).items():
+        if layout is None or _frames.count(frames) == 0:
+            with pytest.raises(ValueError, match=re.escape(str(tuple(frames.shape)))):
+                enc(frames)
+            continue
+        out = enc(frames)
+        ref = _reference_features(name, _frames.reference_chw(frames, layout), 8)
+        assert out.shape == (*lead, 3 * 8 * 8), (name, out.shape)
+        torch.testing.assert_close(out.reshape(-1, 3 * 8 * 8), ref)
 
 
 def test_state_encoder():

@@ -4,9 +4,11 @@ training on synthetic episodes, its file, the checks of a run against what it re
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 import torch
+from hypothesis import given, settings
 
 from orca_torch.frame_cnn import (
     FrameCNN,
@@ -15,6 +17,7 @@ from orca_torch.frame_cnn import (
     load_trained_encoder,
     train_frame_encoder,
 )
+from tests import _frames
 
 
 def _episode(seed: int, n: int = 24, size: int = 32, side: int = 6) -> torch.Tensor:
@@ -138,3 +141,56 @@ def test_a_run_that_differs_from_what_the_encoder_records_is_refused_with_the_fl
                  "pass --reward-size 64", "add --no-shadows", "add --simple-meshes",
                  "orca-torch encoder train --task button-press-v3"):
         assert part in text, part
+
+
+# ---------------------------------------------------------------------------- the frame path
+def _tiny_encoder() -> TrainedFrameEncoder:
+    """A FrameCNN whose output is an affine function of every input pixel: each conv
+    averages its 3x3 window per channel and adds a bias that keeps the ReLUs open (random
+    weights let them die, and a constant output would agree with any reference)."""
+    torch.manual_seed(0)
+    cnn = FrameCNN(32, channels=(3, 3, 3, 3), features=3)
+    with torch.no_grad():
+        for conv in cnn.convs[::2]:
+            conv.weight.zero_()
+            for c in range(3):
+                conv.weight[c, c] = 1 / 9
+            conv.bias.fill_(10.0)
+    return TrainedFrameEncoder(cnn, torch.tensor([0.4, 0.5, 0.6]),
+                               torch.tensor([0.2, 0.25, 0.3]), {"task": "toy"}, batch_size=2)
+
+
+def _reference(enc: TrainedFrameEncoder, x: torch.Tensor) -> torch.Tensor:
+    """``(M, 3, H, W)`` float in [0, 1] -> features: resized (bilinear, antialiased),
+    normalised by the encoder's statistics, through its CNN."""
+    x = _frames.reference_resize(x, enc.size)
+    with torch.no_grad():
+        return enc.cnn((x - enc.mean) / enc.std)
+
+
+def test_non_square_frames_are_resized_to_the_trained_size_with_antialiasing():
+    enc = _tiny_encoder()
+    for shape in ((2, 3, 48, 32), (2, 3, 32, 48), (2, 3, 64, 64)):
+        x = torch.rand(shape)
+        out = enc(x)
+        torch.testing.assert_close(out, _reference(enc, x))
+        assert (out[0] - out[1]).abs().max() > 1e-4  # (the features see the pixels)
+    plain = torch.nn.functional.interpolate(x, size=(32, 32), mode="bilinear",
+                                            align_corners=False)
+    assert (enc(x) - enc.cnn((plain - enc.mean) / enc.std)).abs().max() > 1e-4
+
+
+@settings(max_examples=80, deadline=None)
+@given(case=_frames.frames(max_side=40))
+def test_the_trained_encoder_reads_and_resizes_any_frame_layout_as_the_reference(case):
+    enc = _tiny_encoder()
+    frames = case.frames
+    layout = _frames.check_reading(case)
+    if layout is None or _frames.count(frames) == 0:
+        with pytest.raises(ValueError, match=re.escape(str(tuple(frames.shape)))):
+            enc(frames)
+        return
+    out = enc(frames)
+    assert out.shape == (*frames.shape[:-3], 3)
+    torch.testing.assert_close(out.reshape(-1, 3),
+                               _reference(enc, _frames.reference_chw(frames, layout)))

@@ -11,6 +11,8 @@ import re
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from tensordict import TensorDict
 
 from orca_torch.tasks._gym import render_size, resize_frame
@@ -35,6 +37,46 @@ def test_resize_frame_is_the_encoders_filter_and_keeps_a_frame_of_its_size():
     assert (got - want).abs().max() <= 0.5 + 1e-3  # rounded to the nearest integer
     assert render_size(True, 84, 224) == 224 and render_size(False, 84, 64) == 64
     assert render_size(True, 84, None) == 84 and render_size(False, 84, None) is None
+
+
+def _resized_reference(frame: np.ndarray, size: int) -> np.ndarray:
+    x = torch.from_numpy(frame).permute(2, 0, 1)[None].float()
+    if x.shape[-2:] != (size, size):
+        x = torch.nn.functional.interpolate(x, size=(size, size), mode="bilinear",
+                                            antialias=True, align_corners=False)
+    return x[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
+
+
+def test_a_non_square_frame_is_resized_to_a_square_even_with_one_side_right():
+    rng = np.random.default_rng(1)
+    for shape in ((48, 64, 3), (64, 48, 3), (48, 20, 3)):
+        frame = rng.integers(0, 256, shape, dtype=np.uint8)
+        out = resize_frame(frame, 48)
+        assert out.shape == (48, 48, 3), shape
+        np.testing.assert_array_equal(out, _resized_reference(frame, 48))
+
+
+@settings(max_examples=100, deadline=None)
+@given(H=st.integers(1, 20), W=st.integers(1, 20), C=st.integers(1, 4),
+       size=st.sampled_from([8, 12]), seed=st.integers(0, 2**31 - 1))
+def test_resize_frame_of_any_size_and_channel_count_is_the_reference(H, W, C, size, seed):
+    frame = np.random.default_rng(seed).integers(0, 256, (H, W, C), dtype=np.uint8)
+    out = resize_frame(frame, size)
+    assert out.dtype == np.uint8 and out.shape == (size, size, C)
+    np.testing.assert_array_equal(out, _resized_reference(frame, size))
+    view = np.ascontiguousarray(frame[::-1])[::-1]  # a strided view of the same frame
+    np.testing.assert_array_equal(resize_frame(view, size), out)
+
+
+@pytest.mark.parametrize("frame", [
+    np.zeros((8, 6, 3), dtype=np.float32),  # floats in [0, 1] would be cast to 0 or 1
+    np.zeros((8, 6), dtype=np.uint8),
+    np.zeros((2, 8, 6, 3), dtype=np.uint8),
+    np.zeros((0, 6, 3), dtype=np.uint8),
+])
+def test_resize_frame_refuses_anything_but_one_uint8_frame_naming_its_shape(frame):
+    with pytest.raises(ValueError, match=re.escape(f"shape {frame.shape}, dtype {frame.dtype}")):
+        resize_frame(frame, 4)
 
 
 @pytest.mark.render

@@ -55,7 +55,17 @@ def render_size(pixels: bool, size: int, reward_size: int | None) -> int | None:
 
 def resize_frame(frame: np.ndarray, size: int) -> np.ndarray:
     """``(H, W, 3)`` uint8 -> ``(size, size, 3)`` uint8, bilinear with antialiasing (the
-    same filter the frame encoders use), rounded to the nearest integer."""
+    same filter the frame encoders use), rounded to the nearest integer (any channel count
+    is resized the same way). Anything but an ``(H, W, C)`` uint8 array is a ``ValueError``
+    naming its shape and dtype (a float frame would be cast to garbage)."""
+    if (not isinstance(frame, np.ndarray) or frame.ndim != 3 or frame.dtype != np.uint8
+            or 0 in frame.shape):
+        what = (f"shape {tuple(frame.shape)}, dtype {frame.dtype}" if hasattr(frame, "shape")
+                else type(frame).__name__)
+        raise ValueError(
+            f"resize_frame takes one (H, W, C) uint8 frame, got {what}: pass the frames one "
+            f"at a time, channels last, as uint8 (a float frame in [0, 1]: "
+            f"(frame * 255).round().astype(np.uint8)).")
     if frame.shape[0] == size and frame.shape[1] == size:
         return frame
     x = torch.from_numpy(np.ascontiguousarray(frame)).permute(2, 0, 1)[None].float()
