@@ -52,12 +52,16 @@ _cfg = tiny_config
 
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory):
-    """A tiny finished run (500 steps, evaluations at 250 and 500); tests damage copies."""
+    """A tiny finished run (500 steps, evaluations at 250 and 500); tests damage copies.
+    It was stopped at its first checkpoint and resumed: that checkpoint (step 250) is kept
+    beside the run, as ``checkpoint-250.pt`` in its parent folder."""
     pytest.importorskip("metaworld")
     from orca_torch.training import train
 
     out = tmp_path_factory.mktemp("finished") / "run"
-    train(_cfg(out))
+    train(_cfg(out), stop_after_segments=1)
+    shutil.copy(out / "checkpoint.pt", out.parent / "checkpoint-250.pt")
+    train(_cfg(out), resume=True)
     return out
 
 
@@ -129,6 +133,35 @@ def test_a_log_that_lost_rows_after_the_checkpoint_is_not_rewritten_without_them
         logger.truncate(500, last_logged=500)
     assert path.read_text() == text[: text.index("500,")].replace("\r\n", "\n")  # untouched
     RunLogger(tmp_path).truncate(300, last_logged=250)  # a consistent one is fine
+    assert [r["step"] for r in read_log(path)] == ["250"]
+
+
+def test_a_log_is_checked_against_the_checkpoint_s_last_evaluation(tmp_path):
+    """The checkpoint holds its last evaluation's row: the log's row at that step must be
+    it; a checkpoint written before any evaluation has no row in the log."""
+    from orca_torch.training.logs import check_log
+
+    path = _log(tmp_path)
+    row = {"step": 500, "episodes": 1, "reward_method": "orca", "norm_return": 0.123456789,
+           "success_rate": 0.5}
+    check_log(path, 600, row)  # (and the rows after a checkpoint are for truncate to drop)
+    check_log(path, 250, {**row, "step": 250, "episodes": 0})
+    check_log(tmp_path / "none.csv", 100, {})  # no evaluation, no log yet: fine
+    with pytest.raises(DamagedFileError, match=r"is not this run's: its row at step 500 .*"
+                                               r"success_rate '0.5' there, '0.25' in the "
+                                               r"checkpoint"):
+        check_log(path, 500, {**row, "success_rate": 0.25})
+    with pytest.raises(DamagedFileError, match=rf"run log {_re(path)} holds rows up to step "
+                                               r"250, but the checkpoint \(step 300\) was "
+                                               r"written before any evaluation"):
+        check_log(path, 300, {})
+    with pytest.raises(DamagedFileError, match=r"ends at step 500, but the checkpoint's last "
+                                               r"evaluation was logged at step 750"):
+        check_log(path, 800, {**row, "step": 750})
+    logger = RunLogger(tmp_path)
+    with pytest.raises(DamagedFileError, match="written before any evaluation"):
+        logger.truncate(300, last_row={})
+    logger.truncate(300, last_row={**row, "step": 250, "episodes": 0})
     assert [r["step"] for r in read_log(path)] == ["250"]
 
 
@@ -265,6 +298,317 @@ def test_a_checkpoint_of_another_kind_is_refused_naming_it(finished_run, tmp_pat
     with pytest.raises(DamagedFileError, match="holds a list, where a dict with "
                                                + _re(list(CHECKPOINT_KEYS))):
         train(_cfg(run), resume=True)
+
+
+# ---------------------------------------------------------------------------- resume, file by file
+# Each run file a resume reads (config.json, checkpoint.pt, log.csv, reward.pt; the buffer
+# dumps below) missing, empty, another run's, or one step behind the others: the resume is
+# refused naming the file and changing nothing, or it repairs the file; it never goes on
+# from a state the run did not save.
+def _files(run: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(run)): p.read_bytes() for p in sorted(run.rglob("*"))
+            if p.is_file() and p.name != "run.lock"}
+
+
+def _edit_json(path: Path, **changes) -> None:
+    path.write_text(json.dumps({**json.loads(path.read_text()), **changes}))
+
+
+def _edit_checkpoint(path: Path, **config_changes) -> None:
+    ck = load_checkpoint_file(path)
+    atomic_save({**ck, "config": {**ck["config"], **config_changes}}, path)
+
+
+def _edit_log_row(path: Path, step: int, **changes) -> None:
+    import csv
+
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    for row in rows:
+        if row["step"] == str(step):
+            row.update(changes)
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    path.write_text(buf.getvalue())
+
+
+def _drop_log_rows_after(path: Path, step: int) -> None:
+    lines = path.read_text().splitlines(keepends=True)
+    path.write_text("".join(lines[:1] + [x for x in lines[1:]
+                                          if int(x.split(",", 1)[0]) <= step]))
+
+
+_REFUSED = {
+    ("config.json", "missing"): (lambda r: (r / "config.json").unlink(), FileNotFoundError,
+                                 "has a checkpoint.pt but no config.json"),
+    ("config.json", "empty"): (lambda r: (r / "config.json").write_text(""), DamagedFileError,
+                               r"run config {config} is empty"),
+    ("config.json", "another run's"): (
+        lambda r: _edit_json(r / "config.json", seed=1), DamagedFileError,
+        r"checkpoint {checkpoint} was saved by another run than the one {config} "
+        r"describes \(seed: 0 in the checkpoint, 1 in config.json\)"),
+    ("checkpoint.pt", "missing"): (
+        lambda r: (r / "checkpoint.pt").unlink(), FileNotFoundError,
+        r"{run} has lost its checkpoint \(no checkpoint.pt, though it wrote result.json, "
+        r"log.csv\).*restore checkpoint.pt"),
+    ("checkpoint.pt", "empty"): (lambda r: (r / "checkpoint.pt").write_bytes(b""),
+                                 DamagedFileError, r"checkpoint {checkpoint} is damaged"),
+    ("checkpoint.pt", "another run's"): (
+        lambda r: _edit_checkpoint(r / "checkpoint.pt", seed=1), DamagedFileError,
+        r"checkpoint {checkpoint} was saved by another run .*\(seed: 1 in the checkpoint, "
+        r"0 in config.json\)"),
+    ("log.csv", "missing"): (lambda r: (r / "log.csv").unlink(), DamagedFileError,
+                             r"run log {log} is missing, but the checkpoint's last "
+                             r"evaluation was logged at step 500"),
+    ("log.csv", "empty"): (lambda r: (r / "log.csv").write_text(""), DamagedFileError,
+                           r"run log {log} is damaged: it is empty"),
+    ("log.csv", "another run's"): (
+        lambda r: _edit_log_row(r / "log.csv", 500, norm_return="0.987654"),
+        DamagedFileError, r"run log {log} is not this run's: its row at step 500 is not "
+                          r"the checkpoint's last evaluation \(norm_return '0.987654' there"),
+    ("log.csv", "one step behind"): (
+        lambda r: _drop_log_rows_after(r / "log.csv", 250), DamagedFileError,
+        r"run log {log} ends at step 250, but the checkpoint's last evaluation was logged "
+        r"at step 500"),
+}
+
+
+@pytest.mark.parametrize("file, how", sorted(_REFUSED))
+def test_a_resume_refuses_a_run_file_that_disagrees_naming_it_and_changes_nothing(
+        finished_run, tmp_path, file, how):
+    from orca_torch.training import train
+
+    run = _copy(finished_run, tmp_path)
+    edit, error, message = _REFUSED[(file, how)]
+    edit(run)
+    before = _files(run)
+    names = {"run": _re(run), **{n.split(".")[0]: _re(run / n)
+                                 for n in ("config.json", "checkpoint.pt", "log.csv")}}
+    with pytest.raises(error, match=message.format(**names)):
+        train(_cfg(run), resume=True, explicit={"out"})  # train --resume --out RUN
+    assert _files(run) == before
+
+
+def test_a_checkpoint_one_step_behind_resumes_from_itself_and_its_log_rows(finished_run,
+                                                                          tmp_path):
+    """The checkpoint of step 250 beside a log and result of step 500 (an older copy): the
+    run goes on from step 250, the rows logged after it are dropped (they replay) and the
+    result of step 500 is not kept for a run at step 250."""
+    from orca_torch.training.loop import setup
+
+    run = _copy(finished_run, tmp_path)
+    shutil.copy(finished_run.parent / "checkpoint-250.pt", run / "checkpoint.pt")
+    saved = load_checkpoint_file(run / "checkpoint.pt")
+    resumed = setup(_cfg(run), resume=True, explicit={"out"})
+    resumed.logger.close()
+    assert resumed.state["step"] == 250 and len(resumed.rb) == 250
+    for key, value in resumed.agent.state_dict().items():
+        assert torch.equal(value, saved["agent"][key]), key
+    assert [r["step"] for r in read_log(run / "log.csv")] == ["250"]
+    assert not (run / "result.json").exists()
+
+
+def test_a_config_json_one_step_behind_finishes_the_run_where_its_checkpoint_is(
+        finished_run, tmp_path):
+    """An older config.json (steps 250) beside the checkpoint of step 500: steps is the one
+    setting a resume may change, so the run is finished: nothing trains, nothing goes
+    back."""
+    from orca_torch.training import train
+
+    run = _copy(finished_run, tmp_path)
+    _edit_json(run / "config.json", steps=250)
+    before = _files(run)
+    result = train(_cfg(run), resume=True, explicit={"out"})
+    assert result["step"] == 500
+    after = _files(run)
+    assert after["checkpoint.pt"] == before["checkpoint.pt"]
+    assert after["log.csv"] == before["log.csv"]
+
+
+def test_a_run_killed_after_an_evaluation_but_before_its_first_checkpoint_lost_nothing(
+        tmp_path):
+    """Evaluations come more often than checkpoints: a log alone does not mean that a
+    checkpoint was written and lost; a log past the first checkpoint's step, a result or a
+    buffer dump does."""
+    from orca_torch.training.resume import _no_checkpoint_message
+
+    cfg = _cfg(tmp_path, checkpoint_every=1000)
+    log = RunLogger(tmp_path)
+    log.write({"step": 500, "episodes": 1, "reward_method": "orca"})
+    text = _no_checkpoint_message(tmp_path, cfg)
+    assert "left no checkpoint yet" in text and "lost" not in text and "step 500" not in text
+    log.write({"step": 1500, "episodes": 3, "reward_method": "orca"})
+    text = _no_checkpoint_message(tmp_path, cfg)
+    assert "left no checkpoint yet" in text
+    assert "log.csv reaches step 1500, past the first checkpoint's step" in text
+    (tmp_path / "buffer-0000001000.ckpt").mkdir()
+    text = _no_checkpoint_message(tmp_path, cfg)
+    assert "has lost its checkpoint (no checkpoint.pt, though it wrote buffer-0000001000.ckpt)" \
+        in text
+    (tmp_path / "result.json").write_text("{}")
+    assert "though it wrote result.json, log.csv, buffer-" in _no_checkpoint_message(tmp_path,
+                                                                                    cfg)
+
+
+def _reward_state(path: Path) -> dict:
+    return torch.load(path, weights_only=True)["state_dict"]
+
+
+@pytest.mark.parametrize("how", ["missing", "empty", "another run's", "one step behind"])
+def test_a_resume_writes_reward_pt_again_and_rewards_with_the_checkpoint_s_state(
+        finished_run, tmp_path, how):
+    """reward.pt is for plots; a resume writes it again from config.json and the demos, as
+    a new run does, and the run's reward state is the checkpoint's, whatever reward.pt
+    held."""
+    from orca_torch.training.build import REWARD_FILE_FORMAT
+    from orca_torch.training.loop import setup
+
+    run = _copy(finished_run, tmp_path)
+    path = run / "reward.pt"
+    own = _reward_state(path)
+    if how == "missing":
+        path.unlink()
+    elif how == "empty":
+        path.write_bytes(b"")
+    elif how == "another run's":
+        atomic_save({"format": REWARD_FILE_FORMAT, "method": "orca",
+                     "state_dict": {k: v + 1 if v.is_floating_point() else v
+                                    for k, v in own.items()}}, path)
+    else:  # the reward state the checkpoint of step 250 holds
+        older = load_checkpoint_file(finished_run.parent / "checkpoint-250.pt")["reward"]
+        atomic_save({"format": REWARD_FILE_FORMAT, "method": "orca", "state_dict": older},
+                    path)
+    resumed = setup(_cfg(run), resume=True, explicit={"out"})
+    resumed.logger.close()
+    again = _reward_state(path)
+    assert sorted(again) == sorted(own)
+    for key, value in own.items():
+        assert torch.equal(again[key], value), key
+    ck = load_checkpoint_file(run / "checkpoint.pt")["reward"]
+    for key, value in resumed.reward.state_dict().items():
+        assert torch.equal(value.cpu(), ck[key]), key
+
+
+# a run whose buffer is a memmap dump (as DrQ-v2's), without a simulator: save_checkpoint
+# and the resume's checks on a stand-in for the agent
+class _NoAgent:
+    def state_dict(self):
+        return {}
+
+    def optim_state_dict(self):
+        return {}
+
+    def load_state_dict(self, state):
+        pass
+
+    def load_optim_state_dict(self, state):
+        pass
+
+
+def _run_with(run_dir: Path, rb, step: int):
+    from types import SimpleNamespace
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    return SimpleNamespace(cfg=_cfg(run_dir, agent="drqv2"), run_dir=run_dir, rb=rb,
+                           agent=_NoAgent(), reward=None, gaifo=None, train_stats={},
+                           state={"step": step, "last": {}, "t0": time.time(),
+                                  "capacity": rb.storage.max_size})
+
+
+def _filled(folder: Path, n: int, seed: int, capacity: int = 50) -> TensorDictReplayBuffer:
+    g = torch.Generator().manual_seed(seed)
+    rb = _memmap_rb(folder) if capacity == 50 else TensorDictReplayBuffer(
+        storage=LazyMemmapStorage(capacity, scratch_dir=str(folder)), batch_size=4)
+    rb.extend(TensorDict({"pixels": torch.randint(0, 255, (n, 3, 4, 4), generator=g,
+                                                  dtype=torch.uint8),
+                          "next": {"reward": torch.rand(n, 1, generator=g)}}, [n]))
+    return rb
+
+
+def _resume_checks(run):
+    from orca_torch.training.resume import check_resume_files, load_checkpoint
+
+    ck = load_checkpoint_file(run.run_dir / "checkpoint.pt", keys=CHECKPOINT_KEYS)
+    check_resume_files(run.run_dir, ck, run.cfg)
+    fresh = _run_with(run.run_dir, _memmap_rb(run.run_dir / "again"), 0)
+    load_checkpoint(fresh, ck)
+    return fresh
+
+
+@pytest.mark.parametrize("how", ["missing", "empty", "another run's", "one step behind"])
+def test_a_resume_refuses_a_buffer_dump_that_is_not_its_checkpoint_s(tmp_path, how):
+    from orca_torch.training.resume import save_checkpoint
+
+    run_dir = tmp_path / "run"
+    run = _run_with(run_dir, _filled(tmp_path / "scratch", 10, seed=0), 10)
+    save_checkpoint(run)  # step 10: buffer-0000000010.ckpt
+    older = tmp_path / "older.ckpt"
+    shutil.copytree(run_dir / "buffer-0000000010.ckpt", older)
+    run.rb.extend(_filled(tmp_path / "more", 10, seed=1)[:])
+    run.state["step"] = 20
+    save_checkpoint(run)  # step 20: buffer-0000000020.ckpt; the one of step 10 is removed
+    assert not (run_dir / "buffer-0000000010.ckpt").exists()
+    assert len(_resume_checks(run).rb) == 20  # as saved: it resumes
+    folder = run_dir / "buffer-0000000020.ckpt"
+    if how == "missing":
+        shutil.rmtree(folder)
+        why = "is missing"
+    elif how == "empty":
+        shutil.rmtree(folder)
+        folder.mkdir()
+        why = "has no manifest"
+    else:
+        shutil.rmtree(folder)
+        if how == "another run's":  # as many transitions, other values
+            dump_replay_buffer(_filled(tmp_path / "other", 20, seed=2), folder)
+        else:
+            shutil.copytree(older, folder)
+        why = "is not the one it was saved with"
+    with pytest.raises(DamagedFileError, match=rf"replay buffer {_re(folder)} that the "
+                                               rf"checkpoint \S+ \(step 20\) names {why}"):
+        _resume_checks(run)
+
+
+def test_a_checkpoint_whose_buffer_does_not_hold_its_steps_is_refused(tmp_path):
+    """A buffer holds every step until it is full; an empty one at step > 0, an older or
+    a larger one is not the buffer that step saved (checkpoints of earlier versions name
+    no manifest: the length is then the check)."""
+    from torchrl.data import LazyTensorStorage
+
+    from orca_torch.training.build import _rng_state
+    from orca_torch.training.resume import load_checkpoint
+
+    def buffer(n, capacity=50):
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(capacity), batch_size=4)
+        rb.extend(TensorDict({"x": torch.arange(float(max(n, 1)))[:, None]}, [max(n, 1)]))
+        if not n:
+            rb.empty()  # (a storage that held data once)
+        return rb
+
+    def resumed(rb, step, capacity=True):
+        state = {"step": step, "last": {}}
+        if capacity:
+            state["capacity"] = rb.storage.max_size
+        ck = {"agent": {}, "optim": {}, "rb": rb.state_dict(), "rb_dir": None, "reward": None,
+              "gaifo": None, "state": state, "rng": _rng_state()}
+        fresh = _run_with(tmp_path / "run", buffer(0, rb.storage.max_size), 0)
+        load_checkpoint(fresh, ck)
+        return fresh.rb
+
+    assert len(resumed(buffer(20), 20)) == 20
+    assert len(resumed(buffer(30, capacity=10), 30)) == 10  # full: the latest 10
+    for n, step in ((0, 20), (10, 20), (30, 20)):
+        with pytest.raises(ValueError, match=rf"holds {n} transitions, which does not "
+                                             rf"match the checkpoint's step {step}"):
+            resumed(buffer(n), step)
+    # a checkpoint of an earlier version records no capacity: 10 of 20 may be a full buffer
+    assert len(resumed(buffer(10), 20, capacity=False)) == 10
+    for n, step in ((0, 20), (30, 20)):
+        with pytest.raises(ValueError, match=rf"holds {n} transitions, which does not "
+                                             rf"match the checkpoint's step {step}:"):
+            resumed(buffer(n), step, capacity=False)
 
 
 # ---------------------------------------------------------------------------- buffer dumps

@@ -188,6 +188,47 @@ def test_checkpoint_minutes_does_not_make_another_run(tmp_path):
     assert again.checkpoint_minutes == 3.0
 
 
+def test_configs_differ_only_in_the_fields_that_change_what_a_run_computes():
+    import dataclasses
+
+    from orca_torch.training.config import RUN_INDEPENDENT, config_differences
+
+    a = dataclasses.asdict(TrainConfig(seed=1, steps=5000))
+    other = {"progress_bar": False, "threads": 3, "logger": "tensorboard",
+             "checkpoint_minutes": 0.5, "out": "elsewhere", "device": "cuda:0"}
+    assert set(other) == RUN_INDEPENDENT
+    for name, value in other.items():
+        b = {**a, name: value}
+        assert config_differences(a, b) == {}, name  # the same run
+        assert config_differences(a, b, names=[name]) == {name: (a[name], value)}  # if asked
+    assert config_differences(a, {**a, **other, "seed": 2}) == {"seed": (1, 2)}
+    assert config_differences(a, {**a, "steps": 9000}) == {"steps": (5000, 9000)}
+    # names= is the fields to compare: none asked, none differ (a resume that changes only
+    # resumable fields compares nothing)
+    assert config_differences(a, {**a, "seed": 2, "steps": 9000}, names=[]) == {}
+    assert config_differences(a, {**a, "seed": 2, "steps": 9000}, names={"seed"}) == {
+        "seed": (1, 2)}
+
+
+def test_options_given_again_on_resume_are_merged_with_the_saved_ones(tmp_path):
+    import dataclasses
+
+    from orca_torch.training.loop import resolve_config
+
+    saved = _cfg(tmp_path)  # agent options random_steps=125, hidden=32, batch_size=32
+    (tmp_path / "config.json").write_text(json.dumps(dataclasses.asdict(saved)))
+    again = resolve_config(_cfg(tmp_path, agent_options={"hidden": 32}), True,
+                           {"out", "agent_options"})  # --agent-opt hidden=32 once more
+    assert again.agent_options == saved.agent_options
+    again = resolve_config(_cfg(tmp_path, agent_options={"hidden": 32}, gaifo_options={}),
+                           True, {"out", "agent_options", "gaifo_options", "steps"})
+    assert again.agent_options == saved.agent_options and again.steps == saved.steps
+    with pytest.raises(ValueError, match=r"agent_options: saved .*'hidden': 32.*given "
+                                         r".*'hidden': 64"):
+        resolve_config(_cfg(tmp_path, agent_options={"hidden": 64}), True,
+                       {"out", "agent_options"})
+
+
 def test_a_level_less_misalignment_is_refused_but_saved_ones_still_resume(tmp_path):
     import dataclasses
 

@@ -18,7 +18,7 @@ from typing import Any
 
 from orca_torch.training.checkpoint import DamagedFileError, atomic_write_text
 
-__all__ = ["LOG_FIELDS", "RunLogger", "read_log"]
+__all__ = ["LOG_FIELDS", "RunLogger", "check_log", "check_log_rows", "read_log"]
 
 LOG_FIELDS = [
     "step", "episodes", "wall_s", "reward_method", "success_rate", "cum_success",
@@ -96,6 +96,66 @@ def read_log(path: str | Path, *, fix: str = _LOG_FIX) -> list[dict[str, str]]:
     return rows
 
 
+def _as_logged(row: dict[str, Any]) -> dict[str, str]:
+    """A row as ``log.csv`` holds it once read back (every value as its CSV text)."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=LOG_FIELDS, extrasaction="ignore")
+    w.writeheader()
+    w.writerow({k: row.get(k, "") for k in LOG_FIELDS})
+    return next(csv.DictReader(io.StringIO(buf.getvalue())))
+
+
+def check_log_rows(path: Path, rows: list[dict[str, str]], step: int, *,
+                   last_logged: int | None = None, last_row: dict[str, Any] | None = None,
+                   exists: bool = True) -> None:
+    """Checks the rows of a run's log up to a checkpoint's ``step`` against that checkpoint:
+    their last one is its last evaluation (at ``last_logged``, or ``last_row["step"]``),
+    holding the values of ``last_row`` when given, and with ``last_row == {}`` (no
+    evaluation before the checkpoint) there is none. Otherwise the log lost rows (a
+    truncated, deleted or older copy) or is another run's: a :class:`DamagedFileError`
+    naming it, never a log rewritten without them or continued from another run's."""
+    if last_row is not None and last_logged is None and last_row:
+        last_logged = int(float(last_row["step"]))
+    end = int(float(rows[-1]["step"])) if rows else None
+    if last_logged is None:
+        if last_row is not None and rows:
+            raise DamagedFileError(
+                f"the run log {path} holds rows up to step {end}, but the checkpoint (step "
+                f"{step}) was written before any evaluation: the log of another run, or a "
+                f"checkpoint of another run. {_LOG_FIX}"
+            )
+        return
+    if end != int(last_logged):
+        what = ("is missing" if not exists else
+                "holds no row" if not rows else f"ends at step {end}")
+        raise DamagedFileError(
+            f"the run log {path} {what}, but the checkpoint's last evaluation was logged at "
+            f"step {int(last_logged)}: rows were lost (a truncated, deleted or older copy). "
+            f"{_LOG_FIX}"
+        )
+    if last_row:
+        want = _as_logged(last_row)
+        wrong = [k for k, v in rows[-1].items() if k in want and v != want[k]]
+        if wrong:
+            shown = ", ".join(f"{k} {rows[-1][k]!r} there, {want[k]!r} in the checkpoint"
+                              for k in wrong[:3])
+            raise DamagedFileError(
+                f"the run log {path} is not this run's: its row at step {end} is not the "
+                f"checkpoint's last evaluation ({shown}): a log of another run, or a "
+                f"checkpoint of another run. {_LOG_FIX}"
+            )
+
+
+def check_log(path: str | Path, step: int, last_row: dict[str, Any]) -> None:
+    """:func:`check_log_rows` on the log file ``path`` (read and checked by
+    :func:`read_log`; a missing log holds no row) against a checkpoint at ``step`` whose
+    last evaluation was ``last_row``."""
+    path = Path(path)
+    exists = path.exists()
+    rows = [r for r in read_log(path) if int(float(r["step"])) <= step] if exists else []
+    check_log_rows(path, rows, step, last_row=last_row, exists=exists)
+
+
 class RunLogger:
     """``log.csv`` in ``run_dir`` plus an optional TorchRL logger.
 
@@ -118,7 +178,8 @@ class RunLogger:
             log_dir = str(self.run_dir / backend)
             self.extra = get_logger(backend, logger_name=log_dir, experiment_name=name)
 
-    def truncate(self, step: int, last_logged: int | None = None) -> None:
+    def truncate(self, step: int, last_logged: int | None = None,
+                 last_row: dict[str, Any] | None = None) -> None:
         """Drops the rows logged after ``step`` (written after the checkpoint a resume uses).
 
         Args:
@@ -126,18 +187,13 @@ class RunLogger:
             last_logged: the step of the last row logged before that checkpoint (its last
                 evaluation), when known: a log that does not reach it lost rows (a truncated
                 or older copy) and is a ``DamagedFileError``, not rewritten without them.
+            last_row: that row itself, as the checkpoint holds it (``{}``: the checkpoint
+                came before any evaluation); see :func:`check_log_rows`.
         """
         rows = [r for r in self.rows if int(float(r["step"])) <= step]
-        if last_logged is not None:
-            end = int(float(rows[-1]["step"])) if rows else None
-            if end != int(last_logged):
-                what = ("is missing" if not self.path.exists() else
-                        "holds no row" if not rows else f"ends at step {end}")
-                raise DamagedFileError(
-                    f"the run log {self.path} {what}, but the checkpoint's last evaluation "
-                    f"was logged at step {int(last_logged)}: rows were lost (a truncated, "
-                    f"deleted or older copy). {_LOG_FIX}"
-                )
+        if last_row is not None or last_logged is not None:
+            check_log_rows(self.path, rows, step, last_logged=last_logged, last_row=last_row,
+                           exists=self.path.exists())
         self.rows = rows
         self._flush()
         if self.backend == "tensorboard" and self.extra is not None:

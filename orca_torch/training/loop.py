@@ -85,6 +85,7 @@ from orca_torch.training.resume import (
     _no_checkpoint_message,
     _timed_checkpoints,
     _used_directory_message,
+    check_resume_files,
     load_checkpoint,
     resolve_config,
     save_checkpoint,
@@ -199,6 +200,8 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
             raise FileNotFoundError(_no_checkpoint_message(run_dir, cfg))
         # first: its buffer capacity sizes the buffer
         ck = load_checkpoint_file(ckpt_path, keys=CHECKPOINT_KEYS)
+        # the run's other files agree with it (before anything is built or written)
+        check_resume_files(run_dir, ck, cfg)
     elif (run_dir / "config.json").exists() and not overwrite:
         raise FileExistsError(_used_directory_message(run_dir))
     if cfg.torch_threads:
@@ -260,7 +263,9 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
                  "recent_success": [], "q_abs_max": 0.0, "capacity": rb.storage.max_size}
     if resume:
         load_checkpoint(run, ck)
-        logger.truncate(run.state["step"], last_logged=run.state["last"].get("step"))
+        logger.truncate(run.state["step"], last_row=run.state.get("last", {}))
+        if run.state["step"] < cfg.steps:  # it goes on: an earlier result is not its own
+            (run_dir / "result.json").unlink(missing_ok=True)
     (run_dir / "episodes").mkdir(exist_ok=True)
     return run
 

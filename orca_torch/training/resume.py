@@ -16,6 +16,7 @@ from torchrl.data import LazyMemmapStorage
 
 from orca_torch.training.build import _rng_state, _set_rng_state
 from orca_torch.training.checkpoint import (
+    BUFFER_MANIFEST,
     atomic_save,
     dump_replay_buffer,
     load_checkpoint_file,
@@ -32,7 +33,7 @@ from orca_torch.training.config import (
 if TYPE_CHECKING:
     from orca_torch.training.loop import Run
 
-__all__ = ["load_checkpoint", "resolve_config", "save_checkpoint"]
+__all__ = ["check_resume_files", "load_checkpoint", "resolve_config", "save_checkpoint"]
 
 
 def resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None = None
@@ -49,6 +50,12 @@ def resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None = N
     run_dir = Path(cfg.run_dir)
     saved_path = run_dir / "config.json"
     if not saved_path.exists():
+        if (run_dir / "checkpoint.pt").exists():
+            raise FileNotFoundError(
+                f"--resume: the run in {run_dir} has a checkpoint.pt but no config.json, "
+                f"which says what the run is: restore config.json from a copy of the run, "
+                f"or start afresh there with --overwrite (drop --resume)."
+            )
         raise FileNotFoundError(
             f"--resume: no run to resume in {run_dir} (no config.json): point --out at the "
             f"run's directory, or drop --resume to start a new run there."
@@ -82,14 +89,43 @@ _RUN_FILES = ("config.json", "checkpoint.pt", "log.csv", "result.json", "error.t
 
 def _no_checkpoint_message(run_dir: Path, cfg: TrainConfig) -> str:
     """What ``--resume`` says of a run directory without a checkpoint, and what to do."""
+    # a result (written after the last checkpoint) or a buffer dump (written with one) says
+    # that a checkpoint was written and lost; a log alone does not (evaluations come more
+    # often than checkpoints: a run killed before its first checkpoint has one)
+    left = sorted(p.name for p in run_dir.glob("buffer-*.ckpt"))
+    if (run_dir / "result.json").exists():
+        left = ["result.json"] + (["log.csv"] if (run_dir / "log.csv").exists() else []) + left
+    if left:
+        return (
+            f"--resume: the run in {run_dir} has lost its checkpoint (no checkpoint.pt, "
+            f"though it wrote {', '.join(left[:3])}), so it cannot go on from where it "
+            f"stopped: restore checkpoint.pt from a copy of the run, or start it again with "
+            f"--overwrite (drop --resume)."
+        )
     when = f"every {cfg.checkpoint_every} steps"
     if _timed_checkpoints(cfg):
         when += f" or {cfg.checkpoint_minutes:g} minutes"
+    logged = _last_logged_step(run_dir / "log.csv")
+    past = ""
+    if logged is not None and logged > cfg.checkpoint_every:
+        past = (f" Its log.csv reaches step {logged}, past the first checkpoint's step: if "
+                f"checkpoint.pt was deleted, restore it from a copy of the run.")
     return (
         f"--resume: the run in {run_dir} left no checkpoint yet (no checkpoint.pt; one is "
         f"written {when}), so there is nothing to resume: start it again with --overwrite "
-        f"(drop --resume), or point --out at the run you meant."
+        f"(drop --resume), or point --out at the run you meant.{past}"
     )
+
+
+def _last_logged_step(path: Path) -> int | None:
+    """The step of the last row of the log ``path``; None without a readable one."""
+    from orca_torch.training.logs import read_log
+
+    try:
+        rows = read_log(path)
+    except (OSError, ValueError):  # (DamagedFileError is a ValueError)
+        return None
+    return int(float(rows[-1]["step"])) if rows else None
 
 
 def _used_directory_message(run_dir: Path) -> str:
@@ -135,11 +171,14 @@ def save_checkpoint(run: Run) -> None:
     state["wall"] = time.time() - state["t0"]
     uses_disk = isinstance(run.rb.storage, LazyMemmapStorage)
     rb_dir = f"buffer-{state['step']:010d}.ckpt" if uses_disk else None
+    manifest = None
     if uses_disk:
         dump_replay_buffer(run.rb, run.run_dir / rb_dir)
+        manifest = _file_digest(run.run_dir / rb_dir / BUFFER_MANIFEST)
     payload = {
         "agent": run.agent.state_dict(), "optim": run.agent.optim_state_dict(),
         "rb": None if uses_disk else run.rb.state_dict(), "rb_dir": rb_dir,
+        "rb_manifest": manifest, "config": json.loads(run.cfg.to_json()),  # as config.json
         "reward": None if run.reward is None else run.reward.state_dict(),
         "gaifo": None if run.gaifo is None else run.gaifo.state_dict(),
         "state": {k: v for k, v in state.items() if k != "t0"},
@@ -183,12 +222,93 @@ def load_checkpoint(run: Run, ck: dict | None = None) -> None:
             f"the checkpoint {path} does not fit this run ({type(err).__name__}: {err}); was "
             f"it written by another version or configuration? Delete it to start afresh."
         ) from None
-    if len(run.rb) > run.state["step"] or (run.state["step"] and len(run.rb) == 0):
+    # every env step is stored until the buffer is full: a buffer of another length is not
+    # the one this checkpoint's step saved (an empty one, another run's, an older one).
+    # Checkpoints of earlier versions record no capacity: then only an empty buffer at
+    # step > 0 and one longer than the step are known to be wrong.
+    step, capacity = run.state["step"], run.state.get("capacity")
+    want = min(step, capacity if capacity is not None else step)
+    if len(run.rb) != want and not (capacity is None and 0 < len(run.rb) < step):
         raise ValueError(
             f"the replay buffer restored for {path} holds {len(run.rb)} transitions, which "
-            f"does not match the checkpoint's step {run.state['step']}: delete the run "
-            f"directory's checkpoint to start afresh."
+            f"does not match the checkpoint's step {step}"
+            + (f" (a buffer of {capacity} holds {want} then)" if capacity is not None else "")
+            + ": delete the run directory's checkpoint to start afresh."
         )
+
+
+def _file_digest(path: Path) -> str:
+    import hashlib
+
+    with path.open("rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def check_resume_files(run_dir: Path, ck: dict, cfg: TrainConfig) -> None:
+    """What a resume checks of the run's files against its checkpoint ``ck`` before it
+    builds or writes anything: each disagreement is a :class:`DamagedFileError` naming the
+    file, so that a run never goes on from a state it did not save.
+
+    * ``config.json`` (``cfg``, as resolved) is the run the checkpoint was saved by: every
+      field but those a resume may change (:data:`RESUMABLE_CHANGES`) and ``out`` as the
+      checkpoint records it (checkpoints of earlier versions record none);
+    * the replay-buffer dump it names is there and is the one it was saved with (its
+      manifest's SHA-256);
+    * ``log.csv`` holds the checkpoint's last evaluation as its last row up to the
+      checkpoint's step (rows after it are dropped later: they replay), and none when the
+      checkpoint came before any evaluation.
+
+    ``reward.pt`` and ``demos.pt`` are not checked: a resume writes them again from
+    ``config.json`` and the demos, as a new run does.
+    """
+    from orca_torch.training.checkpoint import DamagedFileError
+    from orca_torch.training.logs import check_log
+
+    ckpt = run_dir / "checkpoint.pt"
+    state = ck["state"] if isinstance(ck.get("state"), dict) else {}
+    step = state.get("step")
+    if not isinstance(step, int) or isinstance(step, bool) or step < 0:
+        raise DamagedFileError(f"the checkpoint {ckpt} holds no step (damaged, or of another "
+                               f"kind). Delete it to start the run afresh, or restore a good "
+                               f"copy.")
+    saved = ck.get("config")
+    if isinstance(saved, dict):
+        saved = {RENAMED_FIELDS.get(k, k): v for k, v in saved.items()}  # as config.json's
+        names = {f.name for f in dataclasses.fields(TrainConfig)} - RESUMABLE_CHANGES - {"out"}
+        diff = config_differences(saved, json.loads(cfg.to_json()), names)
+        if diff:
+            what = ", ".join(f"{n}: {a!r} in the checkpoint, {b!r} in config.json"
+                             for n, (a, b) in list(diff.items())[:4])
+            raise DamagedFileError(
+                f"the checkpoint {ckpt} was saved by another run than the one "
+                f"{run_dir / 'config.json'} describes ({what}): one of the two is another "
+                f"run's. Restore the run's own copy, or start afresh there with --overwrite "
+                f"(drop --resume)."
+            )
+    rb_dir = ck.get("rb_dir")
+    if ck.get("rb") is None:
+        if not isinstance(rb_dir, str) or Path(rb_dir).name != rb_dir or not rb_dir:
+            raise DamagedFileError(f"the checkpoint {ckpt} names no replay-buffer folder of "
+                                   f"the run ({rb_dir!r}). Delete it to start the run afresh.")
+        folder = run_dir / rb_dir
+        source = folder if folder.exists() else folder.with_name(folder.name + ".old")
+        fix = ("The run cannot resume from it: restore that folder from a copy of the run, "
+               "or start the run afresh (train --overwrite, or delete the run directory).")
+        if not source.exists():
+            raise DamagedFileError(f"the saved replay buffer {folder} that the checkpoint "
+                                   f"{ckpt} (step {step}) names is missing. {fix}")
+        want = ck.get("rb_manifest")
+        if want is not None:
+            manifest = source / BUFFER_MANIFEST
+            got = _file_digest(manifest) if manifest.is_file() else None
+            if got != want:
+                why = ("has no manifest" if got is None else
+                       "is not the one it was saved with (its manifest differs: a buffer of "
+                       "another run or step)")
+                raise DamagedFileError(f"the saved replay buffer {source} that the checkpoint "
+                                       f"{ckpt} (step {step}) names {why}. {fix}")
+    last = state.get("last", {})
+    check_log(run_dir / "log.csv", step, last if isinstance(last, dict) else {})
 
 
 def _tensors_to(obj, device):
