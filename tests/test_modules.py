@@ -144,6 +144,38 @@ def test_return_info():
         torch.testing.assert_close(r[b], cov[:, n - 1])
 
 
+@pytest.mark.parametrize("pool", ["trajectory", "step"])
+def test_demo_index_has_the_pool_s_shape_with_one_demo_as_with_several(pool):
+    x = torch.rand(2, 5, 3)
+    want = (2,) if pool == "trajectory" else (2, 5)
+    for method in reward_fn_names():
+        for scale in (None, "auto"):
+            kw = dict(metric="euclidean", pool=pool)
+            if scale is None:
+                kw["scale"] = None
+            one = SequenceReward(method, _demos()[0], **kw)
+            several = SequenceReward(method, _demos(), **kw)
+            _, info_one = one(x, return_info=True)
+            _, info_several = several(x, return_info=True)
+            assert info_one["demo_index"].shape == want, (method, scale)
+            assert info_several["demo_index"].shape == want, (method, scale)
+            assert not bool(info_one["demo_index"].any())  # the one demo, index 0
+
+
+def test_a_reward_exactly_at_reward_limit_is_accepted_and_one_beyond_it_is_not():
+    demo, x = torch.rand(5, 2), torch.rand(2, 6, 2) * 2
+    for method in ("dtw", "orca"):
+        free = SequenceReward(method, demo, metric="euclidean", scale=3.0, reward_limit=None)
+        r = free(x)
+        top = float(r.abs().max())
+        at = SequenceReward(method, demo, metric="euclidean", scale=3.0, reward_limit=top)
+        torch.testing.assert_close(at(x), r, rtol=0, atol=0)
+        below = SequenceReward(method, demo, metric="euclidean", scale=3.0,
+                               reward_limit=math.nextafter(top, 0.0))
+        with pytest.raises(RewardSanityError, match="beyond reward_limit"):
+            below(x)
+
+
 def test_first_episode_scale_from_tiny_rewards():
     # log rewards ~ -2000 per step: 0 in float32 and float64 alike
     demo = torch.zeros(20, 2)

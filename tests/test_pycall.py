@@ -163,6 +163,39 @@ def test_wrong_arguments_are_type_errors_that_name_the_argument_before_any_call(
 
 
 @needs_headers
+@pytest.mark.parametrize("value", [-(1 << 40), 1 << 40, -(1 << 31) - 1, 1 << 31])
+def test_an_int_argument_beyond_a_c_int_either_way_is_an_overflow_error(value):
+    """(Truncated to 32 bits, -(1 << 40) would be want_exp = 0: the other result kind.)"""
+    mod = _module()
+    out = torch.full((3,), 7.0)
+    cost = torch.rand(3, 4)
+    with pytest.raises(OverflowError, match=rf"argument 6: {value} does not fit a C int"):
+        mod.orca_hard_fwd_one_f32(cost.data_ptr(), 3, 4, -1.0, out.data_ptr(), value)
+    with pytest.raises(OverflowError, match=rf"argument 7: {value} does not fit a C int"):
+        mod.orca_smooth_fwd_one_f32_small(cost.data_ptr(), 3, 4, 1.0, 0.1, out.data_ptr(),
+                                          value)
+    assert torch.equal(out, torch.full((3,), 7.0))
+    for fine in (-(1 << 31), (1 << 31) - 1):  # the bounds themselves are C ints
+        assert mod.orca_hard_fwd_one_f32(cost.data_ptr(), 3, 4, -1.0, out.data_ptr(),
+                                         fine) == 0
+
+
+@needs_headers
+def test_a_call_with_too_many_or_too_few_arguments_is_a_type_error():
+    mod = _module()
+    out = torch.full((3,), 7.0)
+    cost = torch.rand(3, 4)
+    args = (cost.data_ptr(), 3, 4, -1.0, out.data_ptr(), True)
+    for extra in (args + (0,), args + (0, 0), args[:-1], ()):
+        with pytest.raises(TypeError, match=rf"orca_hard_fwd_one_f32 takes 6 arguments "
+                                            rf"\({len(extra)} given\)"):
+            mod.orca_hard_fwd_one_f32(*extra)
+    with pytest.raises(TypeError, match=r"orca_hard_fwd_f32 takes 12 arguments \(13 given\)"):
+        mod.orca_hard_fwd_f32(*([0] * 13))
+    assert torch.equal(out, torch.full((3,), 7.0))
+
+
+@needs_headers
 def test_integers_with_an_index_are_ints_as_for_ctypes():
     import numpy as np
 

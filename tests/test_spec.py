@@ -18,6 +18,7 @@ from orca_torch.rewards.spec import (
     SCALES,
     RewardSpec,
     default_scale,
+    resolve_scale,
     streams,
 )
 
@@ -132,6 +133,25 @@ def test_a_numeric_scale_float32_cannot_hold_is_refused(text):
 def test_a_reward_schedule_counts_steps_in_ascii_digits(text, message):
     with pytest.raises(ValueError, match=message):
         RewardSpec.parse(text, "auto")
+
+
+@pytest.mark.parametrize("text", ["temporal_ot:0,orca", "dtw:1,temporal_ot:0,orca"])
+def test_a_reward_schedule_stage_of_zero_steps_is_refused(text):
+    with pytest.raises(ValueError, match=r"steps of 'temporal_ot' in .* must be a positive "
+                                         r"integer, got '0'"):
+        RewardSpec.parse(text, "auto")
+    assert RewardSpec.parse(text.replace(":0", ":1"), "auto").methods[-1] == "orca"
+
+
+def test_tau_is_taken_when_any_reward_of_a_schedule_uses_it():
+    """threshold's first_episode scale uses tau, ORCA's progress does not: --tau sets
+    the first stage's temperature (and would change nothing for ORCA alone)."""
+    spec = RewardSpec.parse("threshold:1000,orca", "auto")
+    assert [resolve_scale(spec.scale, n) for n in spec.methods] == ["first_episode", "progress"]
+    spec.check(tau=0.5)
+    RewardSpec.parse("orca:1000,threshold", "auto").check(tau=0.5)
+    with pytest.raises(ValueError, match="--tau 0.5 would change nothing"):
+        RewardSpec.parse("orca", "auto").check(tau=0.5)
 
 
 @pytest.mark.parametrize("reward", [" orca ", "temporal_ot:25000, orca"])

@@ -319,6 +319,72 @@ def test_n_step_without_a_reward_module_keeps_the_env_reward():
         TrajectoryRewardTransform(None, n_steps=0)
 
 
+def _one_episode(T=6, truncated=True):
+    """One flat episode of ``T`` steps that ends by the time limit (truncated, not
+    terminated) when ``truncated``, with frames a reward would read."""
+    end = torch.zeros(T, 1, dtype=torch.bool)
+    end[-1] = True
+    frames = torch.randint(0, 256, (T, 4, 4, 3), dtype=torch.uint8)
+    return TensorDict({
+        "observation": torch.randn(T, 2), "reward_pixels": frames,
+        "next": {"observation": torch.randn(T, 2), "reward": torch.arange(1.0, T + 1)[:, None],
+                 "done": end.clone(), "truncated": end & truncated,
+                 "terminated": end & (not truncated),
+                 "reward_pixels": frames},
+    }, [T])
+
+
+def test_n_step_returns_keep_done_and_truncated_one_step():
+    """truncated, as done, still marks where each stored episode ends; terminated moves
+    with the next state (it decides whether the n-step target bootstraps)."""
+    for truncated in (True, False):
+        td = _one_episode(truncated=truncated)
+        out = TrajectoryRewardTransform(None, n_steps=3, gamma=0.5).inv(td.clone())
+        assert torch.equal(out["next", "done"], td["next", "done"])
+        assert torch.equal(out["next", "truncated"], td["next", "truncated"])
+        # (the terminal flag of step t + k - 1: the last step's for the last three)
+        want = [False] * 3 + [not truncated] * 3
+        assert out["next", "terminated"][:, 0].tolist() == want
+        torch.testing.assert_close(out["next", "observation"],
+                                   td["next", "observation"][[2, 3, 4, 5, 5, 5]])
+
+
+@pytest.mark.parametrize("n_steps", [1, 3])
+def test_excluded_keys_are_left_out_with_or_without_n_step_returns(n_steps):
+    td = _one_episode()
+    t = TrajectoryRewardTransform(None, n_steps=n_steps, gamma=0.5,
+                                  exclude_keys=("reward_pixels", ("next", "reward_pixels")))
+    out = t.inv(td.clone())
+    assert "reward_pixels" not in out.keys()
+    assert ("next", "reward_pixels") not in out.keys(True)
+    assert ("next", "observation") in out.keys(True)  # the rest is stored
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(20), transform=t)
+    rb.extend(td)
+    assert ("next", "reward_pixels") not in rb[:].keys(True) and len(rb) == 6
+
+
+def test_progress_with_ragged_demos_counts_each_demo_s_own_subgoals():
+    """The expected number of covered subgoals of a demo shorter than the longest counts
+    its own N_d columns (its padded ones, and its last one twice, are not subgoals)."""
+    torch.manual_seed(1)
+    short, far = DEMO[::2], DEMO + 3.0  # the learner walks along the short demo only
+    t = ORCARewardTransform([far, short], metric="euclidean", tau=0.3, write_progress=True)
+    env = TransformedEnv(PointEnv(horizon=20), t)
+    td = env.rollout(6, policy=lambda td: td.set("action", torch.ones(2)))
+    per_demo = []
+    for demo in (far, short):
+        cov = orca_coverage(cost_matrix(td["next", "observation"], demo, metric="euclidean"),
+                            tau=0.3).exp()
+        per_demo.append(cov[:, :-1].sum(-1) + cov[:, -1])
+    expected = torch.stack(per_demo).max(0).values
+    assert bool((per_demo[1] > per_demo[0]).all())  # the short demo's count is the one read
+    torch.testing.assert_close(td["next", "orca", "progress"][:, 0], expected.float(),
+                               rtol=1e-4, atol=1e-6)
+    # the walk reaches the short demo's last subgoal (cov: the short demo's), so a count
+    # of its last column twice, or of a padded one, would show
+    assert float(expected.max()) > 1.0 and float(cov[:, -1].max()) > 0.3
+
+
 def test_collector_trajectory_writes_and_postproc():
     torch.manual_seed(7)
     module = ORCAReward(DEMO, metric="euclidean", tau=0.3, scale=None)
