@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import io
 import math
+import warnings
 
 import pytest
 import torch
@@ -219,6 +220,24 @@ def test_exploding_rewards_raise_or_warn_and_are_never_clipped():
         zero(far)
 
 
+def test_an_infinite_reward_raises_even_with_on_limit_warn():
+    demo = torch.rand(5, 2)
+    x = demo[None]  # a perfect match: rewards near 1, times 1e300 -> inf in float32
+    module = ORCAReward(demo, metric="euclidean", tau=1.0, scale=1e300, on_limit="warn")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # a warning instead fails too
+        with pytest.raises(RewardSanityError, match=r"reached inf \(beyond float64\)"):
+            module(x)
+    # a finite reward beyond the limit only warns with on_limit="warn" and is returned
+    finite = ORCAReward(demo, metric="euclidean", tau=1.0, scale=1e6, on_limit="warn")
+    with pytest.warns(RuntimeWarning, match="beyond reward_limit=10000"):
+        r = finite(x)
+    assert torch.isfinite(r).all() and float(r.max()) > 1e4
+    # and raises with the default on_limit="raise"
+    with pytest.raises(RewardSanityError, match="beyond reward_limit=10000"):
+        ORCAReward(demo, metric="euclidean", tau=1.0, scale=1e6)(x)
+
+
 def test_numeric_scale_and_first_episode_for_baselines():
     x = torch.rand(4, 6, 3)
     raw = SequenceReward("ot", _demos(), metric="euclidean")(x)
@@ -313,6 +332,61 @@ def test_reward_schedule_switches_and_keeps_every_scale():
         parse_reward_schedule("orca:5")
     with pytest.raises(ValueError, match="same out_key"):
         RewardSchedule([(tot, 3), (ORCAReward(demo, out_key="r"), None)])
+
+
+def _three_stages():
+    demo = torch.linspace(0, 1, 6)[:, None].repeat(1, 2)
+    return RewardSchedule([
+        (SequenceReward("temporal_ot", demo, metric="euclidean"), 10),
+        (ORCAReward(demo, metric="euclidean", tau=0.5, scale=None), 5),
+        (SequenceReward("dtw", demo, metric="euclidean"), None),
+    ])
+
+
+def test_three_stage_schedule_switches_at_both_bounds_and_round_trips():
+    s = _three_stages()
+    assert s.bounds == [10, 15, math.inf]
+    x = torch.rand(2, 7, 2)
+    expected = {0: 0, 9: 0, 10: 1, 14: 1, 15: 2, 10**9: 2}
+    for step, index in expected.items():
+        assert s.index_at(step) == index, step
+        s.set_step(step)
+        assert int(s.active_index) == index and s.active is s.stages[index]
+        assert s.method == ["temporal_ot", "orca", "dtw"][index]
+        torch.testing.assert_close(s(x), s.stages[index](x))  # the active stage rewards
+    for step in (12, 15):
+        s.set_step(step)
+        state = s.state_dict()
+        fresh = _three_stages()
+        fresh.load_state_dict(state)
+        assert int(fresh.step) == step and int(fresh.active_index) == s.index_at(step)
+        assert fresh.active.method == s.active.method
+        torch.testing.assert_close(fresh(x), s(x))
+
+
+def test_schedule_refuses_a_state_whose_stage_contradicts_its_step():
+    s = _three_stages()
+    s.set_step(12)
+    state = s.state_dict()
+    state["active_index"] = torch.tensor(2)  # step 12 is stage 1's
+    fresh = _three_stages()
+    with pytest.raises(RuntimeError, match=r"step 12 with active stage 2.*uses stage 1"):
+        fresh.load_state_dict(state)
+    assert int(fresh.step) == 0 and int(fresh.active_index) == 0  # nothing was loaded
+    # a state saved by a schedule with other step counts
+    demo = torch.linspace(0, 1, 6)[:, None].repeat(1, 2)
+    longer = RewardSchedule([
+        (SequenceReward("temporal_ot", demo, metric="euclidean"), 20),
+        (ORCAReward(demo, metric="euclidean", tau=0.5, scale=None), 5),
+        (SequenceReward("dtw", demo, metric="euclidean"), None),
+    ])
+    longer.set_step(16)  # stage 0 there, stage 2 here
+    with pytest.raises(RuntimeError, match="other step counts"):
+        fresh.load_state_dict(longer.state_dict())
+    state = s.state_dict()
+    state["step"] = torch.tensor(-1)
+    with pytest.raises(RuntimeError, match="count from 0"):
+        fresh.load_state_dict(state)
 
 
 def test_bounded_is_per_subgoal_geometric_mean():

@@ -502,3 +502,77 @@ def test_streaming_refuses_a_first_episode_scale_set_after_it_was_built():
     m.scale = "first_episode"
     with pytest.raises(ValueError, match="cannot stream"):
         env.rollout(3)
+
+
+# ---------------------------------------------------------------- at tau other than 1
+# the calibrated and progress scales against a float64 reference made from ORCA_SPEC.md
+# and SequenceReward's formulas: tau must cancel exactly
+def _euclid64(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """(T, F), (N, F) -> (T, N) Euclidean distances, float64, from differences."""
+    return (x.double()[:, None, :] - y.double()[None, :, :]).pow(2).sum(-1).sqrt()
+
+
+def _log_coverage(cost: torch.Tensor, tau: float) -> torch.Tensor:
+    """The spec's ordered coverage in log space, a plain loop: (T, N) -> (T, N).
+
+    cov[t, 0] = max(cov[t-1, 0], P[t, 0]); cov[t, j] = max(cov[t-1, j], cov[t, j-1] P[t, j])
+    for 1 <= j <= N-2; the last column is not accumulated: cov[t, N-1] = cov[t, N-2] P."""
+    T, N = cost.shape
+    logp = -cost / tau
+    L = torch.full((T, N), -math.inf, dtype=torch.float64)
+    for t in range(T):
+        for j in range(N):
+            if N == 1:
+                L[t, 0] = logp[t, 0]
+                continue
+            here = logp[t, 0] if j == 0 else L[t, j - 1] + logp[t, j]
+            if j == N - 1 or t == 0:
+                L[t, j] = here
+            else:
+                L[t, j] = max(float(L[t - 1, j]), float(here))
+    return L
+
+
+def _demo_cost_unit(demo: torch.Tensor) -> float:
+    """The demo's median cost between two different frames (torch's lower median)."""
+    c = _euclid64(demo, demo)
+    n = c.shape[0]
+    off = sorted(float(c[i, j]) for i in range(n) for j in range(n) if i != j)
+    return off[(len(off) - 1) // 2]
+
+
+def _scaled_reference(scale: str, x: torch.Tensor, demo: torch.Tensor, tau: float) -> torch.Tensor:
+    """SequenceReward(scale=...)'s rewards (B, T) from its docstring's formulas: the shape in
+    the demo's own cost unit s, times 10 / |summed shape of the first trajectory|."""
+    N, s = demo.shape[0], _demo_cost_unit(demo)
+    shaped = []
+    for xb in x:
+        L = _log_coverage(_euclid64(xb, demo), tau)  # at tau: tau * L = -(in-order cost)
+        mu = -tau * L[:, N - 1] / (N * s)  # the cost per subgoal, in the demo's unit
+        if scale == "calibrated":
+            shaped.append(torch.exp(-5.0 * mu))
+        else:  # progress: 0.9 exp(-10 mu) + 0.1 mean_j exp(4 tau / s (L_j - L_{j-1}))
+            prev = torch.cat([torch.zeros(L.shape[0], 1, dtype=L.dtype), L[:, :-1]], 1)
+            q = torch.exp(4.0 * tau / s * (L - prev))
+            shaped.append(0.9 * torch.exp(-10.0 * mu) + 0.1 * q.mean(-1))
+    shaped = torch.stack(shaped)
+    return shaped * (10.0 / shaped[0].sum())
+
+
+@pytest.mark.parametrize("scale", ["calibrated", "progress"])
+def test_demo_unit_scales_at_tau_other_than_one_match_the_reference(scale):
+    torch.manual_seed(0)
+    demo = torch.rand(6, 3, dtype=torch.float64)
+    # in order with noise, reversed, and stopped half way: rewards of every size
+    x = torch.stack([demo + 0.05 * torch.randn(6, 3, dtype=torch.float64),
+                     demo.flip(0), demo[[0, 1, 2, 2, 2, 2]]])
+    out = {}
+    for tau in (3.0, 0.3, 1.0):
+        module = ORCAReward(demo, metric="euclidean", tau=tau, scale=scale)
+        out[tau] = module(x)
+        ref = _scaled_reference(scale, x, demo, tau)
+        torch.testing.assert_close(out[tau], ref, rtol=1e-10, atol=1e-12)
+    # tau cancels: the same rewards at every tau (the reference is computed at each tau)
+    torch.testing.assert_close(out[3.0], out[0.3], rtol=1e-10, atol=1e-12)
+    # and the shape is not flat: it ranks the in-order walk first
+    assert out[3.0][0].sum() > out[3.0][1].sum() and out[3.0][0].sum() > out[3.0][2].sum()

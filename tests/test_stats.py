@@ -253,3 +253,33 @@ def test_probability_of_improvement_is_mann_whitney_on_one_task_and_its_ci_decid
         probability_of_improvement(same, "a", "c")
     table = improvement_table({"a": {"t": a}, "b": {"t": b}})
     assert table.splitlines()[2].startswith(f"| a | - | {iv.value:.2f} [{iv.low:.2f}, ")
+
+
+def test_performance_profile_is_strictly_above_at_thresholds_equal_to_scores():
+    # the docstring: fraction(tau) = mean over tasks of the fraction of runs with score > tau
+    scores = {"m": {"a": [0.2, 0.6], "b": [0.5, 0.9, 0.9]}}
+    taus = [0.2, 0.5, 0.6, 0.9]
+    p = performance_profile(scores, taus, n_resamples=50)["m"]
+    # a: 0.6 > 0.2 (not 0.2 itself); b: all three > 0.2 ... at 0.9 nothing is above
+    expected = [(1 / 2 + 3 / 3) / 2, (1 / 2 + 2 / 3) / 2, (0 / 2 + 2 / 3) / 2, 0.0]
+    np.testing.assert_allclose(p.fraction, expected, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(p.taus, taus)
+    below = performance_profile(scores, [0.2 - 1e-12], n_resamples=50)["m"]
+    assert float(below.fraction[0]) == 1.0
+
+
+def test_default_taus_on_all_positive_scores_start_at_zero():
+    scores = {"m": {"a": [2.0, 3.0], "b": [5.0]}, "n": {"a": [4.0], "b": [2.5, 3.5]}}
+    taus = default_taus(scores)
+    # from min(0, lowest score) = 0 (not the lowest score, 2) to the highest score, 5
+    np.testing.assert_array_equal(taus, np.linspace(0.0, 5.0, 101))
+    assert taus[0] == 0.0 and taus[-1] == 5.0 and len(taus) == 101
+    np.testing.assert_array_equal(default_taus(scores, num=11), np.linspace(0.0, 5.0, 11))
+    profiles = performance_profile(scores, n_resamples=50)
+    for p in profiles.values():
+        np.testing.assert_array_equal(p.taus, taus)
+        assert p.fraction[0] == 1.0 and p.fraction[-1] == 0.0  # all > 0, none > the max
+    # at tau = 2.0 (taus[40]) the profile of "m" counts a's 3.0 and b's 5.0: (1/2 + 1) / 2
+    assert taus[40] == 2.0 and profiles["m"].fraction[40] == 0.75
+    # all scores 0: the range cannot be empty, it is [0, 1]
+    np.testing.assert_array_equal(default_taus({"m": {"a": [0.0, 0.0]}}), np.linspace(0, 1, 101))
