@@ -294,7 +294,7 @@ def _env(clone: Path, cache: Path) -> dict[str, str]:
 
 def _pytest(clone: Path, env: dict[str, str], args, timeout: float) -> tuple[int | None, str]:
     cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider",
-           "-o", "addopts=", *args]
+           "-o", "addopts=", "-rfE", *args]
     try:
         proc = subprocess.run(cmd, cwd=clone, env=env, capture_output=True, text=True,
                               timeout=timeout)
@@ -306,6 +306,15 @@ def _pytest(clone: Path, env: dict[str, str], args, timeout: float) -> tuple[int
 def _summary(output: str) -> str:
     lines = [x for x in output.strip().splitlines() if x.strip()]
     return lines[-1].strip("= ") if lines else ""
+
+
+def _killer(output: str) -> str:
+    """The first failing test and its reason, from pytest's ``-ra`` summary (to see that
+    a mutant was killed by what should notice it, not by a build or import error)."""
+    for line in output.splitlines():
+        if line.startswith(("FAILED ", "ERROR ")):
+            return line if len(line) <= 200 else line[:197] + "..."
+    return ""
 
 
 def _outcome(rc: int | None, output: str) -> str:
@@ -334,7 +343,10 @@ def run_mutant(m: Mutant, clone: Path, env: dict[str, str], timeout: float
         rc, output = _pytest(clone, env, m.tests, timeout)
     finally:
         path.write_text(text)
-    return _outcome(rc, output), _summary(output), time.monotonic() - t0
+    status = _outcome(rc, output)
+    why = _killer(output) if status.startswith("killed") else ""
+    return status, _summary(output) + (f"\n{'':22s}{why}" if why else ""), \
+        time.monotonic() - t0
 
 
 def main(argv: list[str] | None = None) -> int:
