@@ -30,7 +30,6 @@ __all__ = [
     "build_replay_buffer",
     "build_reward",
     "fixed_reward_entries",
-    "load_reward_file",
     "rebuild_reward",
     "reward_file_entries",
     "save_reward_file",
@@ -231,47 +230,6 @@ def save_reward_file(reward, path: Path) -> None:
                  "encoder": encoder}, path)
 
 
-def load_reward_file(reward, path: Path) -> None:
-    """Gives ``reward`` (built by :func:`build_reward`) the state saved in ``path`` by
-    :func:`save_reward_file` at the run's start: the demos' features as they were encoded
-    then, and the scale factors. An encoder stored by reference must be the same file.
-
-    Raises:
-        DamagedFileError: the file is missing, damaged, of another format or another
-            reward, or its encoder's file changed since (the SHA-256 differs).
-    """
-    from orca_torch.fileio import load_torch_file
-    from orca_torch.training.checkpoint import DamagedFileError
-
-    fix = "Restore the run folder's reward.pt, or start the run afresh with --overwrite."
-    if not Path(path).exists():
-        raise DamagedFileError(f"{path} is missing: it holds the run's encoded demos. {fix}")
-    payload = load_torch_file(path, "reward state", fix)
-    if not isinstance(payload, dict) or payload.get("format") != REWARD_FILE_FORMAT:
-        raise DamagedFileError(f"{path} is not a reward file of this version "
-                               f"({REWARD_FILE_FORMAT}). {fix}")
-    left_out, encoder = reward_file_entries(reward)
-    saved = payload.get("encoder")
-    if saved is not None and (encoder is None or saved.get("sha256") != encoder.get("sha256")):
-        raise DamagedFileError(
-            f"{path}: the run started with the encoder {saved.get('spec')!r} of SHA-256 "
-            f"{saved.get('sha256')}, but the one loaded now is "
-            + ("not from a file" if encoder is None else
-               f"{encoder.get('path')} of SHA-256 {encoder.get('sha256')}")
-            + ": the encoder file changed. Restore the file the run started with, or start "
-            "the run afresh with --overwrite.")
-    state = payload["state_dict"]
-    if saved is None:
-        left_out = set()  # the encoder's weights are in the file
-    missing = set(reward.state_dict()) - set(state) - left_out
-    unexpected = set(state) - set(reward.state_dict())
-    if missing or unexpected:
-        raise DamagedFileError(
-            f"{path} does not fit this run's reward (missing {sorted(missing)[:4]}, "
-            f"unexpected {sorted(unexpected)[:4]}). {fix}")
-    reward.load_state_dict(state, strict=False)
-
-
 def rebuild_reward(run_dir: str | Path):
     """The reward module of a finished or running state-reward run, rebuilt from its
     ``config.json`` and ``demos.pt`` as :func:`build_reward` built it, then given the saved
@@ -338,7 +296,7 @@ def _resize_demo_frames(demo: TensorDictBase, size: int) -> TensorDictBase:
 
 def frame_encoder(cfg: TrainConfig):
     """The frozen frame encoder of ``--reward-input pixels``: ``--encoder``, loaded by
-    :func:`~orca_torch.encoders.load_encoder` (a trained encoder, checked against the run
+    :func:`~orca_torch.encoder_files.load_encoder` (a trained encoder, checked against the run
     by :meth:`TrainConfig.check_encoder`; ImageNet ResNet-50 layer-4 features at
     ``--reward-size``; a TorchScript module), ``resnet50:random`` with a warning."""
     import warnings

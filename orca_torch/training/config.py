@@ -269,7 +269,7 @@ class TrainConfig:
 
     @property
     def encoder_spec(self) -> str | None:
-        """The frame encoder as :func:`~orca_torch.encoders.load_encoder` takes it
+        """The frame encoder as :func:`~orca_torch.encoder_files.load_encoder` takes it
         (``--encoder``, or the former ``--encoder-weights``)."""
         if self.encoder is not None:
             return self.encoder

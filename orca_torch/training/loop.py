@@ -56,7 +56,6 @@ from orca_torch.training.build import (
     build_replay_buffer,
     build_reward,
     collector_devices,
-    load_reward_file,
     make_envs,
     make_one_env,
     policy_for_env,
@@ -79,6 +78,7 @@ from orca_torch.training.evaluate import evaluate
 from orca_torch.training.logs import RunLogger
 from orca_torch.training.progress import Progress, torchrl_logs_above
 from orca_torch.training.resume import (
+    check_resume_files,
     clear_run_dir,
     load_checkpoint,
     no_checkpoint_message,
@@ -196,6 +196,8 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
             raise FileNotFoundError(no_checkpoint_message(run_dir, cfg))
         # first: its buffer capacity sizes the buffer
         ck = load_checkpoint_file(ckpt_path, keys=CHECKPOINT_KEYS)
+        # the run's other files agree with it (before anything is built or written)
+        check_resume_files(run_dir, ck, cfg)
     elif (run_dir / "config.json").exists() and not overwrite:
         raise FileExistsError(used_directory_message(run_dir))
     if cfg.torch_threads:
@@ -231,12 +233,8 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
     atomic_write_text(run_dir / "config.json", cfg.to_json())  # with a resume's new --steps
     # a video-only demo (frames alone) has no states to save
     atomic_save({"demo_states": [d.get("state", None) for d in demos]}, run_dir / "demos.pt")
-    if reward is not None:
-        if ck is not None and ck.get("reward_fixed") is not None:
-            # the demos as encoded at the start (the checkpoint holds only what changed)
-            load_reward_file(reward, run_dir / "reward.pt")
-        else:  # written once (and again when resuming a checkpoint of an earlier version)
-            save_reward_file(reward, run_dir / "reward.pt")  # for plots (rebuild_reward)
+    if reward is not None:  # for plots (rebuild_reward); a resume writes it again
+        save_reward_file(reward, run_dir / "reward.pt")
     capacity = None if ck is None else ck["state"].get("capacity")
     rb, transform = build_replay_buffer(cfg, agent, reward, gaifo, run_dir, horizon,
                                         capacity=capacity)
@@ -259,7 +257,9 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
                  "recent_success": [], "q_abs_max": 0.0, "capacity": rb.storage.max_size}
     if resume:
         load_checkpoint(run, ck)
-        logger.truncate(run.state["step"], last_logged=run.state["last"].get("step"))
+        logger.truncate(run.state["step"], last_row=run.state.get("last", {}))
+        if run.state["step"] < cfg.steps:  # it goes on: an earlier result is not its own
+            (run_dir / "result.json").unlink(missing_ok=True)
     (run_dir / "episodes").mkdir(exist_ok=True)
     return run
 
