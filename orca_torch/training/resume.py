@@ -38,8 +38,8 @@ from orca_torch.training.config import (
 if TYPE_CHECKING:
     from orca_torch.training.loop import Run
 
-__all__ = ["EncoderChangedError", "check_resume_files", "load_checkpoint", "prepare_config", "resolve_config",
-           "restore_reward_state", "save_checkpoint"]
+__all__ = ["EncoderChangedError", "check_resume_files", "load_checkpoint", "prepare_config",
+           "resolve_config", "restore_reward_state", "save_checkpoint"]
 
 
 def prepare_config(cfg: TrainConfig, *, resume: bool = False,
