@@ -486,9 +486,13 @@ def test_a_resume_writes_reward_pt_again_and_rewards_with_the_checkpoint_s_state
     assert sorted(again) == sorted(own)
     for key, value in own.items():
         assert torch.equal(again[key], value), key
-    ck = load_checkpoint_file(run / "checkpoint.pt")["reward"]
+    # the entries a run changes from the checkpoint, the fixed ones (the encoded demos) as
+    # built again, equal to the run's own
+    ck = load_checkpoint_file(run / "checkpoint.pt")
+    assert set(ck["reward"]) | set(ck["reward_fixed"]) == set(resumed.reward.state_dict())
     for key, value in resumed.reward.state_dict().items():
-        assert torch.equal(value.cpu(), ck[key]), key
+        want = ck["reward"][key] if key in ck["reward"] else own[key]
+        assert torch.equal(value.cpu(), want), key
 
 
 # a run whose buffer is a memmap dump (as DrQ-v2's), without a simulator: save_checkpoint
@@ -577,7 +581,7 @@ def test_a_checkpoint_whose_buffer_does_not_hold_its_steps_is_refused(tmp_path):
     no manifest: the length is then the check)."""
     from torchrl.data import LazyTensorStorage
 
-    from orca_torch.training.build import _rng_state
+    from orca_torch.training.build import rng_state
     from orca_torch.training.resume import load_checkpoint
 
     def buffer(n, capacity=50):
@@ -592,7 +596,7 @@ def test_a_checkpoint_whose_buffer_does_not_hold_its_steps_is_refused(tmp_path):
         if capacity:
             state["capacity"] = rb.storage.max_size
         ck = {"agent": {}, "optim": {}, "rb": rb.state_dict(), "rb_dir": None, "reward": None,
-              "gaifo": None, "state": state, "rng": _rng_state()}
+              "gaifo": None, "state": state, "rng": rng_state()}
         fresh = _run_with(tmp_path / "run", buffer(0, rb.storage.max_size), 0)
         load_checkpoint(fresh, ck)
         return fresh.rb

@@ -238,7 +238,7 @@ def test_an_empty_on_disk_buffer_is_checkpointed_without_a_dump(tmp_path):
                             load_optim_state_dict=lambda sd: None)
     cfg = TrainConfig(agent="drqv2", steps=40)
     rb, _ = build_replay_buffer(cfg, agent, None, None, tmp_path, horizon=6)
-    run = SimpleNamespace(run_dir=tmp_path, rb=rb, agent=agent, reward=None, gaifo=None,
+    run = SimpleNamespace(cfg=cfg, run_dir=tmp_path, rb=rb, agent=agent, reward=None, gaifo=None,
                           state={"step": 0, "t0": time.time()}, train_stats={})
     save_checkpoint(run)
     ck = load_checkpoint_file(tmp_path / "checkpoint.pt")

@@ -100,7 +100,7 @@ def test_the_final_evaluation_says_so_and_counts_down():
     assert module._eta_text(0.0, ["evaluations"]) == "ETA unknown (evaluations not timed yet)"
     cfg = _cfg("unused", steps=500, eval_every=10_000, eval_episodes=10, progress_bar=True)
     state = {"step": 0, "next_eval": 10_000}
-    progress = module._Progress(cfg, state, random_steps=0)
+    progress = module.Progress(cfg, state, random_steps=0)
     now = [0.0]
     progress.clock = lambda: now[0]
     try:
