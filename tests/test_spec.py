@@ -39,6 +39,33 @@ def test_register_refuses_an_option_the_function_does_not_have():
         register_reward_fn("_nope", fn, options=("a", "b"), causal=True)
 
 
+def test_the_registry_says_which_methods_give_log_rewards():
+    """A method is log-space when its function takes ``log``: a flag the registry keeps,
+    which the reward module and the scale checks read (a registered method with ``log``
+    gets it, one without does not)."""
+    from orca_torch.functional import is_log_space, reward_fn_names
+    from orca_torch.functional.registry import _REGISTRY
+
+    assert [n for n in reward_fn_names() if is_log_space(n)] == ["orca"]
+
+    def with_log(cost, *, demo_lengths=None, learner_lengths=None, return_assignment=False,
+                 log=False):
+        return cost[..., 0]
+
+    def without(cost, *, demo_lengths=None, learner_lengths=None, return_assignment=False):
+        return cost[..., 0]
+
+    try:
+        register_reward_fn("_with_log", with_log, causal=True)
+        register_reward_fn("_without", without, causal=True)
+        assert is_log_space("_with_log") and not is_log_space("_without")
+    finally:
+        _REGISTRY.pop("_with_log", None)
+        _REGISTRY.pop("_without", None)
+    with pytest.raises(ValueError, match="unknown reward method"):
+        is_log_space("nope")
+
+
 def test_scale_groups_are_read_off_the_registry():
     assert DEMO_UNIT_SCALES == ("calibrated", "progress")
     assert FIRST_EPISODE_SCALES == ("first_episode", "calibrated", "progress")

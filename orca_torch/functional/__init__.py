@@ -18,6 +18,7 @@ from orca_torch.functional.pool import pool_demos
 from orca_torch.functional.registry import (
     get_reward_fn,
     is_causal,
+    is_log_space,
     register_reward_fn,
     reward_fn_defaults,
     reward_fn_names,
@@ -30,6 +31,7 @@ __all__ = [
     "cost_matrix",
     "get_reward_fn",
     "is_causal",
+    "is_log_space",
     "native_info",
     "orca_coverage",
     "orca_rewards",

@@ -19,7 +19,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["get_reward_fn", "register_reward_fn", "reward_fn_names", "reward_fn_defaults"]
+__all__ = ["get_reward_fn", "is_causal", "is_log_space", "register_reward_fn",
+           "reward_fn_names", "reward_fn_defaults"]
 
 
 @dataclass(frozen=True)
@@ -27,6 +28,7 @@ class _Entry:
     fn: Callable[..., Any]
     defaults: dict[str, Any] = field(default_factory=dict)
     causal: bool = False
+    log_space: bool = False  # fn takes ``log=True`` (log-probability rewards)
 
 
 _REGISTRY: dict[str, _Entry] = {}
@@ -54,7 +56,7 @@ def register_reward_fn(
         raise TypeError(f"{name}: options {missing} are not keyword arguments of {fn.__name__} "
                         f"with a default.")
     base = {o: params[o].default for o in options}
-    _REGISTRY[name] = _Entry(fn, {**base, **(defaults or {})}, causal)
+    _REGISTRY[name] = _Entry(fn, {**base, **(defaults or {})}, causal, "log" in params)
 
 
 def reward_fn_names() -> list[str]:
@@ -78,6 +80,12 @@ def reward_fn_defaults(name: str) -> dict[str, Any]:
 def is_causal(name: str) -> bool:
     """Whether method ``name`` gives rewards that depend on past learner frames only."""
     return _entry(name).causal
+
+
+def is_log_space(name: str) -> bool:
+    """Whether method ``name`` can give log-probability rewards (its function takes
+    ``log=True``; a registry flag read from its signature once, at registration)."""
+    return _entry(name).log_space
 
 
 def get_reward_fn(name: str, **config: Any) -> Callable[..., Any]:

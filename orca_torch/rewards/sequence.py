@@ -5,7 +5,6 @@ and scale; ORCAReward and one shortcut per baseline.
 from __future__ import annotations
 
 import dataclasses
-import inspect
 import json
 import math
 import warnings
@@ -20,6 +19,7 @@ from torch import Tensor, nn
 from orca_torch.functional import (
     cost_matrix,
     get_reward_fn,
+    is_log_space,
     pool_demos,
     reward_fn_defaults,
     reward_fn_names,
@@ -291,8 +291,8 @@ class SequenceReward(nn.Module):
             )
         self.method = method
         self.method_config = dict(method_config)  # the options given
-        probe = get_reward_fn(method, **method_config)  # checks the option names
-        self._log_method = "log" in inspect.signature(probe).parameters
+        get_reward_fn(method, **method_config)  # checks the option names
+        self._log_method = is_log_space(method)
         check_scale_for(method, scaling.value, log_method=self._log_method)
         self._fn = get_reward_fn(
             method, **method_config, **({"log": True} if self._log_method else {})

@@ -336,18 +336,13 @@ class RewardSpec:
                 f"from the demo's own costs (tau cancels). Drop --tau, or pick a scale that "
                 f"uses it (--scale first_episode, the paper's, or bounded, none, a number)."
             )
+        from orca_torch.functional import is_log_space
+
         for name, scale in zip(self.methods, self.module_scales, strict=True):
             try:
-                check_scale_for(name, check_scale(scale), log_method=_log_method(name))
+                check_scale_for(name, check_scale(scale), log_method=is_log_space(name))
             except ValueError as err:
                 raise ValueError(f"--scale {self.scale_text} with --reward {name}: {err}"
                                  ) from None
 
 
-def _log_method(method: str) -> bool:
-    """Whether ``method``'s reward function can return log-probability rewards."""
-    import inspect
-
-    from orca_torch.functional import get_reward_fn
-
-    return "log" in inspect.signature(get_reward_fn(method)).parameters
