@@ -395,6 +395,53 @@ def test_the_lite_render_draws_the_same_scene_cheaper_and_leaves_the_simulation_
         make_env("humanoid-bow", lite_render=True)
 
 
+@needs_gl
+@pytest.mark.parametrize("other_event", ["made", "closed"])
+def test_an_env_renders_its_own_frames_while_another_env_is_made_or_closed(other_event):
+    """MuJoCo's EGL contexts release the thread's current context whenever one is made or
+    freed, and gymnasium's renderer makes its own current only in rare cases: an env must
+    still render its scene, not another context's or black, while a second rendering env
+    (a pixel agent's evaluation env, a finished run's leftover) comes and goes."""
+    from orca_torch.tasks import make_env
+
+    def make(seed):
+        return make_env("door-close-v3", seed=seed, reward_size=32, shadows=False,
+                        lite_render=True)
+
+    actions = torch.rand(5, 4, generator=torch.Generator().manual_seed(0)) * 2 - 1
+
+    def episode(env, between=lambda i: None):
+        td = env.reset()
+        frames = [td["reward_pixels"].clone()]
+        for i, action in enumerate(actions):
+            between(i)
+            td = env.step(td.set("action", action))
+            frames.append(td["next", "reward_pixels"].clone())
+            td = td["next"]
+        return frames
+
+    alone_env = make(0)
+    alone = episode(alone_env)
+    alone_env.close()
+    others = []
+
+    def between(i):
+        if i == 1:
+            others.append(make(7))
+            others[0].reset()
+        if i == 2 and other_event == "closed":
+            others[0].close()
+
+    env = make(0)
+    beside = episode(env, between)
+    env.close()
+    if other_event == "made":
+        others[0].close()
+    assert all(frame.float().mean() > 10 for frame in beside), "black frames"
+    for t, (a, b) in enumerate(zip(alone, beside)):
+        assert torch.equal(a, b), f"frame {t} differs from the env rendered alone"
+
+
 def test_a_demo_of_other_meshes_is_refused_and_lite_render_needs_frames(tmp_path):
     from orca_torch.tasks.demo import make_demo, save_demo
     from orca_torch.training.build import build_demos

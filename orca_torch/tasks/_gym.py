@@ -180,6 +180,7 @@ class TaskAdapter(gym.Wrapper):
         """One ``(H, W, 3)`` uint8 frame of the current scene, the right way up."""
         if not self.shadows and not self._lite_set:
             self._render_without_shadows()
+        self._own_context_current()
         frame = self.env.render()
         if self._flip is None:
             unwrapped = self.env.unwrapped
@@ -189,6 +190,20 @@ class TaskAdapter(gym.Wrapper):
         if self._flip:
             frame = frame[::-1, ::-1]
         return np.ascontiguousarray(frame, dtype=np.uint8)
+
+    def _own_context_current(self) -> None:
+        """Makes this env's OpenGL context the thread's current one before it renders.
+
+        gymnasium's renderer does so only when one env holds two viewers, and MuJoCo's EGL
+        context releases the thread's current context whenever any context is made or freed:
+        with a second rendering env in the process (a pixel agent's evaluation env, or an env
+        a finished run left to the garbage collector), this env would otherwise draw into
+        another context, or into none and read back black frames, silently."""
+        renderer = getattr(self.env.unwrapped, "mujoco_renderer", None)
+        viewers = getattr(renderer, "_viewers", None)
+        viewer = viewers.get(self.env.unwrapped.render_mode) if viewers else None
+        if viewer is not None:  # else the render makes it, and makes it current
+            viewer.make_context_current()
 
     def _render_without_shadows(self) -> None:
         import mujoco
