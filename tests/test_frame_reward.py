@@ -396,12 +396,15 @@ def test_the_lite_render_draws_the_same_scene_cheaper_and_leaves_the_simulation_
 
 
 @needs_gl
-@pytest.mark.parametrize("other_event", ["made", "closed"])
+@pytest.mark.parametrize("other_event", ["made", "closed", "collected", "dropped"])
 def test_an_env_renders_its_own_frames_while_another_env_is_made_or_closed(other_event):
     """MuJoCo's EGL contexts release the thread's current context whenever one is made or
-    freed, and gymnasium's renderer makes its own current only in rare cases: an env must
-    still render its scene, not another context's or black, while a second rendering env
-    (a pixel agent's evaluation env, a finished run's leftover) comes and goes."""
+    freed, gymnasium's renderer makes its own current only in rare cases, and a MuJoCo
+    render context deletes its GL objects in whatever context is current: an env must still
+    render its scene, not another context's or black, while a second rendering env (a
+    pixel agent's evaluation env, a finished run's leftover) is made, closed, collected."""
+    import gc
+
     from orca_torch.tasks import make_env
 
     def make(seed):
@@ -426,11 +429,20 @@ def test_an_env_renders_its_own_frames_while_another_env_is_made_or_closed(other
     others = []
 
     def between(i):
-        if i == 1:
+        if i == 1 and other_event == "dropped":  # a gym env, never closed
+            from orca_torch.tasks.metaworld import make_gym_env
+
+            others.append(make_gym_env("door-close-v3", seed=7, reward_size=32,
+                                       shadows=False, lite_render=True))
+            others[0].reset()
+        elif i == 1:
             others.append(make(7))
             others[0].reset()
-        if i == 2 and other_event == "closed":
+        if i == 2 and other_event in ("closed", "collected"):
             others[0].close()
+        if i == 3 and other_event in ("collected", "dropped"):
+            others.clear()
+            gc.collect()
 
     env = make(0)
     beside = episode(env, between)

@@ -205,6 +205,23 @@ class TaskAdapter(gym.Wrapper):
         if viewer is not None:  # else the render makes it, and makes it current
             viewer.make_context_current()
 
+    def close(self):
+        """Closes the env, first freeing its MuJoCo render contexts' GL objects inside their
+        own GL context: freed later (by the garbage collector, in whatever context is then
+        current) they would delete another env's framebuffer, whose frames turn black."""
+        self._free_render_objects()
+        return super().close()
+
+    def _free_render_objects(self) -> None:
+        renderer = getattr(getattr(self, "env", None) and self.env.unwrapped,
+                           "mujoco_renderer", None)
+        for viewer in list((getattr(renderer, "_viewers", None) or {}).values()):
+            con = getattr(viewer, "con", None)
+            context = getattr(viewer, "opengl_context", None)
+            if con is not None and context is not None and getattr(context, "_context", 1):
+                viewer.make_context_current()
+                con.free()
+
     def _render_without_shadows(self) -> None:
         import mujoco
 
