@@ -450,7 +450,7 @@ def test_an_env_renders_its_own_frames_while_another_env_is_made_or_closed(other
     if other_event == "made":
         others[0].close()
     assert all(frame.float().mean() > 10 for frame in beside), "black frames"
-    for t, (a, b) in enumerate(zip(alone, beside)):
+    for t, (a, b) in enumerate(zip(alone, beside, strict=True)):
         assert torch.equal(a, b), f"frame {t} differs from the env rendered alone"
 
 
