@@ -12,16 +12,24 @@ them to its scale (``module.scaling``), the object :func:`make_scale` builds fro
 * :class:`CalibratedScale` (``"calibrated"``) and :class:`ProgressScale` (``"progress"``):
   ORCA shaped in each demo's own cost unit, then the first-episode factor.
 
+The module calls one method of its scale per step: :meth:`RewardScale.rewards` turns the
+per-demo rewards (or the costs) into the scaled, pooled, checked rewards, and
+:meth:`RewardScale.apply` (the module's ``apply_scale``, which the streaming transform calls
+on each step) applies the factor and the checks to rewards already pooled. The scale reads
+and writes the module through its public attributes only, the ones :class:`ScaledModule`
+lists; the module passes itself in.
+
 The state lives in the module's buffers under flat names, so that saved ``state_dict``\\ s
 keep their keys: every module has ``log_scale`` (float64, the log of a first-episode
 factor) and ``scale_fixed`` (bool); the demo-unit scales add ``demo_cost_scale`` ``(D,)``.
-Only the scale object reads or writes them; the module passes itself in.
+Only the scale object reads or writes them.
 """
 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+import warnings
+from typing import Any, Protocol
 
 import torch
 from torch import Tensor
@@ -29,13 +37,13 @@ from torch import Tensor
 from orca_torch.functional import (
     cost_matrix,
     demo_cost_scale,
+    is_log_space,
     orca_coverage,
     orca_progress_rewards,
+    pool_demos,
 )
+from orca_torch.functional.shaping import pool_scaled_log_rewards
 from orca_torch.rewards.spec import SCALES, check_scale
-
-if TYPE_CHECKING:  # pragma: no cover
-    from orca_torch.rewards.sequence import SequenceReward
 
 __all__ = [
     "BoundedScale",
@@ -46,6 +54,7 @@ __all__ = [
     "ProgressScale",
     "RewardSanityError",
     "RewardScale",
+    "ScaledModule",
     "make_scale",
 ]
 
@@ -58,6 +67,54 @@ class RewardSanityError(RuntimeError):
     """
 
 
+class ScaledModule(Protocol):
+    """What a scale reads and writes of its module (a
+    :class:`~orca_torch.rewards.SequenceReward`), and nothing else.
+
+    Attributes:
+        method, metric, context, causal_context, pool, target_return, reward_limit,
+            on_limit: the module's settings.
+        method_options: the method's options (``tau`` and ``smooth`` for ORCA).
+        demo_features, demo_lengths: the demos ``(D, N, F)`` and their lengths ``(D,)``.
+        log_scale, scale_fixed: the first-episode factor's buffers.
+
+    A demo-unit scale also registers, reads and sets the ``demo_cost_scale`` buffer
+    (``register_buffer``, ``get_buffer``: the ``nn.Module`` API).
+    """
+
+    method: str
+    metric: str
+    context: int
+    causal_context: bool
+    pool: str
+    target_return: float
+    reward_limit: float | None
+    on_limit: str
+    demo_features: Tensor
+    demo_lengths: Tensor
+    log_scale: Tensor
+    scale_fixed: Tensor
+
+    @property
+    def method_options(self) -> dict[str, Any]: ...
+
+    def register_buffer(self, name: str, tensor: Tensor | None) -> None: ...
+
+    def get_buffer(self, target: str) -> Tensor: ...
+
+
+def _has_buffer(module: ScaledModule, name: str) -> bool:
+    try:
+        module.get_buffer(name)
+    except AttributeError:
+        return False
+    return True
+
+
+def _tau(module: ScaledModule) -> float:
+    return float(module.method_options["tau"])
+
+
 class RewardScale:
     """The base scale: no shaping, no factor (``scale=None``).
 
@@ -66,7 +123,8 @@ class RewardScale:
         log_shape: how :func:`~orca_torch.functional.shaping.pool_scaled_log_rewards`
             shapes log rewards before pooling (None: as they are).
         from_coverage: the rewards are shaped from ORCA's coverage
-            (:func:`~orca_torch.functional.orca_progress_rewards`), not from its log rewards.
+            (:func:`~orca_torch.functional.orca_progress_rewards`), not from its log rewards
+            (so :meth:`rewards` does not need the method's rewards).
         buffers: the buffers this scale adds to the module (beside ``log_scale`` and
             ``scale_fixed``, which every module has).
     """
@@ -79,31 +137,132 @@ class RewardScale:
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.value!r})"
 
+    @property
+    def needs_method_rewards(self) -> bool:
+        """Whether :meth:`rewards` reads the method's per-demo rewards (else the costs only)."""
+        return not self.from_coverage
+
     # ------------------------------------------------------------------ module state
-    def attach(self, module: SequenceReward) -> None:
+    def attach(self, module: ScaledModule) -> None:
         """Registers the buffers this scale keeps (empty until :meth:`set_demos`)."""
         for name in self.buffers:
-            if name not in module._buffers:
+            if not _has_buffer(module, name):
                 module.register_buffer(name, torch.empty(0))
 
-    def set_demos(self, module: SequenceReward, feats: list[Tensor]) -> None:
+    def set_demos(self, module: ScaledModule, feats: list[Tensor]) -> None:
         """Called with each demo's features ``(N_d, F)`` whenever the demos change: keeps
         ``demo_cost_scale`` current wherever the module holds it (a demo-unit scale's buffer
         stays when the module's scale is swapped for another)."""
-        if "demo_cost_scale" in module._buffers:
+        if _has_buffer(module, "demo_cost_scale"):
             module.demo_cost_scale = demo_units(module, feats)
 
-    def reset(self, module: SequenceReward) -> None:
+    def reset(self, module: ScaledModule) -> None:
         """Forgets what the first trajectory fixed (nothing for a scale without a factor)."""
         module.log_scale.zero_()
         module.scale_fixed.fill_(False)
 
+    # ------------------------------------------------------------------ the rewards
+    def rewards(self, module: ScaledModule, cost: Tensor, method_rewards: Tensor | None, *,
+                demo_lengths: Tensor | None, learner_lengths: Tensor | None, valid: Tensor,
+                learner_mask: Tensor | None) -> tuple[Tensor, Tensor]:
+        """The module's rewards ``(B, T)`` and the demo each step follows.
+
+        Args:
+            module: the module this scale belongs to.
+            cost: ``(B, D, T, N)`` the learner's costs against the demos.
+            method_rewards: ``(B, D, T)`` the method's rewards against every demo (log
+                rewards for a log-space method); None when :attr:`needs_method_rewards`
+                is False.
+            demo_lengths: ``(1, D)`` the demos' lengths, None when none is padded.
+            learner_lengths: ``(B, 1)`` the valid learner steps, None when none is padded.
+            valid: ``(B, T)`` bool, True at valid learner steps.
+            learner_mask: ``valid`` when some learner step is padded, else None.
+
+        Returns:
+            ``(rewards, demo_index)``: the rewards shaped, pooled over demos, times the
+            factor (:meth:`apply`), 0 on padding; the demo chosen, ``(B,)`` for
+            ``pool="trajectory"`` and ``(B, T)`` for ``"step"``.
+        """
+        pooled, index, log = self.pool(module, cost, method_rewards,
+                                       demo_lengths=demo_lengths,
+                                       learner_lengths=learner_lengths, learner_mask=learner_mask)
+        return self.apply(module, pooled, valid, log), index
+
+    def pool(self, module: ScaledModule, cost: Tensor, method_rewards: Tensor | None, *,
+             demo_lengths: Tensor | None, learner_lengths: Tensor | None,
+             learner_mask: Tensor | None) -> tuple[Tensor, Tensor, bool]:
+        """The per-demo rewards shaped and pooled over demos: ``(pooled, demo_index, log)``
+        (``log``: the pooled rewards are log rewards). A log-space method's log rewards go
+        through :func:`~orca_torch.functional.shaping.pool_scaled_log_rewards` with
+        :attr:`log_shape`, the others are pooled as they are."""
+        if is_log_space(module.method):
+            pooled, index = pool_scaled_log_rewards(
+                method_rewards, scale=self.log_shape, demo_lengths=module.demo_lengths[None],
+                cost_scale=self._cost_unit(module), tau=_tau(module), pool=module.pool,
+                learner_mask=learner_mask,
+            )  # (B, T)
+            return pooled, index, True
+        return (*pool_rewards(module, method_rewards, learner_mask), False)
+
+    def _cost_unit(self, module: ScaledModule) -> Tensor | None:
+        """The demos' cost unit ``(1, D)`` the log shape needs (None: it needs none)."""
+        return None
+
+    def apply(self, module: ScaledModule, pooled: Tensor, valid: Tensor, log: bool) -> Tensor:
+        """Pooled rewards ``(M, T)`` (log rewards when ``log``) times the factor (fixing a
+        first-episode factor on the first call), 0 where ``valid`` is False, checked by
+        :meth:`check`."""
+        dtype = pooled.dtype
+        log_factor = self.log_factor(module, pooled, valid, log)
+        # float64 exp: float32 exp is slow below -87 where ORCA's log rewards often are
+        if log:
+            logs = pooled.double() if log_factor is None else pooled.double() + log_factor
+            out = logs.exp()
+        else:
+            out = pooled.double() if log_factor is None else pooled.double() * log_factor.exp()
+        out = out.masked_fill(~valid, 0.0).to(dtype)  # checked in the returned dtype:
+        self.check(module, out)  # a float64 value beyond float32 is inf here
+        return out
+
+    def check(self, module: ScaledModule, out: Tensor) -> None:
+        """Raises :class:`RewardSanityError` on NaN or inf rewards, and on a reward beyond
+        the module's ``reward_limit`` (or warns, with ``on_limit="warn"``)."""
+        if out.numel() == 0:
+            return
+        detached = out.detach()
+        if bool(torch.isnan(detached).any()):
+            raise RewardSanityError(
+                f"the {module.method!r} rewards hold NaN (scale={self.value!r}"
+                f"{self._factor_text(module)}): check the learner and demo features for "
+                f"NaN/inf."
+            )
+        top = float(detached.abs().max())
+        limit = math.inf if module.reward_limit is None else module.reward_limit
+        if top <= limit and math.isfinite(top):
+            return
+        shown = "inf (beyond float64)" if math.isinf(top) else f"{top:.4g}"
+        msg = (
+            f"a scaled {module.method!r} reward reached {shown}, beyond reward_limit="
+            f"{module.reward_limit if module.reward_limit is None else format(limit, 'g')} "
+            f"(scale={self.value!r}{self._factor_text(module)}). "
+        )
+        msg += self.limit_advice()
+        if module.on_limit == "raise" or math.isinf(top):
+            raise RewardSanityError(msg)
+        # stacklevel: the module's forward (check < apply < rewards < compute < forward), or
+        # the streaming transform's caller (check < apply < apply_scale < _step < caller)
+        warnings.warn(msg, RuntimeWarning, stacklevel=5)
+
+    def _factor_text(self, module: ScaledModule) -> str:
+        f = self.factor(module)
+        return "" if f is None or self.value is None else f", factor {f:.4g}"
+
     # ------------------------------------------------------------------ the factor
-    def factor(self, module: SequenceReward) -> float | None:
+    def factor(self, module: ScaledModule) -> float | None:
         """The factor applied to the pooled rewards; None while it is not fixed yet."""
         return 1.0
 
-    def log_factor(self, module: SequenceReward, pooled: Tensor, valid: Tensor,
+    def log_factor(self, module: ScaledModule, pooled: Tensor, valid: Tensor,
                    log: bool) -> Tensor | None:
         """The log of the factor for rewards ``pooled`` ``(M, T)`` (None: no factor),
         fixing it from the first row when this scale is fixed by a first trajectory."""
@@ -112,6 +271,23 @@ class RewardScale:
     def limit_advice(self) -> str:
         """What to change when a scaled reward passed ``reward_limit``."""
         return "Lower the scale, or raise reward_limit."
+
+
+def pool_rewards(module: ScaledModule, rewards: Tensor,
+                 learner_mask: Tensor | None) -> tuple[Tensor, Tensor]:
+    """Rewards ``(B, D, T)`` (not log rewards) pooled over demos with the module's ``pool``,
+    0 where ``learner_mask`` is False: ``(pooled (B, T), demo_index)``."""
+    if learner_mask is not None:
+        rewards = rewards.masked_fill(~learner_mask[:, None], 0.0)
+    if rewards.shape[1] == 1:
+        B, _, T = rewards.shape
+        index = torch.zeros(
+            (B,) if module.pool == "trajectory" else (B, T),
+            dtype=torch.long,
+            device=rewards.device,
+        )
+        return rewards[:, 0], index
+    return pool_demos(rewards, mode=module.pool, learner_mask=learner_mask, log=False)
 
 
 class NoScale(RewardScale):
@@ -124,7 +300,7 @@ class ConstantScale(RewardScale):
     def __init__(self, value: float) -> None:
         self.value = float(value)
 
-    def factor(self, module: SequenceReward) -> float | None:
+    def factor(self, module: ScaledModule) -> float | None:
         return self.value
 
     def log_factor(self, module, pooled, valid, log):
@@ -138,7 +314,7 @@ class BoundedScale(RewardScale):
     value = "bounded"
     log_shape = "bounded"
 
-    def factor(self, module: SequenceReward) -> float | None:
+    def factor(self, module: ScaledModule) -> float | None:
         return None  # a shape, not a factor
 
 
@@ -148,7 +324,7 @@ class FirstEpisodeScale(RewardScale):
 
     value = "first_episode"
 
-    def factor(self, module: SequenceReward) -> float | None:
+    def factor(self, module: ScaledModule) -> float | None:
         if not bool(module.scale_fixed):
             return None
         log_factor = float(module.log_scale)
@@ -159,7 +335,7 @@ class FirstEpisodeScale(RewardScale):
             self._fix(module, pooled, valid, log)
         return module.log_scale.to(pooled.device)
 
-    def _fix(self, module: SequenceReward, pooled: Tensor, valid: Tensor, log: bool) -> None:
+    def _fix(self, module: ScaledModule, pooled: Tensor, valid: Tensor, log: bool) -> None:
         with torch.no_grad():
             first = pooled[0].double()
             if log:
@@ -195,6 +371,9 @@ class CalibratedScale(FirstEpisodeScale):
     log_shape = "calibrated"
     buffers = ("demo_cost_scale",)
 
+    def _cost_unit(self, module: ScaledModule) -> Tensor | None:
+        return module.demo_cost_scale[None]
+
     def limit_advice(self) -> str:
         return (
             "The first episode's rewards, which fixed the factor, were tiny next to these "
@@ -212,11 +391,16 @@ class ProgressScale(CalibratedScale):
     log_shape = None
     from_coverage = True
 
-    def shaped_rewards(self, module: SequenceReward, cost: Tensor, demo_lengths: Tensor | None,
+    def pool(self, module, cost, method_rewards, *, demo_lengths, learner_lengths,
+             learner_mask):
+        shaped = self.shaped_rewards(module, cost, demo_lengths, learner_lengths)  # in [0, 1]
+        return (*pool_rewards(module, shaped, learner_mask), False)
+
+    def shaped_rewards(self, module: ScaledModule, cost: Tensor, demo_lengths: Tensor | None,
                        learner_lengths: Tensor | None) -> Tensor:
         """The progress rewards ``(B, D, T)`` in ``[0, 1]`` from the costs ``(B, D, T, N)``,
         through ORCA's log coverage at the module's ``tau`` and ``smooth``."""
-        tau, smooth = module._orca_options()
+        tau, smooth = _tau(module), float(module.method_options["smooth"])
         log_cov = orca_coverage(cost, tau=tau, demo_lengths=demo_lengths,
                                 learner_lengths=learner_lengths, smooth=smooth)
         return orca_progress_rewards(
@@ -235,7 +419,7 @@ if set(_NAMED) != set(SCALES):  # pragma: no cover - a registry entry without it
     raise ImportError(f"scales {sorted(set(SCALES) ^ set(_NAMED))} lack a RewardScale class.")
 
 
-def demo_units(module: SequenceReward, feats: list[Tensor]) -> Tensor:
+def demo_units(module: ScaledModule, feats: list[Tensor]) -> Tensor:
     """``(D,)`` float64: each demo's median cost between two of its frames, with the
     module's metric and context (the unit of the demo-unit scales)."""
     units = []

@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
-import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -20,11 +18,9 @@ from orca_torch.functional import (
     cost_matrix,
     get_reward_fn,
     is_log_space,
-    pool_demos,
     reward_fn_defaults,
     reward_fn_names,
 )
-from orca_torch.functional.shaping import pool_scaled_log_rewards
 from orca_torch.functional.utils import describe, pad_sequences
 from orca_torch.rewards.inputs import (
     accepts_lengths,
@@ -602,97 +598,33 @@ class SequenceReward(nn.Module):
         )  # (B, D, T, N)
         d_lengths = None if demo_lengths is None else demo_lengths[None]
         l_lengths = None if lengths is None else lengths[:, None]
-        progress = self.scaling.from_coverage
         r = assignment = None
-        if return_info or not progress:
+        if return_info or self.scaling.needs_method_rewards:
             out = self._fn(cost, demo_lengths=d_lengths, learner_lengths=l_lengths,
                            return_assignment=return_info)
             r, assignment = out if return_info else (out, None)  # (B, D, T)
-        log = self._log_method and not progress
-        per_demo = r
-        mask = None if lengths is None else valid
-        if log:  # the one scale-and-pool step, shared with the streaming transform
-            shape = self.scaling.log_shape  # the factor comes below
-            pooled, index = pool_scaled_log_rewards(
-                r, scale=shape, demo_lengths=self.demo_lengths[None],
-                cost_scale=self.demo_cost_scale[None] if shape == "calibrated" else None,
-                tau=self._orca_options()[0], pool=self.pool, learner_mask=mask,
-            )  # (B, T)
-        else:
-            if progress:
-                r = self.scaling.shaped_rewards(self, cost, d_lengths, l_lengths)  # in [0, 1]
-            if lengths is not None:
-                r = r.masked_fill(~valid[:, None], 0.0)
-            if r.shape[1] == 1:
-                pooled = r[:, 0]
-                index = torch.zeros(
-                    r.shape[0:1] if self.pool == "trajectory" else (B, T),
-                    dtype=torch.long,
-                    device=device,
-                )
-            else:
-                pooled, index = pool_demos(r, mode=self.pool, learner_mask=mask, log=False)
-        rewards = self.apply_scale(pooled, valid, log)
+        rewards, index = self.scaling.rewards(
+            self, cost, r, demo_lengths=d_lengths, learner_lengths=l_lengths, valid=valid,
+            learner_mask=None if lengths is None else valid,
+        )
         if not return_info:
             return rewards
         info = TensorDict({
             "cost": cost,
             "assignment": assignment,
             "demo_index": index,
-            "demo_rewards": per_demo,
+            "demo_rewards": r,
             "lengths": full if lengths is None else lengths,
         }, batch_size=[rewards.shape[0]])
         return rewards, info
-
-    def _orca_options(self) -> tuple[float, float]:
-        """ORCA's ``(tau, smooth)`` as configured (the registry's defaults otherwise)."""
-        opts = self.method_options
-        return float(opts["tau"]), float(opts["smooth"])
 
     def apply_scale(self, pooled: Tensor, valid: Tensor, log: bool) -> Tensor:
         """Pooled rewards ``(M, T)`` (log rewards when ``log``) times the module's factor
         (fixing a first-episode factor on the first call), 0 where ``valid`` is False,
         checked against ``reward_limit`` / ``on_limit`` and for NaN/inf. The last step of
-        :meth:`compute`, which the streaming transform applies to each step too."""
-        dtype = pooled.dtype
-        log_factor = self.scaling.log_factor(self, pooled, valid, log)
-        # float64 exp: float32 exp is slow below -87 where ORCA's log rewards often are
-        if log:
-            logs = pooled.double() if log_factor is None else pooled.double() + log_factor
-            out = logs.exp()
-        else:
-            out = pooled.double() if log_factor is None else pooled.double() * log_factor.exp()
-        out = out.masked_fill(~valid, 0.0).to(dtype)  # checked in the returned dtype:
-        self._check_rewards(out, valid)  # a float64 value beyond float32 is inf here
-        return out
-
-    def _check_rewards(self, out: Tensor, valid: Tensor) -> None:
-        if out.numel() == 0:
-            return
-        detached = out.detach()
-        if bool(torch.isnan(detached).any()):
-            raise RewardSanityError(
-                f"the {self.method!r} rewards hold NaN (scale={self.scale!r}"
-                f"{self._factor_text()}): check the learner and demo features for NaN/inf."
-            )
-        top = float(detached.abs().max())
-        limit = math.inf if self.reward_limit is None else self.reward_limit
-        if top <= limit and math.isfinite(top):
-            return
-        shown = "inf (beyond float64)" if math.isinf(top) else f"{top:.4g}"
-        msg = (
-            f"a scaled {self.method!r} reward reached {shown}, beyond reward_limit="
-            f"{self.reward_limit if self.reward_limit is None else format(limit, 'g')} "
-            f"(scale={self.scale!r}{self._factor_text()}). "
-        )
-        msg += self.scaling.limit_advice()
-        if self.on_limit == "raise" or math.isinf(top):
-            raise RewardSanityError(msg)
-        warnings.warn(msg, RuntimeWarning, stacklevel=4)
-
-    def _factor_text(self) -> str:
-        f = self.scale_factor
-        return "" if f is None or self.scale is None else f", factor {f:.4g}"
+        :meth:`compute` (:meth:`RewardScale.apply`), which the streaming transform applies
+        to each step too."""
+        return self.scaling.apply(self, pooled, valid, log)
 
     # -------------------------------------------------------------------------- forward
     def forward(
