@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import inspect
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -11,7 +10,7 @@ from typing import Any
 import torch
 from tensordict import NestedKey, TensorDictBase
 from tensordict.utils import unravel_key
-from torch import Tensor, nn
+from torch import Tensor
 
 from orca_torch.functional.utils import describe
 
@@ -196,17 +195,6 @@ def segment_trajectories(
 
 
 # ------------------------------------------------------------------------------ module
-def accepts_lengths(fn: Any) -> bool:
-    target = fn.forward if isinstance(fn, nn.Module) else fn
-    try:
-        params = inspect.signature(target).parameters
-    except (TypeError, ValueError):
-        return False
-    return "lengths" in params or any(
-        p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()
-    )
-
-
 def strip_next(key: NestedKey) -> NestedKey | None:
     key = unravel_key(key)
     if isinstance(key, tuple) and len(key) > 1 and key[0] == "next":

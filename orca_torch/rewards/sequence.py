@@ -21,9 +21,15 @@ from orca_torch.functional import (
     reward_fn_defaults,
     reward_fn_names,
 )
-from orca_torch.functional.utils import describe, pad_sequences
-from orca_torch.rewards.inputs import (
+from orca_torch.functional.utils import describe
+from orca_torch.rewards.features import (
     accepts_lengths,
+    demo_features,
+    encode_frames,
+    learner_features,
+    resolve_encoder,
+)
+from orca_torch.rewards.inputs import (
     as_demo_list,
     check_frames,
     gather_trajectories,
@@ -315,20 +321,7 @@ class SequenceReward(nn.Module):
         )
         demo_list = as_demo_list(demos, self.demo_key)
         self.frame_shape = tuple(demo_list[0].shape[1:])
-        if encoder is None:
-            if len(self.frame_shape) >= 3:
-                from orca_torch.encoders import ResNetEncoder
-
-                encoder = ResNetEncoder()
-            else:
-                encoder = nn.Identity()
-        if not isinstance(encoder, nn.Module):
-            raise TypeError(f"encoder must be an nn.Module, got {type(encoder).__name__}.")
-        if isinstance(encoder, torch.jit.ScriptModule):  # frames as float (M, 3, H, W) [0, 1]
-            from orca_torch.encoders import ScriptedEncoder
-
-            encoder = ScriptedEncoder(encoder)
-        self.encoder = encoder
+        self.encoder = resolve_encoder(encoder, self.frame_shape)
         if isinstance(trajectory_features, nn.Module):
             self.trajectory_features = trajectory_features
         else:
@@ -457,16 +450,8 @@ class SequenceReward(nn.Module):
         """Embeds ``demos`` and stores them (padded) with their lengths; e.g. after
         fine-tuning the encoder, call it again with the raw demos."""
         demo_list = as_demo_list(demos, self.demo_key)
-        feats = []
-        for d in demo_list:
-            f = self.encode(d)  # (N, F0)
-            if self.uses_trajectory_features:
-                f = self._trajectory(f[None], torch.tensor([f.shape[0]], device=f.device))[0]
-            feats.append(f)
-        F = feats[0].shape[-1]
-        if any(f.shape[-1] != F for f in feats):
-            raise ValueError("the encoder gave demos different feature dims.")
-        padded, lengths = pad_sequences(feats)  # (D, N, F), (D,)
+        feats, padded, lengths = demo_features(
+            demo_list, self.encode, self._features_fn, self._features_take_lengths)
         device = self.log_scale.device  # where the module lives
         self.demo_features = padded.to(device)
         self.demo_lengths = lengths.to(device)
@@ -483,28 +468,7 @@ class SequenceReward(nn.Module):
 
     def encode(self, frames: Tensor) -> Tensor:
         """The per-frame encoder: ``(M, *frame_shape) -> (M, F)`` floating features."""
-        M = frames.shape[0]
-        feats = self.encoder(frames)
-        if not isinstance(feats, Tensor):
-            raise TypeError(f"the encoder must return a tensor, got {type(feats).__name__}.")
-        feats = feats.reshape(M, -1) if feats.dim() != 2 else feats
-        if not feats.dtype.is_floating_point:
-            feats = feats.float()
-        return feats
-
-    def _trajectory(self, feats: Tensor, lengths: Tensor) -> Tensor:
-        """``trajectory_features`` on ``(S, T+1, F0)`` with ``lengths`` ``(S,)``."""
-        fn = self._features_fn
-        out = fn(feats, lengths=lengths) if self._features_take_lengths else fn(feats)
-        if not isinstance(out, Tensor) or out.dim() != 3 or tuple(out.shape[:2]) != tuple(
-            feats.shape[:2]
-        ):
-            got = describe(out) if isinstance(out, Tensor) else type(out).__name__
-            raise ValueError(
-                f"trajectory_features must map (S, T+1, F0) = {tuple(feats.shape)} to "
-                f"(S, T+1, F), got {got}."
-            )
-        return out if out.dtype.is_floating_point else out.float()
+        return encode_frames(self.encoder, frames)
 
     def features(self, frames: Tensor, lengths: Tensor, initial: Tensor | None = None) -> Tensor:
         """Learner features ``(B, T, F)`` from frames ``(B, T, ...)`` padded after ``lengths``.
@@ -515,34 +479,8 @@ class SequenceReward(nn.Module):
             initial: ``(B, ...)`` each row's reset frame; required with
                 ``trajectory_features``, ignored without.
         """
-        B, T = frames.shape[:2]
-        fn = self._features_fn
-        if fn is not None:
-            if initial is None:
-                raise ValueError(
-                    "this module has trajectory_features, which need each trajectory's reset "
-                    "frame: pass initial=... (B, ...) with a tensor input, or a TensorDict "
-                    f"holding the reset frame at initial_key={self.initial_key!r}."
-                )
-            if tuple(initial.shape) != (B, *frames.shape[2:]):
-                raise ValueError(
-                    f"initial must hold one reset frame per trajectory, shape "
-                    f"{(B, *frames.shape[2:])}, got {describe(initial)}."
-                )
-            frames = torch.cat([initial[:, None].to(frames.device, frames.dtype), frames], 1)
-            lengths = lengths + 1
-        Tf = frames.shape[1]
-        valid = torch.arange(Tf, device=frames.device) < lengths.to(frames.device)[:, None]
-        if bool(valid.all()):
-            flat = self.encode(frames.reshape(B * Tf, *frames.shape[2:]))  # (B * Tf, F)
-            enc = flat.reshape(B, Tf, flat.shape[-1])
-        else:
-            flat = self.encode(frames[valid])
-            enc = flat.new_zeros(B, Tf, flat.shape[-1])
-            enc[valid.to(flat.device)] = flat
-        if fn is None:
-            return enc
-        return self._trajectory(enc, lengths.to(enc.device))[:, 1:]
+        return learner_features(frames, lengths, initial, self.encode, self._features_fn,
+                                self._features_take_lengths, self.initial_key)
 
     def reset_scale(self) -> None:
         """Forgets the first-episode scale; the next call fixes it again."""
