@@ -216,6 +216,22 @@ def check_frames(frames: Tensor, lead: int, frame_shape: tuple[int, ...], where:
         )
 
 
+def check_learner_frames(x: Tensor, frame_shape: tuple[int, ...]) -> None:
+    """Raises unless ``x`` is a batch ``(B, T, *frame_shape)`` of learner frames with
+    ``T >= 1`` steps."""
+    if x.dim() != len(frame_shape) + 2:
+        raise ValueError(
+            f"x must have shape (B, T, *{frame_shape}) like the demo frames, got "
+            f"{describe(x)}."
+        )
+    check_frames(x, 2, frame_shape, "learner")
+    if x.shape[1] == 0:
+        raise ValueError(
+            f"x has T = 0 steps per trajectory ({describe(x)}): every trajectory needs at "
+            f"least one step (an empty batch is B = 0, which gives empty rewards)."
+        )
+
+
 def gather_trajectories(
     td: TensorDictBase,
     keys: Any,

@@ -5,7 +5,6 @@ and scale; ORCAReward and one shortcut per baseline.
 from __future__ import annotations
 
 import dataclasses
-import json
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -22,6 +21,7 @@ from orca_torch.functional import (
     reward_fn_names,
 )
 from orca_torch.functional.utils import describe
+from orca_torch.rewards.checks import check_options, check_saved_state, json_tensor
 from orca_torch.rewards.features import (
     accepts_lengths,
     demo_features,
@@ -31,7 +31,7 @@ from orca_torch.rewards.features import (
 )
 from orca_torch.rewards.inputs import (
     as_demo_list,
-    check_frames,
+    check_learner_frames,
     gather_trajectories,
     padded_lengths,
     strip_next,
@@ -47,25 +47,6 @@ __all__ = [
 
 # the keys that are unravelled when set (the others are kept as given, as they always were)
 _UNRAVELLED = ("in_key", "initial_key", "out_key", "env_reward_key")
-
-
-def _json_tensor(value: Any) -> Tensor:
-    """``value`` as JSON in a uint8 tensor (a ``state_dict`` entry that stays a tensor)."""
-    return torch.tensor(list(json.dumps(value, sort_keys=True).encode()), dtype=torch.uint8)
-
-
-def _from_json_tensor(value: object) -> dict[str, Any]:
-    if not isinstance(value, Tensor) or value.dtype != torch.uint8 or value.dim() != 1:
-        raise ValueError(f"a SequenceReward state_dict's '_extra_state' is a uint8 tensor of "
-                         f"JSON, got {type(value).__name__}: not one of this module's.")
-    try:
-        out = json.loads(bytes(value.tolist()).decode())
-    except (UnicodeDecodeError, ValueError):
-        raise ValueError("a SequenceReward state_dict's '_extra_state' is damaged (not "
-                         "JSON).") from None
-    if not isinstance(out, dict):
-        raise ValueError("a SequenceReward state_dict's '_extra_state' is not a JSON object.")
-    return out
 
 
 def _tensor_key(name: str) -> property:
@@ -274,23 +255,8 @@ class SequenceReward(nn.Module):
                 f"unknown reward method {method!r}; expected one of {reward_fn_names()}."
             )
         scaling = make_scale(scale)  # checks it
-        if pool not in ("trajectory", "step"):
-            raise ValueError(f"pool must be 'trajectory' or 'step', got {pool!r}.")
-        if not (isinstance(context, int) and context >= 1):
-            raise ValueError(f"context must be an int >= 1, got {context!r}.")
-        if on_limit not in ("raise", "warn"):
-            raise ValueError(f"on_limit must be 'raise' or 'warn', got {on_limit!r}.")
-        if reward_limit is not None and not (
-            isinstance(reward_limit, (int, float)) and reward_limit > 0
-        ):
-            raise ValueError(f"reward_limit must be None or a number > 0, got {reward_limit!r}.")
-        if not (isinstance(target_return, (int, float)) and target_return > 0):
-            raise ValueError(f"target_return must be a number > 0, got {target_return!r}.")
-        if trajectory_features is not None and not callable(trajectory_features):
-            raise TypeError(
-                f"trajectory_features must be a callable or an nn.Module, got "
-                f"{type(trajectory_features).__name__}."
-            )
+        check_options(pool=pool, context=context, on_limit=on_limit, reward_limit=reward_limit,
+                      target_return=target_return, trajectory_features=trajectory_features)
         self.method = method
         self.method_config = dict(method_config)  # the options given
         get_reward_fn(method, **method_config)  # checks the option names
@@ -395,7 +361,7 @@ class SequenceReward(nn.Module):
         """What a ``state_dict`` records beside the buffers (as ``_extra_state``, a uint8
         tensor of JSON, so that every entry stays a tensor): the method and the scale its
         factor and buffers belong to, checked when it is loaded."""
-        return _json_tensor({"method": self.method, "scale": self.scale})
+        return json_tensor({"method": self.method, "scale": self.scale})
 
     def set_extra_state(self, state: Tensor | None) -> None:
         """(Checked in :meth:`_load_from_state_dict`, before any buffer is loaded.)"""
@@ -406,15 +372,7 @@ class SequenceReward(nn.Module):
         # before this was recorded has no "_extra_state": taken as it is.
         saved = state_dict.setdefault(prefix + "_extra_state", None)
         if saved is not None:
-            state = _from_json_tensor(saved)
-            for name in ("method", "scale"):
-                if name in state and state[name] != getattr(self, name):
-                    raise ValueError(
-                        f"this state_dict was saved by a {type(self).__name__} of {name} "
-                        f"{state[name]!r}, and this module's {name} is "
-                        f"{getattr(self, name)!r}: its scale factor would mean something "
-                        f"else here. Build the module with {name}={state[name]!r} to load it."
-                    )
+            check_saved_state(saved, self)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def __setstate__(self, state: dict[str, Any]) -> None:
@@ -601,18 +559,8 @@ class SequenceReward(nn.Module):
             ini = None if initial is None else initial[None]
             out = self.forward(x[None], mask=m, lengths=lg, initial=ini, return_info=return_info)
             return (out[0][0], out[1]) if return_info else out[0]
-        if x.dim() != nf + 2:
-            raise ValueError(
-                f"x must have shape (B, T, *{self.frame_shape}) like the demo frames, got "
-                f"{describe(x)}."
-            )
-        check_frames(x, 2, self.frame_shape, "learner")
+        check_learner_frames(x, self.frame_shape)
         B, T = x.shape[:2]
-        if T == 0:
-            raise ValueError(
-                f"x has T = 0 steps per trajectory ({describe(x)}): every trajectory needs at "
-                f"least one step (an empty batch is B = 0, which gives empty rewards)."
-            )
         given = mask is not None or lengths is not None
         lengths = padded_lengths(mask, lengths, B, T, x.device)
         feats = self.features(x, lengths, initial)
