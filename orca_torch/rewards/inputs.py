@@ -9,7 +9,6 @@ from typing import Any
 
 import torch
 from tensordict import NestedKey, TensorDictBase
-from tensordict.utils import unravel_key
 from torch import Tensor
 
 from orca_torch.functional.utils import describe
@@ -192,16 +191,6 @@ def segment_trajectories(
     index[seg, offset] = pos
     last = pos[first + lengths - 1]
     return index.to(device), lengths.to(device), last.to(device)
-
-
-# ------------------------------------------------------------------------------ module
-def strip_next(key: NestedKey) -> NestedKey | None:
-    key = unravel_key(key)
-    if isinstance(key, tuple) and len(key) > 1 and key[0] == "next":
-        return key[1] if len(key) == 2 else key[1:]
-    return None
-
-
 
 
 # ------------------------------------------------------------------ TensorDict batches

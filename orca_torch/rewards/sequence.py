@@ -4,13 +4,11 @@ and scale; ORCAReward and one shortcut per baseline.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
-from tensordict.utils import unravel_key
 from torch import Tensor, nn
 
 from orca_torch.functional import (
@@ -34,9 +32,9 @@ from orca_torch.rewards.inputs import (
     check_learner_frames,
     gather_trajectories,
     padded_lengths,
-    strip_next,
     write_trajectory_rewards,
 )
+from orca_torch.rewards.keys import TensorKeys
 from orca_torch.rewards.scales import RewardSanityError, RewardScale, make_scale
 from orca_torch.rewards.spec import DEFAULT_TARGET_RETURN, check_scale_for, default_scale
 
@@ -45,23 +43,7 @@ __all__ = [
     "DTWReward", "ThresholdReward", "FinalFrameReward", "EvenReward",
 ]
 
-# the keys that are unravelled when set (the others are kept as given, as they always were)
-_UNRAVELLED = ("in_key", "initial_key", "out_key", "env_reward_key")
-
-
-def _tensor_key(name: str) -> property:
-    """``module.<name>``: the entry of ``module.tensor_keys`` (set with ``set_keys``)."""
-
-    def get(self):
-        return getattr(self.tensor_keys, name)
-
-    def put(self, value):
-        self.set_keys(**{name: value})
-
-    return property(get, put, doc=f"``tensor_keys.{name}`` (see :meth:`SequenceReward.set_keys`).")
-
-
-class SequenceReward(nn.Module):
+class SequenceReward(TensorKeys, nn.Module):
     """Rewards learner trajectories for following one or several demonstrations.
 
     For learner features ``x`` ``(B, T, F)`` and demo features ``y`` ``(D, N, F)`` the
@@ -197,33 +179,6 @@ class SequenceReward(nn.Module):
         10.0
     """
 
-    @dataclasses.dataclass
-    class _AcceptedKeys:
-        """The TensorDict keys a :class:`SequenceReward` reads and writes; change them with
-        :meth:`SequenceReward.set_keys` (as torchrl's losses do).
-
-        Attributes:
-            in_key: the learner frames reached by each step.
-            initial_key: the frame a step starts from (the reset frame at a trajectory's
-                first step); ``in_key`` without its ``"next"`` unless set.
-            out_key: where the rewards are written.
-            env_reward_key: where the environment's reward found at ``out_key`` is kept
-                (None: not kept).
-            mask_key, traj_key, done_key: what delimits trajectories in a batch.
-            demo_key: the entry of Demo TensorDicts read as the demo frames
-                (``"pixels"`` when ``in_key`` ends with ``"pixels"``, else ``"state"``,
-                unless set).
-        """
-
-        in_key: NestedKey = ("next", "observation")
-        initial_key: NestedKey | None = "observation"
-        out_key: NestedKey = ("next", "reward")
-        env_reward_key: NestedKey | None = ("next", "env_reward")
-        mask_key: NestedKey | None = ("collector", "mask")
-        traj_key: NestedKey | None = ("collector", "traj_ids")
-        done_key: NestedKey | None = ("next", "done")
-        demo_key: NestedKey = "state"
-
     def __init__(
         self,
         method: str,
@@ -273,14 +228,7 @@ class SequenceReward(nn.Module):
         self.target_return = float(target_return)
         self.reward_limit = None if reward_limit is None else float(reward_limit)
         self.on_limit = on_limit
-        in_key = unravel_key(in_key)
-        if initial_key is None:
-            initial_key = strip_next(in_key)
-        if demo_key is None:
-            last = in_key[-1] if isinstance(in_key, tuple) else in_key
-            demo_key = "pixels" if last == "pixels" else "state"
-        self.tensor_keys = self._AcceptedKeys()
-        self.set_keys(
+        self._init_keys(
             in_key=in_key, initial_key=initial_key, out_key=out_key,
             env_reward_key=env_reward_key, mask_key=mask_key, traj_key=traj_key,
             done_key=done_key, demo_key=demo_key,
@@ -301,43 +249,6 @@ class SequenceReward(nn.Module):
         self.register_buffer("scale_fixed", torch.zeros((), dtype=torch.bool))
         scaling.attach(self)  # its own buffers (demo_cost_scale), so state_dict keys are flat
         self.set_demos(demo_list)
-
-    in_key = _tensor_key("in_key")
-    initial_key = _tensor_key("initial_key")
-    out_key = _tensor_key("out_key")
-    env_reward_key = _tensor_key("env_reward_key")
-    mask_key = _tensor_key("mask_key")
-    traj_key = _tensor_key("traj_key")
-    done_key = _tensor_key("done_key")
-    demo_key = _tensor_key("demo_key")
-
-    def set_keys(self, **keys: NestedKey | None) -> SequenceReward:
-        """Sets TensorDict keys by name (those of :class:`SequenceReward._AcceptedKeys`)
-        and returns the module. Only the keys named change (``initial_key`` and ``demo_key``
-        are derived from ``in_key`` at construction only); ``demo_key`` names the demos'
-        entry, read when demos are set.
-
-        Example:
-            >>> m = SequenceReward("dtw", torch.eye(3), metric="euclidean")
-            >>> m.set_keys(in_key=("next", "state"), initial_key="state").initial_key
-            'state'
-        """
-        names = {f.name for f in dataclasses.fields(self._AcceptedKeys)}
-        unknown = sorted(set(keys) - names)
-        if unknown:
-            raise ValueError(
-                f"{type(self).__name__}.set_keys got {unknown}; the keys it reads and writes "
-                f"are {sorted(names)}."
-            )
-        changed = {}
-        for name, key in keys.items():
-            if name in ("in_key", "out_key") and key is None:
-                raise ValueError(f"{name} cannot be None: it is where the module "
-                                 f"{'reads its frames' if name == 'in_key' else 'writes'}.")
-            changed[name] = unravel_key(key) if name in _UNRAVELLED and key is not None else key
-        # a new object, not an edit: a shallow copy of the module keeps its own keys
-        self.tensor_keys = dataclasses.replace(self.tensor_keys, **changed)
-        return self
 
     @property
     def scale(self) -> str | float | None:
@@ -379,8 +290,7 @@ class SequenceReward(nn.Module):
         # a module pickled before the scale objects and tensor_keys kept its scale and keys
         # as plain attributes
         old = state.pop("scale", None)
-        names = [f.name for f in dataclasses.fields(self._AcceptedKeys)]
-        old_keys = {n: state.pop(n) for n in names if n in state}
+        old_keys = self._pop_pickled_keys(state)
         super().__setstate__(state)
         if "scaling" not in self.__dict__:
             self.scaling = make_scale(old)
