@@ -4,10 +4,15 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from typing import Any
 
 import torch
 from torch import Tensor, nn
+
+from orca_torch.functional import get_reward_fn, is_log_space
+from orca_torch.functional.utils import describe
+from orca_torch.rewards.spec import check_scale_for
 
 
 def check_options(*, pool: str, context: int, on_limit: str, reward_limit: float | None,
@@ -33,6 +38,31 @@ def check_options(*, pool: str, context: int, on_limit: str, reward_limit: float
         )
 
 
+def method_fn(method: str, config: dict[str, Any],
+              scale: str | float | None) -> tuple[Callable[..., Any], bool]:
+    """Method ``method``'s function with ``config`` bound, in log space for a log-space
+    method (:func:`~orca_torch.functional.is_log_space`), and whether it is one; raises
+    ``ValueError`` on an unknown option or a ``scale`` its rewards cannot take."""
+    get_reward_fn(method, **config)  # checks the option names
+    log_method = is_log_space(method)
+    check_scale_for(method, scale, log_method=log_method)
+    fn = get_reward_fn(method, **config, **({"log": True} if log_method else {}))
+    return fn, log_method
+
+
+def check_features(features: Tensor, demo_features: Tensor) -> None:
+    """Raises ``ValueError`` unless learner ``features`` are ``(B, T, F)`` with the demo
+    features' ``F``."""
+    if features.dim() != 3:
+        raise ValueError(f"features must have shape (B, T, F), got {describe(features)}.")
+    if features.shape[-1] != demo_features.shape[-1]:
+        raise ValueError(
+            f"learner features have {features.shape[-1]} dims but the demo features "
+            f"{demo_features.shape[-1]} (learner {describe(features)}, demos "
+            f"{describe(demo_features)}): encode both with the same encoder."
+        )
+
+
 def json_tensor(value: Any) -> Tensor:
     """``value`` as JSON in a uint8 tensor (a ``state_dict`` entry that stays a tensor)."""
     return torch.tensor(list(json.dumps(value, sort_keys=True).encode()), dtype=torch.uint8)
@@ -53,9 +83,12 @@ def from_json_tensor(value: object) -> dict[str, Any]:
     return out
 
 
-def check_saved_state(saved: Tensor, module: nn.Module) -> None:
+def check_saved_state(saved: Tensor | None, module: nn.Module) -> None:
     """Raises ``ValueError`` when the ``_extra_state`` ``saved`` was recorded by a module of
-    another method or scale than ``module``'s (its factor would mean something else)."""
+    another method or scale than ``module``'s (its factor would mean something else); None
+    (a state_dict saved before this was recorded) passes."""
+    if saved is None:
+        return
     state = from_json_tensor(saved)
     for name in ("method", "scale"):
         if name in state and state[name] != getattr(module, name):

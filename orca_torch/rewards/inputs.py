@@ -118,6 +118,21 @@ def padded_lengths(mask: Tensor | None, lengths: Any, B: int, T: int,
     return lengths
 
 
+def step_lengths(lengths: Tensor | None, B: int, T: int,
+                 device: torch.device) -> tuple[Tensor | None, Tensor, Tensor]:
+    """The valid steps of ``B`` rows of ``T``: ``(lengths, valid, row_lengths)``, where
+    ``lengths`` is on ``device`` and None when no row is padded (so that the core skips its
+    ragged code paths), ``valid`` ``(B, T)`` is True at valid steps, and ``row_lengths``
+    ``(B,)`` is every row's length."""
+    if lengths is not None:
+        lengths = lengths.to(device)
+        if bool((lengths == T).all()):
+            lengths = None
+    full = torch.full((B,), T, dtype=torch.long, device=device)
+    valid = torch.arange(T, device=device) < (full if lengths is None else lengths)[:, None]
+    return lengths, valid, full if lengths is None else lengths
+
+
 def segment_trajectories(
     td: TensorDictBase,
     *,

@@ -20,13 +20,17 @@ class AcceptedKeys:
     change them with :meth:`TensorKeys.set_keys` (as torchrl's losses do).
 
     Attributes:
-        in_key: the learner frames reached by each step.
-        initial_key: the frame a step starts from (the reset frame at a trajectory's
-            first step); ``in_key`` without its ``"next"`` unless set.
+        in_key: the learner frames reached by each step (the reward at step t is computed
+            from the frame reached by that step, so the default is ``("next",
+            "observation")``).
+        initial_key: the frame a step starts from: the value at a trajectory's first step
+            is its reset frame; ``in_key`` without its leading ``"next"`` unless set. Read
+            only with ``trajectory_features``.
         out_key: where the rewards are written.
-        env_reward_key: where the environment's reward found at ``out_key`` is kept
-            (None: not kept).
-        mask_key, traj_key, done_key: what delimits trajectories in a batch.
+        env_reward_key: where the environment's reward found at ``out_key`` is kept (once:
+            relabelling again does not overwrite it); None: not kept.
+        mask_key, traj_key, done_key: what delimits trajectories in a TensorDict batch (see
+            :func:`~orca_torch.rewards.segment_trajectories`).
         demo_key: the entry of Demo TensorDicts read as the demo frames
             (``"pixels"`` when ``in_key`` ends with ``"pixels"``, else ``"state"``,
             unless set).

@@ -2,15 +2,73 @@
 
 A :class:`~orca_torch.rewards.SequenceReward` pools its per-demo rewards and then hands
 them to its scale (``module.scaling``), the object :func:`make_scale` builds from the
-``scale=`` argument:
+``scale=`` argument (the one place the scales are defined):
 
-* :class:`NoScale` (``None``): the rewards as they are;
-* :class:`ConstantScale` (a number): times that number;
-* :class:`BoundedScale` (``"bounded"``): ORCA's per-subgoal geometric mean, no factor;
-* :class:`FirstEpisodeScale` (``"first_episode"``): times ``target_return / |sum|`` of the
-  first trajectory rewarded, fixed then;
-* :class:`CalibratedScale` (``"calibrated"``) and :class:`ProgressScale` (``"progress"``):
-  ORCA shaped in each demo's own cost unit, then the first-episode factor.
+* :class:`NoScale` (``None``, the generic module's default): the raw rewards. The module
+  adds nothing it is not asked for; the method's recommended scale is
+  :func:`~orca_torch.rewards.spec.default_scale` (``"progress"`` for ORCA,
+  ``"first_episode"`` for the others), which :class:`~orca_torch.rewards.ORCAReward` and
+  the CLI's ``--scale auto`` use;
+* :class:`ConstantScale` (a number): a constant factor;
+* :class:`FirstEpisodeScale` (``"first_episode"``, the paper's choice): the first
+  trajectory the module rewards fixes the factor ``target_return / |its summed reward|``
+  (computed in log space, so rewards of 1e-180 give a finite factor), kept for every later
+  call and in the ``state_dict`` (:meth:`~orca_torch.rewards.SequenceReward.reset_scale`
+  forgets it);
+* :class:`BoundedScale` (``"bounded"``, ORCA only): the per-subgoal geometric mean
+  ``r_t ** (1 / N)``, no factor;
+* :class:`CalibratedScale` (``"calibrated"``, ORCA only): ORCA at the temperature
+  ``N_d s_d / 5`` set by each demo's own cost unit ``s_d`` (``tau`` cancels), times a
+  first-episode factor fixed as for ``"first_episode"`` (below);
+* :class:`ProgressScale` (``"progress"``, ORCA only): ``0.9`` times ORCA at
+  ``N_d s_d / 10`` plus ``0.1`` times the mean in-order quality of the subgoals reached so
+  far, times a first-episode factor (below).
+
+The bounded form maps ``r_t`` to ``r_t ** (1 / N)``, the geometric mean over the N
+subgoals of the in-order match probabilities, in ``[0, 1]``. It is monotone per step,
+so at every step it orders trajectories as ORCA does, but it is concave: summed over
+time it rewards being *near* the last subgoal for many steps more, relative to being
+there exactly for a few, so trajectory rankings by return can change. With several
+demos each uses its own N, which makes demos of different lengths comparable.
+
+The calibrated and progress forms measure costs in each demo's own unit ``s_d``: the
+median cost between two of its frames (:func:`~orca_torch.functional.demo_cost_scale`,
+with the module's metric and context; kept in the ``demo_cost_scale`` buffer, so in the
+``state_dict``, and recomputed by :meth:`~orca_torch.rewards.SequenceReward.set_demos`
+only). With the hard recursion ``-tau log r_t = D_t`` is the smallest summed cost of
+matching the ``N_d`` subgoals in order with the last one at step t, and
+``mu_t = D_t / (N_d s_d)`` is that cost per subgoal in the demo's unit. The shapes, both in
+``[0, 1]`` (1 only for a perfect match):
+
+* ``"calibrated"``: ``exp(-5 mu_t)``
+  (:func:`~orca_torch.functional.calibrated_log_rewards`), ORCA itself at the
+  temperature ``N_d s_d / 5``: a typical mismatch on every subgoal is paid ``e^-5`` on
+  every task and demo length, where a fixed ``tau`` is as sharp as ``k = N_d s_d / tau``
+  (on the Metaworld state features of ``benchmarks/quality.py``, ``tau = 10`` is
+  ``k = 8`` to ``38`` for demos of 26 to 126 frames, and the in-order expert earns
+  30x to 10^21 times a random policy, median 10^8.5). ``"bounded"`` is ``k = 1``; a
+  larger k ranks trajectories that complete the demo in order further above those
+  that stop short and widens the range from a random to a good trajectory (median
+  130x at ``k = 5``, at most 3600x);
+* ``"progress"``: ``0.9 exp(-10 mu_t) + 0.1 mean_j exp(-4 c_j / s_d)``
+  (:func:`~orca_torch.functional.orca_progress_rewards`), where ``c_j`` is what
+  covering subgoal j adds to the cheapest in-order cover of the subgoals before it (the
+  last: the current frame's cost to the last subgoal). The mean is a progress in
+  ``[0, 1]`` that does not vanish before the end, which keeps the ranking of the sharper
+  first term with a narrower range (median 42x, at most 380x).
+
+Each is then multiplied by ``target_return / |summed shaped reward|`` of the first
+trajectory the module rewards (whatever the call: in training, the first stored
+episode), fixed then, kept in ``log_scale`` / ``scale_fixed`` for every later call and
+in the ``state_dict``, and forgotten by
+:meth:`~orca_torch.rewards.SequenceReward.reset_scale` only, as for ``"first_episode"``:
+the factor gives early rewards a usable size, and the shape bounds
+how far rewards can grow past the first episode's (by the range above; raw ORCA's
+grew 25-120x within 10-15k steps of door-close training). Nothing else depends on the
+learner, so rewards stored early and late in a run are on one scale. With a smooth
+recursion the smooth log rewards (coverage) are rescaled the same way. Several demos
+are pooled on the shaped rewards (``pool="trajectory"``: the demo whose shaped rewards
+sum highest). Measured on ``benchmarks/quality.py`` with both magnitudes, in README.
 
 The module calls one method of its scale per step: :meth:`RewardScale.rewards` turns the
 per-demo rewards (or the costs) into the scaled, pooled, checked rewards, and
@@ -155,6 +213,15 @@ class RewardScale:
         stays when the module's scale is swapped for another)."""
         if _has_buffer(module, "demo_cost_scale"):
             module.demo_cost_scale = demo_units(module, feats)
+
+    def take_over(self, module: ScaledModule) -> None:
+        """Readies this scale to replace the module's current one (``module.scale = ...``):
+        its buffers, what the current demos give it, and no factor yet (one fixed under
+        another scale is not this one's)."""
+        self.attach(module)
+        n = module.demo_lengths.tolist()
+        self.set_demos(module, [module.demo_features[i, :k] for i, k in enumerate(n)])
+        self.reset(module)
 
     def reset(self, module: ScaledModule) -> None:
         """Forgets what the first trajectory fixed (nothing for a scale without a factor)."""

@@ -13,13 +13,16 @@ from torch import Tensor, nn
 
 from orca_torch.functional import (
     cost_matrix,
-    get_reward_fn,
-    is_log_space,
     reward_fn_defaults,
     reward_fn_names,
 )
-from orca_torch.functional.utils import describe
-from orca_torch.rewards.checks import check_options, check_saved_state, json_tensor
+from orca_torch.rewards.checks import (
+    check_features,
+    check_options,
+    check_saved_state,
+    json_tensor,
+    method_fn,
+)
 from orca_torch.rewards.features import (
     accepts_lengths,
     demo_features,
@@ -32,6 +35,7 @@ from orca_torch.rewards.inputs import (
     check_learner_frames,
     gather_trajectories,
     padded_lengths,
+    step_lengths,
     write_trajectory_rewards,
 )
 from orca_torch.rewards.keys import TensorKeys
@@ -84,92 +88,26 @@ class SequenceReward(TensorKeys, nn.Module):
             ones, so that ``r_t`` depends on frames ``<= t`` (needed for streaming).
         pool: with several demos, ``"trajectory"`` keeps per rollout the demo with the
             largest summed reward (the reference), ``"step"`` the max over demos per step.
-        scale: how rewards are scaled (the one place this is defined):
-
-            * ``"first_episode"`` (the paper's choice): the first trajectory the module
-              rewards fixes the factor ``target_return / |its summed reward|`` (computed in
-              log space, so rewards of 1e-180 give a finite factor), kept for every later call
-              and in the ``state_dict`` (:meth:`reset_scale` forgets it);
-            * ``"bounded"`` (ORCA only): the per-subgoal geometric mean ``r_t ** (1 / N)``;
-            * ``"calibrated"`` (ORCA only): ORCA at the temperature ``N_d s_d / 5`` set by
-              each demo's own cost unit ``s_d`` (``tau`` cancels), times a first-episode
-              factor fixed as for ``"first_episode"`` (below);
-            * ``"progress"`` (ORCA only): ``0.9`` times ORCA at ``N_d s_d / 10`` plus
-              ``0.1`` times the mean in-order quality of the subgoals reached so far, times
-              a first-episode factor (below);
-            * a number: a constant factor;
-            * None (the default here): the raw rewards. The generic module adds nothing
-              it is not asked for; the method's recommended scale is
-              :func:`~orca_torch.rewards.spec.default_scale` (``"progress"`` for ORCA,
-              ``"first_episode"`` for the others), which :class:`ORCAReward` and the
-              CLI's ``--scale auto`` use.
-
-            Each value is one :class:`~orca_torch.rewards.scales.RewardScale` object
-            (``module.scaling``), which does the shaping and holds the factor's state.
+        scale: how rewards are scaled: None (the default here: the raw rewards), a number
+            (a constant factor), ``"first_episode"`` (the paper's choice: the factor
+            ``target_return / |summed reward|`` of the first trajectory rewarded, fixed then),
+            or for ORCA only ``"bounded"``, ``"calibrated"`` or ``"progress"``. The method's
+            recommended scale is :func:`~orca_torch.rewards.spec.default_scale`, which
+            :class:`ORCAReward` and the CLI's ``--scale auto`` use. Each value is one
+            :class:`~orca_torch.rewards.scales.RewardScale` object (``module.scaling``),
+            which does the shaping and holds the factor's state; :mod:`orca_torch.rewards.scales`
+            defines each (the one place this is defined).
         target_return: the summed reward of the first episode under ``"first_episode"``,
             ``"calibrated"`` and ``"progress"``.
         reward_limit: the largest |scaled reward| accepted; beyond it the module acts as
             ``on_limit`` says. None: no limit. Non-finite rewards always raise.
         on_limit: ``"raise"`` (:class:`RewardSanityError`, the default; what training
             uses) or ``"warn"`` (a ``RuntimeWarning``). Rewards are never clipped.
-        in_key, out_key: TensorDict keys of the learner frames and of the rewards written.
-            The reward at step t is computed from the frame reached by that step, so the
-            default ``in_key`` is ``("next", "observation")``.
-        initial_key: where a TensorDict holds the frame a step starts from; the value at a
-            trajectory's first step is its reset frame (default: ``in_key`` without its
-            leading ``"next"``). Read only with ``trajectory_features``.
-        env_reward_key: where the environment's reward found at ``out_key`` is kept (once:
-            relabelling again does not overwrite it); None drops it.
-        mask_key, traj_key, done_key: delimit trajectories in TensorDict batches (see
-            :func:`segment_trajectories`).
-        demo_key: the entry of Demo TensorDicts to use (default ``"pixels"`` when
-            ``in_key`` ends with ``"pixels"``, else ``"state"``).
+        in_key, initial_key, out_key, env_reward_key, mask_key, traj_key, done_key,
+            demo_key: the TensorDict keys it reads and writes (``module.tensor_keys``, see
+            :class:`~orca_torch.rewards.keys.AcceptedKeys` for each and its default).
         **method_config: the method's options (``tau``, ``smooth``, ``reg``, ``mask_k``...),
             checked by :func:`~orca_torch.functional.get_reward_fn`.
-
-    The bounded form maps ``r_t`` to ``r_t ** (1 / N)``, the geometric mean over the N
-    subgoals of the in-order match probabilities, in ``[0, 1]``. It is monotone per step,
-    so at every step it orders trajectories as ORCA does, but it is concave: summed over
-    time it rewards being *near* the last subgoal for many steps more, relative to being
-    there exactly for a few, so trajectory rankings by return can change. With several
-    demos each uses its own N, which makes demos of different lengths comparable.
-
-    The calibrated and progress forms measure costs in each demo's own unit ``s_d``: the
-    median cost between two of its frames (:func:`~orca_torch.functional.demo_cost_scale`,
-    with the module's metric and context; kept in the ``demo_cost_scale`` buffer, so in the
-    ``state_dict``, and recomputed by :meth:`set_demos` only). With the hard recursion
-    ``-tau log r_t = D_t`` is the smallest summed cost of matching the ``N_d`` subgoals in
-    order with the last one at step t, and ``mu_t = D_t / (N_d s_d)`` is that cost per
-    subgoal in the demo's unit. The shapes, both in ``[0, 1]`` (1 only for a perfect match):
-
-    * ``"calibrated"``: ``exp(-5 mu_t)``
-      (:func:`~orca_torch.functional.calibrated_log_rewards`), ORCA itself at the
-      temperature ``N_d s_d / 5``: a typical mismatch on every subgoal is paid ``e^-5`` on
-      every task and demo length, where a fixed ``tau`` is as sharp as ``k = N_d s_d / tau``
-      (on the Metaworld state features of ``benchmarks/quality.py``, ``tau = 10`` is
-      ``k = 8`` to ``38`` for demos of 26 to 126 frames, and the in-order expert earns
-      30x to 10^21 times a random policy, median 10^8.5). ``"bounded"`` is ``k = 1``; a
-      larger k ranks trajectories that complete the demo in order further above those
-      that stop short and widens the range from a random to a good trajectory (median
-      130x at ``k = 5``, at most 3600x);
-    * ``"progress"``: ``0.9 exp(-10 mu_t) + 0.1 mean_j exp(-4 c_j / s_d)``
-      (:func:`~orca_torch.functional.orca_progress_rewards`), where ``c_j`` is what
-      covering subgoal j adds to the cheapest in-order cover of the subgoals before it (the
-      last: the current frame's cost to the last subgoal). The mean is a progress in
-      ``[0, 1]`` that does not vanish before the end, which keeps the ranking of the sharper
-      first term with a narrower range (median 42x, at most 380x).
-
-    Each is then multiplied by ``target_return / |summed shaped reward|`` of the first
-    trajectory the module rewards (whatever the call: in training, the first stored
-    episode), fixed then, kept in ``log_scale`` / ``scale_fixed`` for every later call and
-    in the ``state_dict``, and forgotten by :meth:`reset_scale` only, as for
-    ``"first_episode"``: the factor gives early rewards a usable size, and the shape bounds
-    how far rewards can grow past the first episode's (by the range above; raw ORCA's
-    grew 25-120x within 10-15k steps of door-close training). Nothing else depends on the
-    learner, so rewards stored early and late in a run are on one scale. With a smooth
-    recursion the smooth log rewards (coverage) are rescaled the same way. Several demos
-    are pooled on the shaped rewards (``pool="trajectory"``: the demo whose shaped rewards
-    sum highest). Measured on ``benchmarks/quality.py`` with both magnitudes, in README.
 
     Example:
         >>> demo = torch.eye(4)  # (N=4, F=4)
@@ -214,12 +152,7 @@ class SequenceReward(TensorKeys, nn.Module):
                       target_return=target_return, trajectory_features=trajectory_features)
         self.method = method
         self.method_config = dict(method_config)  # the options given
-        get_reward_fn(method, **method_config)  # checks the option names
-        self._log_method = is_log_space(method)
-        check_scale_for(method, scaling.value, log_method=self._log_method)
-        self._fn = get_reward_fn(
-            method, **method_config, **({"log": True} if self._log_method else {})
-        )
+        self._fn, self._log_method = method_fn(method, method_config, scaling.value)
         self.metric = metric
         self.context = context
         self.causal_context = bool(causal_context)
@@ -260,13 +193,9 @@ class SequenceReward(TensorKeys, nn.Module):
     def scale(self, value: str | float | None) -> None:
         scaling = make_scale(value)
         check_scale_for(self.method, scaling.value, log_method=self._log_method)
-        if scaling.value == self.scaling.value:
-            return
-        scaling.attach(self)
-        n = self.demo_lengths.tolist()
-        scaling.set_demos(self, [self.demo_features[i, :k] for i, k in enumerate(n)])
-        self.scaling = scaling
-        scaling.reset(self)  # a factor fixed under another scale is not this one's
+        if scaling.value != self.scaling.value:
+            scaling.take_over(self)
+            self.scaling = scaling
 
     def get_extra_state(self) -> Tensor:
         """What a ``state_dict`` records beside the buffers (as ``_extra_state``, a uint8
@@ -281,9 +210,7 @@ class SequenceReward(TensorKeys, nn.Module):
         # refuse a state_dict of another method or scale before anything is loaded: its
         # factor (and a demo-unit scale's buffers) mean something else here. One saved
         # before this was recorded has no "_extra_state": taken as it is.
-        saved = state_dict.setdefault(prefix + "_extra_state", None)
-        if saved is not None:
-            check_saved_state(saved, self)
+        check_saved_state(state_dict.setdefault(prefix + "_extra_state", None), self)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def __setstate__(self, state: dict[str, Any]) -> None:
@@ -374,34 +301,16 @@ class SequenceReward(TensorKeys, nn.Module):
         step), ``demo_rewards`` ``(B, D, T)`` before pooling and scaling (log rewards for
         ORCA), and ``lengths``.
         """
-        if features.dim() != 3:
-            raise ValueError(f"features must have shape (B, T, F), got {describe(features)}.")
-        if features.shape[-1] != self.feature_dim:
-            raise ValueError(
-                f"learner features have {features.shape[-1]} dims but the demo features "
-                f"{self.feature_dim} (learner {describe(features)}, demos "
-                f"{describe(self.demo_features)}): encode both with the same encoder."
-            )
+        check_features(features, self.demo_features)
         B, T = features.shape[:2]
         device = self.demo_features.device
         features = features.to(device)
-        if lengths is not None:
-            lengths = lengths.to(device)
-            if bool((lengths == T).all()):
-                lengths = None  # no padding: skip the ragged code paths of the core
-        full = torch.full((B,), T, dtype=torch.long, device=device)
-        valid = torch.arange(T, device=device) < (full if lengths is None else lengths)[:, None]
+        lengths, valid, row_lengths = step_lengths(lengths, B, T, device)
         N = self.demo_features.shape[1]
         demo_lengths = None if bool((self.demo_lengths == N).all()) else self.demo_lengths
-        cost = cost_matrix(
-            features,
-            self.demo_features,
-            metric=self.metric,
-            context=self.context,
-            causal=self.causal_context,
-            x_lengths=lengths,
-            y_lengths=demo_lengths,
-        )  # (B, D, T, N)
+        cost = cost_matrix(features, self.demo_features, metric=self.metric, context=self.context,
+                           causal=self.causal_context, x_lengths=lengths,
+                           y_lengths=demo_lengths)  # (B, D, T, N)
         d_lengths = None if demo_lengths is None else demo_lengths[None]
         l_lengths = None if lengths is None else lengths[:, None]
         r = assignment = None
@@ -420,7 +329,7 @@ class SequenceReward(TensorKeys, nn.Module):
             "assignment": assignment,
             "demo_index": index,
             "demo_rewards": r,
-            "lengths": full if lengths is None else lengths,
+            "lengths": row_lengths,
         }, batch_size=[rewards.shape[0]])
         return rewards, info
 
@@ -537,7 +446,7 @@ class ORCAReward(SequenceReward):
 
     Its default scale is ``"progress"``: ORCA at a temperature set by each demo's own cost
     unit plus a dense in-order progress term, times the first-episode factor (see
-    :class:`SequenceReward`). It was chosen by measurement (README, "Choosing ORCA's
+    :mod:`orca_torch.rewards.scales`). It was chosen by measurement (README, "Choosing ORCA's
     scale"): on door-close and button-press (3 seeds each) it learned as well as the best
     scale tried (aggregate IQM 1.05 against 1.04 for ``"calibrated"`` and 0.90 for the
     paper's), with the smallest Q values of the scaled forms, and of the forms with a
