@@ -3,15 +3,13 @@
 
 from __future__ import annotations
 
-import inspect
 import math
 from collections.abc import Sequence
 from typing import Any
 
 import torch
 from tensordict import NestedKey, TensorDictBase
-from tensordict.utils import unravel_key
-from torch import Tensor, nn
+from torch import Tensor
 
 from orca_torch.functional.utils import describe
 
@@ -120,6 +118,21 @@ def padded_lengths(mask: Tensor | None, lengths: Any, B: int, T: int,
     return lengths
 
 
+def step_lengths(lengths: Tensor | None, B: int, T: int,
+                 device: torch.device) -> tuple[Tensor | None, Tensor, Tensor]:
+    """The valid steps of ``B`` rows of ``T``: ``(lengths, valid, row_lengths)``, where
+    ``lengths`` is on ``device`` and None when no row is padded (so that the core skips its
+    ragged code paths), ``valid`` ``(B, T)`` is True at valid steps, and ``row_lengths``
+    ``(B,)`` is every row's length."""
+    if lengths is not None:
+        lengths = lengths.to(device)
+        if bool((lengths == T).all()):
+            lengths = None
+    full = torch.full((B,), T, dtype=torch.long, device=device)
+    valid = torch.arange(T, device=device) < (full if lengths is None else lengths)[:, None]
+    return lengths, valid, full if lengths is None else lengths
+
+
 def segment_trajectories(
     td: TensorDictBase,
     *,
@@ -195,27 +208,6 @@ def segment_trajectories(
     return index.to(device), lengths.to(device), last.to(device)
 
 
-# ------------------------------------------------------------------------------ module
-def accepts_lengths(fn: Any) -> bool:
-    target = fn.forward if isinstance(fn, nn.Module) else fn
-    try:
-        params = inspect.signature(target).parameters
-    except (TypeError, ValueError):
-        return False
-    return "lengths" in params or any(
-        p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()
-    )
-
-
-def strip_next(key: NestedKey) -> NestedKey | None:
-    key = unravel_key(key)
-    if isinstance(key, tuple) and len(key) > 1 and key[0] == "next":
-        return key[1] if len(key) == 2 else key[1:]
-    return None
-
-
-
-
 # ------------------------------------------------------------------ TensorDict batches
 def check_frames(frames: Tensor, lead: int, frame_shape: tuple[int, ...], where: str) -> None:
     """Raises unless ``frames`` has ``lead`` batch dims and then frames shaped like the
@@ -225,6 +217,22 @@ def check_frames(frames: Tensor, lead: int, frame_shape: tuple[int, ...], where:
             f"{where} frames have shape {tuple(frames.shape[lead:])} per step but the demos "
             f"{frame_shape} ({describe(frames)}): learner and demo frames must be "
             f"alike (features vs frames) so that one encoder embeds both."
+        )
+
+
+def check_learner_frames(x: Tensor, frame_shape: tuple[int, ...]) -> None:
+    """Raises unless ``x`` is a batch ``(B, T, *frame_shape)`` of learner frames with
+    ``T >= 1`` steps."""
+    if x.dim() != len(frame_shape) + 2:
+        raise ValueError(
+            f"x must have shape (B, T, *{frame_shape}) like the demo frames, got "
+            f"{describe(x)}."
+        )
+    check_frames(x, 2, frame_shape, "learner")
+    if x.shape[1] == 0:
+        raise ValueError(
+            f"x has T = 0 steps per trajectory ({describe(x)}): every trajectory needs at "
+            f"least one step (an empty batch is B = 0, which gives empty rewards)."
         )
 
 

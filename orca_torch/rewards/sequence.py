@@ -4,37 +4,41 @@ and scale; ORCAReward and one shortcut per baseline.
 
 from __future__ import annotations
 
-import dataclasses
-import json
-import math
-import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
-from tensordict.utils import unravel_key
 from torch import Tensor, nn
 
 from orca_torch.functional import (
     cost_matrix,
-    get_reward_fn,
-    is_log_space,
-    pool_demos,
     reward_fn_defaults,
     reward_fn_names,
 )
-from orca_torch.functional.shaping import pool_scaled_log_rewards
-from orca_torch.functional.utils import describe, pad_sequences
-from orca_torch.rewards.inputs import (
+from orca_torch.rewards.checks import (
+    check_features,
+    check_options,
+    check_saved_state,
+    json_tensor,
+    method_fn,
+)
+from orca_torch.rewards.features import (
     accepts_lengths,
+    demo_features,
+    encode_frames,
+    learner_features,
+    resolve_encoder,
+)
+from orca_torch.rewards.inputs import (
     as_demo_list,
-    check_frames,
+    check_learner_frames,
     gather_trajectories,
     padded_lengths,
-    strip_next,
+    step_lengths,
     write_trajectory_rewards,
 )
+from orca_torch.rewards.keys import TensorKeys
 from orca_torch.rewards.scales import RewardSanityError, RewardScale, make_scale
 from orca_torch.rewards.spec import DEFAULT_TARGET_RETURN, check_scale_for, default_scale
 
@@ -43,42 +47,7 @@ __all__ = [
     "DTWReward", "ThresholdReward", "FinalFrameReward", "EvenReward",
 ]
 
-# the keys that are unravelled when set (the others are kept as given, as they always were)
-_UNRAVELLED = ("in_key", "initial_key", "out_key", "env_reward_key")
-
-
-def _json_tensor(value: Any) -> Tensor:
-    """``value`` as JSON in a uint8 tensor (a ``state_dict`` entry that stays a tensor)."""
-    return torch.tensor(list(json.dumps(value, sort_keys=True).encode()), dtype=torch.uint8)
-
-
-def _from_json_tensor(value: object) -> dict[str, Any]:
-    if not isinstance(value, Tensor) or value.dtype != torch.uint8 or value.dim() != 1:
-        raise ValueError(f"a SequenceReward state_dict's '_extra_state' is a uint8 tensor of "
-                         f"JSON, got {type(value).__name__}: not one of this module's.")
-    try:
-        out = json.loads(bytes(value.tolist()).decode())
-    except (UnicodeDecodeError, ValueError):
-        raise ValueError("a SequenceReward state_dict's '_extra_state' is damaged (not "
-                         "JSON).") from None
-    if not isinstance(out, dict):
-        raise ValueError("a SequenceReward state_dict's '_extra_state' is not a JSON object.")
-    return out
-
-
-def _tensor_key(name: str) -> property:
-    """``module.<name>``: the entry of ``module.tensor_keys`` (set with ``set_keys``)."""
-
-    def get(self):
-        return getattr(self.tensor_keys, name)
-
-    def put(self, value):
-        self.set_keys(**{name: value})
-
-    return property(get, put, doc=f"``tensor_keys.{name}`` (see :meth:`SequenceReward.set_keys`).")
-
-
-class SequenceReward(nn.Module):
+class SequenceReward(TensorKeys, nn.Module):
     """Rewards learner trajectories for following one or several demonstrations.
 
     For learner features ``x`` ``(B, T, F)`` and demo features ``y`` ``(D, N, F)`` the
@@ -119,92 +88,26 @@ class SequenceReward(nn.Module):
             ones, so that ``r_t`` depends on frames ``<= t`` (needed for streaming).
         pool: with several demos, ``"trajectory"`` keeps per rollout the demo with the
             largest summed reward (the reference), ``"step"`` the max over demos per step.
-        scale: how rewards are scaled (the one place this is defined):
-
-            * ``"first_episode"`` (the paper's choice): the first trajectory the module
-              rewards fixes the factor ``target_return / |its summed reward|`` (computed in
-              log space, so rewards of 1e-180 give a finite factor), kept for every later call
-              and in the ``state_dict`` (:meth:`reset_scale` forgets it);
-            * ``"bounded"`` (ORCA only): the per-subgoal geometric mean ``r_t ** (1 / N)``;
-            * ``"calibrated"`` (ORCA only): ORCA at the temperature ``N_d s_d / 5`` set by
-              each demo's own cost unit ``s_d`` (``tau`` cancels), times a first-episode
-              factor fixed as for ``"first_episode"`` (below);
-            * ``"progress"`` (ORCA only): ``0.9`` times ORCA at ``N_d s_d / 10`` plus
-              ``0.1`` times the mean in-order quality of the subgoals reached so far, times
-              a first-episode factor (below);
-            * a number: a constant factor;
-            * None (the default here): the raw rewards. The generic module adds nothing
-              it is not asked for; the method's recommended scale is
-              :func:`~orca_torch.rewards.spec.default_scale` (``"progress"`` for ORCA,
-              ``"first_episode"`` for the others), which :class:`ORCAReward` and the
-              CLI's ``--scale auto`` use.
-
-            Each value is one :class:`~orca_torch.rewards.scales.RewardScale` object
-            (``module.scaling``), which does the shaping and holds the factor's state.
+        scale: how rewards are scaled: None (the default here: the raw rewards), a number
+            (a constant factor), ``"first_episode"`` (the paper's choice: the factor
+            ``target_return / |summed reward|`` of the first trajectory rewarded, fixed then),
+            or for ORCA only ``"bounded"``, ``"calibrated"`` or ``"progress"``. The method's
+            recommended scale is :func:`~orca_torch.rewards.spec.default_scale`, which
+            :class:`ORCAReward` and the CLI's ``--scale auto`` use. Each value is one
+            :class:`~orca_torch.rewards.scales.RewardScale` object (``module.scaling``),
+            which does the shaping and holds the factor's state; :mod:`orca_torch.rewards.scales`
+            defines each (the one place this is defined).
         target_return: the summed reward of the first episode under ``"first_episode"``,
             ``"calibrated"`` and ``"progress"``.
         reward_limit: the largest |scaled reward| accepted; beyond it the module acts as
             ``on_limit`` says. None: no limit. Non-finite rewards always raise.
         on_limit: ``"raise"`` (:class:`RewardSanityError`, the default; what training
             uses) or ``"warn"`` (a ``RuntimeWarning``). Rewards are never clipped.
-        in_key, out_key: TensorDict keys of the learner frames and of the rewards written.
-            The reward at step t is computed from the frame reached by that step, so the
-            default ``in_key`` is ``("next", "observation")``.
-        initial_key: where a TensorDict holds the frame a step starts from; the value at a
-            trajectory's first step is its reset frame (default: ``in_key`` without its
-            leading ``"next"``). Read only with ``trajectory_features``.
-        env_reward_key: where the environment's reward found at ``out_key`` is kept (once:
-            relabelling again does not overwrite it); None drops it.
-        mask_key, traj_key, done_key: delimit trajectories in TensorDict batches (see
-            :func:`segment_trajectories`).
-        demo_key: the entry of Demo TensorDicts to use (default ``"pixels"`` when
-            ``in_key`` ends with ``"pixels"``, else ``"state"``).
+        in_key, initial_key, out_key, env_reward_key, mask_key, traj_key, done_key,
+            demo_key: the TensorDict keys it reads and writes (``module.tensor_keys``, see
+            :class:`~orca_torch.rewards.keys.AcceptedKeys` for each and its default).
         **method_config: the method's options (``tau``, ``smooth``, ``reg``, ``mask_k``...),
             checked by :func:`~orca_torch.functional.get_reward_fn`.
-
-    The bounded form maps ``r_t`` to ``r_t ** (1 / N)``, the geometric mean over the N
-    subgoals of the in-order match probabilities, in ``[0, 1]``. It is monotone per step,
-    so at every step it orders trajectories as ORCA does, but it is concave: summed over
-    time it rewards being *near* the last subgoal for many steps more, relative to being
-    there exactly for a few, so trajectory rankings by return can change. With several
-    demos each uses its own N, which makes demos of different lengths comparable.
-
-    The calibrated and progress forms measure costs in each demo's own unit ``s_d``: the
-    median cost between two of its frames (:func:`~orca_torch.functional.demo_cost_scale`,
-    with the module's metric and context; kept in the ``demo_cost_scale`` buffer, so in the
-    ``state_dict``, and recomputed by :meth:`set_demos` only). With the hard recursion
-    ``-tau log r_t = D_t`` is the smallest summed cost of matching the ``N_d`` subgoals in
-    order with the last one at step t, and ``mu_t = D_t / (N_d s_d)`` is that cost per
-    subgoal in the demo's unit. The shapes, both in ``[0, 1]`` (1 only for a perfect match):
-
-    * ``"calibrated"``: ``exp(-5 mu_t)``
-      (:func:`~orca_torch.functional.calibrated_log_rewards`), ORCA itself at the
-      temperature ``N_d s_d / 5``: a typical mismatch on every subgoal is paid ``e^-5`` on
-      every task and demo length, where a fixed ``tau`` is as sharp as ``k = N_d s_d / tau``
-      (on the Metaworld state features of ``benchmarks/quality.py``, ``tau = 10`` is
-      ``k = 8`` to ``38`` for demos of 26 to 126 frames, and the in-order expert earns
-      30x to 10^21 times a random policy, median 10^8.5). ``"bounded"`` is ``k = 1``; a
-      larger k ranks trajectories that complete the demo in order further above those
-      that stop short and widens the range from a random to a good trajectory (median
-      130x at ``k = 5``, at most 3600x);
-    * ``"progress"``: ``0.9 exp(-10 mu_t) + 0.1 mean_j exp(-4 c_j / s_d)``
-      (:func:`~orca_torch.functional.orca_progress_rewards`), where ``c_j`` is what
-      covering subgoal j adds to the cheapest in-order cover of the subgoals before it (the
-      last: the current frame's cost to the last subgoal). The mean is a progress in
-      ``[0, 1]`` that does not vanish before the end, which keeps the ranking of the sharper
-      first term with a narrower range (median 42x, at most 380x).
-
-    Each is then multiplied by ``target_return / |summed shaped reward|`` of the first
-    trajectory the module rewards (whatever the call: in training, the first stored
-    episode), fixed then, kept in ``log_scale`` / ``scale_fixed`` for every later call and
-    in the ``state_dict``, and forgotten by :meth:`reset_scale` only, as for
-    ``"first_episode"``: the factor gives early rewards a usable size, and the shape bounds
-    how far rewards can grow past the first episode's (by the range above; raw ORCA's
-    grew 25-120x within 10-15k steps of door-close training). Nothing else depends on the
-    learner, so rewards stored early and late in a run are on one scale. With a smooth
-    recursion the smooth log rewards (coverage) are rescaled the same way. Several demos
-    are pooled on the shaped rewards (``pool="trajectory"``: the demo whose shaped rewards
-    sum highest). Measured on ``benchmarks/quality.py`` with both magnitudes, in README.
 
     Example:
         >>> demo = torch.eye(4)  # (N=4, F=4)
@@ -213,33 +116,6 @@ class SequenceReward(nn.Module):
         >>> round(float(r.sum()), 4)
         10.0
     """
-
-    @dataclasses.dataclass
-    class _AcceptedKeys:
-        """The TensorDict keys a :class:`SequenceReward` reads and writes; change them with
-        :meth:`SequenceReward.set_keys` (as torchrl's losses do).
-
-        Attributes:
-            in_key: the learner frames reached by each step.
-            initial_key: the frame a step starts from (the reset frame at a trajectory's
-                first step); ``in_key`` without its ``"next"`` unless set.
-            out_key: where the rewards are written.
-            env_reward_key: where the environment's reward found at ``out_key`` is kept
-                (None: not kept).
-            mask_key, traj_key, done_key: what delimits trajectories in a batch.
-            demo_key: the entry of Demo TensorDicts read as the demo frames
-                (``"pixels"`` when ``in_key`` ends with ``"pixels"``, else ``"state"``,
-                unless set).
-        """
-
-        in_key: NestedKey = ("next", "observation")
-        initial_key: NestedKey | None = "observation"
-        out_key: NestedKey = ("next", "reward")
-        env_reward_key: NestedKey | None = ("next", "env_reward")
-        mask_key: NestedKey | None = ("collector", "mask")
-        traj_key: NestedKey | None = ("collector", "traj_ids")
-        done_key: NestedKey | None = ("next", "done")
-        demo_key: NestedKey = "state"
 
     def __init__(
         self,
@@ -272,31 +148,11 @@ class SequenceReward(nn.Module):
                 f"unknown reward method {method!r}; expected one of {reward_fn_names()}."
             )
         scaling = make_scale(scale)  # checks it
-        if pool not in ("trajectory", "step"):
-            raise ValueError(f"pool must be 'trajectory' or 'step', got {pool!r}.")
-        if not (isinstance(context, int) and context >= 1):
-            raise ValueError(f"context must be an int >= 1, got {context!r}.")
-        if on_limit not in ("raise", "warn"):
-            raise ValueError(f"on_limit must be 'raise' or 'warn', got {on_limit!r}.")
-        if reward_limit is not None and not (
-            isinstance(reward_limit, (int, float)) and reward_limit > 0
-        ):
-            raise ValueError(f"reward_limit must be None or a number > 0, got {reward_limit!r}.")
-        if not (isinstance(target_return, (int, float)) and target_return > 0):
-            raise ValueError(f"target_return must be a number > 0, got {target_return!r}.")
-        if trajectory_features is not None and not callable(trajectory_features):
-            raise TypeError(
-                f"trajectory_features must be a callable or an nn.Module, got "
-                f"{type(trajectory_features).__name__}."
-            )
+        check_options(pool=pool, context=context, on_limit=on_limit, reward_limit=reward_limit,
+                      target_return=target_return, trajectory_features=trajectory_features)
         self.method = method
         self.method_config = dict(method_config)  # the options given
-        get_reward_fn(method, **method_config)  # checks the option names
-        self._log_method = is_log_space(method)
-        check_scale_for(method, scaling.value, log_method=self._log_method)
-        self._fn = get_reward_fn(
-            method, **method_config, **({"log": True} if self._log_method else {})
-        )
+        self._fn, self._log_method = method_fn(method, method_config, scaling.value)
         self.metric = metric
         self.context = context
         self.causal_context = bool(causal_context)
@@ -305,34 +161,14 @@ class SequenceReward(nn.Module):
         self.target_return = float(target_return)
         self.reward_limit = None if reward_limit is None else float(reward_limit)
         self.on_limit = on_limit
-        in_key = unravel_key(in_key)
-        if initial_key is None:
-            initial_key = strip_next(in_key)
-        if demo_key is None:
-            last = in_key[-1] if isinstance(in_key, tuple) else in_key
-            demo_key = "pixels" if last == "pixels" else "state"
-        self.tensor_keys = self._AcceptedKeys()
-        self.set_keys(
+        self._init_keys(
             in_key=in_key, initial_key=initial_key, out_key=out_key,
             env_reward_key=env_reward_key, mask_key=mask_key, traj_key=traj_key,
             done_key=done_key, demo_key=demo_key,
         )
         demo_list = as_demo_list(demos, self.demo_key)
         self.frame_shape = tuple(demo_list[0].shape[1:])
-        if encoder is None:
-            if len(self.frame_shape) >= 3:
-                from orca_torch.encoders import ResNetEncoder
-
-                encoder = ResNetEncoder()
-            else:
-                encoder = nn.Identity()
-        if not isinstance(encoder, nn.Module):
-            raise TypeError(f"encoder must be an nn.Module, got {type(encoder).__name__}.")
-        if isinstance(encoder, torch.jit.ScriptModule):  # frames as float (M, 3, H, W) [0, 1]
-            from orca_torch.encoders import ScriptedEncoder
-
-            encoder = ScriptedEncoder(encoder)
-        self.encoder = encoder
+        self.encoder = resolve_encoder(encoder, self.frame_shape)
         if isinstance(trajectory_features, nn.Module):
             self.trajectory_features = trajectory_features
         else:
@@ -347,43 +183,6 @@ class SequenceReward(nn.Module):
         scaling.attach(self)  # its own buffers (demo_cost_scale), so state_dict keys are flat
         self.set_demos(demo_list)
 
-    in_key = _tensor_key("in_key")
-    initial_key = _tensor_key("initial_key")
-    out_key = _tensor_key("out_key")
-    env_reward_key = _tensor_key("env_reward_key")
-    mask_key = _tensor_key("mask_key")
-    traj_key = _tensor_key("traj_key")
-    done_key = _tensor_key("done_key")
-    demo_key = _tensor_key("demo_key")
-
-    def set_keys(self, **keys: NestedKey | None) -> SequenceReward:
-        """Sets TensorDict keys by name (those of :class:`SequenceReward._AcceptedKeys`)
-        and returns the module. Only the keys named change (``initial_key`` and ``demo_key``
-        are derived from ``in_key`` at construction only); ``demo_key`` names the demos'
-        entry, read when demos are set.
-
-        Example:
-            >>> m = SequenceReward("dtw", torch.eye(3), metric="euclidean")
-            >>> m.set_keys(in_key=("next", "state"), initial_key="state").initial_key
-            'state'
-        """
-        names = {f.name for f in dataclasses.fields(self._AcceptedKeys)}
-        unknown = sorted(set(keys) - names)
-        if unknown:
-            raise ValueError(
-                f"{type(self).__name__}.set_keys got {unknown}; the keys it reads and writes "
-                f"are {sorted(names)}."
-            )
-        changed = {}
-        for name, key in keys.items():
-            if name in ("in_key", "out_key") and key is None:
-                raise ValueError(f"{name} cannot be None: it is where the module "
-                                 f"{'reads its frames' if name == 'in_key' else 'writes'}.")
-            changed[name] = unravel_key(key) if name in _UNRAVELLED and key is not None else key
-        # a new object, not an edit: a shallow copy of the module keeps its own keys
-        self.tensor_keys = dataclasses.replace(self.tensor_keys, **changed)
-        return self
-
     @property
     def scale(self) -> str | float | None:
         """The scale (None, a float or a name); setting it swaps the scale's rule and keeps
@@ -394,19 +193,15 @@ class SequenceReward(nn.Module):
     def scale(self, value: str | float | None) -> None:
         scaling = make_scale(value)
         check_scale_for(self.method, scaling.value, log_method=self._log_method)
-        if scaling.value == self.scaling.value:
-            return
-        scaling.attach(self)
-        n = self.demo_lengths.tolist()
-        scaling.set_demos(self, [self.demo_features[i, :k] for i, k in enumerate(n)])
-        self.scaling = scaling
-        scaling.reset(self)  # a factor fixed under another scale is not this one's
+        if scaling.value != self.scaling.value:
+            scaling.take_over(self)
+            self.scaling = scaling
 
     def get_extra_state(self) -> Tensor:
         """What a ``state_dict`` records beside the buffers (as ``_extra_state``, a uint8
         tensor of JSON, so that every entry stays a tensor): the method and the scale its
         factor and buffers belong to, checked when it is loaded."""
-        return _json_tensor({"method": self.method, "scale": self.scale})
+        return json_tensor({"method": self.method, "scale": self.scale})
 
     def set_extra_state(self, state: Tensor | None) -> None:
         """(Checked in :meth:`_load_from_state_dict`, before any buffer is loaded.)"""
@@ -415,25 +210,14 @@ class SequenceReward(nn.Module):
         # refuse a state_dict of another method or scale before anything is loaded: its
         # factor (and a demo-unit scale's buffers) mean something else here. One saved
         # before this was recorded has no "_extra_state": taken as it is.
-        saved = state_dict.setdefault(prefix + "_extra_state", None)
-        if saved is not None:
-            state = _from_json_tensor(saved)
-            for name in ("method", "scale"):
-                if name in state and state[name] != getattr(self, name):
-                    raise ValueError(
-                        f"this state_dict was saved by a {type(self).__name__} of {name} "
-                        f"{state[name]!r}, and this module's {name} is "
-                        f"{getattr(self, name)!r}: its scale factor would mean something "
-                        f"else here. Build the module with {name}={state[name]!r} to load it."
-                    )
+        check_saved_state(state_dict.setdefault(prefix + "_extra_state", None), self)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         # a module pickled before the scale objects and tensor_keys kept its scale and keys
         # as plain attributes
         old = state.pop("scale", None)
-        names = [f.name for f in dataclasses.fields(self._AcceptedKeys)]
-        old_keys = {n: state.pop(n) for n in names if n in state}
+        old_keys = self._pop_pickled_keys(state)
         super().__setstate__(state)
         if "scaling" not in self.__dict__:
             self.scaling = make_scale(old)
@@ -461,16 +245,8 @@ class SequenceReward(nn.Module):
         """Embeds ``demos`` and stores them (padded) with their lengths; e.g. after
         fine-tuning the encoder, call it again with the raw demos."""
         demo_list = as_demo_list(demos, self.demo_key)
-        feats = []
-        for d in demo_list:
-            f = self.encode(d)  # (N, F0)
-            if self.uses_trajectory_features:
-                f = self._trajectory(f[None], torch.tensor([f.shape[0]], device=f.device))[0]
-            feats.append(f)
-        F = feats[0].shape[-1]
-        if any(f.shape[-1] != F for f in feats):
-            raise ValueError("the encoder gave demos different feature dims.")
-        padded, lengths = pad_sequences(feats)  # (D, N, F), (D,)
+        feats, padded, lengths = demo_features(
+            demo_list, self.encode, self._features_fn, self._features_take_lengths)
         device = self.log_scale.device  # where the module lives
         self.demo_features = padded.to(device)
         self.demo_lengths = lengths.to(device)
@@ -487,28 +263,7 @@ class SequenceReward(nn.Module):
 
     def encode(self, frames: Tensor) -> Tensor:
         """The per-frame encoder: ``(M, *frame_shape) -> (M, F)`` floating features."""
-        M = frames.shape[0]
-        feats = self.encoder(frames)
-        if not isinstance(feats, Tensor):
-            raise TypeError(f"the encoder must return a tensor, got {type(feats).__name__}.")
-        feats = feats.reshape(M, -1) if feats.dim() != 2 else feats
-        if not feats.dtype.is_floating_point:
-            feats = feats.float()
-        return feats
-
-    def _trajectory(self, feats: Tensor, lengths: Tensor) -> Tensor:
-        """``trajectory_features`` on ``(S, T+1, F0)`` with ``lengths`` ``(S,)``."""
-        fn = self._features_fn
-        out = fn(feats, lengths=lengths) if self._features_take_lengths else fn(feats)
-        if not isinstance(out, Tensor) or out.dim() != 3 or tuple(out.shape[:2]) != tuple(
-            feats.shape[:2]
-        ):
-            got = describe(out) if isinstance(out, Tensor) else type(out).__name__
-            raise ValueError(
-                f"trajectory_features must map (S, T+1, F0) = {tuple(feats.shape)} to "
-                f"(S, T+1, F), got {got}."
-            )
-        return out if out.dtype.is_floating_point else out.float()
+        return encode_frames(self.encoder, frames)
 
     def features(self, frames: Tensor, lengths: Tensor, initial: Tensor | None = None) -> Tensor:
         """Learner features ``(B, T, F)`` from frames ``(B, T, ...)`` padded after ``lengths``.
@@ -519,34 +274,8 @@ class SequenceReward(nn.Module):
             initial: ``(B, ...)`` each row's reset frame; required with
                 ``trajectory_features``, ignored without.
         """
-        B, T = frames.shape[:2]
-        fn = self._features_fn
-        if fn is not None:
-            if initial is None:
-                raise ValueError(
-                    "this module has trajectory_features, which need each trajectory's reset "
-                    "frame: pass initial=... (B, ...) with a tensor input, or a TensorDict "
-                    f"holding the reset frame at initial_key={self.initial_key!r}."
-                )
-            if tuple(initial.shape) != (B, *frames.shape[2:]):
-                raise ValueError(
-                    f"initial must hold one reset frame per trajectory, shape "
-                    f"{(B, *frames.shape[2:])}, got {describe(initial)}."
-                )
-            frames = torch.cat([initial[:, None].to(frames.device, frames.dtype), frames], 1)
-            lengths = lengths + 1
-        Tf = frames.shape[1]
-        valid = torch.arange(Tf, device=frames.device) < lengths.to(frames.device)[:, None]
-        if bool(valid.all()):
-            flat = self.encode(frames.reshape(B * Tf, *frames.shape[2:]))  # (B * Tf, F)
-            enc = flat.reshape(B, Tf, flat.shape[-1])
-        else:
-            flat = self.encode(frames[valid])
-            enc = flat.new_zeros(B, Tf, flat.shape[-1])
-            enc[valid.to(flat.device)] = flat
-        if fn is None:
-            return enc
-        return self._trajectory(enc, lengths.to(enc.device))[:, 1:]
+        return learner_features(frames, lengths, initial, self.encode, self._features_fn,
+                                self._features_take_lengths, self.initial_key)
 
     def reset_scale(self) -> None:
         """Forgets the first-episode scale; the next call fixes it again."""
@@ -572,127 +301,45 @@ class SequenceReward(nn.Module):
         step), ``demo_rewards`` ``(B, D, T)`` before pooling and scaling (log rewards for
         ORCA), and ``lengths``.
         """
-        if features.dim() != 3:
-            raise ValueError(f"features must have shape (B, T, F), got {describe(features)}.")
-        if features.shape[-1] != self.feature_dim:
-            raise ValueError(
-                f"learner features have {features.shape[-1]} dims but the demo features "
-                f"{self.feature_dim} (learner {describe(features)}, demos "
-                f"{describe(self.demo_features)}): encode both with the same encoder."
-            )
+        check_features(features, self.demo_features)
         B, T = features.shape[:2]
         device = self.demo_features.device
         features = features.to(device)
-        if lengths is not None:
-            lengths = lengths.to(device)
-            if bool((lengths == T).all()):
-                lengths = None  # no padding: skip the ragged code paths of the core
-        full = torch.full((B,), T, dtype=torch.long, device=device)
-        valid = torch.arange(T, device=device) < (full if lengths is None else lengths)[:, None]
+        lengths, valid, row_lengths = step_lengths(lengths, B, T, device)
         N = self.demo_features.shape[1]
         demo_lengths = None if bool((self.demo_lengths == N).all()) else self.demo_lengths
-        cost = cost_matrix(
-            features,
-            self.demo_features,
-            metric=self.metric,
-            context=self.context,
-            causal=self.causal_context,
-            x_lengths=lengths,
-            y_lengths=demo_lengths,
-        )  # (B, D, T, N)
+        cost = cost_matrix(features, self.demo_features, metric=self.metric, context=self.context,
+                           causal=self.causal_context, x_lengths=lengths,
+                           y_lengths=demo_lengths)  # (B, D, T, N)
         d_lengths = None if demo_lengths is None else demo_lengths[None]
         l_lengths = None if lengths is None else lengths[:, None]
-        progress = self.scaling.from_coverage
         r = assignment = None
-        if return_info or not progress:
+        if return_info or self.scaling.needs_method_rewards:
             out = self._fn(cost, demo_lengths=d_lengths, learner_lengths=l_lengths,
                            return_assignment=return_info)
             r, assignment = out if return_info else (out, None)  # (B, D, T)
-        log = self._log_method and not progress
-        per_demo = r
-        mask = None if lengths is None else valid
-        if log:  # the one scale-and-pool step, shared with the streaming transform
-            shape = self.scaling.log_shape  # the factor comes below
-            pooled, index = pool_scaled_log_rewards(
-                r, scale=shape, demo_lengths=self.demo_lengths[None],
-                cost_scale=self.demo_cost_scale[None] if shape == "calibrated" else None,
-                tau=self._orca_options()[0], pool=self.pool, learner_mask=mask,
-            )  # (B, T)
-        else:
-            if progress:
-                r = self.scaling.shaped_rewards(self, cost, d_lengths, l_lengths)  # in [0, 1]
-            if lengths is not None:
-                r = r.masked_fill(~valid[:, None], 0.0)
-            if r.shape[1] == 1:
-                pooled = r[:, 0]
-                index = torch.zeros(
-                    r.shape[0:1] if self.pool == "trajectory" else (B, T),
-                    dtype=torch.long,
-                    device=device,
-                )
-            else:
-                pooled, index = pool_demos(r, mode=self.pool, learner_mask=mask, log=False)
-        rewards = self.apply_scale(pooled, valid, log)
+        rewards, index = self.scaling.rewards(
+            self, cost, r, demo_lengths=d_lengths, learner_lengths=l_lengths, valid=valid,
+            learner_mask=None if lengths is None else valid,
+        )
         if not return_info:
             return rewards
         info = TensorDict({
             "cost": cost,
             "assignment": assignment,
             "demo_index": index,
-            "demo_rewards": per_demo,
-            "lengths": full if lengths is None else lengths,
+            "demo_rewards": r,
+            "lengths": row_lengths,
         }, batch_size=[rewards.shape[0]])
         return rewards, info
-
-    def _orca_options(self) -> tuple[float, float]:
-        """ORCA's ``(tau, smooth)`` as configured (the registry's defaults otherwise)."""
-        opts = self.method_options
-        return float(opts["tau"]), float(opts["smooth"])
 
     def apply_scale(self, pooled: Tensor, valid: Tensor, log: bool) -> Tensor:
         """Pooled rewards ``(M, T)`` (log rewards when ``log``) times the module's factor
         (fixing a first-episode factor on the first call), 0 where ``valid`` is False,
         checked against ``reward_limit`` / ``on_limit`` and for NaN/inf. The last step of
-        :meth:`compute`, which the streaming transform applies to each step too."""
-        dtype = pooled.dtype
-        log_factor = self.scaling.log_factor(self, pooled, valid, log)
-        # float64 exp: float32 exp is slow below -87 where ORCA's log rewards often are
-        if log:
-            logs = pooled.double() if log_factor is None else pooled.double() + log_factor
-            out = logs.exp()
-        else:
-            out = pooled.double() if log_factor is None else pooled.double() * log_factor.exp()
-        out = out.masked_fill(~valid, 0.0).to(dtype)  # checked in the returned dtype:
-        self._check_rewards(out, valid)  # a float64 value beyond float32 is inf here
-        return out
-
-    def _check_rewards(self, out: Tensor, valid: Tensor) -> None:
-        if out.numel() == 0:
-            return
-        detached = out.detach()
-        if bool(torch.isnan(detached).any()):
-            raise RewardSanityError(
-                f"the {self.method!r} rewards hold NaN (scale={self.scale!r}"
-                f"{self._factor_text()}): check the learner and demo features for NaN/inf."
-            )
-        top = float(detached.abs().max())
-        limit = math.inf if self.reward_limit is None else self.reward_limit
-        if top <= limit and math.isfinite(top):
-            return
-        shown = "inf (beyond float64)" if math.isinf(top) else f"{top:.4g}"
-        msg = (
-            f"a scaled {self.method!r} reward reached {shown}, beyond reward_limit="
-            f"{self.reward_limit if self.reward_limit is None else format(limit, 'g')} "
-            f"(scale={self.scale!r}{self._factor_text()}). "
-        )
-        msg += self.scaling.limit_advice()
-        if self.on_limit == "raise" or math.isinf(top):
-            raise RewardSanityError(msg)
-        warnings.warn(msg, RuntimeWarning, stacklevel=4)
-
-    def _factor_text(self) -> str:
-        f = self.scale_factor
-        return "" if f is None or self.scale is None else f", factor {f:.4g}"
+        :meth:`compute` (:meth:`RewardScale.apply`), which the streaming transform applies
+        to each step too."""
+        return self.scaling.apply(self, pooled, valid, log)
 
     # -------------------------------------------------------------------------- forward
     def forward(
@@ -731,18 +378,8 @@ class SequenceReward(nn.Module):
             ini = None if initial is None else initial[None]
             out = self.forward(x[None], mask=m, lengths=lg, initial=ini, return_info=return_info)
             return (out[0][0], out[1]) if return_info else out[0]
-        if x.dim() != nf + 2:
-            raise ValueError(
-                f"x must have shape (B, T, *{self.frame_shape}) like the demo frames, got "
-                f"{describe(x)}."
-            )
-        check_frames(x, 2, self.frame_shape, "learner")
+        check_learner_frames(x, self.frame_shape)
         B, T = x.shape[:2]
-        if T == 0:
-            raise ValueError(
-                f"x has T = 0 steps per trajectory ({describe(x)}): every trajectory needs at "
-                f"least one step (an empty batch is B = 0, which gives empty rewards)."
-            )
         given = mask is not None or lengths is not None
         lengths = padded_lengths(mask, lengths, B, T, x.device)
         feats = self.features(x, lengths, initial)
@@ -809,7 +446,7 @@ class ORCAReward(SequenceReward):
 
     Its default scale is ``"progress"``: ORCA at a temperature set by each demo's own cost
     unit plus a dense in-order progress term, times the first-episode factor (see
-    :class:`SequenceReward`). It was chosen by measurement (README, "Choosing ORCA's
+    :mod:`orca_torch.rewards.scales`). It was chosen by measurement (README, "Choosing ORCA's
     scale"): on door-close and button-press (3 seeds each) it learned as well as the best
     scale tried (aggregate IQM 1.05 against 1.04 for ``"calibrated"`` and 0.90 for the
     paper's), with the smallest Q values of the scaled forms, and of the forms with a
