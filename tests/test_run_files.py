@@ -37,6 +37,7 @@ from orca_torch.training.checkpoint import (
     load_replay_buffer,
 )
 from orca_torch.training.logs import LOG_FIELDS, RunLogger, read_log
+from orca_torch.training.state import RunState
 from tests._launch_jobs import alive as _alive
 from tests._tiny import tiny_config
 
@@ -403,7 +404,7 @@ def test_a_checkpoint_one_step_behind_resumes_from_itself_and_its_log_rows(finis
     saved = load_checkpoint_file(run / "checkpoint.pt")
     resumed = setup(_cfg(run), resume=True, explicit={"out"})
     resumed.logger.close()
-    assert resumed.state["step"] == 250 and len(resumed.rb) == 250
+    assert resumed.state.step == 250 and len(resumed.rb) == 250
     for key, value in resumed.agent.state_dict().items():
         assert torch.equal(value, saved["agent"][key]), key
     assert [r["step"] for r in read_log(run / "log.csv")] == ["250"]
@@ -517,8 +518,8 @@ def _run_with(run_dir: Path, rb, step: int):
     run_dir.mkdir(parents=True, exist_ok=True)
     return SimpleNamespace(cfg=_cfg(run_dir, agent="drqv2"), run_dir=run_dir, rb=rb,
                            agent=_NoAgent(), reward=None, gaifo=None, train_stats={},
-                           state={"step": step, "last": {}, "t0": time.time(),
-                                  "capacity": rb.storage.max_size})
+                           state=RunState(step=step, t0=time.time(),
+                                          capacity=rb.storage.max_size))
 
 
 def _filled(folder: Path, n: int, seed: int, capacity: int = 50) -> TensorDictReplayBuffer:
@@ -551,7 +552,7 @@ def test_a_resume_refuses_a_buffer_dump_that_is_not_its_checkpoint_s(tmp_path, h
     older = tmp_path / "older.ckpt"
     shutil.copytree(run_dir / "buffer-0000000010.ckpt", older)
     run.rb.extend(_filled(tmp_path / "more", 10, seed=1)[:])
-    run.state["step"] = 20
+    run.state.step = 20
     save_checkpoint(run)  # step 20: buffer-0000000020.ckpt; the one of step 10 is removed
     assert not (run_dir / "buffer-0000000010.ckpt").exists()
     assert len(_resume_checks(run).rb) == 20  # as saved: it resumes
@@ -592,9 +593,9 @@ def test_a_checkpoint_whose_buffer_does_not_hold_its_steps_is_refused(tmp_path):
         return rb
 
     def resumed(rb, step, capacity=True):
-        state = {"step": step, "last": {}}
-        if capacity:
-            state["capacity"] = rb.storage.max_size
+        state = RunState(step=step, capacity=rb.storage.max_size).to_dict()
+        if not capacity:  # a checkpoint of an earlier version
+            del state["capacity"]
         ck = {"agent": {}, "optim": {}, "rb": rb.state_dict(), "rb_dir": None, "reward": None,
               "gaifo": None, "state": state, "rng": rng_state()}
         fresh = _run_with(tmp_path / "run", buffer(0, rb.storage.max_size), 0)
@@ -971,3 +972,57 @@ def test_a_killed_writer_s_temporaries_are_removed_when_the_run_starts_again(fin
     os.utime(stale, (old, old))
     train(_cfg(run, steps=750), resume=True)
     assert not stale.exists() and fresh.exists()
+
+
+# the keys of a checkpoint's "state", in the order it writes them (checkpoint.pt's format)
+_STATE_KEYS = ["step", "episodes", "segment", "segment_start", "segment_batches",
+               "updates_owed", "updates", "next_eval", "wall", "last", "recent_reward",
+               "recent_success", "q_abs_max", "capacity"]
+
+
+def test_a_run_state_is_saved_as_a_plain_dict_and_read_back():
+    state = RunState(step=250, episodes=2, segment=1, updates=250, next_eval=500, wall=6.5,
+                     last={"step": 250}, recent_reward=[1.0, 2.0], recent_success=[0.0],
+                     q_abs_max=0.5, capacity=625, t0=123.0)
+    saved = state.to_dict()
+    assert list(saved) == _STATE_KEYS and "t0" not in saved  # this process's clock
+    again = RunState.from_dict(saved)
+    assert again == RunState(**{**saved, "t0": 0.0}) and again.t0 == 0.0
+
+
+def test_a_run_state_of_an_earlier_version_gets_the_defaults_of_its_later_fields():
+    """The first version's checkpoints saved neither the updates, the largest |Q|, the
+    segment's start and batches nor the buffer's capacity."""
+    first = {"step": 250, "episodes": 2, "segment": 1, "updates_owed": 0.5,
+             "next_eval": 500, "wall": 6.5, "last": {}, "recent_reward": [1.0],
+             "recent_success": [0.0]}
+    state = RunState.from_dict(first)
+    assert (state.updates, state.q_abs_max, state.segment_start, state.segment_batches,
+            state.capacity) == (0, 0.0, 0, 0, None)
+    assert RunState.from_dict({k: v for k, v in first.items() if k != "last"}).last == {}
+
+
+@pytest.mark.parametrize("change, why", [
+    (lambda s: s.update(later_field=1), r"unknown keys \['later_field'\]"),
+    (lambda s: s.update(t0=1.0), r"unknown keys \['t0'\]"),
+    (lambda s: s.pop("next_eval"), r"lacks \['next_eval'\]"),
+])
+def test_a_run_state_with_keys_of_another_kind_is_refused(change, why):
+    saved = RunState(step=10).to_dict()
+    change(saved)
+    with pytest.raises(ValueError, match=why):
+        RunState.from_dict(saved)
+
+
+def test_a_resume_refuses_a_checkpoint_whose_state_holds_unknown_keys(tmp_path):
+    from orca_torch.training.resume import save_checkpoint
+
+    run_dir = tmp_path / "run"
+    run = _run_with(run_dir, _filled(tmp_path / "scratch", 10, seed=0), 10)
+    save_checkpoint(run)
+    ck = load_checkpoint_file(run_dir / "checkpoint.pt")
+    atomic_save({**ck, "state": {**ck["state"], "later_field": 1}}, run_dir / "checkpoint.pt")
+    with pytest.raises(DamagedFileError, match=r"the checkpoint \S+ holds no run state this "
+                                               r"version reads \(a run state holds unknown "
+                                               r"keys \['later_field'\]"):
+        _resume_checks(run)

@@ -231,6 +231,7 @@ def test_an_empty_on_disk_buffer_is_checkpointed_without_a_dump(tmp_path):
     from orca_torch.agents.drqv2 import DrQv2Config
     from orca_torch.training.loop import build_replay_buffer
     from orca_torch.training.resume import load_checkpoint, save_checkpoint
+    from orca_torch.training.state import RunState
 
     agent = SimpleNamespace(config=DrQv2Config(buffer_size=50, batch_size=4), n_step=3,
                             uses_pixels=True, state_dict=dict, optim_state_dict=dict,
@@ -239,14 +240,14 @@ def test_an_empty_on_disk_buffer_is_checkpointed_without_a_dump(tmp_path):
     cfg = TrainConfig(agent="drqv2", steps=40)
     rb, _ = build_replay_buffer(cfg, agent, None, None, tmp_path, horizon=6)
     run = SimpleNamespace(cfg=cfg, run_dir=tmp_path, rb=rb, agent=agent, reward=None, gaifo=None,
-                          state={"step": 0, "t0": time.time()}, train_stats={})
+                          state=RunState(t0=time.time()), train_stats={})
     save_checkpoint(run)
     ck = load_checkpoint_file(tmp_path / "checkpoint.pt")
     assert ck["rb_dir"] is None and not list(tmp_path.glob("buffer-*.ckpt"))
     again, _ = build_replay_buffer(cfg, agent, None, None, tmp_path, horizon=6)
-    resumed = SimpleNamespace(**{**vars(run), "rb": again, "state": {}})
+    resumed = SimpleNamespace(**{**vars(run), "rb": again, "state": RunState()})
     load_checkpoint(resumed, ck)
-    assert len(again) == 0 and resumed.state["step"] == 0
+    assert len(again) == 0 and resumed.state.step == 0
     T = 6
     done = torch.zeros(T, 1, dtype=torch.bool)
     done[-1] = True

@@ -10,6 +10,7 @@ import pytest
 
 pytest.importorskip("metaworld")
 
+from orca_torch.training.state import RunState  # noqa: E402
 from tests._tiny import tiny_config  # noqa: E402
 
 _cfg = tiny_config
@@ -42,10 +43,10 @@ def test_progress_bar_says_what_the_run_is_doing():
     from orca_torch.training.progress import Progress
 
     cfg = _cfg("unused", steps=3000, eval_every=1000, progress_bar=True)
-    state = {"step": 0, "next_eval": 1000}
+    state = RunState(next_eval=1000)
     progress = Progress(cfg, state, random_steps=2000)
     try:
-        state["step"] = 1000
+        state.step = 1000
         progress.collected(1000)
         assert progress.bar.n == 1000  # counted when collected, before any update
         progress.timed_steps(1000, 32.0, updated=False)
@@ -54,7 +55,7 @@ def test_progress_bar_says_what_the_run_is_doing():
         progress.evaluating(3, 10)
         assert "evaluating 3/10 episodes" in progress.bar.postfix
         progress.evaluated({"success_rate": 0.5, "norm_return": 0.25}, 30.0)
-        state.update(step=2000, next_eval=3000)
+        state.step, state.next_eval = 2000, 3000
         progress.collected(1000)
         progress.timed_steps(1000, 1500.0, updated=True)  # 1.5 s a step with updates
         # 1000 steps at 1.5 s and the final evaluation at 30 s
@@ -69,12 +70,12 @@ def test_the_eta_is_estimated_during_the_first_updates_and_before_an_evaluation(
     cfg = _cfg("unused", steps=3000, eval_every=3000, eval_episodes=2, progress_bar=True,
                agent_options={"update_every": 2, "random_steps": 125, "hidden": 32,
                               "batch_size": 32})
-    state = {"step": 0, "next_eval": 3000}
+    state = RunState(next_eval=3000)
     progress = module.Progress(cfg, state, random_steps=1000)
     clock = iter([0.0, 10.0, 20.0])
     progress.clock = lambda: next(clock)
     try:
-        state["step"] = 1000
+        state.step = 1000
         progress.collected(1000)
         progress.timed_steps(1000, 20.0, updated=False)  # 0.02 s a warm-up step
         assert "ETA unknown (no update timed yet)" in progress.bar.postfix
@@ -99,13 +100,13 @@ def test_the_final_evaluation_says_so_and_counts_down():
 
     assert module._eta_text(0.0, ["evaluations"]) == "ETA unknown (evaluations not timed yet)"
     cfg = _cfg("unused", steps=500, eval_every=10_000, eval_episodes=10, progress_bar=True)
-    state = {"step": 0, "next_eval": 10_000}
+    state = RunState(next_eval=10_000)
     progress = module.Progress(cfg, state, random_steps=0)
     now = [0.0]
     progress.clock = lambda: now[0]
     try:
         for _ in range(4):
-            state["step"] += 125
+            state.step += 125
             progress.collected(125, 1.25)  # 0.01 s a step to collect
             progress.timed_steps(125, 5.0, updated=True)
         progress.evaluating(1, 10)

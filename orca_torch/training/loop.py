@@ -89,6 +89,7 @@ from orca_torch.training.resume import (
     used_directory_message,
 )
 from orca_torch.training.runlock import holds_run_dir
+from orca_torch.training.state import RunState
 from orca_torch.transforms import TrajectoryRewardTransform
 
 __all__ = [
@@ -132,7 +133,7 @@ class Run:
     expert_cum: float
     eval_seed: int
     logger: RunLogger
-    state: dict[str, Any] = field(default_factory=dict)
+    state: RunState = field(default_factory=RunState)
     train_stats: dict[str, float] = field(default_factory=dict)
     # seconds and counts of relabelling and updates since the last evaluation (for the log;
     # measures the machine, not the run: not checkpointed)
@@ -235,7 +236,7 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
     atomic_save({"demo_states": [d.get("state", None) for d in demos]}, run_dir / "demos.pt")
     if reward is not None:  # for plots (rebuild_reward); a resume writes it again
         save_reward_file(reward, run_dir / "reward.pt")
-    capacity = None if ck is None else ck["state"].get("capacity")
+    capacity = None if ck is None else RunState.from_dict(ck["state"]).capacity
     rb, transform = build_replay_buffer(cfg, agent, reward, gaifo, run_dir, horizon,
                                         capacity=capacity)
     explore = ExplorePolicy(agent.policy, probe_env.action_spec)
@@ -249,16 +250,11 @@ def setup(cfg: TrainConfig, *, resume: bool = False, explicit: set[str] | None =
     run = Run(cfg=cfg, run_dir=run_dir, demos=demos, reward=reward, gaifo=gaifo, agent=agent,
               rb=rb, transform=transform, explore=explore, horizon=horizon,
               expert_cum=expert_cum, eval_seed=eval_seed, logger=logger, device=device)
-    # segment_batches: episode batches of the current segment stored (a checkpoint by wall
-    # time is written inside a segment: a resume replays the segment's scenes past them)
-    run.state = {"step": 0, "episodes": 0, "segment": 0, "segment_start": 0,
-                 "segment_batches": 0, "updates_owed": 0.0, "updates": 0,
-                 "next_eval": cfg.eval_every, "wall": 0.0, "last": {}, "recent_reward": [],
-                 "recent_success": [], "q_abs_max": 0.0, "capacity": rb.storage.max_size}
+    run.state = RunState(next_eval=cfg.eval_every, capacity=rb.storage.max_size)
     if resume:
         load_checkpoint(run, ck)
-        logger.truncate(run.state["step"], last_row=run.state.get("last", {}))
-        if run.state["step"] < cfg.steps:  # it goes on: an earlier result is not its own
+        logger.truncate(run.state.step, last_row=run.state.last)
+        if run.state.step < cfg.steps:  # it goes on: an earlier result is not its own
             (run_dir / "result.json").unlink(missing_ok=True)
     (run_dir / "episodes").mkdir(exist_ok=True)
     return run
@@ -296,7 +292,7 @@ def collect(run: Run, batch: TensorDictBase) -> int:
     """Stores a batch of complete episodes (relabelled on the way in) and records its
     training reward and success; returns the number of env steps it holds."""
     cfg, state = run.cfg, run.state
-    _set_step(run, state["step"])
+    _set_step(run, state.step)
     n = batch.numel()
     t0 = time.perf_counter()
     run.rb.extend(batch.exclude("loc", "scale"))  # relabels: the sequence reward's whole cost
@@ -309,12 +305,12 @@ def collect(run: Run, batch: TensorDictBase) -> int:
         ret = float(r.sum()) / cfg.num_envs
     else:
         ret = float(batch.get(("next", "reward")).sum()) / cfg.num_envs
-    state["recent_reward"].append(ret)
+    state.recent_reward.append(ret)
     succ = float(batch.get(("next", "success")).float().sum())
-    state["recent_success"].append(succ / cfg.num_envs)
-    del state["recent_reward"][:-10], state["recent_success"][:-10]
-    state["step"] += n
-    state["episodes"] += cfg.num_envs
+    state.recent_success.append(succ / cfg.num_envs)
+    del state.recent_reward[:-10], state.recent_success[:-10]
+    state.step += n
+    state.episodes += cfg.num_envs
     return n
 
 
@@ -326,36 +322,36 @@ def update(run: Run, n_new: int, on_update: Callable[[int, int], None] | None = 
     ``i``-th of the ``k`` updates (a progress bar's)."""
     cfg, state, agent = run.cfg, run.state, run.agent
     acfg = agent.config
-    if state["step"] < acfg.random_steps or len(run.rb) < acfg.batch_size:
+    if state.step < acfg.random_steps or len(run.rb) < acfg.batch_size:
         return run.train_stats
-    state["updates_owed"] += n_new / acfg.update_every
-    k = int(state["updates_owed"])
-    state["updates_owed"] -= k
+    state.updates_owed += n_new / acfg.update_every
+    k = int(state.updates_owed)
+    state.updates_owed -= k
     gaifo_every = cfg.gaifo.update_every
     stats = run.train_stats
     sample = None
     t0 = time.perf_counter()
     for i in range(k):
-        if run.gaifo is not None and state["updates"] % gaifo_every == 0:
+        if run.gaifo is not None and state.updates % gaifo_every == 0:
             disc = run.gaifo.update(to_run_device(run.rb.sample(), run.device))
             stats = {**stats, "disc_accuracy": float(disc["accuracy"])}
         sample = to_run_device(run.rb.sample(), run.device)
         stats = {**stats, **agent.update(sample)}
-        state["updates"] += 1
+        state.updates += 1
         bad = {key: v for key, v in stats.items() if not math.isfinite(v)}
         if bad:
-            raise RewardSanityError(f"non-finite losses at step {state['step']}: {bad}")
+            raise RewardSanityError(f"non-finite losses at step {state.step}: {bad}")
         if on_update is not None:
             on_update(i + 1, k)
     _add_time(run, "update", time.perf_counter() - t0, k)  # each reads its losses: synced
     if sample is not None:
         q = agent.q_abs(sample)
         stats["q_abs"] = q
-        state["q_abs_max"] = max(state["q_abs_max"], q)
+        state.q_abs_max = max(state.q_abs_max, q)
         if not q <= cfg.max_abs_q:
             raise RewardSanityError(
                 f"Q values reached {q:.3g} (--max-abs-q {cfg.max_abs_q:g}) at step "
-                f"{state['step']}: the rewards are too large or the critic diverged; use a "
+                f"{state.step}: the rewards are too large or the critic diverged; use a "
                 f"bounded reward scale (--scale progress or bounded) or a smaller one, or "
                 f"(with --scale first_episode) raise tau (--tau)."
             )
@@ -378,29 +374,29 @@ def evaluate_run(run: Run, on_episode: Callable[[int, int], None] | None = None
     m.pop("episodes_norm")
     obs = torch.cat([ep.get("observation")[:1], ep.get(("next", "observation"))])  # (T+1, S)
     method = run.method
-    atomic_save({"observation": obs, "step": state["step"], "method": method,
+    atomic_save({"observation": obs, "step": state.step, "method": method,
                  "success": ep.get(("next", "success")).reshape(-1)},
-                run.run_dir / "episodes" / f"eval_{state['step']:08d}.pt")
+                run.run_dir / "episodes" / f"eval_{state.step:08d}.pt")
     factor = run.reward.scale_factor if run.reward is not None else None
     timing = _take_times(run)
     if run.device.type == "cuda":
         timing["device_memory_mb"] = round(torch.cuda.max_memory_allocated(run.device) / 2**20,
                                            1)
-    row = {"step": state["step"], "episodes": state["episodes"],
-           "wall_s": round(time.time() - state["t0"], 1), "reward_method": method, **m,
-           "train_reward": float(np.mean(state["recent_reward"][-10:])),
-           "train_success": float(np.mean(state["recent_success"][-10:])),
-           **run.train_stats, "q_abs_max": state["q_abs_max"],
+    row = {"step": state.step, "episodes": state.episodes,
+           "wall_s": round(time.time() - state.t0, 1), "reward_method": method, **m,
+           "train_reward": float(np.mean(state.recent_reward[-10:])),
+           "train_success": float(np.mean(state.recent_success[-10:])),
+           **run.train_stats, "q_abs_max": state.q_abs_max,
            "reward_scale": "" if factor is None else factor, **timing}
     run.logger.write(row)
-    state["last"] = dict(row)
+    state.last = dict(row)
     return row
 
 
 def _result(run: Run) -> dict[str, Any]:
-    last = {k: v for k, v in run.state["last"].items()}
-    return {**last, "step": run.state["step"], "run_dir": str(run.run_dir),
-            "q_abs_max": run.state["q_abs_max"], "config": dataclasses.asdict(run.cfg)}
+    last = {k: v for k, v in run.state.last.items()}
+    return {**last, "step": run.state.step, "run_dir": str(run.run_dir),
+            "q_abs_max": run.state.q_abs_max, "config": dataclasses.asdict(run.cfg)}
 
 
 @holds_run_dir  # one writer per run directory: a second one fails at once (RunDirLocked)
@@ -435,7 +431,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
     run = setup(cfg, resume=resume, explicit=explicit, overwrite=overwrite, prepared=prepared)
     cfg, state = run.cfg, run.state
     acfg = run.agent.config
-    state["t0"] = time.time() - state["wall"]
+    state.t0 = time.time() - state.wall
     progress = Progress(cfg, state, acfg.random_steps)
     every_s = cfg.checkpoint_minutes * 60 if timed_checkpoints(cfg) else math.inf
     last_checkpoint = time.monotonic()
@@ -456,16 +452,16 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
             progress.show("saving the first checkpoint (step 0)")
             save_checkpoint(run)
         with torchrl_logs_above(progress.bar):
-            while state["step"] < cfg.steps and not stop:
-                taken = state.get("segment_batches", 0)  # >0: resumed inside the segment
+            while state.step < cfg.steps and not stop:
+                taken = state.segment_batches  # >0: resumed inside the segment
                 if not taken:
-                    state["segment_start"] = state["step"]
-                start = state["segment_start"]
+                    state.segment_start = state.step
+                start = state.segment_start
                 seg_end = start + min(cfg.checkpoint_every, cfg.steps - start)
                 # set before the collector exists: it may call the policy to read its outputs
-                run.explore.random = state["step"] < acfg.random_steps
+                run.explore.random = state.step < acfg.random_steps
                 rng = rng_state()
-                env = make_envs(cfg, cfg.seed * 100_003 + state["segment"],
+                env = make_envs(cfg, cfg.seed * 100_003 + state.segment,
                                 run.agent.uses_pixels)
                 for _ in range(taken):  # the scenes of the batches already taken
                     env.reset()
@@ -483,18 +479,18 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
                                       if run.reward is not None else None)
                         n = collect(run, batch)
                         progress.collected(n, time.monotonic() - t_batch)
-                        state["segment_batches"] = state.get("segment_batches", 0) + 1
-                        updates = state["updates"]
+                        state.segment_batches += 1
+                        updates = state.updates
                         update(run, n, on_update=progress.updating)
                         progress.timed_steps(n, time.monotonic() - t_batch,
-                                             state["updates"] > updates)
-                        if state["step"] >= state["next_eval"] or state["step"] >= cfg.steps:
+                                             state.updates > updates)
+                        if state.step >= state.next_eval or state.step >= cfg.steps:
                             t_eval = time.monotonic()
                             row = evaluate_run(run, on_episode=progress.evaluating)
-                            state["next_eval"] += cfg.eval_every
+                            state.next_eval += cfg.eval_every
                             progress.evaluated(row, time.monotonic() - t_eval)
-                        run.explore.random = state["step"] < acfg.random_steps  # next batch
-                        if state["step"] >= seg_end:
+                        run.explore.random = state.step < acfg.random_steps  # next batch
+                        if state.step >= seg_end:
                             break
                         if time.monotonic() - last_checkpoint >= every_s and checkpoint():
                             stop = True
@@ -504,8 +500,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
                     collector.shutdown()
                 if stop:
                     break
-                state["segment"] += 1
-                state["segment_batches"] = 0
+                state.segment += 1
+                state.segment_batches = 0
                 stop = checkpoint()
                 segments_done += 1
                 if stop_after_segments is not None and segments_done >= stop_after_segments:
@@ -514,6 +510,6 @@ def train(cfg: TrainConfig, *, resume: bool = False, stop_after_segments: int | 
         progress.bar.close()
         run.logger.close()
     result = _result(run)
-    if state["step"] >= cfg.steps:
+    if state.step >= cfg.steps:
         atomic_write_text(run.run_dir / "result.json", json.dumps(result, indent=1))
     return result

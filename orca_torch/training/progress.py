@@ -13,6 +13,7 @@ from typing import Any
 from orca_torch.training.config import (
     TrainConfig,
 )
+from orca_torch.training.state import RunState
 
 
 # ---------------------------------------------------------------------------- progress
@@ -76,13 +77,13 @@ class Progress:
     evaluation step is an env step without an update); during one, from its episodes so
     far, so the ETA counts down while it runs."""
 
-    def __init__(self, cfg: TrainConfig, state: dict[str, Any], random_steps: int):
+    def __init__(self, cfg: TrainConfig, state: RunState, random_steps: int):
         from tqdm.auto import tqdm
 
         self.cfg, self.state, self.random_steps = cfg, state, random_steps
-        self.step = state["step"]  # steps collected and updated on (the bar's count)
+        self.step = state.step  # steps collected and updated on (the bar's count)
         # tqdm's own "<remaining" is left out: it extrapolates the mean rate so far
-        self.bar = tqdm(total=cfg.steps, initial=state["step"], disable=not cfg.progress_bar,
+        self.bar = tqdm(total=cfg.steps, initial=state.step, disable=not cfg.progress_bar,
                         unit="step", dynamic_ncols=True,
                         desc=f"{cfg.task} {cfg.reward} s{cfg.seed}",
                         bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} "
@@ -91,7 +92,7 @@ class Progress:
         self.last_eval = ""
         self.final_done = False
         self._drawn = 0.0
-        self.timed_count = state["step"]  # steps whose time is in self.timed
+        self.timed_count = state.step  # steps whose time is in self.timed
         self._burst: tuple[float, int] | None = None  # (time of the first update, its i)
         self._per_update: float | None = None  # measured in the first burst of updates
         self._collect = [0.0, 0]  # seconds and steps of collection (env steps, relabelling)
@@ -121,7 +122,7 @@ class Progress:
             every = max(1, _update_every(cfg))
             update_s = (step_s or 0.0) + self._per_update / every
             guessed.append("updates")
-        evals_left = _evals_left(step, self.state["next_eval"], cfg.eval_every, cfg.steps,
+        evals_left = _evals_left(step, self.state.next_eval, cfg.eval_every, cfg.steps,
                                  final_done=self.final_done)
         if self._eval is not None:  # the evaluation running now is counted apart
             t0, i0, i, episodes = self._eval

@@ -22,6 +22,7 @@ from orca_torch.training.build import (
 )
 from orca_torch.training.checkpoint import (
     BUFFER_MANIFEST,
+    DamagedFileError,
     atomic_save,
     dump_replay_buffer,
     load_checkpoint_file,
@@ -34,6 +35,7 @@ from orca_torch.training.config import (
     TrainConfig,
     config_differences,
 )
+from orca_torch.training.state import RunState
 
 if TYPE_CHECKING:
     from orca_torch.training.loop import Run
@@ -195,9 +197,9 @@ def save_checkpoint(run: Run) -> None:
     writes before its first step) is not dumped (torchrl cannot dump one): the checkpoint
     holds its (empty) state like a buffer in memory, and names no folder."""
     state = run.state
-    state["wall"] = time.time() - state["t0"]
+    state.wall = time.time() - state.t0
     uses_disk = isinstance(run.rb.storage, LazyMemmapStorage) and len(run.rb) > 0
-    rb_dir = f"buffer-{state['step']:010d}.ckpt" if uses_disk else None
+    rb_dir = f"buffer-{state.step:010d}.ckpt" if uses_disk else None
     manifest = None
     if uses_disk:
         dump_replay_buffer(run.rb, run.run_dir / rb_dir)
@@ -215,7 +217,7 @@ def save_checkpoint(run: Run) -> None:
         # an encoder from a file, by reference: a resume refuses one that changed since
         "reward_encoder": None if run.reward is None else reward_file_entries(run.reward)[1],
         "gaifo": None if run.gaifo is None else run.gaifo.state_dict(),
-        "state": {k: v for k, v in state.items() if k != "t0"},
+        "state": state.to_dict(),
         "train_stats": dict(run.train_stats), "rng": rng_state(),
     }
     atomic_save(payload, run.run_dir / "checkpoint.pt")
@@ -287,7 +289,7 @@ def load_checkpoint(run: Run, ck: dict | None = None) -> None:
             restore_reward_state(run.reward, ck)
         if run.gaifo is not None:
             run.gaifo.load_state_dict(ck["gaifo"])
-        run.state = ck["state"]
+        run.state = _saved_state(ck["state"], path)
         run.train_stats = dict(ck.get("train_stats", {}))
         set_rng_state(ck["rng"])
     except (KeyError, RuntimeError, TypeError) as err:
@@ -299,7 +301,7 @@ def load_checkpoint(run: Run, ck: dict | None = None) -> None:
     # the one this checkpoint's step saved (an empty one, another run's, an older one).
     # Checkpoints of earlier versions record no capacity: then only an empty buffer at
     # step > 0 and one longer than the step are known to be wrong.
-    step, capacity = run.state["step"], run.state.get("capacity")
+    step, capacity = run.state.step, run.state.capacity
     want = min(step, capacity if capacity is not None else step)
     if len(run.rb) != want and not (capacity is None and 0 < len(run.rb) < step):
         raise ValueError(
@@ -308,6 +310,18 @@ def load_checkpoint(run: Run, ck: dict | None = None) -> None:
             + (f" (a buffer of {capacity} holds {want} then)" if capacity is not None else "")
             + ": delete the run directory's checkpoint to start afresh."
         )
+
+
+def _saved_state(data, path: Path) -> RunState:
+    """The run state a checkpoint ``path`` saved; a ``DamagedFileError`` naming the file
+    when it is not one (unknown keys: another version's or another kind of file)."""
+    try:
+        return RunState.from_dict(data)
+    except ValueError as err:
+        raise DamagedFileError(
+            f"the checkpoint {path} holds no run state this version reads ({err}): was it "
+            f"written by another version? Delete it to start the run afresh, or restore a "
+            f"good copy.") from None
 
 
 def _file_digest(path: Path) -> str:
@@ -335,7 +349,6 @@ def check_resume_files(run_dir: Path, ck: dict, cfg: TrainConfig) -> None:
     ``config.json`` and the demos, as a new run does (an encoder file that changed since
     the start is refused when the checkpoint's reward state is restored).
     """
-    from orca_torch.training.checkpoint import DamagedFileError
     from orca_torch.training.logs import check_log
 
     ckpt = run_dir / "checkpoint.pt"
@@ -345,6 +358,7 @@ def check_resume_files(run_dir: Path, ck: dict, cfg: TrainConfig) -> None:
         raise DamagedFileError(f"the checkpoint {ckpt} holds no step (damaged, or of another "
                                f"kind). Delete it to start the run afresh, or restore a good "
                                f"copy.")
+    last = _saved_state(state, ckpt).last
     saved = ck.get("config")
     if isinstance(saved, dict):
         saved = {RENAMED_FIELDS.get(k, k): v for k, v in saved.items()}  # as config.json's
@@ -381,7 +395,6 @@ def check_resume_files(run_dir: Path, ck: dict, cfg: TrainConfig) -> None:
                        "another run or step)")
                 raise DamagedFileError(f"the saved replay buffer {source} that the checkpoint "
                                        f"{ckpt} (step {step}) names {why}. {fix}")
-    last = state.get("last", {})
     check_log(run_dir / "log.csv", step, last if isinstance(last, dict) else {})
 
 
