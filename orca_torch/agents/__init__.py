@@ -32,11 +32,13 @@ def agent_config_class(name: str) -> type:
 
 
 def agent_config(name: str, *, fast: bool = False, **options: Any):
-    """The config :func:`make_agent` builds ``name`` with: the paper's defaults (or, for SAC
-    with ``fast``, :data:`FAST_SAC`) with ``options`` over them."""
+    """The config :func:`make_agent` builds ``name`` with: the paper's defaults (or, with
+    ``fast``, the agent's ``fast_config``: :data:`FAST_SAC` for SAC) with ``options`` over
+    them."""
     from dataclasses import replace
 
-    base = FAST_SAC if fast and name == "sac" else agent_config_class(name)()
+    cls = agent_class(name)
+    base = cls.fast_config if fast and cls.fast_config is not None else cls.config_class()
     return replace(base, **options)
 
 

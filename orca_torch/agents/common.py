@@ -18,6 +18,11 @@ class Agent(nn.Module):
     run exactly."""
 
     optimizers: dict[str, torch.optim.Optimizer]
+    #: the config ``--fast`` starts from (None: the agent has no smaller setting)
+    fast_config: Any = None
+    #: the return length its updates learn from where the class fixes it (SAC's one step;
+    #: None: set from the agent's config)
+    n_step: int | None = None
 
     def optim_state_dict(self) -> dict[str, Any]:
         """The state of every optimiser, by name."""

@@ -101,6 +101,7 @@ class SACAgent(Agent):
 
     uses_pixels = False
     config_class = SACConfig
+    fast_config = FAST_SAC
     n_step = 1
 
     def __init__(self, obs_dim: int, action_spec, config: SACConfig | None = None, *,

@@ -432,10 +432,9 @@ def make_one_env(cfg: TrainConfig, seed: int, pixels: bool, reward_frames: bool 
                    reward_size=reward_size, shadows=cfg.shadows,
                    lite_render=cfg.lite_render and (pixels or reward_size is not None))
     if pixels:
-        from orca_torch.agents.drqv2 import DrQv2Config, pixel_transforms
+        from orca_torch.agents.drqv2 import pixel_transforms
 
-        frame_stack = cfg.agent_options.get("frame_stack", DrQv2Config.frame_stack)
-        env = pixel_transforms(env, frame_stack=int(frame_stack))
+        env = pixel_transforms(env, frame_stack=cfg.agent_settings().frame_stack)
     return env
 
 

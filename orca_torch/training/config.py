@@ -335,8 +335,13 @@ class TrainConfig:
         with ``--agent-opt`` parsed and checked over them; the one place both are read."""
         from orca_torch.agents import agent_config
 
-        options = parse_agent_options(self.agent, self.agent_options, fast=self.fast)
-        return agent_config(self.agent, fast=self.fast, **options)
+        def parse():
+            options = parse_agent_options(self.agent, self.agent_options, fast=self.fast)
+            return agent_config(self.agent, fast=self.fast, **options)
+
+        # parsed once per value (the configs are frozen: every reader may share one)
+        key = (self.agent, self.fast, repr(sorted(self.agent_options.items())))
+        return self._parsed("agent_settings", key, parse)
 
     @property
     def run_dir(self) -> str:
@@ -419,18 +424,20 @@ class TrainConfig:
         spec.check(tau=self.tau)
         if self.misaligned is not None:
             parse_misaligned(self.misaligned)
-        from orca_torch.agents import AGENTS
+        from orca_torch.agents import AGENTS, agent_class
 
         if self.agent not in AGENTS:
             raise ValueError(f"--agent must be one of {', '.join(map(repr, AGENTS))}, got "
                              f"{self.agent!r}.")
-        if self.agent == "drqv2" and self.fast:
-            raise ValueError("--fast is the small state-SAC setting; drop it with --agent drqv2.")
+        agent = agent_class(self.agent)
+        if self.fast and agent.fast_config is None:
+            raise ValueError(f"--fast is the small state-SAC setting; drop it with --agent "
+                             f"{self.agent}.")
         self.agent_settings()  # parses --agent-opt
         if check_steps:
             self.check_steps()
         if spec.kind == "gaifo":
-            if self.agent != "sac":
+            if agent.n_step != 1:
                 raise ValueError(
                     "--reward gaifo needs a one-step agent (--agent sac): its reward is "
                     "recomputed when a batch is sampled, which n-step returns cannot follow."
