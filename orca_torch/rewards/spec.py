@@ -48,7 +48,8 @@ class ScaleKind:
 
     Attributes:
         name: its name (``scale=`` of the modules, ``--scale`` of the CLI).
-        log_methods: it needs a method with log-probability rewards (ORCA; ``functional.is_log_space``).
+        log_methods: it needs a method with log-probability rewards (ORCA:
+            ``functional.is_log_space``).
         orca_only: it shapes ORCA's log rewards in each demo's own cost unit (the module
             then holds a ``demo_cost_scale`` buffer).
         first_episode: its factor ``target_return / |sum|`` is fixed by the first
