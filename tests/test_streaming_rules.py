@@ -294,3 +294,19 @@ def test_pool_scaled_log_rewards_is_the_modules_scale_and_pool(scale, pool):
     )
     assert torch.equal(module.apply_scale(pooled, valid, True), rewards)
     assert torch.equal(index, info["demo_index"])
+
+
+@pytest.mark.parametrize("scale", [None, "bounded", 3.0])
+def test_a_scales_stream_step_is_one_step_of_the_module(scale):
+    """RewardScale.stream_step, which the transform calls on each step, gives the module's
+    rewards (pool="step") of that step from its per-demo log rewards, and a constant extra
+    factor on top."""
+    torch.manual_seed(2)
+    module = ORCAReward(DEMOS, metric="euclidean", tau=0.4, scale=scale, pool="step")
+    rewards, info = module(torch.rand(4, 7, 2), return_info=True)  # (4, 7), (4, D, 7)
+    for t in range(7):
+        step = module.scaling.stream_step(module, info["demo_rewards"][:, :, t])
+        assert torch.equal(step, rewards[:, t : t + 1])
+        doubled = module.scaling.stream_step(module, info["demo_rewards"][:, :, t],
+                                             extra_log_factor=math.log(2.0))
+        torch.testing.assert_close(doubled, 2.0 * step, rtol=1e-6, atol=0)

@@ -72,10 +72,11 @@ sum highest). Measured on ``benchmarks/quality.py`` with both magnitudes, in REA
 
 The module calls one method of its scale per step: :meth:`RewardScale.rewards` turns the
 per-demo rewards (or the costs) into the scaled, pooled, checked rewards, and
-:meth:`RewardScale.apply` (the module's ``apply_scale``, which the streaming transform calls
-on each step) applies the factor and the checks to rewards already pooled. The scale reads
-and writes the module through its public attributes only, the ones :class:`ScaledModule`
-lists; the module passes itself in.
+:meth:`RewardScale.apply` (the module's ``apply_scale``) applies the factor and the checks
+to rewards already pooled. :meth:`RewardScale.stream_step` gives,
+for each streamed step: the same shaping, pooling, factor and checks for one step's log rewards. The
+scale reads and writes the module through its public attributes only, the ones
+:class:`ScaledModule` lists; the module passes itself in.
 
 The state lives in the module's buffers under flat names, so that saved ``state_dict``\\ s
 keep their keys: every module has ``log_scale`` (float64, the log of a first-episode
@@ -274,6 +275,22 @@ class RewardScale:
     def _cost_unit(self, module: ScaledModule) -> Tensor | None:
         """The demos' cost unit ``(1, D)`` the log shape needs (None: it needs none)."""
         return None
+
+    def stream_step(self, module: ScaledModule, log_rewards: Tensor, *,
+                    extra_log_factor: float = 0.0) -> Tensor:
+        """The rewards ``(M, 1)`` of one streamed step from ORCA's log rewards ``(M, D)``
+        against each demo: shaped by :attr:`log_shape` and pooled per step (the max over
+        demos), times ``exp(extra_log_factor)`` (a caller's own constant factor), then
+        :meth:`apply`. Only a scale that :func:`~orca_torch.rewards.spec.streams` has a
+        one-step form; the caller checks that (its message names its remedy)."""
+        pooled, _ = pool_scaled_log_rewards(
+            log_rewards[:, :, None], scale=self.log_shape, demo_lengths=module.demo_lengths,
+            pool="step",
+        )  # (M, 1)
+        if extra_log_factor != 0.0:
+            pooled = pooled + extra_log_factor
+        valid = torch.ones(pooled.shape, dtype=torch.bool, device=pooled.device)
+        return self.apply(module, pooled, valid, True)
 
     def apply(self, module: ScaledModule, pooled: Tensor, valid: Tensor, log: bool) -> Tensor:
         """Pooled rewards ``(M, T)`` (log rewards when ``log``) times the factor (fixing a
