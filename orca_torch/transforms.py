@@ -27,7 +27,6 @@ from torchrl.envs.transforms import Compose, Transform
 
 from orca_torch.functional import cost_matrix, is_causal, orca_stream_step, value_checks_enabled
 from orca_torch.functional.cost import context_average
-from orca_torch.functional.shaping import pool_scaled_log_rewards
 from orca_torch.functional.utils import describe
 from orca_torch.rewards import (
     ORCAReward,
@@ -51,15 +50,121 @@ def _next(key: NestedKey) -> tuple[str, ...]:
 
 # ------------------------------------------------------------------------------ streaming
 
-def _check_streams(reward_module: Any) -> None:
-    """Raises unless the module's scale can reward one step at a time."""
-    if not streams(reward_module.scale):
+# ORCARewardTransform's deprecated argument names and their new ones: ``reward_scale`` read
+# as the scale strategy, ``progress`` as the ``"progress"`` scale. Both still work and warn.
+_RENAMED = {"reward_scale": "factor", "progress": "write_progress"}
+
+# the reward's settings a shared ``reward_module`` holds, with the transform's defaults
+_MODULE_SETTINGS = (
+    ("demos", None), ("encoder", None), ("metric", "cosine"), ("context", 1),
+    ("causal_context", False), ("tau", None), ("smooth", None), ("scale", None),
+    ("demo_key", None),
+)
+
+
+def _renamed(values: dict[str, Any], **former: Any) -> dict[str, Any]:
+    """``values`` (by new name) with each deprecated name of :data:`_RENAMED` given in
+    ``former`` (not None) in place of its new name, each warning with a
+    ``DeprecationWarning`` at the transform's caller."""
+    values = dict(values)
+    for old, value in former.items():
+        if value is not None:
+            new = _RENAMED[old]
+            warnings.warn(f"ORCARewardTransform({old}=) is now {new}=", DeprecationWarning,
+                          stacklevel=3)
+            values[new] = value
+    return values
+
+
+def _log_factor(factor: Any) -> float:
+    """The log of the transform's constant ``factor``, which must be a finite number > 0."""
+    if not (isinstance(factor, (int, float)) and factor > 0 and math.isfinite(factor)):
+        raise ValueError(f"factor must be a finite number > 0, got {factor!r}.")
+    return math.log(factor)
+
+
+def _check_streams(scale: Any, *, of_module: bool = False) -> None:
+    """Raises ``ValueError`` unless ``scale`` rewards one step at a time
+    (:func:`~orca_torch.rewards.spec.streams`): the transform's own ``scale=`` argument
+    (which must be a valid scale), or with ``of_module`` its reward module's scale."""
+    try:
+        ok = streams(check_scale(scale))
+    except ValueError:
+        ok = False
+    if ok:
+        return
+    if of_module:
         raise ValueError(
-            f"reward_module.scale={reward_module.scale!r} cannot stream: it is fixed by a "
+            f"reward_module.scale={scale!r} cannot stream: it is fixed by a "
             f"whole first episode. Build the module with scale=None, 'bounded' or a "
             f"number (e.g. ORCAReward(..., scale=None)), or relabel whole trajectories "
             f"with TrajectoryRewardTransform."
         )
+    raise ValueError(
+        f"ORCARewardTransform supports scale=None, a number or "
+        f"{' or '.join(repr(n) for n in NAMED_SCALES if streams(n))}, got {scale!r}: the "
+        f"first-episode, calibrated and progress scales need whole episodes. For the "
+        f"paper's, fit it offline (ORCAReward(..., scale='first_episode')) and pass "
+        f"factor=module.scale_factor; or relabel whole episodes with "
+        f"TrajectoryRewardTransform."
+    )
+
+
+def _refuse_settings_beside(settings: dict[str, Any]) -> None:
+    """Raises ``ValueError`` when a reward setting of :data:`_MODULE_SETTINGS` is given
+    (not its default) beside a ``reward_module``: the module's settings are the reward's,
+    and a second, different value here would be ignored (streaming would then differ from
+    the module offline)."""
+    given = [
+        name for name, default in _MODULE_SETTINGS
+        if not (settings[name] is default
+                or (isinstance(settings[name], (str, int, float)) and settings[name] == default))
+    ]
+    if given:
+        raise ValueError(
+            f"ORCARewardTransform(reward_module=...) takes the reward's settings from "
+            f"the module; {sorted(given)} were given too. Set them on the module "
+            f"(e.g. ORCAReward(demos, scale=..., tau=...)) and pass only "
+            f"reward_module (and the transform's own keys, write_progress, factor)."
+        )
+
+
+def _check_streamable(module: Any) -> None:
+    """Raises unless ``module`` is an ORCA reward that can be computed one step at a time:
+    a causal cost, a scale that streams, frames encoded one at a time, and several demos
+    pooled per step."""
+    if not isinstance(module, SequenceReward):
+        raise TypeError(
+            f"reward_module must be a SequenceReward, got {type(module).__name__}."
+        )
+    if module.method != "orca" or not is_causal(module.method):
+        raise ValueError(
+            f"ORCARewardTransform streams ORCA only, got method {module.method!r}."
+        )
+    if module.context > 1 and not module.causal_context:
+        raise ValueError(
+            f"ORCARewardTransform needs a causal cost: context={module.context} "
+            f"averages over *future* frames, which a step-by-step env cannot see. Use "
+            f"context=1 or causal_context=True, or relabel whole trajectories with "
+            f"TrajectoryRewardTransform(SequenceReward(..., context={module.context}))."
+        )
+    _check_streams(module.scale, of_module=True)
+    if module.uses_trajectory_features:
+        raise ValueError(
+            "ORCARewardTransform encodes one frame at a time, but reward_module has "
+            "trajectory_features (features of whole trajectories from their reset frame): "
+            "relabel whole trajectories with TrajectoryRewardTransform instead."
+        )
+    if module.pool != "step" and module.num_demos > 1:
+        raise ValueError(
+            f"reward_module pools its {module.num_demos} demos with "
+            f"pool={module.pool!r} (the demo whose rewards sum highest over the "
+            f"whole trajectory), which a step-by-step env cannot know: streaming would "
+            f"pool per step and differ from the module. Build the module with "
+            f"pool='step', or relabel whole trajectories with "
+            f"TrajectoryRewardTransform(module)."
+        )
+
 
 class ORCARewardTransform(Transform):
     """Streaming ORCA rewards inside a TorchRL env.
@@ -71,8 +176,8 @@ class ORCARewardTransform(Transform):
     :class:`~orca_torch.ORCAReward` (``pool="step"``) with the same ``scale`` (None,
     ``"bounded"`` or a number; not ORCAReward's default ``"progress"``, which needs whole
     episodes) on the same rollout (see :meth:`forward`). The scale, the pooling over demos
-    and the causal context window are computed by the same functions as offline
-    (:func:`~orca_torch.functional.shaping.pool_scaled_log_rewards`, the module's factor,
+    and the causal context window are computed by the same code as offline (the module's
+    scale, :meth:`~orca_torch.rewards.scales.RewardScale.stream_step`, and
     ``cost_matrix``'s window average), and the module's checks apply to every step as to a
     whole episode: a reward beyond its ``reward_limit`` raises
     :class:`~orca_torch.rewards.RewardSanityError` (warns with ``on_limit="warn"``), a
@@ -95,7 +200,7 @@ class ORCARewardTransform(Transform):
     ``extend`` or ``sample``; relabel stored episodes with :class:`TrajectoryRewardTransform`.
 
     Non-finite observations: padded demo frames are masked, never ``nan_to_num``'ed (that
-    made a NaN observation a perfect match, reward 1). An observation whose cost against
+    would make a NaN observation a perfect match, reward 1). An observation whose cost against
     the demos is NaN or inf raises a ``ValueError`` naming ``in_key`` and the env's batch
     index, mid-rollout: a broken env or encoder must not train on made-up rewards. With
     :func:`~orca_torch.functional.value_checks` off (no per-step cost check) the reward of
@@ -116,17 +221,19 @@ class ORCARewardTransform(Transform):
             ``reward_module``). The paper's first-episode scale needs
             whole episodes: compute it offline and pass the factor as ``factor``.
         factor: a constant factor applied to the rewards (in log space), after the
-            module's scale and before its ``reward_limit`` check (formerly
-            ``reward_scale``, still accepted with a ``DeprecationWarning``).
+            module's scale and before its ``reward_limit`` check.
         write_progress: also write ``progress_key``, the expected number of demo subgoals
             covered in order so far (``sum_j cov[t, j]``; the max over demos), an
-            observation a policy can condition on (formerly ``progress``: not the
-            ``"progress"`` scale).
+            observation a policy can condition on (not the ``"progress"`` scale).
         progress_key: its key (default ``("orca", "progress")``).
         state_key: the root of the state entries (default ``"orca"``).
         reward_module: an existing :class:`~orca_torch.ORCAReward` to share (its demos,
             encoder and settings, which are then not given again); it must be causal,
             with a scale that streams, and with ``pool="step"`` when it has several demos.
+            Its keys are not read while streaming: the transform's ``in_key``, ``out_key``
+            and ``env_reward_key`` are.
+        reward_scale, progress: deprecated names of ``factor`` and ``write_progress``,
+            still accepted with a ``DeprecationWarning``.
 
     Example:
         >>> t = ORCARewardTransform(demo, metric="euclidean", write_progress=True)  # doctest: +SKIP
@@ -157,118 +264,45 @@ class ORCARewardTransform(Transform):
         reward_scale: float | None = None,
         progress: bool | None = None,
     ) -> None:
-        # the former names: `reward_scale` read as the scale strategy, `progress` as the scale
-        for old, new, value in (("reward_scale", "factor", reward_scale),
-                                ("progress", "write_progress", progress)):
-            if value is not None:
-                warnings.warn(f"ORCARewardTransform({old}=) is now {new}=", DeprecationWarning,
-                              stacklevel=2)
-        if reward_scale is not None:
-            factor = reward_scale
-        if progress is not None:
-            write_progress = progress
-        reward_scale = factor
+        own = _renamed({"factor": factor, "write_progress": write_progress},
+                       reward_scale=reward_scale, progress=progress)
         self.in_key_obs = unravel_key(in_key)
         self.reward_key = unravel_key(out_key)
         self.env_reward_key = None if env_reward_key is None else unravel_key(env_reward_key)
         super().__init__(in_keys=[self.in_key_obs], out_keys=[self.reward_key])
-        try:
-            scale = check_scale(scale)
-            ok = streams(scale)
-        except ValueError:
-            ok = False
-        if not ok:
-            raise ValueError(
-                f"ORCARewardTransform supports scale=None, a number or "
-                f"{' or '.join(repr(n) for n in NAMED_SCALES if streams(n))}, got {scale!r}: the "
-                f"first-episode, calibrated and progress scales need whole episodes. For the "
-                f"paper's, fit it offline (ORCAReward(..., scale='first_episode')) and pass "
-                f"factor=module.scale_factor; or relabel whole episodes with "
-                f"TrajectoryRewardTransform."
-            )
-        if not (
-            isinstance(reward_scale, (int, float))
-            and reward_scale > 0
-            and math.isfinite(reward_scale)
-        ):
-            raise ValueError(f"factor must be a finite number > 0, got {reward_scale!r}.")
-        if reward_module is not None:
-            # the module's settings are the reward's: a second, different value here would
-            # be ignored (streaming would then differ from the module offline)
-            given = {
-                name: value
-                for name, value, default in (
-                    ("demos", demos, None), ("encoder", encoder, None),
-                    ("metric", metric, "cosine"), ("context", context, 1),
-                    ("causal_context", causal_context, False), ("tau", tau, None),
-                    ("smooth", smooth, None), ("scale", scale, None), ("demo_key", demo_key, None),
-                )
-                if not (value is default or (isinstance(value, (str, int, float)) and
-                                             value == default))
-            }
-            if given:
-                raise ValueError(
-                    f"ORCARewardTransform(reward_module=...) takes the reward's settings from "
-                    f"the module; {sorted(given)} were given too. Set them on the module "
-                    f"(e.g. ORCAReward(demos, scale=..., tau=...)) and pass only "
-                    f"reward_module (and the transform's own keys, write_progress, factor)."
-                )
+        _check_streams(scale)
+        self.log_reward_scale = _log_factor(own["factor"])
+        settings = dict(encoder=encoder, metric=metric, context=context,
+                        causal_context=causal_context, scale=scale, demo_key=demo_key)
+        if reward_module is None:
+            reward_module = self._build_module(demos, tau=tau, smooth=smooth, **settings)
         else:
-            if demos is None:
-                raise TypeError("ORCARewardTransform needs demos (or a reward_module).")
-            options = {k: v for k, v in (("tau", tau), ("smooth", smooth)) if v is not None}
-            reward_module = ORCAReward(
-                demos,
-                **options,
-                encoder=encoder,
-                metric=metric,
-                context=context,
-                causal_context=causal_context,
-                pool="step",
-                scale=scale,
-                in_key=_next(self.in_key_obs),
-                out_key=_next(self.reward_key),
-                env_reward_key=None if self.env_reward_key is None else _next(self.env_reward_key),
-                demo_key=demo_key,
-            )
-        if not isinstance(reward_module, SequenceReward):
-            raise TypeError(
-                f"reward_module must be a SequenceReward, got {type(reward_module).__name__}."
-            )
-        if reward_module.method != "orca" or not is_causal(reward_module.method):
-            raise ValueError(
-                f"ORCARewardTransform streams ORCA only, got method {reward_module.method!r}."
-            )
-        if reward_module.context > 1 and not reward_module.causal_context:
-            raise ValueError(
-                f"ORCARewardTransform needs a causal cost: context={reward_module.context} "
-                f"averages over *future* frames, which a step-by-step env cannot see. Use "
-                f"context=1 or causal_context=True, or relabel whole trajectories with "
-                f"TrajectoryRewardTransform(SequenceReward(..., context={reward_module.context}))."
-            )
-        _check_streams(reward_module)
-        if reward_module.uses_trajectory_features:
-            raise ValueError(
-                "ORCARewardTransform encodes one frame at a time, but reward_module has "
-                "trajectory_features (features of whole trajectories from their reset frame): "
-                "relabel whole trajectories with TrajectoryRewardTransform instead."
-            )
-        if reward_module.pool != "step" and reward_module.num_demos > 1:
-            raise ValueError(
-                f"reward_module pools its {reward_module.num_demos} demos with "
-                f"pool={reward_module.pool!r} (the demo whose rewards sum highest over the "
-                f"whole trajectory), which a step-by-step env cannot know: streaming would "
-                f"pool per step and differ from the module. Build the module with "
-                f"pool='step', or relabel whole trajectories with "
-                f"TrajectoryRewardTransform(module)."
-            )
+            _refuse_settings_beside({**settings, "demos": demos, "tau": tau, "smooth": smooth})
+        _check_streamable(reward_module)
         self.reward_module = reward_module
         options = reward_module.method_options
         self.tau, self.smooth = float(options["tau"]), float(options["smooth"])
-        self.log_reward_scale = math.log(reward_scale)
-        self.progress = bool(write_progress)
+        self.progress = bool(own["write_progress"])
         self.progress_key = unravel_key(progress_key)
         self.state_key = state_key
+
+    def _build_module(self, demos: Any, *, tau: float | None, smooth: float | None,
+                      **settings: Any) -> ORCAReward:
+        """The transform's own ORCA reward (``pool="step"``), with its keys under ``"next"``
+        (where :meth:`forward` reads and writes whole rollouts)."""
+        if demos is None:
+            raise TypeError("ORCARewardTransform needs demos (or a reward_module).")
+        options = {k: v for k, v in (("tau", tau), ("smooth", smooth)) if v is not None}
+        env_key = self.env_reward_key
+        return ORCAReward(
+            demos,
+            **options,
+            **settings,
+            pool="step",
+            in_key=_next(self.in_key_obs),
+            out_key=_next(self.reward_key),
+            env_reward_key=None if env_key is None else _next(env_key),
+        )
 
     # -------------------------------------------------------------------------- keys/specs
     @property
@@ -417,7 +451,7 @@ class ORCARewardTransform(Transform):
         lengths = m.demo_lengths
         d = cost_matrix(feats[:, None], m.demo_features, metric=m.metric, y_lengths=lengths)
         d = d[:, :, 0]  # (M, D, N), NaN at the padded demo columns
-        # Padding is masked, never nan_to_num'ed: that turned a NaN observation into a
+        # Padding is masked, never nan_to_num'ed: that would turn a NaN observation into a
         # perfect match (reward 1). A non-finite cost at a valid column raises here (value
         # checks on, the default), naming the env; with them off the reward is NaN, which
         # the module's own check refuses below (RewardSanityError, as offline).
@@ -456,16 +490,12 @@ class ORCARewardTransform(Transform):
         logr, state = orca_stream_step(
             state, cost, tau=self.tau, demo_lengths=lengths, smooth=self.smooth, log=True
         )  # (M, D)
-        # the module's own scale and pooling (pool_scaled_log_rewards, as offline), then its
-        # factor and checks (reward_limit / on_limit, NaN, inf), on this one step
-        _check_streams(m)  # (its scale may have been set since the transform was built)
-        pooled, _ = pool_scaled_log_rewards(
-            logr[:, :, None], scale=m.scaling.log_shape, demo_lengths=lengths, pool="step"
-        )  # (M, 1)
-        if self.log_reward_scale != 0.0:
-            pooled = pooled + self.log_reward_scale
-        valid = torch.ones((M, 1), dtype=torch.bool, device=pooled.device)
-        reward = m.apply_scale(pooled, valid, True).float().reshape(*batch, 1)
+        # the module's own scale shapes and pools this one step as offline, then the
+        # transform's factor and the module's checks (reward_limit / on_limit, NaN, inf)
+        # apply; its scale may have been set since the transform was built
+        _check_streams(m.scale, of_module=True)
+        reward = m.scaling.stream_step(m, logr, extra_log_factor=self.log_reward_scale)  # (M, 1)
+        reward = reward.float().reshape(*batch, 1)
         new[(self.state_key, "log_cov")] = state.reshape(*batch, D, N - 1)
         new[(self.state_key, "step")] = (step + 1).reshape(*batch, 1)
         if self.env_reward_key is not None and self.reward_key in keys:
@@ -519,7 +549,8 @@ class ORCARewardTransform(Transform):
         m = self.reward_module
         return (
             f"{type(self).__name__}(in_key={self.in_key_obs!r}, out_key={self.reward_key!r}, "
-            f"demos={m.num_demos}, tau={self.tau}, context={m.context}, progress={self.progress})"
+            f"demos={m.num_demos}, tau={self.tau}, context={m.context}, "
+            f"progress={self.progress})"
         )
 
 

@@ -73,8 +73,8 @@ sum highest). Measured on ``benchmarks/quality.py`` with both magnitudes, in REA
 The module calls one method of its scale per step: :meth:`RewardScale.rewards` turns the
 per-demo rewards (or the costs) into the scaled, pooled, checked rewards, and
 :meth:`RewardScale.apply` (the module's ``apply_scale``) applies the factor and the checks
-to rewards already pooled. :meth:`RewardScale.stream_step` gives,
-for each streamed step: the same shaping, pooling, factor and checks for one step's log rewards. The
+to rewards already pooled. The streaming transform calls :meth:`RewardScale.stream_step`
+on each step: the same shaping, pooling, factor and checks for one step's log rewards. The
 scale reads and writes the module through its public attributes only, the ones
 :class:`ScaledModule` lists; the module passes itself in.
 
@@ -334,7 +334,7 @@ class RewardScale:
         if module.on_limit == "raise" or math.isinf(top):
             raise RewardSanityError(msg)
         # stacklevel: the module's forward (check < apply < rewards < compute < forward), or
-        # the streaming transform's caller (check < apply < apply_scale < _step < caller)
+        # the streaming transform's caller (check < apply < stream_step < _step < caller)
         warnings.warn(msg, RuntimeWarning, stacklevel=5)
 
     def _factor_text(self, module: ScaledModule) -> str:

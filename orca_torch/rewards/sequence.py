@@ -337,8 +337,8 @@ class SequenceReward(TensorKeys, nn.Module):
         """Pooled rewards ``(M, T)`` (log rewards when ``log``) times the module's factor
         (fixing a first-episode factor on the first call), 0 where ``valid`` is False,
         checked against ``reward_limit`` / ``on_limit`` and for NaN/inf. The last step of
-        :meth:`compute` (:meth:`RewardScale.apply`), which the streaming transform applies
-        to each step too."""
+        :meth:`compute` (:meth:`RewardScale.apply`), which
+        :meth:`RewardScale.stream_step` applies to each streamed step too."""
         return self.scaling.apply(self, pooled, valid, log)
 
     # -------------------------------------------------------------------------- forward
