@@ -235,6 +235,14 @@ class ORCARewardTransform(Transform):
         reward_scale, progress: deprecated names of ``factor`` and ``write_progress``,
             still accepted with a ``DeprecationWarning``.
 
+    Attributes:
+        reward_module: the reward computed (built from the arguments, or the one shared).
+        log_factor: ``log(factor)`` (``log_reward_scale``, its deprecated name, reads it).
+        write_progress: whether ``progress_key`` is written (``progress``, its deprecated
+            name, reads it).
+        in_key_obs, reward_key, env_reward_key, progress_key, state_key: the keys.
+        tau, smooth: the module's ORCA options.
+
     Example:
         >>> t = ORCARewardTransform(demo, metric="euclidean", write_progress=True)  # doctest: +SKIP
         >>> env = TransformedEnv(base_env, t)  # doctest: +SKIP
@@ -266,12 +274,10 @@ class ORCARewardTransform(Transform):
     ) -> None:
         own = _renamed({"factor": factor, "write_progress": write_progress},
                        reward_scale=reward_scale, progress=progress)
-        self.in_key_obs = unravel_key(in_key)
-        self.reward_key = unravel_key(out_key)
+        super().__init__(in_keys=[in_key], out_keys=[out_key])
         self.env_reward_key = None if env_reward_key is None else unravel_key(env_reward_key)
-        super().__init__(in_keys=[self.in_key_obs], out_keys=[self.reward_key])
         _check_streams(scale)
-        self.log_reward_scale = _log_factor(own["factor"])
+        self.log_factor = _log_factor(own["factor"])
         settings = dict(encoder=encoder, metric=metric, context=context,
                         causal_context=causal_context, scale=scale, demo_key=demo_key)
         if reward_module is None:
@@ -282,7 +288,7 @@ class ORCARewardTransform(Transform):
         self.reward_module = reward_module
         options = reward_module.method_options
         self.tau, self.smooth = float(options["tau"]), float(options["smooth"])
-        self.progress = bool(own["write_progress"])
+        self.write_progress = bool(own["write_progress"])
         self.progress_key = unravel_key(progress_key)
         self.state_key = state_key
 
@@ -303,6 +309,53 @@ class ORCARewardTransform(Transform):
             out_key=_next(self.reward_key),
             env_reward_key=None if env_key is None else _next(env_key),
         )
+
+    # -------------------------------------------------------------------------- attributes
+    @property
+    def in_key_obs(self) -> NestedKey:
+        """The observation read from each step's ``"next"`` entry (``in_keys[0]``)."""
+        return self.in_keys[0]
+
+    @in_key_obs.setter
+    def in_key_obs(self, key: NestedKey) -> None:
+        self.in_keys = [key]
+
+    @property
+    def reward_key(self) -> NestedKey:
+        """The reward key written (``out_keys[0]``)."""
+        return self.out_keys[0]
+
+    @reward_key.setter
+    def reward_key(self, key: NestedKey) -> None:
+        self.out_keys = [key]
+
+    @property
+    def log_reward_scale(self) -> float:
+        """The deprecated name of :attr:`log_factor` (the log of ``factor``)."""
+        return self.log_factor
+
+    @log_reward_scale.setter
+    def log_reward_scale(self, value: float) -> None:
+        self.log_factor = value
+
+    @property
+    def progress(self) -> bool:
+        """The deprecated name of :attr:`write_progress`."""
+        return self.write_progress
+
+    @progress.setter
+    def progress(self, value: bool) -> None:
+        self.write_progress = value
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        # a pickled state may hold the factor's log and the progress flag under their
+        # deprecated names, and copies of in_keys[0] / out_keys[0]: it loads all the same
+        for old, new in (("log_reward_scale", "log_factor"), ("progress", "write_progress")):
+            if old in state:
+                state.setdefault(new, state.pop(old))
+        state.pop("in_key_obs", None)
+        state.pop("reward_key", None)
+        super().__setstate__(state)
 
     # -------------------------------------------------------------------------- keys/specs
     @property
@@ -337,7 +390,7 @@ class ORCARewardTransform(Transform):
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         batch, device = self._batch_and_device()
         observation_spec.update(self._state_specs())
-        if self.progress:
+        if self.write_progress:
             observation_spec[self.progress_key] = Unbounded(
                 shape=(*batch, 1), dtype=torch.float32, device=device
             )
@@ -398,7 +451,7 @@ class ORCARewardTransform(Transform):
                 r = reset.reshape(*batch, *([1] * (value.dim() - len(batch))))
                 value = torch.where(r, value, old.to(value.device))
             tensordict_reset.set(key, value)
-        extra = [self.progress_key] if self.progress else []
+        extra = [self.progress_key] if self.write_progress else []
         if (
             self.env_reward_key is not None
             and self.parent is not None
@@ -494,7 +547,7 @@ class ORCARewardTransform(Transform):
         # transform's factor and the module's checks (reward_limit / on_limit, NaN, inf)
         # apply; its scale may have been set since the transform was built
         _check_streams(m.scale, of_module=True)
-        reward = m.scaling.stream_step(m, logr, extra_log_factor=self.log_reward_scale)  # (M, 1)
+        reward = m.scaling.stream_step(m, logr, extra_log_factor=self.log_factor)  # (M, 1)
         reward = reward.float().reshape(*batch, 1)
         new[(self.state_key, "log_cov")] = state.reshape(*batch, D, N - 1)
         new[(self.state_key, "step")] = (step + 1).reshape(*batch, 1)
@@ -504,7 +557,7 @@ class ORCARewardTransform(Transform):
         next_tensordict.set(self.reward_key, reward.to(out_device))
         for key, value in new.items():
             next_tensordict.set(key, value.to(out_device))
-        if self.progress:
+        if self.write_progress:
             cols = torch.arange(N - 1, device=state.device)
             acc = state.exp().masked_fill(cols >= (lengths - 1)[:, None], 0.0).sum(-1)  # (M, D)
             last = logr.double().exp()
@@ -550,7 +603,7 @@ class ORCARewardTransform(Transform):
         return (
             f"{type(self).__name__}(in_key={self.in_key_obs!r}, out_key={self.reward_key!r}, "
             f"demos={m.num_demos}, tau={self.tau}, context={m.context}, "
-            f"progress={self.progress})"
+            f"progress={self.write_progress})"
         )
 
 

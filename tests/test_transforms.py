@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import io
+import math
+import pickle
 import warnings
 
 import pytest
@@ -501,5 +503,30 @@ def test_the_former_keyword_names_still_work_and_say_the_new_ones():
         old_p = ORCARewardTransform(DEMO, metric="euclidean", progress=True)
     new = ORCARewardTransform(DEMO, metric="euclidean", factor=2.0)
     assert old.log_reward_scale == new.log_reward_scale and old_p.progress
+    assert old.log_factor == new.log_factor == math.log(2.0) and old_p.write_progress
+    old_p.progress = False  # the former attribute names write the new ones too
+    assert not old_p.write_progress
     with pytest.raises(ValueError, match="factor must be a finite number > 0"):
         ORCARewardTransform(DEMO, metric="euclidean", factor=-1.0)
+
+
+def test_a_transform_pickled_under_the_former_attribute_names_loads():
+    """A pickle whose state holds log_reward_scale / progress (and copies of the keys)
+    loads into log_factor / write_progress and streams the same rewards."""
+    t = ORCARewardTransform([DEMO, DEMO[::2]], metric="euclidean", tau=0.3, factor=2.0,
+                            write_progress=True)
+    state = t.__getstate__()
+    state["log_reward_scale"], state["progress"] = state.pop("log_factor"), state.pop(
+        "write_progress")
+    state["in_key_obs"], state["reward_key"] = t.in_key_obs, t.reward_key
+    old = ORCARewardTransform.__new__(ORCARewardTransform)
+    old.__setstate__(state)
+    old = pickle.loads(pickle.dumps(old))
+    assert old.log_factor == math.log(2.0) and old.write_progress is True
+    assert "in_key_obs" not in old.__dict__ and old.in_key_obs == "observation"
+    torch.manual_seed(4)
+    td = TransformedEnv(PointEnv(), t).rollout(5)
+    torch.manual_seed(4)
+    td_old = TransformedEnv(PointEnv(), old).rollout(5)
+    assert torch.equal(td["next", "reward"], td_old["next", "reward"])
+    assert torch.equal(td["next", "orca", "progress"], td_old["next", "orca", "progress"])
