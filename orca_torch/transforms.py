@@ -78,7 +78,8 @@ def _renamed(values: dict[str, Any], **former: Any) -> dict[str, Any]:
 
 def _log_factor(factor: Any) -> float:
     """The log of the transform's constant ``factor``, which must be a finite number > 0."""
-    if not (isinstance(factor, (int, float)) and factor > 0 and math.isfinite(factor)):
+    if isinstance(factor, bool) or not (
+            isinstance(factor, (int, float)) and factor > 0 and math.isfinite(factor)):
         raise ValueError(f"factor must be a finite number > 0, got {factor!r}.")
     return math.log(factor)
 
@@ -230,8 +231,8 @@ class ORCARewardTransform(Transform):
         reward_module: an existing :class:`~orca_torch.ORCAReward` to share (its demos,
             encoder and settings, which are then not given again); it must be causal,
             with a scale that streams, and with ``pool="step"`` when it has several demos.
-            Its keys are not read while streaming: the transform's ``in_key``, ``out_key``
-            and ``env_reward_key`` are.
+            Its keys must be the transform's ``in_key``, ``out_key`` and
+            ``env_reward_key`` under ``"next"`` (a ``ValueError`` says which differ).
         reward_scale, progress: deprecated names of ``factor`` and ``write_progress``,
             still accepted with a ``DeprecationWarning``.
 
@@ -286,6 +287,7 @@ class ORCARewardTransform(Transform):
             _refuse_settings_beside({**settings, "demos": demos, "tau": tau, "smooth": smooth})
         _check_streamable(reward_module)
         self.reward_module = reward_module
+        self._check_keys_agree()
         options = reward_module.method_options
         self.tau, self.smooth = float(options["tau"]), float(options["smooth"])
         self.write_progress = bool(own["write_progress"])
@@ -309,6 +311,28 @@ class ORCARewardTransform(Transform):
             out_key=_next(self.reward_key),
             env_reward_key=None if env_key is None else _next(env_key),
         )
+
+    def _check_keys_agree(self) -> None:
+        """Raises ``ValueError`` unless the reward module reads and writes, under
+        ``"next"``, the entries this transform streams (``in_key``, ``out_key``,
+        ``env_reward_key``): else :meth:`forward` and the streamed steps would reward
+        different entries, in silence."""
+        m = self.reward_module
+        env_key = self.env_reward_key
+        pairs = (("in_key", _next(self.in_key_obs), m.in_key),
+                 ("out_key", _next(self.reward_key), m.out_key),
+                 ("env_reward_key", None if env_key is None else _next(env_key),
+                  m.env_reward_key))
+        differ = [(name, mine, theirs) for name, mine, theirs in pairs
+                  if mine != (None if theirs is None else _tuple(theirs))]
+        if differ:
+            told = ", ".join(f"{name}: the transform {mine!r}, the module {theirs!r}"
+                             for name, mine, theirs in differ)
+            raise ValueError(
+                f"ORCARewardTransform streams other entries than its reward module reads and "
+                f"writes ({told}): give the transform the module's keys without their "
+                f"leading 'next' (e.g. in_key=...), or set the module's with "
+                f"module.set_keys(...).")
 
     # -------------------------------------------------------------------------- attributes
     @property
@@ -547,6 +571,7 @@ class ORCARewardTransform(Transform):
         # transform's factor and the module's checks (reward_limit / on_limit, NaN, inf)
         # apply; its scale may have been set since the transform was built
         _check_streams(m.scale, of_module=True)
+        self._check_keys_agree()  # the module's keys may have been set since
         reward = m.scaling.stream_step(m, logr, extra_log_factor=self.log_factor)  # (M, 1)
         reward = reward.float().reshape(*batch, 1)
         new[(self.state_key, "log_cov")] = state.reshape(*batch, D, N - 1)
@@ -592,11 +617,19 @@ class ORCARewardTransform(Transform):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Offline: the same rewards for whole rollouts ``[B, T]`` with the shared module
-        (reading ``("next", in_key)``, writing ``("next", out_key)``). Refused in a replay
+        (reading ``("next", in_key)``, writing ``("next", out_key)``), times ``factor`` as
+        each streamed step is. Refused in a replay
         buffer (use :class:`TrajectoryRewardTransform` there)."""
         if self._outside_env():  # a replay buffer's sample
             raise ValueError(self.REPLAY_BUFFER_ERR)
-        return self.reward_module(tensordict)
+        m = self.reward_module
+        out = m(tensordict)
+        if self.log_factor != 0.0:  # the transform's own factor, as each streamed step's
+            reward = out.get(m.out_key)
+            scaled = (reward.double() * math.exp(self.log_factor)).to(reward.dtype)
+            m.scaling.check(m, scaled)
+            out.set(m.out_key, scaled)
+        return out
 
     def __repr__(self) -> str:
         m = self.reward_module
@@ -714,12 +747,25 @@ class TrajectoryRewardTransform(Transform):
         self.reward_module = reward_module
         self.n_steps = n_steps
         self.gamma = None if gamma is None else float(gamma)
-        self.reward_key = out_key
+        self._reward_key = out_key
         self.check_complete = bool(check_complete)
         self.is_init_key = is_init_key
         self.exclude_keys = [unravel_key(k) for k in exclude_keys]
         self.last_returns: Tensor | None = None
         self.last_lengths: Tensor | None = None
+
+    @property
+    def reward_key(self) -> NestedKey:
+        """The reward entry relabelled: the module's ``out_key`` as it is now (a later
+        ``module.set_keys(out_key=...)`` is followed), else the ``reward_key`` given."""
+        m = self.reward_module
+        return self._reward_key if m is None else m.out_key
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        # a state pickled before reward_key read the module: its copy is the given key
+        if "reward_key" in state:
+            state.setdefault("_reward_key", state.pop("reward_key"))
+        super().__setstate__(state)
 
     def _keys(self) -> tuple[NestedKey | None, NestedKey | None, NestedKey | None]:
         m = self.reward_module

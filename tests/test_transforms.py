@@ -530,3 +530,52 @@ def test_a_transform_pickled_under_the_former_attribute_names_loads():
     td_old = TransformedEnv(PointEnv(), old).rollout(5)
     assert torch.equal(td["next", "reward"], td_old["next", "reward"])
     assert torch.equal(td["next", "orca", "progress"], td_old["next", "orca", "progress"])
+
+
+@pytest.mark.parametrize("scale", [None, "bounded"])
+def test_forward_rewards_whole_rollouts_with_the_factor_as_streaming_does(scale):
+    """``transform(rollout)`` (offline) gives the streamed rewards, the transform's own
+    ``factor`` included."""
+    torch.manual_seed(4)
+    t = ORCARewardTransform(DEMO, metric="euclidean", tau=0.3, scale=scale, factor=2.5)
+    td = TransformedEnv(PointEnv(), t).rollout(7)
+    offline = t(td.exclude(("next", "reward")).clone())["next", "reward"]
+    torch.testing.assert_close(offline, td["next", "reward"], rtol=1e-5, atol=0)
+    torch.testing.assert_close(offline, 2.5 * _offline(t, td), rtol=1e-6, atol=0)
+
+
+def test_a_bool_factor_is_refused():
+    with pytest.raises(ValueError, match="factor must be a finite number > 0, got True"):
+        ORCARewardTransform(DEMO, metric="euclidean", factor=True)
+
+
+def test_a_shared_module_with_other_keys_than_the_transform_s_is_refused_naming_them():
+    """Offline the module reads its own keys, streaming the transform's: a module whose
+    keys differ would reward other entries in the two, so it is refused (at construction,
+    and at a step when its keys were set since); the same keys given to both work."""
+    module = ORCAReward(DEMO, metric="euclidean", scale=None, in_key=("next", "state"))
+    with pytest.raises(ValueError, match=r"in_key: the transform \('next', 'observation'\), "
+                                         r"the module \('next', 'state'\)"):
+        ORCARewardTransform(reward_module=module)
+    ORCARewardTransform(reward_module=module, in_key="state")  # the same entries: taken
+    shared = ORCAReward(DEMO, metric="euclidean", scale=None)
+    env = TransformedEnv(PointEnv(), ORCARewardTransform(reward_module=shared))
+    td = env.reset()
+    shared.set_keys(out_key=("next", "orca_reward"))
+    with pytest.raises(ValueError, match="out_key"):
+        env.rand_step(td)
+
+
+def test_relabelling_follows_the_module_s_out_key_set_after_it_was_built():
+    td = _rollouts()
+    module = SequenceReward("orca", DEMO, metric="euclidean")
+    transform = TrajectoryRewardTransform(module)
+    module.set_keys(out_key=("next", "relabelled"))
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100, ndim=2), transform=transform)
+    rb.extend(td)
+    stored = rb[:]
+    assert transform.reward_key == ("next", "relabelled")
+    torch.testing.assert_close(stored["next", "relabelled"],
+                               module(td.clone())["next", "relabelled"])
+    torch.testing.assert_close(transform.last_returns,
+                               module(td.clone())["next", "relabelled"].sum((-2, -1)))
