@@ -34,7 +34,7 @@ from torch.autograd.function import once_differentiable
 from orca_torch.functional import _checks, _native
 from orca_torch.functional.utils import available_memory as _available_bytes
 
-__all__ = ["cost_matrix", "METRICS"]
+__all__ = ["cost_matrix", "context_average", "METRICS"]
 
 METRICS = ("cosine", "euclidean", "sqeuclidean")
 
@@ -359,7 +359,12 @@ def _check_memory(
 def context_average(
     d: Tensor, K: int, causal: bool, x_len: Tensor | None, y_len: Tensor | None
 ) -> Tensor:
-    """``(B, T, D, N)``: ``C[t, j] = mean_k d[clip(t +- k), clip(j +- k)]``."""
+    """The context average of distances ``d`` ``(B, T, D, N)`` (``B`` rollouts of ``T``
+    frames against ``D`` demos of ``N``): ``C[t, j] = mean_k d[t + k, j + k]`` over
+    ``k < K`` with each index clipped to its rollout's or demo's last valid frame
+    (``x_len`` ``(B,)``, ``y_len`` ``(D,)``; None: all valid), or with ``causal``
+    ``mean_k d[t - k, j - k]`` clipped at 0. ``K == 1`` returns ``d`` itself. Used by
+    :func:`cost_matrix` (``context=K``) and by the streaming transform on its window."""
     if K == 1:
         return d
     B, T, D, N = d.shape
