@@ -199,11 +199,14 @@ class TaskAdapter(gym.Wrapper):
         with a second rendering env in the process (a pixel agent's evaluation env, or an env
         a finished run left to the garbage collector), this env would otherwise draw into
         another context, or into none and read back black frames, silently."""
-        renderer = getattr(self.env.unwrapped, "mujoco_renderer", None)
-        viewers = getattr(renderer, "_viewers", None)
-        viewer = viewers.get(self.env.unwrapped.render_mode) if viewers else None
+        viewer = self._viewers().get(self.env.unwrapped.render_mode)
         if viewer is not None:  # else the render makes it, and makes it current
             viewer.make_context_current()
+
+    def _viewers(self) -> dict:
+        """gymnasium's viewers of this env by render mode (none before its first frame)."""
+        renderer = getattr(self.env.unwrapped, "mujoco_renderer", None)
+        return getattr(renderer, "_viewers", None) or {}
 
     def close(self):
         """Closes the env, first freeing its MuJoCo render contexts' GL objects inside their
@@ -213,9 +216,7 @@ class TaskAdapter(gym.Wrapper):
         return super().close()
 
     def _free_render_objects(self) -> None:
-        renderer = getattr(getattr(self, "env", None) and self.env.unwrapped,
-                           "mujoco_renderer", None)
-        for viewer in list((getattr(renderer, "_viewers", None) or {}).values()):
+        for viewer in list(self._viewers().values()):
             con = getattr(viewer, "con", None)
             context = getattr(viewer, "opengl_context", None)
             if con is not None and context is not None and getattr(context, "_context", 1):
