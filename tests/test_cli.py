@@ -696,3 +696,41 @@ def test_an_export_into_the_sweep_itself_or_over_other_files_loses_nothing(tmp_p
     assert (target / "notes.md").read_text() == "mine"
     assert sorted(p.name for p in target.iterdir()) == ["config.json", "error.txt", "log.csv",
                                                         "notes.md"]
+
+
+def test_a_run_s_config_is_checked_and_resolved_once_and_parses_each_string_once(
+        tmp_path, monkeypatch):
+    """prepare_config validates, resolves and keeps what it parsed: the agent options and
+    --misaligned are parsed once per value for the run, a change that touches them parses
+    them again, and a replace that does not touch them keeps them."""
+    import orca_torch.training.config as config
+    from orca_torch.training.config import prepare_config
+
+    calls = {"agent": 0, "misaligned": 0}
+    parse_agent, parse_mis = config.parse_agent_options, config.parse_misaligned
+
+    def count_agent(*a, **k):
+        calls["agent"] += 1
+        return parse_agent(*a, **k)
+
+    def count_mis(*a, **k):
+        calls["misaligned"] += 1
+        return parse_mis(*a, **k)
+
+    monkeypatch.setattr(config, "parse_agent_options", count_agent)
+    monkeypatch.setattr(config, "parse_misaligned", count_mis)
+    tiny = _cfg(tmp_path).agent_options
+    cfg = prepare_config(_cfg(tmp_path, agent_options={**tiny, "hidden": 32},
+                              misaligned="fast:2"))
+    assert calls["agent"] == 1
+    for _ in range(3):
+        assert cfg.agent_settings().hidden == 32 and cfg.misalignment == ("fast", 2)
+    # validate() checks the text once; the run reads the parsed value once
+    assert calls == {"agent": 1, "misaligned": 2}
+    other = cfg.replace(seed=5)
+    assert other.agent_settings() is cfg.agent_settings() and calls["agent"] == 1
+    changed = cfg.replace(agent_options={**tiny, "hidden": 64}, misaligned="slow:1")
+    assert changed.agent_settings().hidden == 64 and changed.misalignment == ("slow", 1)
+    assert calls == {"agent": 2, "misaligned": 3}
+    assert cfg.agent_settings().hidden == 32  # the original keeps its own
+    assert prepare_config(_cfg(tmp_path, misaligned=None)).misalignment is None

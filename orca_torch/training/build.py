@@ -18,10 +18,7 @@ from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayB
 
 from orca_torch.functional import reward_fn_defaults
 from orca_torch.rewards import RewardSchedule, SequenceReward
-from orca_torch.training.config import (
-    TrainConfig,
-    parse_misaligned,
-)
+from orca_torch.training.config import TrainConfig
 from orca_torch.transforms import TrajectoryRewardTransform
 
 __all__ = [
@@ -112,10 +109,8 @@ def build_demos(cfg: TrainConfig) -> list[TensorDictBase]:
     for path, demo in zip(cfg.demos or ["(collected)"] * len(demos), demos, strict=True):
         if "state" in demo.keys():
             task_spec(cfg.task).check_states(demo.get("state"), f"the states of demo {path}")
-    if cfg.misaligned:
-        # saved=True: a config saved by an earlier version may read "fast" (level 1); the
-        # command line refuses that (TrainConfig.validate)
-        speed, level = parse_misaligned(cfg.misaligned, saved=True)
+    if cfg.misalignment is not None:
+        speed, level = cfg.misalignment
         demos = [misalign(d, speed=speed, level=level, seed=cfg.demo_seed + i)
                  for i, d in enumerate(demos)]
     return demos

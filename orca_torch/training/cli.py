@@ -26,8 +26,8 @@ def _check(fn, *args, **kwargs):
 
 
 def _train(args: argparse.Namespace) -> int:
-    from orca_torch.training.config import config_from_args
-    from orca_torch.training.loop import prepare_config, train
+    from orca_torch.training.config import config_from_args, prepare_config
+    from orca_torch.training.loop import train
 
     cfg, explicit = config_from_args(args)
     # bad flags, and flags contradicting a saved run, are usage errors (exit 2); a damaged

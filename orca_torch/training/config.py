@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from orca_torch.rewards.spec import RewardSpec
+from orca_torch.training.checkpoint import read_config_json
 
 if TYPE_CHECKING:
     import torch
@@ -29,6 +30,8 @@ __all__ = [
     "GAIfOConfig",
     "TrainConfig",
     "add_config_arguments",
+    "prepare_config",
+    "resolve_config",
     "config_differences",
     "config_from_args",
     "parse_agent_options",
@@ -219,6 +222,23 @@ class TrainConfig:
         return self._parsed("gaifo", repr(key),
                             lambda: GAIfOConfig(**parse_gaifo_options(self.gaifo_options)))
 
+    @property
+    def misalignment(self) -> tuple[str, int] | None:
+        """``misaligned`` parsed: ``(speed, level)``, or None for the demo as recorded. A
+        config saved by an earlier version may read ``"fast"`` (level 1); the command line
+        refuses that (:meth:`validate`)."""
+        if self.misaligned is None:
+            return None
+        return self._parsed("misalignment", self.misaligned,
+                            lambda: parse_misaligned(self.misaligned, saved=True))
+
+    def replace(self, **changes: Any) -> TrainConfig:
+        """``dataclasses.replace``, keeping what was parsed: each parsed value is keyed by the
+        fields it was parsed from, so one that a change touches is parsed again."""
+        new = dataclasses.replace(self, **changes)
+        new.__dict__["_parsed_cache"] = dict(self.__dict__.get("_parsed_cache", {}))
+        return new
+
     def _parsed(self, name: str, key: Any, parse: Any) -> Any:
         cache = self.__dict__.setdefault("_parsed_cache", {})
         if name not in cache or cache[name][0] != key:
@@ -293,6 +313,13 @@ class TrainConfig:
             raise ValueError(
                 f"--encoder {spec!r}: no such file, and not one of {list(ENCODER_NAMES)} or "
                 f"a URL.")
+        stat = path.stat()  # read once per file version and run setting
+        key = (spec, stat.st_mtime_ns, stat.st_size, self.task, self.reward_size,
+               self.shadows, self.lite_render)
+        return self._parsed("encoder_record", key, lambda: self._encoder_record(path))
+
+    def _encoder_record(self, path: Path) -> dict[str, Any] | None:
+        spec = self.encoder_spec
         from orca_torch.encoder_files import is_torchscript_file
         from orca_torch.fileio import load_torch_file
         from orca_torch.frame_cnn import is_trained_encoder_file
@@ -518,6 +545,71 @@ def resolve_device(text: Any) -> torch.device:
         raise ValueError(f"--device {text}: this machine has {count} CUDA device(s) "
                          f"(cuda:0 .. cuda:{count - 1}); use one of those, cuda or auto.")
     return torch.device(name)
+
+
+def prepare_config(cfg: TrainConfig, *, resume: bool = False,
+                   explicit: set[str] | None = None) -> TrainConfig:
+    """The one place a run's config is checked and resolved, once per run: ``cfg``
+    validated, with ``resume`` the saved run's config with the changes asked for
+    (:func:`resolve_config`), its steps checked against the agent's warm-up, and ``device``
+    resolved (``auto`` becomes what it means here: config.json and result.json record it;
+    the device is not part of a run, so a resume may move it).
+
+    Raises:
+        ValueError: a bad setting, or one that contradicts the saved run (named).
+        FileNotFoundError: ``resume`` without a saved run.
+    """
+    cfg.validate(check_steps=not resume)
+    cfg = resolve_config(cfg, resume, explicit)
+    if resume:
+        cfg.check_steps()  # the resolved steps against the saved run's warm-up
+    return cfg.replace(device=str(cfg.torch_device))
+
+
+def resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None = None
+                   ) -> TrainConfig:
+    """The config a run uses: ``cfg``, or with ``resume`` the saved one of ``cfg.run_dir``
+    with the changes it allows (``steps``, ``progress_bar``, ``threads``, ``logger``).
+
+    Args:
+        explicit: the fields the user gave (CLI flags): those that contradict the saved run
+            raise ``ValueError``, naming them. None: every field counts as given.
+    """
+    if not resume:
+        return cfg
+    run_dir = Path(cfg.run_dir)
+    saved_path = run_dir / "config.json"
+    if not saved_path.exists():
+        if (run_dir / "checkpoint.pt").exists():
+            raise FileNotFoundError(
+                f"--resume: the run in {run_dir} has a checkpoint.pt but no config.json, "
+                f"which says what the run is: restore config.json from a copy of the run, "
+                f"or start afresh there with --overwrite (drop --resume)."
+            )
+        raise FileNotFoundError(
+            f"--resume: no run to resume in {run_dir} (no config.json): point --out at the "
+            f"run's directory, or drop --resume to start a new run there."
+        )
+    saved = TrainConfig.from_dict(read_config_json(
+        saved_path, TrainConfig, fix="Restore a good copy, or start the run afresh there "
+        "with --overwrite (drop --resume).", renamed=RENAMED_FIELDS))
+    names = {f.name for f in dataclasses.fields(TrainConfig)} - {"out"}
+    given = names if explicit is None else (set(explicit) & names)
+    old = dataclasses.asdict(saved)
+    wanted = {**old, **{n: getattr(cfg, n) for n in given}}  # the saved run, as asked for
+    if explicit is not None:  # options given again with the same values are fine
+        for name in ("agent_options", "gaifo_options"):
+            wanted[name] = {**old[name], **wanted[name]}
+    clash = config_differences(old, wanted, given - RESUMABLE_CHANGES)
+    if clash:
+        what = ", ".join(f"{n}: saved {a!r}, given {b!r}" for n, (a, b) in clash.items())
+        raise ValueError(
+            f"--resume continues the run saved in {run_dir} with its own settings, but "
+            f"different ones were given ({what}). Drop those flags to resume, or pass a new "
+            f"--out to start another run."
+        )
+    changes = {n: getattr(cfg, n) for n in given & RESUMABLE_CHANGES}
+    return saved.replace(out=cfg.out or saved.out, **changes)
 
 
 def parse_misaligned(text: str, *, saved: bool = False) -> tuple[str, int]:

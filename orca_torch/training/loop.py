@@ -73,7 +73,7 @@ from orca_torch.training.checkpoint import (
     load_checkpoint_file,
     read_json,
 )
-from orca_torch.training.config import TrainConfig
+from orca_torch.training.config import TrainConfig, prepare_config, resolve_config
 from orca_torch.training.evaluate import evaluate
 from orca_torch.training.logs import RunLogger
 from orca_torch.training.progress import Progress, torchrl_logs_above
@@ -82,8 +82,6 @@ from orca_torch.training.resume import (
     clear_run_dir,
     load_checkpoint,
     no_checkpoint_message,
-    prepare_config,
-    resolve_config,
     save_checkpoint,
     timed_checkpoints,
     used_directory_message,

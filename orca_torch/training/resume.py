@@ -1,4 +1,4 @@
-"""Resuming a run: the config it continues with, what its directory may hold, and its
+"""Resuming a run: what its directory may hold, and its
 checkpoints (everything a resume restores: agent, optimisers, buffer, reward scales, RNGs).
 """
 
@@ -27,7 +27,6 @@ from orca_torch.training.checkpoint import (
     dump_replay_buffer,
     load_checkpoint_file,
     load_replay_buffer,
-    read_config_json,
 )
 from orca_torch.training.config import (
     RENAMED_FIELDS,
@@ -40,73 +39,8 @@ from orca_torch.training.state import RunState
 if TYPE_CHECKING:
     from orca_torch.training.loop import Run
 
-__all__ = ["EncoderChangedError", "check_resume_files", "load_checkpoint", "prepare_config",
-           "resolve_config", "restore_reward_state", "save_checkpoint"]
-
-
-def prepare_config(cfg: TrainConfig, *, resume: bool = False,
-                   explicit: set[str] | None = None) -> TrainConfig:
-    """The one place a run's config is checked and resolved, once per run: ``cfg``
-    validated, with ``resume`` the saved run's config with the changes asked for
-    (:func:`resolve_config`), its steps checked against the agent's warm-up, and ``device``
-    resolved (``auto`` becomes what it means here: config.json and result.json record it;
-    the device is not part of a run, so a resume may move it).
-
-    Raises:
-        ValueError: a bad setting, or one that contradicts the saved run (named).
-        FileNotFoundError: ``resume`` without a saved run.
-    """
-    cfg.validate(check_steps=not resume)
-    cfg = resolve_config(cfg, resume, explicit)
-    if resume:
-        cfg.check_steps()  # the resolved steps against the saved run's warm-up
-    return dataclasses.replace(cfg, device=str(cfg.torch_device))
-
-
-def resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None = None
-                   ) -> TrainConfig:
-    """The config a run uses: ``cfg``, or with ``resume`` the saved one of ``cfg.run_dir``
-    with the changes it allows (``steps``, ``progress_bar``, ``threads``, ``logger``).
-
-    Args:
-        explicit: the fields the user gave (CLI flags): those that contradict the saved run
-            raise ``ValueError``, naming them. None: every field counts as given.
-    """
-    if not resume:
-        return cfg
-    run_dir = Path(cfg.run_dir)
-    saved_path = run_dir / "config.json"
-    if not saved_path.exists():
-        if (run_dir / "checkpoint.pt").exists():
-            raise FileNotFoundError(
-                f"--resume: the run in {run_dir} has a checkpoint.pt but no config.json, "
-                f"which says what the run is: restore config.json from a copy of the run, "
-                f"or start afresh there with --overwrite (drop --resume)."
-            )
-        raise FileNotFoundError(
-            f"--resume: no run to resume in {run_dir} (no config.json): point --out at the "
-            f"run's directory, or drop --resume to start a new run there."
-        )
-    saved = TrainConfig.from_dict(read_config_json(
-        saved_path, TrainConfig, fix="Restore a good copy, or start the run afresh there "
-        "with --overwrite (drop --resume).", renamed=RENAMED_FIELDS))
-    names = {f.name for f in dataclasses.fields(TrainConfig)} - {"out"}
-    given = names if explicit is None else (set(explicit) & names)
-    old = dataclasses.asdict(saved)
-    wanted = {**old, **{n: getattr(cfg, n) for n in given}}  # the saved run, as asked for
-    if explicit is not None:  # options given again with the same values are fine
-        for name in ("agent_options", "gaifo_options"):
-            wanted[name] = {**old[name], **wanted[name]}
-    clash = config_differences(old, wanted, given - RESUMABLE_CHANGES)
-    if clash:
-        what = ", ".join(f"{n}: saved {a!r}, given {b!r}" for n, (a, b) in clash.items())
-        raise ValueError(
-            f"--resume continues the run saved in {run_dir} with its own settings, but "
-            f"different ones were given ({what}). Drop those flags to resume, or pass a new "
-            f"--out to start another run."
-        )
-    changes = {n: getattr(cfg, n) for n in given & RESUMABLE_CHANGES}
-    return dataclasses.replace(saved, out=cfg.out or saved.out, **changes)
+__all__ = ["EncoderChangedError", "check_resume_files", "load_checkpoint",
+           "restore_reward_state", "save_checkpoint"]
 
 
 # what a run directory holds (removed by overwrite=True)
