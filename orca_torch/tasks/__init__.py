@@ -36,8 +36,10 @@ from orca_torch.tasks.metaworld import (
 )
 from orca_torch.tasks.misalign import misalign, misalign_index, pause, trim_after_success
 from orca_torch.tasks.registry import TaskSpec, collect_demo, make_env, task_names, task_spec
+from orca_torch.tasks.run_demos import DemoFrames, run_demos
 
 __all__ = [
+    "DemoFrames",
     "HUMANOID_TASKS",
     "HumanoidFeatures",
     "METAWORLD_TASKS",
@@ -51,6 +53,7 @@ __all__ = [
     "TaskSpec",
     "make_env",
     "misalign",
+    "run_demos",
     "misalign_index",
     "pause",
     "pose_progress",

@@ -40,80 +40,18 @@ __all__ = [
 
 # ---------------------------------------------------------------------------- demos, rewards
 def build_demos(cfg: TrainConfig) -> list[TensorDictBase]:
-    """The run's demos: loaded from ``cfg.demos`` (checked to be of ``cfg.task``) or
-    collected from the scripted expert, then misaligned when ``cfg.misaligned`` is set.
+    """The run's demos (:func:`~orca_torch.tasks.run_demos.run_demos`): loaded from
+    ``cfg.demos`` or collected from the scripted expert, then misaligned when
+    ``cfg.misaligned`` is set. With ``--reward-input pixels`` every demo needs frames drawn
+    as the run draws its reward frames; state rewards need the demo's states."""
+    from orca_torch.tasks.run_demos import DemoFrames, run_demos
 
-    With ``--reward-input pixels`` every demo needs frames (a video-only demo, from
-    ``orca-torch demos import``, is enough) and collected demos render them at
-    ``--reward-size`` from the task's camera; state rewards need the demo's states."""
-    from orca_torch.tasks import collect_demo, demo_meta, load_demo, misalign, task_spec
-    from orca_torch.tasks.demo import check_demo
-    from orca_torch.tasks.registry import task_camera
-
-    frames = cfg.reward_input == "pixels"
-    demos = []
-    for path in cfg.demos:
-        demo = load_demo(path)
-        # a state reward refuses a video-only demo, saying so
-        check_demo(demo, states=not frames, what=f"--demo {path}")
-        if frames and "pixels" not in demo.keys():
-            raise ValueError(f"--demo {path} has no frames ('pixels'), which --reward-input "
-                             f"pixels compares: collect it with frames (orca-torch demos "
-                             f"collect --pixels) or import a video (orca-torch demos import).")
-        meta = demo_meta(demo)
-        shadows = meta.get("shadows")
-        camera, expected = meta.get("camera"), task_camera(cfg.task)
-        if frames and camera is not None and expected is not None and camera != expected:
-            raise ValueError(
-                f"--demo {path} was rendered from camera {camera!r} and the learner's frames "
-                f"come from {cfg.task}'s camera {expected!r}: the reward would compare two "
-                f"views. Collect the demo from the task's camera.")
-        if frames and shadows is not None and bool(shadows) != cfg.shadows:
-            raise ValueError(
-                f"--demo {path} was rendered {'with' if shadows else 'without'} shadows and "
-                f"this run renders {'with' if cfg.shadows else 'without'}: the reward would "
-                f"compare differently lit frames. "
-                + ("Drop --no-shadows." if shadows else "Add --no-shadows."))
-        lite = bool(meta.get("lite_render", False))
-        if frames and "pixels" in demo.keys() and shadows is not None and (
-                lite != cfg.lite_render):
-            raise ValueError(
-                f"--demo {path} was rendered {'with' if lite else 'without'} --lite-render "
-                f"and this run renders {'with' if cfg.lite_render else 'without'}: the reward "
-                f"would compare differently drawn frames. "
-                + ("Add --lite-render." if lite else "Drop --lite-render."))
-        task = demo_meta(demo).get("task")
-        if task is not None and task != cfg.task:
-            raise ValueError(
-                f"--demo {path} was recorded on task {task!r}, not --task {cfg.task!r}."
-            )
-        if frames and tuple(demo.get("pixels").shape[1:3]) != (cfg.reward_size,) * 2:
-            # frames of another size are resized as the envs resize theirs (the encoder
-            # would resize them too, with a different chain of filters)
-            demo = _resize_demo_frames(demo, cfg.reward_size)
-        demos.append(demo)
-    if not demos:
-        kw: dict[str, Any] = {"pixels": False}
-        if frames:
-            # rendered as the learner's reward frames are: at the envs' render size (the
-            # larger of the agent's and the reward's), then resized to --reward-size
-            kw = {"pixels": True, "size": _render_size(cfg, frames=True)}
-            if not cfg.shadows:  # (Humanoid tasks take no shadows option)
-                kw["shadows"] = False
-            if cfg.lite_render:
-                kw["lite_render"] = True
-        demos = [collect_demo(cfg.task, seed=cfg.demo_seed + i, **kw)
-                 for i in range(cfg.num_demos)]
-        if frames and kw["size"] != cfg.reward_size:
-            demos = [_resize_demo_frames(d, cfg.reward_size) for d in demos]
-    for path, demo in zip(cfg.demos or ["(collected)"] * len(demos), demos, strict=True):
-        if "state" in demo.keys():
-            task_spec(cfg.task).check_states(demo.get("state"), f"the states of demo {path}")
-    if cfg.misalignment is not None:
-        speed, level = cfg.misalignment
-        demos = [misalign(d, speed=speed, level=level, seed=cfg.demo_seed + i)
-                 for i, d in enumerate(demos)]
-    return demos
+    frames = None
+    if cfg.reward_input == "pixels":
+        frames = DemoFrames(size=cfg.reward_size, render_size=_render_size(cfg, frames=True),
+                            shadows=cfg.shadows, lite_render=cfg.lite_render)
+    return run_demos(cfg.task, cfg.demos, frames=frames, num=cfg.num_demos,
+                     seed=cfg.demo_seed, misalignment=cfg.misalignment)
 
 
 def reward_features(task: str, demos: list[TensorDictBase]) -> dict[str, Any]:
@@ -277,16 +215,6 @@ def _render_size(cfg: TrainConfig, *, frames: bool) -> int | None:
 
     reward_size = cfg.reward_size if frames and cfg.reward_input == "pixels" else None
     return render_size(cfg.pixel_agent, cfg.pixel_size, reward_size)
-
-
-def _resize_demo_frames(demo: TensorDictBase, size: int) -> TensorDictBase:
-    """A demo whose ``"pixels"`` are resized to ``size`` as the envs resize theirs."""
-    from orca_torch.tasks._gym import resize_frame
-
-    frames = demo.get("pixels").numpy()
-    out = demo.clone()
-    out.set("pixels", torch.from_numpy(np.stack([resize_frame(f, size) for f in frames])))
-    return out
 
 
 def frame_encoder(cfg: TrainConfig):
