@@ -166,7 +166,7 @@ def test_torchrl_log_lines_go_above_the_bar():
 def test_example_prints_no_critic_loss_before_an_update(monkeypatch):
     import importlib.util
 
-    path = Path(__file__).parents[1] / "examples" / "train_sac_state.py"
+    path = Path(__file__).parents[2] / "examples" / "train_sac_state.py"
     spec = importlib.util.spec_from_file_location("train_sac_state", path)
     example = importlib.util.module_from_spec(spec)
     monkeypatch.setitem(sys.modules, "train_sac_state", example)  # for its dataclass

@@ -41,7 +41,7 @@ from orca_torch.training.state import RunState
 from tests._launch_jobs import alive as _alive
 from tests._tiny import tiny_config
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 TINY_FLAGS = ["--task", "door-close-v3", "--misaligned", "fast:2", "--steps", "500",
               "--eval-every", "250", "--eval-episodes", "1", "--checkpoint-every", "250",
               "--fast", "--threads", "1", "--no-progress", "--agent-opt", "random_steps=125",

@@ -46,7 +46,7 @@ from orca_torch.functional import (
 )
 from orca_torch.testing.reference import orca_log_reference
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 T, N = 7, 6
 
 

@@ -512,7 +512,7 @@ def test_the_frame_reward_example_ranks_the_expert_above_its_reversal_and_random
     import sys
     from pathlib import Path
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(
         [str(root), *filter(None, [os.environ.get("PYTHONPATH")])])}
     inputs = root / "docs" / "protocol-video" / "inputs"

@@ -18,7 +18,7 @@ import pytest
 from orca_torch.functional import _native
 
 pytestmark = pytest.mark.skipif(not _native.available(), reason="native kernels unavailable")
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _child(code: str, env: dict | None = None, timeout: float = 240) -> str:

@@ -73,7 +73,7 @@ def test_killing_a_local_sweep_stops_its_running_workers(tmp_path, sig, job):
               f"from tests._launch_jobs import {job}\n"
               f"launch({job}, [{str(tmp_path)!r}] * 3, launcher='local', "
               "jobs_at_once=2)\n")
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     env = {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}
     parent = subprocess.Popen([sys.executable, "-c", script], cwd=root, env=env,
                               stderr=subprocess.PIPE, text=True)

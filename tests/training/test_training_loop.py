@@ -181,7 +181,7 @@ def test_kill_pid_of_a_run_closes_it_and_says_how_to_resume(tmp_path):
     import sys
     import time
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     env = {**os.environ, "PYTHONPATH": str(root) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     run = tmp_path / "run"
     proc = subprocess.Popen(

@@ -1,0 +1,1 @@
+"""Tests of orca_torch.tasks."""
