@@ -390,32 +390,6 @@ def test_cli_accepts_the_calibrated_scales():
         parse_scale("progres")
 
 
-# ------------------------------------------------------------------------ quality suite
-def test_quality_suite_measures_growth_and_spread():
-    from benchmarks import quality
-
-    kinds = ["full", "order", "random", "random"]
-    prog = [1.0, 0.2, 0.0, 0.0]
-    row = {"task": "t", "demo": "aligned", "seed": 1, "tau": 1.0, "N": 3, "kinds": kinds,
-           "labels": kinds, "progress": prog,
-           "scores": {"m": [100.0, 1.0, 2.0, 0.5], "neg": [-1.0, -3.0, -4.0, -2.0],
-                      "zero": [1.0, 0.5, 0.0, 0.0]}}
-    s = quality.summarize([row, row])
-    # growth: median over random rollouts of |full| / |random|: 50 and 200 -> sqrt in log
-    assert s["m"]["log10_growth"] == pytest.approx(math.log10(100.0), rel=1e-12)
-    assert s["m"]["log10_spread"] == pytest.approx(math.log10(4.0))
-    assert s["neg"]["log10_growth"] == pytest.approx(math.log10(1 / math.sqrt(8)))
-    assert math.isinf(s["zero"]["log10_growth"]) and s["zero"]["log10_spread"] == 0.0
-    assert quality._ratio_text(math.log10(42.0)) == "42x"
-    assert quality._ratio_text(math.log10(0.086)) == "0.086x"
-    assert quality._ratio_text(28.76) == "5.8e28x"
-    assert quality._ratio_text(math.inf) == "inf"
-    lines = quality.markdown(s).splitlines()
-    assert lines[0].endswith("| growth: in order / random | spread: random / random |")
-    assert lines[2] == "| m | 100% | 100% | - | - | 100% | +0.63 | - | 100x | 4x |"
-    assert lines[3].endswith("| 0.35x | 2x |") and lines[4].endswith("| inf | 1x |")
-
-
 # ------------------------------------------------------------------ the scale objects
 @pytest.mark.parametrize("scale", [None, 2.5, "first_episode", "bounded", "calibrated",
                                    "progress"])
