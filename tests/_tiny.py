@@ -1,5 +1,5 @@
-"""The smallest training run the tests use (a few hundred steps of the fast SAC), and the
-CLI run in this process."""
+"""The smallest training run the tests use (a few hundred steps of the fast SAC), the one
+such run the tests share, and the CLI run in this process."""
 
 from __future__ import annotations
 
@@ -15,6 +15,21 @@ def tiny_config(out, **overrides):
                 out=str(out))
     base.update(overrides)
     return TrainConfig(**base)
+
+
+_TRAINED: dict = {}
+
+
+def straight_run(tmp_path_factory):
+    """The ``straight_run`` fixture's value: a tiny door-close-v3 state SAC run
+    (``tiny_config``), trained once per pytest process however many conftests ask for it
+    (tests/ and benchmarks/tests/): ``(run directory, result dict)``."""
+    if "run" not in _TRAINED:
+        from orca_torch.training import train
+
+        out = tmp_path_factory.mktemp("straight")
+        _TRAINED["run"] = out, train(tiny_config(out))
+    return _TRAINED["run"]
 
 
 def run_main(capsys, *args) -> tuple[int, str]:

@@ -10,9 +10,6 @@ def straight_run(tmp_path_factory):
     """A tiny door-close-v3 state SAC run (tests._tiny), trained once per session:
     ``(run directory, result dict)``."""
     pytest.importorskip("metaworld")
-    from orca_torch.training import train
-    from tests._tiny import tiny_config
+    from tests._tiny import straight_run
 
-    out = tmp_path_factory.mktemp("straight")
-    result = train(tiny_config(out))
-    return out, result
+    return straight_run(tmp_path_factory)

@@ -1,1 +1,2 @@
-"""Tests of the benchmark scripts (benchmarks/*.py): their helpers and command lines on tiny inputs; run by CI beside tests/."""
+"""Tests of the benchmark scripts (benchmarks/*.py): their helpers and command lines on tiny
+inputs, run by CI beside tests/."""
