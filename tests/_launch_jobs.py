@@ -1,4 +1,4 @@
-"""Module-level jobs for tests/test_launch.py, kept free of heavy imports: launcher workers
+"""Module-level jobs for tests/training/test_launch.py, kept free of heavy imports: launcher workers
 import this module to unpickle them."""
 
 
