@@ -635,8 +635,8 @@ class ORCARewardTransform(Transform):
         m = self.reward_module
         return (
             f"{type(self).__name__}(in_key={self.in_key_obs!r}, out_key={self.reward_key!r}, "
-            f"demos={m.num_demos}, tau={self.tau}, context={m.context}, "
-            f"progress={self.write_progress})"
+            f"demos={m.num_demos}, tau={self.tau}, context={m.context}, scale={m.scale!r}, "
+            f"write_progress={self.write_progress})"
         )
 
 

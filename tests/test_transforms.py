@@ -549,6 +549,21 @@ def test_a_bool_factor_is_refused():
         ORCARewardTransform(DEMO, metric="euclidean", factor=True)
 
 
+def test_the_repr_names_the_options_by_their_current_names():
+    """The repr says ``write_progress`` (not its deprecated name ``progress``, which reads
+    like the ``"progress"`` scale) and the scale, whichever name the option was given by."""
+    text = repr(ORCARewardTransform(DEMO, metric="euclidean", tau=0.3, write_progress=True))
+    assert text == ("ORCARewardTransform(in_key='observation', out_key='reward', demos=1, "
+                    "tau=0.3, context=1, scale=None, write_progress=True)")
+    with pytest.warns(DeprecationWarning):
+        old = ORCARewardTransform(DEMO, metric="euclidean", scale="bounded", progress=True)
+    assert repr(old).endswith(", scale='bounded', write_progress=True)") and (
+        "progress=" not in repr(old).replace("write_progress=", ""))
+    relabel = repr(TrajectoryRewardTransform(ORCAReward(DEMO, scale="progress")))
+    assert relabel.startswith("TrajectoryRewardTransform(method='orca', ") and (
+        relabel.endswith("scale='progress', n_steps=1, gamma=None)")), relabel
+
+
 def test_a_shared_module_with_other_keys_than_the_transform_s_is_refused_naming_them():
     """Offline the module reads its own keys, streaming the transform's: a module whose
     keys differ would reward other entries in the two, so it is refused (at construction,
