@@ -25,9 +25,9 @@ and how this module meets it:
 - its optional gradient penalty (``grad_penalty=lambda > 0``) mixes learner and demo inputs
   with an independent uniform weight per entry and adds ``lambda (||dD/dx|| - 1)^2`` on the
   probability output (WGAN-GP's two-sided form). It bounds D's slope, so its weight
-  depends on how far apart demo and learner inputs are: on the tests' direction-of-motion
-  problem (steps of ~0.1 standardised units) 300 steps reach accuracy 1.0 with weight 0,
-  0.1 or 1 (mean D on the demo 1.00 / 0.81 / 0.60) and only 0.58 with weight 10.
+  depends on how far apart demo and learner inputs are: on inputs a small step apart (the
+  tests' direction-of-motion problem, steps of ~0.1 standardised units) a weight up to 1
+  still lets D separate them, while a weight of 10 keeps it little above chance.
 
 Inputs go through ``features`` (a fixed callable on states, e.g.
 ``StateEncoder(slice(0, S))`` of :mod:`orca_torch.encoders` to drop the elapsed-time entry

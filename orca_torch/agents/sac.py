@@ -3,8 +3,8 @@ SoftUpdate.
 
 The defaults follow the paper's policy settings where SAC has the same knob (discount 0.9,
 batch 512, learning rate 1e-4, hidden 1024, an update every other step, 2000 random steps);
-:data:`FAST_SAC` is the smaller configuration measured to learn Metaworld's easy tasks from
-states in ~30k steps on a CPU.
+:data:`FAST_SAC` is a smaller configuration that learns Metaworld's easy tasks from states
+on a CPU (README's Training section: its runs and their times).
 """
 
 from __future__ import annotations
@@ -140,9 +140,9 @@ class SACAgent(Agent):
         self._scale_map = actor_net[1]
         # One Adam with a parameter group each for the actor, the critics and the
         # temperature: Adam is per parameter, so this is the three Adams of earlier versions
-        # bit for bit, in one step() (~4% of an update at 2x256 on one CPU thread, mostly
-        # Optimizer.step's Python). fused: Adam's arithmetic in one kernel (the same update
-        # as the default for-loop Adam to float rounding, ~5x faster on CPU at these sizes).
+        # bit for bit, in one step() (one pass of Optimizer.step's Python per update instead
+        # of three). fused: Adam's arithmetic in one kernel (the same update as the default
+        # for-loop Adam to float rounding, and faster on CPU: README's SAC update timings).
         self.optimizer = torch.optim.Adam(
             [{"params": list(self.loss.actor_network_params.flatten_keys().values())},
              {"params": list(self.loss.qvalue_network_params.flatten_keys().values())},

@@ -44,18 +44,16 @@ matching the ``N_d`` subgoals in order with the last one at step t, and
   (:func:`~orca_torch.functional.calibrated_log_rewards`), ORCA itself at the
   temperature ``N_d s_d / 5``: a typical mismatch on every subgoal is paid ``e^-5`` on
   every task and demo length, where a fixed ``tau`` is as sharp as ``k = N_d s_d / tau``
-  (on the Metaworld state features of ``benchmarks/quality.py``, ``tau = 10`` is
-  ``k = 8`` to ``38`` for demos of 26 to 126 frames, and the in-order expert earns
-  30x to 10^21 times a random policy, median 10^8.5). ``"bounded"`` is ``k = 1``; a
+  (so its sharpness, and how far an in-order trajectory's reward rises above a random
+  policy's, changes with the demo's length and spread). ``"bounded"`` is ``k = 1``; a
   larger k ranks trajectories that complete the demo in order further above those
-  that stop short and widens the range from a random to a good trajectory (median
-  130x at ``k = 5``, at most 3600x);
+  that stop short and widens the range from a random to a good trajectory;
 * ``"progress"``: ``0.9 exp(-10 mu_t) + 0.1 mean_j exp(-4 c_j / s_d)``
   (:func:`~orca_torch.functional.orca_progress_rewards`), where ``c_j`` is what
   covering subgoal j adds to the cheapest in-order cover of the subgoals before it (the
   last: the current frame's cost to the last subgoal). The mean is a progress in
   ``[0, 1]`` that does not vanish before the end, which keeps the ranking of the sharper
-  first term with a narrower range (median 42x, at most 380x).
+  first term with a narrower range.
 
 Each is then multiplied by ``target_return / |summed shaped reward|`` of the first
 trajectory the module rewards (whatever the call: in training, the first stored
@@ -63,12 +61,13 @@ episode), fixed then, kept in ``log_scale`` / ``scale_fixed`` for every later ca
 in the ``state_dict``, and forgotten by
 :meth:`~orca_torch.rewards.SequenceReward.reset_scale` only, as for ``"first_episode"``:
 the factor gives early rewards a usable size, and the shape bounds
-how far rewards can grow past the first episode's (by the range above; raw ORCA's
-grew 25-120x within 10-15k steps of door-close training). Nothing else depends on the
+how far rewards can grow past the first episode's (by the range above; raw ORCA's have
+no such bound and grow many times over as the learner improves). Nothing else depends on the
 learner, so rewards stored early and late in a run are on one scale. With a smooth
 recursion the smooth log rewards (coverage) are rescaled the same way. Several demos
 are pooled on the shaped rewards (``pool="trajectory"``: the demo whose shaped rewards
-sum highest). Measured on ``benchmarks/quality.py`` with both magnitudes, in README.
+sum highest). ``benchmarks/quality.py`` compares the shapes' ranking, growth and spread
+(its results: README's reward-quality table and ``benchmarks/results/quality.md``).
 
 The module calls one method of its scale per step: :meth:`RewardScale.rewards` turns the
 per-demo rewards (or the costs) into the scaled, pooled, checked rewards, and

@@ -446,12 +446,11 @@ class ORCAReward(SequenceReward):
 
     Its default scale is ``"progress"``: ORCA at a temperature set by each demo's own cost
     unit plus a dense in-order progress term, times the first-episode factor (see
-    :mod:`orca_torch.rewards.scales`). It was chosen by measurement (README, "Choosing ORCA's
-    scale"): on door-close and button-press (3 seeds each) it learned as well as the best
-    scale tried (aggregate IQM 1.05 against 1.04 for ``"calibrated"`` and 0.90 for the
-    paper's), with the smallest Q values of the scaled forms, and of the forms with a
-    bounded range it ranks trajectories best on the reward-quality suite. With it, ``tau``
-    cancels in the hard recursion (it sets the smooth one's sharpness only);
+    :mod:`orca_torch.rewards.scales`). It is the default because in the tuning runs of
+    README's "Choosing ORCA's scale" it learned as well as the best scale tried, with the
+    smallest Q values of the scaled forms, and of the forms with a bounded range it ranks
+    trajectories best on the reward-quality suite (the figures are in that section). With
+    it, ``tau`` cancels in the hard recursion (it sets the smooth one's sharpness only);
     ``scale=None`` gives the raw rewards at ``tau``, and ``scale="first_episode"`` is the
     paper's choice (``10 / |first episode's summed reward|``).
 

@@ -94,11 +94,12 @@ class TaskAdapter(gym.Wrapper):
         size: the size of ``"pixels"`` (default: the env's render size).
         reward_size: also give ``"reward_pixels"`` at this size (None: not).
         shadows: render shadows and reflections (MuJoCo's defaults); False turns both off,
-            about 4.6x faster with software rendering (0.028 against 0.13 s a frame).
+            which software rendering draws several times faster (README: the frame
+            reward's render times).
         lite_render: render for speed on a software rasterizer: the heavy meshes simplified
             (:func:`~orca_torch.tasks._render.simplify_meshes`) and no multisample
-            antialiasing (2-3x faster again at 64 px; objects' edges drawn by whole
-            pixels). The simulation is unchanged.
+            antialiasing (faster again; objects' edges drawn by whole pixels). The
+            simulation is unchanged.
         camera: the camera name, used to detect upside-down cameras.
         success_fn: ``info -> bool`` for envs whose info has no ``"success"``.
         state_fn: ``raw observation -> state`` (default: the observation itself).

@@ -246,7 +246,8 @@ def metaworld_feature_scale(
 
     It is the root mean square, over the 6 raw feature dims, of each dim's standard
     deviation over the demos' frames. One number for all dims keeps dims the demo barely
-    moves from being blown up (per-dim standardisation was seen to be fragile).
+    moves from being blown up (a per-dim standardisation would divide such a dim by its
+    near-zero spread).
 
     Args:
         demo_states: ``(..., N, S)`` Metaworld states (``S >= 39``; leading dims are demos of

@@ -26,9 +26,9 @@ def task_names() -> list[str]:
 
 
 # options of each reward method on state features (Euclidean cost, demo spread 1): with the
-# paper's tau = 1 ORCA's random-episode rewards underflow to 1e-29..1e-44 on Metaworld, so
-# the first-episode scale explodes; tau = 10 was measured to learn there. Humanoid's pose
-# features use the same value, which was not measured on them.
+# paper's tau = 1 ORCA's rewards of a random Metaworld episode are vanishingly small (near
+# float32's smallest numbers), so the first-episode factor explodes; tau = 10 learns there
+# (README's training runs). Humanoid's pose features use the same value, untuned on them.
 _STATE_REWARD_OPTIONS = MappingProxyType({"orca": MappingProxyType({"tau": 10.0})})
 
 
