@@ -236,13 +236,17 @@ def test_other_commands_refuse_bad_arguments_with_exit_2(args, message, capsys):
 
 
 def test_protocol_seeds_ranges_and_demo_seed_reach_the_configs():
-    from orca_torch.training.cli import _seeds
-
-    assert _seeds("3") == [0, 1, 2] and _seeds("3-4") == [3, 4] and _seeds("0,2") == [0, 2]
+    from orca_torch.cli import build_parser
     from orca_torch.training.protocol import protocol_configs
 
+    parser = build_parser(["protocol"])
+
+    def seeds(text):
+        return parser.parse_args(["protocol", "--out", "/tmp/x", "--seeds", text]).seeds
+
+    assert seeds("3") == [0, 1, 2] and seeds("3-4") == [3, 4] and seeds("0,2") == [0, 2]
     cfgs = protocol_configs("/tmp/x", tasks=["door-close-v3"], rewards=["orca"],
-                            seeds=_seeds("3-4"), demo_seed=1003)
+                            seeds=seeds("3-4"), demo_seed=1003)
     assert [(c.seed, c.demo_seed) for c in cfgs] == [(3, 1003), (4, 1003)]
     assert cfgs[0].out.endswith("door-close-v3/orca/seed3")
 

@@ -278,12 +278,12 @@ def test_every_command_builds_its_parser_alone_and_all_together():
     the placeholders of the others."""
     from orca_torch import cli
 
-    for name in cli._SUBCOMMANDS:
+    everything = cli.build_parser()
+    names = set(next(a for a in everything._actions if a.dest == "command").choices)
+    assert {"train", "protocol", "demos", "plot", "quickstart"} <= names, names
+    for name in sorted(names):
         parser = cli.build_parser([name])
         sub = next(a for a in parser._actions if a.dest == "command")
-        assert set(sub.choices) == set(cli._SUBCOMMANDS), name
+        assert set(sub.choices) == names, name
         # the command's own parser, not a placeholder (which has only the hidden 'rest')
         assert [a.dest for a in sub.choices[name]._actions] != ["rest"], name
-    everything = cli.build_parser()
-    sub = next(a for a in everything._actions if a.dest == "command")
-    assert set(sub.choices) == set(cli._SUBCOMMANDS)

@@ -85,6 +85,7 @@ def test_a_full_disk_while_checkpointing_says_so_and_keeps_the_old_file(tmp_path
     import errno
     import os
 
+    from orca_torch.fileio import atomic_write
     from orca_torch.training import checkpoint
 
     target = tmp_path / "checkpoint.pt"
@@ -111,5 +112,5 @@ def test_a_full_disk_while_checkpointing_says_so_and_keeps_the_old_file(tmp_path
     assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]  # no temporary left
     monkeypatch.setattr(checkpoint.os, "fsync", os.fsync)
     with pytest.raises(ValueError, match="unrelated"):  # other errors pass through as they are
-        checkpoint._atomic_write(tmp_path / "x", lambda f: (_ for _ in ()).throw(
+        atomic_write(tmp_path / "x", lambda f: (_ for _ in ()).throw(
             ValueError("unrelated")), "w")

@@ -288,15 +288,15 @@ def test_checkpoint_minutes_does_not_make_another_run(tmp_path):
     finished run saved without it (an earlier version) or with another value as its own."""
     import dataclasses
 
-    from orca_torch.training.config import RESUMABLE_CHANGES
+    from orca_torch.training.config import RESUMABLE_CHANGES, config_differences
     from orca_torch.training.loop import resolve_config
-    from orca_torch.training.protocol import _differences
 
     assert "checkpoint_minutes" in RESUMABLE_CHANGES
     cfg = _cfg(tmp_path)
     saved = dataclasses.asdict(cfg)
     del saved["checkpoint_minutes"]
-    assert _differences(saved, dataclasses.replace(cfg, checkpoint_minutes=0.5)) == {}
+    other = dataclasses.replace(cfg, checkpoint_minutes=0.5)
+    assert config_differences(saved, dataclasses.asdict(other)) == {}
     (tmp_path / "config.json").write_text(json.dumps(saved))
     again = resolve_config(dataclasses.replace(cfg, checkpoint_minutes=3.0), True,
                            {"checkpoint_minutes"})
