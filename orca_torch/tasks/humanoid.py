@@ -52,6 +52,8 @@ class PoseTask:
         tolerance: max absolute joint error (radians) that counts as reaching a pose.
         steps_per_pose: demo frames spent moving from one pose to the next.
         hold: demo frames held at each intermediate pose.
+        ends_on_fall: whether an episode ends when the body falls (``Humanoid-v5``'s rule,
+            its ``terminate_when_unhealthy``) or runs to the horizon whatever happens.
     """
 
     name: str
@@ -60,6 +62,7 @@ class PoseTask:
     tolerance: float = 0.25
     steps_per_pose: int = 15
     hold: int = 3
+    ends_on_fall: bool = True
     description: str = field(default="", compare=False)
 
     @property
@@ -229,6 +232,7 @@ def make_gym_env(
     seed: int | None = None,
     time_feature: bool = True,
     reward_size: int | None = None,
+    ends_on_fall: bool | None = None,
 ):
     """The gymnasium-level env behind :func:`make_env` (also renders the demos)."""
     import gymnasium as gym
@@ -247,6 +251,7 @@ def make_gym_env(
     env = gym.make(
         "Humanoid-v5",
         max_episode_steps=spec.horizon * action_repeat,
+        terminate_when_unhealthy=spec.ends_on_fall if ends_on_fall is None else ends_on_fall,
         default_camera_config=dict(CAMERA_CONFIG),
         **kwargs,
     )
@@ -277,13 +282,15 @@ def make_env(
     time_feature: bool = True,
     device: str | torch.device | None = None,
     reward_size: int | None = None,
+    ends_on_fall: bool | None = None,
 ):
     """A TorchRL env for a Humanoid pose-sequence task.
 
     ``"observation"`` is ``Humanoid-v5``'s default observation (348 floats, the demo state
     first) plus ``t / horizon`` when ``time_feature``; ``"success"`` follows
-    :func:`pose_progress`; ``"reward"`` is Humanoid's own; falling ends the episode as in
-    ``Humanoid-v5``, the horizon truncates it.
+    :func:`pose_progress`; ``"reward"`` is Humanoid's own; the horizon truncates an
+    episode, and a fall ends it first where the task's ``ends_on_fall`` (or the argument)
+    says so, as in ``Humanoid-v5``.
 
     Args:
         task: a name from :data:`HUMANOID_TASKS`.
@@ -294,6 +301,7 @@ def make_env(
         time_feature: append the elapsed-time fraction.
         device: the TorchRL env's device.
         reward_size: also render ``"reward_pixels"`` for a frame reward at this size.
+        ends_on_fall: whether a fall ends the episode (None: the task's rule).
 
     Returns:
         A ``torchrl.envs.GymWrapper``.
@@ -302,7 +310,7 @@ def make_env(
 
     adapter = make_gym_env(
         task, pixels=pixels, size=size, action_repeat=action_repeat, seed=seed,
-        time_feature=time_feature, reward_size=reward_size,
+        time_feature=time_feature, reward_size=reward_size, ends_on_fall=ends_on_fall,
     )
     return wrap_torchrl(adapter, device=device)
 

@@ -42,8 +42,8 @@ class TaskSpec:
         horizon: episode length in agent steps.
         state_dim: simulator state entries of the observation (before the elapsed-time
             entry) and of the demos' states.
-        fixed_length: every episode lasts ``horizon`` steps (Metaworld's truncate, never
-            terminate), so a checkpoint inside a segment can be resumed exactly.
+        ends_on_fall: whether an episode ends when the body falls (Humanoid); None where
+            nothing falls (Metaworld).
         reward_options: per reward method, the options its state-feature reward uses.
     """
 
@@ -51,9 +51,15 @@ class TaskSpec:
     family: str
     horizon: int
     state_dim: int
-    fixed_length: bool
+    ends_on_fall: bool | None
     reward_options: Mapping[str, Mapping[str, Any]] = field(
         default_factory=lambda: _STATE_REWARD_OPTIONS)
+
+    @property
+    def fixed_length(self) -> bool:
+        """Every episode lasts ``horizon`` steps (it is truncated, never terminated), so a
+        checkpoint inside a segment can be resumed exactly."""
+        return not self.ends_on_fall
 
     def options_for(self, method: str) -> dict[str, Any]:
         """The options of ``method``'s state-feature reward on this task (a copy)."""
@@ -102,17 +108,27 @@ class TaskSpec:
         return float(succ.sum() + max(self.horizon - succ.numel(), 0) * succ[-1])
 
 
-def task_spec(task: str) -> TaskSpec:
-    """The :class:`TaskSpec` of ``task`` (``ValueError`` naming the known tasks otherwise)."""
+def task_spec(task: str, *, ends_on_fall: bool | None = None) -> TaskSpec:
+    """The :class:`TaskSpec` of ``task`` (``ValueError`` naming the known tasks otherwise);
+    ``ends_on_fall`` overrides a Humanoid task's episode rule (see :func:`make_env`)."""
     if _suite(task) == "metaworld":
         from orca_torch.tasks.metaworld import STATE_DIM
 
+        _check_episode_rule(task, ends_on_fall)
         return TaskSpec(task, "metaworld", METAWORLD_TASKS[task].horizon, STATE_DIM,
-                        fixed_length=True)
+                        ends_on_fall=None)
     from orca_torch.tasks.humanoid import STATE_DIM
 
-    return TaskSpec(task, "humanoid", HUMANOID_TASKS[task].horizon, STATE_DIM,
-                    fixed_length=False)
+    pose = HUMANOID_TASKS[task]
+    return TaskSpec(task, "humanoid", pose.horizon, STATE_DIM,
+                    ends_on_fall=pose.ends_on_fall if ends_on_fall is None else ends_on_fall)
+
+
+def _check_episode_rule(task: str, ends_on_fall: bool | None) -> None:
+    if ends_on_fall:
+        raise ValueError(f"{task!r} is a Metaworld task: nothing in it falls, and its episodes "
+                         f"always run to the horizon; a fall-ends-the-episode rule is for the "
+                         f"Humanoid tasks.")
 
 
 def _suite(task: str) -> str:
@@ -149,12 +165,14 @@ def make_env(
     reward_size: int | None = None,
     shadows: bool = True,
     lite_render: bool = False,
+    ends_on_fall: bool | None = None,
 ):
     """A TorchRL env for any task (see :func:`orca_torch.tasks.metaworld.make_env` and
     :func:`orca_torch.tasks.humanoid.make_env`); ``reward_size`` adds ``"reward_pixels"``,
     the frames of a frame reward, from the same render as ``"pixels"``; ``shadows=False``
     renders without shadows and reflections and ``lite_render=True`` with simplified meshes
-    and no antialiasing (Metaworld tasks).
+    and no antialiasing (Metaworld tasks); ``ends_on_fall`` sets whether a fall ends a
+    Humanoid episode (None: the task's rule; Metaworld episodes always run to the horizon).
 
     Example:
         >>> env = make_env("door-open-v3", seed=0)  # doctest: +SKIP
@@ -166,6 +184,7 @@ def make_env(
     if _suite(task) == "metaworld":
         from orca_torch.tasks.metaworld import make_env as make
 
+        _check_episode_rule(task, ends_on_fall)
         return make(task, shadows=shadows, lite_render=lite_render, **kwargs)
     if not shadows or lite_render:
         what = "shadows=False" if not shadows else "lite_render=True"
@@ -173,7 +192,7 @@ def make_env(
                          f"which renders as Gymnasium's Humanoid-v5 does.")
     from orca_torch.tasks.humanoid import make_env as make
 
-    return make(task, **kwargs)
+    return make(task, ends_on_fall=ends_on_fall, **kwargs)
 
 
 def collect_demo(

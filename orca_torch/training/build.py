@@ -353,7 +353,8 @@ def make_one_env(cfg: TrainConfig, seed: int, pixels: bool, reward_frames: bool 
     # their reward frames are not read
     env = make_env(cfg.task, seed=seed, pixels=pixels, size=cfg.pixel_size,
                    reward_size=reward_size, shadows=cfg.shadows,
-                   lite_render=cfg.lite_render and (pixels or reward_size is not None))
+                   lite_render=cfg.lite_render and (pixels or reward_size is not None),
+                   ends_on_fall=cfg.ends_on_fall)
     if pixels:
         from orca_torch.agents.drqv2 import pixel_transforms
 

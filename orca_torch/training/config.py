@@ -41,6 +41,7 @@ __all__ = [
 ]
 
 LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
+EPISODE_ENDS = ("task", "fall", "horizon")
 MAX_SEED = 2**32 - 1
 # parallel envs are one process each (TorchRL's ParallelEnv)
 MAX_ENVS = 64
@@ -115,6 +116,11 @@ class TrainConfig:
         "misaligned with a different seed each)",
     )
     agent: str = _opt("sac", "agent: sac (state) or drqv2 (pixels)", choices=("sac", "drqv2"))
+    episode_end: str = _opt(
+        "task", "when a Humanoid episode ends: task (the task's rule), fall (when the body "
+        "falls, as Humanoid-v5) or horizon (always at the horizon). Metaworld episodes always "
+        "run to the horizon", choices=EPISODE_ENDS,
+    )
     steps: int = _opt(1_000_000, "env (agent) steps")
     seed: int = _opt(0, "seed of the run (>= 0)")
     num_envs: int = _opt(1, "parallel envs (TorchRL ParallelEnv)")
@@ -125,7 +131,8 @@ class TrainConfig:
         10.0, "also checkpoint after this many minutes of training since the last checkpoint "
         "(whichever of this and --checkpoint-every comes first; 0: steps only). It does not "
         "change what the run learns: a resume replays the rest of the segment exactly. "
-        "Metaworld tasks only (their episodes have a fixed length)",
+        "Only where episodes have a fixed length (Metaworld; Humanoid with --episode-end "
+        "horizon)",
         metavar="MINUTES",
     )
     tau: float | None = _opt(
@@ -221,6 +228,12 @@ class TrainConfig:
         key = tuple(sorted(self.gaifo_options.items(), key=lambda kv: kv[0]))
         return self._parsed("gaifo", repr(key),
                             lambda: GAIfOConfig(**parse_gaifo_options(self.gaifo_options)))
+
+    @property
+    def ends_on_fall(self) -> bool | None:
+        """``episode_end`` as the envs take it: True (a fall ends an episode), False (only the
+        horizon does) or None (the task's rule)."""
+        return {"task": None, "fall": True, "horizon": False}[self.episode_end]
 
     @property
     def misalignment(self) -> tuple[str, int] | None:
@@ -478,6 +491,15 @@ class TrainConfig:
         self._check_reward_input(spec)
         if self.logger not in LOGGERS:
             raise ValueError(f"--logger must be one of {list(LOGGERS)}, got {self.logger!r}.")
+        if self.episode_end not in EPISODE_ENDS:
+            raise ValueError(f"--episode-end must be one of {list(EPISODE_ENDS)}, got "
+                             f"{self.episode_end!r}.")
+        from orca_torch.tasks import task_spec
+
+        try:
+            task_spec(self.task, ends_on_fall=self.ends_on_fall)
+        except ValueError as err:
+            raise ValueError(f"--episode-end {self.episode_end}: {err}") from None
         if self.demos and self.num_demos != 1:
             raise ValueError("--num-demos collects demos; with --demo files, drop it.")
         for i, path in enumerate(self.demos):

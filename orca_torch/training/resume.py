@@ -343,8 +343,9 @@ def _tensors_to(obj, device):
 
 def timed_checkpoints(cfg: TrainConfig) -> bool:
     """Whether the run checkpoints by wall time too (``checkpoint_minutes``): only where a
-    resume can replay the rest of a segment exactly, Metaworld's fixed-length episodes
+    resume can replay the rest of a segment exactly, episodes of a fixed length
     (each batch one episode per env, the env reset after it, nothing in flight)."""
     from orca_torch.tasks import task_spec
 
-    return bool(cfg.checkpoint_minutes) and task_spec(cfg.task).fixed_length
+    return bool(cfg.checkpoint_minutes) and task_spec(
+        cfg.task, ends_on_fall=cfg.ends_on_fall).fixed_length

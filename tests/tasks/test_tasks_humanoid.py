@@ -100,3 +100,49 @@ def test_humanoid_frames_render():
     roll = env.rollout(2)
     assert roll["pixels"].shape == (2, 32, 32, 3) and roll["pixels"].dtype == torch.uint8
     assert roll["pixels"].float().std() > 1
+
+
+def _episode_length(env, seed: int = 0) -> int:
+    torch.manual_seed(seed)
+    td = env.rollout(1000, break_when_any_done=True)  # random actions until it ends
+    return td.shape[0]
+
+
+@pytest.mark.parametrize("name", ["humanoid-arms-up-down", "humanoid-wave-right"])
+def test_the_episode_rule_is_a_fact_of_the_task_and_an_env_option(name):
+    """A fall ends an episode under the task's rule (Humanoid-v5's, the default) and with
+    ends_on_fall=True; with ends_on_fall=False every episode runs to the horizon, so the
+    spec then says its episodes have a fixed length."""
+    from orca_torch.tasks import task_spec
+
+    horizon = HUMANOID_TASKS[name].horizon
+    assert HUMANOID_TASKS[name].ends_on_fall is True
+    default = _episode_length(make_env(name, seed=0))
+    falls = _episode_length(make_env(name, seed=0, ends_on_fall=True))
+    assert default == falls < horizon  # random actions fall long before the horizon
+    assert _episode_length(make_env(name, seed=0, ends_on_fall=False)) == horizon
+    assert task_spec(name).ends_on_fall is True and not task_spec(name).fixed_length
+    spec = task_spec(name, ends_on_fall=False)
+    assert spec.ends_on_fall is False and spec.fixed_length and spec.horizon == horizon
+
+
+def test_a_fall_rule_on_a_metaworld_task_is_refused_by_the_env_the_spec_and_the_config(
+        tmp_path):
+    from orca_torch.tasks import task_spec
+    from orca_torch.training.config import TrainConfig, prepare_config
+    from orca_torch.training.resume import timed_checkpoints
+
+    with pytest.raises(ValueError, match="Metaworld task: nothing in it falls"):
+        make_env("door-close-v3", ends_on_fall=True)
+    with pytest.raises(ValueError, match="Metaworld task: nothing in it falls"):
+        task_spec("door-close-v3", ends_on_fall=True)
+    assert task_spec("door-close-v3", ends_on_fall=False).fixed_length
+    with pytest.raises(ValueError, match="--episode-end fall: 'door-close-v3' is a Metaworld"):
+        TrainConfig(task="door-close-v3", episode_end="fall", out=str(tmp_path)).validate()
+    with pytest.raises(ValueError, match="--episode-end must be one of"):
+        TrainConfig(episode_end="never", out=str(tmp_path)).validate()
+    # the rule decides whether a Humanoid run may checkpoint by wall time
+    humanoid = dict(task="humanoid-bow", steps=200_000, out=str(tmp_path))
+    assert not timed_checkpoints(prepare_config(TrainConfig(**humanoid)))
+    cfg = prepare_config(TrainConfig(**humanoid, episode_end="horizon"))
+    assert cfg.ends_on_fall is False and timed_checkpoints(cfg)

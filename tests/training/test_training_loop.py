@@ -422,3 +422,23 @@ def test_pixel_buffers_resume_into_their_own_scratch_folder(tmp_path):
     load_replay_buffer(again, tmp_path / "buffer-0000000006.ckpt")  # same scratch folder
     assert len(again) == T
     torch.testing.assert_close(again[:]["next", "reward"], rb[:]["next", "reward"])
+
+
+@pytest.mark.parametrize("rule", ["fall", "horizon"])
+def test_a_humanoid_run_follows_its_episode_rule(tmp_path, rule):
+    """--episode-end reaches the training envs: with ``horizon`` each collected episode is
+    the whole horizon (so steps = episodes x horizon), with ``fall`` random-action episodes
+    end at the fall, long before it."""
+    from orca_torch.tasks import task_spec
+    from orca_torch.training import train
+
+    horizon = task_spec("humanoid-bow").horizon
+    cfg = tiny_config(tmp_path, task="humanoid-bow", episode_end=rule, misaligned=None,
+                      steps=2 * horizon, eval_every=2 * horizon, checkpoint_every=2 * horizon,
+                      agent_options={"random_steps": 2 * horizon, "hidden": 32,
+                                     "batch_size": 32})
+    result = train(cfg)
+    if rule == "horizon":
+        assert result["episodes"] == 2 and result["step"] == 2 * horizon
+    else:
+        assert result["episodes"] >= 4 and result["step"] >= 2 * horizon
