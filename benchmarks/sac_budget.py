@@ -42,7 +42,7 @@ def machine() -> dict:
 
 
 def measure(task: str, reward: str, episodes: int, batch_sizes: list[int],
-            updates: int, fast: bool = True) -> dict:
+            updates: int, fast: bool = True, episode_end: str = "task") -> dict:
     import torch
     from torchrl.collectors import Collector
 
@@ -52,7 +52,7 @@ def measure(task: str, reward: str, episodes: int, batch_sizes: list[int],
     with tempfile.TemporaryDirectory() as tmp:
         cfg = TrainConfig(task=task, reward=reward, agent="sac", fast=fast, steps=10**6,
                           misaligned="fast:2", threads=1, progress_bar=False, logger="csv",
-                          out=str(Path(tmp) / "run"))
+                          episode_end=episode_end, out=str(Path(tmp) / "run"))
         cfg.validate()
         run = setup(cfg)
         run.explore.random = False  # time the policy's forward pass, as after random steps
@@ -77,7 +77,10 @@ def measure(task: str, reward: str, episodes: int, batch_sizes: list[int],
             collector.shutdown()
         per_step = t_collect / steps
         acfg = run.agent.config
-        out = {"task": task, "reward": reward, "torch_threads": torch.get_num_threads(),
+        out = {"task": task, "reward": reward, "episode_end": episode_end,
+               "obs_dim": int(run.rb.sample(1).get("observation").shape[-1]),
+               "episode_steps_mean": steps / episodes,
+               "torch_threads": torch.get_num_threads(),
                "agent": {"fast": fast, "hidden": acfg.hidden, "depth": acfg.depth,
                          "update_every": acfg.update_every},
                "collect_ms_per_step": 1e3 * per_step, "steps_timed": steps, "update_ms": {}}
@@ -94,6 +97,13 @@ def measure(task: str, reward: str, episodes: int, batch_sizes: list[int],
                                       + (total - random_steps) / k * ms / 1e3) / 60, 1)
         for bs, ms in ((int(b), m) for b, m in out["update_ms"].items()) for k in (1, 2)
     }
+    out["projected_1m_h"] = {
+        f"batch{bs}_every{k}": round((1e6 * per_step + (1e6 - random_steps) / k * ms / 1e3)
+                                     / 3600, 1)
+        for bs, ms in ((int(b), m) for b, m in out["update_ms"].items()) for k in (1, 2)
+    }
+    out["env_steps_per_s"] = round(1 / per_step, 1)
+    out["updates_per_s"] = {b: round(1e3 / m, 1) for b, m in out["update_ms"].items()}
     upd = out["update_ms"][str(batch_sizes[0])]
     out["update_share_every1"] = upd / (upd + 1e3 * per_step)
     return out
@@ -108,12 +118,15 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--updates", type=int, default=300, help="updates timed per batch size")
     p.add_argument("--out", help="write the JSON here")
     p.add_argument("--note", default="", help="what else ran on the machine (kept in the JSON)")
+    p.add_argument("--episode-end", default="task", choices=("task", "fall", "horizon"),
+                   help="a Humanoid task's episode rule (train's --episode-end)")
     p.add_argument("--paper-agent", action="store_true",
                    help="time the default (paper) SAC, 2x1024, instead of --fast's 2x256")
     a = p.parse_args(argv)
     if a.episodes < 1 or a.updates < 1 or min(a.batch_sizes) < 1:
         p.error("--episodes, --updates and --batch-sizes must be >= 1")
-    res = measure(a.task, a.reward, a.episodes, a.batch_sizes, a.updates, fast=not a.paper_agent)
+    res = measure(a.task, a.reward, a.episodes, a.batch_sizes, a.updates, fast=not a.paper_agent,
+                  episode_end=a.episode_end)
     res["conditions"] = a.note
     print(json.dumps(res, indent=1))
     if a.out:

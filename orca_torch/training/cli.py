@@ -207,6 +207,7 @@ def _protocol(args: argparse.Namespace) -> int:
         reward_input=args.reward_input, reward_size=args.reward_size,
         encoder_weights=args.encoder_weights, shadows=args.shadows, encoder=args.encoder,
         lite_render=args.lite_render, demo_files=args.demo_files,
+        episode_end=args.episode_end,
         **{k: dict(v) for k, v in (("agent_options", args.agent_options),
                                    ("gaifo_options", args.gaifo_options)) if v},
     )
@@ -281,6 +282,8 @@ def register(subparsers) -> None:
                         "--lite-render')")
     q.add_argument("--device", default="auto", metavar="auto|cpu|cuda|cuda:N",
                    help="where each run's agent and reward run (see 'train --device')")
+    q.add_argument("--episode-end", choices=("task", "fall", "horizon"), default="task",
+                   help="when a Humanoid episode ends (see 'train --episode-end')")
     q.add_argument("--agent-opt", dest="agent_options", action="append", default=[],
                    type=key_value_arg, metavar="KEY=VALUE",
                    help="override a SAC hyperparameter of every run, e.g. update_every=2 "
