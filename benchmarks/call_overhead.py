@@ -1,10 +1,11 @@
-"""What one call into the C kernels costs through ctypes and through the C-API extension
-(``_csrc/pycall.c``): the single rollout's hard forward entry, called directly with
-prepared pointers (no tensor is made), on a 1x1 problem (the call alone, the kernel doing
-next to nothing) and on 1x125x50 (the call with its kernel).
+"""What the Python around one ORCA call costs: a single rollout's public call
+(``orca_rewards(cost)`` of a ``(T, N)`` float32 cost, hard and ``smooth=0.1``) beside its
+kernel alone (the one-rollout entry through ctypes, pointers prepared, no tensor made), on
+a 1x1 problem (the kernel doing next to nothing) and on 1x125x50. The difference is what
+the checks, the route and the result's allocation add to each call.
 
-The two ways alternate within each round (the order flips by round) in one process, and
-the figures are medians over rounds of the best of 3 batches of at least ``--min-time``
+The ways alternate within each round (the order flips by round) in one process, and the
+figures are medians over rounds of the best of 3 batches of at least ``--min-time``
 seconds, with the machine they ran on:
 
     python -m benchmarks.call_overhead [--rounds 9] [--min-time 0.05] \
@@ -19,6 +20,8 @@ import statistics
 from pathlib import Path
 
 SIZES = ((1, 1), (125, 50))
+GAMMA = 0.1
+WAYS = ("hard kernel", "hard orca_rewards", "smooth kernel", "smooth orca_rewards")
 
 
 def measure(rounds: int, min_time: float) -> dict:
@@ -26,32 +29,39 @@ def measure(rounds: int, min_time: float) -> dict:
 
     from benchmarks.machine import machine
     from benchmarks.smooth_isa import timeit
-    from orca_torch.functional import _native
+    from orca_torch.functional import _native, orca_rewards
 
     if not _native.available():
         raise SystemExit(f"native kernels unavailable: {_native.unavailable_reason()}")
-    calls = _native.info().calls
-    if calls != "C-API":
-        raise SystemExit(f"the C-API entry points are not in use here: {calls}")
-    ways = {"ctypes": _native._load().orca_hard_fwd_one_f32, "C-API": _native._ONE32}
-    out = {"what": "us per call of the float32 one-rollout hard forward entry, pointers "
-                   "prepared; median over rounds of the best of 3 batches",
+    lib = _native._load()
+    out = {"what": "us per call of a float32 single rollout: the one-rollout kernel entry "
+                   "through ctypes (pointers prepared) and the public orca_rewards call; "
+                   "median over rounds of the best of 3 batches",
            "command": f"python -m benchmarks.call_overhead --rounds {rounds} --min-time "
                       f"{min_time}",
-           "machine": machine(), "us": {}, "c_api_saves_us": {}}
+           "machine": machine(), "us": {}, "python_us": {}}
     for T, N in SIZES:
         cost = torch.rand(T, N) * 2
         res = torch.empty(T)
-        args = (cost.data_ptr(), T, N, -1.0, res.data_ptr(), True)
-        times = {way: [] for way in ways}
+        p, q = cost.data_ptr(), res.data_ptr()
+        hard, smooth = lib.orca_hard_fwd_one_f32, lib.orca_smooth_fwd_one_f32_small
+        ways = {
+            "hard kernel": lambda: hard(p, T, N, -1.0, q, True),
+            "hard orca_rewards": lambda: orca_rewards(cost),
+            "smooth kernel": lambda: smooth(p, T, N, 1.0, GAMMA, q, True),
+            "smooth orca_rewards": lambda: orca_rewards(cost, smooth=GAMMA),
+        }
+        times = {way: [] for way in WAYS}
         for r in range(rounds):
-            for way in (list(ways) if r % 2 == 0 else list(ways)[::-1]):
-                fn = ways[way]
-                times[way].append(timeit(lambda fn=fn, args=args: fn(*args), min_time) * 1e6)
+            for way in (WAYS if r % 2 == 0 else WAYS[::-1]):
+                times[way].append(timeit(ways[way], min_time) * 1e6)
         key = f"1x{T}x{N}"
         out["us"][key] = {way: round(statistics.median(v), 3) for way, v in times.items()}
-        out["c_api_saves_us"][key] = round(statistics.median(
-            [a - b for a, b in zip(times["ctypes"], times["C-API"], strict=True)]), 3)
+        out["python_us"][key] = {
+            kind: round(statistics.median(
+                [a - b for a, b in zip(times[f"{kind} orca_rewards"], times[f"{kind} kernel"],
+                                       strict=True)]), 3)
+            for kind in ("hard", "smooth")}
     return out
 
 
@@ -63,10 +73,13 @@ def main() -> None:
     args = ap.parse_args()
     res = measure(args.rounds, args.min_time)
     Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
-    print("| size | ctypes us | C-API us | C-API saves (median of rounds) |")
-    print("|---|---|---|---|")
+    print("| size | hard kernel us | hard orca_rewards us | smooth kernel us | "
+          "smooth orca_rewards us | Python around, hard / smooth (median of rounds) |")
+    print("|---|---|---|---|---|---|")
     for key, us in res["us"].items():
-        print(f"| {key} | {us['ctypes']} | {us['C-API']} | {res['c_api_saves_us'][key]} |")
+        py = res["python_us"][key]
+        print(f"| {key} | " + " | ".join(str(us[w]) for w in WAYS)
+              + f" | {py['hard']} / {py['smooth']} |")
 
 
 if __name__ == "__main__":
