@@ -44,12 +44,13 @@ def measure(rounds: int, min_time: float) -> dict:
         cost = torch.rand(T, N) * 2
         res = torch.empty(T)
         p, q = cost.data_ptr(), res.data_ptr()
-        hard, smooth = lib.orca_hard_fwd_one_f32, lib.orca_smooth_fwd_one_f32_small
+        hard = (lib.orca_hard_fwd_one_f32, (p, T, N, -1.0, q, True))
+        smooth = (lib.orca_smooth_fwd_one_f32_small, (p, T, N, 1.0, GAMMA, q, True))
         ways = {
-            "hard kernel": lambda: hard(p, T, N, -1.0, q, True),
-            "hard orca_rewards": lambda: orca_rewards(cost),
-            "smooth kernel": lambda: smooth(p, T, N, 1.0, GAMMA, q, True),
-            "smooth orca_rewards": lambda: orca_rewards(cost, smooth=GAMMA),
+            "hard kernel": lambda k=hard: k[0](*k[1]),
+            "hard orca_rewards": lambda c=cost: orca_rewards(c),
+            "smooth kernel": lambda k=smooth: k[0](*k[1]),
+            "smooth orca_rewards": lambda c=cost: orca_rewards(c, smooth=GAMMA),
         }
         times = {way: [] for way in WAYS}
         for r in range(rounds):
