@@ -82,12 +82,7 @@ def part_base(checkout: Path | None) -> None:
     info = F.native_info()
     if not info.available:
         fail(f"the native kernels did not build from the installed files: {info.reason}")
-    print(f"native kernels: {info.build} -> {info.library}; small calls: {info.calls}")
-    import sysconfig
-
-    headers = Path(sysconfig.get_paths().get("include") or "/nonexistent") / "Python.h"
-    if headers.is_file() and info.calls != "C-API":  # pycall.c shipped and builds here
-        fail(f"the C-API entry points did not build from the installed files: {info.calls}")
+    print(f"native kernels: {info.build} -> {info.library}")
     g = torch.Generator().manual_seed(0)
     cost = torch.rand(37, 23, 11, generator=g, dtype=torch.float64) * 3  # (M, T, N), 37: lanes + tail
     lengths = torch.randint(1, 12, (37,), generator=g)

@@ -49,13 +49,12 @@ def test_every_included_header_is_known_and_shipped():
 @pytest.fixture
 def fresh_native(monkeypatch, tmp_path):
     """_native as if never loaded, building into an empty cache; restored afterwards."""
-    names = ("_lib", "_error", "_tried", "_lib_path", "_build_command", "_calls", "_FWD32",
-             "_FWD64", "_ONE32", "_ONE64", "_SMOOTH_ONE32", "_SMOOTH_ONE64", "_BWD32", "_BWD64",
+    names = ("_lib", "_error", "_tried", "_lib_path", "_build_command", "_kernels",
              "_SMOOTH_LANES32")
     saved = {name: getattr(_native, name) for name in names}
     monkeypatch.setenv("ORCA_TORCH_CACHE", str(tmp_path / "cache"))
     monkeypatch.delenv("ORCA_TORCH_NATIVE", raising=False)
-    _native._lib, _native._error, _native._tried = None, None, False
+    _native._lib, _native._error, _native._tried, _native._kernels = None, None, False, {}
     yield tmp_path
     for name, value in saved.items():
         setattr(_native, name, value)

@@ -4,13 +4,9 @@ matrix on CPU.
 The kernels (``_csrc/*.c``) are plain C with no Python or torch headers. They are compiled
 on first use with the system C compiler (``$CC``, else ``cc``/``gcc``/``clang``) into a cache
 folder (``$ORCA_TORCH_CACHE``, else ``~/.cache/orca_torch``), keyed by the sources, the
-flags and the machine, and called through :mod:`ctypes` (which releases the GIL). The
-entry points that single rollouts and small batches reach are called through a small
-CPython extension instead (``_csrc/pycall.c``, built beside the kernels where the Python
-headers are installed; about 1.3 us less a call than ctypes here,
-``benchmarks/call_overhead.py``): it calls the same kernels, releasing the GIL too.
-Without the headers those calls go through ctypes as well (:func:`info`'s ``calls`` says
-which, and why).
+flags and the machine, and called through :mod:`ctypes` (which releases the GIL). Each
+kernel's C signature is written once, in :data:`_SIGNATURES`, and its ctypes declaration
+follows from it.
 
 The cache is safe against partial files: a build goes to a temporary name in the cache
 folder and is renamed into place (atomic), next to a ``.sha256`` file with its digest. A
@@ -30,15 +26,12 @@ from __future__ import annotations
 import ctypes
 import errno
 import hashlib
-import importlib.machinery
-import importlib.util
 import math
 import os
 import platform
 import shutil
 import subprocess
 import sys
-import sysconfig
 import tempfile
 import threading
 import warnings
@@ -53,16 +46,10 @@ _SOURCES = ("orca_kernel.c", "sinkhorn_band.c", "dist_kernel.c")
 # the headers the sources include: they ship in the wheel beside them (pyproject's
 # package-data), and a test checks this list against the #include lines
 _HEADERS = ("common.h", "orca_hard_impl.h", "orca_smooth_impl.h", "orca_strip_f32.h")
-# the C-API entry points (the only source that includes Python.h; built on its own)
-_PYCALL = "pycall.c"
-# the kernels it wraps, in its init()'s order
-_PYCALL_KERNELS = ("orca_hard_fwd_one_f32", "orca_hard_fwd_one_f64", "orca_hard_fwd_f32",
-                   "orca_hard_fwd_f64", "orca_smooth_fwd_one_f32_small",
-                   "orca_smooth_fwd_one_f64_small", "orca_hard_bwd_f32", "orca_hard_bwd_f64")
 # -fno-trapping-math: the kernels never read the floating-point exception flags, and without
 # it GCC keeps the selects around exp/log1p as branches on CPUs without AVX-512 masks, which
-# leaves the smooth loops unvectorised (4-6x slower on AVX2; benchmarks/smooth_isa.py). It
-# changes no result: every operation still rounds as IEEE says (-ffp-contract=off: no fma).
+# leaves the smooth loops unvectorised on AVX2 (benchmarks/smooth_isa.py). It changes no
+# result: every operation still rounds as IEEE says (-ffp-contract=off: no fma).
 _COMMON = [
     "-O3", "-fno-math-errno", "-fno-trapping-math", "-ffp-contract=off", "-fPIC", "-shared",
     "-pthread",
@@ -91,21 +78,74 @@ _lib_path: Path | None = None
 _build_command: str | None = None
 _error: str | None = None
 _tried = False
-# how the small calls reach the kernels: "C-API" or "ctypes (<why>)"
-_calls: str | None = None
 
-# What the torch fallback costs (README's benchmark tables, 2-core CPU, per rollout).
+# What falling back to the torch paths costs, for the warning of an unavailable build (the
+# figures are README's benchmark tables).
 SLOWDOWN = (
     "which are 20-50x slower on a batch (ORCA at 256x100x100: 5 us a rollout natively, 113 us "
     "on torch) and up to 400x with gradients"
 )
 
-# Work (cost entries) from which the kernels start threads; below, one thread is faster
-# than starting another (~20-50 us each).
+# Work (cost entries, weighted per kernel) from which a kernel is given torch's threads:
+# below it, starting a thread costs more than the work it takes over.
 THREAD_MIN_WORK = 1 << 18
 
+
+def _threads(work: int) -> int:
+    """The threads a kernel gets for ``work`` (see :data:`THREAD_MIN_WORK`)."""
+    return torch.get_num_threads() if work >= THREAD_MIN_WORK else 1
+
+
 _P, _I64, _INT = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
-_F32, _F64 = ctypes.c_float, ctypes.c_double
+_F64 = ctypes.c_double
+_REAL = "REAL"  # in _SIGNATURES: the float type of the kernel's suffix
+# the suffix and the C float type of each kernel dtype
+_FLOATS = {torch.float32: ("f32", ctypes.c_float), torch.float64: ("f64", ctypes.c_double)}
+
+# Every kernel's C signature: name -> (return type, argument types). A name with "{}" is a
+# pair of kernels, "{}" being "f32" or "f64" and _REAL float or double; the others have no
+# float type. All return an error code (0 ok, 1 a non-finite value, 2 no memory, 3 bad
+# arguments, nothing read or written; 4 a case for another kernel) but orca_lanes.
+_SIGNATURES = {
+    # (cost, M, T, N, nlen, tlen, scale, out, choices, lane_end, want_exp, n_threads)
+    "orca_hard_fwd_{}": (_INT, (_P, _I64, _I64, _I64, _P, _P, _REAL, _P, _P, _I64, _INT, _INT)),
+    # (cost, T, N, scale, out, want_exp): one problem, no lengths, no choices
+    "orca_hard_fwd_one_{}": (_INT, (_P, _I64, _I64, _REAL, _P, _INT)),
+    # (gin, M, T, N, nlen, tlen, scale, choices, lane_end, grad, n_threads)
+    "orca_hard_bwd_{}": (_INT, (_P, _I64, _I64, _I64, _P, _P, _REAL, _P, _I64, _P, _INT)),
+    # (cost, M, T, N, nlen, tlen, tau, gamma, out, checkpoints, K, want_exp, n_threads)
+    "orca_smooth_fwd_{}": (
+        _INT, (_P, _I64, _I64, _I64, _P, _P, _REAL, _REAL, _P, _P, _I64, _INT, _INT)),
+    "orca_smooth_fwd_{}_small": (
+        _INT, (_P, _I64, _I64, _I64, _P, _P, _REAL, _REAL, _P, _P, _I64, _INT, _INT)),
+    # (cost, M, T, N, nlen, tlen, tau, gamma, checkpoints, K, gin, grad, n_threads)
+    "orca_smooth_bwd_{}": (
+        _INT, (_P, _I64, _I64, _I64, _P, _P, _REAL, _REAL, _P, _I64, _P, _P, _INT)),
+    "orca_smooth_bwd_{}_small": (
+        _INT, (_P, _I64, _I64, _I64, _P, _P, _REAL, _REAL, _P, _I64, _P, _P, _INT)),
+    # one problem by anti-diagonals: (cost, T, N, tl, nl, tau, gamma, out, want_exp)
+    "orca_smooth_fwd_wave_{}_small": (_INT, (_P, _I64, _I64, _I64, _I64, _REAL, _REAL, _P, _INT)),
+    # (cost, T, N, tau, gamma, out, want_exp): the same without lengths
+    "orca_smooth_fwd_one_{}_small": (_INT, (_P, _I64, _I64, _REAL, _REAL, _P, _INT)),
+    # (cost, T, N, tl, nl, tau, gamma, out, checkpoints, K)
+    "orca_smooth_fwd_wave_keep_{}_small": (
+        _INT, (_P, _I64, _I64, _I64, _I64, _REAL, _REAL, _P, _P, _I64)),
+    # (cost, T, N, tl, nl, tau, gamma, checkpoints, K, gin, grad)
+    "orca_smooth_bwd_wave_{}_small": (
+        _INT, (_P, _I64, _I64, _I64, _I64, _REAL, _REAL, _P, _I64, _P, _P)),
+    # (cost, B, T, N, nlen, mlen, out, n_threads)
+    "dtw_rewards_{}": (_INT, (_P, _I64, _I64, _I64, _P, _P, _P, _INT)),
+    # (cost, B, T, N, start, width, per_problem_stride, reg, iters, out, n_threads)
+    "temporal_ot_band_{}": (_INT, (_P, _I64, _I64, _I64, _P, _P, _I64, _F64, _I64, _P, _INT)),
+    # (x, R, y, C, F, recheck, mode, out, n_threads)
+    "euclid_fwd_{}": (_INT, (_P, _I64, _P, _I64, _I64, _F64, _INT, _P, _INT)),
+    # (x, R, y, C, F, w, gx, gy, n_threads)
+    "euclid_bwd_{}": (_INT, (_P, _I64, _P, _I64, _I64, _P, _P, _P, _INT)),
+    # (dtype_bits, smooth, small) -> problems per lane block
+    "orca_lanes": (_INT, (_INT, _INT, _INT)),
+}
+# the loaded library's kernels, declared: (name of _SIGNATURES, dtype or None) -> function
+_kernels: dict[tuple[str, torch.dtype | None], ctypes._CFuncPtr] = {}
 
 
 def _cache_dir() -> Path:
@@ -149,10 +189,9 @@ def _load_verified(target: Path) -> ctypes.CDLL | None:
         return None
 
 
-def _compile(cc: str, flags: list[str], target: Path, sources: tuple[str, ...] = _SOURCES
-             ) -> str | None:
-    """Builds ``sources`` (of ``_CSRC``) into a temporary file and renames it (and its
-    digest) into place.
+def _compile(cc: str, flags: list[str], target: Path) -> str | None:
+    """Builds the kernel sources into a temporary file and renames it (and its digest) into
+    place.
 
     Returns None on success, else the compiler's complaint.
     """
@@ -167,7 +206,7 @@ def _compile(cc: str, flags: list[str], target: Path, sources: tuple[str, ...] =
     os.close(fd)
     try:
         proc = subprocess.run(
-            [cc, *flags, *(str(_CSRC / s) for s in sources), "-o", tmp, "-lm"],
+            [cc, *flags, *(str(_CSRC / s) for s in _SOURCES), "-o", tmp, "-lm"],
             capture_output=True,
             text=True,
         )
@@ -331,71 +370,11 @@ def _build() -> ctypes.CDLL:
                 errors.append(f"{target}: {e}")
                 continue
         _declare(lib)
-        _use_pycall(lib, cc)
         global _lib_path, _build_command
         _lib_path = target
         _build_command = " ".join([cc, *flags])
         return lib
     raise RuntimeError("compilation failed: " + " | ".join(errors))
-
-
-def _use_pycall(lib: ctypes.CDLL, cc: str) -> None:
-    """Points the small calls' entry points (``_ONE32``, ...) at the C-API module's
-    wrappers of ``lib``'s kernels, building the module (cached like the library) if needed;
-    where it cannot be built or loaded they stay ctypes functions, and ``_calls`` says why.
-    An optimisation only: nothing is raised or warned."""
-    global _calls
-    try:
-        mod = _pycall_module(cc)
-        mod.init(tuple(ctypes.cast(getattr(lib, name), ctypes.c_void_p).value
-                       for name in _PYCALL_KERNELS))
-    except Exception as why:  # noqa: BLE001 - any failure here leaves the ctypes calls
-        _calls = f"ctypes ({why})"
-        return
-    global _FWD32, _FWD64, _ONE32, _ONE64, _SMOOTH_ONE32, _SMOOTH_ONE64, _BWD32, _BWD64
-    _ONE32, _ONE64 = mod.orca_hard_fwd_one_f32, mod.orca_hard_fwd_one_f64
-    _BWD32, _BWD64 = mod.orca_hard_bwd_f32, mod.orca_hard_bwd_f64
-    _FWD32, _FWD64 = mod.orca_hard_fwd_f32, mod.orca_hard_fwd_f64
-    _SMOOTH_ONE32 = mod.orca_smooth_fwd_one_f32_small
-    _SMOOTH_ONE64 = mod.orca_smooth_fwd_one_f64_small
-    _calls = "C-API"
-
-
-class _NoPycall(Exception):
-    """Why the C-API module is not used (its message goes into ``_calls``)."""
-
-
-def _pycall_module(cc: str):
-    """The compiled ``_csrc/pycall.c`` module, loaded; raises :class:`_NoPycall` (or
-    whatever the build raised, e.g. for an unwritable cache folder)."""
-    if os.environ.get("ORCA_TORCH_PYCALL", "1") == "0":
-        raise _NoPycall("disabled by ORCA_TORCH_PYCALL=0")
-    src = _CSRC / _PYCALL
-    include = sysconfig.get_paths().get("include") or ""
-    if not src.is_file():
-        raise _NoPycall(f"{src} is missing")
-    if not (Path(include) / "Python.h").is_file():
-        raise _NoPycall(
-            f"no Python.h in {include or 'the interpreter include folder'}: install the Python "
-            f"headers (Debian/Ubuntu: python3-dev) for ~1 us less per small call")
-    suffix = importlib.machinery.EXTENSION_SUFFIXES[0]
-    flags = ["-O2", "-fPIC", "-shared", f"-I{include}"]
-    key = hashlib.sha256(b"\0".join([
-        src.read_bytes(), " ".join([cc, *flags, suffix, sys.version, platform.machine(),
-                                    platform.node()]).encode()])).hexdigest()[:16]
-    target = _cache_dir() / f"orca_pycall_{key}{suffix}"
-    if not _verified(target):
-        err = _compile(cc, flags, target, sources=(_PYCALL,))
-        if err is not None:
-            raise _NoPycall(err)
-    try:
-        loader = importlib.machinery.ExtensionFileLoader("_orca_pycall", str(target))
-        spec = importlib.util.spec_from_file_location("_orca_pycall", target, loader=loader)
-        mod = importlib.util.module_from_spec(spec)
-        loader.exec_module(mod)
-    except (ImportError, OSError) as err:
-        raise _NoPycall(f"{target} does not load: {err}") from err
-    return mod
 
 
 def library_path() -> Path | None:
@@ -405,65 +384,28 @@ def library_path() -> Path | None:
 
 
 def _declare(lib: ctypes.CDLL) -> None:
-    for suf, real in (("f32", _F32), ("f64", _F64)):
-        fn = getattr(lib, f"orca_hard_fwd_{suf}")
-        fn.restype = _INT
-        fn.argtypes = [_P, _I64, _I64, _I64, _P, _P, real, _P, _P, _I64, _INT, _INT]
-        fn = getattr(lib, f"orca_hard_fwd_one_{suf}")
-        fn.restype = _INT
-        fn.argtypes = [_P, _I64, _I64, real, _P, _INT]
-        fn = getattr(lib, f"orca_hard_bwd_{suf}")
-        fn.restype = _INT
-        fn.argtypes = [_P, _I64, _I64, _I64, _P, _P, real, _P, _I64, _P, _INT]
-        for small in ("", "_small"):
-            fn = getattr(lib, f"orca_smooth_fwd_{suf}{small}")
-            fn.restype = _INT
-            fn.argtypes = [_P, _I64, _I64, _I64, _P, _P, real, real, _P, _P, _I64, _INT, _INT]
-            fn = getattr(lib, f"orca_smooth_bwd_{suf}{small}")
-            fn.restype = _INT
-            fn.argtypes = [_P, _I64, _I64, _I64, _P, _P, real, real, _P, _I64, _P, _P, _INT]
-        fn = getattr(lib, f"orca_smooth_fwd_wave_{suf}_small")
-        fn.restype = _INT
-        fn.argtypes = [_P, _I64, _I64, _I64, _I64, real, real, _P, _INT]
-        fn = getattr(lib, f"orca_smooth_fwd_one_{suf}_small")
-        fn.restype = _INT
-        fn.argtypes = [_P, _I64, _I64, real, real, _P, _INT]
-        fn = getattr(lib, f"orca_smooth_fwd_wave_keep_{suf}_small")
-        fn.restype = _INT
-        fn.argtypes = [_P, _I64, _I64, _I64, _I64, real, real, _P, _P, _I64]
-        fn = getattr(lib, f"orca_smooth_bwd_wave_{suf}_small")
-        fn.restype = _INT
-        fn.argtypes = [_P, _I64, _I64, _I64, _I64, real, real, _P, _I64, _P, _P]
-        fn = getattr(lib, f"dtw_rewards_{suf}")
-        fn.restype = _INT
-        fn.argtypes = [_P, _I64, _I64, _I64, _P, _P, _P, _INT]
-        fn = getattr(lib, f"temporal_ot_band_{suf}")
-        fn.restype = _INT
-        fn.argtypes = [_P, _I64, _I64, _I64, _P, _P, _I64, _F64, _I64, _P, _INT]
-        fn = getattr(lib, f"euclid_fwd_{suf}")
-        fn.restype = _INT
-        fn.argtypes = [_P, _I64, _P, _I64, _I64, _F64, _INT, _P, _INT]
-        fn = getattr(lib, f"euclid_bwd_{suf}")
-        fn.restype = _INT
-        fn.argtypes = [_P, _I64, _P, _I64, _I64, _P, _P, _P, _INT]
-    global _FWD32, _FWD64, _ONE32, _ONE64, _SMOOTH_ONE32, _SMOOTH_ONE64, _BWD32, _BWD64
-    _BWD32, _BWD64 = lib.orca_hard_bwd_f32, lib.orca_hard_bwd_f64
-    _SMOOTH_ONE32 = lib.orca_smooth_fwd_one_f32_small
-    _SMOOTH_ONE64 = lib.orca_smooth_fwd_one_f64_small
-    _FWD32, _FWD64 = lib.orca_hard_fwd_f32, lib.orca_hard_fwd_f64
-    _ONE32, _ONE64 = lib.orca_hard_fwd_one_f32, lib.orca_hard_fwd_one_f64
-    lib.orca_lanes.restype = _INT
-    lib.orca_lanes.argtypes = [_INT, _INT, _INT]
-    global _SMOOTH_LANES32
-    _SMOOTH_LANES32 = lib.orca_lanes(32, 1, 0)
-    if _SMOOTH_LANES32 not in (32, 64):
-        raise RuntimeError(f"unexpected smooth lane count {_SMOOTH_LANES32} of the C kernels")
-    for f64, dt in ((0, torch.float32), (1, torch.float64)):  # the Python side agrees
+    """Declares every kernel of ``lib`` from :data:`_SIGNATURES` (into :data:`_kernels`) and
+    checks that its lane widths are those of :func:`lanes`."""
+    global _kernels, _SMOOTH_LANES32
+    kernels = {}
+    for name, (restype, argtypes) in _SIGNATURES.items():
+        kinds = _FLOATS.items() if "{}" in name else ((None, ("", None)),)
+        for dtype, (suffix, real) in kinds:
+            fn = getattr(lib, name.format(suffix))
+            fn.restype = restype
+            fn.argtypes = [real if a is _REAL else a for a in argtypes]
+            kernels[name, dtype] = fn
+    _kernels = kernels
+    count = lib.orca_lanes(32, 1, 0)
+    if count not in (32, 64):
+        raise RuntimeError(f"unexpected smooth lane count {count} of the C kernels")
+    _SMOOTH_LANES32 = count
+    for dtype in _FLOATS:  # the Python side agrees
         for smooth in (0, 1):
             for small in (0, 1):
-                if lib.orca_lanes(64 if f64 else 32, smooth, small) != lanes(
-                    dt, bool(small), bool(smooth)
-                ):
+                bits = 64 if dtype == torch.float64 else 32
+                if lib.orca_lanes(bits, smooth, small) != lanes(dtype, bool(small),
+                                                                bool(smooth)):
                     raise RuntimeError("lane counts of the C kernels and _native.py differ")
 
 
@@ -504,16 +446,12 @@ class NativeInfo:
         library: the compiled library's path in the cache folder.
         build: the compiler and flags it was built with (``-march=native``, or the value of
             ``$ORCA_TORCH_MARCH``, when the tuned build worked, else the portable flags).
-        calls: how single rollouts' and small batches' calls reach the kernels: ``"C-API"``
-            (the small extension of ``_csrc/pycall.c``), or ``"ctypes (<why not>)"``, e.g.
-            without the Python headers (about 1 us more a call); None when unavailable.
     """
 
     available: bool
     reason: str | None
     library: Path | None
     build: str | None
-    calls: str | None = None
 
     @property
     def backend(self) -> str:
@@ -524,8 +462,7 @@ class NativeInfo:
 def info() -> NativeInfo:
     """:class:`NativeInfo` of this process (compiles the kernels on the first call)."""
     lib = _load()
-    return NativeInfo(lib is not None, _error, _lib_path, _build_command,
-                      _calls if lib is not None else None)
+    return NativeInfo(lib is not None, _error, _lib_path, _build_command)
 
 
 def available() -> bool:
@@ -537,10 +474,6 @@ def unavailable_reason() -> str | None:
     """Why :func:`available` is False (None when it is True)."""
     _load()
     return _error
-
-
-def _threads(work: int) -> int:
-    return torch.get_num_threads() if work >= THREAD_MIN_WORK else 1
 
 
 # ------------------------------------------------------------------------------ big buffers
@@ -571,8 +504,8 @@ def empty_big(shape: tuple[int, ...], dtype: torch.dtype) -> Tensor:
     (>= :data:`HUGE_MIN_BYTES`) is advised onto transparent huge pages first.
 
     A fresh large CPU tensor is new memory from the OS, and writing it takes one page fault
-    per 4 KiB page: for the gradient of a 64x500x500 float32 cost (64 MB) that was 24 ms of
-    a 28 ms backward here, against 4.9 ms on 2 MiB pages (``benchmarks/huge_pages.py``).
+    per 4 KiB page: for a large backward's gradient those faults can take most of its time,
+    and 2 MiB pages take far fewer (``benchmarks/huge_pages.py``; README has the figures).
     Only the page-aligned interior is advised; where THP is off or ``madvise`` fails, the
     tensor is simply used as it is.
     """
@@ -634,8 +567,7 @@ def _check_rc(rc: int, what: str) -> None:
         )
 
 
-# ------------------------------------------------------------------------------ ORCA, hard
-_FWD32 = _FWD64 = _ONE32 = _ONE64 = _SMOOTH_ONE32 = _SMOOTH_ONE64 = _BWD32 = _BWD64 = None
+# ------------------------------------------------------------------------------ kernels
 # every buffer a kernel writes is made on the CPU explicitly: under
 # torch.set_default_device("cuda") (or "meta") a bare torch.empty is not, and a kernel
 # writing through its pointer would crash
@@ -643,66 +575,39 @@ _CPU = torch.device("cpu")
 _modes = torch._C._len_torch_function_stack  # active torch function modes (0 normally)
 
 
+def _kernel(name: str, dtype: torch.dtype) -> ctypes._CFuncPtr:
+    """The declared kernel ``name`` (a key of :data:`_SIGNATURES`) for ``dtype``, the
+    library loaded on first use."""
+    if not _kernels:
+        _load()
+        if not _kernels:
+            raise RuntimeError(f"the native kernels are unavailable: {_error}")
+    return _kernels[name, dtype]
+
+
 def _empty_out(dtype: torch.dtype, *size: int) -> Tensor:
     """An uninitialised CPU result of ``size`` (ints): torch.empty of ints without a dtype
     or device argument where the default dtype is ``dtype`` and no torch function mode
-    (such as ``torch.set_default_device``'s) is active, so that it is a CPU tensor (about
-    0.7 us faster, as much as a small call's kernel; of a torch.Size it costs ~2 us more);
-    else both given explicitly."""
+    (such as ``torch.set_default_device``'s) is active, so that it is a CPU tensor (the
+    cheapest way torch makes a tensor; a single rollout's call is dominated by such
+    overheads); else both given explicitly."""
     if dtype is torch.get_default_dtype() and not _modes():
         return torch.empty(*size)
     return torch.empty(size, dtype=dtype, device=_CPU)
 
 
-def orca_hard_fast(cost: Tensor, scale: float, want_exp: bool, shape=None, dtype=None
-                   ) -> tuple[Tensor, bool]:
-    """:func:`orca_hard` for the common call, with as little Python as possible: ``cost``
-    a contiguous ``(M, T, N)`` float32/float64 CPU tensor, no lengths, no choices (for a
-    single rollout the call's overhead is as large as the kernel's work). ``shape`` and
-    ``dtype``: the cost's, where the caller has read them already."""
-    M, T, N = cost.shape if shape is None else shape
-    dtype = cost.dtype if dtype is None else dtype
-    if dtype is torch.float32:
-        fn, one, end = _FWD32, _ONE32, M - M % 32
-    else:
-        fn, one, end = _FWD64, _ONE64, M - M % 16
-    out = _empty_out(dtype, M, T)
-    if M == 1:  # one rollout: the six-argument entry
-        rc = one(cost.data_ptr(), T, N, scale, out.data_ptr(), want_exp)
-    else:
-        work = M * T * N
-        rc = fn(
-            cost.data_ptr(), M, T, N, None, None, scale, out.data_ptr(), None, end, want_exp,
-            torch.get_num_threads() if work >= THREAD_MIN_WORK else 1,
-        )
-    if rc > 1:
-        _check_rc(rc, "ORCA")
-    return out, rc == 1
-
-
-def orca_smooth_one(cost: Tensor, T: int, N: int, tau: float, gamma: float, want_exp: bool,
-                    lead: bool) -> tuple[Tensor, bool]:
-    """Smooth ORCA of ONE contiguous ``(..., T, N)`` problem (leading dims of size 1) by the
-    anti-diagonal kernel, with as little Python as possible; ``(out, bad)``, ``out`` of
-    shape ``(1, T)`` if ``lead`` else ``(T,)``."""
-    dtype = cost.dtype
-    out = _empty_out(dtype, 1, T) if lead else _empty_out(dtype, T)
-    fn = _SMOOTH_ONE64 if dtype is torch.float64 else _SMOOTH_ONE32
-    rc = fn(cost.data_ptr(), T, N, tau, gamma, out.data_ptr(), want_exp)
-    if rc > 1:
-        _check_rc(rc, "smooth ORCA")
-    return out, rc == 1
-
-
+# ------------------------------------------------------------------------------ lane blocks
 # float32's smooth lane blocks: 64 problems where the library was built with AVX-512, 32
-# otherwise (read from the loaded library; 64 until it is loaded)
+# otherwise (read from the loaded library by _declare; 64 until it is loaded)
 _SMOOTH_LANES32 = 64
 
 
 def lanes(dtype: torch.dtype, small: bool = False, smooth: bool = False) -> int:
     """Problems per lane block of the kernels for ``dtype`` (the narrow blocks if small;
     the smooth kernels' wide blocks are twice the hard ones, to hide exp/log1p latency,
-    except float32's on a build without AVX-512, which are as wide as the hard ones)."""
+    except float32's on a build without AVX-512, which are as wide as the hard ones). The
+    one place the Python side knows the widths; :func:`_declare` checks them against the
+    library's ``orca_lanes``."""
     f64 = dtype == torch.float64
     if small:
         return 4 if f64 else 8
@@ -713,9 +618,9 @@ def lanes(dtype: torch.dtype, small: bool = False, smooth: bool = False) -> int:
     return 32
 
 
-
 def _lane_end(M: int, dtype: torch.dtype) -> int:
-    """Problems ``[0, lane_end)`` go through lane blocks, the rest one by one."""
+    """Problems ``[0, lane_end)`` go through the hard kernels' lane blocks, the rest one by
+    one."""
     W = lanes(dtype)
     return (M // W) * W
 
@@ -727,6 +632,29 @@ def choice_bytes(M: int, T: int, N: int, dtype: torch.dtype) -> int:
     return (end // lanes(dtype)) * T * N * 4 + (M - end) * T * N
 
 
+# ------------------------------------------------------------------------------ ORCA, hard
+def orca_hard_fast(cost: Tensor, scale: float, want_exp: bool, shape=None, dtype=None
+                   ) -> tuple[Tensor, bool]:
+    """:func:`orca_hard` for the common call, with as little Python as possible: ``cost``
+    a contiguous ``(M, T, N)`` float32/float64 CPU tensor, no lengths, no choices (for a
+    single rollout the call's overhead is as large as the kernel's work). ``shape`` and
+    ``dtype``: the cost's, where the caller has read them already."""
+    M, T, N = cost.shape if shape is None else shape
+    dtype = cost.dtype if dtype is None else dtype
+    out = _empty_out(dtype, M, T)
+    if M == 1:  # one rollout: the six-argument entry
+        rc = _kernel("orca_hard_fwd_one_{}", dtype)(
+            cost.data_ptr(), T, N, scale, out.data_ptr(), want_exp)
+    else:
+        rc = _kernel("orca_hard_fwd_{}", dtype)(
+            cost.data_ptr(), M, T, N, None, None, scale, out.data_ptr(), None,
+            _lane_end(M, dtype), want_exp, _threads(M * T * N),
+        )
+    if rc > 1:
+        _check_rc(rc, "ORCA")
+    return out, rc == 1
+
+
 def orca_hard(
     cost: Tensor,
     scale: float,
@@ -736,29 +664,21 @@ def orca_hard(
     want_exp: bool,
     keep_choices: bool,
 ) -> tuple[Tensor, Tensor | None, bool]:
-    """Hard ORCA of ``log P = cost * scale`` (``scale = -1 / tau``).
+    """Hard ORCA of ``log P = cost * scale`` (``scale = -1 / tau``), ``orca_hard_fwd``.
 
     Returns ``(out, choices, bad)``: ``out`` ``(M, T)`` log rewards, or rewards with
     ``want_exp``, padded steps ``-inf`` (0); ``choices`` the backward's uint8 buffer (or
     None); ``bad`` True when a valid entry of ``cost * scale`` or a result was not finite.
     """
-    if _lib is None:
-        _load()
     _check_inputs("ORCA", cost, n, t)
     M, T, N = cost.shape
-    f64 = cost.dtype == torch.float64
-    W = 16 if f64 else 32
-    end = M - M % W
     out = _empty_out(cost.dtype, M, T)
     ch = None
     if keep_choices:
         ch = empty_big((choice_bytes(M, T, N, cost.dtype),), torch.uint8)
-    fn = _FWD64 if f64 else _FWD32
-    work = M * T * N
-    rc = fn(
-        cost.data_ptr(), M, T, N, _ptr(n), _ptr(t), scale, out.data_ptr(),
-        None if ch is None else ch.data_ptr(), end, want_exp,
-        torch.get_num_threads() if work >= THREAD_MIN_WORK else 1,
+    rc = _kernel("orca_hard_fwd_{}", cost.dtype)(
+        cost.data_ptr(), M, T, N, _ptr(n), _ptr(t), scale, out.data_ptr(), _ptr(ch),
+        _lane_end(M, cost.dtype), want_exp, _threads(M * T * N),
     )
     _check_rc(rc, "ORCA")
     return out, ch, rc == 1
@@ -768,14 +688,10 @@ def orca_hard_backward(
     grad_out: Tensor, n: Tensor | None, t: Tensor | None, scale: float, choices: Tensor, N: int
 ) -> Tensor:
     """Gradient ``(M, T, N)`` of the cost from the log rewards' gradient ``(M, T)``."""
-    if _lib is None:
-        _load()
     _check_inputs("ORCA backward", grad_out, n, t, choices)
     M, T = grad_out.shape
-    f64 = grad_out.dtype == torch.float64
     grad = empty_big((M, T, N), grad_out.dtype)
-    fn = _BWD64 if f64 else _BWD32
-    rc = fn(
+    rc = _kernel("orca_hard_bwd_{}", grad_out.dtype)(
         grad_out.data_ptr(), M, T, N, _ptr(n), _ptr(t), scale, choices.data_ptr(),
         _lane_end(M, grad_out.dtype), grad.data_ptr(), _threads(M * T * N),
     )
@@ -815,6 +731,20 @@ def smooth_checkpoint_numel(M: int, T: int, N: int, dtype: torch.dtype) -> int:
     return -(-M // W) * (-(-T // K) - 1) * N * W
 
 
+def orca_smooth_one(cost: Tensor, T: int, N: int, tau: float, gamma: float, want_exp: bool,
+                    lead: bool) -> tuple[Tensor, bool]:
+    """Smooth ORCA of ONE contiguous ``(..., T, N)`` problem (leading dims of size 1) by the
+    anti-diagonal kernel, with as little Python as possible; ``(out, bad)``, ``out`` of
+    shape ``(1, T)`` if ``lead`` else ``(T,)``."""
+    dtype = cost.dtype
+    out = _empty_out(dtype, 1, T) if lead else _empty_out(dtype, T)
+    rc = _kernel("orca_smooth_fwd_one_{}_small", dtype)(
+        cost.data_ptr(), T, N, tau, gamma, out.data_ptr(), want_exp)
+    if rc > 1:
+        _check_rc(rc, "smooth ORCA")
+    return out, rc == 1
+
+
 def orca_smooth(
     cost: Tensor, tau: float, gamma: float, n: Tensor | None, t: Tensor | None, *,
     want_exp: bool, keep: bool,
@@ -823,18 +753,15 @@ def orca_smooth(
     with ``keep``, what :func:`orca_smooth_backward` needs, at most one byte per cost entry:
     the lane kernels' rows (1-D) or, for one rollout, the anti-diagonal kernels' diagonals
     (2-D, ``(count, N - 1)``)."""
-    lib = _lib or _load()
     _check_inputs("smooth ORCA", cost, n, t)
     M, T, N = cost.shape
-    f64 = cost.dtype == torch.float64
     out = torch.empty((M, T), dtype=cost.dtype, device=_CPU)
     if M == 1:  # a lone rollout: its anti-diagonals fill the vectors
         tl = T if t is None else int(t[0])
         nl = N if n is None else int(n[0])
-        sfx = "f64_small" if f64 else "f32_small"
         if not keep:
-            fn = getattr(lib, f"orca_smooth_fwd_wave_{sfx}")
-            rc = fn(cost.data_ptr(), T, N, tl, nl, tau, gamma, out.data_ptr(), int(want_exp))
+            rc = _kernel("orca_smooth_fwd_wave_{}_small", cost.dtype)(
+                cost.data_ptr(), T, N, tl, nl, tau, gamma, out.data_ptr(), int(want_exp))
             _check_rc(rc, "smooth ORCA")
             return out, None, rc == 1
         if not (1 <= tl <= T and 1 <= nl <= N):
@@ -842,7 +769,7 @@ def orca_smooth(
         if nl >= 2 and not want_exp:  # (a gradient's forward: log rewards)
             K, count = _wave_layout(T, N, tl, nl, cost.element_size())
             ck = torch.empty((max(count, 1), nl - 1), dtype=cost.dtype, device=_CPU)
-            rc = getattr(lib, f"orca_smooth_fwd_wave_keep_{sfx}")(
+            rc = _kernel("orca_smooth_fwd_wave_keep_{}_small", cost.dtype)(
                 cost.data_ptr(), T, N, tl, nl, tau, gamma, out.data_ptr(), ck.data_ptr(), K)
             if rc != 4:  # (4: a case for the lane kernels, below)
                 _check_rc(rc, "smooth ORCA")
@@ -851,8 +778,8 @@ def orca_smooth(
     ck = None
     if keep:  # (at least one element, so that a buffer pointer exists)
         ck = empty_big((max(1, smooth_checkpoint_numel(M, T, N, cost.dtype)),), cost.dtype)
-    name = f"orca_smooth_fwd_{'f64' if f64 else 'f32'}{'_small' if small else ''}"
-    rc = getattr(lib, name)(
+    name = "orca_smooth_fwd_{}_small" if small else "orca_smooth_fwd_{}"
+    rc = _kernel(name, cost.dtype)(
         cost.data_ptr(), M, T, N, _ptr(n), _ptr(t), tau, gamma, out.data_ptr(), _ptr(ck), K,
         int(want_exp), _threads(M * T * N * 8),
     )
@@ -864,23 +791,24 @@ def orca_smooth_backward(
     cost: Tensor, tau: float, gamma: float, n: Tensor | None, t: Tensor | None,
     checkpoints: Tensor, grad_out: Tensor,
 ) -> Tensor:
-    lib = _lib or _load()
+    """Gradient ``(M, T, N)`` of the cost from the log rewards' gradient ``(M, T)``, by the
+    kernels whose forward kept ``checkpoints``: the anti-diagonal ones' (2-D, one problem)
+    or the lane kernels' (1-D)."""
     _check_inputs("smooth ORCA backward", cost, n, t, checkpoints, grad_out)
     M, T, N = cost.shape
-    f64 = cost.dtype == torch.float64
     grad = empty_big((M, T, N), cost.dtype)
     if checkpoints.dim() == 2:  # one rollout's diagonals (orca_smooth)
         tl = T if t is None else int(t[0])
         nl = N if n is None else int(n[0])
         K, _ = _wave_layout(T, N, tl, nl, cost.element_size())
-        rc = getattr(lib, f"orca_smooth_bwd_wave_{'f64' if f64 else 'f32'}_small")(
+        rc = _kernel("orca_smooth_bwd_wave_{}_small", cost.dtype)(
             cost.data_ptr(), T, N, tl, nl, tau, gamma, checkpoints.data_ptr(), K,
             grad_out.data_ptr(), grad.data_ptr())
         _check_rc(rc, "smooth ORCA backward")
         return grad
     small, _, K = _smooth_layout(M, T, N, cost.dtype)
-    name = f"orca_smooth_bwd_{'f64' if f64 else 'f32'}{'_small' if small else ''}"
-    rc = getattr(lib, name)(
+    name = "orca_smooth_bwd_{}_small" if small else "orca_smooth_bwd_{}"
+    rc = _kernel(name, cost.dtype)(
         cost.data_ptr(), M, T, N, _ptr(n), _ptr(t), tau, gamma, checkpoints.data_ptr(), K,
         grad_out.data_ptr(), grad.data_ptr(), _threads(M * T * N * 8),
     )
@@ -893,16 +821,14 @@ def dtw_rewards(cost: Tensor, n: Tensor | None, m: Tensor | None) -> Tensor:
     """DTW rewards ``(B, T)`` of a ``(B, T, N)`` CPU cost by the C kernel (same float ops as
     the torch wavefront). ``n``/``m``: int64 ``(B,)`` demo / learner lengths or None; the
     cost's padding must be finite (it is not read for the result)."""
-    lib = _load()
-    assert lib is not None, "call available() first"
     B, T, N = cost.shape
     c = cost.resolve_neg().contiguous()
     out = torch.empty((B, T), dtype=c.dtype, device=_CPU)
     nl = None if n is None else n.reshape(-1).to(torch.int64).contiguous()
     ml = None if m is None else m.reshape(-1).to(torch.int64).contiguous()
     _check_inputs("DTW", c, nl, ml)
-    fn = lib.dtw_rewards_f64 if c.dtype == torch.float64 else lib.dtw_rewards_f32
-    rc = fn(c.data_ptr(), B, T, N, _ptr(nl), _ptr(ml), out.data_ptr(), _threads(B * T * N))
+    rc = _kernel("dtw_rewards_{}", c.dtype)(
+        c.data_ptr(), B, T, N, _ptr(nl), _ptr(ml), out.data_ptr(), _threads(B * T * N))
     _check_rc(rc, "DTW")
     return out
 
@@ -916,12 +842,10 @@ def temporal_ot_band(
     ``start`` / ``width``: int64 first band column and band width of every row, ``(T,)``
     shared by all problems or ``(B, T)`` when ``per_problem``.
     """
-    lib = _lib or _load()
     _check_inputs("TemporalOT", cost, start, width)
     B, T, N = cost.shape
     out = torch.empty((B, T), dtype=cost.dtype, device=_CPU)
-    fn = lib.temporal_ot_band_f64 if cost.dtype == torch.float64 else lib.temporal_ot_band_f32
-    rc = fn(
+    rc = _kernel("temporal_ot_band_{}", cost.dtype)(
         cost.data_ptr(), B, T, N, start.data_ptr(), width.data_ptr(), T if per_problem else 0,
         reg, iters, out.data_ptr(), _threads(B * T * N * 4),
     )
@@ -939,14 +863,13 @@ def euclid(x: Tensor, y: Tensor, *, mode: str, recheck: float = 0.0) -> Tensor:
     rows, scaled by the caller into the safe range; clamped to [0, 2], 1 where a row is
     zero). ``recheck``: pairs whose fast sum is below it are recomputed in double.
     """
-    lib = _lib or _load()
     _check_inputs("distance", x, y)
     R, F = x.shape
     C = y.shape[0]
     out = torch.empty((R, C), dtype=x.dtype, device=_CPU)
-    fn = lib.euclid_fwd_f64 if x.dtype == torch.float64 else lib.euclid_fwd_f32
-    rc = fn(_ptr(x), R, _ptr(y), C, F, recheck, _DIST_MODES[mode], out.data_ptr(),
-            _threads(R * C * F // 8))
+    rc = _kernel("euclid_fwd_{}", x.dtype)(
+        _ptr(x), R, _ptr(y), C, F, recheck, _DIST_MODES[mode], out.data_ptr(),
+        _threads(R * C * F // 8))
     _check_rc(rc, "distance")
     return out
 
@@ -957,14 +880,13 @@ _DIST_MODES = {"squared": 0, "root": 1, "cosine": 2}
 def euclid_backward(x: Tensor, y: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
     """``(gx, gy)``: ``gx[r] = sum_c w[r, c] (x_r - y_c)`` and
     ``gy[c] = sum_r w[r, c] (y_c - x_r)``."""
-    lib = _lib or _load()
     _check_inputs("distance backward", x, y, w)
     R, F = x.shape
     C = y.shape[0]
     gx = torch.empty((R, F), dtype=x.dtype, device=_CPU)
     gy = torch.empty((C, F), dtype=x.dtype, device=_CPU)
-    fn = lib.euclid_bwd_f64 if x.dtype == torch.float64 else lib.euclid_bwd_f32
-    rc = fn(_ptr(x), R, _ptr(y), C, F, _ptr(w), gx.data_ptr(), gy.data_ptr(),
-            _threads(R * C * F // 8))
+    rc = _kernel("euclid_bwd_{}", x.dtype)(
+        _ptr(x), R, _ptr(y), C, F, _ptr(w), gx.data_ptr(), gy.data_ptr(),
+        _threads(R * C * F // 8))
     _check_rc(rc, "distance backward")
     return gx, gy

@@ -16,7 +16,8 @@ baseline fails or a mutant's text is not in its file once (a stale mutant: updat
 
 The list holds the third round's mutants (issue 40: one for each survivor it lists, at its
 line in today's code) and what this round added, and the survivors of earlier rounds (issue
-23's, and the C-API wrappers' of issue 24) with the tests written to kill them.
+23's) with the tests written to kill them. Issue 24's mutants of the CPython extension went
+with the extension (issue 37); a kernel signature's mutant stands in their place.
 """
 
 from __future__ import annotations
@@ -53,7 +54,6 @@ def _m(name, file, old, new, tests, why):
 
 E, G, R, T = ("orca_torch/encoders.py", "orca_torch/tasks/_gym.py",
               "orca_torch/training/resume.py", "orca_torch/transforms.py")
-C = "orca_torch/functional/_csrc/pycall.c"
 
 MUTANTS: list[Mutant] = [
     # ------------------------------------------------------------ round 3 (issue 40)
@@ -128,16 +128,6 @@ MUTANTS: list[Mutant] = [
        "        if tau is not None and not all(\n",
        "tests/test_spec.py::test_tau_is_taken_when_any_reward_of_a_schedule_uses_it",
        "spec.py:318: --tau refused unless every stage uses it"),
-    _m("c-int-lower-bound-unchecked", C,
-       "  if (x < INT32_MIN || x > INT32_MAX) {",
-       "  if (x > INT32_MAX) {",
-       "tests/test_pycall.py::test_an_int_argument_beyond_a_c_int_either_way_is_an_overflow_error",
-       "pycall.c:83: -(1 << 40) as want_exp is truncated silently"),
-    _m("c-too-many-arguments-accepted", C,
-       "  if (n != want) {",
-       "  if (n < want) {",
-       "tests/test_pycall.py::test_a_call_with_too_many_or_too_few_arguments_is_a_type_error",
-       "pycall.c:106: a call with too many arguments is accepted"),
     _m("n-step-keeps-excluded-keys", T,
        "        if self.exclude_keys:  # before the n-step gathers, which would copy them\n",
        "        if self.exclude_keys and self.n_steps == 1:\n",
@@ -259,17 +249,11 @@ MUTANTS: list[Mutant] = [
        "tests/test_exact_values.py::"
        "test_threshold_probability_exactly_at_threshold_does_not_advance",
        "issue 13: the threshold tracker advances at P == threshold"),
-    _m("c-want-exp-and-threads-swapped", C,
-       "                          want_exp, n_threads);",
-       "                          n_threads, want_exp);",
-       "tests/test_pycall.py::test_every_wrapped_kernel_gives_ctypes_bits_and_return_codes",
-       "issue 24: the batch wrapper passes want_exp and n_threads swapped"),
-    _m("c-scale-through-float", C,
-       "rc = k_hard_one_##SUF((const REAL *)cost, T, N, (REAL)scale, (REAL *)out, want_exp);",
-       "rc = k_hard_one_##SUF((const REAL *)cost, T, N, (REAL)(float)scale, (REAL *)out, "
-       "want_exp);",
-       "tests/test_pycall.py::test_every_wrapped_kernel_gives_ctypes_bits_and_return_codes",
-       "issue 24: the float64 wrapper rounds the scale through float"),
+    _m("kernel-signature-int-widened", "orca_torch/functional/_native.py",
+       '"orca_hard_fwd_one_{}": (_INT, (_P, _I64, _I64, _REAL, _P, _INT)),',
+       '"orca_hard_fwd_one_{}": (_INT, (_P, _I64, _I64, _REAL, _P, _I64)),',
+       "tests/test_routes.py::test_every_kernel_signature_is_that_of_its_c_definition",
+       "issue 37: a kernel's declared signature differs from its C definition"),
 ]
 
 
