@@ -76,12 +76,19 @@ def use(lib: ctypes.CDLL) -> None:
     _native._declare(lib)  # every entry point of _native on this build (through ctypes)
 
 
+def _smooth_kernels(cost):
+    """The smooth wrapper orca_rewards reaches: the anti-diagonal kernels for one rollout,
+    the lane kernels for a batch."""
+    return _native.orca_smooth_wave if cost.shape[0] == 1 else _native.orca_smooth
+
+
 def smooth_fwd(cost):
-    return _native.orca_smooth(cost, TAU, GAMMA, None, None, want_exp=True, keep=False)
+    return _smooth_kernels(cost)(cost, TAU, GAMMA, None, None, want_exp=True, keep=False)
 
 
 def smooth_fwd_bwd(cost, g):
-    out, ck, _ = _native.orca_smooth(cost, TAU, GAMMA, None, None, want_exp=False, keep=True)
+    out, ck, _ = _smooth_kernels(cost)(cost, TAU, GAMMA, None, None, want_exp=False,
+                                       keep=True)
     return _native.orca_smooth_backward(cost, TAU, GAMMA, None, None, ck, g)
 
 

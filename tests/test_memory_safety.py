@@ -81,9 +81,14 @@ def test_kernels_refuse_bad_lengths_themselves():
                         with pytest.raises(ValueError, match="refused its arguments"):
                             _native.orca_hard(cost, -1.0, kw["n"], kw["t"], want_exp=False,
                                               keep_choices=True)
-                        with pytest.raises(ValueError, match="refused its arguments"):
-                            _native.orca_smooth(cost, 1.0, 0.3, kw["n"], kw["t"],
-                                                want_exp=False, keep=True)
+                        smooth = [_native.orca_smooth]
+                        if M == 1:  # and the one-rollout (anti-diagonal) kernels
+                            smooth.append(_native.orca_smooth_wave)
+                        for fn in smooth:
+                            for keep in (True, False):
+                                with pytest.raises(ValueError, match="refused its arguments"):
+                                    fn(cost, 1.0, 0.3, kw["n"], kw["t"], want_exp=False,
+                                       keep=keep)
                         with pytest.raises(ValueError, match="refused its arguments"):
                             _native.dtw_rewards(cost, kw["n"], kw["t"])
                     # the backward too, with valid forward state

@@ -17,6 +17,7 @@ import pytest
 import torch
 
 from orca_torch.functional import NativeInfo, _native, native_info, orca_rewards
+from orca_torch.functional import orca as orca_module
 
 pytestmark = pytest.mark.skipif(not _native.available(), reason="native kernels unavailable")
 
@@ -67,6 +68,13 @@ def test_the_loaded_kernels_are_declared_from_the_table():
         assert getattr(lib, name.format(suffix)) is fn  # (the library's own function)
     pairs = sum(2 if "{}" in name else 1 for name in _native._SIGNATURES)
     assert len(_native._kernels) == pairs
+
+
+def test_every_kind_of_call_has_a_route():
+    table = orca_module._route_of_key()
+    assert set(table) == set(itertools.product(*orca_module._KEY_VALUES))
+    # each row of the table is the first match of some call (no row is shadowed)
+    assert {id(r[-1]) for r in orca_module._ROUTES} == {id(f) for f in table.values()}
 
 
 def _bits(x: torch.Tensor) -> bytes:

@@ -253,9 +253,10 @@ def test_smooth_gradient_of_one_rollout_equals_the_lane_kernel_and_the_loop(dtyp
             kw.update(learner_lengths=torch.tensor([int(rng.integers(1, T + 1))]),
                       demo_lengths=torch.tensor([int(rng.integers(2, N + 1))]))
         # the case takes the one-rollout kernels (2-D saved weights), not the lane kernels
-        _, saved, _ = _native.orca_smooth(cost.reshape(1, T, N), tau, gamma,
-                                          kw.get("demo_lengths"), kw.get("learner_lengths"),
-                                          want_exp=False, keep=True)
+        _, saved, _ = _native.orca_smooth_wave(cost.reshape(1, T, N), tau, gamma,
+                                               kw.get("demo_lengths"),
+                                               kw.get("learner_lengths"), want_exp=False,
+                                               keep=True)
         assert saved.dim() == 2
         (r1, g1), (rb, gb) = _one_and_batched_grads(cost, g, **kw)
         assert _bits(r1) == _bits(rb), (T, N)
@@ -284,7 +285,8 @@ def test_smooth_gradient_of_one_rollout_in_the_lane_kernels_cases():
         cost = torch.rand(1, *shape)
         (r1, g1), (rb, gb) = _one_and_batched_grads(cost, torch.randn(1, shape[0]), smooth=0.1)
         assert _bits(r1) == _bits(rb) and _bits(g1) == _bits(gb)
-        _, saved, _ = _native.orca_smooth(cost, 1.0, 0.1, None, None, want_exp=False, keep=True)
+        _, saved, _ = _native.orca_smooth_wave(cost, 1.0, 0.1, None, None, want_exp=False,
+                                               keep=True)
         assert saved.dim() == 1  # the lane kernels' checkpoints
 
 

@@ -16,9 +16,10 @@ not match, or fails to load, is rebuilt. Where no compiler works, :func:`availab
 False and ``backend="auto"`` falls back to the torch path with a one-time warning; set
 ``ORCA_TORCH_NATIVE=0`` to never try.
 
-Every wrapper takes ``(M, T, N)`` contiguous CPU tensors in float32 or float64 and int64
-lengths of shape ``(M,)`` (or None). The kernels check the lengths against T and N
-themselves before touching memory (error code 3), whatever the Python-side value checks.
+Every wrapper takes ``(M, T, N)`` contiguous CPU tensors in float32 or float64 (the
+``*_one`` ones: ``(..., T, N)`` of one problem) and int64 lengths of shape ``(M,)`` (or
+None). The kernels check the lengths against T and N themselves before touching memory
+(error code 3), whatever the Python-side value checks.
 """
 
 from __future__ import annotations
@@ -633,23 +634,16 @@ def choice_bytes(M: int, T: int, N: int, dtype: torch.dtype) -> int:
 
 
 # ------------------------------------------------------------------------------ ORCA, hard
-def orca_hard_fast(cost: Tensor, scale: float, want_exp: bool, shape=None, dtype=None
-                   ) -> tuple[Tensor, bool]:
-    """:func:`orca_hard` for the common call, with as little Python as possible: ``cost``
-    a contiguous ``(M, T, N)`` float32/float64 CPU tensor, no lengths, no choices (for a
-    single rollout the call's overhead is as large as the kernel's work). ``shape`` and
-    ``dtype``: the cost's, where the caller has read them already."""
-    M, T, N = cost.shape if shape is None else shape
-    dtype = cost.dtype if dtype is None else dtype
-    out = _empty_out(dtype, M, T)
-    if M == 1:  # one rollout: the six-argument entry
-        rc = _kernel("orca_hard_fwd_one_{}", dtype)(
-            cost.data_ptr(), T, N, scale, out.data_ptr(), want_exp)
-    else:
-        rc = _kernel("orca_hard_fwd_{}", dtype)(
-            cost.data_ptr(), M, T, N, None, None, scale, out.data_ptr(), None,
-            _lane_end(M, dtype), want_exp, _threads(M * T * N),
-        )
+def orca_hard_one(cost: Tensor, scale: float, want_exp: bool) -> tuple[Tensor, bool]:
+    """Hard ORCA of ONE problem without lengths (``orca_hard_fwd_one``): ``cost`` a
+    contiguous ``(..., T, N)`` float32/float64 CPU tensor whose leading dims hold one
+    problem. Returns ``(out, bad)``, ``out`` of shape ``(..., T)``; no other check is made
+    (this is the single rollout's route, whose Python costs as much as its kernel)."""
+    shape = cost.shape
+    out = _empty_out(cost.dtype, *shape[:-1]) if len(shape) > 2 else _empty_out(
+        cost.dtype, shape[0])
+    rc = _kernel("orca_hard_fwd_one_{}", cost.dtype)(
+        cost.data_ptr(), shape[-2], shape[-1], scale, out.data_ptr(), want_exp)
     if rc > 1:
         _check_rc(rc, "ORCA")
     return out, rc == 1
@@ -731,49 +725,67 @@ def smooth_checkpoint_numel(M: int, T: int, N: int, dtype: torch.dtype) -> int:
     return -(-M // W) * (-(-T // K) - 1) * N * W
 
 
-def orca_smooth_one(cost: Tensor, T: int, N: int, tau: float, gamma: float, want_exp: bool,
-                    lead: bool) -> tuple[Tensor, bool]:
-    """Smooth ORCA of ONE contiguous ``(..., T, N)`` problem (leading dims of size 1) by the
-    anti-diagonal kernel, with as little Python as possible; ``(out, bad)``, ``out`` of
-    shape ``(1, T)`` if ``lead`` else ``(T,)``."""
-    dtype = cost.dtype
-    out = _empty_out(dtype, 1, T) if lead else _empty_out(dtype, T)
-    rc = _kernel("orca_smooth_fwd_one_{}_small", dtype)(
-        cost.data_ptr(), T, N, tau, gamma, out.data_ptr(), want_exp)
+def orca_smooth_one(cost: Tensor, tau: float, gamma: float, want_exp: bool
+                    ) -> tuple[Tensor, bool]:
+    """Smooth ORCA (temperature ``gamma``) of ONE problem without lengths by the
+    anti-diagonal kernel (``orca_smooth_fwd_one``): ``cost`` a contiguous ``(..., T, N)``
+    float32/float64 CPU tensor whose leading dims hold one problem. Returns ``(out, bad)``,
+    ``out`` of shape ``(..., T)``; no other check is made (the single rollout's route)."""
+    shape = cost.shape
+    out = _empty_out(cost.dtype, *shape[:-1]) if len(shape) > 2 else _empty_out(
+        cost.dtype, shape[0])
+    rc = _kernel("orca_smooth_fwd_one_{}_small", cost.dtype)(
+        cost.data_ptr(), shape[-2], shape[-1], tau, gamma, out.data_ptr(), want_exp)
     if rc > 1:
         _check_rc(rc, "smooth ORCA")
     return out, rc == 1
+
+
+def orca_smooth_wave(
+    cost: Tensor, tau: float, gamma: float, n: Tensor | None, t: Tensor | None, *,
+    want_exp: bool, keep: bool,
+) -> tuple[Tensor, Tensor | None, bool]:
+    """Smooth ORCA of ONE ``(1, T, N)`` problem by the anti-diagonal kernels
+    (``orca_smooth_fwd_wave``, ``orca_smooth_fwd_wave_keep``); returns ``(out, checkpoints
+    or None, bad)`` as :func:`orca_smooth`, the checkpoints being every K-th diagonal,
+    ``(count, nl - 1)`` (2-D). The cases the keeping kernel leaves to the lane kernels (a
+    demo of one frame, a non-finite scaled cost, a demo much longer than the rollout; and
+    rewards rather than log rewards) go to :func:`orca_smooth`."""
+    _check_inputs("smooth ORCA", cost, n, t)
+    M, T, N = cost.shape
+    tl = T if t is None else int(t[0])
+    nl = N if n is None else int(n[0])
+    if not keep:
+        out = torch.empty((M, T), dtype=cost.dtype, device=_CPU)
+        rc = _kernel("orca_smooth_fwd_wave_{}_small", cost.dtype)(
+            cost.data_ptr(), T, N, tl, nl, tau, gamma, out.data_ptr(), int(want_exp))
+        _check_rc(rc, "smooth ORCA")
+        return out, None, rc == 1
+    if not (1 <= tl <= T and 1 <= nl <= N):
+        _check_rc(3, "smooth ORCA")  # (before sizing its buffer by them)
+    if nl >= 2 and not want_exp:  # (a gradient's forward: log rewards)
+        out = torch.empty((M, T), dtype=cost.dtype, device=_CPU)
+        K, count = _wave_layout(T, N, tl, nl, cost.element_size())
+        ck = torch.empty((max(count, 1), nl - 1), dtype=cost.dtype, device=_CPU)
+        rc = _kernel("orca_smooth_fwd_wave_keep_{}_small", cost.dtype)(
+            cost.data_ptr(), T, N, tl, nl, tau, gamma, out.data_ptr(), ck.data_ptr(), K)
+        if rc != 4:  # (4: a case for the lane kernels)
+            _check_rc(rc, "smooth ORCA")
+            return out, ck, rc == 1
+    return orca_smooth(cost, tau, gamma, n, t, want_exp=want_exp, keep=keep)
 
 
 def orca_smooth(
     cost: Tensor, tau: float, gamma: float, n: Tensor | None, t: Tensor | None, *,
     want_exp: bool, keep: bool,
 ) -> tuple[Tensor, Tensor | None, bool]:
-    """Smooth ORCA (temperature ``gamma``); returns ``(out, checkpoints or None, bad)``:
-    with ``keep``, what :func:`orca_smooth_backward` needs, at most one byte per cost entry:
-    the lane kernels' rows (1-D) or, for one rollout, the anti-diagonal kernels' diagonals
-    (2-D, ``(count, N - 1)``)."""
+    """Smooth ORCA (temperature ``gamma``) of ``(M, T, N)`` by the lane kernels
+    (``orca_smooth_fwd``, narrow blocks below a full wide one); returns ``(out,
+    checkpoints or None, bad)``: with ``keep``, what :func:`orca_smooth_backward` needs, at
+    most one byte per cost entry (the state before every segment of K rows, 1-D)."""
     _check_inputs("smooth ORCA", cost, n, t)
     M, T, N = cost.shape
     out = torch.empty((M, T), dtype=cost.dtype, device=_CPU)
-    if M == 1:  # a lone rollout: its anti-diagonals fill the vectors
-        tl = T if t is None else int(t[0])
-        nl = N if n is None else int(n[0])
-        if not keep:
-            rc = _kernel("orca_smooth_fwd_wave_{}_small", cost.dtype)(
-                cost.data_ptr(), T, N, tl, nl, tau, gamma, out.data_ptr(), int(want_exp))
-            _check_rc(rc, "smooth ORCA")
-            return out, None, rc == 1
-        if not (1 <= tl <= T and 1 <= nl <= N):
-            _check_rc(3, "smooth ORCA")  # (before sizing its buffer by them)
-        if nl >= 2 and not want_exp:  # (a gradient's forward: log rewards)
-            K, count = _wave_layout(T, N, tl, nl, cost.element_size())
-            ck = torch.empty((max(count, 1), nl - 1), dtype=cost.dtype, device=_CPU)
-            rc = _kernel("orca_smooth_fwd_wave_keep_{}_small", cost.dtype)(
-                cost.data_ptr(), T, N, tl, nl, tau, gamma, out.data_ptr(), ck.data_ptr(), K)
-            if rc != 4:  # (4: a case for the lane kernels, below)
-                _check_rc(rc, "smooth ORCA")
-                return out, ck, rc == 1
     small, _, K = _smooth_layout(M, T, N, cost.dtype)
     ck = None
     if keep:  # (at least one element, so that a buffer pointer exists)
@@ -797,7 +809,7 @@ def orca_smooth_backward(
     _check_inputs("smooth ORCA backward", cost, n, t, checkpoints, grad_out)
     M, T, N = cost.shape
     grad = empty_big((M, T, N), cost.dtype)
-    if checkpoints.dim() == 2:  # one rollout's diagonals (orca_smooth)
+    if checkpoints.dim() == 2:  # one rollout's diagonals (orca_smooth_wave)
         tl = T if t is None else int(t[0])
         nl = N if n is None else int(n[0])
         K, _ = _wave_layout(T, N, tl, nl, cost.element_size())

@@ -32,10 +32,17 @@ Backends (``backend=``):
 * ``"torch"``: the column scans above in plain torch: any device, ``torch.compile``.
 * ``"auto"``: native on CPU, triton on CUDA when it imports, torch otherwise and while
   ``torch.compile`` traces.
+
+Which function (and which C kernels) a call reaches is written in one table,
+:data:`_ROUTES`, keyed on the backend (from ``backend=`` and the device), whether the
+native kernels can read the cost in place (its dtype and layout), whether a gradient is
+needed, one rollout or a batch, whether lengths are given, and smooth or hard; one
+function, :func:`_route`, reads it.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 
@@ -173,8 +180,9 @@ def _torch_log_rewards(logp: Tensor, n: Tensor | None, smooth: float) -> Tensor:
 def _exp(logr: Tensor) -> Tensor:
     """``exp``; float32 goes through float64, whose exp has no slow path until -708.
 
-    (float32 ``exp`` is 10-50x slower for arguments below about -87.3, where ORCA's log
-    rewards usually are; the float64 detour is exact and costs a conversion.)
+    (float32 ``exp`` takes a slow path for arguments below about -87.3, where its results
+    are subnormal and ORCA's log rewards usually are; the float64 detour is exact and costs
+    a conversion.)
     """
     if logr.dtype == torch.float32 and logr.device.type == "cpu":
         return logr.double().exp().float()
@@ -185,54 +193,6 @@ def _triton_module():
     from orca_torch.functional import _triton
 
     return _triton
-
-
-def _choose_backend(backend: str, cost: Tensor) -> str:
-    _checks.check_choice(backend, "backend", _BACKENDS)
-    if backend == "torch":
-        return backend
-    compiling = torch.compiler.is_compiling()
-    if backend == "triton":
-        reason = None
-        if compiling:
-            reason = "torch.compile is tracing"
-        elif cost.device.type != "cuda" and os.environ.get("TRITON_INTERPRET") != "1":
-            reason = (
-                f"the cost is on {cost.device} (Triton runs CUDA tensors, or CPU tensors "
-                f"under TRITON_INTERPRET=1)"
-            )
-        elif not _triton_module().available():
-            reason = f"triton is unavailable ({_triton_module().unavailable_reason()})"
-        elif cost.device.type != "cuda" and not _triton_module().interpreted():
-            reason = "triton was imported before TRITON_INTERPRET=1 was set"
-        if reason is not None:
-            raise ValueError(
-                f"backend='triton' cannot be used because {reason}. Use backend='auto' or "
-                f"'torch'."
-            )
-        return backend
-    reason = None
-    if cost.device.type != "cpu":
-        reason = f"the cost is on {cost.device}"
-    elif compiling:
-        reason = "torch.compile is tracing"
-    elif not _native.available():
-        reason = f"the native kernels are unavailable ({_native.unavailable_reason()})"
-    if backend == "native":
-        if reason is not None:
-            raise ValueError(
-                f"backend='native' cannot be used because {reason}; it runs on CPU tensors. "
-                f"Use backend='auto' or 'torch'."
-            )
-        return backend
-    if reason is None:
-        return "native"
-    if (
-        cost.device.type == "cuda" and not compiling and _triton_module().available()
-        and cost.shape[-2] <= _triton_module().MAX_T
-    ):
-        return "triton"
-    return "torch"
 
 
 def _masked(cost: Tensor, n: Tensor | None, t: Tensor | None) -> Tensor:
@@ -351,11 +311,13 @@ class _NativeHard(torch.autograd.Function):
 
 
 class _NativeSmooth(torch.autograd.Function):
-    """Smooth log rewards; backward by recomputing segments from checkpoints."""
+    """Smooth log rewards; backward by recomputing segments from checkpoints. ``forward``:
+    the kernels' wrapper that keeps them (:func:`_native.orca_smooth_wave` for one rollout,
+    :func:`_native.orca_smooth` for a batch)."""
 
     @staticmethod
-    def forward(ctx, c, tau_t, n, t, tau_f, gamma, cost_for_error):
-        out, ck, bad = _native.orca_smooth(c, tau_f, gamma, n, t, want_exp=False, keep=True)
+    def forward(ctx, c, tau_t, n, t, tau_f, gamma, cost_for_error, forward):
+        out, ck, bad = forward(c, tau_f, gamma, n, t, want_exp=False, keep=True)
         if bad:
             out = _report_nonfinite(out, cost_for_error, n, t)
         ctx.tau_f, ctx.gamma = tau_f, gamma
@@ -371,66 +333,11 @@ class _NativeSmooth(torch.autograd.Function):
         grad_tau = None
         if ctx.needs_input_grad[1]:
             grad_tau = -(grad.double() * c.double()).sum() / ctx.tau_f
-        return grad, grad_tau, None, None, None, None, None
-
-
-def _native_autograd(c: Tensor, tau_t, n, t, tau_f: float, smooth: float, log: bool,
-                     cost: Tensor) -> Tensor:
-    """Rewards (log rewards) ``(M, T)`` of a contiguous ``(M, T, N)`` compute-dtype cost
-    through the native autograd Functions; ``cost`` is the caller's, for error reports."""
-    if smooth == 0.0:
-        logr = _NativeHard.apply(c, tau_t, n, t, tau_f, cost)
-    else:
-        logr = _NativeSmooth.apply(c, tau_t, n, t, tau_f, smooth, cost)
-    return logr if log else _exp(logr)
+        return grad, grad_tau, None, None, None, None, None, None
 
 
 # copies (dtype changes, non-contiguous input) are made this many bytes at a time
 _NATIVE_COPY_CHUNK = 1 << 26
-
-
-def _native_rewards(
-    cost: Tensor, tau_f: float, tau_t: Tensor | None, n, t, smooth: float, log: bool,
-    grad: bool,
-) -> Tensor:
-    """Rewards (log rewards) ``(M, T)`` by the C kernels, in the compute dtype."""
-    *lead, T, N = cost.shape
-    M = math.prod(lead)
-    cd = torch.float64 if cost.dtype == torch.float64 else torch.float32
-    c = cost if cost.dim() == 3 else cost.reshape(M, T, N)
-    # (broadcast lengths are strided views: the kernels need one int64 per problem)
-    nl = None if n is None else n.reshape(M).contiguous()
-    tl = None if t is None else t.reshape(M).contiguous()
-    if grad:
-        if c.dtype is not cd or not c.is_contiguous() or c.is_neg():
-            c = _kernel_copy(c, cd, M, T, N)
-        return _native_autograd(c, tau_t, nl, tl, tau_f, smooth, log, cost)
-    if c.dtype is cd and c.is_contiguous() and not c.is_neg():  # no copy, one kernel call
-        chunk, convert = M, False
-    else:  # a copy of the kernel's dtype and layout, a bounded slice at a time
-        chunk, convert = max(1, min(M, _NATIVE_COPY_CHUNK // (T * N * 8))), True
-    out = None
-    for s in range(0, M, chunk):
-        whole = chunk == M
-        cs = c if whole else c[s : s + chunk]
-        if convert:
-            cs = _kernel_copy(cs, cd, cs.shape[0], T, N)
-        ns = nl if whole or nl is None else nl[s : s + chunk]
-        ts = tl if whole or tl is None else tl[s : s + chunk]
-        if smooth == 0.0:
-            o, _, bad = _native.orca_hard(cs, -1.0 / tau_f, ns, ts, want_exp=not log,
-                                          keep_choices=False)
-        else:
-            o, _, bad = _native.orca_smooth(cs, tau_f, smooth, ns, ts, want_exp=not log,
-                                            keep=False)
-        if bad:
-            o = _report_nonfinite(o, cost, n, t)
-        if whole:
-            return o
-        if out is None:
-            out = torch.empty((M, T), dtype=cd, device="cpu")
-        out[s : s + chunk] = o
-    return out
 
 
 def _kernel_copy(c: Tensor, cd: torch.dtype, m: int, T: int, N: int) -> Tensor:
@@ -452,62 +359,252 @@ def _kernel_copy(c: Tensor, cd: torch.dtype, m: int, T: int, N: int) -> Tensor:
     return c.resolve_neg().to(cd).contiguous()
 
 
-# module-level names for the fast path (each torch.<name> lookup costs ~30 ns)
-_F32, _F64 = torch.float32, torch.float64
-_TINY = {_F32: torch.finfo(_F32).tiny, _F64: torch.finfo(_F64).tiny}
+def _flat(cost: Tensor, n: Tensor | None, t: Tensor | None):
+    """``(c, nl, tl)``: the cost as ``(M, T, N)`` and one int64 length per problem, ``(M,)``
+    (broadcast lengths are strided views; the kernels read one value per problem)."""
+    T, N = cost.shape[-2:]
+    M = cost.numel() // (T * N)
+    c = cost if cost.dim() == 3 else cost.reshape(M, T, N)
+    nl = None if n is None else n.reshape(M).contiguous()
+    tl = None if t is None else t.reshape(M).contiguous()
+    return c, nl, tl
+
+
+def _unflat(out: Tensor, cost: Tensor, log: bool) -> Tensor:
+    """``(M, T)`` rewards as ``(..., T)`` of the cost's leading dims, in the returned dtype."""
+    if cost.dim() != 3:
+        out = out.reshape(cost.shape[:-1])
+    dtype = _out_dtype(cost.dtype, log)
+    return out if out.dtype is dtype else out.to(dtype)
+
+
+# The routes. Each takes ``(cost, n, t, tau_f, tau_t, smooth, log, caller)``: the checked
+# ``(..., T, N)`` cost and its lengths (of its leading dims, or None), the numbers, and the
+# caller's ``(cost, n, t)`` that error messages describe (the cost itself, or the one a copy
+# was made of); each returns the rewards ``(..., T)`` in the returned dtype.
+def _hard_one(cost, n, t, tau_f, tau_t, smooth, log, caller):
+    out, bad = _native.orca_hard_one(cost, -1.0 / tau_f, not log)
+    return _report_nonfinite(out, *caller) if bad else out
+
+
+def _hard(cost, n, t, tau_f, tau_t, smooth, log, caller):
+    c, nl, tl = _flat(cost, n, t)
+    out, _, bad = _native.orca_hard(c, -1.0 / tau_f, nl, tl, want_exp=not log,
+                                    keep_choices=False)
+    return _unflat(_report_nonfinite(out, *caller) if bad else out, cost, log)
+
+
+def _smooth_one(cost, n, t, tau_f, tau_t, smooth, log, caller):
+    out, bad = _native.orca_smooth_one(cost, tau_f, smooth, not log)
+    return _report_nonfinite(out, *caller) if bad else out
+
+
+def _smooth_wave(cost, n, t, tau_f, tau_t, smooth, log, caller):
+    c, nl, tl = _flat(cost, n, t)
+    out, _, bad = _native.orca_smooth_wave(c, tau_f, smooth, nl, tl, want_exp=not log,
+                                           keep=False)
+    return _unflat(_report_nonfinite(out, *caller) if bad else out, cost, log)
+
+
+def _smooth_lanes(cost, n, t, tau_f, tau_t, smooth, log, caller):
+    c, nl, tl = _flat(cost, n, t)
+    out, _, bad = _native.orca_smooth(c, tau_f, smooth, nl, tl, want_exp=not log, keep=False)
+    return _unflat(_report_nonfinite(out, *caller) if bad else out, cost, log)
+
+
+def _copied(cost, n, t, tau_f, tau_t, smooth, log, caller):
+    """A cost the kernels cannot read in place (another dtype, strided, a negative view):
+    copied into their dtype and layout a bounded slice of problems at a time, each slice
+    taking the route of a contiguous cost."""
+    c, nl, tl = _flat(cost, n, t)
+    M, T, N = c.shape
+    cd = _checks.compute_dtype(cost)
+    chunk = max(1, min(M, _NATIVE_COPY_CHUNK // (T * N * 8)))
+    parts = []
+    for s in range(0, M, chunk):
+        cs = _kernel_copy(c[s : s + chunk], cd, min(chunk, M - s), T, N)
+        ns = None if nl is None else nl[s : s + chunk]
+        ts = None if tl is None else tl[s : s + chunk]
+        route = _route("native", cs, False, nl is not None or tl is not None, smooth != 0.0)
+        parts.append(route(cs, ns, ts, tau_f, tau_t, smooth, log, caller))
+    out = parts[0] if len(parts) == 1 else torch.cat(parts)
+    return _unflat(out, cost, log)
+
+
+def _native_grad(cost, n, t, tau_f, tau_t, smooth, log, caller, forward=None):
+    """Through the native autograd Functions (hard: ``forward`` None), the cost copied once
+    into the kernels' dtype and layout where they cannot read it in place."""
+    c, nl, tl = _flat(cost, n, t)
+    cd = _checks.compute_dtype(cost)
+    if c.dtype is not cd or not c.is_contiguous() or c.is_neg():
+        c = _kernel_copy(c, cd, *c.shape)
+    if forward is None:
+        logr = _NativeHard.apply(c, tau_t, nl, tl, tau_f, cost)
+    else:
+        logr = _NativeSmooth.apply(c, tau_t, nl, tl, tau_f, smooth, cost, forward)
+    return _unflat(logr if log else _exp(logr), cost, log)
+
+
+def _hard_grad(cost, n, t, tau_f, tau_t, smooth, log, caller):
+    return _native_grad(cost, n, t, tau_f, tau_t, smooth, log, caller)
+
+
+def _smooth_wave_grad(cost, n, t, tau_f, tau_t, smooth, log, caller):
+    return _native_grad(cost, n, t, tau_f, tau_t, smooth, log, caller,
+                        _native.orca_smooth_wave)
+
+
+def _smooth_lanes_grad(cost, n, t, tau_f, tau_t, smooth, log, caller):
+    return _native_grad(cost, n, t, tau_f, tau_t, smooth, log, caller, _native.orca_smooth)
+
+
+def _triton(cost, n, t, tau_f, tau_t, smooth, log, caller):
+    out = _triton_module().orca_rewards(cost, tau_f, tau_t, n, t, smooth, log)
+    return out.reshape(cost.shape[:-1]).to(_out_dtype(cost.dtype, log))
+
+
+def _torch(cost, n, t, tau_f, tau_t, smooth, log, caller):
+    """The column scans in torch, split over problems when they would not fit at once."""
+    *lead, T, N = cost.shape
+    M = math.prod(lead)
+    grad = torch.is_grad_enabled() and (cost.requires_grad or tau_t is not None)
+    elem = _checks.compute_dtype(cost).itemsize
+    per_cell = 3 * elem + (8 + 2 * elem if grad else 0)
+    chunk = _plan_chunks(M, T * N, per_cell, M * T * elem, grad, cost.device,
+                         "orca_rewards (torch path)")
+    if chunk is not None:
+        def part(c, nn, tt):
+            return orca_rewards(c, tau=tau_f, demo_lengths=nn, learner_lengths=tt,
+                                smooth=smooth, log=log, backend="torch")
+        return _chunked(part, M, chunk, cost, n, t, tuple(lead), T, N)
+    logp = _log_probs(cost, tau_f, tau_t, n, t)
+    logr = _torch_log_rewards(logp, n, smooth)
+    _checks.raise_if_nonfinite(logr, lambda: _masked(cost, n, t))
+    poisoned = _poisoned(logp)
+    if poisoned is not None:
+        logr = logr.masked_fill(poisoned[..., None], math.nan)
+    if t is not None:
+        steps = torch.arange(T, device=cost.device)
+        logr = logr.masked_fill(steps >= t[..., None], -math.inf)
+    return (logr if log else _exp(logr)).to(_out_dtype(cost.dtype, log))
+
+
+# ----------------------------------------------------------------------------- the routes
+_ANY = None
+# Every route of an ORCA call; the first matching row wins (_ANY matches any value). Keys:
+#   backend: the kernels that run it, from backend= and the cost's device (see _route);
+#   in place: the native kernels read the cost as it is (float32/float64, contiguous);
+#   grad: a gradient is needed (of the cost or of tau);
+#   rollouts: the problems of the leading dims, "none", "one" or "batch";
+#   lengths: demo or learner lengths were given; smooth: smooth > 0 (else the hard max).
+_ROUTES = (
+    # backend in place grad  rollouts lengths smooth route                # C kernels
+    (_ANY,     _ANY,  _ANY,  "none",  _ANY,  _ANY,  _torch),              # (empty result)
+    ("native", _ANY,  True,  _ANY,    _ANY,  False, _hard_grad),          # hard_fwd, _bwd
+    ("native", _ANY,  True,  "one",   _ANY,  True,  _smooth_wave_grad),   # fwd_wave_keep, ..
+    ("native", _ANY,  True,  "batch", _ANY,  True,  _smooth_lanes_grad),  # smooth_fwd, _bwd
+    ("native", False, False, _ANY,    _ANY,  _ANY,  _copied),             # (the rows below)
+    ("native", True,  False, "one",   False, False, _hard_one),           # hard_fwd_one
+    ("native", True,  False, "one",   False, True,  _smooth_one),         # smooth_fwd_one
+    ("native", True,  False, "one",   True,  True,  _smooth_wave),        # smooth_fwd_wave
+    ("native", True,  False, _ANY,    _ANY,  False, _hard),               # hard_fwd
+    ("native", True,  False, "batch", _ANY,  True,  _smooth_lanes),       # smooth_fwd
+    ("triton", _ANY,  _ANY,  _ANY,    _ANY,  _ANY,  _triton),
+    ("torch",  _ANY,  _ANY,  _ANY,    _ANY,  _ANY,  _torch),
+)
+_KEY_VALUES = (("native", "triton", "torch"), (True, False), (True, False),
+               ("none", "one", "batch"), (True, False), (True, False))
+
+
+def _route_of_key() -> dict:
+    """:data:`_ROUTES` as a dict over every key (first match); every key must have a row."""
+    table = {}
+    for *pattern, route in _ROUTES:
+        for key in itertools.product(*((v,) if v is not _ANY else values
+                                       for v, values in zip(pattern, _KEY_VALUES,
+                                                            strict=True))):
+            table.setdefault(key, route)
+    missing = set(itertools.product(*_KEY_VALUES)) - set(table)
+    if missing:
+        raise AssertionError(f"ORCA calls without a route: {sorted(missing)}")
+    return table
+
+
+_ROUTE_OF_KEY = _route_of_key()
+_KERNEL_DTYPES = (torch.float32, torch.float64)
+
+
+def _route(backend: str, cost: Tensor, grad: bool, lengths: bool, smooth: bool):
+    """The route of an ORCA call (a row of :data:`_ROUTES`): ``backend=`` resolved against
+    the cost's device, ``torch.compile`` and what is installed (``"auto"``: native on CPU,
+    triton on CUDA when it imports and T fits, torch otherwise; a backend named that cannot
+    run raises ``ValueError``), then the row for the cost's dtype and layout, ``grad``, its
+    number of problems, ``lengths`` and ``smooth``."""
+    if backend == "triton":
+        reason = None
+        if _compiling():
+            reason = "torch.compile is tracing"
+        elif not cost.is_cuda and os.environ.get("TRITON_INTERPRET") != "1":
+            reason = (
+                f"the cost is on {cost.device} (Triton runs CUDA tensors, or CPU tensors "
+                f"under TRITON_INTERPRET=1)"
+            )
+        elif not _triton_module().available():
+            reason = f"triton is unavailable ({_triton_module().unavailable_reason()})"
+        elif not cost.is_cuda and not _triton_module().interpreted():
+            reason = "triton was imported before TRITON_INTERPRET=1 was set"
+        if reason is not None:
+            raise ValueError(
+                f"backend='triton' cannot be used because {reason}. Use backend='auto' or "
+                f"'torch'."
+            )
+    elif backend != "torch":
+        _checks.check_choice(backend, "backend", _BACKENDS)
+        reason = None
+        if not cost.is_cpu:
+            reason = f"the cost is on {cost.device}"
+        elif _compiling():
+            reason = "torch.compile is tracing"
+        elif not _native.available():
+            reason = f"the native kernels are unavailable ({_native.unavailable_reason()})"
+        if reason is None:
+            backend = "native"
+        elif backend == "native":
+            raise ValueError(
+                f"backend='native' cannot be used because {reason}; it runs on CPU tensors. "
+                f"Use backend='auto' or 'torch'."
+            )
+        elif (cost.is_cuda and not _compiling() and _triton_module().available()
+              and cost.shape[-2] <= _triton_module().MAX_T):
+            backend = "triton"
+        else:
+            backend = "torch"
+    shape = cost.shape
+    M = cost.numel() // (shape[-2] * shape[-1])
+    in_place = backend == "native" and (  # (only native rows ask; is_neg does not trace)
+        cost.dtype in _KERNEL_DTYPES and cost.is_contiguous() and not cost.is_neg())
+    rollouts = "batch" if M > 1 else "one" if M == 1 else "none"
+    return _ROUTE_OF_KEY[backend, in_place, grad, rollouts, lengths, smooth]
+
+
+# module-level names for the inline checks (each torch.<name> lookup is a dict lookup)
+_TINY = {dt: torch.finfo(dt).tiny for dt in _KERNEL_DTYPES}
 _grad_enabled, _compiling = torch.is_grad_enabled, torch.compiler.is_compiling
 
 
-def _fast_native(cost: object, tau: object, log: bool, smooth: object = 0.0
-                 ) -> Tensor | None:
-    """The common call (a float32/float64 CPU cost, a float tau, no lengths; without a
-    gradient hard, or smooth for one rollout; with one, either) with the same checks as the
-    general path but inline: a single rollout's reward costs about as much in Python as in
-    the kernel. None when the call is not that case."""
-    if (
-        type(cost) is not Tensor or type(tau) is not float or _compiling() or not cost.is_cpu
-        or not cost.is_contiguous() or cost.is_neg() or not 0.0 < tau < math.inf
-        or not _native.available()
-    ):
-        return None
+def _plain(cost: object, tau: object, smooth: object) -> bool:
+    """Whether the call is one whose checks :func:`_prepare` would pass unchanged, checked
+    here inline (a single rollout's call costs as much in Python as in its kernel): a
+    float32/float64 tensor of at least 2 dims with T, N >= 1, a float tau in (0, inf) and a
+    float smooth 0 or in [the dtype's smallest normal number, inf)."""
+    if type(cost) is not Tensor or type(tau) is not float or type(smooth) is not float:
+        return False
     dtype = cost.dtype
-    if dtype is not _F32 and dtype is not _F64:
-        return None
-    shape = cost.shape
-    if cost.requires_grad and _grad_enabled():  # the general path's autograd Functions
-        if len(shape) < 2 or 0 in shape or (smooth != 0.0 and (
-                type(smooth) is not float or not _TINY[dtype] <= smooth < math.inf)):
-            return None  # the general path explains
-        if len(shape) == 3:
-            return _native_autograd(cost, None, None, None, tau, smooth, log, cost)
-        out = _native_autograd(cost.view(-1, *shape[-2:]), None, None, None, tau, smooth, log,
-                               cost)
-        return out.view(*shape[:-1])
-    if smooth != 0.0:
-        if type(smooth) is not float or not _TINY[dtype] <= smooth < math.inf or 0 in shape:
-            return None  # the general path's checks
-        nd = len(shape)  # one rollout ((T, N), (1, T, N) or more leading ones), not a batch
-        if not (nd == 2 or (nd == 3 and shape[0] == 1)
-                or (nd > 3 and math.prod(shape[:-2]) == 1)):
-            return None  # a batch (lane blocks), or the general path's checks
-        o, bad = _native.orca_smooth_one(cost, shape[-2], shape[-1], tau, smooth, not log,
-                                         nd != 2)
-        if bad and _checks.value_checks_enabled():
-            return None  # the general path raises the error
-        return o.view(*shape[:-1]) if nd > 3 else o
-    if len(shape) == 3:
-        if 0 in shape:
-            return None  # the general path explains
-        o, bad = _native.orca_hard_fast(cost, -1.0 / tau, not log, shape, dtype)
-    else:
-        if len(shape) < 2 or 0 in shape:
-            return None
-        T, N = shape[-2:]
-        o, bad = _native.orca_hard_fast(cost.view(-1, T, N), -1.0 / tau, not log)
-        o = o.view(*shape[:-1])
-    if bad and _checks.value_checks_enabled():
-        return None  # the general path raises the error
-    return o  # (value checks off: NaN rewards for a problem with a NaN or -inf cost)
+    return (
+        (dtype is torch.float32 or dtype is torch.float64) and 0.0 < tau < math.inf
+        and (smooth == 0.0 or _TINY[dtype] <= smooth < math.inf)
+        and cost.dim() >= 2 and cost.shape[-1] > 0 and cost.shape[-2] > 0
+    )
 
 
 # ----------------------------------------------------------------------------- public API
@@ -573,52 +670,20 @@ def orca_rewards(
         >>> orca_rewards(cost, tau=0.1).argmax().item()
         3
     """
-    if not _compiling() and (_fwad._current_level >= 0 or _ft_stack() is not None) and (
-            isinstance(cost, Tensor)):
+    compiling = _compiling()
+    transformed = not compiling and (
+        _fwad._current_level >= 0 or _ft_stack() is not None) and isinstance(cost, Tensor)
+    if transformed:
         backend = _transform_backend(backend, smooth, cost, tau)
-    elif (
-        demo_lengths is None and learner_lengths is None and not return_assignment
-        and (backend == "auto" or backend == "native")
-    ):
-        out = _fast_native(cost, tau, log, smooth)
-        if out is not None:
-            return out
-    cost, tau_f, tau_t, n, t, smooth_f = _prepare(cost, tau, demo_lengths, learner_lengths, smooth)
-    chosen = _choose_backend(backend, cost)
-    grad = torch.is_grad_enabled() and (cost.requires_grad or tau_t is not None)
-    out_dtype = _out_dtype(cost.dtype, log)
-    *lead, T, N = cost.shape
-    M = math.prod(lead)
-    if chosen == "native" and M > 0:
-        out = _native_rewards(cost, tau_f, tau_t, n, t, smooth_f, log, grad)
-        if len(lead) != 1:
-            out = out.reshape(*lead, T)
-        if out.dtype is not out_dtype:
-            out = out.to(out_dtype)
-    elif chosen == "triton" and M > 0:
-        out = _triton_module().orca_rewards(cost, tau_f, tau_t, n, t, smooth_f, log)
-        out = out.reshape(*lead, T).to(out_dtype)
+    if (not compiling and not transformed and demo_lengths is None
+            and learner_lengths is None and _plain(cost, tau, smooth)):
+        tau_f, tau_t, n, t, smooth_f = tau, None, None, None, smooth  # (what _prepare gives)
     else:
-        elem = _checks.compute_dtype(cost).itemsize
-        per_cell = 3 * elem + (8 + 2 * elem if grad else 0)
-        chunk = _plan_chunks(M, T * N, per_cell, M * T * elem, grad, cost.device,
-                             "orca_rewards (torch path)")
-        if chunk is not None:
-            def part(c, nn, tt):
-                return orca_rewards(c, tau=tau, demo_lengths=nn, learner_lengths=tt,
-                                    smooth=smooth_f, log=log, backend="torch")
-            out = _chunked(part, M, chunk, cost, n, t, tuple(lead), T, N)
-        else:
-            logp = _log_probs(cost, tau_f, tau_t, n, t)
-            logr = _torch_log_rewards(logp, n, smooth_f)
-            _checks.raise_if_nonfinite(logr, lambda: _masked(cost, n, t))
-            poisoned = _poisoned(logp)
-            if poisoned is not None:
-                logr = logr.masked_fill(poisoned[..., None], math.nan)
-            if t is not None:
-                steps = torch.arange(T, device=cost.device)
-                logr = logr.masked_fill(steps >= t[..., None], -math.inf)
-            out = (logr if log else _exp(logr)).to(out_dtype)
+        cost, tau_f, tau_t, n, t, smooth_f = _prepare(cost, tau, demo_lengths,
+                                                      learner_lengths, smooth)
+    grad = _grad_enabled() and (cost.requires_grad or tau_t is not None)
+    route = _route(backend, cost, grad, n is not None or t is not None, smooth_f != 0.0)
+    out = route(cost, n, t, tau_f, tau_t, smooth_f, log, (cost, n, t))
     if not return_assignment:
         return out
     return out, _coverage(cost, tau_f, tau_t, n, t, smooth_f, log=False)
@@ -896,8 +961,8 @@ def _stream_row_zeros(state: Tensor, b: Tensor, smooth: float) -> Tensor:
     initial ``x_{-1} = 0`` counts only before the first restart. Exact, no device sync."""
     cpu = b.device.type == "cpu" and not torch.compiler.is_compiling()
     if cpu and bool(b.detach().amin() > -math.inf):
-        # (reading a CPU flag is no device sync: skip the ~4x dearer scan when no column
-        # has probability 0 (a NaN takes the scan too); on an accelerator or while
+        # (reading a CPU flag is no device sync: skip the dearer segmented scan when no
+        # column has probability 0 (a NaN takes the scan too); on an accelerator or while
         # tracing it always runs)
         return _stream_row(state, b, smooth)
     zero = b == -math.inf
