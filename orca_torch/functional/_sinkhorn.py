@@ -15,8 +15,8 @@ u = v = 0) but run mostly in exp space, which is what makes them fast on a CPU:
 
 In exact arithmetic this is the same sequence of plans as the log-domain loop. Exponents
 are clamped (-80 in float32, -700 in float64) before ``exp``: torch's float32 exp takes a
-10-50x slower path below about -87, and an entry of ``K`` under ``e^-80`` carries under
-1e-33 of a row's mass.
+slow path below about -87 (subnormal results), and an entry of ``K`` under ``e^-80``
+carries under 1e-33 of a row's mass.
 
 Gradients (:func:`sinkhorn_potentials`) are those of the iterations themselves (reverse
 mode through every v and u update, the plan *not* held fixed), so they equal finite

@@ -76,7 +76,7 @@ def _backtrack(D: Tensor, m: Tensor, n: Tensor) -> Tensor:
     out = torch.empty((steps + 1, B), dtype=torch.long, device=dev)
     out[0] = pos
     Dflat = D.view(-1)
-    # (B, 3) rather than (3, B): argmin over a contiguous last dim is ~10x faster on CPU.
+    # (B, 3) rather than (3, B): argmin over a contiguous last dim is much faster on CPU.
     cand = torch.empty((B, 3), dtype=torch.long, device=dev)
     vals = torch.empty((B, 3), dtype=D.dtype, device=dev)
     # At i = 0 the path goes left and at j = 0 up, as in the reference: the infinite border

@@ -112,7 +112,8 @@ def temporal_ot_rewards(
         return p.finish(rewards)
     off_band = torch.where(empty_col, 0.0, float("-inf")).to(c.dtype)
     # On CPU, problems go through the 100 iterations in chunks whose kernels fit in a
-    # core's L2 cache (~2 MB): about 2x faster at 256 x 100 x 100 than one sweep over all.
+    # core's L2 cache (taken as 2 MiB): each iteration then reads them from the cache, not
+    # from memory.
     chunk = B if c.device.type != "cpu" else max(1, (1 << 21) // (T * N * c.element_size()))
     rewards, plans = [], []
     for s in range(0, B, chunk):
