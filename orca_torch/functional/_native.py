@@ -541,7 +541,7 @@ def _check_inputs(what: str, *tensors: Tensor | None) -> torch.dtype:
         if x is None:
             continue
         # (a negative or conjugate view is contiguous, but its memory holds the other sign)
-        ok = x.is_contiguous() and x.device.type == "cpu" and not x.is_neg() and not x.is_conj()
+        ok = x.is_contiguous() and x.is_cpu and not x.is_neg() and not x.is_conj()
         if x.dtype.is_floating_point:
             ok = ok and x.dtype in (torch.float32, torch.float64) and dtype in (None, x.dtype)
             dtype = x.dtype
