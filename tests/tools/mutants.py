@@ -252,7 +252,7 @@ MUTANTS: list[Mutant] = [
     _m("kernel-signature-int-widened", "orca_torch/functional/_native.py",
        '"orca_hard_fwd_one_{}": (_INT, (_P, _I64, _I64, _REAL, _P, _INT)),',
        '"orca_hard_fwd_one_{}": (_INT, (_P, _I64, _I64, _REAL, _P, _I64)),',
-       "tests/test_routes.py::test_every_kernel_signature_is_that_of_its_c_definition",
+       "tests/functional/test_routes.py::test_every_kernel_signature_is_that_of_its_c_definition",
        "issue 37: a kernel's declared signature differs from its C definition"),
 ]
 
