@@ -138,3 +138,37 @@ def test_importing_the_reward_imports_no_experiment_code():
     assert not loaded & set(EXPERIMENT), sorted(loaded & set(EXPERIMENT))
     assert not {m for m in loaded if m.split(".")[1:2] and m.split(".")[1] in USERS}, sorted(
         loaded)
+
+
+def _imports_of_benchmarks(path: Path) -> list[str]:
+    """``LINE: what`` for each way ``path`` reaches a benchmark script's code: an import of
+    ``benchmarks``, or a load of a file under ``benchmarks/`` by its path."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+        if isinstance(node, ast.Import):
+            found += [f"{node.lineno}: import {a.name}" for a in node.names
+                      if a.name.split(".")[0] == "benchmarks"]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and (
+                (node.module or "").split(".")[0] == "benchmarks"):
+            found.append(f"{node.lineno}: from {node.module} import ...")
+        elif isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(
+                node.func, "id", "")) in ("spec_from_file_location", "run_path", "import_module"):
+            text = ast.unparse(node)
+            if "benchmarks" in text:
+                found.append(f"{node.lineno}: {text[:80]}")
+    return found
+
+
+def test_the_check_finds_each_way_of_reaching_a_benchmark_script(tmp_path):
+    bad = tmp_path / "test_x.py"
+    bad.write_text("import benchmarks.kernel_ab\nfrom benchmarks.call_overhead import measure\n"
+                   "import runpy\nrunpy.run_path('benchmarks/plots.py')\n"
+                   "from orca_torch import functional\n")
+    assert [f.split(":")[0] for f in _imports_of_benchmarks(bad)] == ["1", "2", "4"]
+
+
+def test_no_library_test_imports_a_benchmark_script():
+    """Tests of benchmark scripts live beside them, in benchmarks/tests/."""
+    found = {str(p.relative_to(ROOT)): f for p in sorted((ROOT / "tests").rglob("*.py"))
+             if (f := _imports_of_benchmarks(p))}
+    assert not found, f"move these tests to benchmarks/tests/: {found}"
