@@ -12,8 +12,9 @@
 #    return) becomes the tasks' default (PoseTask.ends_on_fall). Those two tasks are then
 #    tuning tasks of stage 2 (roles.json says so).
 #  stage 2, the comparison: tuned ORCA, TemporalOT and the paper's ORCA (first_episode), with
-#    the rule stage 1 chose (RULE), on humanoid-arms-up-down (tuning) and
-#    humanoid-reach-left-right, humanoid-twist (held out), seeds 0-2, 100k steps.
+#    the rule stage 1 chose (RULE), on humanoid-reach-left-right and humanoid-twist (both
+#    held out: nothing was chosen on them), seeds 0-2, 100k steps; 18 runs, about 25 min
+#    each at 2 runs at once (benchmarks/results/humanoid_cost_*.json), so about 4 h.
 #   usage: bash benchmarks/humanoid_sweep.sh rule RUNS_DIR [SEEDS...]     (default 0 1)
 #          bash benchmarks/humanoid_sweep.sh compare RUNS_DIR RULE [SEEDS...] (default 0 1 2)
 #          bash benchmarks/humanoid_sweep.sh --export RUNS_DIR DOCS_DIR RULE
@@ -23,7 +24,7 @@ export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
 COMMON=(--eval-every 10000 --eval-episodes 10 --agent-opt update_every=2 --jobs 2
         --misaligned fast:2)
 RULE_TASKS=(humanoid-arms-up-down humanoid-bow)
-TASKS=(humanoid-arms-up-down humanoid-reach-left-right humanoid-twist)
+TASKS=(humanoid-reach-left-right humanoid-twist)
 rule_runs() {  # $1 runs dir, $2 fall|horizon, then protocol flags
     python -m orca_torch protocol --out "$1/humanoid-rule-$2" --tasks "${RULE_TASKS[@]}" \
         --rewards orca --steps 50000 --episode-end "$2" "${COMMON[@]}" "${@:3}"; }
