@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from orca_torch.rewards.spec import RewardSpec
-from orca_torch.training.checkpoint import read_config_json
 
 if TYPE_CHECKING:
     import torch
@@ -599,6 +598,8 @@ def resolve_config(cfg: TrainConfig, resume: bool, explicit: set[str] | None = N
     """
     if not resume:
         return cfg
+    from orca_torch.training.checkpoint import read_config_json  # (torch: not at CLI start)
+
     run_dir = Path(cfg.run_dir)
     saved_path = run_dir / "config.json"
     if not saved_path.exists():
