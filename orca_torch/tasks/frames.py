@@ -30,10 +30,11 @@ def explore_frames(
     hold: float = 10.0,
     shadows: bool = True,
     lite_render: bool = False,
+    ends_on_fall: bool | None = None,
     progress: bool = False,
 ) -> list[torch.Tensor]:
     """One episode of ``(T, size, size, 3)`` uint8 frames per seed (the reset frame, then
-    one frame per agent step to the task's horizon), from ``task``'s camera.
+    one frame per agent step until the episode ends), from ``task``'s camera.
 
     Args:
         task: a task name (:func:`~orca_torch.tasks.task_names`).
@@ -43,6 +44,7 @@ def explore_frames(
         hold: the sticky policy's mean hold, in steps.
         shadows, lite_render: the render settings (as the run's, see
             :func:`~orca_torch.tasks.make_env`).
+        ends_on_fall: a Humanoid task's episode rule, as the run's (None: the task's).
         progress: a progress bar over the episodes.
     """
     from tqdm.auto import tqdm
@@ -58,6 +60,8 @@ def explore_frames(
         raise ValueError(f"seeds must be a non-empty list of ints >= 0, got {seeds!r}.")
     options = {} if shadows and not lite_render else {"shadows": shadows,
                                                          "lite_render": lite_render}
+    if ends_on_fall is not None:
+        options["ends_on_fall"] = ends_on_fall
     out = []
     for i, seed in enumerate(tqdm(seeds, desc=f"{task}: exploring", disable=not progress,
                                   leave=False)):

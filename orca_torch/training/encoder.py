@@ -67,6 +67,7 @@ def train_task_encoder(
     size: int = 64,
     shadows: bool = True,
     lite_render: bool = False,
+    episode_end: str = "task",
     objective: str = "episode",
     steps: int = 1500,
     seed: int = 0,
@@ -85,6 +86,8 @@ def train_task_encoder(
         policy: their policy (:data:`~orca_torch.tasks.frames.POLICIES`).
         size, shadows, lite_render: the frames' size and render settings (the runs'
             ``--reward-size``, ``--no-shadows``, ``--lite-render``).
+        episode_end: when the exploration episodes end, as the runs' ``--episode-end``
+            (``task``, ``fall`` or ``horizon``; Humanoid tasks).
         objective, steps, seed: see :func:`~orca_torch.frame_cnn.train_frame_encoder`.
         overwrite: replace an existing ``out``.
         progress: progress bars.
@@ -101,6 +104,15 @@ def train_task_encoder(
 
     if task not in task_names():
         raise ValueError(f"--task: unknown task {task!r}; expected one of {task_names()}.")
+    ends = {"task": None, "fall": True, "horizon": False}
+    if episode_end not in ends:
+        raise ValueError(f"--episode-end must be one of {list(ends)}, got {episode_end!r}.")
+    from orca_torch.tasks import task_spec
+
+    try:
+        task_spec(task, ends_on_fall=ends[episode_end])  # a fall rule on Metaworld: refused
+    except ValueError as err:
+        raise ValueError(f"--episode-end {episode_end}: {err}") from None
     out = check_output(out, overwrite=overwrite, inputs=[demo] if demo else (),
                        what="encoder file")
     t0 = time.perf_counter()
@@ -112,7 +124,8 @@ def train_task_encoder(
     log(f"{task}: rendering {episodes} episodes of a {policy} random policy "
         f"(scene seeds {seeds[0]}-{seeds[-1]}; software rendering, about 5 s each)")
     explored = explore_frames(task, seeds=seeds, size=size, policy=policy, shadows=shadows,
-                              lite_render=lite_render, progress=progress)
+                              lite_render=lite_render, ends_on_fall=ends[episode_end],
+                              progress=progress)
     render_s = time.perf_counter() - t0
     log(f"{task}: training on {1 + episodes} episodes ({demo_frames.shape[0]} demo frames, "
         f"{sum(e.shape[0] for e in explored)} explored), objective {objective!r}, "
@@ -121,6 +134,7 @@ def train_task_encoder(
         "task": task, "camera": task_camera(task),
         "render": {"size": size, "shadows": bool(shadows), "lite_render": bool(lite_render)},
         "data": {**source, "policy": policy, "explore_seeds": [seeds[0], seeds[-1]],
+                 "episode_end": episode_end,
                  "render_seconds": round(render_s, 1)},
     }
     enc = train_frame_encoder([demo_frames, *explored], size=size, objective=objective,
@@ -176,11 +190,13 @@ def _train(args: argparse.Namespace) -> int:
         train_task_encoder(
             args.task, args.out, demo=args.demo, demo_seed=args.demo_seed,
             episodes=args.episodes, policy=args.policy, size=args.size, shadows=args.shadows,
-            lite_render=args.lite_render, objective=args.objective, steps=args.steps,
+            lite_render=args.lite_render, episode_end=args.episode_end,
+            objective=args.objective, steps=args.steps,
             seed=args.seed, overwrite=args.overwrite, progress=not args.no_progress,
         )
     except (FileExistsError, ValueError) as err:
-        if isinstance(err, FileExistsError) or "unknown task" in str(err):
+        if isinstance(err, FileExistsError) or "unknown task" in str(err) or str(
+                err).startswith("--episode-end"):
             raise UsageError(str(err)) from None
         raise
     return 0
@@ -228,6 +244,9 @@ def register(subparsers) -> None:
     t.add_argument("--lite-render", action="store_true",
                    help="render simplified meshes without antialiasing (the runs' "
                         "--lite-render)")
+    t.add_argument("--episode-end", choices=("task", "fall", "horizon"), default="task",
+                   help="when the exploration episodes end (the runs' --episode-end; "
+                        "Humanoid tasks)")
     t.add_argument("--objective", choices=OBJECTIVES, default="episode",
                    help="negatives of the time-contrastive loss: the anchor's own episode "
                         "(default) or the whole batch")

@@ -589,3 +589,30 @@ def test_a_frame_reward_run_keeps_its_encoder_file_by_reference_and_its_demo_onc
     _tiny_encoder_file(enc_path, seed=1)
     with pytest.raises(EncoderChangedError, match="the encoder file changed"):
         train(cfg2, resume=True)
+
+
+@needs_gl
+def test_encoder_train_explores_under_the_runs_episode_rule(tmp_path, capsys):
+    """A Humanoid encoder's exploration episodes end as the runs' do (--episode-end): to the
+    horizon under ``horizon``, at the fall under the task's rule; the file records the rule;
+    a fall rule on a Metaworld task is a usage error."""
+    from orca_torch.cli import main
+    from orca_torch.tasks import task_spec
+    from orca_torch.tasks.frames import explore_frames
+
+    horizon = task_spec("humanoid-bow").horizon
+    whole = explore_frames("humanoid-bow", seeds=[3], size=32, ends_on_fall=False)
+    fallen = explore_frames("humanoid-bow", seeds=[3], size=32)
+    assert whole[0].shape[0] == horizon + 1 and fallen[0].shape[0] < horizon // 2
+    assert torch.equal(whole[0][:5], fallen[0][:5])  # the same scene and actions until then
+    enc = tmp_path / "enc.pt"
+    assert main(["encoder", "train", "--task", "humanoid-bow", "--out", str(enc),
+                 "--episodes", "1", "--steps", "2", "--size", "32", "--episode-end",
+                 "horizon", "--no-progress"]) == 0
+    assert f"{horizon + 1} explored" in capsys.readouterr().out
+    assert main(["encoder", "show", str(enc)]) == 0
+    assert json.loads(capsys.readouterr().out)["data"]["episode_end"] == "horizon"
+    code = main(["encoder", "train", "--task", "door-close-v3", "--out", str(tmp_path / "m.pt"),
+                 "--episode-end", "fall", "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--episode-end fall: 'door-close-v3' is a Metaworld task" in err, err
