@@ -354,3 +354,16 @@ def test_sac_checkpoint_of_three_adams_resumes_exactly_on_one():
         assert torch.equal(x, y), name
     with pytest.raises(KeyError, match="another agent"):
         new.load_optim_state_dict({"actor": saved["optim"]["actor"]})
+
+
+def test_the_config_offers_the_agents_there_are():
+    """TrainConfig's --agent choices (written out so that the CLI starts without torch) are
+    orca_torch.agents.AGENTS, and each names an agent class."""
+    import dataclasses
+
+    from orca_torch.agents import AGENTS, agent_class
+    from orca_torch.training.config import TrainConfig
+
+    field = {f.name: f for f in dataclasses.fields(TrainConfig)}["agent"]
+    assert tuple(field.metadata["choices"]) == AGENTS
+    assert all(agent_class(name).__name__.endswith("Agent") for name in AGENTS)
