@@ -442,3 +442,35 @@ def test_a_humanoid_run_follows_its_episode_rule(tmp_path, rule):
         assert result["episodes"] == 2 and result["step"] == 2 * horizon
     else:
         assert result["episodes"] >= 4 and result["step"] >= 2 * horizon
+
+
+def test_a_humanoid_run_of_whole_episodes_checkpoints_by_wall_time_and_resumes_exactly(
+        tmp_path):
+    """Under --episode-end horizon a Humanoid episode always lasts the horizon, so its run
+    may checkpoint inside a segment as Metaworld's do: stopped at such a checkpoint and
+    resumed, it ends exactly as the uninterrupted run."""
+    from orca_torch.tasks import task_spec
+
+    h = task_spec("humanoid-bow").horizon
+
+    def cfg(out, **kw):
+        return tiny_config(out, task="humanoid-bow", episode_end="horizon", misaligned=None,
+                           steps=4 * h, eval_every=2 * h, checkpoint_every=2 * h,
+                           agent_options={"random_steps": h, "hidden": 32, "batch_size": 32},
+                           **kw)
+
+    straight, stopped = tmp_path / "straight", tmp_path / "stopped"
+    train(cfg(straight, checkpoint_minutes=0.0))
+    train(cfg(stopped, checkpoint_minutes=1e-9), stop_after_checkpoints=3)
+    ck = load_checkpoint_file(stopped / "checkpoint.pt")
+    assert (ck["state"]["step"], ck["state"]["segment"], ck["state"]["segment_batches"]) == (
+        3 * h, 1, 1)
+    train(cfg(stopped), resume=True)
+    a, b = _same_checkpoints(straight, stopped)
+    sa, n = _storage(a)
+    sb, _ = _storage(b)
+    for key in ("observation", "action", ("next", "reward")):
+        assert torch.equal(sa[key][:n], sb[key][:n]), key
+    rows = [[{k: v for k, v in r.items() if k not in MACHINE_FIELDS}
+             for r in read_log(d / "log.csv")] for d in (straight, stopped)]
+    assert rows[0] == rows[1]
