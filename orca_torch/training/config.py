@@ -239,7 +239,7 @@ class TrainConfig:
         """``misaligned`` parsed: ``(speed, level)``, or None for the demo as recorded. A
         config saved by an earlier version may read ``"fast"`` (level 1); the command line
         refuses that (:meth:`validate`)."""
-        if self.misaligned is None:
+        if not self.misaligned:
             return None
         return self._parsed("misalignment", self.misaligned,
                             lambda: parse_misaligned(self.misaligned, saved=True))
@@ -409,8 +409,9 @@ class TrainConfig:
         """Checks every value; raises ``ValueError`` naming the flag and what it expects.
 
         Args:
-            check_steps: also :meth:`check_steps` (a resume checks its resolved config
-                instead: fields it was not given come from the saved run).
+            check_steps: also :meth:`check_steps` and :meth:`check_episode_rule`, which
+                read other fields (a resume checks its resolved config instead: fields it
+                was not given come from the saved run).
         """
         from orca_torch.tasks import task_names
 
@@ -493,18 +494,26 @@ class TrainConfig:
         if self.episode_end not in EPISODE_ENDS:
             raise ValueError(f"--episode-end must be one of {list(EPISODE_ENDS)}, got "
                              f"{self.episode_end!r}.")
-        from orca_torch.tasks import task_spec
-
-        try:
-            task_spec(self.task, ends_on_fall=self.ends_on_fall)
-        except ValueError as err:
-            raise ValueError(f"--episode-end {self.episode_end}: {err}") from None
+        if check_steps:
+            self.check_episode_rule()
         if self.demos and self.num_demos != 1:
             raise ValueError("--num-demos collects demos; with --demo files, drop it.")
         for i, path in enumerate(self.demos):
             if not isinstance(path, str) or not path:
                 raise ValueError(f"--demo {i}: expected a file path, got {path!r}.")
 
+
+    def check_episode_rule(self) -> None:
+        """``--episode-end`` against the task: a fall rule is for the Humanoid tasks."""
+        if self.episode_end not in EPISODE_ENDS:
+            raise ValueError(f"--episode-end must be one of {list(EPISODE_ENDS)}, got "
+                             f"{self.episode_end!r}.")
+        from orca_torch.tasks import task_spec
+
+        try:
+            task_spec(self.task, ends_on_fall=self.ends_on_fall)
+        except ValueError as err:
+            raise ValueError(f"--episode-end {self.episode_end}: {err}") from None
 
     def check_steps(self) -> None:
         """``--steps`` against the agent's random warm-up: a run that ends inside it would
@@ -584,6 +593,7 @@ def prepare_config(cfg: TrainConfig, *, resume: bool = False,
     cfg = resolve_config(cfg, resume, explicit)
     if resume:
         cfg.check_steps()  # the resolved steps against the saved run's warm-up
+        cfg.check_episode_rule()  # and the rule against its task
     return cfg.replace(device=str(cfg.torch_device))
 
 
@@ -749,6 +759,8 @@ def same_setting(name: str, saved: dict[str, Any], wanted: dict[str, Any]) -> bo
                     == resolve_metric(new, wanted.get("reward_input", "state")))
         except ValueError:
             return False
+    if name == "episode_end":  # as each config's task takes it (Metaworld: always horizon)
+        return _episode_rule(saved) == _episode_rule(wanted)
     if name == "misaligned" and old is not None and new is not None:
         try:  # a saved level-less "fast" is "fast:1"
             return parse_misaligned(old, saved=True) == parse_misaligned(new, saved=True)
@@ -774,6 +786,20 @@ def same_setting(name: str, saved: dict[str, Any], wanted: dict[str, Any]) -> bo
                                 **(new or {})))
     except (TypeError, ValueError):
         return False
+
+
+def _episode_rule(config: dict[str, Any]) -> Any:
+    """Whether a fall ends a config's episodes (as a dict; None: nothing falls), or its
+    text where it does not resolve."""
+    from orca_torch.tasks import task_spec
+
+    text = config.get("episode_end", "task")
+    ends = {"task": None, "fall": True, "horizon": False}
+    try:
+        return task_spec(config.get("task", _FIELD_DEFAULTS.get("task")),
+                         ends_on_fall=ends[text]).ends_on_fall
+    except (KeyError, ValueError, TypeError):
+        return ("unresolved", text)
 
 
 def config_differences(saved: dict[str, Any], wanted: dict[str, Any],

@@ -146,3 +146,35 @@ def test_a_fall_rule_on_a_metaworld_task_is_refused_by_the_env_the_spec_and_the_
     assert not timed_checkpoints(prepare_config(TrainConfig(**humanoid)))
     cfg = prepare_config(TrainConfig(**humanoid, episode_end="horizon"))
     assert cfg.ends_on_fall is False and timed_checkpoints(cfg)
+
+
+def test_a_resume_checks_the_episode_rule_against_the_saved_run_s_task(tmp_path):
+    """--episode-end given again on a resume is checked against the saved run's task (not
+    the default task the command line did not name), and configs compare by the rule each
+    task takes: on Metaworld 'task' and 'horizon' are one run; on Humanoid 'task' is the
+    fall rule."""
+    import json
+
+    from orca_torch.training.config import TrainConfig, config_differences, prepare_config
+
+    saved = TrainConfig(task="humanoid-bow", episode_end="fall", steps=200_000,
+                        out=str(tmp_path))
+    (tmp_path / "config.json").write_text(saved.to_json())
+    given = TrainConfig(episode_end="fall", out=str(tmp_path))  # no --task
+    cfg = prepare_config(given, resume=True, explicit={"episode_end", "out"})
+    assert cfg.task == "humanoid-bow" and cfg.ends_on_fall is True
+    bad = json.loads(saved.to_json()) | {"episode_end": "sometimes"}
+    (tmp_path / "config.json").write_text(json.dumps(bad))
+    with pytest.raises(ValueError, match="--episode-end must be one of"):
+        prepare_config(TrainConfig(out=str(tmp_path)), resume=True, explicit={"out"})
+
+    def differ(a: dict, b: dict) -> bool:
+        return "episode_end" in config_differences(a, b, ["episode_end"])
+
+    mw = {"task": "door-close-v3"}
+    assert not differ(mw | {"episode_end": "task"}, mw | {"episode_end": "horizon"})
+    assert not differ(mw, mw | {"episode_end": "horizon"})  # a config saved without it
+    assert differ(mw | {"episode_end": "task"}, mw | {"episode_end": "fall"})
+    hu = {"task": "humanoid-bow"}
+    assert not differ(hu | {"episode_end": "task"}, hu | {"episode_end": "fall"})
+    assert differ(hu | {"episode_end": "task"}, hu | {"episode_end": "horizon"})
