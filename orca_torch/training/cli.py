@@ -225,7 +225,7 @@ def _protocol(args: argparse.Namespace) -> int:
 
 def register(subparsers) -> None:
     """Adds ``train`` and ``protocol`` to the ``orca-torch`` command."""
-    from orca_torch.training.config import add_config_arguments, key_value_arg
+    from orca_torch.training.config import EPISODE_ENDS, add_config_arguments, key_value_arg
 
     p = subparsers.add_parser(
         "train", help="train an agent from one (possibly misaligned) demo",
@@ -282,7 +282,7 @@ def register(subparsers) -> None:
                         "--lite-render')")
     q.add_argument("--device", default="auto", metavar="auto|cpu|cuda|cuda:N",
                    help="where each run's agent and reward run (see 'train --device')")
-    q.add_argument("--episode-end", choices=("task", "fall", "horizon"), default="task",
+    q.add_argument("--episode-end", choices=tuple(EPISODE_ENDS), default="task",
                    help="when a Humanoid episode ends (see 'train --episode-end')")
     q.add_argument("--agent-opt", dest="agent_options", action="append", default=[],
                    type=key_value_arg, metavar="KEY=VALUE",

@@ -33,6 +33,7 @@ __all__ = [
     "resolve_config",
     "config_differences",
     "config_from_args",
+    "ends_on_fall",
     "parse_agent_options",
     "parse_misaligned",
     "resolve_device",
@@ -40,7 +41,8 @@ __all__ = [
 ]
 
 LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
-EPISODE_ENDS = ("task", "fall", "horizon")
+# --episode-end -> whether a fall ends an episode (None: the task's rule)
+EPISODE_ENDS = {"task": None, "fall": True, "horizon": False}
 MAX_SEED = 2**32 - 1
 # parallel envs are one process each (TorchRL's ParallelEnv)
 MAX_ENVS = 64
@@ -118,7 +120,7 @@ class TrainConfig:
     episode_end: str = _opt(
         "task", "when a Humanoid episode ends: task (the task's rule), fall (when the body "
         "falls, as Humanoid-v5) or horizon (always at the horizon). Metaworld episodes always "
-        "run to the horizon", choices=EPISODE_ENDS,
+        "run to the horizon", choices=tuple(EPISODE_ENDS),
     )
     steps: int = _opt(1_000_000, "env (agent) steps")
     seed: int = _opt(0, "seed of the run (>= 0)")
@@ -232,7 +234,7 @@ class TrainConfig:
     def ends_on_fall(self) -> bool | None:
         """``episode_end`` as the envs take it: True (a fall ends an episode), False (only the
         horizon does) or None (the task's rule)."""
-        return {"task": None, "fall": True, "horizon": False}[self.episode_end]
+        return ends_on_fall(self.episode_end)
 
     @property
     def misalignment(self) -> tuple[str, int] | None:
@@ -491,9 +493,7 @@ class TrainConfig:
         self._check_reward_input(spec)
         if self.logger not in LOGGERS:
             raise ValueError(f"--logger must be one of {list(LOGGERS)}, got {self.logger!r}.")
-        if self.episode_end not in EPISODE_ENDS:
-            raise ValueError(f"--episode-end must be one of {list(EPISODE_ENDS)}, got "
-                             f"{self.episode_end!r}.")
+        ends_on_fall(self.episode_end)
         if check_steps:
             self.check_episode_rule()
         if self.demos and self.num_demos != 1:
@@ -505,13 +505,10 @@ class TrainConfig:
 
     def check_episode_rule(self) -> None:
         """``--episode-end`` against the task: a fall rule is for the Humanoid tasks."""
-        if self.episode_end not in EPISODE_ENDS:
-            raise ValueError(f"--episode-end must be one of {list(EPISODE_ENDS)}, got "
-                             f"{self.episode_end!r}.")
         from orca_torch.tasks import task_spec
 
         try:
-            task_spec(self.task, ends_on_fall=self.ends_on_fall)
+            task_spec(self.task, ends_on_fall=ends_on_fall(self.episode_end))
         except ValueError as err:
             raise ValueError(f"--episode-end {self.episode_end}: {err}") from None
 
@@ -788,17 +785,25 @@ def same_setting(name: str, saved: dict[str, Any], wanted: dict[str, Any]) -> bo
         return False
 
 
+def ends_on_fall(episode_end: str) -> bool | None:
+    """``--episode-end`` as the envs take it: True (a fall ends an episode), False (only the
+    horizon does) or None (the task's rule); ``ValueError`` for another value."""
+    if not isinstance(episode_end, str) or episode_end not in EPISODE_ENDS:
+        raise ValueError(f"--episode-end must be one of {list(EPISODE_ENDS)}, got "
+                         f"{episode_end!r}.")
+    return EPISODE_ENDS[episode_end]
+
+
 def _episode_rule(config: dict[str, Any]) -> Any:
     """Whether a fall ends a config's episodes (as a dict; None: nothing falls), or its
     text where it does not resolve."""
     from orca_torch.tasks import task_spec
 
     text = config.get("episode_end", "task")
-    ends = {"task": None, "fall": True, "horizon": False}
     try:
         return task_spec(config.get("task", _FIELD_DEFAULTS.get("task")),
-                         ends_on_fall=ends[text]).ends_on_fall
-    except (KeyError, ValueError, TypeError):
+                         ends_on_fall=ends_on_fall(text)).ends_on_fall
+    except (ValueError, TypeError):
         return ("unresolved", text)
 
 

@@ -104,13 +104,12 @@ def train_task_encoder(
 
     if task not in task_names():
         raise ValueError(f"--task: unknown task {task!r}; expected one of {task_names()}.")
-    ends = {"task": None, "fall": True, "horizon": False}
-    if episode_end not in ends:
-        raise ValueError(f"--episode-end must be one of {list(ends)}, got {episode_end!r}.")
     from orca_torch.tasks import task_spec
+    from orca_torch.training.config import ends_on_fall
 
+    fall = ends_on_fall(episode_end)
     try:
-        task_spec(task, ends_on_fall=ends[episode_end])  # a fall rule on Metaworld: refused
+        task_spec(task, ends_on_fall=fall)  # a fall rule on Metaworld: refused
     except ValueError as err:
         raise ValueError(f"--episode-end {episode_end}: {err}") from None
     out = check_output(out, overwrite=overwrite, inputs=[demo] if demo else (),
@@ -124,7 +123,7 @@ def train_task_encoder(
     log(f"{task}: rendering {episodes} episodes of a {policy} random policy "
         f"(scene seeds {seeds[0]}-{seeds[-1]}; software rendering, about 5 s each)")
     explored = explore_frames(task, seeds=seeds, size=size, policy=policy, shadows=shadows,
-                              lite_render=lite_render, ends_on_fall=ends[episode_end],
+                              lite_render=lite_render, ends_on_fall=fall,
                               progress=progress)
     render_s = time.perf_counter() - t0
     log(f"{task}: training on {1 + episodes} episodes ({demo_frames.shape[0]} demo frames, "
@@ -216,6 +215,7 @@ def register(subparsers) -> None:
     """Adds ``encoder`` (``train``, ``show``) to the CLI."""
     from orca_torch.frame_cnn import OBJECTIVES
     from orca_torch.tasks.frames import POLICIES
+    from orca_torch.training.config import EPISODE_ENDS
 
     parser = subparsers.add_parser(
         "encoder", help="train a frame encoder on a task's own frames",
@@ -244,7 +244,7 @@ def register(subparsers) -> None:
     t.add_argument("--lite-render", action="store_true",
                    help="render simplified meshes without antialiasing (the runs' "
                         "--lite-render)")
-    t.add_argument("--episode-end", choices=("task", "fall", "horizon"), default="task",
+    t.add_argument("--episode-end", choices=tuple(EPISODE_ENDS), default="task",
                    help="when the exploration episodes end (the runs' --episode-end; "
                         "Humanoid tasks)")
     t.add_argument("--objective", choices=OBJECTIVES, default="episode",
